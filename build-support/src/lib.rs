@@ -1,0 +1,29 @@
+//! Build-script helper shared by every crate that links libmujoco or libtorch.
+//!
+//! `.cargo/config.toml` points `MUJOCO_DYNAMIC_LINK_DIR` and `LIBTORCH` at the tree that
+//! `deploy/setup.sh` lays out. Linking finds the libraries there, but the loader would not at
+//! run time; recording the directories as rpaths lets `cargo run`/`cargo test` binaries start
+//! with nothing exported. Containers override them with their own library path.
+
+use std::env;
+use std::path::Path;
+
+/// Emits an rpath link argument for each native library directory that is configured.
+/// Call from `build.rs` of a crate whose binaries, tests or examples load those libraries.
+pub fn link_native_rpaths() {
+    let dirs = [
+        env::var("MUJOCO_DYNAMIC_LINK_DIR").ok(),
+        env::var("LIBTORCH").ok().map(|root| format!("{root}/lib")),
+    ];
+    for dir in dirs.into_iter().flatten() {
+        if Path::new(&dir).is_dir() {
+            println!("cargo::rustc-link-arg=-Wl,-rpath,{dir}");
+        } else {
+            println!(
+                "cargo::warning=native library directory {dir} is missing; run deploy/setup.sh"
+            );
+        }
+    }
+    println!("cargo::rerun-if-env-changed=MUJOCO_DYNAMIC_LINK_DIR");
+    println!("cargo::rerun-if-env-changed=LIBTORCH");
+}
