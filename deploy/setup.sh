@@ -21,9 +21,7 @@ die() { printf 'setup: error: %s\n' "$*" >&2; exit 1; }
 
 command -v python3 >/dev/null || die "python3 is needed to run pip (apt-get install python3 python3-pip)"
 python3 -m pip --version >/dev/null 2>&1 || die "pip is missing (apt-get install python3-pip)"
-for tool in unzip sha256sum; do
-  command -v "$tool" >/dev/null || die "'$tool' is missing (apt-get install $tool)"
-done
+command -v sha256sum >/dev/null || die "'sha256sum' is missing (apt-get install coreutils)"
 
 link_checkout() {
   if [ "$(readlink "$repo/.deps" 2>/dev/null)" != "$tree" ]; then
@@ -59,33 +57,59 @@ wheel() { # the one cached wheel file of a distribution
   printf '%s' "$found"
 }
 
+# extract WHEEL DEST PATTERN...: copies the wheel's members matching any glob PATTERN into DEST,
+# flattened to their file names (python's zipfile, so no unzip is needed).
+extract() {
+  python3 - "$@" <<'PY' || die "could not extract from $1"
+import fnmatch, os, shutil, sys, zipfile
+wheel, dest, patterns = sys.argv[1], sys.argv[2], sys.argv[3:]
+os.makedirs(dest, exist_ok=True)
+with zipfile.ZipFile(wheel) as z:
+    for name in z.namelist():
+        if not name.endswith("/") and any(fnmatch.fnmatch(name, p) for p in patterns):
+            target = os.path.join(dest, os.path.basename(name))
+            with z.open(name) as src, open(target, "wb") as out:
+                shutil.copyfileobj(src, out)
+            os.chmod(target, 0o755 if ".so" in name else 0o644)
+PY
+}
+
+# extract_tree WHEEL PREFIX DEST: copies the subtree PREFIX of the wheel to DEST, keeping its layout.
+extract_tree() {
+  python3 - "$@" <<'PY' || die "could not extract $2 from $1"
+import os, sys, zipfile
+wheel, prefix, dest = sys.argv[1:]
+with zipfile.ZipFile(wheel) as z:
+    for info in z.infolist():
+        if info.filename.startswith(prefix) and not info.is_dir():
+            target = os.path.join(dest, info.filename[len(prefix):])
+            os.makedirs(os.path.dirname(target), exist_ok=True)
+            with z.open(info) as src, open(target, "wb") as out:
+                out.write(src.read())
+PY
+}
+
 staging="$tree.partial.$$"
 rm -rf "$staging"
 mkdir -p "$staging"
 trap 'rm -rf "$staging"' EXIT
-scratch="$staging/scratch"
 
 say "extracting libtorch 2.13.0 (CPU libraries and headers)"
-unzip -q "$(wheel torch 2.13.0)" 'torch/include/*' 'torch/lib/libtorch.so' 'torch/lib/libtorch_cpu.so' \
-  'torch/lib/libc10.so' 'torch/lib/libgomp.so.1' -d "$scratch"
-mkdir -p "$staging/libtorch/lib"
-mv "$scratch/torch/include" "$staging/libtorch/include"
-mv "$scratch"/torch/lib/* "$staging/libtorch/lib/"
-unzip -q -j "$(wheel nvidia_cuda_runtime 13.0.96)" 'nvidia/cu13/lib/libcudart.so.13' -d "$staging/libtorch/lib"
-unzip -q -j "$(wheel nvidia_cuda_cupti 13.0.85)" 'nvidia/cu13/lib/libcupti.so.13' -d "$staging/libtorch/lib"
+torch_wheel="$(wheel torch 2.13.0)"
+extract_tree "$torch_wheel" torch/include/ "$staging/libtorch/include"
+extract "$torch_wheel" "$staging/libtorch/lib" torch/lib/libtorch.so torch/lib/libtorch_cpu.so \
+  torch/lib/libc10.so torch/lib/libgomp.so.1
+extract "$(wheel nvidia_cuda_runtime 13.0.96)" "$staging/libtorch/lib" nvidia/cu13/lib/libcudart.so.13
+extract "$(wheel nvidia_cuda_cupti 13.0.85)" "$staging/libtorch/lib" nvidia/cu13/lib/libcupti.so.13
 echo "2.13.0" >"$staging/libtorch/build-version"
 
 say "extracting libmujoco 3.17.0"
-mkdir -p "$staging/mujoco/lib"
-unzip -q -j "$(wheel mujoco 3.17.0)" 'mujoco/libmujoco.so.3.17.0' -d "$staging/mujoco/lib"
+extract "$(wheel mujoco 3.17.0)" "$staging/mujoco/lib" mujoco/libmujoco.so.3.17.0
 ln -s libmujoco.so.3.17.0 "$staging/mujoco/lib/libmujoco.so"
 
-say "extracting Gymnasium 1.4.0 MuJoCo model files"
-mkdir -p "$staging/assets"
-unzip -q -j "$(wheel gymnasium 1.4.0)" 'gymnasium/envs/mujoco/assets/*.xml' -d "$staging/assets"
-unzip -q -p "$(wheel gymnasium 1.4.0)" 'gymnasium-1.4.0.dist-info/licenses/LICENSE' \
-  >"$staging/assets/LICENSE" 2>/dev/null || true
-rm -rf "$scratch"
+say "extracting Gymnasium 1.4.0 MuJoCo model files (MIT licence)"
+extract "$(wheel gymnasium 1.4.0)" "$staging/assets" 'gymnasium/envs/mujoco/assets/*.xml' \
+  'gymnasium-1.4.0.dist-info/licenses/LICENSE'
 
 for must in libtorch/lib/libtorch_cpu.so libtorch/include/torch/csrc/api/include/torch/torch.h \
   mujoco/lib/libmujoco.so assets/hopper.xml assets/humanoid.xml; do

@@ -1,1 +1,64 @@
-fn main() {}
+//! `ptn`: the one command of the PTN system. Today it drives the MuJoCo tasks directly:
+//! random-policy rollouts, step-by-step traces for cross-checking against Gymnasium, and
+//! the task benchmark.
+
+mod bench;
+mod rollout;
+mod trace;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+use ptn_tasks::TaskId;
+
+#[derive(Parser)]
+#[command(name = "ptn", version, about = "Policy Tree Network on MuJoCo tasks")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run a uniformly random policy and print episode returns and steps/s.
+    Rollout(rollout::Args),
+    /// Step a task through a CSV of actions and write one CSV row per step.
+    Trace(trace::Args),
+    /// Benchmarks.
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Single-thread env steps/s of each task against raw `mj_step`/s of the same model.
+    Tasks(bench::Args),
+}
+
+/// Parses a Gymnasium task name; the error lists the known ones.
+pub(crate) fn parse_task(name: &str) -> Result<TaskId, String> {
+    name.parse::<TaskId>().map_err(|err| err.to_string())
+}
+
+/// A path argument that must name an existing file.
+pub(crate) fn existing_file(path: &str) -> Result<PathBuf, String> {
+    let path = PathBuf::from(path);
+    if path.is_file() { Ok(path) } else { Err(format!("no such file: {}", path.display())) }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Rollout(args) => rollout::run(args),
+        Command::Trace(args) => trace::run(args),
+        Command::Bench(BenchCommand::Tasks(args)) => bench::run(args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("ptn: error: {err:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

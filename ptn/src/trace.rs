@@ -1,0 +1,149 @@
+//! Step one task through a given list of actions from a given start, writing every step's
+//! observation, reward and flags: a debugging aid and the Rust side of the Gymnasium parity
+//! check. A trace is the physics as driven: it does not reset when an episode ends, so the
+//! flags of later rows say what the task reports past its end (as Gymnasium does when stepped on).
+
+use std::fs;
+use std::io::{self, BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use clap::Parser;
+use ptn_tasks::{Assets, Env, TaskId};
+use serde::Deserialize;
+
+#[derive(Parser)]
+pub struct Args {
+    /// Task, as Gymnasium names it (e.g. Hopper-v4).
+    #[arg(long, value_parser = crate::parse_task)]
+    env: TaskId,
+    /// Seed of the reset that gives the start state (ignored for qpos/qvel given by --init).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// JSON file `{"qpos": [...], "qvel": [...]}` with the exact start state.
+    #[arg(long, value_parser = crate::existing_file)]
+    init: Option<PathBuf>,
+    /// CSV file of actions, one step a row, act_dim comma-separated numbers; lines that are
+    /// empty or start with '#' are skipped.
+    #[arg(long, value_parser = crate::existing_file)]
+    actions: PathBuf,
+    /// Where to write the trace CSV (standard output when absent).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+/// An explicit start state.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct InitialState {
+    qpos: Vec<f64>,
+    qvel: Vec<f64>,
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let assets = Assets::locate()?;
+    let mut env = Env::open(args.env, &assets, args.seed)?;
+    let actions = read_actions(&args.actions, env.act_dim())?;
+    let mut obs = vec![0.0; env.obs_dim()];
+    env.reset(&mut obs);
+    if let Some(path) = &args.init {
+        let text = fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let init: InitialState = serde_json::from_str(&text)
+            .with_context(|| format!("{}: expected {{\"qpos\": [...], \"qvel\": [...]}}", path.display()))?;
+        env.set_state(&init.qpos, &init.qvel).with_context(|| format!("{}", path.display()))?;
+        env.observe(&mut obs);
+    }
+
+    let sink: Box<dyn Write> = match &args.out {
+        Some(path) => Box::new(
+            fs::File::create(path).with_context(|| format!("creating {}", path.display()))?,
+        ),
+        None => Box::new(io::stdout().lock()),
+    };
+    let mut out = BufWriter::new(sink);
+    write!(out, "step,reward,terminated,truncated")?;
+    for i in 0..env.obs_dim() {
+        write!(out, ",obs_{i}")?;
+    }
+    writeln!(out)?;
+    write_row(&mut out, 0, 0.0, false, false, &obs)?;
+    for (index, action) in actions.iter().enumerate() {
+        let step = env.step(action, &mut obs)?;
+        write_row(&mut out, index + 1, step.reward, step.terminated, step.truncated, &obs)?;
+    }
+    out.flush()?;
+    Ok(())
+}
+
+fn write_row(out: &mut impl Write, step: usize, reward: f64, terminated: bool, truncated: bool, obs: &[f64]) -> io::Result<()> {
+    // `{}` prints the shortest decimal that reads back as the same f64.
+    write!(out, "{step},{reward},{terminated},{truncated}")?;
+    for value in obs {
+        write!(out, ",{value}")?;
+    }
+    writeln!(out)
+}
+
+/// Reads an actions CSV, naming the line and column of anything that is not `width` finite numbers.
+fn read_actions(path: &Path, width: usize) -> Result<Vec<Vec<f64>>> {
+    let text = fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut actions = Vec::new();
+    for (number, line) in text.lines().enumerate().map(|(i, l)| (i + 1, l.trim())) {
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let row: Vec<f64> = line
+            .split(',')
+            .enumerate()
+            .map(|(column, field)| {
+                let field = field.trim();
+                match field.parse::<f64>() {
+                    Ok(value) if value.is_finite() => Ok(value),
+                    Ok(_) => bail!("{}:{number}: column {}: '{field}' is not a finite number", path.display(), column + 1),
+                    Err(_) => bail!("{}:{number}: column {}: '{field}' is not a number", path.display(), column + 1),
+                }
+            })
+            .collect::<Result<_>>()?;
+        if row.len() != width {
+            bail!("{}:{number}: {} values, the task's actions have {width}", path.display(), row.len());
+        }
+        actions.push(row);
+    }
+    if actions.is_empty() {
+        bail!("{}: no actions", path.display());
+    }
+    Ok(actions)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn file(text: &str) -> tempfile::NamedTempFile {
+        let mut file = tempfile::NamedTempFile::new().unwrap();
+        file.write_all(text.as_bytes()).unwrap();
+        file
+    }
+
+    #[test]
+    fn reads_actions_skipping_comments_and_blank_lines() {
+        let f = file("# a header\n0.5, -1\n\n1e-3,2\n");
+        assert_eq!(read_actions(f.path(), 2).unwrap(), vec![vec![0.5, -1.0], vec![1e-3, 2.0]]);
+    }
+
+    #[test]
+    fn rejects_bad_action_files_naming_the_place() {
+        let cases = [
+            ("0.5,0.1\n0.2\n", ":2: 1 values, the task's actions have 2"),
+            ("0.5,abc\n", ":1: column 2: 'abc' is not a number"),
+            ("NaN,0\n", ":1: column 1: 'NaN' is not a finite number"),
+            ("0,inf\n", "'inf' is not a finite number"),
+            ("# only a comment\n", "no actions"),
+        ];
+        for (text, expected) in cases {
+            let f = file(text);
+            let err = read_actions(f.path(), 2).unwrap_err().to_string();
+            assert!(err.contains(expected), "{text:?}: {err}");
+        }
+    }
+}
