@@ -1,0 +1,299 @@
+//! Every hyperparameter of a training run in one struct, readable from TOML and overridable
+//! key by key (`--set key=value` on the command line). Defaults are PPO2's MuJoCo setting.
+
+use std::path::Path;
+
+use anyhow::{Context, Result, bail};
+use ptn_tasks::TaskId;
+use serde::{Deserialize, Serialize};
+
+/// Which learning algorithm.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Algo {
+    /// Separate 3×128 tanh actor and critic, the usual clipped objective.
+    Ppo,
+    /// Policy Prediction Network: Eq. (1), overshooting objectives plus a depth-d value term.
+    Ppn,
+    /// Policy Tree Network: PPN's objectives weighted by β (β₀ = d, β_{i>0} = 1), no extra term.
+    Ptn,
+}
+
+impl std::str::FromStr for Algo {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "ppo" => Ok(Algo::Ppo),
+            "ppn" => Ok(Algo::Ppn),
+            "ptn" => Ok(Algo::Ptn),
+            _ => Err(format!("unknown algorithm '{s}'; known: ppo, ppn, ptn")),
+        }
+    }
+}
+
+impl std::fmt::Display for Algo {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Algo::Ppo => "ppo",
+            Algo::Ppn => "ppn",
+            Algo::Ptn => "ptn",
+        })
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// Task, as Gymnasium names it.
+    #[serde(with = "task_name")]
+    pub env: TaskId,
+    pub algo: Algo,
+    /// Training depth d of the overshooting objectives (PPN, PTN; ignored by PPO).
+    pub depth: usize,
+    pub seed: u64,
+    /// Environment steps of the whole run.
+    pub total_steps: u64,
+    /// Environments stepped together; each contributes n / num_envs steps an iteration.
+    pub num_envs: usize,
+    /// n: environment steps collected per iteration.
+    pub steps_per_iteration: usize,
+    /// K: passes over the collected steps per iteration.
+    pub epochs: usize,
+    /// M: samples per gradient step.
+    pub minibatch_size: usize,
+    pub learning_rate: f64,
+    /// Anneal the learning rate linearly to zero over the run.
+    pub anneal_lr: bool,
+    pub adam_epsilon: f64,
+    pub gamma: f64,
+    pub gae_lambda: f64,
+    /// ε of the clipped ratio and of the grounded value and reward clipping.
+    pub clip_epsilon: f64,
+    /// α_v
+    pub value_coef: f64,
+    /// α_r
+    pub reward_coef: f64,
+    /// α_h
+    pub entropy_coef: f64,
+    /// Global gradient-norm clip.
+    pub max_grad_norm: f64,
+    /// Normalise advantages to zero mean, unit variance over each iteration's batch.
+    pub normalize_advantages: bool,
+    /// Normalise observations by running mean/variance, then clip to ±obs_clip.
+    pub normalize_observations: bool,
+    pub obs_clip: f64,
+    /// Scale rewards by the running std of the discounted return, then clip to ±reward_clip.
+    pub scale_rewards: bool,
+    pub reward_clip: f64,
+    /// Width of the hidden layers.
+    pub hidden_dim: usize,
+    /// Width of PTN/PPN's abstract state.
+    pub latent_dim: usize,
+    /// Write a checkpoint every this many iterations (and at the end).
+    pub checkpoint_every: usize,
+    /// libtorch intra-op threads; 1 is fastest for these small networks.
+    pub torch_threads: usize,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            env: TaskId::Hopper,
+            algo: Algo::Ptn,
+            depth: 2,
+            seed: 0,
+            total_steps: 1_000_000,
+            num_envs: 1,
+            steps_per_iteration: 2048,
+            epochs: 10,
+            minibatch_size: 64,
+            learning_rate: 3e-4,
+            anneal_lr: true,
+            adam_epsilon: 1e-5,
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            clip_epsilon: 0.2,
+            value_coef: 0.5,
+            reward_coef: 0.5,
+            entropy_coef: 0.0,
+            max_grad_norm: 0.5,
+            normalize_advantages: true,
+            normalize_observations: true,
+            obs_clip: 10.0,
+            scale_rewards: true,
+            reward_clip: 10.0,
+            hidden_dim: 128,
+            latent_dim: 128,
+            checkpoint_every: 10,
+            torch_threads: 1,
+        }
+    }
+}
+
+impl Config {
+    /// Builds a config from an optional TOML file and `key=value` overrides (values in TOML
+    /// syntax; bare words are taken as strings), then validates it.
+    pub fn load(file: Option<&Path>, overrides: &[String]) -> Result<Config> {
+        let mut table = match file {
+            Some(path) => {
+                let text = std::fs::read_to_string(path)
+                    .with_context(|| format!("reading config {}", path.display()))?;
+                text.parse::<toml::Table>()
+                    .with_context(|| format!("config {} is not valid TOML", path.display()))?
+            }
+            None => toml::Table::new(),
+        };
+        for item in overrides {
+            let (key, value) = item
+                .split_once('=')
+                .with_context(|| format!("override '{item}' is not key=value"))?;
+            let key = key.trim();
+            let value = value.trim();
+            let parsed = format!("v = {value}")
+                .parse::<toml::Table>()
+                .ok()
+                .and_then(|mut t| t.remove("v"))
+                .unwrap_or_else(|| toml::Value::String(value.to_owned()));
+            table.insert(key.to_owned(), parsed);
+        }
+        let config: Config = toml::Value::Table(table)
+            .try_into()
+            .map_err(|err: toml::de::Error| anyhow::anyhow!("invalid config: {}", err.message()))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Rejects settings that cannot run, naming the field.
+    pub fn validate(&self) -> Result<()> {
+        let positive = [
+            ("total_steps", self.total_steps as f64),
+            ("num_envs", self.num_envs as f64),
+            ("steps_per_iteration", self.steps_per_iteration as f64),
+            ("epochs", self.epochs as f64),
+            ("minibatch_size", self.minibatch_size as f64),
+            ("learning_rate", self.learning_rate),
+            ("adam_epsilon", self.adam_epsilon),
+            ("clip_epsilon", self.clip_epsilon),
+            ("max_grad_norm", self.max_grad_norm),
+            ("obs_clip", self.obs_clip),
+            ("reward_clip", self.reward_clip),
+            ("hidden_dim", self.hidden_dim as f64),
+            ("latent_dim", self.latent_dim as f64),
+            ("checkpoint_every", self.checkpoint_every as f64),
+            ("torch_threads", self.torch_threads as f64),
+        ];
+        for (name, value) in positive {
+            if !(value > 0.0) || !value.is_finite() {
+                bail!("{name} must be a positive number, got {value}");
+            }
+        }
+        for (name, value) in [("gamma", self.gamma), ("gae_lambda", self.gae_lambda)] {
+            if !(0.0..=1.0).contains(&value) {
+                bail!("{name} must lie in [0, 1], got {value}");
+            }
+        }
+        for (name, value) in [
+            ("value_coef", self.value_coef),
+            ("reward_coef", self.reward_coef),
+            ("entropy_coef", self.entropy_coef),
+        ] {
+            if !(value >= 0.0) || !value.is_finite() {
+                bail!("{name} must be a non-negative number, got {value}");
+            }
+        }
+        if self.algo != Algo::Ppo && !(1..=16).contains(&self.depth) {
+            bail!("depth must lie in 1..=16 for {}, got {}", self.algo, self.depth);
+        }
+        if self.steps_per_iteration % self.num_envs != 0 {
+            bail!(
+                "steps_per_iteration ({}) must be a multiple of num_envs ({})",
+                self.steps_per_iteration,
+                self.num_envs
+            );
+        }
+        if self.minibatch_size > self.steps_per_iteration {
+            bail!(
+                "minibatch_size ({}) must not exceed steps_per_iteration ({})",
+                self.minibatch_size,
+                self.steps_per_iteration
+            );
+        }
+        Ok(())
+    }
+
+    /// Steps each environment takes per iteration (T).
+    pub fn horizon(&self) -> usize {
+        self.steps_per_iteration / self.num_envs
+    }
+
+    /// Iterations of the whole run.
+    pub fn iterations(&self) -> u64 {
+        self.total_steps.div_ceil(self.steps_per_iteration as u64)
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("config serialises")
+    }
+}
+
+mod task_name {
+    use ptn_tasks::TaskId;
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(task: &TaskId, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(task.name())
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<TaskId, D::Error> {
+        let name = String::deserialize(d)?;
+        name.parse().map_err(serde::de::Error::custom)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_ppo2_mujoco() {
+        let c = Config::default();
+        assert_eq!((c.steps_per_iteration, c.epochs, c.minibatch_size), (2048, 10, 64));
+        assert_eq!((c.learning_rate, c.gamma, c.gae_lambda, c.clip_epsilon), (3e-4, 0.99, 0.95, 0.2));
+        assert_eq!(c.depth, 2);
+        c.validate().unwrap();
+    }
+
+    #[test]
+    fn file_and_overrides_combine_and_round_trip() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.toml");
+        std::fs::write(&path, "env = \"InvertedPendulum-v4\"\nepochs = 4\n").unwrap();
+        let c = Config::load(Some(&path), &["algo=ppo".into(), "learning_rate = 1e-3".into()]).unwrap();
+        assert_eq!(c.env, TaskId::InvertedPendulum);
+        assert_eq!(c.epochs, 4);
+        assert_eq!(c.algo, Algo::Ppo);
+        assert_eq!(c.learning_rate, 1e-3);
+        let again: Config = toml::from_str(&c.to_toml()).unwrap();
+        assert_eq!(again, c);
+    }
+
+    #[test]
+    fn bad_settings_name_the_field() {
+        let cases = [
+            ("epoch=3", "unknown field `epoch`"),
+            ("env=Pendulum-v1", "unknown task 'Pendulum-v1'"),
+            ("algo=a2c", "unknown variant `a2c`"),
+            ("gamma=1.5", "gamma must lie in [0, 1]"),
+            ("learning_rate=0", "learning_rate must be a positive number"),
+            ("depth=0", "depth must lie in 1..=16"),
+            ("num_envs=3", "must be a multiple of num_envs (3)"),
+            ("minibatch_size=4096", "minibatch_size (4096) must not exceed"),
+            ("epochs=-1", "invalid config"),
+            ("no_equals_sign", "is not key=value"),
+        ];
+        for (item, expected) in cases {
+            let err = format!("{:#}", Config::load(None, &[item.to_owned()]).unwrap_err());
+            assert!(err.contains(expected), "{item}: {err}");
+        }
+    }
+}
