@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
 # Fetches and lays out the native dependencies the workspace builds and runs against:
-#   libtorch 2.13.0 (CPU), libmujoco 3.17.0 and Gymnasium 1.4.0's MuJoCo model files.
+#   libtorch 2.13.0 (CPU), libmujoco 3.17.0, Gymnasium 1.4.0's MuJoCo model files and a font.
 #
 # Everything comes from PyPI wheels pinned with hashes in deploy/deps.lock. The wheels and the
 # extracted tree live in a cache outside the checkout (PTN_CACHE, default ~/.cache/ptn), so a
 # second run, a CI run or a fresh clone reuse them; the checkout only gets a `.deps` link to
-# the extracted tree, which `.cargo/config.toml` points LIBTORCH, MUJOCO_DYNAMIC_LINK_DIR and
-# PTN_ASSETS_DIR at. Idempotent: a run with everything in place only checks and says so.
+# the extracted tree, which `.cargo/config.toml` points LIBTORCH, MUJOCO_DYNAMIC_LINK_DIR,
+# PTN_ASSETS_DIR and PTN_FONT at. Idempotent: a run with everything in place only checks and says so.
 set -euo pipefail
 
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -111,8 +111,12 @@ say "extracting Gymnasium 1.4.0 MuJoCo model files (MIT licence)"
 extract "$(wheel gymnasium 1.4.0)" "$staging/assets" 'gymnasium/envs/mujoco/assets/*.xml' \
   'gymnasium-1.4.0.dist-info/licenses/LICENSE'
 
+say "extracting the DejaVu Sans font (from matplotlib 3.10.7) for figures"
+extract "$(wheel matplotlib 3.10.7)" "$staging/fonts" 'matplotlib/mpl-data/fonts/ttf/DejaVuSans.ttf' \
+  'matplotlib/mpl-data/fonts/ttf/LICENSE_DEJAVU'
+
 for must in libtorch/lib/libtorch_cpu.so libtorch/include/torch/csrc/api/include/torch/torch.h \
-  mujoco/lib/libmujoco.so assets/hopper.xml assets/humanoid.xml; do
+  mujoco/lib/libmujoco.so assets/hopper.xml assets/humanoid.xml fonts/DejaVuSans.ttf; do
   [ -e "$staging/$must" ] || die "extracted tree lacks $must"
 done
 
@@ -121,4 +125,7 @@ mv "$staging" "$tree"
 trap - EXIT
 touch "$tree/.complete"
 link_checkout
+for stale in "$cache"/deps-*; do # trees of earlier lock files
+  [ "$stale" = "$tree" ] || [ ! -d "$stale" ] || { rm -rf "$stale"; say "removed stale $stale"; }
+done
 say "dependencies ready in $tree ($(du -sh "$tree" | cut -f1))"

@@ -1,41 +1,20 @@
 //! Parity of the Rust tasks with Gymnasium's own Python environments.
 //!
 //! For each of the eight tasks: one start state (qpos/qvel set explicitly on both sides) and
-//! 1000 random actions in the action box; `ptn trace` and Gymnasium (`tests/parity/gym_trace.py`,
-//! in the virtual environment `tests/parity/setup.sh` makes) each write a trace, and every
+//! 1000 random actions in the action box; `ptn trace` and Gymnasium (`tests/python/gym_trace.py`,
+//! in the virtual environment `tests/python/setup.sh` makes) each write a trace, and every
 //! observation and reward must agree within 1e-6·(1+|x|), every flag exactly.
 
-use std::path::{Path, PathBuf};
+mod common;
+
+use std::path::Path;
 use std::process::Command;
-use std::sync::OnceLock;
 
 use ptn_tasks::{Assets, Env, TaskId};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 const STEPS: usize = 1000;
-
-fn repo_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
-}
-
-/// The interpreter with Gymnasium installed; the set-up runs once per test binary.
-fn gymnasium_python() -> &'static Path {
-    static PYTHON: OnceLock<PathBuf> = OnceLock::new();
-    PYTHON.get_or_init(|| {
-        let setup = repo_root().join("tests/parity/setup.sh");
-        let output = Command::new("bash").arg(&setup).output().unwrap_or_else(|err| {
-            panic!("parity test needs Python with Gymnasium: could not run {}: {err}", setup.display())
-        });
-        assert!(
-            output.status.success(),
-            "parity test needs Python with Gymnasium; {} failed:\n{}",
-            setup.display(),
-            String::from_utf8_lossy(&output.stderr)
-        );
-        PathBuf::from(String::from_utf8(output.stdout).unwrap().trim())
-    })
-}
 
 struct Trace {
     header: String,
@@ -56,7 +35,7 @@ fn run(command: &mut Command, what: &str) {
 }
 
 fn check_parity(task: TaskId) {
-    let python = gymnasium_python();
+    let python = common::python();
     let dir = tempfile::tempdir().unwrap();
 
     // The start state: a reset of the Rust task (any state inside the reset noise will do).
@@ -93,7 +72,7 @@ fn check_parity(task: TaskId) {
     );
     run(
         Command::new(python)
-            .arg(repo_root().join("tests/parity/gym_trace.py"))
+            .arg(common::repo_root().join("tests/python/gym_trace.py"))
             .args(["--env", task.name(), "--init"])
             .args([&init_path, Path::new("--actions"), &actions_path, Path::new("--out"), &theirs]),
         "gym_trace.py",

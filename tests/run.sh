@@ -4,5 +4,5 @@
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 deploy/setup.sh
-tests/parity/setup.sh >/dev/null
+tests/python/setup.sh >/dev/null
 cargo test --release --workspace "$@"

@@ -1,10 +1,10 @@
-//! `ptn`: the one command of the PTN system. Today it drives the MuJoCo tasks directly:
-//! random-policy rollouts, step-by-step traces for cross-checking against Gymnasium, and
-//! the task benchmark.
+//! `ptn`: the one command of the PTN system: training, random-policy rollouts, step-by-step
+//! traces for cross-checking against Gymnasium, and benchmarks.
 
 mod bench;
 mod rollout;
 mod trace;
+mod train;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -21,6 +21,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Train PPO, PPN or PTN on one task (one process, local environments).
+    Train(train::Args),
     /// Run a uniformly random policy and print episode returns and steps/s.
     Rollout(rollout::Args),
     /// Step a task through a CSV of actions and write one CSV row per step.
@@ -50,6 +52,7 @@ pub(crate) fn existing_file(path: &str) -> Result<PathBuf, String> {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Train(args) => train::run(args),
         Command::Rollout(args) => rollout::run(args),
         Command::Trace(args) => trace::run(args),
         Command::Bench(BenchCommand::Tasks(args)) => bench::run(args),

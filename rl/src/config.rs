@@ -211,6 +211,13 @@ impl Config {
                 self.num_envs
             );
         }
+        if self.total_steps < self.steps_per_iteration as u64 {
+            bail!(
+                "total_steps ({}) must be at least steps_per_iteration ({})",
+                self.total_steps,
+                self.steps_per_iteration
+            );
+        }
         if self.minibatch_size > self.steps_per_iteration {
             bail!(
                 "minibatch_size ({}) must not exceed steps_per_iteration ({})",
@@ -226,9 +233,9 @@ impl Config {
         self.steps_per_iteration / self.num_envs
     }
 
-    /// Iterations of the whole run.
+    /// Iterations of the whole run: whole iterations that fit in `total_steps`.
     pub fn iterations(&self) -> u64 {
-        self.total_steps.div_ceil(self.steps_per_iteration as u64)
+        self.total_steps / self.steps_per_iteration as u64
     }
 
     pub fn to_toml(&self) -> String {
@@ -288,6 +295,7 @@ mod tests {
             ("depth=0", "depth must lie in 1..=16"),
             ("num_envs=3", "must be a multiple of num_envs (3)"),
             ("minibatch_size=4096", "minibatch_size (4096) must not exceed"),
+            ("total_steps=100", "total_steps (100) must be at least steps_per_iteration (2048)"),
             ("epochs=-1", "invalid config"),
             ("no_equals_sign", "is not key=value"),
         ];

@@ -10,3 +10,10 @@ pub mod normalize;
 pub mod targets;
 
 pub use config::{Algo, Config};
+pub mod checkpoint;
+pub mod plot;
+pub mod run;
+pub mod trainer;
+
+pub use run::RunDir;
+pub use trainer::{IterationReport, Trainer};

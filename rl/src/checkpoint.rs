@@ -1,0 +1,202 @@
+//! The on-disk format of weights and checkpoints: one safetensors file (loadable from Python
+//! with `safetensors.torch.load_file`) holding named arrays, plus string metadata. Files are
+//! written to a temporary name, synced and renamed, so a crash mid-write never leaves a
+//! corrupt file under the final name.
+
+use std::collections::HashMap;
+use std::fs;
+use std::io::Write;
+use std::path::Path;
+
+use anyhow::{Context, Result, bail, ensure};
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use tch::{Kind, Tensor};
+
+/// Identifies our files among other safetensors files.
+pub const FORMAT: &str = "ptn-checkpoint-1";
+
+/// A named array as stored: little-endian f32 or f64.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Array {
+    F32 { shape: Vec<usize>, data: Vec<f32> },
+    F64 { shape: Vec<usize>, data: Vec<f64> },
+}
+
+impl Array {
+    pub fn from_tensor(t: &Tensor) -> Array {
+        let shape = t.size().iter().map(|&d| d as usize).collect();
+        let data = Vec::<f32>::try_from(t.detach().to_kind(Kind::Float).contiguous().view([-1]))
+            .expect("float tensor converts");
+        Array::F32 { shape, data }
+    }
+
+    pub fn vector(values: &[f64]) -> Array {
+        Array::F64 { shape: vec![values.len()], data: values.to_vec() }
+    }
+
+    pub fn shape(&self) -> &[usize] {
+        match self {
+            Array::F32 { shape, .. } | Array::F64 { shape, .. } => shape,
+        }
+    }
+
+    pub fn to_tensor(&self) -> Tensor {
+        let shape: Vec<i64> = self.shape().iter().map(|&d| d as i64).collect();
+        match self {
+            Array::F32 { data, .. } => Tensor::from_slice(data).view(shape.as_slice()),
+            Array::F64 { data, .. } => Tensor::from_slice(data).view(shape.as_slice()),
+        }
+    }
+
+    pub fn as_f64(&self) -> Vec<f64> {
+        match self {
+            Array::F32 { data, .. } => data.iter().map(|&x| x as f64).collect(),
+            Array::F64 { data, .. } => data.clone(),
+        }
+    }
+
+    fn bytes(&self) -> Vec<u8> {
+        match self {
+            Array::F32 { data, .. } => data.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            Array::F64 { data, .. } => data.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        }
+    }
+}
+
+/// Arrays and metadata of one file.
+#[derive(Clone, Debug, Default)]
+pub struct Contents {
+    pub arrays: Vec<(String, Array)>,
+    pub metadata: HashMap<String, String>,
+}
+
+impl Contents {
+    pub fn get(&self, name: &str) -> Result<&Array> {
+        self.arrays
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, a)| a)
+            .with_context(|| format!("checkpoint has no array '{name}'"))
+    }
+
+    pub fn meta(&self, key: &str) -> Result<&str> {
+        self.metadata
+            .get(key)
+            .map(String::as_str)
+            .with_context(|| format!("checkpoint metadata lacks '{key}'"))
+    }
+
+    /// Arrays whose name starts with `prefix`, with the prefix removed.
+    pub fn with_prefix(&self, prefix: &str) -> Vec<(String, Array)> {
+        self.arrays
+            .iter()
+            .filter_map(|(n, a)| n.strip_prefix(prefix).map(|rest| (rest.to_owned(), a.clone())))
+            .collect()
+    }
+}
+
+/// Writes `contents` to `path` atomically (temporary file, fsync, rename, fsync of the folder).
+pub fn write_atomic(path: &Path, contents: &Contents) -> Result<()> {
+    let bytes: Vec<(String, Vec<u8>, &Array)> =
+        contents.arrays.iter().map(|(n, a)| (n.clone(), a.bytes(), a)).collect();
+    let views = bytes
+        .iter()
+        .map(|(name, data, array)| {
+            let dtype = match array {
+                Array::F32 { .. } => Dtype::F32,
+                Array::F64 { .. } => Dtype::F64,
+            };
+            TensorView::new(dtype, array.shape().to_vec(), data).map(|v| (name.clone(), v))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let mut metadata = contents.metadata.clone();
+    metadata.insert("format".into(), FORMAT.into());
+    let serialized = safetensors::serialize(views, Some(metadata))?;
+
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let tmp = dir.join(format!(
+        ".{}.tmp-{}",
+        path.file_name().and_then(|n| n.to_str()).unwrap_or("checkpoint"),
+        std::process::id()
+    ));
+    {
+        let mut file = fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        file.write_all(&serialized)?;
+        file.sync_all()?;
+    }
+    fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
+    if let Ok(d) = fs::File::open(dir) {
+        let _ = d.sync_all();
+    }
+    Ok(())
+}
+
+/// Reads a file written by [`write_atomic`], checking its format marker.
+pub fn read(path: &Path) -> Result<Contents> {
+    let buffer = fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let (_, header) = SafeTensors::read_metadata(&buffer)
+        .with_context(|| format!("{} is not a safetensors file", path.display()))?;
+    let metadata = header.metadata().clone().unwrap_or_default();
+    ensure!(
+        metadata.get("format").map(String::as_str) == Some(FORMAT),
+        "{} is not a PTN checkpoint (format marker missing or different)",
+        path.display()
+    );
+    let tensors = SafeTensors::deserialize(&buffer).with_context(|| format!("{} is corrupt", path.display()))?;
+    let mut arrays = Vec::new();
+    for (name, view) in tensors.tensors() {
+        let shape = view.shape().to_vec();
+        let array = match view.dtype() {
+            Dtype::F32 => Array::F32 {
+                shape,
+                data: view.data().chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect(),
+            },
+            Dtype::F64 => Array::F64 {
+                shape,
+                data: view.data().chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().unwrap())).collect(),
+            },
+            other => bail!("{}: array '{name}' has unsupported dtype {other:?}", path.display()),
+        };
+        arrays.push((name, array));
+    }
+    arrays.sort_by(|a, b| a.0.cmp(&b.0));
+    Ok(Contents { arrays, metadata })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trips_arrays_and_metadata() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.safetensors");
+        let contents = Contents {
+            arrays: vec![
+                ("a".into(), Array::F32 { shape: vec![2, 2], data: vec![1.0, -2.0, 3.5, 0.0] }),
+                ("b".into(), Array::vector(&[0.1, 1e300])),
+            ],
+            metadata: HashMap::from([("k".to_owned(), "v".to_owned())]),
+        };
+        write_atomic(&path, &contents).unwrap();
+        let back = read(&path).unwrap();
+        assert_eq!(back.arrays, contents.arrays);
+        assert_eq!(back.meta("k").unwrap(), "v");
+        assert!(fs::read_dir(dir.path()).unwrap().count() == 1, "no temporary file left behind");
+    }
+
+    #[test]
+    fn rejects_files_that_are_not_ours() {
+        let dir = tempfile::tempdir().unwrap();
+        let garbage = dir.path().join("g.safetensors");
+        fs::write(&garbage, b"not a checkpoint").unwrap();
+        assert!(format!("{:#}", read(&garbage).unwrap_err()).contains("not a safetensors file"));
+
+        let foreign = dir.path().join("f.safetensors");
+        let data = [0u8; 4];
+        let view = TensorView::new(Dtype::F32, vec![1], &data).unwrap();
+        fs::write(&foreign, safetensors::serialize([("x", view)], None).unwrap()).unwrap();
+        assert!(format!("{:#}", read(&foreign).unwrap_err()).contains("not a PTN checkpoint"));
+    }
+}

@@ -1,0 +1,127 @@
+//! Learning-curve figures (PNG) drawn with plotters. Text uses the DejaVu Sans font that
+//! `deploy/setup.sh` lays out (`PTN_FONT`), so no system fonts are needed.
+
+use std::path::Path;
+use std::sync::OnceLock;
+
+use anyhow::{Context, Result, bail};
+use plotters::prelude::*;
+
+/// One line of a figure.
+pub struct Series {
+    pub label: String,
+    pub points: Vec<(f64, f64)>,
+    /// Draw thin and faint (raw data behind a smoothed line).
+    pub faint: bool,
+}
+
+fn register_font() -> Result<()> {
+    static REGISTERED: OnceLock<Result<(), String>> = OnceLock::new();
+    REGISTERED
+        .get_or_init(|| {
+            let path = std::env::var("PTN_FONT")
+                .ok()
+                .or_else(|| option_env!("PTN_FONT").map(str::to_owned))
+                .ok_or("no font configured: run deploy/setup.sh or set PTN_FONT to a .ttf file")?;
+            let bytes = std::fs::read(&path).map_err(|e| format!("font {path}: {e} (run deploy/setup.sh)"))?;
+            plotters::style::register_font("sans-serif", FontStyle::Normal, Box::leak(bytes.into_boxed_slice()))
+                .map_err(|_| format!("font {path} is not a usable TrueType font"))
+        })
+        .clone()
+        .map_err(anyhow::Error::msg)
+}
+
+/// Moving average over a trailing window, for smoothing episode returns.
+pub fn moving_average(points: &[(f64, f64)], window: usize) -> Vec<(f64, f64)> {
+    let mut sum = 0.0;
+    points
+        .iter()
+        .enumerate()
+        .map(|(i, &(x, y))| {
+            sum += y;
+            if i >= window {
+                sum -= points[i - window].1;
+            }
+            (x, sum / (i + 1).min(window) as f64)
+        })
+        .collect()
+}
+
+/// Draws `series` against environment steps into a PNG at `path`.
+pub fn learning_curve(path: &Path, title: &str, y_label: &str, series: &[Series]) -> Result<()> {
+    register_font()?;
+    let all = series.iter().flat_map(|s| s.points.iter());
+    let (mut x_max, mut y_min, mut y_max) = (1.0f64, f64::INFINITY, f64::NEG_INFINITY);
+    for &(x, y) in all {
+        x_max = x_max.max(x);
+        y_min = y_min.min(y);
+        y_max = y_max.max(y);
+    }
+    if !y_min.is_finite() {
+        bail!("no data to plot for {}", path.display());
+    }
+    let pad = ((y_max - y_min) * 0.05).max(1e-3);
+    let root = BitMapBackend::new(path, (960, 600)).into_drawing_area();
+    let draw = || -> Result<(), Box<dyn std::error::Error>> {
+        root.fill(&WHITE)?;
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 26))
+            .margin(16)
+            .x_label_area_size(48)
+            .y_label_area_size(72)
+            .build_cartesian_2d(0.0..x_max, (y_min - pad)..(y_max + pad))?;
+        chart
+            .configure_mesh()
+            .x_desc("environment steps")
+            .y_desc(y_label)
+            .label_style(("sans-serif", 16))
+            .x_label_formatter(&|x| format!("{:.0}k", x / 1000.0))
+            .y_label_formatter(&|y| format!("{y:.0}"))
+            .draw()?;
+        // Consecutive pairs (faint raw data, its smoothed line) share a colour.
+        for (i, s) in series.iter().enumerate() {
+            let color = Palette99::pick(i / 2).to_rgba();
+            let style = if s.faint { color.mix(0.3).stroke_width(1) } else { color.stroke_width(3) };
+            let line = chart.draw_series(LineSeries::new(s.points.iter().copied(), style))?;
+            if !s.faint {
+                line.label(&s.label).legend(move |(x, y)| PathElement::new([(x, y), (x + 24, y)], color.stroke_width(3)));
+            }
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 16))
+            .position(SeriesLabelPosition::LowerRight)
+            .draw()?;
+        root.present()?;
+        Ok(())
+    };
+    draw().map_err(|e| anyhow::anyhow!("drawing {}: {e}", path.display())).context("plotting")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn moving_average_uses_a_trailing_window() {
+        let pts = [(0.0, 1.0), (1.0, 3.0), (2.0, 5.0), (3.0, 7.0)];
+        assert_eq!(moving_average(&pts, 2), vec![(0.0, 1.0), (1.0, 2.0), (2.0, 4.0), (3.0, 6.0)]);
+    }
+
+    #[test]
+    fn writes_a_png() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.png");
+        let raw: Vec<(f64, f64)> = (0..50).map(|i| (i as f64 * 100.0, (i as f64).sin() * 10.0 + i as f64)).collect();
+        let series = [
+            Series { label: "return".into(), points: raw.clone(), faint: true },
+            Series { label: "return (mean of 20)".into(), points: moving_average(&raw, 20), faint: false },
+        ];
+        learning_curve(&path, "test", "episode return", &series).unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        assert_eq!(&bytes[1..4], b"PNG");
+        assert!(bytes.len() > 5_000, "a drawn figure, not an empty canvas: {} bytes", bytes.len());
+    }
+}

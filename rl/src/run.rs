@@ -1,0 +1,230 @@
+//! A run's folder: the resolved config, scalar logs as CSV (one row per iteration, one per
+//! episode), the learning-curve PNG, and checkpoints.
+//!
+//! ```text
+//! runs/Hopper-v4-ptn-d2-s0-2026-12-12T05-30-00Z/
+//!   config.toml      progress.csv     episodes.csv     curve.png
+//!   checkpoints/checkpoint-000010.safetensors  checkpoints/latest
+//! ```
+
+use std::fs::{self, OpenOptions};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+
+use crate::checkpoint::{self, Contents};
+use crate::config::{Algo, Config};
+use crate::plot::{self, Series};
+use crate::trainer::IterationReport;
+
+/// Checkpoints kept besides the newest.
+const KEEP_CHECKPOINTS: usize = 3;
+
+#[derive(Clone, Debug)]
+pub struct RunDir {
+    path: PathBuf,
+}
+
+/// How many per-depth loss columns each algorithm logs: (policy, value, reward).
+fn loss_columns(cfg: &Config) -> (usize, usize, usize) {
+    match cfg.algo {
+        Algo::Ppo => (1, 1, 0),
+        Algo::Ptn => (cfg.depth, cfg.depth, cfg.depth),
+        Algo::Ppn => (cfg.depth, cfg.depth + 1, cfg.depth),
+    }
+}
+
+impl RunDir {
+    /// A new run folder under `root`, named after the task, algorithm, depth, seed and time.
+    pub fn create_under(root: &Path, cfg: &Config) -> Result<RunDir> {
+        let stamp = humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string().replace(':', "-");
+        let depth = if cfg.algo == Algo::Ppo { String::new() } else { format!("-d{}", cfg.depth) };
+        RunDir::create(&root.join(format!("{}-{}{depth}-s{}-{stamp}", cfg.env, cfg.algo, cfg.seed)))
+    }
+
+    /// A new run folder at `path`; refuses one that already holds a run.
+    pub fn create(path: &Path) -> Result<RunDir> {
+        if path.join("config.toml").exists() {
+            bail!("{} already holds a run; use --resume to continue it", path.display());
+        }
+        fs::create_dir_all(path.join("checkpoints")).with_context(|| format!("creating {}", path.display()))?;
+        Ok(RunDir { path: path.to_owned() })
+    }
+
+    /// An existing run folder, to resume.
+    pub fn open(path: &Path) -> Result<RunDir> {
+        if !path.join("config.toml").is_file() {
+            bail!("{} is not a run folder (no config.toml)", path.display());
+        }
+        Ok(RunDir { path: path.to_owned() })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn config_path(&self) -> PathBuf {
+        self.path.join("config.toml")
+    }
+
+    fn progress_path(&self) -> PathBuf {
+        self.path.join("progress.csv")
+    }
+
+    fn episodes_path(&self) -> PathBuf {
+        self.path.join("episodes.csv")
+    }
+
+    pub fn curve_path(&self) -> PathBuf {
+        self.path.join("curve.png")
+    }
+
+    /// Writes the config and the logs' headers.
+    pub(crate) fn start(&self, cfg: &Config) -> Result<()> {
+        self.save_config(cfg)?;
+        let (p, v, r) = loss_columns(cfg);
+        let mut header = vec![
+            "iteration", "global_step", "wall_seconds", "sps", "episodes", "recent_return", "learning_rate", "loss",
+        ]
+        .into_iter()
+        .map(String::from)
+        .collect::<Vec<_>>();
+        header.extend((0..p).map(|i| format!("policy_loss_{i}")));
+        header.extend((0..v).map(|i| format!("value_loss_{i}")));
+        header.extend((0..r).map(|i| format!("reward_loss_{i}")));
+        header.extend(["entropy", "approx_kl", "clip_fraction", "explained_variance", "grad_norm", "reward_scale"].map(String::from));
+        fs::write(self.progress_path(), header.join(",") + "\n")?;
+        fs::write(self.episodes_path(), "global_step,env,return,length,truncated\n")?;
+        Ok(())
+    }
+
+    pub(crate) fn save_config(&self, cfg: &Config) -> Result<()> {
+        let text = format!("# Resolved configuration of this run.\n{}", cfg.to_toml());
+        fs::write(self.config_path(), text).with_context(|| format!("writing {}", self.config_path().display()))
+    }
+
+    /// Appends the iteration's row and its finished episodes.
+    pub(crate) fn log_iteration(&self, r: &IterationReport) -> Result<()> {
+        let recent = r.recent_return.map(|x| x.to_string()).unwrap_or_default();
+        let mut row = vec![
+            r.iteration.to_string(),
+            r.global_step.to_string(),
+            format!("{:.3}", r.wall_seconds),
+            format!("{:.1}", r.sps),
+            r.episodes.len().to_string(),
+            recent,
+            r.learning_rate.to_string(),
+            r.loss.total.to_string(),
+        ];
+        for values in [&r.loss.policy, &r.loss.value, &r.loss.reward] {
+            row.extend(values.iter().map(f64::to_string));
+        }
+        row.extend(
+            [r.loss.entropy, r.loss.approx_kl, r.loss.clip_fraction, r.explained_variance, r.grad_norm, r.reward_scale]
+                .map(|x| x.to_string()),
+        );
+        append(&self.progress_path(), &(row.join(",") + "\n"))?;
+        let episodes: String = r
+            .episodes
+            .iter()
+            .map(|(step, e)| format!("{step},{},{},{},{}\n", e.env, e.total_reward, e.length, e.truncated))
+            .collect();
+        append(&self.episodes_path(), &episodes)
+    }
+
+    /// Drops log rows written after the checkpoint a resumed run continues from.
+    pub(crate) fn truncate_logs(&self, iteration: u64, global_step: u64) -> Result<()> {
+        keep_rows(&self.progress_path(), |first| first.parse::<u64>().is_ok_and(|i| i <= iteration))?;
+        keep_rows(&self.episodes_path(), |first| first.parse::<u64>().is_ok_and(|s| s <= global_step))
+    }
+
+    /// Writes `checkpoints/checkpoint-NNNNNN.safetensors`, then points `checkpoints/latest`
+    /// at it (both atomically) and prunes old checkpoints.
+    pub(crate) fn write_checkpoint(&self, iteration: u64, contents: &Contents) -> Result<()> {
+        let dir = self.path.join("checkpoints");
+        let name = format!("checkpoint-{iteration:06}.safetensors");
+        checkpoint::write_atomic(&dir.join(&name), contents)?;
+        let tmp = dir.join(format!(".latest.tmp-{}", std::process::id()));
+        fs::write(&tmp, format!("{name}\n"))?;
+        fs::rename(&tmp, dir.join("latest"))?;
+        let mut old: Vec<PathBuf> = fs::read_dir(&dir)?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("checkpoint-") && n != name)
+            })
+            .collect();
+        old.sort();
+        while old.len() > KEEP_CHECKPOINTS {
+            fs::remove_file(old.remove(0))?;
+        }
+        Ok(())
+    }
+
+    /// The checkpoint `checkpoints/latest` names.
+    pub fn latest_checkpoint(&self) -> Result<PathBuf> {
+        let pointer = self.path.join("checkpoints/latest");
+        let name = fs::read_to_string(&pointer)
+            .with_context(|| format!("{} has no checkpoint yet ({} missing)", self.path.display(), pointer.display()))?;
+        let path = self.path.join("checkpoints").join(name.trim());
+        if !path.is_file() {
+            bail!("{} names {}, which is missing", pointer.display(), path.display());
+        }
+        Ok(path)
+    }
+
+    /// Episode returns as (global step, return) from `episodes.csv`.
+    pub fn episode_returns(&self) -> Result<Vec<(f64, f64)>> {
+        let text = fs::read_to_string(self.episodes_path())?;
+        Ok(text
+            .lines()
+            .skip(1)
+            .filter_map(|line| {
+                let mut fields = line.split(',');
+                let step = fields.next()?.parse().ok()?;
+                let ret = fields.nth(1)?.parse().ok()?;
+                Some((step, ret))
+            })
+            .collect())
+    }
+
+    /// Redraws `curve.png` from the episode log.
+    pub(crate) fn plot_curve(&self, cfg: &Config) -> Result<()> {
+        let returns = self.episode_returns()?;
+        if returns.is_empty() {
+            return Ok(());
+        }
+        let title = format!("{} {} (seed {})", cfg.env, cfg.algo.to_string().to_uppercase(), cfg.seed);
+        let series = [
+            Series { label: "episode return".into(), points: returns.clone(), faint: true },
+            Series { label: "model-free policy (mean of 20 episodes)".into(), points: plot::moving_average(&returns, 20), faint: false },
+        ];
+        plot::learning_curve(&self.curve_path(), &title, "episode return", &series)
+    }
+}
+
+fn append(path: &Path, text: &str) -> Result<()> {
+    let mut file = OpenOptions::new().append(true).open(path).with_context(|| format!("opening {}", path.display()))?;
+    file.write_all(text.as_bytes())?;
+    file.flush()?;
+    Ok(())
+}
+
+/// Keeps the header and the rows whose first field satisfies `keep`.
+fn keep_rows(path: &Path, keep: impl Fn(&str) -> bool) -> Result<()> {
+    let text = fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut lines = text.lines();
+    let mut out = String::new();
+    if let Some(header) = lines.next() {
+        out.push_str(header);
+        out.push('\n');
+    }
+    for line in lines.filter(|l| keep(l.split(',').next().unwrap_or(""))) {
+        out.push_str(line);
+        out.push('\n');
+    }
+    let tmp = path.with_extension("csv.tmp");
+    fs::write(&tmp, out)?;
+    fs::rename(&tmp, path)?;
+    Ok(())
+}

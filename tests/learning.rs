@@ -1,0 +1,175 @@
+//! `ptn train` learns, and a stopped run resumes where its checkpoint left it.
+//!
+//! The learning thresholds are the issue's: PPO and PTN (d = 2) each reach a mean return of at
+//! least 800 over the last 20 episodes on InvertedPendulum-v4 within 250k steps, on each of two
+//! fixed seeds, with the paper's hyperparameters (the defaults).
+
+mod common;
+
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn ptn() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_ptn"))
+}
+
+fn train(dir: &Path, args: &[&str]) {
+    let output = ptn()
+        .args(["train", "--run-dir"])
+        .arg(dir)
+        .args(args)
+        .output()
+        .expect("ptn runs");
+    assert!(output.status.success(), "ptn train {args:?} failed:\n{}", String::from_utf8_lossy(&output.stderr));
+}
+
+/// (global_step, return) of every finished episode.
+fn episodes(dir: &Path) -> Vec<(u64, f64)> {
+    let text = std::fs::read_to_string(dir.join("episodes.csv")).unwrap();
+    text.lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            (f[0].parse().unwrap(), f[2].parse().unwrap())
+        })
+        .collect()
+}
+
+fn learns_inverted_pendulum(algo: &str, seed: u64) {
+    let dir = tempfile::tempdir().unwrap();
+    let seed = seed.to_string();
+    train(dir.path(), &["--env", "InvertedPendulum-v4", "--algo", algo, "--seed", &seed, "--steps", "250000"]);
+    let episodes = episodes(dir.path());
+    assert!(episodes.iter().all(|(step, _)| *step <= 250_000), "the run stays within its budget");
+    let last: Vec<f64> = episodes.iter().rev().take(20).map(|(_, r)| *r).collect();
+    let mean = last.iter().sum::<f64>() / last.len() as f64;
+    eprintln!("{algo} seed {seed}: mean return of the last 20 episodes {mean:.1}");
+    assert!(last.len() == 20 && mean >= 800.0, "{algo} seed {seed}: mean of the last 20 episodes {mean:.1} < 800");
+    for file in ["config.toml", "progress.csv", "curve.png", "checkpoints/latest"] {
+        assert!(dir.path().join(file).is_file(), "run folder lacks {file}");
+    }
+}
+
+#[test]
+fn ppo_learns_inverted_pendulum_seed_1() {
+    learns_inverted_pendulum("ppo", 1);
+}
+
+#[test]
+fn ppo_learns_inverted_pendulum_seed_2() {
+    learns_inverted_pendulum("ppo", 2);
+}
+
+#[test]
+fn ptn_learns_inverted_pendulum_seed_1() {
+    learns_inverted_pendulum("ptn", 1);
+}
+
+#[test]
+fn ptn_learns_inverted_pendulum_seed_2() {
+    learns_inverted_pendulum("ptn", 2);
+}
+
+/// `iteration` and `global_step` of every row of progress.csv.
+fn progress(dir: &Path) -> Vec<(u64, u64)> {
+    let text = std::fs::read_to_string(dir.join("progress.csv")).unwrap();
+    text.lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            (f[0].parse().unwrap(), f[1].parse().unwrap())
+        })
+        .collect()
+}
+
+const SMALL: [&str; 10] = [
+    "--env", "Hopper-v4", "--algo", "ptn", "--set", "steps_per_iteration=512", "--set", "checkpoint_every=2", "--set", "torch_threads=1",
+];
+
+#[test]
+fn killed_run_resumes_from_its_checkpoint_with_a_continuing_curve() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut child = ptn()
+        .args(["train", "--run-dir"])
+        .arg(dir.path())
+        .args(SMALL)
+        .args(["--steps", "20480"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // Kill it hard once it has checkpointed and logged past that checkpoint.
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let logged_rows = || std::fs::read_to_string(dir.path().join("progress.csv")).map_or(0, |t| t.lines().count().saturating_sub(1));
+    while logged_rows() < 5 {
+        assert!(Instant::now() < deadline, "run made no progress");
+        assert!(child.try_wait().unwrap().is_none(), "run ended before it was killed");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let logged = progress(dir.path()).len() as u64;
+    let latest = std::fs::read_to_string(dir.path().join("checkpoints/latest")).unwrap();
+    let checkpoint_iteration: u64 = latest.trim().trim_start_matches("checkpoint-").trim_end_matches(".safetensors").parse().unwrap();
+    assert!(checkpoint_iteration >= 2 && checkpoint_iteration <= logged, "checkpoint {checkpoint_iteration}, logged {logged}");
+
+    let output = ptn().args(["train", "--resume"]).arg(dir.path()).output().unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "resume failed:\n{stderr}");
+    assert!(
+        stderr.contains(&format!("at iteration {checkpoint_iteration}, step {}", checkpoint_iteration * 512)),
+        "{stderr}"
+    );
+
+    // One row per iteration, 1..=40, each 512 steps on: rows logged after the checkpoint the
+    // resumed run continued from were dropped, not duplicated.
+    let rows = progress(dir.path());
+    let expected: Vec<(u64, u64)> = (1..=40).map(|i| (i, i * 512)).collect();
+    assert_eq!(rows, expected);
+    let steps: Vec<u64> = episodes(dir.path()).iter().map(|(s, _)| *s).collect();
+    assert!(steps.windows(2).all(|w| w[0] <= w[1]), "episode log runs forward");
+    assert!(*steps.last().unwrap() <= 20480);
+}
+
+#[test]
+fn finished_run_extends_with_more_steps() {
+    let dir = tempfile::tempdir().unwrap();
+    train(dir.path(), &[&SMALL[..], &["--steps", "2048"]].concat());
+    assert_eq!(progress(dir.path()).len(), 4);
+    let output = ptn().args(["train", "--resume"]).arg(dir.path()).args(["--set", "total_steps=4096"]).output().unwrap();
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let expected: Vec<(u64, u64)> = (1..=8).map(|i| (i, i * 512)).collect();
+    assert_eq!(progress(dir.path()), expected);
+    let config = std::fs::read_to_string(dir.path().join("config.toml")).unwrap();
+    assert!(config.contains("total_steps = 4096"), "{config}");
+
+    // The checkpoint's weights load in Python with the safetensors package.
+    let latest = std::fs::read_to_string(dir.path().join("checkpoints/latest")).unwrap();
+    let checkpoint = dir.path().join("checkpoints").join(latest.trim());
+    let script = "import sys; from safetensors.numpy import load_file; d = load_file(sys.argv[1]); \
+                  print(d['model.encoder.0.weight'].shape, d['obs_norm.mean'].dtype, len(d))";
+    let output = Command::new(common::python()).args(["-c", script]).arg(&checkpoint).output().unwrap();
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let printed = String::from_utf8_lossy(&output.stdout);
+    assert!(printed.starts_with("(128, 11) float64"), "{printed}");
+
+    // Settings that would change the network cannot change on resume.
+    let output = ptn().args(["train", "--resume"]).arg(dir.path()).args(["--set", "depth=3"]).output().unwrap();
+    assert!(!output.status.success());
+    assert!(String::from_utf8_lossy(&output.stderr).contains("depth cannot change when resuming"));
+}
+
+#[test]
+fn train_rejects_bad_settings_before_starting() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let output = ptn()
+        .args(["train", "--env", "InvertedPendulum-v4", "--set", "learning_rate=-1", "--run-dir"])
+        .arg(&run)
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    assert!(String::from_utf8_lossy(&output.stderr).contains("learning_rate must be a positive number"));
+    assert!(!run.exists(), "nothing is written for a run that cannot start");
+}
