@@ -1,7 +1,8 @@
 //! `ptn`: the one command of the PTN system: training, random-policy rollouts, step-by-step
 //! traces for cross-checking against Gymnasium, and benchmarks.
 
-mod bench;
+mod bench_learner;
+mod bench_tasks;
 mod rollout;
 mod trace;
 mod train;
@@ -10,6 +11,12 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+
+/// mimalloc serves every allocation of the process, libtorch's C++ ones included (the crate
+/// overrides `malloc`/`free`): the many small tensors of a training step allocate and free
+/// several times faster than with glibc's allocator.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 use ptn_tasks::TaskId;
 
 #[derive(Parser)]
@@ -35,7 +42,9 @@ enum Command {
 #[derive(Subcommand)]
 enum BenchCommand {
     /// Single-thread env steps/s of each task against raw `mj_step`/s of the same model.
-    Tasks(bench::Args),
+    Tasks(bench_tasks::Args),
+    /// Learner cost: iteration phases, gradient steps/s and samples/s per algorithm.
+    Learner(bench_learner::Args),
 }
 
 /// Parses a Gymnasium task name; the error lists the known ones.
@@ -55,7 +64,8 @@ fn main() -> ExitCode {
         Command::Train(args) => train::run(args),
         Command::Rollout(args) => rollout::run(args),
         Command::Trace(args) => trace::run(args),
-        Command::Bench(BenchCommand::Tasks(args)) => bench::run(args),
+        Command::Bench(BenchCommand::Tasks(args)) => bench_tasks::run(args),
+        Command::Bench(BenchCommand::Learner(args)) => bench_learner::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -3,9 +3,15 @@
 
 use tch::{Kind, Tensor, nn};
 
+/// Adam over all variables of a `VarStore`, which it moves into one flat buffer (each variable
+/// becomes a view of it): an update is then a handful of whole-buffer operations instead of a
+/// handful per variable, which matters for networks this small.
 pub struct Adam {
-    /// (name, variable, first moment, second moment), sorted by name.
-    slots: Vec<(String, Tensor, Tensor, Tensor)>,
+    /// (name, variable, offset, length), sorted by name.
+    vars: Vec<(String, Tensor, i64, i64)>,
+    params: Tensor,
+    m: Tensor,
+    v: Tensor,
     pub beta1: f64,
     pub beta2: f64,
     pub epsilon: f64,
@@ -17,19 +23,36 @@ impl Adam {
     pub fn new(vs: &nn::VarStore, epsilon: f64) -> Adam {
         let mut variables: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
         variables.sort_by(|a, b| a.0.cmp(&b.0));
-        let slots = variables
-            .into_iter()
-            .map(|(name, var)| {
-                let m = var.zeros_like();
-                let v = var.zeros_like();
-                (name, var, m, v)
-            })
-            .collect();
-        Adam { slots, beta1: 0.9, beta2: 0.999, epsilon, steps: 0 }
+        let total: i64 = variables.iter().map(|(_, v)| v.numel() as i64).sum();
+        let params = Tensor::zeros([total], (Kind::Float, tch::Device::Cpu));
+        let mut offset = 0;
+        let vars = tch::no_grad(|| {
+            variables
+                .into_iter()
+                .map(|(name, mut var)| {
+                    let len = var.numel() as i64;
+                    let mut view = params.narrow(0, offset, len).view(var.size().as_slice());
+                    view.copy_(&var);
+                    var.set_data(&view);
+                    offset += len;
+                    (name, var, offset - len, len)
+                })
+                .collect()
+        });
+        Adam {
+            vars,
+            m: params.zeros_like(),
+            v: params.zeros_like(),
+            params,
+            beta1: 0.9,
+            beta2: 0.999,
+            epsilon,
+            steps: 0,
+        }
     }
 
     pub fn zero_grad(&mut self) {
-        for (_, var, _, _) in &mut self.slots {
+        for (_, var, _, _) in &mut self.vars {
             let mut grad = var.grad();
             if grad.defined() {
                 let _ = grad.zero_();
@@ -37,49 +60,48 @@ impl Adam {
         }
     }
 
-    /// Scales gradients so their global L2 norm is at most `max_norm`; returns the norm before.
-    pub fn clip_grad_norm(&mut self, max_norm: f64) -> f64 {
-        tch::no_grad(|| {
-            let grads: Vec<Tensor> = self.slots.iter().map(|(_, v, _, _)| v.grad()).filter(|g| g.defined()).collect();
-            if grads.is_empty() {
-                return 0.0;
-            }
-            let squares: Vec<Tensor> = grads.iter().map(|g| g.square().sum(Kind::Float)).collect();
-            let norm = f64::try_from(Tensor::stack(&squares, 0).sum(Kind::Float).sqrt()).unwrap_or(f64::NAN);
-            if norm > max_norm {
-                let scale = max_norm / (norm + 1e-6);
-                for mut g in grads {
-                    let _ = g.g_mul_scalar_(scale);
-                }
-            }
-            norm
-        })
-    }
-
-    /// One Adam step at learning rate `lr`.
-    pub fn step(&mut self, lr: f64) {
+    /// One Adam step at learning rate `lr` after scaling the gradients to a global L2 norm of
+    /// at most `max_grad_norm`; returns the norm before scaling.
+    pub fn step(&mut self, lr: f64, max_grad_norm: f64) -> f64 {
         self.steps += 1;
         let bias1 = 1.0 - self.beta1.powi(self.steps as i32);
         let bias2 = 1.0 - self.beta2.powi(self.steps as i32);
         tch::no_grad(|| {
-            for (_, var, m, v) in &mut self.slots {
-                let grad = var.grad();
-                if !grad.defined() {
-                    continue;
-                }
-                let _ = m.g_mul_scalar_(self.beta1).g_add_(&(&grad * (1.0 - self.beta1)));
-                let _ = v.g_mul_scalar_(self.beta2).g_add_(&(grad.square() * (1.0 - self.beta2)));
-                let denom = v.sqrt() / bias2.sqrt() + self.epsilon;
-                let _ = var.g_sub_(&(&*m / denom * (lr / bias1)));
+            let grads: Vec<Tensor> = self
+                .vars
+                .iter()
+                .map(|(_, var, _, len)| {
+                    let g = var.grad();
+                    if g.defined() { g.view([-1]) } else { Tensor::zeros([*len], (Kind::Float, tch::Device::Cpu)) }
+                })
+                .collect();
+            let mut grad = Tensor::cat(&grads, 0);
+            let norm = f64::try_from(grad.norm()).unwrap_or(f64::NAN);
+            if norm > max_grad_norm {
+                let _ = grad.g_mul_scalar_(max_grad_norm / (norm + 1e-6));
             }
-        });
+            // In-place forms, to touch the buffers as few times as possible:
+            // m ← β₁m + (1−β₁)g;  v ← β₂v + (1−β₂)g²;  θ ← θ − (lr/b₁)·m / (√v/√b₂ + ε).
+            let _ = self.m.lerp_(&grad, 1.0 - self.beta1);
+            let _ = self.v.lerp_(&grad.square(), 1.0 - self.beta2);
+            let mut denom = self.v.sqrt();
+            let _ = denom.g_div_scalar_(bias2.sqrt()).g_add_scalar_(self.epsilon).g_mul_scalar_(-bias1 / lr);
+            let _ = self.params.addcdiv_(&self.m, &denom);
+            norm
+        })
     }
 
     /// Moments as named tensors (`m.<var>`, `v.<var>`), for checkpoints.
     pub fn state(&self) -> Vec<(String, Tensor)> {
-        self.slots
+        self.vars
             .iter()
-            .flat_map(|(name, _, m, v)| [(format!("m.{name}"), m.shallow_clone()), (format!("v.{name}"), v.shallow_clone())])
+            .flat_map(|(name, var, offset, len)| {
+                let shape = var.size();
+                [
+                    (format!("m.{name}"), self.m.narrow(0, *offset, *len).view(shape.as_slice())),
+                    (format!("v.{name}"), self.v.narrow(0, *offset, *len).view(shape.as_slice())),
+                ]
+            })
             .collect()
     }
 
@@ -87,17 +109,17 @@ impl Adam {
     pub fn load_state(&mut self, named: &[(String, Tensor)], steps: u64) -> anyhow::Result<()> {
         let find = |key: &str| named.iter().find(|(n, _)| n == key).map(|(_, t)| t);
         tch::no_grad(|| {
-            for (name, _, m, v) in &mut self.slots {
-                for (prefix, slot) in [("m", &mut *m), ("v", &mut *v)] {
+            for (name, var, offset, len) in &self.vars {
+                for (prefix, moments) in [("m", &self.m), ("v", &self.v)] {
                     let key = format!("{prefix}.{name}");
                     let saved = find(&key).ok_or_else(|| anyhow::anyhow!("optimiser state lacks {key}"))?;
                     anyhow::ensure!(
-                        saved.size() == slot.size(),
+                        saved.size() == var.size(),
                         "optimiser state {key} has shape {:?}, expected {:?}",
                         saved.size(),
-                        slot.size()
+                        var.size()
                     );
-                    slot.copy_(saved);
+                    moments.narrow(0, *offset, *len).copy_(&saved.view([-1]));
                 }
             }
             Ok::<_, anyhow::Error>(())
@@ -124,21 +146,30 @@ mod tests {
         for _ in 0..2 {
             adam.zero_grad();
             (&x - 3.0).square().sum(Kind::Float).backward();
-            adam.step(0.1);
+            adam.step(0.1, f64::INFINITY);
         }
         let got = f64::try_from(x.squeeze()).unwrap();
         assert!((got - 0.1998972).abs() < 1e-6, "{got}");
     }
 
     #[test]
-    fn gradient_norm_is_clipped() {
+    fn gradient_norm_is_clipped_before_the_update() {
+        // Two variables; gradients (10, 10, 10) and (10): global norm 20, clipped to 0.5.
+        // With Adam the first step moves each entry by lr whatever the scale, so clipping shows
+        // in the second moment: v = 0.001·g² with g = 10·0.5/20 = 0.25.
         let vs = nn::VarStore::new(Device::Cpu);
-        let x = vs.root().ones("x", &[4]);
+        let a = vs.root().ones("a", &[3]);
+        let b = vs.root().ones("b", &[1]);
         let mut adam = Adam::new(&vs, 1e-8);
-        (&x * 10.0).sum(Kind::Float).backward(); // gradient 10 in each of 4 entries: norm 20
-        let norm = adam.clip_grad_norm(0.5);
-        assert!((norm - 20.0).abs() < 1e-4);
-        let after = f64::try_from(x.grad().norm()).unwrap();
-        assert!((after - 0.5).abs() < 1e-4, "{after}");
+        ((&a * 10.0).sum(Kind::Float) + (&b * 10.0).sum(Kind::Float)).backward();
+        let norm = adam.step(0.1, 0.5);
+        assert!((norm - 20.0).abs() < 1e-4, "{norm}");
+        for (name, v) in adam.state().iter().filter(|(n, _)| n.starts_with("v.")) {
+            let got = Vec::<f32>::try_from(v.view([-1])).unwrap();
+            assert!(got.iter().all(|x| (x - 0.001 * 0.0625).abs() < 1e-7), "{name}: {got:?}");
+        }
+        // The variables are views of the optimiser's buffer: the update reached them.
+        let after = Vec::<f32>::try_from(&a).unwrap();
+        assert!(after.iter().all(|x| (x - 0.9).abs() < 1e-5), "{after:?}");
     }
 }

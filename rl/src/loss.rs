@@ -8,20 +8,91 @@ use tch::{Kind, Reduction, Tensor};
 use crate::config::Algo;
 use crate::model::{PpoNet, TreeNet, gaussian_entropy, gaussian_log_prob};
 
-/// One iteration's samples as tensors (n rows), with each depth's target index and mask.
+/// One iteration's samples as tensors, packed per look-ahead depth so that a minibatch
+/// gathers each depth's targets with one `index_select`.
 pub struct Batch {
+    /// `[n, obs_dim]` normalised observations.
     pub obs: Tensor,
-    pub actions: Tensor,
-    pub advantages: Tensor,
-    pub returns: Tensor,
-    pub rewards: Tensor,
-    /// θ' estimates: behaviour log-prob, depth-0 value and reward.
-    pub old_log_probs: Tensor,
-    pub old_values: Tensor,
-    pub old_rewards: Tensor,
-    /// `shifted[i]`: row of sample k's depth-i target; `masks[i]`: 1 where that term exists.
-    pub shifted: Vec<Tensor>,
-    pub masks: Vec<Tensor>,
+    /// `lookahead[i]`, for i in 0..=d: row k holds sample k's depth-i targets, columns
+    /// `[a_{t+i} (act_dim) | A_{t+i}, R_{t+i}, r_{t+i}, log π_θ'(a_{t+i}), v⁰_θ'(t+i), r̂⁰_θ'(t+i), mask]`.
+    pub lookahead: Vec<Tensor>,
+    pub act_dim: i64,
+}
+
+/// Per-sample inputs of [`Batch::new`], each of length n (actions n × act_dim), step-major.
+pub struct Samples<'a> {
+    pub obs: Tensor,
+    pub actions: &'a [f32],
+    pub advantages: &'a [f32],
+    pub returns: &'a [f32],
+    pub rewards: &'a [f32],
+    pub old_log_probs: &'a [f32],
+    pub old_values: &'a [f32],
+    pub old_rewards: &'a [f32],
+    /// `masks[i][k]`: sample k has a depth-i term (see `targets::lookahead_masks`).
+    pub masks: &'a [Vec<bool>],
+    pub num_envs: usize,
+}
+
+/// Columns after the action in a look-ahead row.
+const ADVANTAGE: i64 = 0;
+const RETURN: i64 = 1;
+const REWARD: i64 = 2;
+const OLD_LOG_PROB: i64 = 3;
+const OLD_VALUE: i64 = 4;
+const OLD_REWARD: i64 = 5;
+const MASK: i64 = 6;
+const TARGET_COLUMNS: i64 = 7;
+
+impl Batch {
+    pub fn new(s: Samples) -> Batch {
+        let n = s.advantages.len();
+        let act_dim = s.actions.len() / n;
+        let lookahead = s
+            .masks
+            .iter()
+            .enumerate()
+            .map(|(i, mask)| {
+                let row_len = act_dim + TARGET_COLUMNS as usize;
+                let mut packed = Vec::with_capacity(n * row_len);
+                for (k, &present) in mask.iter().enumerate() {
+                    let j = crate::targets::shifted_index(k, n, s.num_envs, i);
+                    packed.extend_from_slice(&s.actions[j * act_dim..(j + 1) * act_dim]);
+                    packed.extend_from_slice(&[
+                        s.advantages[j],
+                        s.returns[j],
+                        s.rewards[j],
+                        s.old_log_probs[j],
+                        s.old_values[j],
+                        s.old_rewards[j],
+                        present as u8 as f32,
+                    ]);
+                }
+                Tensor::from_slice(&packed).view([n as i64, row_len as i64])
+            })
+            .collect();
+        Batch { obs: s.obs, lookahead, act_dim: act_dim as i64 }
+    }
+}
+
+/// One depth's minibatch rows, split into named columns.
+struct Depth {
+    action: Tensor,
+    targets: Tensor,
+}
+
+impl Depth {
+    fn gather(batch: &Batch, i: usize, rows: &Tensor) -> Depth {
+        let packed = batch.lookahead[i].index_select(0, rows);
+        Depth {
+            action: packed.narrow(1, 0, batch.act_dim),
+            targets: packed.narrow(1, batch.act_dim, TARGET_COLUMNS),
+        }
+    }
+
+    fn column(&self, c: i64) -> Tensor {
+        self.targets.select(1, c)
+    }
 }
 
 /// Coefficients of the objective.
@@ -53,11 +124,12 @@ pub fn masked_mean(x: &Tensor, mask: &Tensor) -> Tensor {
     (x * mask).sum(Kind::Float) / mask.sum(Kind::Float).clamp_min(1.0)
 }
 
-/// Per-row `½·max(−ratio·A, −clip(ratio, 1±ε)·A)` (Eq. 2 without the entropy).
+/// Per-row `½·max(−ratio·A, −clip(ratio, 1±ε)·A)` (Eq. 2 without the entropy), computed as
+/// `−½·min(ratio·A, clip(ratio)·A)`.
 pub fn policy_term(ratio: &Tensor, advantage: &Tensor, epsilon: f64) -> Tensor {
-    let unclipped = -(ratio * advantage);
-    let clipped = -(ratio.clamp(1.0 - epsilon, 1.0 + epsilon) * advantage);
-    unclipped.maximum(&clipped) * 0.5
+    let unclipped = ratio * advantage;
+    let clipped = ratio.clamp(1.0 - epsilon, 1.0 + epsilon) * advantage;
+    unclipped.minimum(&clipped) * -0.5
 }
 
 /// Per-row `max(huber(ŷ − y), huber(ŷ_clip − y))` with `ŷ_clip = old + clip(ŷ − old, ±ε)`
@@ -69,11 +141,27 @@ pub fn clipped_huber(prediction: &Tensor, old: &Tensor, target: &Tensor, epsilon
     a.maximum(&b)
 }
 
+/// A minibatch's loss, and its logged statistics on demand (computing them costs as much as
+/// a good part of the loss itself at these network sizes, so the trainer asks only for some).
+pub struct Loss {
+    pub total: Tensor,
+    stats: Box<dyn FnOnce() -> LossStats>,
+}
+
+impl Loss {
+    pub fn stats(self) -> LossStats {
+        let mut stats = (self.stats)();
+        stats.total = scalar(&self.total);
+        stats
+    }
+}
+
 fn scalar(x: &Tensor) -> f64 {
     f64::try_from(x.detach()).unwrap_or(f64::NAN)
 }
 
-/// Depth-0 ratio diagnostics: approximate KL `E[(r − 1) − ln r]` and the clipped fraction.
+/// Depth-0 ratio diagnostics over the first `m` rows: approximate KL `E[(r − 1) − ln r]` and
+/// the clipped fraction.
 fn ratio_stats(log_ratio: &Tensor, mask: &Tensor, epsilon: f64) -> (f64, f64) {
     tch::no_grad(|| {
         let ratio = log_ratio.exp();
@@ -84,114 +172,115 @@ fn ratio_stats(log_ratio: &Tensor, mask: &Tensor, epsilon: f64) -> (f64, f64) {
 }
 
 /// PTN's or PPN's loss on the minibatch rows `rows`, following the actions actually taken.
-pub fn tree_loss(net: &TreeNet, batch: &Batch, rows: &Tensor, cfg: &LossConfig) -> (Tensor, LossStats) {
+///
+/// The abstract states ŝ⁰ … ŝ^{d−1} are unrolled one transition at a time, then the heads and
+/// per-row losses of all depths run as one batch of d·M rows; each row is weighted by
+/// `β_i · mask / (rows present at depth i)`, which makes the sum PTN's
+/// `Σ_i β_i (L^{i,π} + α_v L^{i,v} + α_r L^{i,r})` with masked rows out of each depth's mean.
+pub fn tree_loss(net: &TreeNet, batch: &Batch, rows: &Tensor, cfg: &LossConfig) -> Loss {
     let d = cfg.depth;
     let eps = cfg.clip_epsilon;
+    let m = rows.size()[0];
+    let depths: Vec<Depth> = (0..=d).map(|i| Depth::gather(batch, i, rows)).collect();
+    let mut states = vec![net.encode(&batch.obs.index_select(0, rows))];
+    let unroll = if cfg.algo == Algo::Ppn { d } else { d - 1 };
+    for i in 0..unroll {
+        let next = net.transition(&states[i], &depths[i].action);
+        states.push(next);
+    }
+
+    let state = Tensor::cat(&states[..d], 0);
+    let action = Tensor::cat(&depths[..d].iter().map(|x| x.action.shallow_clone()).collect::<Vec<_>>(), 0);
+    let targets = Tensor::cat(&depths[..d].iter().map(|x| x.targets.shallow_clone()).collect::<Vec<_>>(), 0);
+    let column = |c: i64| targets.select(1, c);
+    let mask = column(MASK);
+
     let log_std = net.log_std();
     let entropy = gaussian_entropy(log_std);
-    let mut stats = LossStats { entropy: scalar(&entropy), ..Default::default() };
-    let mut state = net.encode(&batch.obs.index_select(0, rows));
-    let mut total = Tensor::zeros([], (Kind::Float, tch::Device::Cpu));
-    for i in 0..d {
-        let at = batch.shifted[i].index_select(0, rows);
-        let mask = batch.masks[i].index_select(0, rows);
-        let action = batch.actions.index_select(0, &at);
-
-        let log_ratio = gaussian_log_prob(&action, &net.policy_mean(&state), log_std)
-            - batch.old_log_probs.index_select(0, &at);
-        if i == 0 {
-            (stats.approx_kl, stats.clip_fraction) = ratio_stats(&log_ratio, &mask, eps);
-        }
-        let advantage = batch.advantages.index_select(0, &at);
-        let policy = masked_mean(
-            &(policy_term(&log_ratio.exp(), &advantage, eps) - &entropy * cfg.entropy_coef),
-            &mask,
-        );
-        let value = masked_mean(
-            &clipped_huber(
-                &net.value(&state),
-                &batch.old_values.index_select(0, &at),
-                &batch.returns.index_select(0, &at),
-                eps,
-            ),
-            &mask,
-        );
-        let reward = masked_mean(
-            &clipped_huber(
-                &net.reward(&state, &action),
-                &batch.old_rewards.index_select(0, &at),
-                &batch.rewards.index_select(0, &at),
-                eps,
-            ),
-            &mask,
-        );
-        stats.policy.push(scalar(&policy));
-        stats.value.push(scalar(&value));
-        stats.reward.push(scalar(&reward));
-
-        let term = policy + value * cfg.value_coef + reward * cfg.reward_coef;
-        let beta = match cfg.algo {
-            Algo::Ptn if i == 0 => d as f64,
-            _ => 1.0,
-        };
-        total = total + term * beta;
-        // PTN needs the next abstract state only for a further depth; PPN also for its
-        // extra depth-d value term.
-        if i + 1 < d || cfg.algo == Algo::Ppn {
-            state = net.transition(&state, &action);
-        }
+    let log_ratio = gaussian_log_prob(&action, &net.policy_mean(&state), log_std) - column(OLD_LOG_PROB);
+    let mut policy = policy_term(&log_ratio.exp(), &column(ADVANTAGE), eps);
+    if cfg.entropy_coef != 0.0 {
+        policy = policy - &entropy * cfg.entropy_coef;
     }
-    if cfg.algo == Algo::Ppn {
-        let at = batch.shifted[d].index_select(0, rows);
-        let mask = batch.masks[d].index_select(0, rows);
-        let value = masked_mean(
-            &clipped_huber(
-                &net.value(&state),
-                &batch.old_values.index_select(0, &at),
-                &batch.returns.index_select(0, &at),
-                eps,
-            ),
-            &mask,
-        );
-        stats.value.push(scalar(&value));
-        total = total + value * cfg.value_coef;
+    let value = clipped_huber(&net.value(&state), &column(OLD_VALUE), &column(RETURN), eps);
+    let reward = clipped_huber(&net.reward(&state, &action), &column(OLD_REWARD), &column(REWARD), eps);
+
+    let beta: Vec<f32> = (0..d).map(|i| if cfg.algo == Algo::Ptn && i == 0 { d as f32 } else { 1.0 }).collect();
+    let by_depth = mask.view([d as i64, m]);
+    let present = by_depth.sum_dim_intlist([1].as_slice(), false, Kind::Float).clamp_min(1.0);
+    let weight = (&by_depth * (Tensor::from_slice(&beta) / &present).unsqueeze(1)).view([-1]);
+    let per_row = &policy + &value * cfg.value_coef + &reward * cfg.reward_coef;
+    let mut total = (per_row * &weight).sum(Kind::Float);
+
+    // Eq. (1)'s extra value term at depth d, without β.
+    let extra_value = (cfg.algo == Algo::Ppn).then(|| {
+        let last = &depths[d];
+        masked_mean(
+            &clipped_huber(&net.value(&states[d]), &last.column(OLD_VALUE), &last.column(RETURN), eps),
+            &last.column(MASK),
+        )
+    });
+    if let Some(value_d) = &extra_value {
+        total = total + value_d * cfg.value_coef;
     }
-    stats.total = scalar(&total);
-    (total, stats)
+
+    let stats = move || {
+        tch::no_grad(|| {
+            let depth_means = |x: &Tensor| -> Vec<f64> {
+                let sums = (x.view([d as i64, m]) * &by_depth).sum_dim_intlist([1].as_slice(), false, Kind::Float);
+                Vec::<f32>::try_from(sums / &present).expect("converts").into_iter().map(f64::from).collect()
+            };
+            let first = |x: &Tensor| x.narrow(0, 0, m);
+            let (approx_kl, clip_fraction) = ratio_stats(&first(&log_ratio), &first(&mask), eps);
+            let mut value = depth_means(&value);
+            value.extend(extra_value.iter().map(scalar));
+            LossStats {
+                total: 0.0,
+                policy: depth_means(&policy),
+                value,
+                reward: depth_means(&reward),
+                entropy: scalar(&entropy),
+                approx_kl,
+                clip_fraction,
+            }
+        })
+    };
+    Loss { total, stats: Box::new(stats) }
 }
 
 /// PPO's clipped surrogate with a clipped squared-error value loss (as in baselines' PPO2).
-pub fn ppo_loss(net: &PpoNet, batch: &Batch, rows: &Tensor, cfg: &LossConfig) -> (Tensor, LossStats) {
+pub fn ppo_loss(net: &PpoNet, batch: &Batch, rows: &Tensor, cfg: &LossConfig) -> Loss {
     let eps = cfg.clip_epsilon;
     let obs = batch.obs.index_select(0, rows);
-    let action = batch.actions.index_select(0, rows);
-    let advantage = batch.advantages.index_select(0, rows);
-    let log_ratio = gaussian_log_prob(&action, &net.policy_mean(&obs), net.log_std())
-        - batch.old_log_probs.index_select(0, rows);
+    let now = Depth::gather(batch, 0, rows);
+    let advantage = now.column(ADVANTAGE);
+    let log_ratio =
+        gaussian_log_prob(&now.action, &net.policy_mean(&obs), net.log_std()) - now.column(OLD_LOG_PROB);
     let ratio = log_ratio.exp();
     let surrogate = (-(&ratio * &advantage)).maximum(&-(ratio.clamp(1.0 - eps, 1.0 + eps) * &advantage));
     let policy = surrogate.mean(Kind::Float);
 
     let value = net.value(&obs);
-    let old = batch.old_values.index_select(0, rows);
-    let returns = batch.returns.index_select(0, rows);
+    let old = now.column(OLD_VALUE);
+    let returns = now.column(RETURN);
     let clipped = &old + (&value - &old).clamp(-eps, eps);
     let value_loss = (&value - &returns).square().maximum(&(clipped - &returns).square()).mean(Kind::Float) * 0.5;
     let entropy = gaussian_entropy(net.log_std());
 
-    let ones = Tensor::ones_like(&advantage);
-    let (approx_kl, clip_fraction) = ratio_stats(&log_ratio, &ones, eps);
     let total = &policy + &value_loss * cfg.value_coef - &entropy * cfg.entropy_coef;
-    let stats = LossStats {
-        total: scalar(&total),
-        policy: vec![scalar(&policy)],
-        value: vec![scalar(&value_loss)],
-        reward: vec![],
-        entropy: scalar(&entropy),
-        approx_kl,
-        clip_fraction,
+    let stats = move || {
+        let (approx_kl, clip_fraction) = ratio_stats(&log_ratio, &Tensor::ones_like(&advantage), eps);
+        LossStats {
+            total: 0.0,
+            policy: vec![scalar(&policy)],
+            value: vec![scalar(&value_loss)],
+            reward: vec![],
+            entropy: scalar(&entropy),
+            approx_kl,
+            clip_fraction,
+        }
     };
-    (total, stats)
+    Loss { total, stats: Box::new(stats) }
 }
 
 #[cfg(test)]
@@ -254,24 +343,23 @@ mod tests {
         tch::manual_seed(0);
         let vs = nn::VarStore::new(Device::Cpu);
         let net = TreeNet::new(&vs.root(), 3, 2, 8, 4);
-        let n = 6usize;
-        let opts = (Kind::Float, Device::Cpu);
+        let random = |len: i64| Vec::<f32>::try_from(Tensor::randn([len], (Kind::Float, Device::Cpu))).unwrap();
         let terminated = [false, false, false, true, false, false];
         let masks = crate::targets::lookahead_masks(&terminated, &[false; 6], 1, depth);
-        let batch = Batch {
-            obs: Tensor::randn([n as i64, 3], opts),
-            actions: Tensor::randn([n as i64, 2], opts),
-            advantages: Tensor::randn([n as i64], opts),
-            returns: Tensor::randn([n as i64], opts),
-            rewards: Tensor::randn([n as i64], opts),
-            old_log_probs: Tensor::randn([n as i64], opts) - 2.0,
-            old_values: Tensor::randn([n as i64], opts),
-            old_rewards: Tensor::randn([n as i64], opts),
-            shifted: (0..=depth)
-                .map(|i| Tensor::from_slice(&crate::targets::shifted_indices(n, 1, i)))
-                .collect(),
-            masks: masks.iter().map(|m| Tensor::from_slice(&m.iter().map(|&b| b as i32 as f32).collect::<Vec<_>>())).collect(),
-        };
+        let (actions, adv, ret, rew, old_v, old_r) = (random(12), random(6), random(6), random(6), random(6), random(6));
+        let old_logp: Vec<f32> = random(6).iter().map(|x| x - 2.0).collect();
+        let batch = Batch::new(Samples {
+            obs: Tensor::randn([6, 3], (Kind::Float, Device::Cpu)),
+            actions: &actions,
+            advantages: &adv,
+            returns: &ret,
+            rewards: &rew,
+            old_log_probs: &old_logp,
+            old_values: &old_v,
+            old_rewards: &old_r,
+            masks: &masks,
+            num_envs: 1,
+        });
         let cfg = LossConfig { algo, depth, clip_epsilon: 0.2, value_coef: 0.5, reward_coef: 0.7, entropy_coef: 0.01 };
         (vs, net, batch, cfg)
     }
@@ -280,22 +368,22 @@ mod tests {
     fn ptn_weights_depth_zero_by_d_and_deeper_terms_by_one() {
         let (_vs, net, batch, cfg) = fixture(Algo::Ptn, 3);
         let rows = Tensor::from_slice(&[0i64, 1, 2, 3, 4, 5]);
-        let (loss, stats) = tree_loss(&net, &batch, &rows, &cfg);
+        let stats = tree_loss(&net, &batch, &rows, &cfg).stats();
         let term = |i: usize| stats.policy[i] + 0.5 * stats.value[i] + 0.7 * stats.reward[i];
         let expected = 3.0 * term(0) + term(1) + term(2);
         assert_eq!(stats.policy.len(), 3);
-        assert!((scalar(&loss) - expected).abs() < 1e-5, "{} vs {expected}", scalar(&loss));
+        assert!((stats.total - expected).abs() < 1e-5, "{} vs {expected}", stats.total);
     }
 
     #[test]
     fn ppn_adds_the_depth_d_value_term_without_beta() {
         let (_vs, net, batch, cfg) = fixture(Algo::Ppn, 2);
         let rows = Tensor::from_slice(&[0i64, 1, 2, 3, 4, 5]);
-        let (loss, stats) = tree_loss(&net, &batch, &rows, &cfg);
+        let stats = tree_loss(&net, &batch, &rows, &cfg).stats();
         assert_eq!(stats.value.len(), 3, "values at depths 0, 1 and the extra depth 2");
         let term = |i: usize| stats.policy[i] + 0.5 * stats.value[i] + 0.7 * stats.reward[i];
         let expected = term(0) + term(1) + 0.5 * stats.value[2];
-        assert!((scalar(&loss) - expected).abs() < 1e-5, "{} vs {expected}", scalar(&loss));
+        assert!((stats.total - expected).abs() < 1e-5, "{} vs {expected}", stats.total);
     }
 
     fn transition_grad_norm(vs: &nn::VarStore) -> f64 {
@@ -314,7 +402,7 @@ mod tests {
         // d = 1: only i = 0 terms exist, which never pass through the transition.
         let (vs, net, batch, cfg) = fixture(Algo::Ptn, 1);
         let rows = Tensor::from_slice(&[0i64, 1, 2, 3, 4, 5]);
-        tree_loss(&net, &batch, &rows, &cfg).0.backward();
+        tree_loss(&net, &batch, &rows, &cfg).total.backward();
         assert_eq!(transition_grad_norm(&vs), 0.0);
         let encoder_grad: f64 = vs.variables().iter().filter(|(n, _)| n.starts_with("encoder"))
             .map(|(_, v)| scalar(&v.grad().norm())).sum();
@@ -322,7 +410,7 @@ mod tests {
 
         // d = 2: the i = 1 terms read ŝ¹ = f_tr(ŝ⁰, a_t).
         let (vs, net, batch, cfg) = fixture(Algo::Ptn, 2);
-        tree_loss(&net, &batch, &rows, &cfg).0.backward();
+        tree_loss(&net, &batch, &rows, &cfg).total.backward();
         assert!(transition_grad_norm(&vs) > 0.0);
     }
 
@@ -332,8 +420,9 @@ mod tests {
         // of only those rows has zero depth-1 losses whatever the targets hold.
         let (_vs, net, batch, cfg) = fixture(Algo::Ptn, 2);
         let rows = Tensor::from_slice(&[3i64, 5]);
-        let (_, stats) = tree_loss(&net, &batch, &rows, &cfg);
+        let stats = tree_loss(&net, &batch, &rows, &cfg).stats();
         assert_eq!((stats.policy[1], stats.value[1], stats.reward[1]), (0.0, 0.0, 0.0));
+        assert!(stats.policy[0] != 0.0, "depth 0 is present for both rows");
         assert!(stats.value[0] > 0.0);
     }
 }

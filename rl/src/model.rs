@@ -183,12 +183,10 @@ impl Model {
 
 /// `log N(a; mean, exp(log_std))` summed over action dimensions, shape `[B]`.
 pub fn gaussian_log_prob(action: &Tensor, mean: &Tensor, log_std: &Tensor) -> Tensor {
-    let z = (action - mean) / log_std.exp();
-    (z.square() * -0.5 - log_std - 0.5 * (2.0 * std::f64::consts::PI).ln()).sum_dim_intlist(
-        [-1].as_slice(),
-        false,
-        Kind::Float,
-    )
+    let z = (action - mean) * (-log_std).exp();
+    let dims = mean.size().last().copied().unwrap_or(1) as f64;
+    let constant = log_std.sum(Kind::Float) + 0.5 * dims * (2.0 * std::f64::consts::PI).ln();
+    z.square().sum_dim_intlist([-1].as_slice(), false, Kind::Float) * -0.5 - constant
 }
 
 /// Entropy of the state-independent Gaussian (a scalar).

@@ -93,7 +93,13 @@ impl RunDir {
         header.extend((0..p).map(|i| format!("policy_loss_{i}")));
         header.extend((0..v).map(|i| format!("value_loss_{i}")));
         header.extend((0..r).map(|i| format!("reward_loss_{i}")));
-        header.extend(["entropy", "approx_kl", "clip_fraction", "explained_variance", "grad_norm", "reward_scale"].map(String::from));
+        header.extend(
+            [
+                "entropy", "approx_kl", "clip_fraction", "explained_variance", "grad_norm", "reward_scale",
+                "collect_seconds", "update_seconds",
+            ]
+            .map(String::from),
+        );
         fs::write(self.progress_path(), header.join(",") + "\n")?;
         fs::write(self.episodes_path(), "global_step,env,return,length,truncated\n")?;
         Ok(())
@@ -121,8 +127,17 @@ impl RunDir {
             row.extend(values.iter().map(f64::to_string));
         }
         row.extend(
-            [r.loss.entropy, r.loss.approx_kl, r.loss.clip_fraction, r.explained_variance, r.grad_norm, r.reward_scale]
-                .map(|x| x.to_string()),
+            [
+                r.loss.entropy,
+                r.loss.approx_kl,
+                r.loss.clip_fraction,
+                r.explained_variance,
+                r.grad_norm,
+                r.reward_scale,
+                r.collect_seconds,
+                r.update_seconds,
+            ]
+            .map(|x| x.to_string()),
         );
         append(&self.progress_path(), &(row.join(",") + "\n"))?;
         let episodes: String = r

@@ -54,8 +54,8 @@ pub fn lookahead_masks(terminated: &[bool], truncated: &[bool], num_envs: usize,
 }
 
 /// Index of sample `k`'s depth-`i` target, clamped into the data where the term is masked.
-pub fn shifted_indices(n: usize, num_envs: usize, i: usize) -> Vec<i64> {
-    (0..n).map(|k| (k + i * num_envs).min(n - 1) as i64).collect()
+pub fn shifted_index(k: usize, n: usize, num_envs: usize, i: usize) -> usize {
+    (k + i * num_envs).min(n - 1)
 }
 
 #[cfg(test)]
@@ -123,7 +123,8 @@ mod tests {
 
     #[test]
     fn shifted_indices_follow_the_same_environment() {
-        assert_eq!(shifted_indices(6, 2, 1), vec![2, 3, 4, 5, 5, 5]);
-        assert_eq!(shifted_indices(6, 2, 0), vec![0, 1, 2, 3, 4, 5]);
+        let shifted = |i| (0..6).map(|k| shifted_index(k, 6, 2, i)).collect::<Vec<_>>();
+        assert_eq!(shifted(1), vec![2, 3, 4, 5, 5, 5]);
+        assert_eq!(shifted(0), vec![0, 1, 2, 3, 4, 5]);
     }
 }

@@ -16,11 +16,11 @@ use tch::{Device, Kind, Tensor, nn};
 use crate::adam::Adam;
 use crate::checkpoint::{self, Array, Contents};
 use crate::config::{Algo, Config};
-use crate::loss::{Batch, LossConfig, LossStats, ppo_loss, tree_loss};
+use crate::loss::{Batch, LossConfig, LossStats, Samples, ppo_loss, tree_loss};
 use crate::model::Model;
 use crate::normalize::{ObsNormalizer, RewardScaler};
 use crate::run::RunDir;
-use crate::targets::{gae, lookahead_masks, shifted_indices};
+use crate::targets::{gae, lookahead_masks};
 
 /// Counters and random state that a checkpoint carries besides the arrays.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -54,6 +54,12 @@ pub struct IterationReport {
     pub explained_variance: f64,
     pub grad_norm: f64,
     pub reward_scale: f64,
+    /// Seconds spent collecting, computing targets, and in the K epochs of updates.
+    pub collect_seconds: f64,
+    pub targets_seconds: f64,
+    pub update_seconds: f64,
+    /// Gradient steps taken this iteration.
+    pub gradient_steps: usize,
 }
 
 /// One iteration's collected data, step-major (`k = t·num_envs + e`).
@@ -224,8 +230,11 @@ impl Trainer {
         };
 
         let rollout = self.collect()?;
+        let collected = Instant::now();
         let (batch, explained_variance) = self.targets(&rollout);
-        let (loss, grad_norm) = self.update(&batch, learning_rate);
+        let targeted = Instant::now();
+        let (loss, grad_norm, gradient_steps) = self.update(&batch, learning_rate);
+        let updated = Instant::now();
 
         for (_, episode) in &rollout.episodes {
             self.recent_returns.push_back(episode.total_reward);
@@ -251,6 +260,10 @@ impl Trainer {
             explained_variance,
             grad_norm,
             reward_scale: self.reward_scaler.std(),
+            collect_seconds: (collected - started).as_secs_f64(),
+            targets_seconds: (targeted - collected).as_secs_f64(),
+            update_seconds: (updated - targeted).as_secs_f64(),
+            gradient_steps,
         })
     }
 
@@ -381,28 +394,27 @@ impl Trainer {
         }
         let depth = if self.cfg.algo == Algo::Ppo { 0 } else { self.cfg.depth };
         let masks = lookahead_masks(&r.terminated, &r.truncated, n_envs, depth);
-        let batch = Batch {
+        let old_values: Vec<f32> = value_list;
+        let old_rewards: Vec<f32> = Vec::try_from(&old_rewards).expect("rewards convert");
+        let batch = Batch::new(Samples {
             obs,
-            actions,
-            advantages: Tensor::from_slice(&advantages),
-            returns: Tensor::from_slice(&returns),
-            rewards: Tensor::from_slice(&r.rewards),
-            old_log_probs: Tensor::from_slice(&r.log_probs),
-            old_values: values,
-            old_rewards,
-            shifted: (0..=depth).map(|i| Tensor::from_slice(&shifted_indices(n, n_envs, i))).collect(),
-            masks: masks
-                .iter()
-                .map(|m| Tensor::from_slice(&m.iter().map(|&b| b as u8 as f32).collect::<Vec<_>>()))
-                .collect(),
-        };
+            actions: &r.actions,
+            advantages: &advantages,
+            returns: &returns,
+            rewards: &r.rewards,
+            old_log_probs: &r.log_probs,
+            old_values: &old_values,
+            old_rewards: &old_rewards,
+            masks: &masks,
+            num_envs: n_envs,
+        });
         (batch, explained_variance)
     }
 
-    /// K epochs of shuffled minibatches of M samples; returns mean loss statistics and the
-    /// mean gradient norm before clipping.
-    fn update(&mut self, batch: &Batch, learning_rate: f64) -> (LossStats, f64) {
-        let n = batch.old_log_probs.size()[0] as usize;
+    /// K epochs of shuffled minibatches of M samples; returns the loss statistics and gradient
+    /// norm (before clipping) averaged over the last epoch, and the number of gradient steps.
+    fn update(&mut self, batch: &Batch, learning_rate: f64) -> (LossStats, f64, usize) {
+        let n = batch.obs.size()[0] as usize;
         let cfg = LossConfig {
             algo: self.cfg.algo,
             depth: self.cfg.depth,
@@ -413,22 +425,27 @@ impl Trainer {
         };
         let mut order: Vec<i64> = (0..n as i64).collect();
         let mut mean = StatsMean::default();
-        for _ in 0..self.cfg.epochs {
+        let mut gradient_steps = 0;
+        for epoch in 0..self.cfg.epochs {
             order.shuffle(&mut self.rng);
             for chunk in order.chunks(self.cfg.minibatch_size) {
                 let rows = Tensor::from_slice(chunk);
-                let (loss, stats) = match &self.model {
+                let loss = match &self.model {
                     Model::Tree(net) => tree_loss(net, batch, &rows, &cfg),
                     Model::Ppo(net) => ppo_loss(net, batch, &rows, &cfg),
                 };
                 self.adam.zero_grad();
-                loss.backward();
-                let norm = self.adam.clip_grad_norm(self.cfg.max_grad_norm);
-                self.adam.step(learning_rate);
-                mean.add(&stats, norm);
+                loss.total.backward();
+                let norm = self.adam.step(learning_rate, self.cfg.max_grad_norm);
+                gradient_steps += 1;
+                // Statistics of the last epoch only: they are a diagnostic, and not free.
+                if epoch + 1 == self.cfg.epochs {
+                    mean.add(&loss.stats(), norm);
+                }
             }
         }
-        mean.finish()
+        let (stats, grad_norm) = mean.finish();
+        (stats, grad_norm, gradient_steps)
     }
 
     /// Arrays of the network and the observation normaliser: the "weights" that actors and

@@ -1,0 +1,101 @@
+//! What learning costs: per algorithm, the time of an iteration's collection and update on a
+//! task, gradient steps/s at the configured minibatch size, samples/s of a full iteration, and
+//! the wall time that projects to for a run; optionally a whole run, timed.
+
+use std::time::Instant;
+
+use anyhow::Result;
+use clap::Parser;
+use ptn_rl::{Algo, Config, IterationReport, RunDir, Trainer};
+use ptn_tasks::TaskId;
+
+#[derive(Parser)]
+pub struct Args {
+    /// Task to learn on.
+    #[arg(long, default_value = "Hopper-v4", value_parser = crate::parse_task)]
+    env: TaskId,
+    /// Iterations measured per algorithm (after one warm-up iteration).
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u64).range(1..=1000))]
+    iterations: u64,
+    /// Also train PTN (d = 2) for this many steps with the default settings and time it; the
+    /// run folder is kept under --runs.
+    #[arg(long)]
+    full_run: Option<u64>,
+    /// Where the full run's folder goes.
+    #[arg(long, default_value = "runs")]
+    runs: std::path::PathBuf,
+}
+
+fn median(mut xs: Vec<f64>) -> f64 {
+    xs.sort_by(f64::total_cmp);
+    xs[xs.len() / 2]
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let scratch = tempfile::tempdir()?;
+    println!(
+        "{}: n = 2048, K = 10, M = 64, one process, torch threads 1; median of {} iterations after a warm-up",
+        args.env, args.iterations
+    );
+    println!(
+        "{:<8} {:>11} {:>10} {:>14} {:>13} {:>13} {:>15}",
+        "algo", "collect s", "update s", "grad step ms", "grad steps/s", "samples/s", "1M steps (min)"
+    );
+    for (algo, depth) in [(Algo::Ppo, 2), (Algo::Ppn, 2), (Algo::Ptn, 1), (Algo::Ptn, 2), (Algo::Ptn, 3)] {
+        let cfg = Config {
+            env: args.env,
+            algo,
+            depth,
+            total_steps: 2048 * (args.iterations + 1),
+            checkpoint_every: 1_000_000,
+            ..Config::default()
+        };
+        let run = RunDir::create(&scratch.path().join(format!("{algo}-{depth}")))?;
+        let mut trainer = Trainer::new(cfg, run)?;
+        trainer.iteration_step()?; // warm-up
+        let reports: Vec<IterationReport> =
+            (0..args.iterations).map(|_| trainer.iteration_step()).collect::<Result<_>>()?;
+        let collect = median(reports.iter().map(|r| r.collect_seconds).collect());
+        let update = median(reports.iter().map(|r| r.update_seconds).collect());
+        let step_ms = median(reports.iter().map(|r| 1e3 * r.update_seconds / r.gradient_steps as f64).collect());
+        let iteration = median(reports.iter().map(|r| 2048.0 / r.sps).collect());
+        let name = if algo == Algo::Ppo { "ppo".to_owned() } else { format!("{algo} d={depth}") };
+        println!(
+            "{:<8} {:>11.3} {:>10.3} {:>14.3} {:>13.0} {:>13.0} {:>15.1}",
+            name,
+            collect,
+            update,
+            step_ms,
+            1e3 / step_ms,
+            2048.0 / iteration,
+            1e6 / 2048.0 * iteration / 60.0
+        );
+    }
+    if let Some(steps) = args.full_run {
+        let cfg = Config { env: args.env, algo: Algo::Ptn, depth: 2, total_steps: steps, ..Config::default() };
+        let run = RunDir::create_under(&args.runs, &cfg)?;
+        let mut trainer = Trainer::new(cfg, run)?;
+        let started = Instant::now();
+        let mut last_print = Instant::now();
+        trainer.train(|r| {
+            if last_print.elapsed().as_secs() >= 30 {
+                eprintln!("  step {}/{} ({:.0} s)", r.global_step, r.total_steps, started.elapsed().as_secs_f64());
+                last_print = Instant::now();
+            }
+        })?;
+        let seconds = started.elapsed().as_secs_f64();
+        let returns = trainer.run_dir().episode_returns()?;
+        let last: Vec<f64> = returns.iter().rev().take(100).map(|(_, r)| *r).collect();
+        println!(
+            "full run, PTN d=2 on {}: {} steps in {:.1} s ({:.0} SPS); mean return of the last {} episodes {:.1}; run folder {}",
+            args.env,
+            trainer.global_step(),
+            seconds,
+            trainer.global_step() as f64 / seconds,
+            last.len(),
+            last.iter().sum::<f64>() / last.len().max(1) as f64,
+            trainer.run_dir().path().display()
+        );
+    }
+    Ok(())
+}
