@@ -87,11 +87,11 @@ pub fn run(args: Args) -> Result<()> {
         }
     };
     let cfg = trainer.cfg.clone();
+    let depth = if cfg.algo == ptn_rl::Algo::Ppo { String::new() } else { format!("depth {}, ", cfg.depth) };
     eprintln!(
-        "training {} on {} (depth {}, seed {}) for {} steps → {}",
+        "training {} on {} ({depth}seed {}) for {} steps → {}",
         cfg.algo.to_string().to_uppercase(),
         cfg.env,
-        cfg.depth,
         cfg.seed,
         cfg.total_steps,
         trainer.run_dir().path().display()

@@ -17,3 +17,6 @@ pub mod trainer;
 
 pub use run::RunDir;
 pub use trainer::{IterationReport, Trainer};
+pub mod planner;
+pub mod agent;
+pub mod weights;

@@ -21,6 +21,7 @@ use crate::model::Model;
 use crate::normalize::{ObsNormalizer, RewardScaler};
 use crate::run::RunDir;
 use crate::targets::{gae, lookahead_masks};
+use crate::weights;
 
 /// Counters and random state that a checkpoint carries besides the arrays.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -152,7 +153,7 @@ impl Trainer {
             .with_context(|| format!("{}: unreadable training state", path.display()))?;
 
         let mut trainer = Trainer::new_for_resume(cfg, run, &state)?;
-        trainer.load_arrays(&contents)?;
+        weights::import(&trainer.vs, &mut trainer.obs_norm, &contents)?;
         trainer.adam.load_state(&contents.with_prefix("adam.").into_iter().map(|(n, a)| (n, a.to_tensor())).collect::<Vec<_>>(), state.adam_steps)?;
         trainer.obs_norm.stats.count = state.obs_count;
         trainer.run.truncate_logs(state.iteration, state.global_step)?;
@@ -448,46 +449,9 @@ impl Trainer {
         (stats, grad_norm, gradient_steps)
     }
 
-    /// Arrays of the network and the observation normaliser: the "weights" that actors and
-    /// evaluators need.
+    /// The network and observation normaliser as arrays: what actors and evaluators load.
     pub fn weights(&self) -> Vec<(String, Array)> {
-        let mut arrays: Vec<(String, Array)> = self
-            .vs
-            .variables()
-            .into_iter()
-            .map(|(name, t)| (format!("model.{name}"), Array::from_tensor(&t)))
-            .collect();
-        arrays.push(("obs_norm.mean".into(), Array::vector(&self.obs_norm.stats.mean)));
-        arrays.push(("obs_norm.var".into(), Array::vector(&self.obs_norm.stats.var)));
-        arrays
-    }
-
-    fn load_arrays(&mut self, contents: &Contents) -> Result<()> {
-        tch::no_grad(|| {
-            for (name, mut var) in self.vs.variables() {
-                let saved = contents.get(&format!("model.{name}"))?;
-                let tensor = saved.to_tensor();
-                anyhow::ensure!(
-                    tensor.size() == var.size(),
-                    "checkpoint array model.{name} has shape {:?}, the network {:?}",
-                    tensor.size(),
-                    var.size()
-                );
-                var.copy_(&tensor);
-            }
-            Ok::<_, anyhow::Error>(())
-        })?;
-        let mean = contents.get("obs_norm.mean")?.as_f64();
-        let var = contents.get("obs_norm.var")?.as_f64();
-        anyhow::ensure!(
-            mean.len() == self.obs_norm.stats.dim() && var.len() == mean.len(),
-            "checkpoint normaliser has {} entries, the task's observation {}",
-            mean.len(),
-            self.obs_norm.stats.dim()
-        );
-        self.obs_norm.stats.mean = mean;
-        self.obs_norm.stats.var = var;
-        Ok(())
+        weights::export(&self.vs, &self.obs_norm)
     }
 
     /// Writes a checkpoint of everything needed to continue: weights, optimiser moments,

@@ -1,0 +1,11 @@
+//! Compiles `ptn.proto` with protox (no `protoc` needed) and generates the tonic services.
+use std::path::PathBuf;
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    println!("cargo::rerun-if-changed=ptn.proto");
+    let descriptors = protox::compile(["ptn.proto"], ["."])?;
+    let out = PathBuf::from(std::env::var("OUT_DIR")?);
+    std::fs::write(out.join("ptn_descriptor.bin"), prost::Message::encode_to_vec(&descriptors))?;
+    tonic_prost_build::configure().bytes(".ptn.v1.Matrix.data").compile_fds(descriptors)?;
+    Ok(())
+}

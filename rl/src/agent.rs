@@ -1,0 +1,177 @@
+//! A trained policy loaded from a checkpoint, acting with one of the test policies: the
+//! model-free mean action, a sample from π, or the decision-time tree (PTN/PPN models only);
+//! and the evaluation of a test policy over episodes of its task.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use anyhow::{Context, Result, bail, ensure};
+use ptn_tasks::{Assets, Episode, VecEnv};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use tch::{Device, Tensor, nn};
+
+use crate::checkpoint::{self, Contents};
+use crate::config::Config;
+use crate::model::Model;
+use crate::normalize::ObsNormalizer;
+use crate::planner::{self, TreeParams};
+use crate::run::RunDir;
+use crate::weights;
+
+/// How the agent turns an observation into an action at test time.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum TestPolicy {
+    /// The model-free policy's mean action.
+    Mean,
+    /// A sample from the model-free policy.
+    Sample,
+    /// Decision-time planning with the implicit model.
+    Tree(TreeParams),
+}
+
+/// What one call of [`Agent::act`] returns, row-major.
+pub struct Acted {
+    /// `[B, act_dim]` actions, unclipped.
+    pub actions: Vec<f32>,
+    /// Tree policy only: `[B, b, act_dim]` root branches' actions and `[B, b]` their values.
+    pub root_actions: Vec<f32>,
+    pub root_values: Vec<f32>,
+}
+
+pub struct Agent {
+    pub cfg: Config,
+    /// The training iteration the weights come from.
+    pub version: u64,
+    /// Where they were loaded from.
+    pub source: PathBuf,
+    _vs: nn::VarStore,
+    model: Model,
+    obs_norm: ObsNormalizer,
+    obs_dim: usize,
+    act_dim: usize,
+}
+
+impl Agent {
+    /// Loads a checkpoint file, or the latest checkpoint of a run folder.
+    pub fn load(path: &Path) -> Result<Agent> {
+        let file = if path.is_dir() { RunDir::open(path)?.latest_checkpoint()? } else { path.to_owned() };
+        let contents = checkpoint::read(&file)?;
+        let cfg: Config = toml::from_str(contents.meta("config")?)
+            .with_context(|| format!("{}: unreadable configuration", file.display()))?;
+        cfg.validate().with_context(|| format!("{}: configuration", file.display()))?;
+        let version = contents
+            .meta("train_state")
+            .ok()
+            .and_then(|s| serde_json::from_str::<serde_json::Value>(s).ok())
+            .and_then(|v| v["iteration"].as_u64())
+            .unwrap_or(0);
+        Agent::from_contents(cfg, version, file, &contents)
+    }
+
+    /// An agent over weights already in memory (see [`crate::weights::export`]).
+    pub fn from_contents(cfg: Config, version: u64, source: PathBuf, contents: &Contents) -> Result<Agent> {
+        let obs_dim = cfg.env.obs_dim();
+        let act_dim = *contents.get("model.log_std")?.shape().first().context("model.log_std is a scalar")?;
+        let vs = nn::VarStore::new(Device::Cpu);
+        let model = Model::new(&vs.root(), cfg.algo, obs_dim, act_dim, cfg.hidden_dim, cfg.latent_dim);
+        let mut obs_norm = ObsNormalizer::new(obs_dim, cfg.obs_clip, cfg.normalize_observations);
+        weights::import(&vs, &mut obs_norm, contents).with_context(|| format!("loading {}", source.display()))?;
+        Ok(Agent { cfg, version, source, _vs: vs, model, obs_norm, obs_dim, act_dim })
+    }
+
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+
+    pub fn act_dim(&self) -> usize {
+        self.act_dim
+    }
+
+    /// Whether the model can plan (PTN and PPN models carry the implicit transition model).
+    pub fn can_plan(&self) -> bool {
+        matches!(self.model, Model::Tree(_))
+    }
+
+    /// Acts on `rows` raw observations (row-major, `obs_dim` each), drawing any randomness from
+    /// `rng`. The caller validates sizes and values.
+    pub fn act(&self, raw_obs: &[f64], policy: &TestPolicy, rng: &mut ChaCha8Rng) -> Result<Acted> {
+        ensure!(raw_obs.len() % self.obs_dim == 0 && !raw_obs.is_empty(), "observations must be rows of {}", self.obs_dim);
+        let rows = (raw_obs.len() / self.obs_dim) as i64;
+        let mut normalized = vec![0.0f32; raw_obs.len()];
+        self.obs_norm.normalize(raw_obs, &mut normalized);
+        let obs = Tensor::from_slice(&normalized).view([rows, self.obs_dim as i64]);
+        let to_vec = |t: Tensor| Vec::<f32>::try_from(t.contiguous().view([-1])).expect("float tensor");
+        tch::no_grad(|| match policy {
+            TestPolicy::Mean => Ok(Acted { actions: to_vec(self.model.policy_mean(&obs)), root_actions: vec![], root_values: vec![] }),
+            TestPolicy::Sample => {
+                let noise = normal(rng, rows as usize * self.act_dim);
+                let z = Tensor::from_slice(&noise).view([rows, self.act_dim as i64]);
+                let actions = self.model.policy_mean(&obs) + z * self.model.log_std().exp();
+                Ok(Acted { actions: to_vec(actions), root_actions: vec![], root_values: vec![] })
+            }
+            TestPolicy::Tree(params) => {
+                let Model::Tree(net) = &self.model else {
+                    bail!("a {} model has no transition model to plan with", self.cfg.algo);
+                };
+                let plan = planner::plan(net, &obs, params, &mut |n| normal(rng, n));
+                Ok(Acted {
+                    actions: to_vec(plan.actions),
+                    root_actions: to_vec(plan.root_actions),
+                    root_values: to_vec(plan.root_values),
+                })
+            }
+        })
+    }
+
+    /// Runs `episodes` episodes of the agent's task with `policy` (environments seeded from
+    /// `seed`, actions clipped to the box), calling `progress` after each finished episode and
+    /// stopping early, with an error, once `cancel` is set.
+    pub fn evaluate(
+        &self,
+        episodes: usize,
+        seed: u64,
+        policy: &TestPolicy,
+        cancel: &AtomicBool,
+        mut progress: impl FnMut(usize, &Episode),
+    ) -> Result<Vec<Episode>> {
+        ensure!(episodes > 0, "episodes must be positive");
+        let assets = Assets::locate()?;
+        let mut envs = VecEnv::new(self.cfg.env, episodes.min(8), seed, &assets)?;
+        let (low, high) = envs.action_bounds();
+        let (low, high) = (low.to_vec(), high.to_vec());
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xe7a1);
+        let mut clipped = vec![0.0f64; envs.num_envs() * self.act_dim];
+        let mut finished = Vec::with_capacity(episodes);
+        while finished.len() < episodes {
+            if cancel.load(Ordering::Relaxed) {
+                bail!("evaluation cancelled after {} of {episodes} episodes", finished.len());
+            }
+            let acted = self.act(envs.obs(), policy, &mut rng)?;
+            for (i, a) in acted.actions.iter().enumerate() {
+                let j = i % self.act_dim;
+                clipped[i] = (*a as f64).clamp(low[j], high[j]);
+            }
+            envs.step(&clipped)?;
+            for episode in envs.take_episodes() {
+                if finished.len() < episodes {
+                    finished.push(episode);
+                    progress(finished.len(), &episode);
+                }
+            }
+        }
+        Ok(finished)
+    }
+}
+
+fn normal(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
+    (0..n).map(|_| StandardNormal.sample(rng)).collect()
+}
+
+/// Mean and (population) standard deviation.
+pub fn mean_std(xs: &[f64]) -> (f64, f64) {
+    let n = xs.len().max(1) as f64;
+    let mean = xs.iter().sum::<f64>() / n;
+    (mean, (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n).sqrt())
+}
