@@ -1,7 +1,13 @@
-//! The evaluator service: runs the tree-planning test policy and answers gRPC queries. It
-//! lands with the planning work; until then this binary only says so.
+//! `ptn-evaluator`: the evaluator service on its own (also `ptn evaluator`).
 
-fn main() -> std::process::ExitCode {
-    eprintln!("ptn-evaluator: the evaluator is not available yet");
-    std::process::ExitCode::from(2)
+use clap::Parser;
+
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    ptn_evaluator::init_logging();
+    let args = ptn_evaluator::Args::parse();
+    ptn_evaluator::serve(args, ptn_evaluator::shutdown_signal()).await
 }

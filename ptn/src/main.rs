@@ -1,8 +1,11 @@
 //! `ptn`: the one command of the PTN system: training, random-policy rollouts, step-by-step
 //! traces for cross-checking against Gymnasium, and benchmarks.
 
+mod bench_evaluator;
 mod bench_learner;
 mod bench_tasks;
+mod eval;
+mod experiment;
 mod rollout;
 mod trace;
 mod train;
@@ -30,6 +33,12 @@ struct Cli {
 enum Command {
     /// Train PPO, PPN or PTN on one task (one process, local environments).
     Train(train::Args),
+    /// Serve the evaluator (test policies over gRPC) for a checkpoint or a run folder.
+    Evaluator(ptn_evaluator::Args),
+    /// Query an evaluator: status, act, evaluate.
+    Eval(eval::Args),
+    /// The paper's planning tables (1: π–Q correlation, 2: branching and backup) for a model.
+    Experiment(experiment::Args),
     /// Run a uniformly random policy and print episode returns and steps/s.
     Rollout(rollout::Args),
     /// Step a task through a CSV of actions and write one CSV row per step.
@@ -45,6 +54,14 @@ enum BenchCommand {
     Tasks(bench_tasks::Args),
     /// Learner cost: iteration phases, gradient steps/s and samples/s per algorithm.
     Learner(bench_learner::Args),
+    /// Evaluator `Act` latency (p50/p99) and throughput, model-free against tree planning.
+    Evaluator(bench_evaluator::Args),
+}
+
+fn serve_evaluator(args: ptn_evaluator::Args) -> anyhow::Result<()> {
+    ptn_evaluator::init_logging();
+    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    runtime.block_on(ptn_evaluator::serve(args, ptn_evaluator::shutdown_signal()))
 }
 
 /// Parses a Gymnasium task name; the error lists the known ones.
@@ -62,10 +79,14 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Train(args) => train::run(args),
+        Command::Evaluator(args) => serve_evaluator(args),
+        Command::Eval(args) => eval::run(args),
+        Command::Experiment(args) => experiment::run(args),
         Command::Rollout(args) => rollout::run(args),
         Command::Trace(args) => trace::run(args),
         Command::Bench(BenchCommand::Tasks(args)) => bench_tasks::run(args),
         Command::Bench(BenchCommand::Learner(args)) => bench_learner::run(args),
+        Command::Bench(BenchCommand::Evaluator(args)) => bench_evaluator::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

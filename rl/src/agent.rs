@@ -94,14 +94,27 @@ impl Agent {
         matches!(self.model, Model::Tree(_))
     }
 
+    /// The implicit model, for PTN/PPN weights.
+    pub fn tree_net(&self) -> Option<&crate::model::TreeNet> {
+        match &self.model {
+            Model::Tree(net) => Some(net),
+            Model::Ppo(_) => None,
+        }
+    }
+
+    /// Normalised observations as the network sees them, `[rows, obs_dim]`.
+    pub fn normalize(&self, raw_obs: &[f64]) -> Tensor {
+        let mut normalized = vec![0.0f32; raw_obs.len()];
+        self.obs_norm.normalize(raw_obs, &mut normalized);
+        Tensor::from_slice(&normalized).view([-1, self.obs_dim as i64])
+    }
+
     /// Acts on `rows` raw observations (row-major, `obs_dim` each), drawing any randomness from
     /// `rng`. The caller validates sizes and values.
     pub fn act(&self, raw_obs: &[f64], policy: &TestPolicy, rng: &mut ChaCha8Rng) -> Result<Acted> {
         ensure!(raw_obs.len() % self.obs_dim == 0 && !raw_obs.is_empty(), "observations must be rows of {}", self.obs_dim);
         let rows = (raw_obs.len() / self.obs_dim) as i64;
-        let mut normalized = vec![0.0f32; raw_obs.len()];
-        self.obs_norm.normalize(raw_obs, &mut normalized);
-        let obs = Tensor::from_slice(&normalized).view([rows, self.obs_dim as i64]);
+        let obs = self.normalize(raw_obs);
         let to_vec = |t: Tensor| Vec::<f32>::try_from(t.contiguous().view([-1])).expect("float tensor");
         tch::no_grad(|| match policy {
             TestPolicy::Mean => Ok(Acted { actions: to_vec(self.model.policy_mean(&obs)), root_actions: vec![], root_values: vec![] }),

@@ -20,3 +20,4 @@ pub use trainer::{IterationReport, Trainer};
 pub mod planner;
 pub mod agent;
 pub mod weights;
+pub mod experiments;

@@ -1,0 +1,267 @@
+//! The evaluator's core, which knows nothing of gRPC: the current weights, the limits on what
+//! one query may ask for, and the queries themselves (act, evaluate, status).
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
+use std::sync::{Arc, RwLock};
+use std::time::{Duration, Instant, SystemTime};
+
+use ptn_rl::RunDir;
+use ptn_rl::agent::{Acted, Agent, TestPolicy};
+use ptn_tasks::{Episode, TaskId};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+/// Bounds on a single query, so that no request can take the service down.
+#[derive(Clone, Debug)]
+pub struct Limits {
+    /// Observations in one `Act`.
+    pub max_rows: usize,
+    pub max_depth: usize,
+    pub max_branches: usize,
+    /// b^d of one observation's tree.
+    pub max_leaves: u128,
+    /// rows × b^d of one `Act`.
+    pub max_batch_leaves: u128,
+    pub max_episodes: u32,
+    /// Evaluations running at once.
+    pub max_jobs: u32,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            max_rows: 4096,
+            max_depth: 8,
+            max_branches: 64,
+            max_leaves: 4096,
+            max_batch_leaves: 1 << 20,
+            max_episodes: 1000,
+            max_jobs: 2,
+        }
+    }
+}
+
+/// Why a query was refused; each maps to one gRPC status.
+#[derive(Debug)]
+pub enum CoreError {
+    /// The request is malformed or asks for more than the limits allow (names the field).
+    Invalid(String),
+    /// No weights are loaded yet.
+    Unavailable(String),
+    /// Too many evaluations are running.
+    Exhausted(String),
+    Cancelled(String),
+    Internal(String),
+}
+
+/// An agent that several queries read at once.
+pub struct SharedAgent(pub Agent);
+
+// SAFETY: after loading, an Agent's tensors are only read: every query runs forward passes
+// under no_grad and writes nothing into the network or the normaliser, and libtorch supports
+// concurrent reads of the same tensors from several threads. `Tensor` is not marked Sync
+// only because it may be mutated in place, which no path through SharedAgent does.
+unsafe impl Sync for SharedAgent {}
+
+pub struct Core {
+    agent: RwLock<Option<Arc<SharedAgent>>>,
+    pub limits: Limits,
+    started: Instant,
+    queries: AtomicU64,
+    running: AtomicU32,
+}
+
+/// Frees an evaluation slot when the job ends, however it ends.
+pub struct JobSlot(Arc<Core>);
+
+impl Drop for JobSlot {
+    fn drop(&mut self) {
+        self.0.running.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+/// A snapshot for `Status`.
+pub struct Status {
+    pub agent: Option<Arc<SharedAgent>>,
+    pub uptime: Duration,
+    pub queries: u64,
+    pub running: u32,
+}
+
+impl Core {
+    pub fn new(limits: Limits) -> Core {
+        Core {
+            agent: RwLock::new(None),
+            limits,
+            started: Instant::now(),
+            queries: AtomicU64::new(0),
+            running: AtomicU32::new(0),
+        }
+    }
+
+    /// Makes `agent` the one later queries use; queries already running keep theirs.
+    pub fn install(&self, agent: Agent) {
+        tracing::info!(version = agent.version, source = %agent.source.display(), task = %agent.cfg.env, "weights loaded");
+        *self.agent.write().expect("agent lock") = Some(Arc::new(SharedAgent(agent)));
+    }
+
+    pub fn current(&self) -> Result<Arc<SharedAgent>, CoreError> {
+        self.agent
+            .read()
+            .expect("agent lock")
+            .clone()
+            .ok_or_else(|| CoreError::Unavailable("no weights loaded yet".into()))
+    }
+
+    /// Fills in what the weights decide (γ) and checks the policy against the model and limits.
+    fn resolve(&self, agent: &Agent, policy: TestPolicy, rows: usize) -> Result<TestPolicy, CoreError> {
+        let TestPolicy::Tree(mut params) = policy else { return Ok(policy) };
+        let l = &self.limits;
+        if !agent.can_plan() {
+            return Err(CoreError::Invalid(format!(
+                "policy.tree: the loaded {} model has no transition model to plan with; use mean or sample",
+                agent.cfg.algo
+            )));
+        }
+        if !(1..=l.max_depth).contains(&params.depth) {
+            return Err(CoreError::Invalid(format!("policy.tree.depth must lie in 1..={}, got {}", l.max_depth, params.depth)));
+        }
+        if !(1..=l.max_branches).contains(&params.branches) {
+            return Err(CoreError::Invalid(format!(
+                "policy.tree.branches must lie in 1..={}, got {}",
+                l.max_branches, params.branches
+            )));
+        }
+        let leaves = params.leaves();
+        if leaves > l.max_leaves {
+            return Err(CoreError::Invalid(format!(
+                "policy.tree: branches^depth = {}^{} = {leaves} leaves exceeds the limit of {}",
+                params.branches, params.depth, l.max_leaves
+            )));
+        }
+        if leaves * rows as u128 > l.max_batch_leaves {
+            return Err(CoreError::Invalid(format!(
+                "observations: {rows} rows × {leaves} leaves exceeds the limit of {} leaves per call",
+                l.max_batch_leaves
+            )));
+        }
+        params.gamma = agent.cfg.gamma;
+        Ok(TestPolicy::Tree(params))
+    }
+
+    /// Actions for `rows` raw observations (already checked to be finite and `obs_dim` wide
+    /// against `expected_dim`, which must match the loaded weights).
+    pub fn act(&self, obs: &[f64], cols: usize, policy: TestPolicy, seed: u64) -> Result<(Acted, u64), CoreError> {
+        let agent = self.current()?;
+        let agent = &agent.0;
+        if cols != agent.obs_dim() {
+            return Err(CoreError::Invalid(format!(
+                "observations: {} has {}-wide observations, got {cols} columns",
+                agent.cfg.env,
+                agent.obs_dim()
+            )));
+        }
+        let rows = obs.len() / cols;
+        if rows == 0 || rows > self.limits.max_rows {
+            return Err(CoreError::Invalid(format!("observations: rows must lie in 1..={}, got {rows}", self.limits.max_rows)));
+        }
+        let policy = self.resolve(agent, policy, rows)?;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let acted = agent.act(obs, &policy, &mut rng).map_err(|e| CoreError::Internal(format!("{e:#}")))?;
+        self.queries.fetch_add(1, Ordering::Relaxed);
+        Ok((acted, agent.version))
+    }
+
+    /// Checks an evaluation request and takes a job slot for it.
+    pub fn start_evaluation(
+        self: &Arc<Self>,
+        task: TaskId,
+        episodes: u32,
+        policy: TestPolicy,
+    ) -> Result<(Arc<SharedAgent>, TestPolicy, JobSlot), CoreError> {
+        let agent = self.current()?;
+        if task != agent.0.cfg.env {
+            return Err(CoreError::Invalid(format!("task: the loaded weights are for {}, not {task}", agent.0.cfg.env)));
+        }
+        if episodes == 0 || episodes > self.limits.max_episodes {
+            return Err(CoreError::Invalid(format!(
+                "episodes must lie in 1..={}, got {episodes}",
+                self.limits.max_episodes
+            )));
+        }
+        let policy = self.resolve(&agent.0, policy, (episodes as usize).min(8))?;
+        let running = self.running.fetch_add(1, Ordering::SeqCst);
+        let slot = JobSlot(self.clone());
+        if running >= self.limits.max_jobs {
+            return Err(CoreError::Exhausted(format!(
+                "{} evaluations are running, the limit; try again later",
+                self.limits.max_jobs
+            )));
+        }
+        self.queries.fetch_add(1, Ordering::Relaxed);
+        Ok((agent, policy, slot))
+    }
+
+    pub fn status(&self) -> Status {
+        self.queries.fetch_add(1, Ordering::Relaxed);
+        Status {
+            agent: self.agent.read().expect("agent lock").clone(),
+            uptime: self.started.elapsed(),
+            queries: self.queries.load(Ordering::Relaxed),
+            running: self.running.load(Ordering::SeqCst),
+        }
+    }
+}
+
+/// Runs an evaluation job to the end or until `cancel` is set, reporting each episode.
+pub fn run_evaluation(
+    agent: &Agent,
+    episodes: u32,
+    seed: u64,
+    policy: &TestPolicy,
+    cancel: &AtomicBool,
+    progress: impl FnMut(usize, &Episode),
+) -> Result<Vec<Episode>, CoreError> {
+    agent.evaluate(episodes as usize, seed, policy, cancel, progress).map_err(|e| {
+        if cancel.load(Ordering::Relaxed) { CoreError::Cancelled(format!("{e:#}")) } else { CoreError::Internal(format!("{e:#}")) }
+    })
+}
+
+/// The checkpoint a weights source currently points at: a file is itself; a run folder's
+/// is the one its `checkpoints/latest` names.
+fn resolve_source(source: &Path) -> anyhow::Result<(PathBuf, Option<SystemTime>)> {
+    let file = if source.is_dir() { RunDir::open(source)?.latest_checkpoint()? } else { source.to_owned() };
+    let modified = std::fs::metadata(&file).and_then(|m| m.modified()).ok();
+    Ok((file, modified))
+}
+
+/// Loads the weights at `source` now.
+pub fn load(core: &Core, source: &Path) -> anyhow::Result<()> {
+    let (file, _) = resolve_source(source)?;
+    core.install(Agent::load(&file)?);
+    Ok(())
+}
+
+/// Follows the weights a run publishes: polls `source` and loads each new checkpoint.
+/// Unreadable checkpoints are reported and skipped; the previous weights stay in use.
+pub async fn follow(core: Arc<Core>, source: PathBuf, every: Duration) {
+    let mut seen: Option<(PathBuf, Option<SystemTime>)> = None;
+    loop {
+        match resolve_source(&source) {
+            Ok(current) if seen.as_ref() != Some(&current) => {
+                let file = current.0.clone();
+                let loaded = tokio::task::spawn_blocking(move || Agent::load(&file)).await;
+                match loaded {
+                    Ok(Ok(agent)) => core.install(agent),
+                    Ok(Err(err)) => tracing::warn!(file = %current.0.display(), "cannot load weights: {err:#}"),
+                    Err(err) => tracing::warn!("weights loader failed: {err}"),
+                }
+                seen = Some(current);
+            }
+            Ok(_) => {}
+            Err(err) => tracing::debug!(source = %source.display(), "no weights yet: {err:#}"),
+        }
+        tokio::time::sleep(every).await;
+    }
+}

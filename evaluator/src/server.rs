@@ -1,0 +1,121 @@
+//! Wires the evaluator: weights source, limits, the gRPC server with health and reflection.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+use clap::Parser;
+use ptn_proto::evaluator_server::EvaluatorServer;
+use tokio::net::TcpListener;
+use tonic::transport::server::TcpIncoming;
+
+use crate::core::{self, Core, Limits};
+use crate::service::EvaluatorService;
+
+#[derive(Parser, Clone, Debug)]
+pub struct Args {
+    /// Address to serve gRPC on (port 0 picks a free one; the chosen address is printed).
+    #[arg(long, default_value = "127.0.0.1:50052")]
+    pub listen: SocketAddr,
+    /// A checkpoint file, or a run folder whose latest checkpoint is used.
+    #[arg(long)]
+    pub weights: PathBuf,
+    /// Keep following the run folder (or file) and load each new checkpoint it publishes.
+    #[arg(long)]
+    pub follow: bool,
+    /// How often to look for new weights when following, in milliseconds.
+    #[arg(long, default_value_t = 1000)]
+    pub poll_ms: u64,
+    /// Most observations in one Act.
+    #[arg(long, default_value_t = Limits::default().max_rows)]
+    pub max_rows: usize,
+    /// Most leaves (branches^depth) in one observation's tree.
+    #[arg(long, default_value_t = Limits::default().max_leaves as u64)]
+    pub max_leaves: u64,
+    /// Most episodes in one Evaluate.
+    #[arg(long, default_value_t = Limits::default().max_episodes)]
+    pub max_episodes: u32,
+    /// Evaluations running at once.
+    #[arg(long, default_value_t = Limits::default().max_jobs)]
+    pub max_jobs: u32,
+    /// Largest request accepted, in MiB.
+    #[arg(long, default_value_t = 64)]
+    pub max_message_mib: usize,
+}
+
+/// Binds `args.listen`, prints the address, and serves until `shutdown` completes.
+pub async fn serve(args: Args, shutdown: impl std::future::Future<Output = ()> + Send) -> Result<()> {
+    let listener = TcpListener::bind(args.listen).await.with_context(|| format!("binding {}", args.listen))?;
+    println!("evaluator listening on {}", listener.local_addr()?);
+    serve_on(listener, args, shutdown).await
+}
+
+/// Serves on an already bound listener until `shutdown` completes.
+pub async fn serve_on(
+    listener: TcpListener,
+    args: Args,
+    shutdown: impl std::future::Future<Output = ()> + Send,
+) -> Result<()> {
+    let limits = Limits {
+        max_rows: args.max_rows,
+        max_leaves: args.max_leaves as u128,
+        max_episodes: args.max_episodes,
+        max_jobs: args.max_jobs,
+        ..Limits::default()
+    };
+    let core = Arc::new(Core::new(limits));
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_not_serving::<EvaluatorServer<EvaluatorService>>().await;
+
+    if args.follow {
+        let (core, source) = (core.clone(), args.weights.clone());
+        tokio::spawn(core::follow(core, source, Duration::from_millis(args.poll_ms)));
+    } else {
+        let (c, source) = (core.clone(), args.weights.clone());
+        tokio::task::spawn_blocking(move || core::load(&c, &source))
+            .await?
+            .with_context(|| format!("loading weights from {}", args.weights.display()))?;
+    }
+    // Report SERVING once weights are in (at once unless following a run with none yet).
+    {
+        let (core, health) = (core.clone(), health.clone());
+        tokio::spawn(async move {
+            while core.current().is_err() {
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            health.set_serving::<EvaluatorServer<EvaluatorService>>().await;
+        });
+    }
+
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(ptn_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let limit = args.max_message_mib << 20;
+    let evaluator = EvaluatorServer::new(EvaluatorService::new(core))
+        .max_decoding_message_size(limit)
+        .max_encoding_message_size(limit);
+
+    let local = listener.local_addr()?;
+    tracing::info!(%local, weights = %args.weights.display(), follow = args.follow, "evaluator serving");
+    tonic::transport::Server::builder()
+        .add_service(health_service)
+        .add_service(reflection)
+        .add_service(evaluator)
+        // Small replies must not wait on Nagle's algorithm and delayed ACKs (tens of ms).
+        .serve_with_incoming_shutdown(TcpIncoming::from(listener).with_nodelay(Some(true)), shutdown)
+        .await?;
+    tracing::info!("evaluator stopped");
+    Ok(())
+}
+
+/// Completes on SIGINT or SIGTERM.
+pub async fn shutdown_signal() {
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).expect("SIGTERM handler");
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => {}
+        _ = term.recv() => {}
+    }
+}

@@ -1,0 +1,186 @@
+//! The gRPC face of the evaluator: converts and checks wire messages, runs the core's queries
+//! off the async threads, and maps refusals to gRPC statuses.
+
+use std::pin::Pin;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use ptn_proto::evaluator_server::Evaluator;
+use ptn_proto::{
+    ActRequest, ActResponse, EvaluateProgress, EvaluateRequest, EvaluateSummary, Matrix, Protocol, StatusRequest,
+    StatusResponse, policy,
+};
+use ptn_rl::agent::{TestPolicy, mean_std};
+use ptn_rl::planner::{Backup, TreeParams};
+use ptn_tasks::TaskId;
+use tokio_stream::Stream;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status};
+
+use crate::core::{Core, CoreError, run_evaluation};
+
+pub struct EvaluatorService {
+    core: Arc<Core>,
+}
+
+impl EvaluatorService {
+    pub fn new(core: Arc<Core>) -> Self {
+        EvaluatorService { core }
+    }
+}
+
+fn to_status(err: CoreError) -> Status {
+    match err {
+        CoreError::Invalid(m) => Status::invalid_argument(m),
+        CoreError::Unavailable(m) => Status::unavailable(m),
+        CoreError::Exhausted(m) => Status::resource_exhausted(m),
+        CoreError::Cancelled(m) => Status::cancelled(m),
+        CoreError::Internal(m) => Status::internal(m),
+    }
+}
+
+fn check_protocol(protocol: i32) -> Result<(), Status> {
+    if protocol == Protocol::V1 as i32 {
+        Ok(())
+    } else {
+        Err(Status::invalid_argument(format!("protocol: this server speaks PROTOCOL_V1 (1), the request says {protocol}")))
+    }
+}
+
+/// The wire policy as a test policy (γ is filled in by the core from the weights).
+fn parse_policy(policy: Option<&ptn_proto::Policy>) -> Result<TestPolicy, Status> {
+    let kind = policy.and_then(|p| p.kind.as_ref()).ok_or_else(|| Status::invalid_argument("policy is missing"))?;
+    Ok(match kind {
+        policy::Kind::Mean(_) => TestPolicy::Mean,
+        policy::Kind::Sample(_) => TestPolicy::Sample,
+        policy::Kind::Tree(t) => {
+            let backup = match ptn_proto::Backup::try_from(t.backup) {
+                Ok(ptn_proto::Backup::Q) => Backup::Q,
+                Ok(ptn_proto::Backup::PiQ) => Backup::PiQ,
+                _ => return Err(Status::invalid_argument("policy.tree.backup must be BACKUP_Q or BACKUP_PI_Q")),
+            };
+            if !(0.0..=1.0).contains(&t.lambda) {
+                return Err(Status::invalid_argument(format!("policy.tree.lambda must lie in [0, 1], got {}", t.lambda)));
+            }
+            if !(t.delta >= 0.0 && t.delta.is_finite()) {
+                return Err(Status::invalid_argument(format!("policy.tree.delta must be ≥ 0, got {}", t.delta)));
+            }
+            TestPolicy::Tree(TreeParams {
+                depth: t.depth as usize,
+                branches: t.branches as usize,
+                lambda: t.lambda,
+                delta: if t.delta == 0.0 { 1e-3 } else { t.delta },
+                gamma: f64::NAN,
+                backup,
+            })
+        }
+    })
+}
+
+type ProgressStream = Pin<Box<dyn Stream<Item = Result<EvaluateProgress, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Evaluator for EvaluatorService {
+    async fn act(&self, request: Request<ActRequest>) -> Result<Response<ActResponse>, Status> {
+        let req = request.into_inner();
+        check_protocol(req.protocol)?;
+        let policy = parse_policy(req.policy.as_ref())?;
+        let matrix = req.observations.ok_or_else(|| Status::invalid_argument("observations is missing"))?;
+        let cols = matrix.cols as usize;
+        let obs = matrix
+            .to_f64_checked("observations", cols, self.core.limits.max_rows)
+            .map_err(|e| Status::invalid_argument(e.to_string()))?;
+        let core = self.core.clone();
+        let (acted, version) = tokio::task::spawn_blocking(move || core.act(&obs, cols, policy, req.seed))
+            .await
+            .map_err(|e| Status::internal(e.to_string()))?
+            .map_err(to_status)?;
+        let rows = matrix.rows as usize;
+        let act_dim = acted.actions.len() / rows;
+        let branches = acted.root_values.len() / rows;
+        Ok(Response::new(ActResponse {
+            actions: Some(Matrix::from_f32(rows, act_dim, &acted.actions)),
+            root_actions: (branches > 0).then(|| Matrix::from_f32(rows, branches * act_dim, &acted.root_actions)),
+            root_values: (branches > 0).then(|| Matrix::from_f32(rows, branches, &acted.root_values)),
+            weights_version: version,
+        }))
+    }
+
+    type EvaluateStream = ProgressStream;
+
+    async fn evaluate(&self, request: Request<EvaluateRequest>) -> Result<Response<Self::EvaluateStream>, Status> {
+        let req = request.into_inner();
+        check_protocol(req.protocol)?;
+        let task: TaskId = req.task.parse().map_err(|e| Status::invalid_argument(format!("task: {e}")))?;
+        let policy = parse_policy(req.policy.as_ref())?;
+        let core = self.core.clone();
+        // Take the slot and check everything before answering, so refusals come back as the
+        // call's status rather than inside the stream.
+        let (agent, policy, slot) = core.start_evaluation(task, req.episodes, policy).map_err(to_status)?;
+        let (tx, rx) = tokio::sync::mpsc::channel(16);
+        let total = req.episodes;
+        tokio::task::spawn_blocking(move || {
+            let _slot = slot;
+            let cancel = AtomicBool::new(false);
+            let result = run_evaluation(&agent.0, total, req.seed, &policy, &cancel, |done, episode| {
+                let message = EvaluateProgress {
+                    episodes_done: done as u32,
+                    episodes_total: total,
+                    episode: Some(ptn_proto::Episode {
+                        total_reward: episode.total_reward,
+                        length: episode.length as u32,
+                        truncated: episode.truncated,
+                    }),
+                    summary: None,
+                };
+                // A closed stream means the client went away: stop the job.
+                if tx.blocking_send(Ok(message)).is_err() {
+                    cancel.store(true, Ordering::Relaxed);
+                }
+            });
+            let last = match result {
+                Ok(episodes) => {
+                    let returns: Vec<f64> = episodes.iter().map(|e| e.total_reward).collect();
+                    let (mean, std) = mean_std(&returns);
+                    Ok(EvaluateProgress {
+                        episodes_done: total,
+                        episodes_total: total,
+                        episode: None,
+                        summary: Some(EvaluateSummary {
+                            lengths: episodes.iter().map(|e| e.length as u32).collect(),
+                            returns,
+                            mean_return: mean,
+                            std_return: std,
+                            weights_version: agent.0.version,
+                        }),
+                    })
+                }
+                Err(err) => Err(to_status(err)),
+            };
+            let _ = tx.blocking_send(last);
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx)) as ProgressStream))
+    }
+
+    async fn status(&self, request: Request<StatusRequest>) -> Result<Response<StatusResponse>, Status> {
+        check_protocol(request.into_inner().protocol)?;
+        let status = self.core.status();
+        let mut response = StatusResponse {
+            uptime_seconds: status.uptime.as_secs_f64(),
+            queries_served: status.queries,
+            running_evaluations: status.running,
+            ..Default::default()
+        };
+        if let Some(agent) = status.agent {
+            let a = &agent.0;
+            response.weights_version = a.version;
+            response.task = a.cfg.env.name().to_owned();
+            response.algo = a.cfg.algo.to_string();
+            response.weights_source = a.source.display().to_string();
+            response.can_plan = a.can_plan();
+            response.obs_dim = a.obs_dim() as u32;
+            response.act_dim = a.act_dim() as u32;
+        }
+        Ok(Response::new(response))
+    }
+}

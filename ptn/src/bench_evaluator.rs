@@ -1,0 +1,115 @@
+//! `Act` latency and throughput of the evaluator over loopback gRPC: the model-free mean
+//! policy against the tree policy (d = 2, b = 5, π-Q), at batch 1 and batch 64.
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use clap::Parser;
+use ptn_proto::evaluator_client::EvaluatorClient;
+use ptn_proto::{ActRequest, Matrix, Protocol, TreeParams, policy};
+use ptn_tasks::{Assets, VecEnv};
+
+#[derive(Parser)]
+pub struct Args {
+    /// Checkpoint file or run folder to serve (PTN or PPN, for the tree policy).
+    #[arg(long, default_value = "results/Hopper-v4-ptn-d2-s0-1M")]
+    weights: PathBuf,
+    /// Calls per measurement.
+    #[arg(long, default_value_t = 2000)]
+    calls: usize,
+}
+
+fn percentile(sorted: &[Duration], p: f64) -> f64 {
+    let i = ((sorted.len() as f64 - 1.0) * p).round() as usize;
+    sorted[i].as_secs_f64() * 1e3
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    runtime.block_on(async move {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+        let addr = listener.local_addr()?;
+        let server_args = ptn_evaluator::Args {
+            listen: addr,
+            weights: args.weights.clone(),
+            follow: false,
+            poll_ms: 1000,
+            max_rows: 4096,
+            max_leaves: 4096,
+            max_episodes: 1000,
+            max_jobs: 2,
+            max_message_mib: 64,
+        };
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let server = tokio::spawn(ptn_evaluator::serve_on(listener, server_args, async {
+            let _ = stopped.await;
+        }));
+        let mut client = loop {
+            match EvaluatorClient::connect(format!("http://{addr}")).await {
+                Ok(c) => break c,
+                Err(_) => tokio::time::sleep(Duration::from_millis(20)).await,
+            }
+        };
+        let status = client.status(ptn_proto::StatusRequest { protocol: Protocol::V1 as i32 }).await?.into_inner();
+        let task: ptn_tasks::TaskId = status.task.parse().context("served weights name an unknown task")?;
+        let envs = VecEnv::new(task, 64, 0, &Assets::locate()?)?;
+        let obs_dim = envs.obs_dim();
+        println!(
+            "Act over loopback gRPC, {} (version {}), {} calls each, one client in series",
+            task, status.weights_version, args.calls
+        );
+        println!("{:<22} {:>6} {:>10} {:>10} {:>10} {:>12}", "policy", "batch", "p50 ms", "p99 ms", "calls/s", "obs/s");
+        let tree = policy::Kind::Tree(TreeParams {
+            depth: 2,
+            branches: 5,
+            lambda: 0.95,
+            delta: 0.0,
+            backup: ptn_proto::Backup::PiQ as i32,
+        });
+        let mut p50 = std::collections::HashMap::new();
+        for batch in [1usize, 64] {
+            let observations = Matrix::from_f64(batch, obs_dim, &envs.obs()[..batch * obs_dim]);
+            for (name, kind) in [("mean", policy::Kind::Mean(Default::default())), ("tree d=2 b=5 π-Q", tree.clone())] {
+                let request = ActRequest {
+                    protocol: Protocol::V1 as i32,
+                    observations: Some(observations.clone()),
+                    policy: Some(ptn_proto::Policy { kind: Some(kind) }),
+                    seed: 0,
+                };
+                for _ in 0..50 {
+                    client.act(request.clone()).await?; // warm-up
+                }
+                let mut latencies = Vec::with_capacity(args.calls);
+                let started = Instant::now();
+                for _ in 0..args.calls {
+                    let t = Instant::now();
+                    client.act(request.clone()).await?;
+                    latencies.push(t.elapsed());
+                }
+                let seconds = started.elapsed().as_secs_f64();
+                latencies.sort();
+                let median = percentile(&latencies, 0.5);
+                p50.insert((name, batch), median);
+                println!(
+                    "{:<22} {:>6} {:>10.3} {:>10.3} {:>10.0} {:>12.0}",
+                    name,
+                    batch,
+                    median,
+                    percentile(&latencies, 0.99),
+                    args.calls as f64 / seconds,
+                    (args.calls * batch) as f64 / seconds
+                );
+            }
+        }
+        for batch in [1usize, 64] {
+            println!(
+                "planning cost at batch {batch}: tree p50 / mean p50 = {:.2}×",
+                p50[&("tree d=2 b=5 π-Q", batch)] / p50[&("mean", batch)]
+            );
+        }
+        let _ = stop.send(());
+        server.await??;
+        Ok(())
+    })
+}

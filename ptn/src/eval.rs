@@ -1,0 +1,173 @@
+//! `ptn eval`: a command-line client of the evaluator service.
+
+use anyhow::{Context, Result, bail};
+use clap::{Args as ClapArgs, Parser, Subcommand};
+use ptn_proto::evaluator_client::EvaluatorClient;
+use ptn_proto::{ActRequest, EvaluateRequest, Matrix, Protocol, StatusRequest, TreeParams, policy};
+
+#[derive(Parser)]
+pub struct Args {
+    /// The evaluator's address.
+    #[arg(long, default_value = "http://127.0.0.1:50052")]
+    addr: String,
+    #[command(subcommand)]
+    query: Query,
+}
+
+#[derive(Subcommand)]
+enum Query {
+    /// Weights version, task, uptime, queries served.
+    Status,
+    /// Actions for observations given on the command line.
+    Act {
+        /// One observation: comma-separated numbers (repeat for a batch).
+        #[arg(long = "obs", required = true)]
+        observations: Vec<String>,
+        #[command(flatten)]
+        policy: PolicyArgs,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Episodes of the task with a test policy; prints each episode and the summary.
+    Evaluate {
+        #[arg(long)]
+        task: String,
+        #[arg(long, default_value_t = 10)]
+        episodes: u32,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[command(flatten)]
+        policy: PolicyArgs,
+    },
+}
+
+#[derive(ClapArgs)]
+pub struct PolicyArgs {
+    /// mean, sample or tree.
+    #[arg(long, default_value = "tree")]
+    policy: String,
+    /// Tree depth d.
+    #[arg(long, default_value_t = 2)]
+    depth: u32,
+    /// Branches b per node.
+    #[arg(long, default_value_t = 5)]
+    branches: u32,
+    #[arg(long, default_value_t = 0.95)]
+    lambda: f64,
+    /// pi-q or q.
+    #[arg(long, default_value = "pi-q")]
+    backup: String,
+}
+
+impl PolicyArgs {
+    fn to_wire(&self) -> Result<ptn_proto::Policy> {
+        let kind = match self.policy.as_str() {
+            "mean" => policy::Kind::Mean(Default::default()),
+            "sample" => policy::Kind::Sample(Default::default()),
+            "tree" => {
+                let backup = match self.backup.as_str() {
+                    "pi-q" => ptn_proto::Backup::PiQ,
+                    "q" => ptn_proto::Backup::Q,
+                    other => bail!("unknown backup '{other}'; use pi-q or q"),
+                };
+                policy::Kind::Tree(TreeParams {
+                    depth: self.depth,
+                    branches: self.branches,
+                    lambda: self.lambda,
+                    delta: 0.0,
+                    backup: backup as i32,
+                })
+            }
+            other => bail!("unknown policy '{other}'; use mean, sample or tree"),
+        };
+        Ok(ptn_proto::Policy { kind: Some(kind) })
+    }
+}
+
+fn status_error(status: tonic::Status) -> anyhow::Error {
+    anyhow::anyhow!("evaluator answered {:?}: {}", status.code(), status.message())
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    runtime.block_on(async move {
+        let mut client = EvaluatorClient::connect(args.addr.clone())
+            .await
+            .with_context(|| format!("cannot reach the evaluator at {}", args.addr))?
+            .max_decoding_message_size(64 << 20);
+        let protocol = Protocol::V1 as i32;
+        match args.query {
+            Query::Status => {
+                let s = client.status(StatusRequest { protocol }).await.map_err(status_error)?.into_inner();
+                println!("weights version   {}", s.weights_version);
+                println!("task              {}", s.task);
+                println!("algorithm         {} (plans: {})", s.algo, s.can_plan);
+                println!("weights source    {}", s.weights_source);
+                println!("uptime            {:.1} s", s.uptime_seconds);
+                println!("queries served    {}", s.queries_served);
+                println!("evaluations now   {}", s.running_evaluations);
+            }
+            Query::Act { observations, policy, seed } => {
+                let rows: Vec<Vec<f64>> = observations
+                    .iter()
+                    .enumerate()
+                    .map(|(i, text)| {
+                        text.split(',')
+                            .map(|v| v.trim().parse::<f64>().with_context(|| format!("--obs #{}: '{}' is not a number", i + 1, v.trim())))
+                            .collect()
+                    })
+                    .collect::<Result<_>>()?;
+                let cols = rows[0].len();
+                if rows.iter().any(|r| r.len() != cols) {
+                    bail!("every --obs must have the same number of values");
+                }
+                let flat: Vec<f64> = rows.concat();
+                let reply = client
+                    .act(ActRequest {
+                        protocol,
+                        observations: Some(Matrix::from_f64(rows.len(), cols, &flat)),
+                        policy: Some(policy.to_wire()?),
+                        seed,
+                    })
+                    .await
+                    .map_err(status_error)?
+                    .into_inner();
+                let actions = reply.actions.context("reply without actions")?;
+                println!("weights version {}", reply.weights_version);
+                for row in actions.to_f32().chunks(actions.cols as usize) {
+                    println!("action {}", row.iter().map(|v| format!("{v:.5}")).collect::<Vec<_>>().join(","));
+                }
+                if let Some(values) = reply.root_values {
+                    for row in values.to_f32().chunks(values.cols as usize) {
+                        println!("root values {}", row.iter().map(|v| format!("{v:.4}")).collect::<Vec<_>>().join(","));
+                    }
+                }
+            }
+            Query::Evaluate { task, episodes, seed, policy } => {
+                let mut stream = client
+                    .evaluate(EvaluateRequest { protocol, task, episodes, seed, policy: Some(policy.to_wire()?) })
+                    .await
+                    .map_err(status_error)?
+                    .into_inner();
+                while let Some(progress) = stream.message().await.map_err(status_error)? {
+                    if let Some(e) = progress.episode {
+                        println!(
+                            "episode {:>4}/{}  return {:>10.2}  length {:>4}",
+                            progress.episodes_done, progress.episodes_total, e.total_reward, e.length
+                        );
+                    }
+                    if let Some(s) = progress.summary {
+                        println!(
+                            "{} episodes: mean return {:.2} ± {:.2} (weights version {})",
+                            s.returns.len(),
+                            s.mean_return,
+                            s.std_return,
+                            s.weights_version
+                        );
+                    }
+                }
+            }
+        }
+        Ok(())
+    })
+}

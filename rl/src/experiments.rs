@@ -1,0 +1,135 @@
+//! The paper's planning experiments on a trained model.
+//!
+//! * Table 1 (§4.2): the correlation between π(a|s) and Q⁰(s, a) with d = 1, i.e.
+//!   `Q⁰ = r̂(ŝ, a) + γ·v̂(f_tr(ŝ, a))`, over uniformly sampled actions at each state of a
+//!   trajectory collected with the model-free policy; reported as the mean and variance of the
+//!   per-state Pearson correlations.
+//! * Table 2 (§4.3): returns of π-Q-backup and Q-backup for several b at d = 2, λ = 0.95.
+
+use std::sync::atomic::AtomicBool;
+
+use anyhow::{Context, Result};
+use ptn_tasks::{Assets, VecEnv};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tch::{Kind, Tensor};
+
+use crate::agent::{Agent, TestPolicy, mean_std};
+use crate::model::gaussian_log_prob;
+use crate::planner::{Backup, TreeParams};
+
+/// Table 1's numbers for one model.
+pub struct Correlation {
+    pub states: usize,
+    pub actions_per_state: usize,
+    pub mean: f64,
+    pub variance: f64,
+}
+
+/// Pearson correlation of two equally long samples (NaN when either is constant).
+pub fn pearson(x: &[f64], y: &[f64]) -> f64 {
+    let n = x.len() as f64;
+    let (mx, my) = (x.iter().sum::<f64>() / n, y.iter().sum::<f64>() / n);
+    let (mut sxy, mut sxx, mut syy) = (0.0, 0.0, 0.0);
+    for (a, b) in x.iter().zip(y) {
+        sxy += (a - mx) * (b - my);
+        sxx += (a - mx).powi(2);
+        syy += (b - my).powi(2);
+    }
+    sxy / (sxx * syy).sqrt()
+}
+
+/// Collects `steps` states with the model-free policy (sampling, as during training) and, at
+/// each, correlates π(a|s) with Q⁰(s, a) over `actions` actions drawn uniformly from the box.
+pub fn correlation(agent: &Agent, steps: usize, actions: usize, seed: u64) -> Result<Correlation> {
+    let net = agent.tree_net().context("Table 1 needs a PTN or PPN model (it uses the transition model)")?;
+    let gamma = agent.cfg.gamma;
+    let assets = Assets::locate()?;
+    let mut envs = VecEnv::new(agent.cfg.env, 8, seed, &assets)?;
+    let (low, high) = envs.action_bounds();
+    let (low, high) = (low.to_vec(), high.to_vec());
+    let act_dim = low.len();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xc0de);
+    let mut correlations = Vec::with_capacity(steps);
+    let mut clipped = vec![0.0f64; envs.num_envs() * act_dim];
+    while correlations.len() < steps {
+        let obs = envs.obs().to_vec();
+        let rows = envs.num_envs();
+        // The uniform actions of every state of this step, as one batch.
+        let uniform: Vec<f32> = (0..rows * actions)
+            .flat_map(|_| low.iter().zip(&high).map(|(lo, hi)| rng.random_range(*lo..=*hi) as f32).collect::<Vec<_>>())
+            .collect();
+        let (q, log_pi) = tch::no_grad(|| {
+            let state = net.encode(&agent.normalize(&obs));
+            let latent = state.size()[1];
+            let state = state.unsqueeze(1).expand([rows as i64, actions as i64, latent], false).reshape([-1, latent]);
+            let a = Tensor::from_slice(&uniform).view([-1, act_dim as i64]);
+            let q = net.reward(&state, &a) + net.value(&net.transition(&state, &a)) * gamma;
+            let log_pi = gaussian_log_prob(&a, &net.policy_mean(&state), net.log_std());
+            let to_vec = |t: Tensor| Vec::<f32>::try_from(t.to_kind(Kind::Float)).expect("converts");
+            (to_vec(q), to_vec(log_pi))
+        });
+        for r in 0..rows {
+            let span = r * actions..(r + 1) * actions;
+            let q: Vec<f64> = q[span.clone()].iter().map(|&v| v as f64).collect();
+            let pi: Vec<f64> = log_pi[span].iter().map(|&v| (v as f64).exp()).collect();
+            let c = pearson(&pi, &q);
+            if c.is_finite() && correlations.len() < steps {
+                correlations.push(c);
+            }
+        }
+        let acted = agent.act(&obs, &TestPolicy::Sample, &mut rng)?;
+        for (i, a) in acted.actions.iter().enumerate() {
+            clipped[i] = (*a as f64).clamp(low[i % act_dim], high[i % act_dim]);
+        }
+        envs.step(&clipped)?;
+    }
+    let (mean, std) = mean_std(&correlations);
+    Ok(Correlation { states: correlations.len(), actions_per_state: actions, mean, variance: std * std })
+}
+
+/// One cell of Table 2.
+pub struct BranchingResult {
+    pub backup: Backup,
+    pub branches: usize,
+    pub returns: Vec<f64>,
+}
+
+/// Returns of the tree policy for each backup and each b, at depth `depth` and `lambda`,
+/// `episodes` episodes each from the same seeds; `progress` hears about each finished cell.
+pub fn branching(
+    agent: &Agent,
+    branches: &[usize],
+    depth: usize,
+    lambda: f64,
+    episodes: usize,
+    seed: u64,
+    mut progress: impl FnMut(&BranchingResult),
+) -> Result<Vec<BranchingResult>> {
+    let never = AtomicBool::new(false);
+    let mut results = Vec::new();
+    for backup in [Backup::PiQ, Backup::Q] {
+        for &b in branches {
+            let params = TreeParams { depth, branches: b, lambda, delta: 1e-3, gamma: agent.cfg.gamma, backup };
+            let finished = agent.evaluate(episodes, seed, &TestPolicy::Tree(params), &never, |_, _| {})?;
+            let result = BranchingResult { backup, branches: b, returns: finished.iter().map(|e| e.total_reward).collect() };
+            progress(&result);
+            results.push(result);
+        }
+    }
+    Ok(results)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pearson_by_hand() {
+        assert!((pearson(&[1.0, 2.0, 3.0], &[2.0, 4.0, 6.0]) - 1.0).abs() < 1e-12);
+        assert!((pearson(&[1.0, 2.0, 3.0], &[3.0, 2.0, 1.0]) + 1.0).abs() < 1e-12);
+        // Deviations (−1.5, −.5, .5, 1.5) and (−1.5, .5, −.5, 1.5): Σxy = 4, Σx² = Σy² = 5.
+        assert!((pearson(&[1.0, 2.0, 3.0, 4.0], &[1.0, 3.0, 2.0, 4.0]) - 0.8).abs() < 1e-12);
+        assert!(pearson(&[1.0, 1.0], &[1.0, 2.0]).is_nan());
+    }
+}
