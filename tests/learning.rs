@@ -46,9 +46,14 @@ fn learns_inverted_pendulum(algo: &str, seed: u64) {
     let mean = last.iter().sum::<f64>() / last.len() as f64;
     eprintln!("{algo} seed {seed}: mean return of the last 20 episodes {mean:.1}");
     assert!(last.len() == 20 && mean >= 800.0, "{algo} seed {seed}: mean of the last 20 episodes {mean:.1} < 800");
-    for file in ["config.toml", "progress.csv", "curve.png", "checkpoints/latest"] {
+    for file in ["config.toml", "progress.csv", "evaluations.csv", "curve.png", "checkpoints/latest"] {
         assert!(dir.path().join(file).is_file(), "run folder lacks {file}");
     }
+    // Periodic evaluation logs the test policies side by side: the mean, and the tree for PTN.
+    let evaluations = std::fs::read_to_string(dir.path().join("evaluations.csv")).unwrap();
+    let policies: std::collections::BTreeSet<&str> = evaluations.lines().skip(1).map(|l| l.split(',').nth(2).unwrap()).collect();
+    let expected: &[&str] = if algo == "ptn" { &["mean", "tree π-Q d=2 b=5"] } else { &["mean"] };
+    assert_eq!(policies.into_iter().collect::<Vec<_>>(), expected);
 }
 
 #[test]

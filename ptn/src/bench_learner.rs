@@ -48,6 +48,7 @@ pub fn run(args: Args) -> Result<()> {
             depth,
             total_steps: 2048 * (args.iterations + 1),
             checkpoint_every: 1_000_000,
+            eval_every: 0,
             ..Config::default()
         };
         let run = RunDir::create(&scratch.path().join(format!("{algo}-{depth}")))?;
@@ -72,7 +73,8 @@ pub fn run(args: Args) -> Result<()> {
         );
     }
     if let Some(steps) = args.full_run {
-        let cfg = Config { env: args.env, algo: Algo::Ptn, depth: 2, total_steps: steps, ..Config::default() };
+        // Training alone is timed: periodic evaluation of the test policies is off.
+        let cfg = Config { env: args.env, algo: Algo::Ptn, depth: 2, total_steps: steps, eval_every: 0, ..Config::default() };
         let run = RunDir::create_under(&args.runs, &cfg)?;
         let mut trainer = Trainer::new(cfg, run)?;
         let started = Instant::now();

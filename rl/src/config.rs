@@ -91,6 +91,12 @@ pub struct Config {
     pub latent_dim: usize,
     /// Write a checkpoint every this many iterations (and at the end).
     pub checkpoint_every: usize,
+    /// Evaluate the test policies every this many iterations (and at the end); 0 turns it off.
+    /// The model-free mean policy always, the paper's tree policy (π-Q, d = 2, b = 5, λ = 0.95)
+    /// for PTN and PPN.
+    pub eval_every: usize,
+    /// Episodes per test policy in each evaluation.
+    pub eval_episodes: usize,
     /// libtorch intra-op threads; 1 is fastest for these small networks.
     pub torch_threads: usize,
 }
@@ -125,6 +131,8 @@ impl Default for Config {
             hidden_dim: 128,
             latent_dim: 128,
             checkpoint_every: 10,
+            eval_every: 25,
+            eval_episodes: 5,
             torch_threads: 1,
         }
     }
@@ -180,6 +188,7 @@ impl Config {
             ("hidden_dim", self.hidden_dim as f64),
             ("latent_dim", self.latent_dim as f64),
             ("checkpoint_every", self.checkpoint_every as f64),
+            ("eval_episodes", self.eval_episodes as f64),
             ("torch_threads", self.torch_threads as f64),
         ];
         for (name, value) in positive {

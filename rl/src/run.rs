@@ -3,7 +3,7 @@
 //!
 //! ```text
 //! runs/Hopper-v4-ptn-d2-s0-2026-12-12T05-30-00Z/
-//!   config.toml      progress.csv     episodes.csv     curve.png
+//!   config.toml      progress.csv     episodes.csv     evaluations.csv     curve.png
 //!   checkpoints/checkpoint-000010.safetensors  checkpoints/latest
 //! ```
 
@@ -16,7 +16,9 @@ use anyhow::{Context, Result, bail};
 use crate::checkpoint::{self, Contents};
 use crate::config::{Algo, Config};
 use crate::plot::{self, Series};
-use crate::trainer::IterationReport;
+use crate::trainer::{Evaluation, IterationReport};
+
+const EVALUATIONS_HEADER: &str = "iteration,global_step,policy,episodes,mean_return,std_return\n";
 
 /// Checkpoints kept besides the newest.
 const KEEP_CHECKPOINTS: usize = 3;
@@ -76,6 +78,10 @@ impl RunDir {
         self.path.join("episodes.csv")
     }
 
+    fn evaluations_path(&self) -> PathBuf {
+        self.path.join("evaluations.csv")
+    }
+
     pub fn curve_path(&self) -> PathBuf {
         self.path.join("curve.png")
     }
@@ -102,7 +108,33 @@ impl RunDir {
         );
         fs::write(self.progress_path(), header.join(",") + "\n")?;
         fs::write(self.episodes_path(), "global_step,env,return,length,truncated\n")?;
+        fs::write(self.evaluations_path(), EVALUATIONS_HEADER)?;
         Ok(())
+    }
+
+    /// Appends one evaluation's rows (one per test policy).
+    pub(crate) fn log_evaluations(&self, iteration: u64, evaluations: &[Evaluation]) -> Result<()> {
+        let rows: String = evaluations
+            .iter()
+            .map(|e| format!("{iteration},{},{},{},{},{}\n", e.global_step, e.policy, e.episodes, e.mean, e.std))
+            .collect();
+        append(&self.evaluations_path(), &rows)
+    }
+
+    /// (policy, points of (global step, mean return)) from `evaluations.csv`, in first-seen order.
+    pub fn evaluation_curves(&self) -> Result<Vec<(String, Vec<(f64, f64)>)>> {
+        let text = fs::read_to_string(self.evaluations_path()).unwrap_or_default();
+        let mut curves: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
+        for line in text.lines().skip(1) {
+            let f: Vec<&str> = line.split(',').collect();
+            let (Some(step), Some(policy), Some(mean)) = (f.get(1), f.get(2), f.get(4)) else { continue };
+            let (Ok(step), Ok(mean)) = (step.parse::<f64>(), mean.parse::<f64>()) else { continue };
+            match curves.iter_mut().find(|(p, _)| p == policy) {
+                Some((_, points)) => points.push((step, mean)),
+                None => curves.push((policy.to_string(), vec![(step, mean)])),
+            }
+        }
+        Ok(curves)
     }
 
     pub(crate) fn save_config(&self, cfg: &Config) -> Result<()> {
@@ -151,6 +183,10 @@ impl RunDir {
     /// Drops log rows written after the checkpoint a resumed run continues from.
     pub(crate) fn truncate_logs(&self, iteration: u64, global_step: u64) -> Result<()> {
         keep_rows(&self.progress_path(), |first| first.parse::<u64>().is_ok_and(|i| i <= iteration))?;
+        if !self.evaluations_path().exists() {
+            fs::write(self.evaluations_path(), EVALUATIONS_HEADER)?;
+        }
+        keep_rows(&self.evaluations_path(), |first| first.parse::<u64>().is_ok_and(|i| i <= iteration))?;
         keep_rows(&self.episodes_path(), |first| first.parse::<u64>().is_ok_and(|s| s <= global_step))
     }
 
@@ -210,10 +246,15 @@ impl RunDir {
             return Ok(());
         }
         let title = format!("{} {} (seed {})", cfg.env, cfg.algo.to_string().to_uppercase(), cfg.seed);
-        let series = [
+        let mut series = vec![
             Series { label: "episode return".into(), points: returns.clone(), faint: true },
-            Series { label: "model-free policy (mean of 20 episodes)".into(), points: plot::moving_average(&returns, 20), faint: false },
+            Series { label: "behaviour policy (mean of 20 episodes)".into(), points: plot::moving_average(&returns, 20), faint: false },
         ];
+        for (policy, points) in self.evaluation_curves()? {
+            // Each evaluated test policy: its points (faint) and the line through them.
+            series.push(Series { label: String::new(), points: points.clone(), faint: true });
+            series.push(Series { label: format!("test: {policy}"), points, faint: false });
+        }
         plot::learning_curve(&self.curve_path(), &title, "episode return", &series)
     }
 }

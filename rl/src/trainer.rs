@@ -13,7 +13,11 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor, nn};
 
+use std::sync::atomic::AtomicBool;
+
 use crate::adam::Adam;
+use crate::agent::{Agent, TestPolicy, mean_std};
+use crate::planner::TreeParams;
 use crate::checkpoint::{self, Array, Contents};
 use crate::config::{Algo, Config};
 use crate::loss::{Batch, LossConfig, LossStats, Samples, ppo_loss, tree_loss};
@@ -35,6 +39,16 @@ struct TrainState {
     reward_scaler: RewardScaler,
     recent_returns: VecDeque<f64>,
     wall_seconds: f64,
+}
+
+/// One test policy's returns at one point of training.
+#[derive(Clone, Debug)]
+pub struct Evaluation {
+    pub policy: &'static str,
+    pub global_step: u64,
+    pub episodes: usize,
+    pub mean: f64,
+    pub std: f64,
 }
 
 /// What one iteration did, for logs and progress output.
@@ -211,12 +225,38 @@ impl Trainer {
             let r = self.iteration_step()?;
             self.run.log_iteration(&r)?;
             report(&r);
-            if self.iteration % self.cfg.checkpoint_every as u64 == 0 {
+            let last = self.iteration == self.cfg.iterations();
+            if self.cfg.eval_every > 0 && (self.iteration % self.cfg.eval_every as u64 == 0 || last) {
+                self.evaluate()?;
+            }
+            if self.iteration % self.cfg.checkpoint_every as u64 == 0 && !last {
                 self.save_checkpoint()?;
             }
         }
         self.save_checkpoint()?;
         Ok(())
+    }
+
+    /// Runs the test policies on the current weights and logs them beside the training curve:
+    /// the model-free mean, and for PTN/PPN the paper's tree policy.
+    pub fn evaluate(&mut self) -> Result<Vec<Evaluation>> {
+        let contents = Contents { arrays: self.weights(), metadata: Default::default() };
+        let agent = Agent::from_contents(self.cfg.clone(), self.iteration, self.run.path().to_owned(), &contents)?;
+        let mut policies = vec![("mean", TestPolicy::Mean)];
+        if agent.can_plan() {
+            policies.push(("tree π-Q d=2 b=5", TestPolicy::Tree(TreeParams::paper(self.cfg.gamma))));
+        }
+        let never = AtomicBool::new(false);
+        let seed = self.cfg.seed.wrapping_add(1_000_000 + self.iteration);
+        let mut evaluations = Vec::new();
+        for (name, policy) in policies {
+            let episodes = agent.evaluate(self.cfg.eval_episodes, seed, &policy, &never, |_, _| {})?;
+            let returns: Vec<f64> = episodes.iter().map(|e| e.total_reward).collect();
+            let (mean, std) = mean_std(&returns);
+            evaluations.push(Evaluation { policy: name, global_step: self.global_step, episodes: returns.len(), mean, std });
+        }
+        self.run.log_evaluations(self.iteration, &evaluations)?;
+        Ok(evaluations)
     }
 
     /// One iteration: rollout → targets → update.
