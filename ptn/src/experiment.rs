@@ -87,7 +87,7 @@ pub fn run(args: Args) -> Result<()> {
             let md = format!(
                 "| task | model | states × actions | correlation mean | correlation variance | paper mean | paper variance |\n\
                  |---|---|---|---:|---:|---:|---:|\n\
-                 | {} | {} {} (iteration {}) | {} × {} | {:.3} | {:.3} | {paper_mean:.3} | {paper_var:.3} |\n",
+                 | {} | {} d={} (iteration {}) | {} × {} | {:.3} | {:.3} | {paper_mean:.3} | {paper_var:.3} |\n",
                 agent.cfg.env, agent.cfg.algo, agent.cfg.depth, agent.version, c.states, c.actions_per_state, c.mean, c.variance
             );
             let csv = format!(
