@@ -24,16 +24,25 @@ fn train(dir: &Path, args: &[&str]) {
     assert!(output.status.success(), "ptn train {args:?} failed:\n{}", String::from_utf8_lossy(&output.stderr));
 }
 
-/// (global_step, return) of every finished episode.
-fn episodes(dir: &Path) -> Vec<(u64, f64)> {
-    let text = std::fs::read_to_string(dir.join("episodes.csv")).unwrap();
+/// Two numeric columns of every row of a run's CSV log.
+fn columns<A: std::str::FromStr, B: std::str::FromStr>(dir: &Path, file: &str, a: usize, b: usize) -> Vec<(A, B)>
+where
+    A::Err: std::fmt::Debug,
+    B::Err: std::fmt::Debug,
+{
+    let text = std::fs::read_to_string(dir.join(file)).unwrap();
     text.lines()
         .skip(1)
         .map(|l| {
             let f: Vec<&str> = l.split(',').collect();
-            (f[0].parse().unwrap(), f[2].parse().unwrap())
+            (f[a].parse().unwrap(), f[b].parse().unwrap())
         })
         .collect()
+}
+
+/// (global_step, return) of every finished episode.
+fn episodes(dir: &Path) -> Vec<(u64, f64)> {
+    columns(dir, "episodes.csv", 0, 2)
 }
 
 fn learns_inverted_pendulum(algo: &str, seed: u64) {
@@ -78,14 +87,7 @@ fn ptn_learns_inverted_pendulum_seed_2() {
 
 /// `iteration` and `global_step` of every row of progress.csv.
 fn progress(dir: &Path) -> Vec<(u64, u64)> {
-    let text = std::fs::read_to_string(dir.join("progress.csv")).unwrap();
-    text.lines()
-        .skip(1)
-        .map(|l| {
-            let f: Vec<&str> = l.split(',').collect();
-            (f[0].parse().unwrap(), f[1].parse().unwrap())
-        })
-        .collect()
+    columns(dir, "progress.csv", 0, 1)
 }
 
 const SMALL: [&str; 10] = [

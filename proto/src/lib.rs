@@ -30,23 +30,15 @@ pub enum MatrixError {
 
 impl Matrix {
     pub fn from_f32(rows: usize, cols: usize, values: &[f32]) -> Matrix {
-        debug_assert_eq!(values.len(), rows * cols);
-        Matrix {
-            rows: rows as u32,
-            cols: cols as u32,
-            dtype: Dtype::F32 as i32,
-            data: values.iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>().into(),
-        }
+        Matrix::from_bytes(rows, cols, Dtype::F32, values.iter().flat_map(|v| v.to_le_bytes()).collect())
     }
 
     pub fn from_f64(rows: usize, cols: usize, values: &[f64]) -> Matrix {
-        debug_assert_eq!(values.len(), rows * cols);
-        Matrix {
-            rows: rows as u32,
-            cols: cols as u32,
-            dtype: Dtype::F64 as i32,
-            data: values.iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>().into(),
-        }
+        Matrix::from_bytes(rows, cols, Dtype::F64, values.iter().flat_map(|v| v.to_le_bytes()).collect())
+    }
+
+    fn from_bytes(rows: usize, cols: usize, dtype: Dtype, data: Vec<u8>) -> Matrix {
+        Matrix { rows: rows as u32, cols: cols as u32, dtype: dtype as i32, data: data.into() }
     }
 
     /// The values as f64, checking the shape against `cols` and `max_rows`, the byte length

@@ -115,33 +115,10 @@ impl Trainer {
     /// A fresh run writing into `run`.
     pub fn new(cfg: Config, run: RunDir) -> Result<Trainer> {
         cfg.validate()?;
-        tch::set_num_threads(cfg.torch_threads as i32);
         tch::manual_seed(cfg.seed as i64);
-        let assets = Assets::locate()?;
-        let envs = VecEnv::new(cfg.env, cfg.num_envs, cfg.seed, &assets)?;
-        let vs = nn::VarStore::new(Device::Cpu);
-        let model = Model::new(&vs.root(), cfg.algo, envs.obs_dim(), envs.act_dim(), cfg.hidden_dim, cfg.latent_dim);
-        let adam = Adam::new(&vs, cfg.adam_epsilon);
-        let obs_norm = ObsNormalizer::new(envs.obs_dim(), cfg.obs_clip, cfg.normalize_observations);
-        let reward_scaler = RewardScaler::new(cfg.num_envs, cfg.gamma, cfg.reward_clip, cfg.scale_rewards);
-        run.start(&cfg)?;
-        let mut trainer = Trainer {
-            rng: ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x7e57_0000),
-            cfg,
-            run,
-            envs,
-            vs,
-            model,
-            adam,
-            obs_norm,
-            reward_scaler,
-            obs: Vec::new(),
-            global_step: 0,
-            iteration: 0,
-            episodes: 0,
-            recent_returns: VecDeque::new(),
-            wall_seconds: 0.0,
-        };
+        let seed = cfg.seed;
+        let mut trainer = Trainer::assemble(cfg, run, seed)?;
+        trainer.run.start(&trainer.cfg)?;
         trainer.observe_reset();
         Ok(trainer)
     }
@@ -166,43 +143,50 @@ impl Trainer {
         let state: TrainState = serde_json::from_str(contents.meta("train_state")?)
             .with_context(|| format!("{}: unreadable training state", path.display()))?;
 
-        let mut trainer = Trainer::new_for_resume(cfg, run, &state)?;
+        // Episodes restart on resume; a seed apart from the run's first keeps them fresh.
+        let env_seed = cfg.seed.wrapping_add(state.iteration.wrapping_mul(0x9e37_79b9));
+        let mut trainer = Trainer::assemble(cfg, run, env_seed)?;
         weights::import(&trainer.vs, &mut trainer.obs_norm, &contents)?;
-        trainer.adam.load_state(&contents.with_prefix("adam.").into_iter().map(|(n, a)| (n, a.to_tensor())).collect::<Vec<_>>(), state.adam_steps)?;
+        let moments: Vec<(String, Tensor)> =
+            contents.with_prefix("adam.").into_iter().map(|(n, a)| (n, a.to_tensor())).collect();
+        trainer.adam.load_state(&moments, state.adam_steps)?;
         trainer.obs_norm.stats.count = state.obs_count;
+        trainer.reward_scaler = state.reward_scaler;
+        trainer.reward_scaler.returns.fill(0.0);
+        trainer.rng = state.rng;
+        trainer.global_step = state.global_step;
+        trainer.iteration = state.iteration;
+        trainer.episodes = state.episodes;
+        trainer.recent_returns = state.recent_returns;
+        trainer.wall_seconds = state.wall_seconds;
         trainer.run.truncate_logs(state.iteration, state.global_step)?;
         trainer.run.save_config(&trainer.cfg)?;
         trainer.observe_reset();
         Ok(trainer)
     }
 
-    fn new_for_resume(cfg: Config, run: RunDir, state: &TrainState) -> Result<Trainer> {
+    /// Environments, network, optimiser and normalisers for `cfg`, with counters at zero.
+    fn assemble(cfg: Config, run: RunDir, env_seed: u64) -> Result<Trainer> {
         tch::set_num_threads(cfg.torch_threads as i32);
-        let assets = Assets::locate()?;
-        // Episodes restart on resume; a seed apart from the run's first keeps them fresh.
-        let env_seed = cfg.seed.wrapping_add(state.iteration.wrapping_mul(0x9e37_79b9));
-        let envs = VecEnv::new(cfg.env, cfg.num_envs, env_seed, &assets)?;
+        let envs = VecEnv::new(cfg.env, cfg.num_envs, env_seed, &Assets::locate()?)?;
         let vs = nn::VarStore::new(Device::Cpu);
         let model = Model::new(&vs.root(), cfg.algo, envs.obs_dim(), envs.act_dim(), cfg.hidden_dim, cfg.latent_dim);
-        let adam = Adam::new(&vs, cfg.adam_epsilon);
-        let mut reward_scaler = state.reward_scaler.clone();
-        reward_scaler.returns.fill(0.0);
         Ok(Trainer {
+            adam: Adam::new(&vs, cfg.adam_epsilon),
             obs_norm: ObsNormalizer::new(envs.obs_dim(), cfg.obs_clip, cfg.normalize_observations),
-            reward_scaler,
-            rng: state.rng.clone(),
+            reward_scaler: RewardScaler::new(cfg.num_envs, cfg.gamma, cfg.reward_clip, cfg.scale_rewards),
+            rng: ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x7e57_0000),
             cfg,
             run,
             envs,
             vs,
             model,
-            adam,
             obs: Vec::new(),
-            global_step: state.global_step,
-            iteration: state.iteration,
-            episodes: state.episodes,
-            recent_returns: state.recent_returns.clone(),
-            wall_seconds: state.wall_seconds,
+            global_step: 0,
+            iteration: 0,
+            episodes: 0,
+            recent_returns: VecDeque::new(),
+            wall_seconds: 0.0,
         })
     }
 
