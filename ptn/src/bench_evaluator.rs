@@ -70,7 +70,7 @@ pub fn run(args: Args) -> Result<()> {
         let mut p50 = std::collections::HashMap::new();
         for batch in [1usize, 64] {
             let observations = Matrix::from_f64(batch, obs_dim, &envs.obs()[..batch * obs_dim]);
-            for (name, kind) in [("mean", policy::Kind::Mean(Default::default())), ("tree d=2 b=5 π-Q", tree.clone())] {
+            for (name, kind) in [("mean", policy::Kind::Mean(Default::default())), ("tree d=2 b=5 π-Q", tree)] {
                 let request = ActRequest {
                     protocol: Protocol::V1 as i32,
                     observations: Some(observations.clone()),

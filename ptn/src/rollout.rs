@@ -30,7 +30,7 @@ pub fn run(args: Args) -> Result<()> {
     let mut envs = VecEnv::new(args.env, args.num_envs as usize, args.seed, &assets)?;
     let (low, high) = envs.action_bounds();
     let (low, high) = (low.to_vec(), high.to_vec());
-    let mut rng = ChaCha8Rng::seed_from_u64(args.seed ^ 0x5eed_ac71_0a5);
+    let mut rng = ChaCha8Rng::seed_from_u64(args.seed ^ 0x05ee_dac7_10a5);
     let mut actions = vec![0.0; envs.num_envs() * envs.act_dim()];
     println!("{}: random policy, {} environment(s), seed {}", args.env, args.num_envs, args.seed);
 

@@ -112,7 +112,7 @@ impl Agent {
     /// Acts on `rows` raw observations (row-major, `obs_dim` each), drawing any randomness from
     /// `rng`. The caller validates sizes and values.
     pub fn act(&self, raw_obs: &[f64], policy: &TestPolicy, rng: &mut ChaCha8Rng) -> Result<Acted> {
-        ensure!(raw_obs.len() % self.obs_dim == 0 && !raw_obs.is_empty(), "observations must be rows of {}", self.obs_dim);
+        ensure!(raw_obs.len().is_multiple_of(self.obs_dim) && !raw_obs.is_empty(), "observations must be rows of {}", self.obs_dim);
         let rows = (raw_obs.len() / self.obs_dim) as i64;
         let obs = self.normalize(raw_obs);
         let to_vec = |t: Tensor| Vec::<f32>::try_from(t.contiguous().view([-1])).expect("float tensor");

@@ -192,7 +192,7 @@ impl Config {
             ("torch_threads", self.torch_threads as f64),
         ];
         for (name, value) in positive {
-            if !(value > 0.0) || !value.is_finite() {
+            if value.is_nan() || value <= 0.0 || value.is_infinite() {
                 bail!("{name} must be a positive number, got {value}");
             }
         }
@@ -206,14 +206,14 @@ impl Config {
             ("reward_coef", self.reward_coef),
             ("entropy_coef", self.entropy_coef),
         ] {
-            if !(value >= 0.0) || !value.is_finite() {
+            if value.is_nan() || value < 0.0 || value.is_infinite() {
                 bail!("{name} must be a non-negative number, got {value}");
             }
         }
         if self.algo != Algo::Ppo && !(1..=16).contains(&self.depth) {
             bail!("depth must lie in 1..=16 for {}, got {}", self.algo, self.depth);
         }
-        if self.steps_per_iteration % self.num_envs != 0 {
+        if !self.steps_per_iteration.is_multiple_of(self.num_envs) {
             bail!(
                 "steps_per_iteration ({}) must be a multiple of num_envs ({})",
                 self.steps_per_iteration,

@@ -200,7 +200,7 @@ pub fn tree_loss(net: &TreeNet, batch: &Batch, rows: &Tensor, cfg: &LossConfig) 
     let log_ratio = gaussian_log_prob(&action, &net.policy_mean(&state), log_std) - column(OLD_LOG_PROB);
     let mut policy = policy_term(&log_ratio.exp(), &column(ADVANTAGE), eps);
     if cfg.entropy_coef != 0.0 {
-        policy = policy - &entropy * cfg.entropy_coef;
+        policy -= &entropy * cfg.entropy_coef;
     }
     let value = clipped_huber(&net.value(&state), &column(OLD_VALUE), &column(RETURN), eps);
     let reward = clipped_huber(&net.reward(&state, &action), &column(OLD_REWARD), &column(REWARD), eps);
@@ -221,7 +221,7 @@ pub fn tree_loss(net: &TreeNet, batch: &Batch, rows: &Tensor, cfg: &LossConfig) 
         )
     });
     if let Some(value_d) = &extra_value {
-        total = total + value_d * cfg.value_coef;
+        total += value_d * cfg.value_coef;
     }
 
     let stats = move || {

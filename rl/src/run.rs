@@ -18,6 +18,9 @@ use crate::config::{Algo, Config};
 use crate::plot::{self, Series};
 use crate::trainer::{Evaluation, IterationReport};
 
+/// A named line of (x, y) points.
+pub type Curve = (String, Vec<(f64, f64)>);
+
 const EVALUATIONS_HEADER: &str = "iteration,global_step,policy,episodes,mean_return,std_return\n";
 
 /// Checkpoints kept besides the newest.
@@ -122,9 +125,9 @@ impl RunDir {
     }
 
     /// (policy, points of (global step, mean return)) from `evaluations.csv`, in first-seen order.
-    pub fn evaluation_curves(&self) -> Result<Vec<(String, Vec<(f64, f64)>)>> {
+    pub fn evaluation_curves(&self) -> Result<Vec<Curve>> {
         let text = fs::read_to_string(self.evaluations_path()).unwrap_or_default();
-        let mut curves: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
+        let mut curves: Vec<Curve> = Vec::new();
         for line in text.lines().skip(1) {
             let f: Vec<&str> = line.split(',').collect();
             let (Some(step), Some(policy), Some(mean)) = (f.get(1), f.get(2), f.get(4)) else { continue };

@@ -5,6 +5,17 @@
 //! Data is step-major: sample `k = t·num_envs + e` is step `t` of environment `e`, so the same
 //! environment's next step is `k + num_envs`.
 
+/// One iteration's per-step data that the targets are computed from (all of length n).
+#[derive(Clone, Copy)]
+pub struct Steps<'a> {
+    pub rewards: &'a [f32],
+    pub values: &'a [f32],
+    pub next_values: &'a [f32],
+    pub terminated: &'a [bool],
+    pub truncated: &'a [bool],
+    pub num_envs: usize,
+}
+
 /// Generalised advantage estimates and returns.
 ///
 /// `next_values[k]` is the value of the state step `k` led to: the next sample's value inside
@@ -12,16 +23,8 @@
 /// value of the observation after the last step for the last sample of each environment. A
 /// terminated step bootstraps nothing; any episode end (terminated or truncated) cuts the GAE
 /// chain.
-pub fn gae(
-    rewards: &[f32],
-    values: &[f32],
-    next_values: &[f32],
-    terminated: &[bool],
-    truncated: &[bool],
-    num_envs: usize,
-    gamma: f32,
-    lambda: f32,
-) -> (Vec<f32>, Vec<f32>) {
+pub fn gae(steps: &Steps, gamma: f32, lambda: f32) -> (Vec<f32>, Vec<f32>) {
+    let Steps { rewards, values, next_values, terminated, truncated, num_envs } = *steps;
     let n = rewards.len();
     let mut advantages = vec![0.0f32; n];
     for k in (0..n).rev() {
@@ -75,9 +78,13 @@ mod tests {
     const TERMINATED: [bool; 5] = [false, true, false, false, false];
     const TRUNCATED: [bool; 5] = [false, false, false, true, false];
 
+    fn alone() -> Steps<'static> {
+        Steps { rewards: &REWARDS, values: &VALUES, next_values: &NEXT, terminated: &TERMINATED, truncated: &TRUNCATED, num_envs: 1 }
+    }
+
     #[test]
     fn gae_and_returns_by_hand() {
-        let (adv, ret) = gae(&REWARDS, &VALUES, &NEXT, &TERMINATED, &TRUNCATED, 1, 0.9, 0.8);
+        let (adv, ret) = gae(&alone(), 0.9, 0.8);
         // δ = [1+.9·.4−.5, 2−.4, 3+.9·.2−.3, 4+.9·.7−.2, 5+.9·.6−.1] = [.86, 1.6, 2.88, 4.43, 5.44]
         // A4 = 5.44; A3 = 4.43 (episode end); A2 = 2.88 + .72·4.43; A1 = 1.6; A0 = .86 + .72·1.6
         let expected = [0.86 + 0.72 * 1.6, 1.6, 2.88 + 0.72 * 4.43, 4.43, 5.44];
@@ -98,13 +105,14 @@ mod tests {
             te.extend([TERMINATED[t], false]);
             tr.extend([TRUNCATED[t], false]);
         }
-        let (adv, _) = gae(&r, &v, &nv, &te, &tr, 2, 0.9, 0.8);
-        let (alone, _) = gae(&REWARDS, &VALUES, &NEXT, &TERMINATED, &TRUNCATED, 1, 0.9, 0.8);
+        let steps = Steps { rewards: &r, values: &v, next_values: &nv, terminated: &te, truncated: &tr, num_envs: 2 };
+        let (adv, _) = gae(&steps, 0.9, 0.8);
+        let (alone, _) = gae(&alone(), 0.9, 0.8);
         let env0: Vec<f32> = adv.iter().step_by(2).copied().collect();
         assert!(close(&env0, &alone), "{env0:?} vs {alone:?}");
         // Environment 1: δ = 1 everywhere, A_t = Σ (.72)^j over the remaining steps.
         let env1: Vec<f32> = adv.iter().skip(1).step_by(2).copied().collect();
-        let expected: Vec<f32> = (0..5).map(|t| (0..5 - t).map(|j| 0.72f32.powi(j as i32)).sum()).collect();
+        let expected: Vec<f32> = (0..5).map(|t| (0..5 - t).map(|j| 0.72f32.powi(j)).sum()).collect();
         assert!(close(&env1, &expected), "{env1:?}");
     }
 

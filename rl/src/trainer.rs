@@ -24,7 +24,7 @@ use crate::loss::{Batch, LossConfig, LossStats, Samples, ppo_loss, tree_loss};
 use crate::model::Model;
 use crate::normalize::{ObsNormalizer, RewardScaler};
 use crate::run::RunDir;
-use crate::targets::{gae, lookahead_masks};
+use crate::targets::{Steps, gae, lookahead_masks};
 use crate::weights;
 
 /// Counters and random state that a checkpoint carries besides the arrays.
@@ -210,10 +210,10 @@ impl Trainer {
             self.run.log_iteration(&r)?;
             report(&r);
             let last = self.iteration == self.cfg.iterations();
-            if self.cfg.eval_every > 0 && (self.iteration % self.cfg.eval_every as u64 == 0 || last) {
+            if self.cfg.eval_every > 0 && (self.iteration.is_multiple_of(self.cfg.eval_every as u64) || last) {
                 self.evaluate()?;
             }
-            if self.iteration % self.cfg.checkpoint_every as u64 == 0 && !last {
+            if self.iteration.is_multiple_of(self.cfg.checkpoint_every as u64) && !last {
                 self.save_checkpoint()?;
             }
         }
@@ -345,8 +345,8 @@ impl Trainer {
             self.envs.step(&clipped)?;
             self.global_step += n_envs as u64;
 
-            for e in 0..n_envs {
-                done[e] = self.envs.terminated()[e] || self.envs.truncated()[e];
+            for ((d, te), tr) in done.iter_mut().zip(self.envs.terminated()).zip(self.envs.truncated()) {
+                *d = *te || *tr;
             }
             self.reward_scaler.scale(self.envs.rewards(), &done, &mut r.rewards[t * n_envs..(t + 1) * n_envs]);
             r.terminated.extend_from_slice(self.envs.terminated());
@@ -405,8 +405,15 @@ impl Trainer {
             next_values[*k] = *v;
         }
         let (gamma, lambda) = (self.cfg.gamma as f32, self.cfg.gae_lambda as f32);
-        let (mut advantages, returns) =
-            gae(&r.rewards, &value_list, &next_values, &r.terminated, &r.truncated, n_envs, gamma, lambda);
+        let steps = Steps {
+            rewards: &r.rewards,
+            values: &value_list,
+            next_values: &next_values,
+            terminated: &r.terminated,
+            truncated: &r.truncated,
+            num_envs: n_envs,
+        };
+        let (mut advantages, returns) = gae(&steps, gamma, lambda);
 
         let explained_variance = explained_variance(&value_list, &returns);
         if self.cfg.normalize_advantages {
