@@ -11,6 +11,9 @@ pub mod targets;
 
 pub use config::{Algo, Config};
 pub mod checkpoint;
+pub mod collector;
+pub mod learner;
+pub mod segment;
 pub mod plot;
 pub mod run;
 pub mod trainer;

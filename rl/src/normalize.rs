@@ -23,27 +23,38 @@ impl RunningMeanStd {
         self.mean.len()
     }
 
-    /// Folds in one sample.
-    pub fn update(&mut self, x: &[f64]) {
-        self.update_batch(x, 1);
+    /// Statistics of `rows` samples laid out row-major in `batch` (count = rows).
+    pub fn of_batch(batch: &[f64], rows: usize) -> Self {
+        let dim = batch.len() / rows.max(1);
+        let n = rows as f64;
+        let mut mean = vec![0.0; dim];
+        let mut var = vec![0.0; dim];
+        for j in 0..dim {
+            let column = batch.iter().skip(j).step_by(dim);
+            mean[j] = column.clone().sum::<f64>() / n;
+            var[j] = column.map(|x| (x - mean[j]).powi(2)).sum::<f64>() / n;
+        }
+        RunningMeanStd { mean, var, count: n }
+    }
+
+    /// Folds in another set of statistics (Chan et al.'s parallel update).
+    pub fn merge(&mut self, other: &RunningMeanStd) {
+        if other.count == 0.0 {
+            return;
+        }
+        let total = self.count + other.count;
+        for j in 0..self.dim() {
+            let delta = other.mean[j] - self.mean[j];
+            let m2 = self.var[j] * self.count + other.var[j] * other.count + delta * delta * self.count * other.count / total;
+            self.mean[j] += delta * other.count / total;
+            self.var[j] = m2 / total;
+        }
+        self.count = total;
     }
 
     /// Folds in `rows` samples laid out row-major in `batch`.
     pub fn update_batch(&mut self, batch: &[f64], rows: usize) {
-        let dim = self.dim();
-        debug_assert_eq!(batch.len(), rows * dim);
-        let n = rows as f64;
-        let total = self.count + n;
-        for j in 0..dim {
-            let column = batch.iter().skip(j).step_by(dim);
-            let batch_mean = column.clone().sum::<f64>() / n;
-            let batch_var = column.map(|x| (x - batch_mean).powi(2)).sum::<f64>() / n;
-            let delta = batch_mean - self.mean[j];
-            let m2 = self.var[j] * self.count + batch_var * n + delta * delta * self.count * n / total;
-            self.mean[j] += delta * n / total;
-            self.var[j] = m2 / total;
-        }
-        self.count = total;
+        self.merge(&RunningMeanStd::of_batch(batch, rows));
     }
 }
 
@@ -74,12 +85,16 @@ impl ObsNormalizer {
     }
 }
 
-/// Reward scaler: divides rewards by the running std of each environment's discounted return
-/// (baselines' `VecNormalize`), clipped to ±clip; the return restarts at episode ends.
+/// Reward scaler of one collector: divides rewards by the std of the discounted return
+/// published with the weights (baselines' `VecNormalize` scale), clipped to ±clip, and records
+/// each environment's discounted return (restarted at episode ends) so that the learner can
+/// update that std.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RewardScaler {
-    pub stats: RunningMeanStd,
     pub returns: Vec<f64>,
+    /// The discounted returns seen since the last [`RewardScaler::take_returns`].
+    pub seen: Vec<f64>,
+    pub std: f64,
     pub gamma: f64,
     pub clip: f64,
     pub enabled: bool,
@@ -87,7 +102,12 @@ pub struct RewardScaler {
 
 impl RewardScaler {
     pub fn new(num_envs: usize, gamma: f64, clip: f64, enabled: bool) -> Self {
-        RewardScaler { stats: RunningMeanStd::new(1), returns: vec![0.0; num_envs], gamma, clip, enabled }
+        RewardScaler { returns: vec![0.0; num_envs], seen: Vec::new(), std: 1.0, gamma, clip, enabled }
+    }
+
+    /// The scale for return statistics `stats` (as the learner keeps them).
+    pub fn std_of(stats: &RunningMeanStd) -> f64 {
+        (stats.var[0] + 1e-8).sqrt()
     }
 
     /// Scales one step's rewards of every environment; `done[i]` restarts environment i's return.
@@ -101,10 +121,9 @@ impl RewardScaler {
         for (ret, r) in self.returns.iter_mut().zip(rewards) {
             *ret = *ret * self.gamma + r;
         }
-        self.stats.update_batch(&self.returns, self.returns.len());
-        let std = (self.stats.var[0] + 1e-8).sqrt();
+        self.seen.extend_from_slice(&self.returns);
         for (y, r) in out.iter_mut().zip(rewards) {
-            *y = (r / std).clamp(-self.clip, self.clip) as f32;
+            *y = (r / self.std).clamp(-self.clip, self.clip) as f32;
         }
         for (ret, d) in self.returns.iter_mut().zip(done) {
             if *d {
@@ -113,9 +132,13 @@ impl RewardScaler {
         }
     }
 
-    /// The factor rewards are currently divided by.
-    pub fn std(&self) -> f64 {
-        if self.enabled { (self.stats.var[0] + 1e-8).sqrt() } else { 1.0 }
+    /// Statistics of the discounted returns seen since the last call.
+    pub fn take_returns(&mut self) -> RunningMeanStd {
+        let seen = std::mem::take(&mut self.seen);
+        if seen.is_empty() {
+            return RunningMeanStd { mean: vec![0.0], var: vec![0.0], count: 0.0 };
+        }
+        RunningMeanStd::of_batch(&seen, seen.len())
     }
 }
 
@@ -148,15 +171,26 @@ mod tests {
     }
 
     #[test]
-    fn reward_scale_follows_the_discounted_return_and_restarts_at_episode_ends() {
+    fn reward_scale_uses_the_published_std_and_records_discounted_returns() {
         let mut scaler = RewardScaler::new(1, 0.5, 10.0, true);
+        scaler.std = 2.0;
         let mut out = [0.0f32];
         scaler.scale(&[1.0], &[false], &mut out);
+        assert_eq!(out[0], 0.5);
         scaler.scale(&[1.0], &[true], &mut out);
         // Returns seen: 1, then 1·0.5 + 1 = 1.5; the episode ended, so the next starts at 0.
         assert_eq!(scaler.returns, vec![0.0]);
-        let expected_var = 0.0625; // variance of {1, 1.5} (prior count 1e-4 is negligible)
-        assert!((scaler.stats.var[0] - expected_var).abs() < 1e-3, "{:?}", scaler.stats);
-        assert!((out[0] as f64 - 1.0 / (scaler.stats.var[0] + 1e-8).sqrt()).abs() < 1e-5);
+        let stats = scaler.take_returns();
+        assert_eq!((stats.count, stats.mean[0], stats.var[0]), (2.0, 1.25, 0.0625));
+        assert_eq!(scaler.take_returns().count, 0.0, "handed out once");
+    }
+
+    #[test]
+    fn merging_batches_equals_one_batch() {
+        let data: Vec<f64> = (0..12).map(|i| (i * i) as f64 * 0.1).collect();
+        let mut parts = RunningMeanStd::of_batch(&data[..4], 4);
+        parts.merge(&RunningMeanStd::of_batch(&data[4..], 8));
+        let whole = RunningMeanStd::of_batch(&data, 12);
+        assert!((parts.mean[0] - whole.mean[0]).abs() < 1e-12 && (parts.var[0] - whole.var[0]).abs() < 1e-12);
     }
 }

@@ -1,18 +1,39 @@
 //! Weights as the learner publishes them and actors and evaluators load them: the network's
-//! variables (`model.<name>`) and the observation normaliser (`obs_norm.mean`, `obs_norm.var`).
+//! variables (`model.<name>`), the observation normaliser (`obs_norm.mean`, `obs_norm.var`,
+//! `obs_norm.count`) and the return statistics that scale rewards (`return_norm.*`).
 
 use anyhow::{Result, ensure};
 use tch::nn;
 
 use crate::checkpoint::{Array, Contents};
-use crate::normalize::ObsNormalizer;
+use crate::normalize::{ObsNormalizer, RunningMeanStd};
 
-pub fn export(vs: &nn::VarStore, obs_norm: &ObsNormalizer) -> Vec<(String, Array)> {
+pub fn export(vs: &nn::VarStore, obs_stats: &RunningMeanStd, return_stats: &RunningMeanStd) -> Vec<(String, Array)> {
     let mut arrays: Vec<(String, Array)> =
         vs.variables().into_iter().map(|(name, t)| (format!("model.{name}"), Array::from_tensor(&t))).collect();
-    arrays.push(("obs_norm.mean".into(), Array::vector(&obs_norm.stats.mean)));
-    arrays.push(("obs_norm.var".into(), Array::vector(&obs_norm.stats.var)));
+    for (prefix, stats) in [("obs_norm", obs_stats), ("return_norm", return_stats)] {
+        arrays.push((format!("{prefix}.mean"), Array::vector(&stats.mean)));
+        arrays.push((format!("{prefix}.var"), Array::vector(&stats.var)));
+        arrays.push((format!("{prefix}.count"), Array::vector(&[stats.count])));
+    }
     arrays
+}
+
+/// Statistics saved under `prefix` (`obs_norm` or `return_norm`), checked for width `dim`.
+pub fn stats(contents: &Contents, prefix: &str, dim: usize) -> Result<RunningMeanStd> {
+    let mean = contents.get(&format!("{prefix}.mean"))?.as_f64();
+    let var = contents.get(&format!("{prefix}.var"))?.as_f64();
+    let count = contents.get(&format!("{prefix}.count"))?.as_f64();
+    ensure!(
+        mean.len() == dim && var.len() == dim && count.len() == 1,
+        "weights' {prefix} has {} entries, expected {dim}",
+        mean.len()
+    );
+    ensure!(
+        mean.iter().chain(&var).chain(&count).all(|x| x.is_finite()) && var.iter().chain(&count).all(|v| *v >= 0.0),
+        "weights' {prefix} holds non-finite or negative entries"
+    );
+    Ok(RunningMeanStd { mean, var, count: count[0] })
 }
 
 /// Copies saved weights into `vs` and `obs_norm`, checking every name and shape first.
@@ -32,24 +53,12 @@ pub fn import(vs: &nn::VarStore, obs_norm: &mut ObsNormalizer, contents: &Conten
         );
         pairs.push((var, tensor));
     }
-    let mean = contents.get("obs_norm.mean")?.as_f64();
-    let var = contents.get("obs_norm.var")?.as_f64();
-    ensure!(
-        mean.len() == obs_norm.stats.dim() && var.len() == mean.len(),
-        "weights' normaliser has {} entries, the task's observation {}",
-        mean.len(),
-        obs_norm.stats.dim()
-    );
-    ensure!(
-        mean.iter().chain(&var).all(|x| x.is_finite()) && var.iter().all(|v| *v >= 0.0),
-        "weights' normaliser holds non-finite or negative-variance entries"
-    );
+    let obs_stats = stats(contents, "obs_norm", obs_norm.stats.dim())?;
     tch::no_grad(|| {
         for (mut var, tensor) in pairs {
             var.copy_(&tensor);
         }
     });
-    obs_norm.stats.mean = mean;
-    obs_norm.stats.var = var;
+    obs_norm.stats = obs_stats;
     Ok(())
 }

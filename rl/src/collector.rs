@@ -1,0 +1,144 @@
+//! The sampler side of Algorithm 2: N environments stepped with the behaviour policy π_θ' of
+//! the latest weights, batched inference, and [`Segment`]s of T steps for the learner.
+//!
+//! Observations are normalised and rewards scaled with the statistics published with the
+//! weights; the statistics of what was seen travel back in the segment, and the learner folds
+//! them in for the next version. So every collector of one version normalises alike, however
+//! many there are, and one collector reproduces the single-process trainer exactly.
+
+use anyhow::Result;
+use ptn_tasks::{Assets, VecEnv};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use tch::{Device, Tensor, nn};
+
+use crate::checkpoint::Contents;
+use crate::config::Config;
+use crate::model::Model;
+use crate::normalize::{ObsNormalizer, RewardScaler, RunningMeanStd};
+use crate::segment::Segment;
+use crate::weights;
+
+pub struct Collector {
+    envs: VecEnv,
+    _vs: nn::VarStore,
+    model: Model,
+    obs_norm: ObsNormalizer,
+    reward_scaler: RewardScaler,
+    pub rng: ChaCha8Rng,
+    version: u64,
+    action_low: Vec<f64>,
+    action_high: Vec<f64>,
+}
+
+impl Collector {
+    /// `cfg.num_envs` environments seeded from `env_seed`; action noise from `rng_seed`.
+    /// Call [`Collector::set_weights`] before collecting.
+    pub fn new(cfg: &Config, env_seed: u64, rng_seed: u64) -> Result<Collector> {
+        let envs = VecEnv::new(cfg.env, cfg.num_envs, env_seed, &Assets::locate()?)?;
+        let vs = nn::VarStore::new(Device::Cpu);
+        let model = Model::new(&vs.root(), cfg.algo, envs.obs_dim(), envs.act_dim(), cfg.hidden_dim, cfg.latent_dim);
+        let (low, high) = envs.action_bounds();
+        let (action_low, action_high) = (low.to_vec(), high.to_vec());
+        Ok(Collector {
+            obs_norm: ObsNormalizer::new(envs.obs_dim(), cfg.obs_clip, cfg.normalize_observations),
+            reward_scaler: RewardScaler::new(cfg.num_envs, cfg.gamma, cfg.reward_clip, cfg.scale_rewards),
+            envs,
+            _vs: vs,
+            model,
+            rng: ChaCha8Rng::seed_from_u64(rng_seed),
+            version: 0,
+            action_low,
+            action_high,
+        })
+    }
+
+    pub fn version(&self) -> u64 {
+        self.version
+    }
+
+    pub fn num_envs(&self) -> usize {
+        self.envs.num_envs()
+    }
+
+    /// Adopts published weights: the network, the observation statistics, the reward scale.
+    pub fn set_weights(&mut self, version: u64, contents: &Contents) -> Result<()> {
+        weights::import(&self._vs, &mut self.obs_norm, contents)?;
+        self.reward_scaler.std = RewardScaler::std_of(&weights::stats(contents, "return_norm", 1)?);
+        self.version = version;
+        Ok(())
+    }
+
+    /// Runs π_θ' for `steps` steps of every environment: a ~ N(μ, σ), the task steps with `a`
+    /// clipped to the action box, the segment keeps the unclipped `a` and its log-prob.
+    pub fn collect(&mut self, steps: usize) -> Result<Segment> {
+        let (n_envs, obs_dim, act_dim) = (self.envs.num_envs(), self.envs.obs_dim(), self.envs.act_dim());
+        let n = steps * n_envs;
+        let mut s = Segment {
+            weights_version: self.version,
+            num_envs: n_envs,
+            steps,
+            obs_dim,
+            act_dim,
+            obs: vec![0.0; n * obs_dim],
+            actions: Vec::with_capacity(n * act_dim),
+            log_probs: Vec::with_capacity(n),
+            rewards: vec![0.0; n],
+            terminated: Vec::with_capacity(n),
+            truncated: Vec::with_capacity(n),
+            truncated_obs: Vec::new(),
+            last_obs: vec![0.0; n_envs * obs_dim],
+            obs_stats: RunningMeanStd::new(obs_dim),
+            return_stats: RunningMeanStd::new(1),
+            episodes: Vec::new(),
+        };
+        let mut raw_seen = Vec::with_capacity(n * obs_dim);
+        let log_std: Vec<f32> = Vec::try_from(self.model.log_std().detach()).expect("log-std converts");
+        let std: Vec<f32> = log_std.iter().map(|l| l.exp()).collect();
+        let log_norm = -0.5 * (2.0 * std::f32::consts::PI).ln();
+        let mut clipped = vec![0.0f64; n_envs * act_dim];
+        let mut done = vec![false; n_envs];
+
+        for t in 0..steps {
+            let rows = t * n_envs..(t + 1) * n_envs;
+            raw_seen.extend_from_slice(self.envs.obs());
+            let obs_t = &mut s.obs[rows.start * obs_dim..rows.end * obs_dim];
+            self.obs_norm.normalize(self.envs.obs(), obs_t);
+            let input = Tensor::from_slice(obs_t).view([n_envs as i64, obs_dim as i64]);
+            let mean: Vec<f32> = tch::no_grad(|| Vec::try_from(self.model.policy_mean(&input).view([-1])))
+                .expect("policy mean converts");
+            for e in 0..n_envs {
+                let mut log_prob = 0.0f32;
+                for j in 0..act_dim {
+                    let z: f32 = StandardNormal.sample(&mut self.rng);
+                    let a = mean[e * act_dim + j] + std[j] * z;
+                    log_prob += -0.5 * z * z - log_std[j] + log_norm;
+                    s.actions.push(a);
+                    clipped[e * act_dim + j] = (a as f64).clamp(self.action_low[j], self.action_high[j]);
+                }
+                s.log_probs.push(log_prob);
+            }
+            self.envs.step(&clipped)?;
+
+            for ((d, te), tr) in done.iter_mut().zip(self.envs.terminated()).zip(self.envs.truncated()) {
+                *d = *te || *tr;
+            }
+            self.reward_scaler.scale(self.envs.rewards(), &done, &mut s.rewards[rows.clone()]);
+            s.terminated.extend_from_slice(self.envs.terminated());
+            s.truncated.extend_from_slice(self.envs.truncated());
+            for e in 0..n_envs {
+                if self.envs.truncated()[e] && !self.envs.terminated()[e] {
+                    let mut final_obs = vec![0.0f32; obs_dim];
+                    self.obs_norm.normalize(self.envs.final_obs(e).expect("episode ended"), &mut final_obs);
+                    s.truncated_obs.push((rows.start + e, final_obs));
+                }
+            }
+            s.episodes.extend(self.envs.take_episodes().into_iter().map(|episode| (t, episode)));
+        }
+        self.obs_norm.normalize(self.envs.obs(), &mut s.last_obs);
+        s.obs_stats = RunningMeanStd::of_batch(&raw_seen, n);
+        s.return_stats = self.reward_scaler.take_returns();
+        Ok(s)
+    }
+}

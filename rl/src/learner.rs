@@ -1,0 +1,295 @@
+//! The learner side of Algorithm 2: from the segments of one iteration, the targets and θ'
+//! estimates, K epochs of shuffled minibatches of the PTN/PPN/PPO loss, and the next weights
+//! version, published with the normaliser statistics folded in from the segments.
+
+use std::time::Instant;
+
+use anyhow::{Result, ensure};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use tch::{Device, Kind, Tensor, nn};
+
+use crate::adam::Adam;
+use crate::checkpoint::{Array, Contents};
+use crate::config::{Algo, Config};
+use crate::loss::{Batch, LossConfig, LossStats, Samples, ppo_loss, tree_loss};
+use crate::model::Model;
+use crate::normalize::{RewardScaler, RunningMeanStd};
+use crate::segment::{Joined, Segment, join};
+use crate::targets::{Steps, gae, lookahead_masks};
+use crate::weights;
+
+/// What one update did.
+#[derive(Clone, Debug, Default)]
+pub struct UpdateReport {
+    pub loss: LossStats,
+    pub grad_norm: f64,
+    pub explained_variance: f64,
+    pub gradient_steps: usize,
+    pub targets_seconds: f64,
+    pub update_seconds: f64,
+    /// The std rewards of the next version are divided by.
+    pub reward_scale: f64,
+}
+
+pub struct Learner {
+    pub cfg: Config,
+    vs: nn::VarStore,
+    model: Model,
+    pub adam: Adam,
+    pub obs_stats: RunningMeanStd,
+    pub return_stats: RunningMeanStd,
+    /// Minibatch shuffles.
+    pub rng: ChaCha8Rng,
+    /// Version of the current weights; each update publishes the next.
+    pub version: u64,
+    obs_dim: usize,
+    act_dim: usize,
+}
+
+impl Learner {
+    /// A fresh network for `cfg` (libtorch's generator seeded with `cfg.seed`), version 0.
+    pub fn new(cfg: &Config, obs_dim: usize, act_dim: usize) -> Learner {
+        tch::set_num_threads(cfg.torch_threads as i32);
+        tch::manual_seed(cfg.seed as i64);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let model = Model::new(&vs.root(), cfg.algo, obs_dim, act_dim, cfg.hidden_dim, cfg.latent_dim);
+        Learner {
+            adam: Adam::new(&vs, cfg.adam_epsilon),
+            obs_stats: RunningMeanStd::new(obs_dim),
+            return_stats: RunningMeanStd::new(1),
+            rng: ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x7e57_0000),
+            cfg: cfg.clone(),
+            vs,
+            model,
+            version: 0,
+            obs_dim,
+            act_dim,
+        }
+    }
+
+    /// The current weights: network, observation statistics, return statistics.
+    pub fn weights(&self) -> Contents {
+        Contents { arrays: weights::export(&self.vs, &self.obs_stats, &self.return_stats), metadata: Default::default() }
+    }
+
+    /// Restores weights (and, when present, optimiser moments) saved from a learner.
+    pub fn load(&mut self, contents: &Contents, version: u64, adam_steps: u64) -> Result<()> {
+        let mut obs_norm = crate::normalize::ObsNormalizer::new(self.obs_dim, self.cfg.obs_clip, true);
+        weights::import(&self.vs, &mut obs_norm, contents)?;
+        self.obs_stats = obs_norm.stats;
+        self.return_stats = weights::stats(contents, "return_norm", 1)?;
+        let moments: Vec<(String, Tensor)> =
+            contents.with_prefix("adam.").into_iter().map(|(n, a)| (n, a.to_tensor())).collect();
+        self.adam.load_state(&moments, adam_steps)?;
+        self.version = version;
+        Ok(())
+    }
+
+    /// Weights plus optimiser moments, for checkpoints.
+    pub fn checkpoint_arrays(&self) -> Vec<(String, Array)> {
+        let mut arrays = self.weights().arrays;
+        arrays.extend(self.adam.state().into_iter().map(|(name, t)| (format!("adam.{name}"), Array::from_tensor(&t))));
+        arrays
+    }
+
+    /// One iteration's update from `segments` (equal length and widths): targets, K epochs,
+    /// then the normaliser statistics of the segments are folded in and the version advances.
+    pub fn update(&mut self, segments: &[Segment], learning_rate: f64) -> Result<UpdateReport> {
+        ensure!(!segments.is_empty(), "an update needs at least one segment");
+        let first = &segments[0];
+        ensure!(
+            segments.iter().all(|s| s.steps == first.steps && s.obs_dim == self.obs_dim && s.act_dim == self.act_dim),
+            "segments of one update must have equal length and the task's widths"
+        );
+        let started = Instant::now();
+        let joined = join(segments);
+        let (batch, explained_variance) = self.targets(&joined);
+        let targeted = Instant::now();
+        let (loss, grad_norm, gradient_steps) = self.optimise(&batch, learning_rate);
+        for s in segments {
+            self.obs_stats.merge(&s.obs_stats);
+            self.return_stats.merge(&s.return_stats);
+        }
+        self.version += 1;
+        Ok(UpdateReport {
+            loss,
+            grad_norm,
+            explained_variance,
+            gradient_steps,
+            targets_seconds: (targeted - started).as_secs_f64(),
+            update_seconds: targeted.elapsed().as_secs_f64(),
+            reward_scale: if self.cfg.scale_rewards { RewardScaler::std_of(&self.return_stats) } else { 1.0 },
+        })
+    }
+
+    /// GAE targets, look-ahead indices and masks, and the θ' estimates (depth-0 values and
+    /// rewards) the grounded clipping needs, all computed once for the iteration.
+    fn targets(&self, r: &Joined) -> (Batch, f64) {
+        let n = r.log_probs.len();
+        let n_envs = r.num_envs;
+        let (obs_dim, act_dim) = (self.obs_dim as i64, self.act_dim as i64);
+        let obs = Tensor::from_slice(&r.obs).view([n as i64, obs_dim]);
+        let actions = Tensor::from_slice(&r.actions).view([n as i64, act_dim]);
+
+        let (values, old_rewards, last_values, truncated_values) = tch::no_grad(|| {
+            let to_vec = |t: Tensor| Vec::<f32>::try_from(t.contiguous().view([-1])).expect("converts");
+            let values = self.model.value(&obs);
+            let old_rewards = match &self.model {
+                Model::Tree(net) => net.reward(&net.encode(&obs), &actions),
+                Model::Ppo(_) => Tensor::zeros([n as i64], (Kind::Float, Device::Cpu)),
+            };
+            let last = self.model.value(&Tensor::from_slice(&r.last_obs).view([n_envs as i64, obs_dim]));
+            let truncated: Vec<f32> = if r.truncated_obs.is_empty() {
+                Vec::new()
+            } else {
+                let rows: Vec<f32> = r.truncated_obs.iter().flat_map(|(_, o)| o.iter().copied()).collect();
+                to_vec(self.model.value(&Tensor::from_slice(&rows).view([-1, obs_dim])))
+            };
+            (values, old_rewards, to_vec(last), truncated)
+        });
+        let value_list: Vec<f32> = Vec::try_from(&values).expect("values convert");
+
+        // The value of the state each step led to (see `targets::gae`).
+        let mut next_values: Vec<f32> =
+            (0..n).map(|k| if k + n_envs < n { value_list[k + n_envs] } else { last_values[k % n_envs] }).collect();
+        for ((k, _), v) in r.truncated_obs.iter().zip(&truncated_values) {
+            next_values[*k] = *v;
+        }
+        let (gamma, lambda) = (self.cfg.gamma as f32, self.cfg.gae_lambda as f32);
+        let steps = Steps {
+            rewards: &r.rewards,
+            values: &value_list,
+            next_values: &next_values,
+            terminated: &r.terminated,
+            truncated: &r.truncated,
+            num_envs: n_envs,
+        };
+        let (mut advantages, returns) = gae(&steps, gamma, lambda);
+
+        let explained_variance = explained_variance(&value_list, &returns);
+        if self.cfg.normalize_advantages {
+            let mean = advantages.iter().sum::<f32>() / n as f32;
+            let var = advantages.iter().map(|a| (a - mean).powi(2)).sum::<f32>() / n as f32;
+            let std = var.sqrt() + 1e-8;
+            for a in &mut advantages {
+                *a = (*a - mean) / std;
+            }
+        }
+        let depth = if self.cfg.algo == Algo::Ppo { 0 } else { self.cfg.depth };
+        let masks = lookahead_masks(&r.terminated, &r.truncated, n_envs, depth);
+        let old_values: Vec<f32> = value_list;
+        let old_rewards: Vec<f32> = Vec::try_from(&old_rewards).expect("rewards convert");
+        let batch = Batch::new(Samples {
+            obs,
+            actions: &r.actions,
+            advantages: &advantages,
+            returns: &returns,
+            rewards: &r.rewards,
+            old_log_probs: &r.log_probs,
+            old_values: &old_values,
+            old_rewards: &old_rewards,
+            masks: &masks,
+            num_envs: n_envs,
+        });
+        (batch, explained_variance)
+    }
+
+    /// K epochs of shuffled minibatches of M samples; returns the loss statistics and gradient
+    /// norm (before clipping) averaged over the last epoch, and the number of gradient steps.
+    fn optimise(&mut self, batch: &Batch, learning_rate: f64) -> (LossStats, f64, usize) {
+        let n = batch.obs.size()[0] as usize;
+        let cfg = LossConfig {
+            algo: self.cfg.algo,
+            depth: self.cfg.depth,
+            clip_epsilon: self.cfg.clip_epsilon,
+            value_coef: self.cfg.value_coef,
+            reward_coef: self.cfg.reward_coef,
+            entropy_coef: self.cfg.entropy_coef,
+        };
+        let mut order: Vec<i64> = (0..n as i64).collect();
+        let mut mean = StatsMean::default();
+        let mut gradient_steps = 0;
+        for epoch in 0..self.cfg.epochs {
+            order.shuffle(&mut self.rng);
+            for chunk in order.chunks(self.cfg.minibatch_size) {
+                let rows = Tensor::from_slice(chunk);
+                let loss = match &self.model {
+                    Model::Tree(net) => tree_loss(net, batch, &rows, &cfg),
+                    Model::Ppo(net) => ppo_loss(net, batch, &rows, &cfg),
+                };
+                self.adam.zero_grad();
+                loss.total.backward();
+                let norm = self.adam.step(learning_rate, self.cfg.max_grad_norm);
+                gradient_steps += 1;
+                // Statistics of the last epoch only: they are a diagnostic, and not free.
+                if epoch + 1 == self.cfg.epochs {
+                    mean.add(&loss.stats(), norm);
+                }
+            }
+        }
+        let (stats, grad_norm) = mean.finish();
+        (stats, grad_norm, gradient_steps)
+    }
+
+}
+
+/// `1 − Var(R − V) / Var(R)`.
+fn explained_variance(values: &[f32], returns: &[f32]) -> f64 {
+    let var = |xs: &mut dyn Iterator<Item = f64>| {
+        let v: Vec<f64> = xs.collect();
+        let m = v.iter().sum::<f64>() / v.len() as f64;
+        v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / v.len() as f64
+    };
+    let var_r = var(&mut returns.iter().map(|&r| r as f64));
+    if var_r == 0.0 {
+        return f64::NAN;
+    }
+    1.0 - var(&mut returns.iter().zip(values).map(|(r, v)| (r - v) as f64)) / var_r
+}
+
+/// Running mean of per-minibatch loss statistics.
+#[derive(Default)]
+struct StatsMean {
+    sum: LossStats,
+    grad_norm: f64,
+    count: usize,
+}
+
+impl StatsMean {
+    fn add(&mut self, s: &LossStats, grad_norm: f64) {
+        let add_all = |acc: &mut Vec<f64>, xs: &[f64]| {
+            acc.resize(xs.len().max(acc.len()), 0.0);
+            for (a, x) in acc.iter_mut().zip(xs) {
+                *a += x;
+            }
+        };
+        self.sum.total += s.total;
+        add_all(&mut self.sum.policy, &s.policy);
+        add_all(&mut self.sum.value, &s.value);
+        add_all(&mut self.sum.reward, &s.reward);
+        self.sum.entropy += s.entropy;
+        self.sum.approx_kl += s.approx_kl;
+        self.sum.clip_fraction += s.clip_fraction;
+        self.grad_norm += grad_norm;
+        self.count += 1;
+    }
+
+    fn finish(self) -> (LossStats, f64) {
+        let c = self.count.max(1) as f64;
+        let scale = |xs: Vec<f64>| xs.into_iter().map(|x| x / c).collect();
+        (
+            LossStats {
+                total: self.sum.total / c,
+                policy: scale(self.sum.policy),
+                value: scale(self.sum.value),
+                reward: scale(self.sum.reward),
+                entropy: self.sum.entropy / c,
+                approx_kl: self.sum.approx_kl / c,
+                clip_fraction: self.sum.clip_fraction / c,
+            },
+            self.grad_norm / c,
+        )
+    }
+}
