@@ -6,6 +6,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let descriptors = protox::compile(["ptn.proto"], ["."])?;
     let out = PathBuf::from(std::env::var("OUT_DIR")?);
     std::fs::write(out.join("ptn_descriptor.bin"), prost::Message::encode_to_vec(&descriptors))?;
-    tonic_prost_build::configure().bytes(".ptn.v1.Matrix.data").compile_fds(descriptors)?;
+    tonic_prost_build::configure()
+        .bytes(".ptn.v1.Matrix.data")
+        .bytes(".ptn.v1.Segment.terminated")
+        .bytes(".ptn.v1.Segment.truncated")
+        .bytes(".ptn.v1.Weights.safetensors")
+        .compile_fds(descriptors)?;
     Ok(())
 }

@@ -33,6 +33,9 @@ struct Cli {
 enum Command {
     /// Train PPO, PPN or PTN on one task (one process, local environments).
     Train(train::Args),
+    /// An actor: steps tasks with the behaviour policy and streams segments to a learner
+    /// (`ptn train --listen ADDR` or `--actors N`).
+    Actor(ptn_actor::Args),
     /// Serve the evaluator (test policies over gRPC) for a checkpoint or a run folder.
     Evaluator(ptn_evaluator::Args),
     /// Query an evaluator: status, act, evaluate.
@@ -58,6 +61,17 @@ enum BenchCommand {
     Evaluator(bench_evaluator::Args),
 }
 
+fn run_actor(args: ptn_actor::Args) -> anyhow::Result<()> {
+    ptn_evaluator::init_logging();
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
+    runtime.block_on(async {
+        tokio::select! {
+            result = ptn_actor::run(args) => result,
+            _ = ptn_evaluator::shutdown_signal() => Ok(()),
+        }
+    })
+}
+
 fn serve_evaluator(args: ptn_evaluator::Args) -> anyhow::Result<()> {
     ptn_evaluator::init_logging();
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
@@ -79,6 +93,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Train(args) => train::run(args),
+        Command::Actor(args) => run_actor(args),
         Command::Evaluator(args) => serve_evaluator(args),
         Command::Eval(args) => eval::run(args),
         Command::Experiment(args) => experiment::run(args),

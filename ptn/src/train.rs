@@ -4,7 +4,7 @@
 use std::io::IsTerminal;
 use std::path::PathBuf;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::Parser;
 use indicatif::{ProgressBar, ProgressStyle};
 use ptn_rl::{Config, IterationReport, RunDir, Trainer};
@@ -43,6 +43,27 @@ pub struct Args {
     /// Print the resolved configuration as TOML and exit.
     #[arg(long)]
     print_config: bool,
+    /// Run as a learner with this many local actor processes over gRPC (0: one process).
+    /// The run's num_envs environments are split evenly between them.
+    #[arg(long, default_value_t = 0)]
+    actors: usize,
+    /// Serve actors on this address (actors elsewhere join with `ptn actor --learner`);
+    /// implied as 127.0.0.1 with a free port when --actors is given.
+    #[arg(long)]
+    listen: Option<std::net::SocketAddr>,
+    /// sync (the paper's algorithm: iteration v learns only from weights v) or async.
+    #[arg(long, default_value = "sync")]
+    mode: String,
+    /// Asynchronous mode: oldest weights version a segment may come from, in versions back.
+    #[arg(long, default_value_t = 1)]
+    max_staleness: u64,
+    /// Synchronous mode: how long an actor waits for the next version before collecting
+    /// more with the old one (milliseconds).
+    #[arg(long, default_value_t = 30_000)]
+    sync_wait_ms: u32,
+    /// File holding the shared secret every RPC must carry (else PTN_TOKEN, else none).
+    #[arg(long)]
+    token_file: Option<PathBuf>,
 }
 
 impl Args {
@@ -62,7 +83,10 @@ impl Args {
 }
 
 pub fn run(args: Args) -> Result<()> {
-    let mut trainer = match &args.resume {
+    if args.actors > 0 || args.listen.is_some() {
+        return run_distributed(args);
+    }
+    let trainer = match &args.resume {
         Some(dir) => {
             let trainer = Trainer::resume(RunDir::open(dir)?, &args.overrides())?;
             eprintln!(
@@ -86,6 +110,87 @@ pub fn run(args: Args) -> Result<()> {
             Trainer::new(cfg, run)?
         }
     };
+    let train = |trainer: &mut Trainer, report: &mut dyn FnMut(&IterationReport)| trainer.train(report);
+    let trainer = with_progress(trainer, train)?;
+    finish(&trainer)
+}
+
+/// A learner serving gRPC actors: local ones it starts itself, and any that join.
+fn run_distributed(args: Args) -> Result<()> {
+    let mode = match args.mode.as_str() {
+        "sync" => ptn_learner::Mode::Sync,
+        "async" => ptn_learner::Mode::Async { max_staleness: args.max_staleness },
+        other => anyhow::bail!("unknown mode '{other}'; use sync or async"),
+    };
+    let token = ptn_transport::load_token(args.token_file.as_deref()).map_err(anyhow::Error::msg)?;
+    let opts = ptn_learner::Options {
+        listen: args.listen.unwrap_or_else(|| "127.0.0.1:0".parse().expect("address")),
+        mode,
+        sync_wait_ms: args.sync_wait_ms,
+        token: token.clone(),
+        max_message_mib: 64,
+    };
+    let overrides = args.overrides();
+    let cfg_for_new = match &args.resume {
+        Some(_) => None,
+        None => Some(Config::load(args.config.as_deref(), &overrides)?),
+    };
+    if let Some(cfg) = &cfg_for_new
+        && args.actors > 0
+        && cfg.num_envs % args.actors != 0
+    {
+        anyhow::bail!("num_envs ({}) must be a multiple of --actors ({})", cfg.num_envs, args.actors);
+    }
+    let mut children: Vec<std::process::Child> = Vec::new();
+    let result = ptn_learner::train_distributed(
+        &opts,
+        |source| match (&args.resume, cfg_for_new.clone()) {
+            (Some(dir), _) => Trainer::resume_with(RunDir::open(dir)?, &overrides, |_, _| Ok(source)),
+            (None, Some(cfg)) => {
+                let run = match &args.run_dir {
+                    Some(dir) => RunDir::create(dir)?,
+                    None => RunDir::create_under(&args.runs, &cfg)?,
+                };
+                Trainer::with_source(cfg, run, source)
+            }
+            (None, None) => unreachable!("a config exists for a new run"),
+        },
+        |addr| {
+            eprintln!("learner listening on {addr}");
+            let envs_each = cfg_for_new.as_ref().map_or(1, |c| (c.num_envs / args.actors.max(1)).max(1));
+            for i in 0..args.actors {
+                let mut command = std::process::Command::new(std::env::current_exe()?);
+                command.args(["actor", "--learner", &format!("http://{addr}"), "--num-envs", &envs_each.to_string()]);
+                command.args(["--actor-id", &format!("local-{i}")]);
+                if let Some(t) = &token {
+                    command.env("PTN_TOKEN", t);
+                }
+                children.push(command.spawn().context("starting an actor process")?);
+            }
+            Ok(())
+        },
+        |r| {
+            if r.iteration % 10 == 0 || r.iteration == r.iterations {
+                let recent = r.recent_return.map_or("-".into(), |x| format!("{x:.1}"));
+                eprintln!(
+                    "iter {}/{} | {:.0} SPS | recent return {recent} | step {}/{}",
+                    r.iteration, r.iterations, r.sps, r.global_step, r.total_steps
+                );
+            }
+        },
+    );
+    for mut child in children {
+        let _ = child.kill();
+        let _ = child.wait();
+    }
+    finish(&result?)
+}
+
+/// Trains with a progress bar (or a line every 10 iterations without a terminal).
+fn with_progress(
+    mut trainer: Trainer,
+    train: impl FnOnce(&mut Trainer, &mut dyn FnMut(&IterationReport)) -> Result<()>,
+) -> Result<Trainer> {
     let cfg = trainer.cfg.clone();
     let depth = if cfg.algo == ptn_rl::Algo::Ppo { String::new() } else { format!("depth {}, ", cfg.depth) };
     eprintln!(
@@ -111,7 +216,7 @@ pub fn run(args: Args) -> Result<()> {
         let recent = r.recent_return.map_or("-".into(), |x| format!("{x:.1}"));
         format!("iter {}/{} | {:.0} SPS | recent return {recent}", r.iteration, r.iterations, r.sps)
     };
-    trainer.train(|r| {
+    train(&mut trainer, &mut |r| {
         bar.set_position(r.global_step);
         bar.set_message(line(r));
         // Without a terminal, a line every 10 iterations (and the last) shows progress in logs.
@@ -120,6 +225,10 @@ pub fn run(args: Args) -> Result<()> {
         }
     })?;
     bar.finish_and_clear();
+    Ok(trainer)
+}
+
+fn finish(trainer: &Trainer) -> Result<()> {
     let returns = trainer.run_dir().episode_returns()?;
     let last: Vec<f64> = returns.iter().rev().take(100).map(|(_, r)| *r).collect();
     let mean = last.iter().sum::<f64>() / last.len().max(1) as f64;

@@ -95,8 +95,8 @@ impl Contents {
     }
 }
 
-/// Writes `contents` to `path` atomically (temporary file, fsync, rename, fsync of the folder).
-pub fn write_atomic(path: &Path, contents: &Contents) -> Result<()> {
+/// `contents` as the bytes of a safetensors file.
+pub fn to_bytes(contents: &Contents) -> Result<Vec<u8>> {
     let bytes: Vec<(String, Vec<u8>, &Array)> =
         contents.arrays.iter().map(|(n, a)| (n.clone(), a.bytes(), a)).collect();
     let views = bytes
@@ -111,8 +111,42 @@ pub fn write_atomic(path: &Path, contents: &Contents) -> Result<()> {
         .collect::<Result<Vec<_>, _>>()?;
     let mut metadata = contents.metadata.clone();
     metadata.insert("format".into(), FORMAT.into());
-    let serialized = safetensors::serialize(views, Some(metadata))?;
+    Ok(safetensors::serialize(views, Some(metadata))?)
+}
 
+/// Reads the bytes of a file written by [`to_bytes`]; `origin` names them in errors.
+pub fn from_bytes(buffer: &[u8], origin: &str) -> Result<Contents> {
+    let (_, header) =
+        SafeTensors::read_metadata(buffer).with_context(|| format!("{origin} is not a safetensors file"))?;
+    let metadata = header.metadata().clone().unwrap_or_default();
+    ensure!(
+        metadata.get("format").map(String::as_str) == Some(FORMAT),
+        "{origin} is not a PTN checkpoint (format marker missing or different)"
+    );
+    let tensors = SafeTensors::deserialize(buffer).with_context(|| format!("{origin} is corrupt"))?;
+    let mut arrays = Vec::new();
+    for (name, view) in tensors.tensors() {
+        let shape = view.shape().to_vec();
+        let array = match view.dtype() {
+            Dtype::F32 => Array::F32 {
+                shape,
+                data: view.data().chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect(),
+            },
+            Dtype::F64 => Array::F64 {
+                shape,
+                data: view.data().chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().unwrap())).collect(),
+            },
+            other => bail!("{origin}: array '{name}' has unsupported dtype {other:?}"),
+        };
+        arrays.push((name, array));
+    }
+    arrays.sort_by(|a, b| a.0.cmp(&b.0));
+    Ok(Contents { arrays, metadata })
+}
+
+/// Writes `contents` to `path` atomically (temporary file, fsync, rename, fsync of the folder).
+pub fn write_atomic(path: &Path, contents: &Contents) -> Result<()> {
+    let serialized = to_bytes(contents)?;
     let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let tmp = dir.join(format!(
@@ -135,33 +169,7 @@ pub fn write_atomic(path: &Path, contents: &Contents) -> Result<()> {
 /// Reads a file written by [`write_atomic`], checking its format marker.
 pub fn read(path: &Path) -> Result<Contents> {
     let buffer = fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    let (_, header) = SafeTensors::read_metadata(&buffer)
-        .with_context(|| format!("{} is not a safetensors file", path.display()))?;
-    let metadata = header.metadata().clone().unwrap_or_default();
-    ensure!(
-        metadata.get("format").map(String::as_str) == Some(FORMAT),
-        "{} is not a PTN checkpoint (format marker missing or different)",
-        path.display()
-    );
-    let tensors = SafeTensors::deserialize(&buffer).with_context(|| format!("{} is corrupt", path.display()))?;
-    let mut arrays = Vec::new();
-    for (name, view) in tensors.tensors() {
-        let shape = view.shape().to_vec();
-        let array = match view.dtype() {
-            Dtype::F32 => Array::F32 {
-                shape,
-                data: view.data().chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect(),
-            },
-            Dtype::F64 => Array::F64 {
-                shape,
-                data: view.data().chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().unwrap())).collect(),
-            },
-            other => bail!("{}: array '{name}' has unsupported dtype {other:?}", path.display()),
-        };
-        arrays.push((name, array));
-    }
-    arrays.sort_by(|a, b| a.0.cmp(&b.0));
-    Ok(Contents { arrays, metadata })
+    from_bytes(&buffer, &path.display().to_string())
 }
 
 #[cfg(test)]

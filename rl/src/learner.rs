@@ -69,6 +69,10 @@ impl Learner {
         }
     }
 
+    pub fn act_dim(&self) -> usize {
+        self.act_dim
+    }
+
     /// The current weights: network, observation statistics, return statistics.
     pub fn weights(&self) -> Contents {
         Contents { arrays: weights::export(&self.vs, &self.obs_stats, &self.return_stats), metadata: Default::default() }

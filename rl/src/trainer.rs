@@ -1,6 +1,10 @@
-//! The single-process trainer (Algorithm 2), in CleanRL's order: collect n steps with π_θ'
-//! (the [`Collector`]), targets and K epochs of updates (the [`Learner`]), publish the new
-//! weights to the collector, log, evaluate, checkpoint.
+//! The trainer (Algorithm 2), in CleanRL's order: gather n steps produced by π_θ' from a
+//! [`SegmentSource`], targets and K epochs of updates (the [`Learner`]), publish the new
+//! weights to the source, log, evaluate, checkpoint.
+//!
+//! The source is where the distributed system plugs in: [`LocalCollector`] steps the
+//! environments in this process (the single-process trainer); the learner service's source
+//! waits for segments that actor processes send over the network.
 
 use std::collections::VecDeque;
 use std::sync::atomic::AtomicBool;
@@ -19,6 +23,55 @@ use crate::learner::Learner;
 use crate::loss::LossStats;
 use crate::planner::TreeParams;
 use crate::run::RunDir;
+use crate::segment::Segment;
+
+/// Where an iteration's data comes from, and where new weights go.
+pub trait SegmentSource: Send {
+    /// Segments of equal length holding at least `samples` samples that the trainer may learn
+    /// from at weights `version` (the source decides which versions it accepts); blocks until
+    /// there are enough.
+    fn next_batch(&mut self, version: u64, samples: usize) -> Result<Vec<Segment>>;
+    /// Makes `weights` (version `version`) the behaviour policy from now on.
+    fn publish(&mut self, version: u64, weights: &Contents) -> Result<()>;
+    /// State a checkpoint keeps (random-number state), and its restoration on resume.
+    fn save_state(&self) -> serde_json::Value {
+        serde_json::Value::Null
+    }
+    fn restore_state(&mut self, _state: &serde_json::Value) -> Result<()> {
+        Ok(())
+    }
+}
+
+/// The single-process source: one collector stepping `num_envs` environments here.
+pub struct LocalCollector {
+    collector: Collector,
+    steps: usize,
+}
+
+impl LocalCollector {
+    pub fn new(cfg: &Config, env_seed: u64) -> Result<LocalCollector> {
+        Ok(LocalCollector { collector: Collector::new(cfg, env_seed, cfg.seed ^ 0xac70_0000)?, steps: cfg.horizon() })
+    }
+}
+
+impl SegmentSource for LocalCollector {
+    fn next_batch(&mut self, _version: u64, _samples: usize) -> Result<Vec<Segment>> {
+        Ok(vec![self.collector.collect(self.steps)?])
+    }
+
+    fn publish(&mut self, version: u64, weights: &Contents) -> Result<()> {
+        self.collector.set_weights(version, weights)
+    }
+
+    fn save_state(&self) -> serde_json::Value {
+        serde_json::to_value(&self.collector.rng).expect("rng serialises")
+    }
+
+    fn restore_state(&mut self, state: &serde_json::Value) -> Result<()> {
+        self.collector.rng = serde_json::from_value(state.clone()).context("collector random state")?;
+        Ok(())
+    }
+}
 
 /// Counters and random state that a checkpoint carries besides the arrays.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -28,7 +81,7 @@ struct TrainState {
     episodes: u64,
     adam_steps: u64,
     learner_rng: ChaCha8Rng,
-    collector_rng: ChaCha8Rng,
+    source_state: serde_json::Value,
     recent_returns: VecDeque<f64>,
     wall_seconds: f64,
 }
@@ -72,7 +125,7 @@ pub struct IterationReport {
 pub struct Trainer {
     pub cfg: Config,
     run: RunDir,
-    collector: Collector,
+    source: Box<dyn SegmentSource>,
     learner: Learner,
     global_step: u64,
     iteration: u64,
@@ -82,18 +135,40 @@ pub struct Trainer {
 }
 
 impl Trainer {
-    /// A fresh run writing into `run`.
+    /// A fresh single-process run writing into `run`.
     pub fn new(cfg: Config, run: RunDir) -> Result<Trainer> {
         cfg.validate()?;
-        let seed = cfg.seed;
-        let trainer = Trainer::assemble(cfg, run, seed)?;
+        let source = LocalCollector::new(&cfg, cfg.seed)?;
+        Trainer::with_source(cfg, run, Box::new(source))
+    }
+
+    /// A fresh run learning from `source`.
+    pub fn with_source(cfg: Config, run: RunDir, source: Box<dyn SegmentSource>) -> Result<Trainer> {
+        cfg.validate()?;
+        let mut trainer = Trainer::assemble(cfg, run, source)?;
         trainer.run.start(&trainer.cfg)?;
+        let weights = trainer.learner.weights();
+        trainer.source.publish(trainer.learner.version, &weights)?;
         Ok(trainer)
     }
 
-    /// Continues the run in `run` from its latest checkpoint. `overrides` may change settings
-    /// that do not alter the network or the data layout (for example `total_steps`).
+    /// Continues the single-process run in `run` from its latest checkpoint. `overrides` may
+    /// change settings that do not alter the network or the data layout (e.g. `total_steps`).
     pub fn resume(run: RunDir, overrides: &[String]) -> Result<Trainer> {
+        Trainer::resume_with(run, overrides, |cfg, state_iteration| {
+            // Episodes restart on resume; a seed apart from the run's first keeps them fresh.
+            let env_seed = cfg.seed.wrapping_add(state_iteration.wrapping_mul(0x9e37_79b9));
+            Ok(Box::new(LocalCollector::new(cfg, env_seed)?))
+        })
+    }
+
+    /// Continues the run in `run` from its latest checkpoint, learning from the source that
+    /// `source` makes for the resolved config and the checkpoint's iteration.
+    pub fn resume_with(
+        run: RunDir,
+        overrides: &[String],
+        source: impl FnOnce(&Config, u64) -> Result<Box<dyn SegmentSource>>,
+    ) -> Result<Trainer> {
         let cfg = Config::load(Some(&run.config_path()), overrides)?;
         let saved = Config::load(Some(&run.config_path()), &[])?;
         for (field, same) in [
@@ -111,13 +186,13 @@ impl Trainer {
         let state: TrainState = serde_json::from_str(contents.meta("train_state")?)
             .with_context(|| format!("{}: unreadable training state", path.display()))?;
 
-        // Episodes restart on resume; a seed apart from the run's first keeps them fresh.
-        let env_seed = cfg.seed.wrapping_add(state.iteration.wrapping_mul(0x9e37_79b9));
-        let mut trainer = Trainer::assemble(cfg, run, env_seed)?;
+        let source = source(&cfg, state.iteration)?;
+        let mut trainer = Trainer::assemble(cfg, run, source)?;
         trainer.learner.load(&contents, state.iteration, state.adam_steps)?;
         trainer.learner.rng = state.learner_rng;
-        trainer.collector.set_weights(state.iteration, &trainer.learner.weights())?;
-        trainer.collector.rng = state.collector_rng;
+        trainer.source.restore_state(&state.source_state)?;
+        let weights = trainer.learner.weights();
+        trainer.source.publish(trainer.learner.version, &weights)?;
         trainer.global_step = state.global_step;
         trainer.iteration = state.iteration;
         trainer.episodes = state.episodes;
@@ -128,18 +203,15 @@ impl Trainer {
         Ok(trainer)
     }
 
-    /// Collector and learner for `cfg`, with counters at zero and the collector on the
-    /// learner's first weights.
-    fn assemble(cfg: Config, run: RunDir, env_seed: u64) -> Result<Trainer> {
-        let mut collector = Collector::new(&cfg, env_seed, cfg.seed ^ 0xac70_0000)?;
+    /// Source and learner for `cfg`, with counters at zero.
+    fn assemble(cfg: Config, run: RunDir, source: Box<dyn SegmentSource>) -> Result<Trainer> {
         let task = cfg.env;
         let act_dim = ptn_tasks::Assets::locate()?.load(task)?.ffi().nu as usize;
         let learner = Learner::new(&cfg, task.obs_dim(), act_dim);
-        collector.set_weights(learner.version, &learner.weights())?;
         Ok(Trainer {
             cfg,
             run,
-            collector,
+            source,
             learner,
             global_step: 0,
             iteration: 0,
@@ -155,6 +227,10 @@ impl Trainer {
 
     pub fn iteration(&self) -> u64 {
         self.iteration
+    }
+
+    pub fn act_dim(&self) -> usize {
+        self.learner.act_dim()
     }
 
     pub fn run_dir(&self) -> &RunDir {
@@ -212,18 +288,21 @@ impl Trainer {
             self.cfg.learning_rate
         };
 
-        let segment = self.collector.collect(self.cfg.horizon())?;
+        let segments = self.source.next_batch(self.learner.version, self.cfg.steps_per_iteration)?;
         let collected = Instant::now();
-        let update = self.learner.update(std::slice::from_ref(&segment), learning_rate)?;
-        self.collector.set_weights(self.learner.version, &self.learner.weights())?;
+        let update = self.learner.update(&segments, learning_rate)?;
+        let weights = self.learner.weights();
+        self.source.publish(self.learner.version, &weights)?;
 
+        // Episodes are logged at the step they ended, counting every segment's environments.
         let start_step = self.global_step;
-        self.global_step += segment.samples() as u64;
-        let episodes: Vec<(u64, Episode)> = segment
-            .episodes
+        let num_envs: usize = segments.iter().map(|s| s.num_envs).sum();
+        self.global_step += segments.iter().map(|s| s.samples() as u64).sum::<u64>();
+        let mut episodes: Vec<(u64, Episode)> = segments
             .iter()
-            .map(|(t, e)| (start_step + ((t + 1) * segment.num_envs) as u64, *e))
+            .flat_map(|s| s.episodes.iter().map(|(t, e)| (start_step + ((t + 1) * num_envs) as u64, *e)))
             .collect();
+        episodes.sort_by_key(|(step, _)| *step);
         for (_, episode) in &episodes {
             self.recent_returns.push_back(episode.total_reward);
             if self.recent_returns.len() > 100 {
@@ -239,7 +318,7 @@ impl Trainer {
             global_step: self.global_step,
             total_steps: self.cfg.iterations() * self.cfg.steps_per_iteration as u64,
             wall_seconds: self.wall_seconds,
-            sps: self.cfg.steps_per_iteration as f64 / seconds,
+            sps: (self.global_step - start_step) as f64 / seconds,
             recent_return: (!self.recent_returns.is_empty())
                 .then(|| self.recent_returns.iter().sum::<f64>() / self.recent_returns.len() as f64),
             episodes,
@@ -269,7 +348,7 @@ impl Trainer {
             episodes: self.episodes,
             adam_steps: self.learner.adam.steps,
             learner_rng: self.learner.rng.clone(),
-            collector_rng: self.collector.rng.clone(),
+            source_state: self.source.save_state(),
             recent_returns: self.recent_returns.clone(),
             wall_seconds: self.wall_seconds,
         };

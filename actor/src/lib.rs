@@ -1,0 +1,167 @@
+//! The actor: registers with the learner, follows its weights stream, steps N environments
+//! with the behaviour policy and streams segments of T steps, each tagged with the weights
+//! version that produced it. Connection losses (a learner restart) are retried with back-off;
+//! in synchronous mode the actor waits for the next version after each segment.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{Context, Result, anyhow};
+use clap::Parser;
+use ptn_proto::learner_client::LearnerClient;
+use ptn_proto::{Protocol, RegisterRequest, WatchWeightsRequest};
+use ptn_rl::checkpoint;
+use ptn_rl::collector::Collector;
+use ptn_rl::Config;
+use ptn_transport::encode_segment;
+use tokio::sync::watch;
+use tonic::metadata::MetadataValue;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::Channel;
+
+#[derive(Parser, Clone, Debug)]
+pub struct Args {
+    /// The learner's address.
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    pub learner: String,
+    /// Environments this actor steps together.
+    #[arg(long, default_value_t = 1)]
+    pub num_envs: u32,
+    /// A name for the logs (default: host and process id).
+    #[arg(long)]
+    pub actor_id: Option<String>,
+    /// File holding the shared secret (else PTN_TOKEN, else none).
+    #[arg(long)]
+    pub token_file: Option<PathBuf>,
+    /// Largest message accepted from the learner, in MiB.
+    #[arg(long, default_value_t = 64)]
+    pub max_message_mib: usize,
+}
+
+type Client = LearnerClient<InterceptedService<Channel, Auth>>;
+
+/// Adds `authorization: Bearer <token>` to every call when a token is configured.
+#[derive(Clone)]
+pub struct Auth(Option<MetadataValue<tonic::metadata::Ascii>>);
+
+impl tonic::service::Interceptor for Auth {
+    fn call(&mut self, mut request: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        if let Some(value) = &self.0 {
+            request.metadata_mut().insert("authorization", value.clone());
+        }
+        Ok(request)
+    }
+}
+
+/// Runs until the process is stopped: connects, works, and reconnects with back-off.
+pub async fn run(args: Args) -> Result<()> {
+    let token = ptn_transport::load_token(args.token_file.as_deref()).map_err(|e| anyhow!(e))?;
+    let auth = Auth(token.map(|t| format!("Bearer {t}").parse()).transpose().context("token is not valid ASCII")?);
+    let actor_id = args.actor_id.clone().unwrap_or_else(|| format!("actor-{}", std::process::id()));
+    let mut backoff = Duration::from_millis(200);
+    loop {
+        match session(&args, &actor_id, auth.clone()).await {
+            Ok(()) => backoff = Duration::from_millis(200),
+            Err(err) => {
+                if let Some(status) = err.downcast_ref::<tonic::Status>()
+                    && status.code() == tonic::Code::Unauthenticated
+                {
+                    return Err(anyhow!("the learner refused this actor: {}", status.message()));
+                }
+                tracing::warn!(%actor_id, "learner connection lost ({err:#}); retrying in {backoff:?}");
+            }
+        }
+        tokio::time::sleep(backoff).await;
+        backoff = (backoff * 2).min(Duration::from_secs(5));
+    }
+}
+
+/// One connection's worth of work.
+async fn session(args: &Args, actor_id: &str, auth: Auth) -> Result<()> {
+    let channel = Channel::from_shared(args.learner.clone())?.tcp_nodelay(true).connect().await?;
+    let limit = args.max_message_mib << 20;
+    let mut client: Client = LearnerClient::with_interceptor(channel, auth)
+        .max_decoding_message_size(limit)
+        .max_encoding_message_size(limit);
+    let protocol = Protocol::V1 as i32;
+    let reply = client
+        .register(RegisterRequest { protocol, actor_id: actor_id.to_owned(), num_envs: args.num_envs })
+        .await?
+        .into_inner();
+    let cfg: Config = toml::from_str(&reply.config_toml).context("the learner's configuration")?;
+    let steps = reply.segment_steps as usize;
+    let sync_wait = Duration::from_millis(reply.sync_wait_ms as u64);
+    tracing::info!(%actor_id, task = %cfg.env, envs = args.num_envs, steps, "registered");
+
+    // Weights arrive on their own stream; the latest is kept in a watch channel.
+    let (latest_tx, mut latest) = watch::channel(None::<ptn_proto::Weights>);
+    let mut weights_stream = client.watch_weights(WatchWeightsRequest { protocol }).await?.into_inner();
+    let watcher = tokio::spawn(async move {
+        while let Ok(Some(w)) = weights_stream.message().await {
+            if latest_tx.send(Some(w)).is_err() {
+                break;
+            }
+        }
+    });
+    let (segments_tx, segments_rx) = tokio::sync::mpsc::channel(2);
+    let mut upload_client = client.clone();
+    let upload = tokio::spawn(async move {
+        upload_client.upload_segments(tokio_stream::wrappers::ReceiverStream::new(segments_rx)).await
+    });
+
+    let seed = cfg.seed;
+    let mut collector = tokio::task::spawn_blocking({
+        let cfg = cfg.clone();
+        move || Collector::new(&cfg, seed, seed ^ 0xac70_0000)
+    })
+    .await??;
+    let mut current = 0u64;
+    let mut have_weights = false;
+    let result: Result<()> = async {
+        loop {
+            // Adopt the newest weights between segments.
+            let newest = latest.borrow_and_update().clone();
+            if let Some(w) = newest
+                && (!have_weights || w.version != current)
+            {
+                let contents = checkpoint::from_bytes(&w.safetensors, "published weights")?;
+                collector.set_weights(w.version, &contents)?;
+                current = w.version;
+                have_weights = true;
+            }
+            if !have_weights {
+                latest.changed().await.map_err(|_| anyhow!("weights stream ended"))?;
+                continue;
+            }
+            let (back, segment) = tokio::task::spawn_blocking(move || {
+                let segment = collector.collect(steps);
+                (collector, segment)
+            })
+            .await?;
+            collector = back;
+            let message = encode_segment(&segment?, actor_id, cfg.env);
+            if segments_tx.send(message).await.is_err() {
+                break;
+            }
+            if !sync_wait.is_zero() {
+                // Synchronous mode: the next segment should come from the next version.
+                let _ = tokio::time::timeout(sync_wait, async {
+                    while latest.borrow().as_ref().is_some_and(|w| w.version == current) {
+                        if latest.changed().await.is_err() {
+                            break;
+                        }
+                    }
+                })
+                .await;
+            }
+        }
+        Ok(())
+    }
+    .await;
+    drop(segments_tx);
+    watcher.abort();
+    match upload.await? {
+        Ok(_) => result,
+        Err(status) => Err(status.into()),
+    }
+}

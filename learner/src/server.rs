@@ -1,0 +1,75 @@
+//! Wires the learner: the gRPC server (learner service with the token check, health,
+//! reflection) on a background runtime, and the trainer learning from what actors send.
+
+use std::net::SocketAddr;
+
+use anyhow::{Context, Result};
+use ptn_proto::learner_server::LearnerServer;
+use ptn_rl::trainer::SegmentSource;
+use ptn_rl::{IterationReport, Trainer};
+use ptn_transport::TokenCheck;
+use tonic::transport::server::TcpIncoming;
+
+use crate::service::LearnerService;
+use crate::source::{Mode, RemoteSource, Shared};
+
+/// How the learner serves its actors.
+#[derive(Clone, Debug)]
+pub struct Options {
+    pub listen: SocketAddr,
+    pub mode: Mode,
+    /// Synchronous mode: how long an actor waits for the next version before collecting more
+    /// with the old one (when peers are missing).
+    pub sync_wait_ms: u32,
+    pub token: Option<String>,
+    pub max_message_mib: usize,
+}
+
+/// Serves actors on `opts.listen` while the trainer that `make` builds around the network
+/// source trains to its end; `listening` hears the bound address first (to start actors).
+pub fn train_distributed(
+    opts: &Options,
+    make: impl FnOnce(Box<dyn SegmentSource>) -> Result<Trainer>,
+    listening: impl FnOnce(SocketAddr) -> Result<()>,
+    report: impl FnMut(&IterationReport),
+) -> Result<Trainer> {
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
+    let listener = runtime
+        .block_on(tokio::net::TcpListener::bind(opts.listen))
+        .with_context(|| format!("binding {}", opts.listen))?;
+    let local = listener.local_addr()?;
+    // Enough for two iterations' worth of segments before uploads are pushed back.
+    let shared = Shared::new(opts.mode, 1 << 16);
+    let mut trainer = make(Box::new(RemoteSource { shared: shared.clone() }))?;
+    let act_dim = trainer.act_dim();
+    let service = LearnerService::new(trainer.cfg.clone(), shared.clone(), act_dim, opts.sync_wait_ms);
+    let check = TokenCheck::new(opts.token.clone());
+    let limit = opts.max_message_mib << 20;
+    let learner = LearnerServer::new(service).max_decoding_message_size(limit).max_encoding_message_size(limit);
+    let learner = tonic::service::interceptor::InterceptedService::new(learner, move |r| check.check(r));
+    let (health, health_service) = tonic_health::server::health_reporter();
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(ptn_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let server = runtime.spawn(async move {
+        health.set_serving::<LearnerServer<LearnerService>>().await;
+        tonic::transport::Server::builder()
+            .add_service(health_service)
+            .add_service(reflection)
+            .add_service(learner)
+            .serve_with_incoming(TcpIncoming::from(listener).with_nodelay(Some(true)))
+            .await
+    });
+    tracing::info!(%local, mode = ?opts.mode, "learner serving");
+    listening(local)?;
+    let trained = trainer.train(report);
+    // Actors hold their weights and upload streams open for good, so the server is not
+    // drained gracefully: it stops with the runtime, and actors see the connection go.
+    if server.is_finished() {
+        runtime.block_on(server).context("learner server task")?.context("learner server")?;
+    }
+    runtime.shutdown_timeout(std::time::Duration::from_millis(500));
+    trained?;
+    Ok(trainer)
+}

@@ -1,0 +1,148 @@
+//! The gRPC face of the learner: registration, segment upload, the weights stream, status.
+
+use std::pin::Pin;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
+
+use ptn_proto::learner_server::Learner;
+use ptn_proto::{
+    LearnerStatusRequest, LearnerStatusResponse, Protocol, RegisterRequest, RegisterResponse, Segment, UploadSummary,
+    WatchWeightsRequest, Weights,
+};
+use ptn_rl::Config;
+use ptn_transport::{Expect, decode_segment};
+use tokio_stream::{Stream, StreamExt};
+use tonic::{Request, Response, Status, Streaming};
+
+use crate::source::{Mode, Offer, Shared};
+
+pub struct LearnerService {
+    pub cfg: Config,
+    pub shared: Arc<Shared>,
+    pub act_dim: usize,
+    /// Most environments one actor may run.
+    pub max_envs: usize,
+    pub sync_wait_ms: u32,
+    /// Actors registered so far (each gets the next index) and uploads open now.
+    registered: AtomicU64,
+    connected: Arc<AtomicU32>,
+}
+
+impl LearnerService {
+    pub fn new(cfg: Config, shared: Arc<Shared>, act_dim: usize, sync_wait_ms: u32) -> Self {
+        LearnerService {
+            max_envs: 4096,
+            cfg,
+            shared,
+            act_dim,
+            sync_wait_ms,
+            registered: AtomicU64::new(0),
+            connected: Arc::new(AtomicU32::new(0)),
+        }
+    }
+}
+
+#[allow(clippy::result_large_err)]
+fn check_protocol(protocol: i32) -> Result<(), Status> {
+    if protocol == Protocol::V1 as i32 {
+        Ok(())
+    } else {
+        Err(Status::invalid_argument(format!("protocol: this server speaks PROTOCOL_V1 (1), the request says {protocol}")))
+    }
+}
+
+/// Counts an open upload for as long as it lives.
+struct Connected(Arc<AtomicU32>);
+
+impl Drop for Connected {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::Relaxed);
+    }
+}
+
+type WeightsStream = Pin<Box<dyn Stream<Item = Result<Weights, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Learner for LearnerService {
+    async fn register(&self, request: Request<RegisterRequest>) -> Result<Response<RegisterResponse>, Status> {
+        let req = request.into_inner();
+        check_protocol(req.protocol)?;
+        if req.num_envs == 0 || req.num_envs as usize > self.max_envs {
+            return Err(Status::invalid_argument(format!("num_envs must lie in 1..={}, got {}", self.max_envs, req.num_envs)));
+        }
+        let index = self.registered.fetch_add(1, Ordering::Relaxed);
+        // The actor learns the run's settings, with its own index as the seed offset.
+        let mut cfg = self.cfg.clone();
+        cfg.num_envs = req.num_envs as usize;
+        cfg.seed = cfg.seed.wrapping_add(index.wrapping_mul(10_007));
+        tracing::info!(actor = %req.actor_id, index, envs = req.num_envs, "actor registered");
+        Ok(Response::new(RegisterResponse {
+            config_toml: cfg.to_toml(),
+            segment_steps: self.cfg.horizon() as u32,
+            weights_version: self.shared.version(),
+            sync_wait_ms: if self.shared.mode == Mode::Sync { self.sync_wait_ms } else { 0 },
+        }))
+    }
+
+    async fn upload_segments(&self, request: Request<Streaming<Segment>>) -> Result<Response<UploadSummary>, Status> {
+        let mut stream = request.into_inner();
+        self.connected.fetch_add(1, Ordering::Relaxed);
+        let _connected = Connected(self.connected.clone());
+        let (mut accepted, mut stale) = (0u64, 0u64);
+        while let Some(message) = stream.next().await {
+            let message = message?;
+            let expect = Expect {
+                task: self.cfg.env,
+                obs_dim: self.cfg.env.obs_dim(),
+                act_dim: self.act_dim,
+                steps: self.cfg.horizon(),
+                max_envs: self.max_envs,
+                newest_version: self.shared.version(),
+            };
+            let segment = match decode_segment(&message, &expect) {
+                Ok(segment) => segment,
+                Err(reason) => {
+                    self.shared.reject();
+                    tracing::warn!(actor = %message.actor_id, "segment rejected: {reason}");
+                    return Err(Status::invalid_argument(reason));
+                }
+            };
+            match self.shared.offer(segment) {
+                Offer::Accepted => accepted += 1,
+                Offer::Stale => stale += 1,
+                Offer::Full => {
+                    return Err(Status::resource_exhausted("the learner is behind; send again shortly"));
+                }
+            }
+        }
+        Ok(Response::new(UploadSummary { accepted, dropped_stale: stale }))
+    }
+
+    type WatchWeightsStream = WeightsStream;
+
+    async fn watch_weights(&self, request: Request<WatchWeightsRequest>) -> Result<Response<Self::WatchWeightsStream>, Status> {
+        check_protocol(request.into_inner().protocol)?;
+        let receiver = self.shared.weights.subscribe();
+        let stream = tokio_stream::wrappers::WatchStream::new(receiver)
+            .filter_map(|w| w.map(|w| Ok(Weights { version: w.0, safetensors: w.1.clone() })));
+        Ok(Response::new(Box::pin(stream) as WeightsStream))
+    }
+
+    async fn status(&self, request: Request<LearnerStatusRequest>) -> Result<Response<LearnerStatusResponse>, Status> {
+        check_protocol(request.into_inner().protocol)?;
+        let c = &self.shared.counters;
+        Ok(Response::new(LearnerStatusResponse {
+            weights_version: self.shared.version(),
+            global_step: self.shared.version() * self.cfg.steps_per_iteration as u64,
+            segments_accepted: c.accepted.load(Ordering::Relaxed),
+            segments_rejected: c.rejected.load(Ordering::Relaxed),
+            segments_dropped_stale: c.dropped_stale.load(Ordering::Relaxed),
+            actors_connected: self.connected.load(Ordering::Relaxed),
+            mode: match self.shared.mode {
+                Mode::Sync => "sync".into(),
+                Mode::Async { max_staleness } => format!("async (max staleness {max_staleness})"),
+            },
+            task: self.cfg.env.name().into(),
+        }))
+    }
+}

@@ -1,0 +1,150 @@
+//! The learner's segment source: a queue that the gRPC service fills with checked segments
+//! from any number of actors, and that the trainer drains one iteration at a time.
+
+use std::collections::VecDeque;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+
+use anyhow::Result;
+use ptn_rl::checkpoint::{self, Contents};
+use ptn_rl::segment::Segment;
+use ptn_rl::trainer::SegmentSource;
+use tokio::sync::watch;
+
+/// Which segments an iteration may learn from.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Mode {
+    /// The paper's algorithm: iteration v uses only steps produced by weights v.
+    Sync,
+    /// Segments up to `max_staleness` versions old, with their behaviour log-probs in the ratio.
+    Async { max_staleness: u64 },
+}
+
+/// Published weights: (version, safetensors bytes).
+pub type Published = Arc<(u64, tonic::codegen::Bytes)>;
+
+#[derive(Default)]
+struct Queue {
+    segments: VecDeque<Segment>,
+    samples: usize,
+    /// The version the trainer learns at next (the newest published).
+    version: u64,
+}
+
+/// Counters the service reports.
+#[derive(Default)]
+pub struct Counters {
+    pub accepted: AtomicU64,
+    pub rejected: AtomicU64,
+    pub dropped_stale: AtomicU64,
+}
+
+pub struct Shared {
+    pub mode: Mode,
+    queue: Mutex<Queue>,
+    arrived: Condvar,
+    pub weights: watch::Sender<Option<Published>>,
+    pub counters: Counters,
+    /// Samples held at most before uploads are refused with RESOURCE_EXHAUSTED (back-pressure).
+    pub max_pending: usize,
+}
+
+/// Whether the queue took a segment.
+pub enum Offer {
+    Accepted,
+    /// Too old for the learner's mode; counted and dropped.
+    Stale,
+    /// The queue is full; the sender should slow down.
+    Full,
+}
+
+impl Shared {
+    pub fn new(mode: Mode, max_pending: usize) -> Arc<Shared> {
+        Arc::new(Shared {
+            mode,
+            queue: Mutex::new(Queue::default()),
+            arrived: Condvar::new(),
+            weights: watch::channel(None).0,
+            counters: Counters::default(),
+            max_pending,
+        })
+    }
+
+    fn acceptable(&self, segment_version: u64, version: u64) -> bool {
+        match self.mode {
+            Mode::Sync => segment_version == version,
+            Mode::Async { max_staleness } => version.saturating_sub(segment_version) <= max_staleness,
+        }
+    }
+
+    /// The newest published version (segments may not claim a newer one).
+    pub fn version(&self) -> u64 {
+        self.queue.lock().expect("queue lock").version
+    }
+
+    pub fn offer(&self, segment: Segment) -> Offer {
+        let mut q = self.queue.lock().expect("queue lock");
+        if !self.acceptable(segment.weights_version, q.version) {
+            self.counters.dropped_stale.fetch_add(1, Ordering::Relaxed);
+            return Offer::Stale;
+        }
+        if q.samples >= self.max_pending {
+            return Offer::Full;
+        }
+        q.samples += segment.samples();
+        q.segments.push_back(segment);
+        self.counters.accepted.fetch_add(1, Ordering::Relaxed);
+        self.arrived.notify_all();
+        Offer::Accepted
+    }
+
+    pub fn reject(&self) {
+        self.counters.rejected.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
+/// The trainer's view of the shared queue.
+pub struct RemoteSource {
+    pub shared: Arc<Shared>,
+}
+
+impl SegmentSource for RemoteSource {
+    fn next_batch(&mut self, version: u64, samples: usize) -> Result<Vec<Segment>> {
+        let shared = &self.shared;
+        let mut q = shared.queue.lock().expect("queue lock");
+        loop {
+            // Drop what this iteration may no longer learn from.
+            let before = q.segments.len();
+            q.segments.retain(|s| shared.acceptable(s.weights_version, version));
+            let dropped = before - q.segments.len();
+            shared.counters.dropped_stale.fetch_add(dropped as u64, Ordering::Relaxed);
+            q.samples = q.segments.iter().map(Segment::samples).sum();
+            if q.samples >= samples {
+                let mut batch = Vec::new();
+                let mut taken = 0;
+                while taken < samples {
+                    let s = q.segments.pop_front().expect("enough samples queued");
+                    taken += s.samples();
+                    batch.push(s);
+                }
+                q.samples -= taken;
+                if shared.mode == Mode::Sync {
+                    // Exactly n steps of weights v: the surplus of this version is stale now.
+                    let surplus = q.segments.len() as u64;
+                    shared.counters.dropped_stale.fetch_add(surplus, Ordering::Relaxed);
+                    q.segments.clear();
+                    q.samples = 0;
+                }
+                return Ok(batch);
+            }
+            q = shared.arrived.wait(q).expect("queue lock");
+        }
+    }
+
+    fn publish(&mut self, version: u64, weights: &Contents) -> Result<()> {
+        let bytes = checkpoint::to_bytes(weights)?;
+        self.shared.queue.lock().expect("queue lock").version = version;
+        self.shared.weights.send_replace(Some(Arc::new((version, bytes.into()))));
+        Ok(())
+    }
+}

@@ -1,0 +1,223 @@
+//! Segments and weights on the wire. Every field of an arriving segment is untrusted: shapes,
+//! byte lengths, NaN/Inf, flags, indices, statistics and versions are checked, and a refusal
+//! names the field. Also the shared-secret check used by every server.
+
+use ptn_proto as pb;
+use ptn_rl::normalize::RunningMeanStd;
+use ptn_rl::segment::Segment;
+use ptn_tasks::{Episode, TaskId};
+use subtle::ConstantTimeEq;
+
+/// What a receiving learner expects of every segment.
+#[derive(Clone, Debug)]
+pub struct Expect {
+    pub task: TaskId,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub steps: usize,
+    pub max_envs: usize,
+    /// The newest weights version that exists.
+    pub newest_version: u64,
+}
+
+pub fn encode_segment(s: &Segment, actor_id: &str, task: TaskId) -> pb::Segment {
+    let n = s.samples();
+    let flags = |v: &[bool]| v.iter().map(|&b| b as u8).collect::<Vec<u8>>().into();
+    let truncated_rows: Vec<f32> = s.truncated_obs.iter().flat_map(|(_, o)| o.iter().copied()).collect();
+    pb::Segment {
+        protocol: pb::Protocol::V1 as i32,
+        actor_id: actor_id.to_owned(),
+        task: task.name().to_owned(),
+        weights_version: s.weights_version,
+        num_envs: s.num_envs as u32,
+        steps: s.steps as u32,
+        obs: Some(pb::Matrix::from_f32(n, s.obs_dim, &s.obs)),
+        actions: Some(pb::Matrix::from_f32(n, s.act_dim, &s.actions)),
+        log_probs: Some(pb::Matrix::from_f32(n, 1, &s.log_probs)),
+        rewards: Some(pb::Matrix::from_f32(n, 1, &s.rewards)),
+        terminated: flags(&s.terminated),
+        truncated: flags(&s.truncated),
+        truncated_samples: s.truncated_obs.iter().map(|(k, _)| *k as u32).collect(),
+        truncated_obs: Some(pb::Matrix::from_f32(s.truncated_obs.len(), s.obs_dim, &truncated_rows)),
+        last_obs: Some(pb::Matrix::from_f32(s.num_envs, s.obs_dim, &s.last_obs)),
+        obs_stats: Some(encode_stats(&s.obs_stats)),
+        return_stats: Some(encode_stats(&s.return_stats)),
+        episodes: s
+            .episodes
+            .iter()
+            .map(|(t, e)| pb::FinishedEpisode {
+                step: *t as u32,
+                env: e.env as u32,
+                total_reward: e.total_reward,
+                length: e.length as u32,
+                truncated: e.truncated,
+            })
+            .collect(),
+    }
+}
+
+fn encode_stats(s: &RunningMeanStd) -> pb::Stats {
+    pb::Stats {
+        count: s.count,
+        mean: Some(pb::Matrix::from_f64(1, s.dim(), &s.mean)),
+        var: Some(pb::Matrix::from_f64(1, s.dim(), &s.var)),
+    }
+}
+
+fn matrix<'a>(m: &'a Option<pb::Matrix>, field: &'static str) -> Result<&'a pb::Matrix, String> {
+    m.as_ref().ok_or_else(|| format!("{field} is missing"))
+}
+
+/// Checks a matrix's shape exactly and returns its finite values.
+fn values(m: &Option<pb::Matrix>, field: &'static str, rows: usize, cols: usize) -> Result<Vec<f32>, String> {
+    let m = matrix(m, field)?;
+    if m.rows as usize != rows {
+        return Err(format!("{field}: expected {rows} rows, got {}", m.rows));
+    }
+    if rows == 0 {
+        return Ok(Vec::new());
+    }
+    let v = m.to_f64_checked(field, cols, rows).map_err(|e| e.to_string())?;
+    Ok(v.into_iter().map(|x| x as f32).collect())
+}
+
+fn flags(bytes: &[u8], field: &'static str, n: usize) -> Result<Vec<bool>, String> {
+    if bytes.len() != n {
+        return Err(format!("{field}: expected {n} bytes (one per sample), got {}", bytes.len()));
+    }
+    bytes
+        .iter()
+        .enumerate()
+        .map(|(i, b)| match b {
+            0 => Ok(false),
+            1 => Ok(true),
+            other => Err(format!("{field}[{i}] is {other}; flags are 0 or 1")),
+        })
+        .collect()
+}
+
+fn decode_stats(s: &Option<pb::Stats>, field: &'static str, dim: usize) -> Result<RunningMeanStd, String> {
+    let s = s.as_ref().ok_or_else(|| format!("{field} is missing"))?;
+    if !(s.count.is_finite() && s.count >= 0.0) {
+        return Err(format!("{field}.count must be a finite count, got {}", s.count));
+    }
+    let mean = values(&s.mean, field, 1, dim)?.into_iter().map(f64::from).collect::<Vec<_>>();
+    let var: Vec<f64> = values(&s.var, field, 1, dim)?.into_iter().map(f64::from).collect();
+    if var.iter().any(|v| *v < 0.0) {
+        return Err(format!("{field}: variances must not be negative"));
+    }
+    Ok(RunningMeanStd { mean, var, count: s.count })
+}
+
+/// Checks an arriving segment against `expect` and converts it, or says what is wrong.
+pub fn decode_segment(m: &pb::Segment, expect: &Expect) -> Result<Segment, String> {
+    if m.protocol != pb::Protocol::V1 as i32 {
+        return Err(format!("protocol: this learner speaks PROTOCOL_V1 (1), the segment says {}", m.protocol));
+    }
+    let task: TaskId = m.task.parse().map_err(|e| format!("task: {e}"))?;
+    if task != expect.task {
+        return Err(format!("task: this learner trains {}, the segment is from {task}", expect.task));
+    }
+    if m.weights_version > expect.newest_version {
+        return Err(format!(
+            "weights_version {} is unknown: the newest is {}",
+            m.weights_version, expect.newest_version
+        ));
+    }
+    let (envs, steps) = (m.num_envs as usize, m.steps as usize);
+    if envs == 0 || envs > expect.max_envs {
+        return Err(format!("num_envs must lie in 1..={}, got {envs}", expect.max_envs));
+    }
+    if steps != expect.steps {
+        return Err(format!("steps: this learner takes segments of {} steps, got {steps}", expect.steps));
+    }
+    let n = envs * steps;
+    let (obs_dim, act_dim) = (expect.obs_dim, expect.act_dim);
+    let terminated = flags(&m.terminated, "terminated", n)?;
+    let truncated = flags(&m.truncated, "truncated", n)?;
+    let truncated_rows = values(&m.truncated_obs, "truncated_obs", m.truncated_samples.len(), obs_dim)?;
+    let mut truncated_obs = Vec::with_capacity(m.truncated_samples.len());
+    for (i, &k) in m.truncated_samples.iter().enumerate() {
+        let k = k as usize;
+        if k >= n || !truncated[k] {
+            return Err(format!("truncated_samples[{i}] = {k} is not a truncated sample"));
+        }
+        truncated_obs.push((k, truncated_rows[i * obs_dim..(i + 1) * obs_dim].to_vec()));
+    }
+    let episodes = m
+        .episodes
+        .iter()
+        .enumerate()
+        .map(|(i, e)| {
+            if e.step as usize >= steps || e.env as usize >= envs || !e.total_reward.is_finite() {
+                return Err(format!("episodes[{i}] names a step, environment or return outside the segment"));
+            }
+            Ok((
+                e.step as usize,
+                Episode { env: e.env as usize, total_reward: e.total_reward, length: e.length as usize, truncated: e.truncated },
+            ))
+        })
+        .collect::<Result<_, String>>()?;
+    Ok(Segment {
+        weights_version: m.weights_version,
+        num_envs: envs,
+        steps,
+        obs_dim,
+        act_dim,
+        obs: values(&m.obs, "obs", n, obs_dim)?,
+        actions: values(&m.actions, "actions", n, act_dim)?,
+        log_probs: values(&m.log_probs, "log_probs", n, 1)?,
+        rewards: values(&m.rewards, "rewards", n, 1)?,
+        terminated,
+        truncated,
+        truncated_obs,
+        last_obs: values(&m.last_obs, "last_obs", envs, obs_dim)?,
+        obs_stats: decode_stats(&m.obs_stats, "obs_stats", obs_dim)?,
+        return_stats: decode_stats(&m.return_stats, "return_stats", 1)?,
+        episodes,
+    })
+}
+
+/// Checks a request's `authorization: Bearer <token>` against the shared secret in constant
+/// time. No configured token means every request passes.
+#[derive(Clone)]
+pub struct TokenCheck {
+    token: Option<Vec<u8>>,
+}
+
+impl TokenCheck {
+    pub fn new(token: Option<String>) -> Self {
+        TokenCheck { token: token.map(|t| t.into_bytes()) }
+    }
+
+    #[allow(clippy::result_large_err)]
+    pub fn check(&self, request: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        let Some(expected) = &self.token else { return Ok(request) };
+        let given = request
+            .metadata()
+            .get("authorization")
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.strip_prefix("Bearer "))
+            .ok_or_else(|| tonic::Status::unauthenticated("missing authorization: Bearer <token>"))?;
+        if given.as_bytes().ct_eq(expected).into() {
+            Ok(request)
+        } else {
+            Err(tonic::Status::unauthenticated("wrong token"))
+        }
+    }
+}
+
+/// Reads the shared secret from a file (trailing white space trimmed) or `PTN_TOKEN`.
+pub fn load_token(file: Option<&std::path::Path>) -> Result<Option<String>, String> {
+    match file {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).map_err(|e| format!("token file {}: {e}", path.display()))?;
+            let token = text.trim().to_owned();
+            if token.is_empty() {
+                return Err(format!("token file {} is empty", path.display()));
+            }
+            Ok(Some(token))
+        }
+        None => Ok(std::env::var("PTN_TOKEN").ok().filter(|t| !t.is_empty())),
+    }
+}
