@@ -38,7 +38,7 @@ pub fn train_distributed(
         .block_on(tokio::net::TcpListener::bind(opts.listen))
         .with_context(|| format!("binding {}", opts.listen))?;
     let local = listener.local_addr()?;
-    // Enough for two iterations' worth of segments before uploads are pushed back.
+    // Back-pressure: uploads are refused while this many samples wait to be learned from.
     let shared = Shared::new(opts.mode, 1 << 16);
     let mut trainer = make(Box::new(RemoteSource { shared: shared.clone() }))?;
     let act_dim = trainer.act_dim();

@@ -36,6 +36,9 @@ impl Collector {
     /// `cfg.num_envs` environments seeded from `env_seed`; action noise from `rng_seed`.
     /// Call [`Collector::set_weights`] before collecting.
     pub fn new(cfg: &Config, env_seed: u64, rng_seed: u64) -> Result<Collector> {
+        // The same intra-op threads as the learner: matrix products then round alike, so an
+        // actor process acts exactly as the single-process trainer's collector would.
+        tch::set_num_threads(cfg.torch_threads as i32);
         let envs = VecEnv::new(cfg.env, cfg.num_envs, env_seed, &Assets::locate()?)?;
         let vs = nn::VarStore::new(Device::Cpu);
         let model = Model::new(&vs.root(), cfg.algo, envs.obs_dim(), envs.act_dim(), cfg.hidden_dim, cfg.latent_dim);

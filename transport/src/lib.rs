@@ -68,8 +68,8 @@ fn matrix<'a>(m: &'a Option<pb::Matrix>, field: &'static str) -> Result<&'a pb::
     m.as_ref().ok_or_else(|| format!("{field} is missing"))
 }
 
-/// Checks a matrix's shape exactly and returns its finite values.
-fn values(m: &Option<pb::Matrix>, field: &'static str, rows: usize, cols: usize) -> Result<Vec<f32>, String> {
+/// Checks a matrix's shape exactly and returns its finite values at full precision.
+fn values_f64(m: &Option<pb::Matrix>, field: &'static str, rows: usize, cols: usize) -> Result<Vec<f64>, String> {
     let m = matrix(m, field)?;
     if m.rows as usize != rows {
         return Err(format!("{field}: expected {rows} rows, got {}", m.rows));
@@ -77,8 +77,12 @@ fn values(m: &Option<pb::Matrix>, field: &'static str, rows: usize, cols: usize)
     if rows == 0 {
         return Ok(Vec::new());
     }
-    let v = m.to_f64_checked(field, cols, rows).map_err(|e| e.to_string())?;
-    Ok(v.into_iter().map(|x| x as f32).collect())
+    m.to_f64_checked(field, cols, rows).map_err(|e| e.to_string())
+}
+
+/// [`values_f64`] as f32, for the sample arrays (sent as f32).
+fn values(m: &Option<pb::Matrix>, field: &'static str, rows: usize, cols: usize) -> Result<Vec<f32>, String> {
+    Ok(values_f64(m, field, rows, cols)?.into_iter().map(|x| x as f32).collect())
 }
 
 fn flags(bytes: &[u8], field: &'static str, n: usize) -> Result<Vec<bool>, String> {
@@ -101,8 +105,8 @@ fn decode_stats(s: &Option<pb::Stats>, field: &'static str, dim: usize) -> Resul
     if !(s.count.is_finite() && s.count >= 0.0) {
         return Err(format!("{field}.count must be a finite count, got {}", s.count));
     }
-    let mean = values(&s.mean, field, 1, dim)?.into_iter().map(f64::from).collect::<Vec<_>>();
-    let var: Vec<f64> = values(&s.var, field, 1, dim)?.into_iter().map(f64::from).collect();
+    let mean = values_f64(&s.mean, field, 1, dim)?;
+    let var = values_f64(&s.var, field, 1, dim)?;
     if var.iter().any(|v| *v < 0.0) {
         return Err(format!("{field}: variances must not be negative"));
     }
@@ -219,5 +223,49 @@ pub fn load_token(file: Option<&std::path::Path>) -> Result<Option<String>, Stri
             Ok(Some(token))
         }
         None => Ok(std::env::var("PTN_TOKEN").ok().filter(|t| !t.is_empty())),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_segment_survives_the_wire_unchanged() {
+        let segment = Segment {
+            weights_version: 3,
+            num_envs: 2,
+            steps: 2,
+            obs_dim: 1,
+            act_dim: 1,
+            obs: vec![0.5, -0.25, 1.0, 2.0],
+            actions: vec![0.1, 0.2, 0.3, 0.4],
+            log_probs: vec![-1.0, -2.0, -3.0, -4.0],
+            rewards: vec![1.0, 0.0, 1.0, 1.0],
+            terminated: vec![false, true, false, false],
+            truncated: vec![false, false, false, true],
+            truncated_obs: vec![(3, vec![9.0])],
+            last_obs: vec![7.0, 8.0],
+            obs_stats: RunningMeanStd { mean: vec![0.123456789012345], var: vec![2.5], count: 4.0 },
+            return_stats: RunningMeanStd { mean: vec![1.0], var: vec![0.5], count: 4.0 },
+            episodes: vec![(0, Episode { env: 1, total_reward: 1.5, length: 7, truncated: false })],
+        };
+        let expect = Expect { task: TaskId::InvertedPendulum, obs_dim: 1, act_dim: 1, steps: 2, max_envs: 8, newest_version: 3 };
+        let back = decode_segment(&encode_segment(&segment, "a", TaskId::InvertedPendulum), &expect).unwrap();
+        assert_eq!(back.obs, segment.obs);
+        assert_eq!((back.terminated, back.truncated), (segment.terminated, segment.truncated));
+        assert_eq!(back.truncated_obs, segment.truncated_obs);
+        assert_eq!(back.obs_stats, segment.obs_stats, "statistics keep full precision");
+        assert_eq!(back.episodes, segment.episodes);
+    }
+
+    #[test]
+    fn tokens_are_checked() {
+        let check = TokenCheck::new(Some("k".into()));
+        let mut ok = tonic::Request::new(());
+        ok.metadata_mut().insert("authorization", "Bearer k".parse().unwrap());
+        assert!(check.check(ok).is_ok());
+        assert_eq!(check.check(tonic::Request::new(())).unwrap_err().code(), tonic::Code::Unauthenticated);
+        assert!(TokenCheck::new(None).check(tonic::Request::new(())).is_ok());
     }
 }
