@@ -38,9 +38,11 @@ pub fn train_distributed(
         .block_on(tokio::net::TcpListener::bind(opts.listen))
         .with_context(|| format!("binding {}", opts.listen))?;
     let local = listener.local_addr()?;
-    // Back-pressure: uploads are refused while this many samples wait to be learned from.
-    let shared = Shared::new(opts.mode, 1 << 16);
+    // Back-pressure: uploads wait while two iterations' worth of samples are queued, so actors
+    // never run far ahead of the learner (their data would only go stale).
+    let shared = Shared::new(opts.mode, usize::MAX);
     let mut trainer = make(Box::new(RemoteSource { shared: shared.clone() }))?;
+    shared.set_max_pending(2 * trainer.cfg.steps_per_iteration);
     let act_dim = trainer.act_dim();
     let service = LearnerService::new(trainer.cfg.clone(), shared.clone(), act_dim, opts.sync_wait_ms);
     let check = TokenCheck::new(opts.token.clone());

@@ -107,12 +107,19 @@ impl Learner for LearnerService {
                     return Err(Status::invalid_argument(reason));
                 }
             };
-            match self.shared.offer(segment) {
-                Offer::Accepted => accepted += 1,
-                Offer::Stale => stale += 1,
-                Offer::Full => {
-                    return Err(Status::resource_exhausted("the learner is behind; send again shortly"));
+            // A full queue holds the upload (and so the actor) until the trainer catches up.
+            let mut offered = segment;
+            loop {
+                match self.shared.offer(offered) {
+                    Offer::Accepted => accepted += 1,
+                    Offer::Stale => stale += 1,
+                    Offer::Full(back) => {
+                        offered = back;
+                        tokio::time::sleep(std::time::Duration::from_millis(2)).await;
+                        continue;
+                    }
                 }
+                break;
             }
         }
         Ok(Response::new(UploadSummary { accepted, dropped_stale: stale }))

@@ -45,8 +45,8 @@ pub struct Shared {
     arrived: Condvar,
     pub weights: watch::Sender<Option<Published>>,
     pub counters: Counters,
-    /// Samples held at most before uploads are refused with RESOURCE_EXHAUSTED (back-pressure).
-    pub max_pending: usize,
+    /// Samples held at most; beyond that uploads wait (back-pressure on the actors' streams).
+    max_pending: std::sync::atomic::AtomicUsize,
 }
 
 /// Whether the queue took a segment.
@@ -54,8 +54,8 @@ pub enum Offer {
     Accepted,
     /// Too old for the learner's mode; counted and dropped.
     Stale,
-    /// The queue is full; the sender should slow down.
-    Full,
+    /// The queue is full: the segment comes back, for the sender to offer again later.
+    Full(Segment),
 }
 
 impl Shared {
@@ -66,7 +66,7 @@ impl Shared {
             arrived: Condvar::new(),
             weights: watch::channel(None).0,
             counters: Counters::default(),
-            max_pending,
+            max_pending: max_pending.into(),
         })
     }
 
@@ -88,14 +88,18 @@ impl Shared {
             self.counters.dropped_stale.fetch_add(1, Ordering::Relaxed);
             return Offer::Stale;
         }
-        if q.samples >= self.max_pending {
-            return Offer::Full;
+        if q.samples >= self.max_pending.load(Ordering::Relaxed) {
+            return Offer::Full(segment);
         }
         q.samples += segment.samples();
         q.segments.push_back(segment);
         self.counters.accepted.fetch_add(1, Ordering::Relaxed);
         self.arrived.notify_all();
         Offer::Accepted
+    }
+
+    pub fn set_max_pending(&self, samples: usize) {
+        self.max_pending.store(samples, Ordering::Relaxed);
     }
 
     pub fn reject(&self) {

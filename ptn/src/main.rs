@@ -1,6 +1,7 @@
 //! `ptn`: the one command of the PTN system: training, random-policy rollouts, step-by-step
 //! traces for cross-checking against Gymnasium, and benchmarks.
 
+mod bench_distributed;
 mod bench_evaluator;
 mod bench_learner;
 mod bench_tasks;
@@ -59,6 +60,8 @@ enum BenchCommand {
     Learner(bench_learner::Args),
     /// Evaluator `Act` latency (p50/p99) and throughput, model-free against tree planning.
     Evaluator(bench_evaluator::Args),
+    /// Segment transfer over gRPC, end-to-end SPS with local actors, peak memory per process.
+    Distributed(bench_distributed::Args),
 }
 
 fn run_actor(args: ptn_actor::Args) -> anyhow::Result<()> {
@@ -102,6 +105,7 @@ fn main() -> ExitCode {
         Command::Bench(BenchCommand::Tasks(args)) => bench_tasks::run(args),
         Command::Bench(BenchCommand::Learner(args)) => bench_learner::run(args),
         Command::Bench(BenchCommand::Evaluator(args)) => bench_evaluator::run(args),
+        Command::Bench(BenchCommand::Distributed(args)) => bench_distributed::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,0 +1,158 @@
+//! The distributed trainer's costs: segment transfer over gRPC (segments/s, MB/s into the real
+//! learner service, checked and queued), and end-to-end SPS of whole training runs with 1 and
+//! 2 local actor processes in both modes beside the single-process trainer, with the peak
+//! resident memory of every process.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use clap::Parser;
+use ptn_learner::Mode;
+use ptn_learner::service::LearnerService;
+use ptn_learner::source::{RemoteSource, Shared};
+use ptn_proto::learner_client::LearnerClient;
+use ptn_proto::learner_server::LearnerServer;
+use ptn_rl::Config;
+use ptn_rl::collector::Collector;
+use ptn_rl::learner::Learner;
+use ptn_rl::trainer::SegmentSource;
+use ptn_tasks::TaskId;
+
+#[derive(Parser)]
+pub struct Args {
+    #[arg(long, default_value = "Hopper-v4", value_parser = crate::parse_task)]
+    env: TaskId,
+    /// Segments sent in the transfer measurement.
+    #[arg(long, default_value_t = 200)]
+    segments: usize,
+    /// Environment steps of each end-to-end run.
+    #[arg(long, default_value_t = 61_440)]
+    steps: u64,
+}
+
+pub fn run(args: Args) -> Result<()> {
+    transfer(&args)?;
+    end_to_end(&args)
+}
+
+/// One real segment of the task (T = 2048 steps of one environment), sent over and over.
+fn transfer(args: &Args) -> Result<()> {
+    let cfg = Config { env: args.env, eval_every: 0, ..Config::default() };
+    let act_dim = ptn_tasks::Assets::locate()?.load(args.env)?.ffi().nu as usize;
+    let learner = Learner::new(&cfg, args.env.obs_dim(), act_dim);
+    let mut collector = Collector::new(&cfg, 0, 0)?;
+    collector.set_weights(0, &learner.weights())?;
+    let segment = collector.collect(cfg.horizon())?;
+    let message = ptn_transport::encode_segment(&segment, "bench", args.env);
+    let bytes = prost::Message::encoded_len(&message);
+
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
+    runtime.block_on(async {
+        let shared = Shared::new(Mode::Async { max_staleness: u64::MAX }, usize::MAX);
+        // Drain the queue as the trainer would, so it never fills.
+        let mut source = RemoteSource { shared: shared.clone() };
+        std::thread::spawn(move || while source.next_batch(0, 2048).is_ok() {});
+        let service = LearnerService::new(cfg.clone(), shared.clone(), act_dim, 0);
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+        let addr = listener.local_addr()?;
+        tokio::spawn(
+            tonic::transport::Server::builder()
+                .add_service(LearnerServer::new(service).max_decoding_message_size(64 << 20))
+                .serve_with_incoming(tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true))),
+        );
+        let channel = tonic::transport::Channel::from_shared(format!("http://{addr}"))?.connect().await?;
+        let mut client = LearnerClient::new(channel).max_encoding_message_size(64 << 20);
+        let warm = vec![message.clone(); 10];
+        client.upload_segments(tokio_stream::iter(warm)).await?;
+        let all = vec![message; args.segments];
+        let started = Instant::now();
+        let summary = client.upload_segments(tokio_stream::iter(all)).await?.into_inner();
+        let seconds = started.elapsed().as_secs_f64();
+        if summary.accepted as usize != args.segments {
+            bail!("only {} of {} segments were accepted", summary.accepted, args.segments);
+        }
+        println!("segment transfer, gRPC on loopback, into the learner service (decoded, checked, queued):");
+        println!(
+            "  {} segments of {} steps ({:.1} kB each): {:.0} segments/s, {:.1} MB/s, {:.0} steps/s",
+            args.segments,
+            segment.samples(),
+            bytes as f64 / 1e3,
+            args.segments as f64 / seconds,
+            (args.segments * bytes) as f64 / seconds / 1e6,
+            (args.segments * segment.samples()) as f64 / seconds
+        );
+        Ok::<_, anyhow::Error>(())
+    })?;
+    runtime.shutdown_timeout(Duration::from_millis(200));
+    Ok(())
+}
+
+/// Peak resident memory (VmHWM, MB) of a process, if it still exists.
+fn peak_rss_mb(pid: u32) -> Option<f64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+fn children(pid: u32) -> Vec<u32> {
+    std::fs::read_to_string(format!("/proc/{pid}/task/{pid}/children"))
+        .map(|s| s.split_whitespace().filter_map(|p| p.parse().ok()).collect())
+        .unwrap_or_default()
+}
+
+fn end_to_end(args: &Args) -> Result<()> {
+    let scratch = tempfile::tempdir()?;
+    let exe = std::env::current_exe()?;
+    println!(
+        "end to end, PTN d=2 on {}, {} steps, n = 2048, K = 10, M = 64, num_envs = 2, this machine:",
+        args.env, args.steps
+    );
+    println!("{:<28} {:>10} {:>8} {:>16} {:>18}", "setting", "wall s", "SPS", "learner peak MB", "actor peak MB (max)");
+    let runs: [(&str, Vec<&str>); 5] = [
+        ("one process", vec![]),
+        ("1 actor, sync", vec!["--actors", "1"]),
+        ("2 actors, sync", vec!["--actors", "2"]),
+        ("1 actor, async", vec!["--actors", "1", "--mode", "async"]),
+        ("2 actors, async", vec!["--actors", "2", "--mode", "async"]),
+    ];
+    for (i, (name, extra)) in runs.iter().enumerate() {
+        let dir: PathBuf = scratch.path().join(format!("run{i}"));
+        let mut child = Command::new(&exe)
+            .args(["train", "--env", args.env.name(), "--algo", "ptn", "--steps", &args.steps.to_string()])
+            .args(["--set", "num_envs=2", "--set", "eval_every=0", "--run-dir"])
+            .arg(&dir)
+            .args(extra)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .context("starting ptn train")?;
+        let started = Instant::now();
+        let mut peaks: HashMap<u32, f64> = HashMap::new();
+        let status = loop {
+            for pid in std::iter::once(child.id()).chain(children(child.id())) {
+                if let Some(mb) = peak_rss_mb(pid) {
+                    let peak = peaks.entry(pid).or_insert(0.0);
+                    *peak = peak.max(mb);
+                }
+            }
+            if let Some(status) = child.try_wait()? {
+                break status;
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        };
+        let seconds = started.elapsed().as_secs_f64();
+        if !status.success() {
+            bail!("the '{name}' run failed");
+        }
+        let learner = peaks.get(&child.id()).copied().unwrap_or(f64::NAN);
+        let actor = peaks.iter().filter(|(p, _)| **p != child.id()).map(|(_, m)| *m).fold(f64::NAN, f64::max);
+        let actor = if actor.is_nan() { "-".to_owned() } else { format!("{actor:.0}") };
+        println!("{:<28} {:>10.1} {:>8.0} {:>16.0} {:>18}", name, seconds, args.steps as f64 / seconds, learner, actor);
+    }
+    println!("wall time includes start-up; peak memory is VmHWM, sampled every 100 ms");
+    Ok(())
+}
