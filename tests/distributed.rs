@@ -53,8 +53,12 @@ fn learner(args: &[&str], env: &[(&str, &str)]) -> (Proc, String) {
 }
 
 fn actor(url: &str, envs: u32, env: &[(&str, &str)]) -> Proc {
+    actor_on(url, envs, env, "grpc")
+}
+
+fn actor_on(url: &str, envs: u32, env: &[(&str, &str)], transport: &str) -> Proc {
     let mut command = ptn();
-    command.args(["actor", "--learner", url, "--num-envs", &envs.to_string()]);
+    command.args(["actor", "--learner", url, "--num-envs", &envs.to_string(), "--transport", transport]);
     for (k, v) in env {
         command.env(k, v);
     }
@@ -105,13 +109,27 @@ fn rows(dir: &Path, file: &str) -> Vec<String> {
 }
 
 #[test]
-fn one_actor_in_sync_mode_reproduces_the_single_process_trainer() {
+fn one_actor_in_sync_mode_reproduces_the_single_process_trainer_over_shm() {
+    reproduces_the_single_process_trainer("shm");
+}
+
+#[test]
+fn one_actor_in_sync_mode_reproduces_the_single_process_trainer_over_grpc() {
+    reproduces_the_single_process_trainer("grpc");
+}
+
+fn reproduces_the_single_process_trainer(transport: &str) {
     let dir = tempfile::tempdir().unwrap();
     let (single, distributed) = (dir.path().join("single"), dir.path().join("distributed"));
     let common = ["--env", "InvertedPendulum-v4", "--algo", "ptn", "--seed", "3", "--steps", "10240", "--set", "eval_every=0"];
     let out = ptn().args(["train", "--run-dir"]).arg(&single).args(common).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let out = ptn().args(["train", "--actors", "1", "--run-dir"]).arg(&distributed).args(common).output().unwrap();
+    let out = ptn()
+        .args(["train", "--actors", "1", "--transport", transport, "--run-dir"])
+        .arg(&distributed)
+        .args(common)
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
 
     // Same counters, same episodes (steps, lengths), returns within float tolerance.
@@ -132,6 +150,17 @@ fn one_actor_in_sync_mode_reproduces_the_single_process_trainer() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn actors_train_over_grpc_survive_a_kill_and_rejoin() {
+    survive_a_kill_and_rejoin("grpc").await;
+}
+
+/// Over shared memory the killed actor's iceoryx2 node is left behind; the restarted actor's
+/// new node cleans it up and joins the same services.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn actors_train_over_shm_survive_a_kill_and_rejoin() {
+    survive_a_kill_and_rejoin("shm").await;
+}
+
+async fn survive_a_kill_and_rejoin(transport: &str) {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let (mut learner, url) = learner(
@@ -139,10 +168,12 @@ async fn actors_train_over_grpc_survive_a_kill_and_rejoin() {
         &[],
     );
     let mut client = client(&url).await;
-    let first = actor(&url, 1, &[]);
-    let _second = actor(&url, 1, &[]);
-    let s = wait_for(&mut client, 60, "three versions from two actors", |s| s.weights_version >= 3 && s.actors_connected == 2).await;
-    assert!(s.segments_accepted >= 6, "two segments per version: {s:?}");
+    let first = actor_on(&url, 1, &[], transport);
+    let _second = actor_on(&url, 1, &[], transport);
+    let s = wait_for(&mut client, 60, "three versions from two actors", |s| s.weights_version >= 3 && s.segments_accepted >= 6).await;
+    if transport == "grpc" {
+        assert_eq!(s.actors_connected, 2, "{s:?}");
+    }
 
     // SIGKILL one actor: the learner goes on with the other.
     let mut killed = first;
@@ -152,8 +183,12 @@ async fn actors_train_over_grpc_survive_a_kill_and_rejoin() {
     wait_for(&mut client, 60, "progress with one actor left", |s| s.weights_version >= before + 2).await;
 
     // A restarted actor joins again.
-    let _restarted = actor(&url, 1, &[]);
-    wait_for(&mut client, 60, "the restarted actor connected", |s| s.actors_connected == 2).await;
+    let _restarted = actor_on(&url, 1, &[], transport);
+    let before = status(&mut client).await.weights_version;
+    wait_for(&mut client, 60, "progress with the restarted actor", |s| {
+        s.weights_version >= before + 2 && (transport == "shm" || s.actors_connected == 2)
+    })
+    .await;
 
     assert!(wait_exit(&mut learner, 120).success(), "the learner finishes its run");
     let progress = rows(&run, "progress.csv");

@@ -36,6 +36,9 @@ pub struct Args {
     /// Largest message accepted from the learner, in MiB.
     #[arg(long, default_value_t = 64)]
     pub max_message_mib: usize,
+    /// Data plane: grpc (any host) or shm (iceoryx2 shared memory, on the learner's host).
+    #[arg(long, default_value = "grpc", value_parser = ["grpc", "shm"])]
+    pub transport: String,
 }
 
 type Client = LearnerClient<InterceptedService<Channel, Auth>>;
@@ -76,6 +79,48 @@ pub async fn run(args: Args) -> Result<()> {
     }
 }
 
+/// The version a weights blob carries in its metadata.
+fn weights_version(contents: &ptn_rl::checkpoint::Contents) -> Result<u64> {
+    contents.meta("weights_version")?.parse().context("weights_version is not a number")
+}
+
+/// The shared-memory data plane: weights and segments through iceoryx2, polled with short
+/// sleeps (never a bare spin), on this blocking thread.
+fn shm_session(key: &str, cfg: &Config, steps: usize, sync_wait: Duration, actor_id: &str) -> Result<()> {
+    let ports = ptn_transport::shm::ActorPorts::open(key).map_err(|e| anyhow!(e))?;
+    let mut collector = Collector::new(cfg, cfg.seed, cfg.seed ^ 0xac70_0000)?;
+    let mut current: Option<u64> = None;
+    let adopt = |collector: &mut Collector, current: &mut Option<u64>| -> Result<bool> {
+        let Some(bytes) = ports.latest_weights().map_err(|e| anyhow!(e))? else { return Ok(false) };
+        let contents = checkpoint::from_bytes(&bytes, "published weights")?;
+        let version = weights_version(&contents)?;
+        if *current != Some(version) {
+            collector.set_weights(version, &contents)?;
+            *current = Some(version);
+            return Ok(true);
+        }
+        Ok(false)
+    };
+    loop {
+        adopt(&mut collector, &mut current)?;
+        let Some(version) = current else {
+            std::thread::sleep(Duration::from_millis(1));
+            continue;
+        };
+        let segment = collector.collect(steps)?;
+        let bytes = prost::Message::encode_to_vec(&encode_segment(&segment, actor_id, cfg.env));
+        ports.send_segment(&bytes).map_err(|e| anyhow!(e))?;
+        if !sync_wait.is_zero() {
+            let deadline = std::time::Instant::now() + sync_wait;
+            while current == Some(version) && std::time::Instant::now() < deadline {
+                if !adopt(&mut collector, &mut current)? {
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+            }
+        }
+    }
+}
+
 /// One connection's worth of work.
 async fn session(args: &Args, actor_id: &str, auth: Auth) -> Result<()> {
     let channel = Channel::from_shared(args.learner.clone())?.tcp_nodelay(true).connect().await?;
@@ -91,7 +136,14 @@ async fn session(args: &Args, actor_id: &str, auth: Auth) -> Result<()> {
     let cfg: Config = toml::from_str(&reply.config_toml).context("the learner's configuration")?;
     let steps = reply.segment_steps as usize;
     let sync_wait = Duration::from_millis(reply.sync_wait_ms as u64);
-    tracing::info!(%actor_id, task = %cfg.env, envs = args.num_envs, steps, "registered");
+    tracing::info!(%actor_id, task = %cfg.env, envs = args.num_envs, steps, transport = %args.transport, "registered");
+    if args.transport == "shm" {
+        if reply.shm_key.is_empty() {
+            return Err(anyhow!("the learner serves no shared-memory data plane; use --transport grpc"));
+        }
+        let (key, actor_id) = (reply.shm_key.clone(), actor_id.to_owned());
+        return tokio::task::spawn_blocking(move || shm_session(&key, &cfg, steps, sync_wait, &actor_id)).await?;
+    }
 
     // Weights arrive on their own stream; the latest is kept in a watch channel.
     let (latest_tx, mut latest) = watch::channel(None::<ptn_proto::Weights>);

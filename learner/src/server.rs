@@ -2,6 +2,7 @@
 //! reflection) on a background runtime, and the trainer learning from what actors send.
 
 use std::net::SocketAddr;
+use std::sync::Arc;
 
 use anyhow::{Context, Result};
 use ptn_proto::learner_server::LearnerServer;
@@ -23,6 +24,43 @@ pub struct Options {
     pub sync_wait_ms: u32,
     pub token: Option<String>,
     pub max_message_mib: usize,
+    /// Also serve the same-host shared-memory data plane (iceoryx2).
+    pub shm: bool,
+}
+
+/// Receives segments from the shared-memory data plane on its own thread, checks them like
+/// gRPC uploads and queues them; polls with a short sleep when nothing waits.
+fn spawn_shm_receiver(ports: Arc<ptn_transport::shm::LearnerPorts>, shared: Arc<Shared>, mut expect: ptn_transport::Expect) {
+    std::thread::spawn(move || loop {
+        match ports.receive() {
+            Ok(Some(bytes)) => {
+                expect.newest_version = shared.version();
+                let decoded = <ptn_proto::Segment as prost::Message>::decode(bytes.as_slice())
+                    .map_err(|e| format!("undecodable segment: {e}"))
+                    .and_then(|m| ptn_transport::decode_segment(&m, &expect));
+                match decoded {
+                    Ok(segment) => {
+                        shared.offer_blocking(segment);
+                    }
+                    Err(reason) => {
+                        shared.reject();
+                        tracing::warn!("shared-memory segment rejected: {reason}");
+                    }
+                }
+            }
+            Ok(None) => {
+                // Idle: let actors that joined since get the current weights, then rest briefly.
+                if let Err(err) = ports.update_connections() {
+                    tracing::warn!("shared-memory weights: {err}");
+                }
+                std::thread::sleep(std::time::Duration::from_millis(1));
+            }
+            Err(err) => {
+                tracing::error!("shared-memory receive failed: {err}");
+                std::thread::sleep(std::time::Duration::from_millis(100));
+            }
+        }
+    });
 }
 
 /// Serves actors on `opts.listen` while the trainer that `make` builds around the network
@@ -41,10 +79,20 @@ pub fn train_distributed(
     // Back-pressure: uploads wait while two iterations' worth of samples are queued, so actors
     // never run far ahead of the learner (their data would only go stale).
     let shared = Shared::new(opts.mode, usize::MAX);
-    let mut trainer = make(Box::new(RemoteSource { shared: shared.clone() }))?;
+    let shm_key = format!("{}-{}", std::process::id(), local.port());
+    let shm = if opts.shm {
+        Some(Arc::new(ptn_transport::shm::LearnerPorts::create(&shm_key).map_err(anyhow::Error::msg)?))
+    } else {
+        None
+    };
+    let mut trainer = make(Box::new(RemoteSource { shared: shared.clone(), shm: shm.clone() }))?;
     shared.set_max_pending(2 * trainer.cfg.steps_per_iteration);
     let act_dim = trainer.act_dim();
-    let service = LearnerService::new(trainer.cfg.clone(), shared.clone(), act_dim, opts.sync_wait_ms);
+    let mut service = LearnerService::new(trainer.cfg.clone(), shared.clone(), act_dim, opts.sync_wait_ms);
+    if let Some(ports) = shm {
+        service.shm_key = shm_key.clone();
+        spawn_shm_receiver(ports, shared.clone(), service.expect_template());
+    }
     let check = TokenCheck::new(opts.token.clone());
     let limit = opts.max_message_mib << 20;
     let learner = LearnerServer::new(service).max_decoding_message_size(limit).max_encoding_message_size(limit);

@@ -23,6 +23,8 @@ pub struct LearnerService {
     /// Most environments one actor may run.
     pub max_envs: usize,
     pub sync_wait_ms: u32,
+    /// Key of the shared-memory data plane ("" when not served).
+    pub shm_key: String,
     /// Actors registered so far (each gets the next index) and uploads open now.
     registered: AtomicU64,
     connected: Arc<AtomicU32>,
@@ -31,6 +33,7 @@ pub struct LearnerService {
 impl LearnerService {
     pub fn new(cfg: Config, shared: Arc<Shared>, act_dim: usize, sync_wait_ms: u32) -> Self {
         LearnerService {
+            shm_key: String::new(),
             max_envs: 4096,
             cfg,
             shared,
@@ -38,6 +41,25 @@ impl LearnerService {
             sync_wait_ms,
             registered: AtomicU64::new(0),
             connected: Arc::new(AtomicU32::new(0)),
+        }
+    }
+}
+
+impl LearnerService {
+    /// What arriving segments must match (the newest version is filled in per segment).
+    pub fn expect_template(&self) -> Expect {
+        self.expect()
+    }
+
+    /// What every arriving segment must match now.
+    pub fn expect(&self) -> Expect {
+        Expect {
+            task: self.cfg.env,
+            obs_dim: self.cfg.env.obs_dim(),
+            act_dim: self.act_dim,
+            steps: self.cfg.horizon(),
+            max_envs: self.max_envs,
+            newest_version: self.shared.version(),
         }
     }
 }
@@ -81,6 +103,7 @@ impl Learner for LearnerService {
             segment_steps: self.cfg.horizon() as u32,
             weights_version: self.shared.version(),
             sync_wait_ms: if self.shared.mode == Mode::Sync { self.sync_wait_ms } else { 0 },
+            shm_key: self.shm_key.clone(),
         }))
     }
 
@@ -91,15 +114,7 @@ impl Learner for LearnerService {
         let (mut accepted, mut stale) = (0u64, 0u64);
         while let Some(message) = stream.next().await {
             let message = message?;
-            let expect = Expect {
-                task: self.cfg.env,
-                obs_dim: self.cfg.env.obs_dim(),
-                act_dim: self.act_dim,
-                steps: self.cfg.horizon(),
-                max_envs: self.max_envs,
-                newest_version: self.shared.version(),
-            };
-            let segment = match decode_segment(&message, &expect) {
+            let segment = match decode_segment(&message, &self.expect()) {
                 Ok(segment) => segment,
                 Err(reason) => {
                     self.shared.reject();

@@ -82,6 +82,19 @@ impl Shared {
         self.queue.lock().expect("queue lock").version
     }
 
+    /// Offers `segment`, waiting while the queue is full (back-pressure on the sender).
+    pub fn offer_blocking(&self, mut segment: Segment) -> Offer {
+        loop {
+            match self.offer(segment) {
+                Offer::Full(back) => {
+                    segment = back;
+                    std::thread::sleep(std::time::Duration::from_millis(2));
+                }
+                done => return done,
+            }
+        }
+    }
+
     pub fn offer(&self, segment: Segment) -> Offer {
         let mut q = self.queue.lock().expect("queue lock");
         if !self.acceptable(segment.weights_version, q.version) {
@@ -110,6 +123,8 @@ impl Shared {
 /// The trainer's view of the shared queue.
 pub struct RemoteSource {
     pub shared: Arc<Shared>,
+    /// The shared-memory data plane, when served.
+    pub shm: Option<Arc<ptn_transport::shm::LearnerPorts>>,
 }
 
 impl SegmentSource for RemoteSource {
@@ -146,7 +161,12 @@ impl SegmentSource for RemoteSource {
     }
 
     fn publish(&mut self, version: u64, weights: &Contents) -> Result<()> {
-        let bytes = checkpoint::to_bytes(weights)?;
+        let mut weights = weights.clone();
+        weights.metadata.insert("weights_version".into(), version.to_string());
+        let bytes = checkpoint::to_bytes(&weights)?;
+        if let Some(shm) = &self.shm {
+            shm.publish_weights(&bytes).map_err(anyhow::Error::msg)?;
+        }
         self.shared.queue.lock().expect("queue lock").version = version;
         self.shared.weights.send_replace(Some(Arc::new((version, bytes.into()))));
         Ok(())

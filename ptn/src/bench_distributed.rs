@@ -1,5 +1,5 @@
 //! The distributed trainer's costs: segment transfer over gRPC (segments/s, MB/s into the real
-//! learner service, checked and queued), and end-to-end SPS of whole training runs with 1 and
+//! learner service, checked and queued) and over iceoryx2 shared memory, and end-to-end SPS of whole training runs with 1 and
 //! 2 local actor processes in both modes beside the single-process trainer, with the peak
 //! resident memory of every process.
 
@@ -47,13 +47,22 @@ fn transfer(args: &Args) -> Result<()> {
     collector.set_weights(0, &learner.weights())?;
     let segment = collector.collect(cfg.horizon())?;
     let message = ptn_transport::encode_segment(&segment, "bench", args.env);
+    let message_for_shm = message.clone();
     let bytes = prost::Message::encoded_len(&message);
+    let expect = ptn_transport::Expect {
+        task: args.env,
+        obs_dim: args.env.obs_dim(),
+        act_dim,
+        steps: cfg.horizon(),
+        max_envs: 4096,
+        newest_version: 0,
+    };
 
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
     runtime.block_on(async {
         let shared = Shared::new(Mode::Async { max_staleness: u64::MAX }, usize::MAX);
         // Drain the queue as the trainer would, so it never fills.
-        let mut source = RemoteSource { shared: shared.clone() };
+        let mut source = RemoteSource { shared: shared.clone(), shm: None };
         std::thread::spawn(move || while source.next_batch(0, 2048).is_ok() {});
         let service = LearnerService::new(cfg.clone(), shared.clone(), act_dim, 0);
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
@@ -74,20 +83,62 @@ fn transfer(args: &Args) -> Result<()> {
         if summary.accepted as usize != args.segments {
             bail!("only {} of {} segments were accepted", summary.accepted, args.segments);
         }
-        println!("segment transfer, gRPC on loopback, into the learner service (decoded, checked, queued):");
         println!(
-            "  {} segments of {} steps ({:.1} kB each): {:.0} segments/s, {:.1} MB/s, {:.0} steps/s",
+            "segment transfer, {} segments of {} steps ({:.1} kB each), decoded and checked on arrival:",
             args.segments,
             segment.samples(),
-            bytes as f64 / 1e3,
-            args.segments as f64 / seconds,
-            (args.segments * bytes) as f64 / seconds / 1e6,
-            (args.segments * segment.samples()) as f64 / seconds
+            bytes as f64 / 1e3
         );
-        Ok::<_, anyhow::Error>(())
-    })?;
-    runtime.shutdown_timeout(Duration::from_millis(200));
-    Ok(())
+        report("gRPC on loopback", args.segments, bytes, seconds);
+        Ok::<_, anyhow::Error>(seconds)
+    })
+    .map(|grpc_seconds| {
+        runtime.shutdown_timeout(Duration::from_millis(200));
+        grpc_seconds
+    })
+    .and_then(|grpc_seconds| {
+        // The same bytes through iceoryx2 shared memory, sender and receiver on two threads.
+        let key = format!("bench-{}", std::process::id());
+        let learner_ports = ptn_transport::shm::LearnerPorts::create(&key).map_err(anyhow::Error::msg)?;
+        let encoded = prost::Message::encode_to_vec(&message_for_shm);
+        let expect = expect.clone();
+        let sender = std::thread::spawn({
+            let key = key.clone();
+            let count = args.segments;
+            move || -> Result<()> {
+                let ports = ptn_transport::shm::ActorPorts::open(&key).map_err(anyhow::Error::msg)?;
+                for _ in 0..count {
+                    ports.send_segment(&encoded).map_err(anyhow::Error::msg)?;
+                }
+                Ok(())
+            }
+        });
+        let started = Instant::now();
+        let mut received = 0;
+        while received < args.segments {
+            match learner_ports.receive().map_err(anyhow::Error::msg)? {
+                Some(bytes) => {
+                    let m = <ptn_proto::Segment as prost::Message>::decode(bytes.as_slice())?;
+                    ptn_transport::decode_segment(&m, &expect).map_err(anyhow::Error::msg)?;
+                    received += 1;
+                }
+                None => std::thread::yield_now(),
+            }
+        }
+        let seconds = started.elapsed().as_secs_f64();
+        sender.join().expect("sender thread")?;
+        report("iceoryx2 shared memory", args.segments, bytes, seconds);
+        println!("  shared memory / gRPC: {:.1}× the segments per second", grpc_seconds / seconds);
+        Ok(())
+    })
+}
+
+fn report(name: &str, segments: usize, bytes: usize, seconds: f64) {
+    println!(
+        "  {name:<24} {:>8.0} segments/s {:>9.1} MB/s",
+        segments as f64 / seconds,
+        (segments * bytes) as f64 / seconds / 1e6
+    );
 }
 
 /// Peak resident memory (VmHWM, MB) of a process, if it still exists.
@@ -112,12 +163,13 @@ fn end_to_end(args: &Args) -> Result<()> {
         args.env, args.steps
     );
     println!("{:<28} {:>10} {:>8} {:>16} {:>18}", "setting", "wall s", "SPS", "learner peak MB", "actor peak MB (max)");
-    let runs: [(&str, Vec<&str>); 5] = [
+    let runs: [(&str, Vec<&str>); 6] = [
         ("one process", vec![]),
-        ("1 actor, sync", vec!["--actors", "1"]),
-        ("2 actors, sync", vec!["--actors", "2"]),
-        ("1 actor, async", vec!["--actors", "1", "--mode", "async"]),
-        ("2 actors, async", vec!["--actors", "2", "--mode", "async"]),
+        ("1 actor, sync, shm", vec!["--actors", "1"]),
+        ("2 actors, sync, shm", vec!["--actors", "2"]),
+        ("2 actors, sync, gRPC", vec!["--actors", "2", "--transport", "grpc"]),
+        ("1 actor, async, shm", vec!["--actors", "1", "--mode", "async"]),
+        ("2 actors, async, shm", vec!["--actors", "2", "--mode", "async"]),
     ];
     for (i, (name, extra)) in runs.iter().enumerate() {
         let dir: PathBuf = scratch.path().join(format!("run{i}"));

@@ -64,6 +64,10 @@ pub struct Args {
     /// File holding the shared secret every RPC must carry (else PTN_TOKEN, else none).
     #[arg(long)]
     token_file: Option<PathBuf>,
+    /// Data plane of the local actors: shm (iceoryx2 shared memory, the default) or grpc. The
+    /// learner also serves gRPC for actors on other hosts.
+    #[arg(long, default_value = "shm", value_parser = ["shm", "grpc"])]
+    transport: String,
 }
 
 impl Args {
@@ -129,6 +133,7 @@ fn run_distributed(args: Args) -> Result<()> {
         sync_wait_ms: args.sync_wait_ms,
         token: token.clone(),
         max_message_mib: 64,
+        shm: args.transport == "shm",
     };
     let overrides = args.overrides();
     let cfg_for_new = match &args.resume {
@@ -161,7 +166,7 @@ fn run_distributed(args: Args) -> Result<()> {
             for i in 0..args.actors {
                 let mut command = std::process::Command::new(std::env::current_exe()?);
                 command.args(["actor", "--learner", &format!("http://{addr}"), "--num-envs", &envs_each.to_string()]);
-                command.args(["--actor-id", &format!("local-{i}")]);
+                command.args(["--actor-id", &format!("local-{i}"), "--transport", &args.transport]);
                 if let Some(t) = &token {
                     command.env("PTN_TOKEN", t);
                 }

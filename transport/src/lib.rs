@@ -8,6 +8,8 @@ use ptn_rl::segment::Segment;
 use ptn_tasks::{Episode, TaskId};
 use subtle::ConstantTimeEq;
 
+pub mod shm;
+
 /// What a receiving learner expects of every segment.
 #[derive(Clone, Debug)]
 pub struct Expect {
