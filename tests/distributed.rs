@@ -9,7 +9,9 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use ptn_proto::learner_client::LearnerClient;
-use ptn_proto::{LearnerStatusRequest, LearnerStatusResponse, Matrix, Protocol, RegisterRequest, Segment, Stats};
+use ptn_proto::{
+    LearnerStatusRequest, LearnerStatusResponse, Matrix, Protocol, RegisterRequest, Segment, Stats,
+};
 use tonic::Code;
 use tonic::transport::Channel;
 
@@ -33,16 +35,31 @@ impl Drop for Proc {
 #[allow(clippy::zombie_processes)] // the child is killed and waited for when its Proc drops
 fn learner(args: &[&str], env: &[(&str, &str)]) -> (Proc, String) {
     let mut command = ptn();
-    command.args(["train", "--listen", "127.0.0.1:0", "--env", "InvertedPendulum-v4"]).args(args);
+    command
+        .args([
+            "train",
+            "--listen",
+            "127.0.0.1:0",
+            "--env",
+            "InvertedPendulum-v4",
+        ])
+        .args(args);
     for (k, v) in env {
         command.env(k, v);
     }
-    let mut child = command.stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
+    let mut child = command
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
     let mut reader = BufReader::new(child.stderr.take().unwrap());
     let mut line = String::new();
     loop {
         line.clear();
-        assert!(reader.read_line(&mut line).unwrap() > 0, "learner exited before listening");
+        assert!(
+            reader.read_line(&mut line).unwrap() > 0,
+            "learner exited before listening"
+        );
         if let Some(addr) = line.trim().strip_prefix("learner listening on ") {
             let url = format!("http://{addr}");
             // Keep draining the learner's stderr so it never blocks on a full pipe.
@@ -58,17 +75,35 @@ fn actor(url: &str, envs: u32, env: &[(&str, &str)]) -> Proc {
 
 fn actor_on(url: &str, envs: u32, env: &[(&str, &str)], transport: &str) -> Proc {
     let mut command = ptn();
-    command.args(["actor", "--learner", url, "--num-envs", &envs.to_string(), "--transport", transport]);
+    command.args([
+        "actor",
+        "--learner",
+        url,
+        "--num-envs",
+        &envs.to_string(),
+        "--transport",
+        transport,
+    ]);
     for (k, v) in env {
         command.env(k, v);
     }
-    Proc(command.stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap())
+    Proc(
+        command
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    )
 }
 
 async fn client(url: &str) -> LearnerClient<Channel> {
     let deadline = Instant::now() + Duration::from_secs(10);
     loop {
-        match Channel::from_shared(url.to_owned()).unwrap().connect().await {
+        match Channel::from_shared(url.to_owned())
+            .unwrap()
+            .connect()
+            .await
+        {
             Ok(channel) => return LearnerClient::new(channel),
             Err(err) => assert!(Instant::now() < deadline, "cannot reach {url}: {err}"),
         }
@@ -77,18 +112,30 @@ async fn client(url: &str) -> LearnerClient<Channel> {
 }
 
 async fn status(client: &mut LearnerClient<Channel>) -> LearnerStatusResponse {
-    client.status(LearnerStatusRequest { protocol: V1 }).await.unwrap().into_inner()
+    client
+        .status(LearnerStatusRequest { protocol: V1 })
+        .await
+        .unwrap()
+        .into_inner()
 }
 
 /// Polls the learner until `done` holds, failing after `seconds`.
-async fn wait_for(client: &mut LearnerClient<Channel>, seconds: u64, what: &str, done: impl Fn(&LearnerStatusResponse) -> bool) -> LearnerStatusResponse {
+async fn wait_for(
+    client: &mut LearnerClient<Channel>,
+    seconds: u64,
+    what: &str,
+    done: impl Fn(&LearnerStatusResponse) -> bool,
+) -> LearnerStatusResponse {
     let deadline = Instant::now() + Duration::from_secs(seconds);
     loop {
         let s = status(client).await;
         if done(&s) {
             return s;
         }
-        assert!(Instant::now() < deadline, "timed out waiting for {what}: {s:?}");
+        assert!(
+            Instant::now() < deadline,
+            "timed out waiting for {what}: {s:?}"
+        );
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
 }
@@ -99,13 +146,21 @@ fn wait_exit(proc: &mut Proc, seconds: u64) -> std::process::ExitStatus {
         if let Some(status) = proc.0.try_wait().unwrap() {
             return status;
         }
-        assert!(Instant::now() < deadline, "process did not finish in {seconds} s");
+        assert!(
+            Instant::now() < deadline,
+            "process did not finish in {seconds} s"
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
 }
 
 fn rows(dir: &Path, file: &str) -> Vec<String> {
-    std::fs::read_to_string(dir.join(file)).unwrap().lines().skip(1).map(str::to_owned).collect()
+    std::fs::read_to_string(dir.join(file))
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(str::to_owned)
+        .collect()
 }
 
 #[test]
@@ -121,30 +176,70 @@ fn one_actor_in_sync_mode_reproduces_the_single_process_trainer_over_grpc() {
 fn reproduces_the_single_process_trainer(transport: &str) {
     let dir = tempfile::tempdir().unwrap();
     let (single, distributed) = (dir.path().join("single"), dir.path().join("distributed"));
-    let common = ["--env", "InvertedPendulum-v4", "--algo", "ptn", "--seed", "3", "--steps", "10240", "--set", "eval_every=0"];
-    let out = ptn().args(["train", "--run-dir"]).arg(&single).args(common).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let common = [
+        "--env",
+        "InvertedPendulum-v4",
+        "--algo",
+        "ptn",
+        "--seed",
+        "3",
+        "--steps",
+        "10240",
+        "--set",
+        "eval_every=0",
+    ];
     let out = ptn()
-        .args(["train", "--actors", "1", "--transport", transport, "--run-dir"])
+        .args(["train", "--run-dir"])
+        .arg(&single)
+        .args(common)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = ptn()
+        .args([
+            "train",
+            "--actors",
+            "1",
+            "--transport",
+            transport,
+            "--run-dir",
+        ])
         .arg(&distributed)
         .args(common)
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 
     // Same counters, same episodes (steps, lengths), returns within float tolerance.
     let counters = |dir: &Path| -> Vec<String> {
-        rows(dir, "progress.csv").iter().map(|r| r.split(',').take(2).collect::<Vec<_>>().join(",")).collect()
+        rows(dir, "progress.csv")
+            .iter()
+            .map(|r| r.split(',').take(2).collect::<Vec<_>>().join(","))
+            .collect()
     };
     assert_eq!(counters(&single), counters(&distributed));
-    let (a, b) = (rows(&single, "episodes.csv"), rows(&distributed, "episodes.csv"));
+    let (a, b) = (
+        rows(&single, "episodes.csv"),
+        rows(&distributed, "episodes.csv"),
+    );
     assert_eq!(a.len(), b.len(), "same number of episodes");
     assert!(a.len() > 50);
     for (x, y) in a.iter().zip(&b) {
         let (x, y): (Vec<&str>, Vec<&str>) = (x.split(',').collect(), y.split(',').collect());
         assert_eq!((x[0], x[3]), (y[0], y[3]), "episode step and length");
         let (rx, ry): (f64, f64) = (x[2].parse().unwrap(), y[2].parse().unwrap());
-        assert!((rx - ry).abs() <= 1e-6 * (1.0 + rx.abs()), "returns {rx} and {ry}");
+        assert!(
+            (rx - ry).abs() <= 1e-6 * (1.0 + rx.abs()),
+            "returns {rx} and {ry}"
+        );
     }
 }
 
@@ -164,13 +259,31 @@ async fn survive_a_kill_and_rejoin(transport: &str) {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let (mut learner, url) = learner(
-        &["--algo", "ptn", "--steps", "40960", "--set", "num_envs=2", "--set", "steps_per_iteration=512", "--set", "eval_every=0", "--sync-wait-ms", "300", "--run-dir", run.to_str().unwrap()],
+        &[
+            "--algo",
+            "ptn",
+            "--steps",
+            "40960",
+            "--set",
+            "num_envs=2",
+            "--set",
+            "steps_per_iteration=512",
+            "--set",
+            "eval_every=0",
+            "--sync-wait-ms",
+            "300",
+            "--run-dir",
+            run.to_str().unwrap(),
+        ],
         &[],
     );
     let mut client = client(&url).await;
     let first = actor_on(&url, 1, &[], transport);
     let _second = actor_on(&url, 1, &[], transport);
-    let s = wait_for(&mut client, 60, "three versions from two actors", |s| s.weights_version >= 3 && s.segments_accepted >= 6).await;
+    let s = wait_for(&mut client, 60, "three versions from two actors", |s| {
+        s.weights_version >= 3 && s.segments_accepted >= 6
+    })
+    .await;
     if transport == "grpc" {
         assert_eq!(s.actors_connected, 2, "{s:?}");
     }
@@ -180,7 +293,10 @@ async fn survive_a_kill_and_rejoin(transport: &str) {
     killed.0.kill().unwrap();
     killed.0.wait().unwrap();
     let before = status(&mut client).await.weights_version;
-    wait_for(&mut client, 60, "progress with one actor left", |s| s.weights_version >= before + 2).await;
+    wait_for(&mut client, 60, "progress with one actor left", |s| {
+        s.weights_version >= before + 2
+    })
+    .await;
 
     // A restarted actor joins again.
     let _restarted = actor_on(&url, 1, &[], transport);
@@ -190,7 +306,10 @@ async fn survive_a_kill_and_rejoin(transport: &str) {
     })
     .await;
 
-    assert!(wait_exit(&mut learner, 120).success(), "the learner finishes its run");
+    assert!(
+        wait_exit(&mut learner, 120).success(),
+        "the learner finishes its run"
+    );
     let progress = rows(&run, "progress.csv");
     assert_eq!(progress.len(), 80, "every iteration logged once");
 }
@@ -199,8 +318,22 @@ async fn survive_a_kill_and_rejoin(transport: &str) {
 async fn killed_learner_resumes_and_actors_reconnect() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let args = ["--algo", "ptn", "--steps", "30720", "--set", "steps_per_iteration=512", "--set", "checkpoint_every=1", "--set", "eval_every=0"];
-    let (mut learner_proc, url) = learner(&[&args[..], &["--run-dir", run.to_str().unwrap()]].concat(), &[]);
+    let args = [
+        "--algo",
+        "ptn",
+        "--steps",
+        "30720",
+        "--set",
+        "steps_per_iteration=512",
+        "--set",
+        "checkpoint_every=1",
+        "--set",
+        "eval_every=0",
+    ];
+    let (mut learner_proc, url) = learner(
+        &[&args[..], &["--run-dir", run.to_str().unwrap()]].concat(),
+        &[],
+    );
     let port = url.rsplit(':').next().unwrap().to_owned();
     let _actor = actor(&url, 1, &[]);
     let mut c = client(&url).await;
@@ -210,16 +343,44 @@ async fn killed_learner_resumes_and_actors_reconnect() {
 
     // The same address again, resuming from the last checkpoint; the actor reconnects.
     let mut resumed = ptn();
-    resumed.args(["train", "--listen", &format!("127.0.0.1:{port}"), "--resume", run.to_str().unwrap()]);
-    let mut resumed = Proc(resumed.stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap());
-    assert!(wait_exit(&mut resumed, 120).success(), "the resumed learner finishes the run with the reconnected actor");
-    let iterations: Vec<u64> = rows(&run, "progress.csv").iter().map(|r| r.split(',').next().unwrap().parse().unwrap()).collect();
-    assert_eq!(iterations, (1..=60).collect::<Vec<_>>(), "one row per iteration, none repeated");
+    resumed.args([
+        "train",
+        "--listen",
+        &format!("127.0.0.1:{port}"),
+        "--resume",
+        run.to_str().unwrap(),
+    ]);
+    let mut resumed = Proc(
+        resumed
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    assert!(
+        wait_exit(&mut resumed, 120).success(),
+        "the resumed learner finishes the run with the reconnected actor"
+    );
+    let iterations: Vec<u64> = rows(&run, "progress.csv")
+        .iter()
+        .map(|r| r.split(',').next().unwrap().parse().unwrap())
+        .collect();
+    assert_eq!(
+        iterations,
+        (1..=60).collect::<Vec<_>>(),
+        "one row per iteration, none repeated"
+    );
 }
 
 /// A well-formed one-step segment of one InvertedPendulum environment.
 fn segment(version: u64) -> Segment {
-    let stats = |dim: usize| Some(Stats { count: 1.0, mean: Some(Matrix::from_f64(1, dim, &vec![0.0; dim])), var: Some(Matrix::from_f64(1, dim, &vec![1.0; dim])) });
+    let stats = |dim: usize| {
+        Some(Stats {
+            count: 1.0,
+            mean: Some(Matrix::from_f64(1, dim, &vec![0.0; dim])),
+            var: Some(Matrix::from_f64(1, dim, &vec![1.0; dim])),
+        })
+    };
     Segment {
         protocol: V1,
         actor_id: "test".into(),
@@ -245,7 +406,15 @@ fn segment(version: u64) -> Segment {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_segments_are_refused_counted_and_change_nothing() {
     let dir = tempfile::tempdir().unwrap();
-    let (_learner, url) = learner(&["--steps", "20480", "--run-dir", dir.path().join("run").to_str().unwrap()], &[]);
+    let (_learner, url) = learner(
+        &[
+            "--steps",
+            "20480",
+            "--run-dir",
+            dir.path().join("run").to_str().unwrap(),
+        ],
+        &[],
+    );
     let mut c = client(&url).await;
     let mut cases: Vec<(Segment, &str)> = Vec::new();
     let mut s = segment(0);
@@ -261,7 +430,10 @@ async fn bad_segments_are_refused_counted_and_change_nothing() {
     cases.push((s, "rewards: value at row 7, column 0 is NaN"));
     let mut s = segment(0);
     s.steps = 100;
-    cases.push((s, "steps: this learner takes segments of 2048 steps, got 100"));
+    cases.push((
+        s,
+        "steps: this learner takes segments of 2048 steps, got 100",
+    ));
     let mut s = segment(0);
     s.terminated = vec![0u8; 10].into();
     cases.push((s, "terminated: expected 2048 bytes"));
@@ -286,29 +458,65 @@ async fn bad_segments_are_refused_counted_and_change_nothing() {
         let result = c.upload_segments(tokio_stream::iter(vec![bad])).await;
         let status = result.expect_err("a bad segment is refused");
         assert_eq!(status.code(), Code::InvalidArgument, "{}", status.message());
-        assert!(status.message().contains(needle), "expected '{needle}' in: {}", status.message());
+        assert!(
+            status.message().contains(needle),
+            "expected '{needle}' in: {}",
+            status.message()
+        );
     }
     let s = status(&mut c).await;
-    assert_eq!((s.segments_rejected, s.segments_accepted, s.weights_version), (expected_rejections, 0, 0));
+    assert_eq!(
+        (s.segments_rejected, s.segments_accepted, s.weights_version),
+        (expected_rejections, 0, 0)
+    );
 
     // A good segment still goes in, and learning proceeds from it.
-    let summary = c.upload_segments(tokio_stream::iter(vec![segment(0)])).await.unwrap().into_inner();
+    let summary = c
+        .upload_segments(tokio_stream::iter(vec![segment(0)]))
+        .await
+        .unwrap()
+        .into_inner();
     assert_eq!(summary.accepted, 1);
-    wait_for(&mut c, 30, "an update from the good segment", |s| s.weights_version == 1).await;
+    wait_for(&mut c, 30, "an update from the good segment", |s| {
+        s.weights_version == 1
+    })
+    .await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_shared_token_is_required_on_every_call() {
     let dir = tempfile::tempdir().unwrap();
-    let (_learner, url) = learner(&["--steps", "20480", "--run-dir", dir.path().join("run").to_str().unwrap()], &[("PTN_TOKEN", "s3cret")]);
+    let (_learner, url) = learner(
+        &[
+            "--steps",
+            "20480",
+            "--run-dir",
+            dir.path().join("run").to_str().unwrap(),
+        ],
+        &[("PTN_TOKEN", "s3cret")],
+    );
     let mut c = client(&url).await;
-    let status = c.status(LearnerStatusRequest { protocol: V1 }).await.expect_err("no token");
+    let status = c
+        .status(LearnerStatusRequest { protocol: V1 })
+        .await
+        .expect_err("no token");
     assert_eq!(status.code(), Code::Unauthenticated);
-    let mut request = tonic::Request::new(RegisterRequest { protocol: V1, actor_id: "x".into(), num_envs: 1 });
-    request.metadata_mut().insert("authorization", "Bearer wrong".parse().unwrap());
-    assert_eq!(c.register(request).await.expect_err("wrong token").code(), Code::Unauthenticated);
+    let mut request = tonic::Request::new(RegisterRequest {
+        protocol: V1,
+        actor_id: "x".into(),
+        num_envs: 1,
+    });
+    request
+        .metadata_mut()
+        .insert("authorization", "Bearer wrong".parse().unwrap());
+    assert_eq!(
+        c.register(request).await.expect_err("wrong token").code(),
+        Code::Unauthenticated
+    );
     let mut request = tonic::Request::new(LearnerStatusRequest { protocol: V1 });
-    request.metadata_mut().insert("authorization", "Bearer s3cret".parse().unwrap());
+    request
+        .metadata_mut()
+        .insert("authorization", "Bearer s3cret".parse().unwrap());
     c.status(request).await.expect("the right token passes");
 
     // An actor with the wrong token gives up with a clear error; with the right one it trains.
@@ -316,19 +524,31 @@ async fn the_shared_token_is_required_on_every_call() {
     assert!(!wait_exit(&mut wrong, 30).success());
     let _right = actor(&url, 1, &[("PTN_TOKEN", "s3cret")]);
     let mut authed = LearnerClient::with_interceptor(
-        Channel::from_shared(url.clone()).unwrap().connect().await.unwrap(),
+        Channel::from_shared(url.clone())
+            .unwrap()
+            .connect()
+            .await
+            .unwrap(),
         |mut r: tonic::Request<()>| {
-            r.metadata_mut().insert("authorization", "Bearer s3cret".parse().unwrap());
+            r.metadata_mut()
+                .insert("authorization", "Bearer s3cret".parse().unwrap());
             Ok(r)
         },
     );
     let deadline = Instant::now() + Duration::from_secs(60);
     loop {
-        let s = authed.status(LearnerStatusRequest { protocol: V1 }).await.unwrap().into_inner();
+        let s = authed
+            .status(LearnerStatusRequest { protocol: V1 })
+            .await
+            .unwrap()
+            .into_inner();
         if s.weights_version >= 2 {
             break;
         }
-        assert!(Instant::now() < deadline, "no training with the right token: {s:?}");
+        assert!(
+            Instant::now() < deadline,
+            "no training with the right token: {s:?}"
+        );
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
 }

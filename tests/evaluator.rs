@@ -20,12 +20,30 @@ fn ptn() -> Command {
 
 fn train(dir: &Path, algo: &str) {
     let output = ptn()
-        .args(["train", "--env", "InvertedPendulum-v4", "--algo", algo, "--steps", "4096", "--run-dir"])
+        .args([
+            "train",
+            "--env",
+            "InvertedPendulum-v4",
+            "--algo",
+            algo,
+            "--steps",
+            "4096",
+            "--run-dir",
+        ])
         .arg(dir)
-        .args(["--set", "steps_per_iteration=1024", "--set", "checkpoint_every=1"])
+        .args([
+            "--set",
+            "steps_per_iteration=1024",
+            "--set",
+            "checkpoint_every=1",
+        ])
         .output()
         .unwrap();
-    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
 }
 
 /// A running `ptn evaluator`, killed on drop.
@@ -44,13 +62,25 @@ impl Server {
             .spawn()
             .unwrap();
         let mut line = String::new();
-        BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
-        let addr = line.trim().strip_prefix("evaluator listening on ").unwrap_or_else(|| panic!("unexpected: {line}"));
-        Server { addr: format!("http://{addr}"), child }
+        BufReader::new(child.stdout.take().unwrap())
+            .read_line(&mut line)
+            .unwrap();
+        let addr = line
+            .trim()
+            .strip_prefix("evaluator listening on ")
+            .unwrap_or_else(|| panic!("unexpected: {line}"));
+        Server {
+            addr: format!("http://{addr}"),
+            child,
+        }
     }
 
     async fn channel(&self) -> Channel {
-        Channel::from_shared(self.addr.clone()).unwrap().connect().await.unwrap()
+        Channel::from_shared(self.addr.clone())
+            .unwrap()
+            .connect()
+            .await
+            .unwrap()
     }
 
     async fn client(&self) -> EvaluatorClient<Channel> {
@@ -66,24 +96,43 @@ impl Drop for Server {
 }
 
 fn mean() -> Option<ptn_proto::Policy> {
-    Some(ptn_proto::Policy { kind: Some(policy::Kind::Mean(Default::default())) })
+    Some(ptn_proto::Policy {
+        kind: Some(policy::Kind::Mean(Default::default())),
+    })
 }
 
 fn tree(depth: u32, branches: u32, lambda: f64) -> Option<ptn_proto::Policy> {
     Some(ptn_proto::Policy {
-        kind: Some(policy::Kind::Tree(TreeParams { depth, branches, lambda, delta: 0.0, backup: ptn_proto::Backup::PiQ as i32 })),
+        kind: Some(policy::Kind::Tree(TreeParams {
+            depth,
+            branches,
+            lambda,
+            delta: 0.0,
+            backup: ptn_proto::Backup::PiQ as i32,
+        })),
     })
 }
 
 fn act(rows: usize, cols: usize, policy: Option<ptn_proto::Policy>) -> ActRequest {
-    let obs: Vec<f64> = (0..rows * cols).map(|i| (i as f64 * 0.01).sin() * 0.05).collect();
-    ActRequest { protocol: V1, observations: Some(Matrix::from_f64(rows, cols, &obs)), policy, seed: 7 }
+    let obs: Vec<f64> = (0..rows * cols)
+        .map(|i| (i as f64 * 0.01).sin() * 0.05)
+        .collect();
+    ActRequest {
+        protocol: V1,
+        observations: Some(Matrix::from_f64(rows, cols, &obs)),
+        policy,
+        seed: 7,
+    }
 }
 
 fn assert_refused<T: std::fmt::Debug>(result: Result<T, tonic::Status>, code: Code, needle: &str) {
     let status = result.expect_err("the request should be refused");
     assert_eq!(status.code(), code, "{}", status.message());
-    assert!(status.message().contains(needle), "expected '{needle}' in: {}", status.message());
+    assert!(
+        status.message().contains(needle),
+        "expected '{needle}' in: {}",
+        status.message()
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -92,45 +141,95 @@ async fn every_rpc_answers_and_every_bad_request_is_refused() {
     let (ptn_run, ppo_run) = (dir.path().join("ptn"), dir.path().join("ppo"));
     train(&ptn_run, "ptn");
     train(&ppo_run, "ppo");
-    let server = Server::start(&["--weights", ptn_run.to_str().unwrap(), "--max-episodes", "50", "--max-jobs", "1"]);
+    let server = Server::start(&[
+        "--weights",
+        ptn_run.to_str().unwrap(),
+        "--max-episodes",
+        "50",
+        "--max-jobs",
+        "1",
+    ]);
     let mut client = server.client().await;
 
     // Status.
-    let status = client.status(StatusRequest { protocol: V1 }).await.unwrap().into_inner();
-    assert_eq!((status.weights_version, status.task.as_str(), status.algo.as_str()), (4, "InvertedPendulum-v4", "ptn"));
+    let status = client
+        .status(StatusRequest { protocol: V1 })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        (
+            status.weights_version,
+            status.task.as_str(),
+            status.algo.as_str()
+        ),
+        (4, "InvertedPendulum-v4", "ptn")
+    );
     assert!(status.can_plan);
     assert_eq!((status.obs_dim, status.act_dim), (4, 1));
 
     // Health, as orchestrators ask it.
     let mut health = tonic_health::pb::health_client::HealthClient::new(server.channel().await);
     let reply = health
-        .check(tonic_health::pb::HealthCheckRequest { service: "ptn.v1.Evaluator".into() })
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: "ptn.v1.Evaluator".into(),
+        })
         .await
         .unwrap()
         .into_inner();
-    assert_eq!(reply.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
+    assert_eq!(
+        reply.status,
+        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+    );
 
     // Act: the mean policy, then the tree, deterministic for a seed.
     let reply = client.act(act(3, 4, mean())).await.unwrap().into_inner();
     let actions = reply.actions.unwrap();
-    assert_eq!((actions.rows, actions.cols, reply.weights_version), (3, 1, 4));
+    assert_eq!(
+        (actions.rows, actions.cols, reply.weights_version),
+        (3, 1, 4)
+    );
     assert!(reply.root_values.is_none());
-    let reply = client.act(act(3, 4, tree(2, 3, 0.95))).await.unwrap().into_inner();
+    let reply = client
+        .act(act(3, 4, tree(2, 3, 0.95)))
+        .await
+        .unwrap()
+        .into_inner();
     let (root_values, root_actions) = (reply.root_values.unwrap(), reply.root_actions.unwrap());
     assert_eq!((root_values.rows, root_values.cols), (3, 3));
     assert_eq!((root_actions.rows, root_actions.cols), (3, 3));
     let chosen = reply.actions.unwrap().to_f32();
     for (row, action) in chosen.iter().enumerate() {
         let values = &root_values.to_f32()[row * 3..row * 3 + 3];
-        let best = (0..3).max_by(|&a, &b| values[a].total_cmp(&values[b])).unwrap();
-        assert_eq!(*action, root_actions.to_f32()[row * 3 + best], "the chosen action is the best root branch");
+        let best = (0..3)
+            .max_by(|&a, &b| values[a].total_cmp(&values[b]))
+            .unwrap();
+        assert_eq!(
+            *action,
+            root_actions.to_f32()[row * 3 + best],
+            "the chosen action is the best root branch"
+        );
     }
-    let again = client.act(act(3, 4, tree(2, 3, 0.95))).await.unwrap().into_inner();
-    assert_eq!(again.actions.unwrap().to_f32(), chosen, "same seed, same plan");
+    let again = client
+        .act(act(3, 4, tree(2, 3, 0.95)))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        again.actions.unwrap().to_f32(),
+        chosen,
+        "same seed, same plan"
+    );
 
     // Evaluate streams one message per episode, then the summary.
     let mut stream = client
-        .evaluate(EvaluateRequest { protocol: V1, task: "InvertedPendulum-v4".into(), episodes: 3, seed: 1, policy: mean() })
+        .evaluate(EvaluateRequest {
+            protocol: V1,
+            task: "InvertedPendulum-v4".into(),
+            episodes: 3,
+            seed: 1,
+            policy: mean(),
+        })
         .await
         .unwrap()
         .into_inner();
@@ -145,55 +244,143 @@ async fn every_rpc_answers_and_every_bad_request_is_refused() {
     assert_eq!(done.iter().map(|d| d.0).collect::<Vec<_>>(), vec![1, 2, 3]);
     let summary = summary.expect("a summary at the end");
     assert_eq!(summary.returns.len(), 3);
-    assert_eq!(summary.lengths, done.iter().map(|d| d.1).collect::<Vec<_>>());
+    assert_eq!(
+        summary.lengths,
+        done.iter().map(|d| d.1).collect::<Vec<_>>()
+    );
     let mean_return = summary.returns.iter().sum::<f64>() / 3.0;
     assert!((summary.mean_return - mean_return).abs() < 1e-9);
 
     // Refusals: INVALID_ARGUMENT naming the field, and nothing else changes.
     let mut wrong_protocol = act(1, 4, mean());
     wrong_protocol.protocol = 0;
-    assert_refused(client.act(wrong_protocol).await, Code::InvalidArgument, "protocol");
-    assert_refused(client.act(act(2, 5, mean())).await, Code::InvalidArgument, "observations: InvertedPendulum-v4 has 4-wide");
+    assert_refused(
+        client.act(wrong_protocol).await,
+        Code::InvalidArgument,
+        "protocol",
+    );
+    assert_refused(
+        client.act(act(2, 5, mean())).await,
+        Code::InvalidArgument,
+        "observations: InvertedPendulum-v4 has 4-wide",
+    );
     let mut nan = act(2, 4, mean());
-    nan.observations = Some(Matrix::from_f64(2, 4, &[0.0, 0.0, f64::NAN, 0.0, 0.0, 0.0, 0.0, f64::INFINITY]));
-    assert_refused(client.act(nan).await, Code::InvalidArgument, "observations: value at row 0, column 2 is NaN");
+    nan.observations = Some(Matrix::from_f64(
+        2,
+        4,
+        &[0.0, 0.0, f64::NAN, 0.0, 0.0, 0.0, 0.0, f64::INFINITY],
+    ));
+    assert_refused(
+        client.act(nan).await,
+        Code::InvalidArgument,
+        "observations: value at row 0, column 2 is NaN",
+    );
     let mut short = act(2, 4, mean());
     short.observations.as_mut().unwrap().data = vec![0u8; 12].into();
-    assert_refused(client.act(short).await, Code::InvalidArgument, "need 64 bytes, got 12");
-    assert_refused(client.act(act(1, 4, None)).await, Code::InvalidArgument, "policy is missing");
-    assert_refused(client.act(act(1, 4, tree(2, 0, 0.95))).await, Code::InvalidArgument, "policy.tree.branches");
-    assert_refused(client.act(act(1, 4, tree(0, 3, 0.95))).await, Code::InvalidArgument, "policy.tree.depth");
-    assert_refused(client.act(act(1, 4, tree(3, 64, 0.95))).await, Code::InvalidArgument, "262144 leaves exceeds the limit of 4096");
-    assert_refused(client.act(act(1, 4, tree(2, 3, 1.5))).await, Code::InvalidArgument, "policy.tree.lambda");
-    let eval = |task: &str, episodes: u32| EvaluateRequest { protocol: V1, task: task.into(), episodes, seed: 0, policy: mean() };
-    assert_refused(client.evaluate(eval("Pendulum-v1", 3)).await, Code::InvalidArgument, "task: unknown task 'Pendulum-v1'");
-    assert_refused(client.evaluate(eval("Hopper-v4", 3)).await, Code::InvalidArgument, "task: the loaded weights are for InvertedPendulum-v4");
-    assert_refused(client.evaluate(eval("InvertedPendulum-v4", 0)).await, Code::InvalidArgument, "episodes must lie in 1..=50");
-    assert_refused(client.evaluate(eval("InvertedPendulum-v4", 51)).await, Code::InvalidArgument, "episodes must lie in 1..=50");
+    assert_refused(
+        client.act(short).await,
+        Code::InvalidArgument,
+        "need 64 bytes, got 12",
+    );
+    assert_refused(
+        client.act(act(1, 4, None)).await,
+        Code::InvalidArgument,
+        "policy is missing",
+    );
+    assert_refused(
+        client.act(act(1, 4, tree(2, 0, 0.95))).await,
+        Code::InvalidArgument,
+        "policy.tree.branches",
+    );
+    assert_refused(
+        client.act(act(1, 4, tree(0, 3, 0.95))).await,
+        Code::InvalidArgument,
+        "policy.tree.depth",
+    );
+    assert_refused(
+        client.act(act(1, 4, tree(3, 64, 0.95))).await,
+        Code::InvalidArgument,
+        "262144 leaves exceeds the limit of 4096",
+    );
+    assert_refused(
+        client.act(act(1, 4, tree(2, 3, 1.5))).await,
+        Code::InvalidArgument,
+        "policy.tree.lambda",
+    );
+    let eval = |task: &str, episodes: u32| EvaluateRequest {
+        protocol: V1,
+        task: task.into(),
+        episodes,
+        seed: 0,
+        policy: mean(),
+    };
+    assert_refused(
+        client.evaluate(eval("Pendulum-v1", 3)).await,
+        Code::InvalidArgument,
+        "task: unknown task 'Pendulum-v1'",
+    );
+    assert_refused(
+        client.evaluate(eval("Hopper-v4", 3)).await,
+        Code::InvalidArgument,
+        "task: the loaded weights are for InvertedPendulum-v4",
+    );
+    assert_refused(
+        client.evaluate(eval("InvertedPendulum-v4", 0)).await,
+        Code::InvalidArgument,
+        "episodes must lie in 1..=50",
+    );
+    assert_refused(
+        client.evaluate(eval("InvertedPendulum-v4", 51)).await,
+        Code::InvalidArgument,
+        "episodes must lie in 1..=50",
+    );
 
     // A long evaluation holds the one job slot; a second is refused; dropping the first
     // cancels it and frees the slot.
-    let mut long = client.evaluate(eval("InvertedPendulum-v4", 50)).await.unwrap().into_inner();
+    let mut long = client
+        .evaluate(eval("InvertedPendulum-v4", 50))
+        .await
+        .unwrap()
+        .into_inner();
     long.message().await.unwrap();
-    assert_refused(client.evaluate(eval("InvertedPendulum-v4", 3)).await, Code::ResourceExhausted, "evaluations are running");
+    assert_refused(
+        client.evaluate(eval("InvertedPendulum-v4", 3)).await,
+        Code::ResourceExhausted,
+        "evaluations are running",
+    );
     drop(long);
     let deadline = Instant::now() + Duration::from_secs(20);
     loop {
-        let s = client.status(StatusRequest { protocol: V1 }).await.unwrap().into_inner();
+        let s = client
+            .status(StatusRequest { protocol: V1 })
+            .await
+            .unwrap()
+            .into_inner();
         if s.running_evaluations == 0 {
             break;
         }
-        assert!(Instant::now() < deadline, "the dropped evaluation was not cancelled");
+        assert!(
+            Instant::now() < deadline,
+            "the dropped evaluation was not cancelled"
+        );
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
-    let served = client.status(StatusRequest { protocol: V1 }).await.unwrap().into_inner();
+    let served = client
+        .status(StatusRequest { protocol: V1 })
+        .await
+        .unwrap()
+        .into_inner();
     assert!(served.queries_served >= 6, "{}", served.queries_served);
     drop(server);
 
     // A PPO model has no transition model: the tree policy is refused, the mean is fine.
     let ppo = Server::start(&["--weights", ppo_run.to_str().unwrap()]);
     let mut client = ppo.client().await;
-    assert_refused(client.act(act(1, 4, tree(2, 3, 0.95))).await, Code::InvalidArgument, "ppo model has no transition model");
+    assert_refused(
+        client.act(act(1, 4, tree(2, 3, 0.95))).await,
+        Code::InvalidArgument,
+        "ppo model has no transition model",
+    );
     client.act(act(1, 4, mean())).await.unwrap();
 }
 
@@ -201,24 +388,54 @@ async fn every_rpc_answers_and_every_bad_request_is_refused() {
 async fn follows_the_weights_a_run_publishes() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let server = Server::start(&["--weights", run.to_str().unwrap(), "--follow", "--poll-ms", "100"]);
+    let server = Server::start(&[
+        "--weights",
+        run.to_str().unwrap(),
+        "--follow",
+        "--poll-ms",
+        "100",
+    ]);
     let mut client = server.client().await;
-    assert_refused(client.act(act(1, 4, mean())).await, Code::Unavailable, "no weights loaded yet");
+    assert_refused(
+        client.act(act(1, 4, mean())).await,
+        Code::Unavailable,
+        "no weights loaded yet",
+    );
     let mut health = tonic_health::pb::health_client::HealthClient::new(server.channel().await);
-    let reply = health.check(tonic_health::pb::HealthCheckRequest { service: "ptn.v1.Evaluator".into() }).await.unwrap();
-    assert_eq!(reply.into_inner().status, tonic_health::pb::health_check_response::ServingStatus::NotServing as i32);
+    let reply = health
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: "ptn.v1.Evaluator".into(),
+        })
+        .await
+        .unwrap();
+    assert_eq!(
+        reply.into_inner().status,
+        tonic_health::pb::health_check_response::ServingStatus::NotServing as i32
+    );
 
     train(&run, "ptn");
     let deadline = Instant::now() + Duration::from_secs(20);
     loop {
-        let s = client.status(StatusRequest { protocol: V1 }).await.unwrap().into_inner();
+        let s = client
+            .status(StatusRequest { protocol: V1 })
+            .await
+            .unwrap()
+            .into_inner();
         if s.weights_version == 4 {
             break;
         }
-        assert!(Instant::now() < deadline, "the evaluator never picked up the final weights (at {})", s.weights_version);
+        assert!(
+            Instant::now() < deadline,
+            "the evaluator never picked up the final weights (at {})",
+            s.weights_version
+        );
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
-    let reply = client.act(act(2, 4, tree(2, 2, 0.95))).await.unwrap().into_inner();
+    let reply = client
+        .act(act(2, 4, tree(2, 2, 0.95)))
+        .await
+        .unwrap()
+        .into_inner();
     assert_eq!(reply.weights_version, 4);
 }
 
@@ -227,10 +444,20 @@ async fn oversized_messages_are_refused_and_the_server_carries_on() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     train(&run, "ptn");
-    let server = Server::start(&["--weights", run.to_str().unwrap(), "--max-message-mib", "1", "--max-rows", "100000"]);
+    let server = Server::start(&[
+        "--weights",
+        run.to_str().unwrap(),
+        "--max-message-mib",
+        "1",
+        "--max-rows",
+        "100000",
+    ]);
     let mut client = server.client().await;
     let big = act(40_000, 4, mean()); // 1.28 MB of observations
     let status = client.act(big).await.expect_err("over the message limit");
     assert_ne!(status.code(), Code::Ok);
-    client.act(act(1, 4, mean())).await.expect("the server still answers");
+    client
+        .act(act(1, 4, mean()))
+        .await
+        .expect("the server still answers");
 }

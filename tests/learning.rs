@@ -21,11 +21,20 @@ fn train(dir: &Path, args: &[&str]) {
         .args(args)
         .output()
         .expect("ptn runs");
-    assert!(output.status.success(), "ptn train {args:?} failed:\n{}", String::from_utf8_lossy(&output.stderr));
+    assert!(
+        output.status.success(),
+        "ptn train {args:?} failed:\n{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
 }
 
 /// Two numeric columns of every row of a run's CSV log.
-fn columns<A: std::str::FromStr, B: std::str::FromStr>(dir: &Path, file: &str, a: usize, b: usize) -> Vec<(A, B)>
+fn columns<A: std::str::FromStr, B: std::str::FromStr>(
+    dir: &Path,
+    file: &str,
+    a: usize,
+    b: usize,
+) -> Vec<(A, B)>
 where
     A::Err: std::fmt::Debug,
     B::Err: std::fmt::Debug,
@@ -48,20 +57,52 @@ fn episodes(dir: &Path) -> Vec<(u64, f64)> {
 fn learns_inverted_pendulum(algo: &str, seed: u64) {
     let dir = tempfile::tempdir().unwrap();
     let seed = seed.to_string();
-    train(dir.path(), &["--env", "InvertedPendulum-v4", "--algo", algo, "--seed", &seed, "--steps", "250000"]);
+    train(
+        dir.path(),
+        &[
+            "--env",
+            "InvertedPendulum-v4",
+            "--algo",
+            algo,
+            "--seed",
+            &seed,
+            "--steps",
+            "250000",
+        ],
+    );
     let episodes = episodes(dir.path());
-    assert!(episodes.iter().all(|(step, _)| *step <= 250_000), "the run stays within its budget");
+    assert!(
+        episodes.iter().all(|(step, _)| *step <= 250_000),
+        "the run stays within its budget"
+    );
     let last: Vec<f64> = episodes.iter().rev().take(20).map(|(_, r)| *r).collect();
     let mean = last.iter().sum::<f64>() / last.len() as f64;
     eprintln!("{algo} seed {seed}: mean return of the last 20 episodes {mean:.1}");
-    assert!(last.len() == 20 && mean >= 800.0, "{algo} seed {seed}: mean of the last 20 episodes {mean:.1} < 800");
-    for file in ["config.toml", "progress.csv", "evaluations.csv", "curve.png", "checkpoints/latest"] {
+    assert!(
+        last.len() == 20 && mean >= 800.0,
+        "{algo} seed {seed}: mean of the last 20 episodes {mean:.1} < 800"
+    );
+    for file in [
+        "config.toml",
+        "progress.csv",
+        "evaluations.csv",
+        "curve.png",
+        "checkpoints/latest",
+    ] {
         assert!(dir.path().join(file).is_file(), "run folder lacks {file}");
     }
     // Periodic evaluation logs the test policies side by side: the mean, and the tree for PTN.
     let evaluations = std::fs::read_to_string(dir.path().join("evaluations.csv")).unwrap();
-    let policies: std::collections::BTreeSet<&str> = evaluations.lines().skip(1).map(|l| l.split(',').nth(2).unwrap()).collect();
-    let expected: &[&str] = if algo == "ptn" { &["mean", "tree π-Q d=2 b=5"] } else { &["mean"] };
+    let policies: std::collections::BTreeSet<&str> = evaluations
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(2).unwrap())
+        .collect();
+    let expected: &[&str] = if algo == "ptn" {
+        &["mean", "tree π-Q d=2 b=5"]
+    } else {
+        &["mean"]
+    };
     assert_eq!(policies.into_iter().collect::<Vec<_>>(), expected);
 }
 
@@ -91,7 +132,16 @@ fn progress(dir: &Path) -> Vec<(u64, u64)> {
 }
 
 const SMALL: [&str; 10] = [
-    "--env", "Hopper-v4", "--algo", "ptn", "--set", "steps_per_iteration=512", "--set", "checkpoint_every=2", "--set", "torch_threads=1",
+    "--env",
+    "Hopper-v4",
+    "--algo",
+    "ptn",
+    "--set",
+    "steps_per_iteration=512",
+    "--set",
+    "checkpoint_every=2",
+    "--set",
+    "torch_threads=1",
 ];
 
 #[test]
@@ -108,24 +158,45 @@ fn killed_run_resumes_from_its_checkpoint_with_a_continuing_curve() {
         .unwrap();
     // Kill it hard once it has checkpointed and logged past that checkpoint.
     let deadline = Instant::now() + Duration::from_secs(120);
-    let logged_rows = || std::fs::read_to_string(dir.path().join("progress.csv")).map_or(0, |t| t.lines().count().saturating_sub(1));
+    let logged_rows = || {
+        std::fs::read_to_string(dir.path().join("progress.csv"))
+            .map_or(0, |t| t.lines().count().saturating_sub(1))
+    };
     while logged_rows() < 5 {
         assert!(Instant::now() < deadline, "run made no progress");
-        assert!(child.try_wait().unwrap().is_none(), "run ended before it was killed");
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "run ended before it was killed"
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
     child.kill().unwrap();
     child.wait().unwrap();
     let logged = progress(dir.path()).len() as u64;
     let latest = std::fs::read_to_string(dir.path().join("checkpoints/latest")).unwrap();
-    let checkpoint_iteration: u64 = latest.trim().trim_start_matches("checkpoint-").trim_end_matches(".safetensors").parse().unwrap();
-    assert!(checkpoint_iteration >= 2 && checkpoint_iteration <= logged, "checkpoint {checkpoint_iteration}, logged {logged}");
+    let checkpoint_iteration: u64 = latest
+        .trim()
+        .trim_start_matches("checkpoint-")
+        .trim_end_matches(".safetensors")
+        .parse()
+        .unwrap();
+    assert!(
+        checkpoint_iteration >= 2 && checkpoint_iteration <= logged,
+        "checkpoint {checkpoint_iteration}, logged {logged}"
+    );
 
-    let output = ptn().args(["train", "--resume"]).arg(dir.path()).output().unwrap();
+    let output = ptn()
+        .args(["train", "--resume"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(output.status.success(), "resume failed:\n{stderr}");
     assert!(
-        stderr.contains(&format!("at iteration {checkpoint_iteration}, step {}", checkpoint_iteration * 512)),
+        stderr.contains(&format!(
+            "at iteration {checkpoint_iteration}, step {}",
+            checkpoint_iteration * 512
+        )),
         "{stderr}"
     );
 
@@ -135,7 +206,10 @@ fn killed_run_resumes_from_its_checkpoint_with_a_continuing_curve() {
     let expected: Vec<(u64, u64)> = (1..=40).map(|i| (i, i * 512)).collect();
     assert_eq!(rows, expected);
     let steps: Vec<u64> = episodes(dir.path()).iter().map(|(s, _)| *s).collect();
-    assert!(steps.windows(2).all(|w| w[0] <= w[1]), "episode log runs forward");
+    assert!(
+        steps.windows(2).all(|w| w[0] <= w[1]),
+        "episode log runs forward"
+    );
     assert!(*steps.last().unwrap() <= 20480);
 }
 
@@ -144,8 +218,17 @@ fn finished_run_extends_with_more_steps() {
     let dir = tempfile::tempdir().unwrap();
     train(dir.path(), &[&SMALL[..], &["--steps", "2048"]].concat());
     assert_eq!(progress(dir.path()).len(), 4);
-    let output = ptn().args(["train", "--resume"]).arg(dir.path()).args(["--set", "total_steps=4096"]).output().unwrap();
-    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let output = ptn()
+        .args(["train", "--resume"])
+        .arg(dir.path())
+        .args(["--set", "total_steps=4096"])
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
     let expected: Vec<(u64, u64)> = (1..=8).map(|i| (i, i * 512)).collect();
     assert_eq!(progress(dir.path()), expected);
     let config = std::fs::read_to_string(dir.path().join("config.toml")).unwrap();
@@ -156,13 +239,26 @@ fn finished_run_extends_with_more_steps() {
     let checkpoint = dir.path().join("checkpoints").join(latest.trim());
     let script = "import sys; from safetensors.numpy import load_file; d = load_file(sys.argv[1]); \
                   print(d['model.encoder.0.weight'].shape, d['obs_norm.mean'].dtype, len(d))";
-    let output = Command::new(common::python()).args(["-c", script]).arg(&checkpoint).output().unwrap();
-    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let output = Command::new(common::python())
+        .args(["-c", script])
+        .arg(&checkpoint)
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
     let printed = String::from_utf8_lossy(&output.stdout);
     assert!(printed.starts_with("(128, 11) float64"), "{printed}");
 
     // Settings that would change the network cannot change on resume.
-    let output = ptn().args(["train", "--resume"]).arg(dir.path()).args(["--set", "depth=3"]).output().unwrap();
+    let output = ptn()
+        .args(["train", "--resume"])
+        .arg(dir.path())
+        .args(["--set", "depth=3"])
+        .output()
+        .unwrap();
     assert!(!output.status.success());
     assert!(String::from_utf8_lossy(&output.stderr).contains("depth cannot change when resuming"));
 }
@@ -172,11 +268,23 @@ fn train_rejects_bad_settings_before_starting() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let output = ptn()
-        .args(["train", "--env", "InvertedPendulum-v4", "--set", "learning_rate=-1", "--run-dir"])
+        .args([
+            "train",
+            "--env",
+            "InvertedPendulum-v4",
+            "--set",
+            "learning_rate=-1",
+            "--run-dir",
+        ])
         .arg(&run)
         .output()
         .unwrap();
     assert!(!output.status.success());
-    assert!(String::from_utf8_lossy(&output.stderr).contains("learning_rate must be a positive number"));
-    assert!(!run.exists(), "nothing is written for a run that cannot start");
+    assert!(
+        String::from_utf8_lossy(&output.stderr).contains("learning_rate must be a positive number")
+    );
+    assert!(
+        !run.exists(),
+        "nothing is written for a run that cannot start"
+    );
 }

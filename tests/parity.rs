@@ -22,16 +22,25 @@ struct Trace {
 }
 
 fn read_trace(path: &Path) -> Trace {
-    let text = std::fs::read_to_string(path).unwrap_or_else(|err| panic!("{}: {err}", path.display()));
+    let text =
+        std::fs::read_to_string(path).unwrap_or_else(|err| panic!("{}: {err}", path.display()));
     let mut lines = text.lines();
     let header = lines.next().expect("trace has a header").to_owned();
-    let rows = lines.map(|l| l.split(',').map(str::to_owned).collect()).collect();
+    let rows = lines
+        .map(|l| l.split(',').map(str::to_owned).collect())
+        .collect();
     Trace { header, rows }
 }
 
 fn run(command: &mut Command, what: &str) {
-    let output = command.output().unwrap_or_else(|err| panic!("{what}: {err}"));
-    assert!(output.status.success(), "{what} failed:\n{}", String::from_utf8_lossy(&output.stderr));
+    let output = command
+        .output()
+        .unwrap_or_else(|err| panic!("{what}: {err}"));
+    assert!(
+        output.status.success(),
+        "{what} failed:\n{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
 }
 
 fn check_parity(task: TaskId) {
@@ -67,28 +76,52 @@ fn check_parity(task: TaskId) {
     run(
         Command::new(env!("CARGO_BIN_EXE_ptn"))
             .args(["trace", "--env", task.name(), "--init"])
-            .args([&init_path, Path::new("--actions"), &actions_path, Path::new("--out"), &ours]),
+            .args([
+                &init_path,
+                Path::new("--actions"),
+                &actions_path,
+                Path::new("--out"),
+                &ours,
+            ]),
         "ptn trace",
     );
     run(
         Command::new(python)
             .arg(common::repo_root().join("tests/python/gym_trace.py"))
             .args(["--env", task.name(), "--init"])
-            .args([&init_path, Path::new("--actions"), &actions_path, Path::new("--out"), &theirs]),
+            .args([
+                &init_path,
+                Path::new("--actions"),
+                &actions_path,
+                Path::new("--out"),
+                &theirs,
+            ]),
         "gym_trace.py",
     );
 
     let (ours, theirs) = (read_trace(&ours), read_trace(&theirs));
     assert_eq!(ours.header, theirs.header, "{task}: columns differ");
     assert_eq!(ours.rows.len(), STEPS + 1, "{task}: rust trace length");
-    assert_eq!(theirs.rows.len(), STEPS + 1, "{task}: gymnasium trace length");
+    assert_eq!(
+        theirs.rows.len(),
+        STEPS + 1,
+        "{task}: gymnasium trace length"
+    );
     let columns: Vec<&str> = ours.header.split(',').collect();
     let mut terminations = 0;
     for (step, (a, b)) in ours.rows.iter().zip(&theirs.rows).enumerate() {
         assert_eq!(a.len(), columns.len(), "{task}: step {step} width");
-        assert_eq!(b.len(), columns.len(), "{task}: step {step} width (gymnasium)");
+        assert_eq!(
+            b.len(),
+            columns.len(),
+            "{task}: step {step} width (gymnasium)"
+        );
         assert_eq!(a[..1], b[..1], "{task}: step numbering");
-        assert_eq!(a[2..4], b[2..4], "{task}: step {step}: (terminated, truncated) differ");
+        assert_eq!(
+            a[2..4],
+            b[2..4],
+            "{task}: step {step}: (terminated, truncated) differ"
+        );
         terminations += (a[2] == "true") as usize;
         for column in std::iter::once(1).chain(4..columns.len()) {
             let x: f64 = a[column].parse().unwrap();
@@ -101,7 +134,10 @@ fn check_parity(task: TaskId) {
         }
     }
     let last = &ours.rows[STEPS];
-    assert_eq!(last[3], "true", "{task}: the time limit truncates step {STEPS}");
+    assert_eq!(
+        last[3], "true",
+        "{task}: the time limit truncates step {STEPS}"
+    );
     eprintln!("{task}: {STEPS} steps agree ({terminations} of them flagged terminated)");
 }
 

@@ -5,7 +5,10 @@ use std::path::Path;
 use std::process::{Command, Output};
 
 fn ptn(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_ptn")).args(args).output().expect("ptn runs")
+    Command::new(env!("CARGO_BIN_EXE_ptn"))
+        .args(args)
+        .output()
+        .expect("ptn runs")
 }
 
 fn stderr(output: &Output) -> String {
@@ -22,15 +25,34 @@ fn write(dir: &Path, name: &str, text: &str) -> String {
 fn trace_writes_one_row_per_step_plus_the_start() {
     let dir = tempfile::tempdir().unwrap();
     let actions = write(dir.path(), "a.csv", "# torque\n0.5\n-0.5\n0.25\n");
-    let output = ptn(&["trace", "--env", "InvertedPendulum-v4", "--seed", "3", "--actions", &actions]);
+    let output = ptn(&[
+        "trace",
+        "--env",
+        "InvertedPendulum-v4",
+        "--seed",
+        "3",
+        "--actions",
+        &actions,
+    ]);
     assert!(output.status.success(), "{}", stderr(&output));
     let text = String::from_utf8(output.stdout).unwrap();
     let lines: Vec<&str> = text.lines().collect();
-    assert_eq!(lines[0], "step,reward,terminated,truncated,obs_0,obs_1,obs_2,obs_3");
+    assert_eq!(
+        lines[0],
+        "step,reward,terminated,truncated,obs_0,obs_1,obs_2,obs_3"
+    );
     assert_eq!(lines.len(), 5);
     assert!(lines[3].starts_with("2,1,false,false,"), "{}", lines[3]);
     // The same seed gives the same trace.
-    let again = ptn(&["trace", "--env", "InvertedPendulum-v4", "--seed", "3", "--actions", &actions]);
+    let again = ptn(&[
+        "trace",
+        "--env",
+        "InvertedPendulum-v4",
+        "--seed",
+        "3",
+        "--actions",
+        &actions,
+    ]);
     assert_eq!(String::from_utf8(again.stdout).unwrap(), text);
 }
 
@@ -39,25 +61,83 @@ fn trace_rejects_bad_input_naming_the_problem() {
     let dir = tempfile::tempdir().unwrap();
     let good_actions = write(dir.path(), "good.csv", "0.1\n");
     let cases: Vec<(Vec<String>, &str)> = vec![
-        (vec!["--env".into(), "Pendulum-v1".into(), "--actions".into(), good_actions.clone()],
-            "unknown task 'Pendulum-v1'; known tasks: Hopper-v4"),
-        (vec!["--env".into(), "InvertedPendulum-v4".into(), "--actions".into(), "/no/such.csv".into()],
-            "no such file: /no/such.csv"),
-        (vec!["--env".into(), "InvertedPendulum-v4".into(), "--actions".into(),
-              write(dir.path(), "wide.csv", "0.1,0.2\n")],
-            "wide.csv:1: 2 values, the task's actions have 1"),
-        (vec!["--env".into(), "InvertedPendulum-v4".into(), "--actions".into(),
-              write(dir.path(), "nan.csv", "0.1\nnan\n")],
-            "nan.csv:2: column 1: 'nan' is not a finite number"),
-        (vec!["--env".into(), "InvertedPendulum-v4".into(), "--actions".into(), good_actions.clone(),
-              "--init".into(), write(dir.path(), "short.json", r#"{"qpos": [0.0], "qvel": [0.0, 0.0]}"#)],
-            "qpos has 1 values, the model has 2"),
-        (vec!["--env".into(), "InvertedPendulum-v4".into(), "--actions".into(), good_actions.clone(),
-              "--init".into(), write(dir.path(), "broken.json", r#"{"qpos": [0.0, 0.0]"#)],
-            "expected {\"qpos\": [...], \"qvel\": [...]}"),
-        (vec!["--env".into(), "InvertedPendulum-v4".into(), "--actions".into(), good_actions.clone(),
-              "--init".into(), write(dir.path(), "huge.json", r#"{"qpos": [1e999, 0.0], "qvel": [0.0, 0.0]}"#)],
-            "huge.json: expected"),
+        (
+            vec![
+                "--env".into(),
+                "Pendulum-v1".into(),
+                "--actions".into(),
+                good_actions.clone(),
+            ],
+            "unknown task 'Pendulum-v1'; known tasks: Hopper-v4",
+        ),
+        (
+            vec![
+                "--env".into(),
+                "InvertedPendulum-v4".into(),
+                "--actions".into(),
+                "/no/such.csv".into(),
+            ],
+            "no such file: /no/such.csv",
+        ),
+        (
+            vec![
+                "--env".into(),
+                "InvertedPendulum-v4".into(),
+                "--actions".into(),
+                write(dir.path(), "wide.csv", "0.1,0.2\n"),
+            ],
+            "wide.csv:1: 2 values, the task's actions have 1",
+        ),
+        (
+            vec![
+                "--env".into(),
+                "InvertedPendulum-v4".into(),
+                "--actions".into(),
+                write(dir.path(), "nan.csv", "0.1\nnan\n"),
+            ],
+            "nan.csv:2: column 1: 'nan' is not a finite number",
+        ),
+        (
+            vec![
+                "--env".into(),
+                "InvertedPendulum-v4".into(),
+                "--actions".into(),
+                good_actions.clone(),
+                "--init".into(),
+                write(
+                    dir.path(),
+                    "short.json",
+                    r#"{"qpos": [0.0], "qvel": [0.0, 0.0]}"#,
+                ),
+            ],
+            "qpos has 1 values, the model has 2",
+        ),
+        (
+            vec![
+                "--env".into(),
+                "InvertedPendulum-v4".into(),
+                "--actions".into(),
+                good_actions.clone(),
+                "--init".into(),
+                write(dir.path(), "broken.json", r#"{"qpos": [0.0, 0.0]"#),
+            ],
+            "expected {\"qpos\": [...], \"qvel\": [...]}",
+        ),
+        (
+            vec![
+                "--env".into(),
+                "InvertedPendulum-v4".into(),
+                "--actions".into(),
+                good_actions.clone(),
+                "--init".into(),
+                write(
+                    dir.path(),
+                    "huge.json",
+                    r#"{"qpos": [1e999, 0.0], "qvel": [0.0, 0.0]}"#,
+                ),
+            ],
+            "huge.json: expected",
+        ),
     ];
     for (args, expected) in cases {
         let mut full = vec!["trace".to_owned()];
@@ -66,16 +146,34 @@ fn trace_rejects_bad_input_naming_the_problem() {
         let output = ptn(&refs);
         let message = stderr(&output);
         assert!(!output.status.success(), "{refs:?} should fail");
-        assert!(message.contains(expected), "{refs:?}: expected '{expected}' in: {message}");
+        assert!(
+            message.contains(expected),
+            "{refs:?}: expected '{expected}' in: {message}"
+        );
         assert!(!message.contains("panicked"), "{refs:?}: {message}");
     }
 }
 
 #[test]
 fn rollout_prints_returns_and_speed() {
-    let output = ptn(&["rollout", "--env", "InvertedPendulum-v4", "--episodes", "3", "--num-envs", "2"]);
+    let output = ptn(&[
+        "rollout",
+        "--env",
+        "InvertedPendulum-v4",
+        "--episodes",
+        "3",
+        "--num-envs",
+        "2",
+    ]);
     assert!(output.status.success(), "{}", stderr(&output));
     let text = String::from_utf8(output.stdout).unwrap();
-    assert_eq!(text.lines().filter(|l| l.starts_with("episode")).count(), 3, "{text}");
-    assert!(text.contains("3 episodes: mean return") && text.contains("steps/s"), "{text}");
+    assert_eq!(
+        text.lines().filter(|l| l.starts_with("episode")).count(),
+        3,
+        "{text}"
+    );
+    assert!(
+        text.contains("3 episodes: mean return") && text.contains("steps/s"),
+        "{text}"
+    );
 }

@@ -10,9 +10,9 @@ use anyhow::{Context, Result, anyhow};
 use clap::Parser;
 use ptn_proto::learner_client::LearnerClient;
 use ptn_proto::{Protocol, RegisterRequest, WatchWeightsRequest};
+use ptn_rl::Config;
 use ptn_rl::checkpoint;
 use ptn_rl::collector::Collector;
-use ptn_rl::Config;
 use ptn_transport::encode_segment;
 use tokio::sync::watch;
 use tonic::metadata::MetadataValue;
@@ -48,9 +48,14 @@ type Client = LearnerClient<InterceptedService<Channel, Auth>>;
 pub struct Auth(Option<MetadataValue<tonic::metadata::Ascii>>);
 
 impl tonic::service::Interceptor for Auth {
-    fn call(&mut self, mut request: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+    fn call(
+        &mut self,
+        mut request: tonic::Request<()>,
+    ) -> Result<tonic::Request<()>, tonic::Status> {
         if let Some(value) = &self.0 {
-            request.metadata_mut().insert("authorization", value.clone());
+            request
+                .metadata_mut()
+                .insert("authorization", value.clone());
         }
         Ok(request)
     }
@@ -59,8 +64,16 @@ impl tonic::service::Interceptor for Auth {
 /// Runs until the process is stopped: connects, works, and reconnects with back-off.
 pub async fn run(args: Args) -> Result<()> {
     let token = ptn_transport::load_token(args.token_file.as_deref()).map_err(|e| anyhow!(e))?;
-    let auth = Auth(token.map(|t| format!("Bearer {t}").parse()).transpose().context("token is not valid ASCII")?);
-    let actor_id = args.actor_id.clone().unwrap_or_else(|| format!("actor-{}", std::process::id()));
+    let auth = Auth(
+        token
+            .map(|t| format!("Bearer {t}").parse())
+            .transpose()
+            .context("token is not valid ASCII")?,
+    );
+    let actor_id = args
+        .actor_id
+        .clone()
+        .unwrap_or_else(|| format!("actor-{}", std::process::id()));
     let mut backoff = Duration::from_millis(200);
     loop {
         match session(&args, &actor_id, auth.clone()).await {
@@ -69,7 +82,10 @@ pub async fn run(args: Args) -> Result<()> {
                 if let Some(status) = err.downcast_ref::<tonic::Status>()
                     && status.code() == tonic::Code::Unauthenticated
                 {
-                    return Err(anyhow!("the learner refused this actor: {}", status.message()));
+                    return Err(anyhow!(
+                        "the learner refused this actor: {}",
+                        status.message()
+                    ));
                 }
                 tracing::warn!(%actor_id, "learner connection lost ({err:#}); retrying in {backoff:?}");
             }
@@ -81,17 +97,28 @@ pub async fn run(args: Args) -> Result<()> {
 
 /// The version a weights blob carries in its metadata.
 fn weights_version(contents: &ptn_rl::checkpoint::Contents) -> Result<u64> {
-    contents.meta("weights_version")?.parse().context("weights_version is not a number")
+    contents
+        .meta("weights_version")?
+        .parse()
+        .context("weights_version is not a number")
 }
 
 /// The shared-memory data plane: weights and segments through iceoryx2, polled with short
 /// sleeps (never a bare spin), on this blocking thread.
-fn shm_session(key: &str, cfg: &Config, steps: usize, sync_wait: Duration, actor_id: &str) -> Result<()> {
+fn shm_session(
+    key: &str,
+    cfg: &Config,
+    steps: usize,
+    sync_wait: Duration,
+    actor_id: &str,
+) -> Result<()> {
     let ports = ptn_transport::shm::ActorPorts::open(key).map_err(|e| anyhow!(e))?;
     let mut collector = Collector::new(cfg, cfg.seed, cfg.seed ^ 0xac70_0000)?;
     let mut current: Option<u64> = None;
     let adopt = |collector: &mut Collector, current: &mut Option<u64>| -> Result<bool> {
-        let Some(bytes) = ports.latest_weights().map_err(|e| anyhow!(e))? else { return Ok(false) };
+        let Some(bytes) = ports.latest_weights().map_err(|e| anyhow!(e))? else {
+            return Ok(false);
+        };
         let contents = checkpoint::from_bytes(&bytes, "published weights")?;
         let version = weights_version(&contents)?;
         if *current != Some(version) {
@@ -123,14 +150,21 @@ fn shm_session(key: &str, cfg: &Config, steps: usize, sync_wait: Duration, actor
 
 /// One connection's worth of work.
 async fn session(args: &Args, actor_id: &str, auth: Auth) -> Result<()> {
-    let channel = Channel::from_shared(args.learner.clone())?.tcp_nodelay(true).connect().await?;
+    let channel = Channel::from_shared(args.learner.clone())?
+        .tcp_nodelay(true)
+        .connect()
+        .await?;
     let limit = args.max_message_mib << 20;
     let mut client: Client = LearnerClient::with_interceptor(channel, auth)
         .max_decoding_message_size(limit)
         .max_encoding_message_size(limit);
     let protocol = Protocol::V1 as i32;
     let reply = client
-        .register(RegisterRequest { protocol, actor_id: actor_id.to_owned(), num_envs: args.num_envs })
+        .register(RegisterRequest {
+            protocol,
+            actor_id: actor_id.to_owned(),
+            num_envs: args.num_envs,
+        })
         .await?
         .into_inner();
     let cfg: Config = toml::from_str(&reply.config_toml).context("the learner's configuration")?;
@@ -139,15 +173,23 @@ async fn session(args: &Args, actor_id: &str, auth: Auth) -> Result<()> {
     tracing::info!(%actor_id, task = %cfg.env, envs = args.num_envs, steps, transport = %args.transport, "registered");
     if args.transport == "shm" {
         if reply.shm_key.is_empty() {
-            return Err(anyhow!("the learner serves no shared-memory data plane; use --transport grpc"));
+            return Err(anyhow!(
+                "the learner serves no shared-memory data plane; use --transport grpc"
+            ));
         }
         let (key, actor_id) = (reply.shm_key.clone(), actor_id.to_owned());
-        return tokio::task::spawn_blocking(move || shm_session(&key, &cfg, steps, sync_wait, &actor_id)).await?;
+        return tokio::task::spawn_blocking(move || {
+            shm_session(&key, &cfg, steps, sync_wait, &actor_id)
+        })
+        .await?;
     }
 
     // Weights arrive on their own stream; the latest is kept in a watch channel.
     let (latest_tx, mut latest) = watch::channel(None::<ptn_proto::Weights>);
-    let mut weights_stream = client.watch_weights(WatchWeightsRequest { protocol }).await?.into_inner();
+    let mut weights_stream = client
+        .watch_weights(WatchWeightsRequest { protocol })
+        .await?
+        .into_inner();
     let watcher = tokio::spawn(async move {
         while let Ok(Some(w)) = weights_stream.message().await {
             if latest_tx.send(Some(w)).is_err() {
@@ -158,7 +200,9 @@ async fn session(args: &Args, actor_id: &str, auth: Auth) -> Result<()> {
     let (segments_tx, segments_rx) = tokio::sync::mpsc::channel(2);
     let mut upload_client = client.clone();
     let upload = tokio::spawn(async move {
-        upload_client.upload_segments(tokio_stream::wrappers::ReceiverStream::new(segments_rx)).await
+        upload_client
+            .upload_segments(tokio_stream::wrappers::ReceiverStream::new(segments_rx))
+            .await
     });
 
     let seed = cfg.seed;
@@ -182,7 +226,10 @@ async fn session(args: &Args, actor_id: &str, auth: Auth) -> Result<()> {
                 have_weights = true;
             }
             if !have_weights {
-                latest.changed().await.map_err(|_| anyhow!("weights stream ended"))?;
+                latest
+                    .changed()
+                    .await
+                    .map_err(|_| anyhow!("weights stream ended"))?;
                 continue;
             }
             let (back, segment) = tokio::task::spawn_blocking(move || {
@@ -198,7 +245,11 @@ async fn session(args: &Args, actor_id: &str, auth: Auth) -> Result<()> {
             if !sync_wait.is_zero() {
                 // Synchronous mode: the next segment should come from the next version.
                 let _ = tokio::time::timeout(sync_wait, async {
-                    while latest.borrow().as_ref().is_some_and(|w| w.version == current) {
+                    while latest
+                        .borrow()
+                        .as_ref()
+                        .is_some_and(|w| w.version == current)
+                    {
                         if latest.changed().await.is_err() {
                             break;
                         }

@@ -115,8 +115,15 @@ impl Core {
     }
 
     /// Fills in what the weights decide (γ) and checks the policy against the model and limits.
-    fn resolve(&self, agent: &Agent, policy: TestPolicy, rows: usize) -> Result<TestPolicy, CoreError> {
-        let TestPolicy::Tree(mut params) = policy else { return Ok(policy) };
+    fn resolve(
+        &self,
+        agent: &Agent,
+        policy: TestPolicy,
+        rows: usize,
+    ) -> Result<TestPolicy, CoreError> {
+        let TestPolicy::Tree(mut params) = policy else {
+            return Ok(policy);
+        };
         let l = &self.limits;
         if !agent.can_plan() {
             return Err(CoreError::Invalid(format!(
@@ -125,7 +132,10 @@ impl Core {
             )));
         }
         if !(1..=l.max_depth).contains(&params.depth) {
-            return Err(CoreError::Invalid(format!("policy.tree.depth must lie in 1..={}, got {}", l.max_depth, params.depth)));
+            return Err(CoreError::Invalid(format!(
+                "policy.tree.depth must lie in 1..={}, got {}",
+                l.max_depth, params.depth
+            )));
         }
         if !(1..=l.max_branches).contains(&params.branches) {
             return Err(CoreError::Invalid(format!(
@@ -152,7 +162,13 @@ impl Core {
 
     /// Actions for `rows` raw observations (already checked to be finite and `obs_dim` wide
     /// against `expected_dim`, which must match the loaded weights).
-    pub fn act(&self, obs: &[f64], cols: usize, policy: TestPolicy, seed: u64) -> Result<(Acted, u64), CoreError> {
+    pub fn act(
+        &self,
+        obs: &[f64],
+        cols: usize,
+        policy: TestPolicy,
+        seed: u64,
+    ) -> Result<(Acted, u64), CoreError> {
         let agent = self.current()?;
         let agent = &agent.0;
         if cols != agent.obs_dim() {
@@ -164,11 +180,16 @@ impl Core {
         }
         let rows = obs.len() / cols;
         if rows == 0 || rows > self.limits.max_rows {
-            return Err(CoreError::Invalid(format!("observations: rows must lie in 1..={}, got {rows}", self.limits.max_rows)));
+            return Err(CoreError::Invalid(format!(
+                "observations: rows must lie in 1..={}, got {rows}",
+                self.limits.max_rows
+            )));
         }
         let policy = self.resolve(agent, policy, rows)?;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let acted = agent.act(obs, &policy, &mut rng).map_err(|e| CoreError::Internal(format!("{e:#}")))?;
+        let acted = agent
+            .act(obs, &policy, &mut rng)
+            .map_err(|e| CoreError::Internal(format!("{e:#}")))?;
         self.queries.fetch_add(1, Ordering::Relaxed);
         Ok((acted, agent.version))
     }
@@ -182,7 +203,10 @@ impl Core {
     ) -> Result<(Arc<SharedAgent>, TestPolicy, JobSlot), CoreError> {
         let agent = self.current()?;
         if task != agent.0.cfg.env {
-            return Err(CoreError::Invalid(format!("task: the loaded weights are for {}, not {task}", agent.0.cfg.env)));
+            return Err(CoreError::Invalid(format!(
+                "task: the loaded weights are for {}, not {task}",
+                agent.0.cfg.env
+            )));
         }
         if episodes == 0 || episodes > self.limits.max_episodes {
             return Err(CoreError::Invalid(format!(
@@ -223,15 +247,25 @@ pub fn run_evaluation(
     cancel: &AtomicBool,
     progress: impl FnMut(usize, &Episode),
 ) -> Result<Vec<Episode>, CoreError> {
-    agent.evaluate(episodes as usize, seed, policy, cancel, progress).map_err(|e| {
-        if cancel.load(Ordering::Relaxed) { CoreError::Cancelled(format!("{e:#}")) } else { CoreError::Internal(format!("{e:#}")) }
-    })
+    agent
+        .evaluate(episodes as usize, seed, policy, cancel, progress)
+        .map_err(|e| {
+            if cancel.load(Ordering::Relaxed) {
+                CoreError::Cancelled(format!("{e:#}"))
+            } else {
+                CoreError::Internal(format!("{e:#}"))
+            }
+        })
 }
 
 /// The checkpoint a weights source currently points at: a file is itself; a run folder's
 /// is the one its `checkpoints/latest` names.
 fn resolve_source(source: &Path) -> anyhow::Result<(PathBuf, Option<SystemTime>)> {
-    let file = if source.is_dir() { RunDir::open(source)?.latest_checkpoint()? } else { source.to_owned() };
+    let file = if source.is_dir() {
+        RunDir::open(source)?.latest_checkpoint()?
+    } else {
+        source.to_owned()
+    };
     let modified = std::fs::metadata(&file).and_then(|m| m.modified()).ok();
     Ok((file, modified))
 }
@@ -254,7 +288,9 @@ pub async fn follow(core: Arc<Core>, source: PathBuf, every: Duration) {
                 let loaded = tokio::task::spawn_blocking(move || Agent::load(&file)).await;
                 match loaded {
                     Ok(Ok(agent)) => core.install(agent),
-                    Ok(Err(err)) => tracing::warn!(file = %current.0.display(), "cannot load weights: {err:#}"),
+                    Ok(Err(err)) => {
+                        tracing::warn!(file = %current.0.display(), "cannot load weights: {err:#}")
+                    }
                     Err(err) => tracing::warn!("weights loader failed: {err}"),
                 }
                 seen = Some(current);

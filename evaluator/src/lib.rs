@@ -12,8 +12,11 @@ pub use server::{Args, serve, serve_on, shutdown_signal};
 /// one JSON object per line with `PTN_LOG_FORMAT=json`.
 pub fn init_logging() {
     use std::io::IsTerminal;
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
-    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    let filter =
+        tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
     if std::env::var("PTN_LOG_FORMAT").is_ok_and(|f| f == "json") {
         builder.json().init();
     } else {

@@ -46,8 +46,13 @@ pub struct Args {
 }
 
 /// Binds `args.listen`, prints the address, and serves until `shutdown` completes.
-pub async fn serve(args: Args, shutdown: impl std::future::Future<Output = ()> + Send) -> Result<()> {
-    let listener = TcpListener::bind(args.listen).await.with_context(|| format!("binding {}", args.listen))?;
+pub async fn serve(
+    args: Args,
+    shutdown: impl std::future::Future<Output = ()> + Send,
+) -> Result<()> {
+    let listener = TcpListener::bind(args.listen)
+        .await
+        .with_context(|| format!("binding {}", args.listen))?;
     println!("evaluator listening on {}", listener.local_addr()?);
     serve_on(listener, args, shutdown).await
 }
@@ -67,11 +72,17 @@ pub async fn serve_on(
     };
     let core = Arc::new(Core::new(limits));
     let (health, health_service) = tonic_health::server::health_reporter();
-    health.set_not_serving::<EvaluatorServer<EvaluatorService>>().await;
+    health
+        .set_not_serving::<EvaluatorServer<EvaluatorService>>()
+        .await;
 
     if args.follow {
         let (core, source) = (core.clone(), args.weights.clone());
-        tokio::spawn(core::follow(core, source, Duration::from_millis(args.poll_ms)));
+        tokio::spawn(core::follow(
+            core,
+            source,
+            Duration::from_millis(args.poll_ms),
+        ));
     } else {
         let (c, source) = (core.clone(), args.weights.clone());
         tokio::task::spawn_blocking(move || core::load(&c, &source))
@@ -85,7 +96,9 @@ pub async fn serve_on(
             while core.current().is_err() {
                 tokio::time::sleep(Duration::from_millis(100)).await;
             }
-            health.set_serving::<EvaluatorServer<EvaluatorService>>().await;
+            health
+                .set_serving::<EvaluatorServer<EvaluatorService>>()
+                .await;
         });
     }
 
@@ -105,7 +118,10 @@ pub async fn serve_on(
         .add_service(reflection)
         .add_service(evaluator)
         // Small replies must not wait on Nagle's algorithm and delayed ACKs (tens of ms).
-        .serve_with_incoming_shutdown(TcpIncoming::from(listener).with_nodelay(Some(true)), shutdown)
+        .serve_with_incoming_shutdown(
+            TcpIncoming::from(listener).with_nodelay(Some(true)),
+            shutdown,
+        )
         .await?;
     tracing::info!("evaluator stopped");
     Ok(())
@@ -113,7 +129,8 @@ pub async fn serve_on(
 
 /// Completes on SIGINT or SIGTERM.
 pub async fn shutdown_signal() {
-    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).expect("SIGTERM handler");
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+        .expect("SIGTERM handler");
     tokio::select! {
         _ = tokio::signal::ctrl_c() => {}
         _ = term.recv() => {}

@@ -7,8 +7,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use ptn_proto::evaluator_server::Evaluator;
 use ptn_proto::{
-    ActRequest, ActResponse, EvaluateProgress, EvaluateRequest, EvaluateSummary, Matrix, Protocol, StatusRequest,
-    StatusResponse, policy,
+    ActRequest, ActResponse, EvaluateProgress, EvaluateRequest, EvaluateSummary, Matrix,
+    StatusRequest, StatusResponse, check_protocol, policy,
 };
 use ptn_rl::agent::{TestPolicy, mean_std};
 use ptn_rl::planner::{Backup, TreeParams};
@@ -39,17 +39,11 @@ fn to_status(err: CoreError) -> Status {
     }
 }
 
-fn check_protocol(protocol: i32) -> Result<(), Status> {
-    if protocol == Protocol::V1 as i32 {
-        Ok(())
-    } else {
-        Err(Status::invalid_argument(format!("protocol: this server speaks PROTOCOL_V1 (1), the request says {protocol}")))
-    }
-}
-
 /// The wire policy as a test policy (γ is filled in by the core from the weights).
 fn parse_policy(policy: Option<&ptn_proto::Policy>) -> Result<TestPolicy, Status> {
-    let kind = policy.and_then(|p| p.kind.as_ref()).ok_or_else(|| Status::invalid_argument("policy is missing"))?;
+    let kind = policy
+        .and_then(|p| p.kind.as_ref())
+        .ok_or_else(|| Status::invalid_argument("policy is missing"))?;
     Ok(match kind {
         policy::Kind::Mean(_) => TestPolicy::Mean,
         policy::Kind::Sample(_) => TestPolicy::Sample,
@@ -57,13 +51,23 @@ fn parse_policy(policy: Option<&ptn_proto::Policy>) -> Result<TestPolicy, Status
             let backup = match ptn_proto::Backup::try_from(t.backup) {
                 Ok(ptn_proto::Backup::Q) => Backup::Q,
                 Ok(ptn_proto::Backup::PiQ) => Backup::PiQ,
-                _ => return Err(Status::invalid_argument("policy.tree.backup must be BACKUP_Q or BACKUP_PI_Q")),
+                _ => {
+                    return Err(Status::invalid_argument(
+                        "policy.tree.backup must be BACKUP_Q or BACKUP_PI_Q",
+                    ));
+                }
             };
             if !(0.0..=1.0).contains(&t.lambda) {
-                return Err(Status::invalid_argument(format!("policy.tree.lambda must lie in [0, 1], got {}", t.lambda)));
+                return Err(Status::invalid_argument(format!(
+                    "policy.tree.lambda must lie in [0, 1], got {}",
+                    t.lambda
+                )));
             }
             if !(t.delta >= 0.0 && t.delta.is_finite()) {
-                return Err(Status::invalid_argument(format!("policy.tree.delta must be ≥ 0, got {}", t.delta)));
+                return Err(Status::invalid_argument(format!(
+                    "policy.tree.delta must be ≥ 0, got {}",
+                    t.delta
+                )));
             }
             TestPolicy::Tree(TreeParams {
                 depth: t.depth as usize,
@@ -85,59 +89,79 @@ impl Evaluator for EvaluatorService {
         let req = request.into_inner();
         check_protocol(req.protocol)?;
         let policy = parse_policy(req.policy.as_ref())?;
-        let matrix = req.observations.ok_or_else(|| Status::invalid_argument("observations is missing"))?;
+        let matrix = req
+            .observations
+            .ok_or_else(|| Status::invalid_argument("observations is missing"))?;
         let cols = matrix.cols as usize;
         let obs = matrix
             .to_f64_checked("observations", cols, self.core.limits.max_rows)
             .map_err(|e| Status::invalid_argument(e.to_string()))?;
         let core = self.core.clone();
-        let (acted, version) = tokio::task::spawn_blocking(move || core.act(&obs, cols, policy, req.seed))
-            .await
-            .map_err(|e| Status::internal(e.to_string()))?
-            .map_err(to_status)?;
+        let (acted, version) =
+            tokio::task::spawn_blocking(move || core.act(&obs, cols, policy, req.seed))
+                .await
+                .map_err(|e| Status::internal(e.to_string()))?
+                .map_err(to_status)?;
         let rows = matrix.rows as usize;
         let act_dim = acted.actions.len() / rows;
         let branches = acted.root_values.len() / rows;
         Ok(Response::new(ActResponse {
             actions: Some(Matrix::from_f32(rows, act_dim, &acted.actions)),
-            root_actions: (branches > 0).then(|| Matrix::from_f32(rows, branches * act_dim, &acted.root_actions)),
-            root_values: (branches > 0).then(|| Matrix::from_f32(rows, branches, &acted.root_values)),
+            root_actions: (branches > 0)
+                .then(|| Matrix::from_f32(rows, branches * act_dim, &acted.root_actions)),
+            root_values: (branches > 0)
+                .then(|| Matrix::from_f32(rows, branches, &acted.root_values)),
             weights_version: version,
         }))
     }
 
     type EvaluateStream = ProgressStream;
 
-    async fn evaluate(&self, request: Request<EvaluateRequest>) -> Result<Response<Self::EvaluateStream>, Status> {
+    async fn evaluate(
+        &self,
+        request: Request<EvaluateRequest>,
+    ) -> Result<Response<Self::EvaluateStream>, Status> {
         let req = request.into_inner();
         check_protocol(req.protocol)?;
-        let task: TaskId = req.task.parse().map_err(|e| Status::invalid_argument(format!("task: {e}")))?;
+        let task: TaskId = req
+            .task
+            .parse()
+            .map_err(|e| Status::invalid_argument(format!("task: {e}")))?;
         let policy = parse_policy(req.policy.as_ref())?;
         let core = self.core.clone();
         // Take the slot and check everything before answering, so refusals come back as the
         // call's status rather than inside the stream.
-        let (agent, policy, slot) = core.start_evaluation(task, req.episodes, policy).map_err(to_status)?;
+        let (agent, policy, slot) = core
+            .start_evaluation(task, req.episodes, policy)
+            .map_err(to_status)?;
         let (tx, rx) = tokio::sync::mpsc::channel(16);
         let total = req.episodes;
         tokio::task::spawn_blocking(move || {
             let _slot = slot;
             let cancel = AtomicBool::new(false);
-            let result = run_evaluation(&agent.0, total, req.seed, &policy, &cancel, |done, episode| {
-                let message = EvaluateProgress {
-                    episodes_done: done as u32,
-                    episodes_total: total,
-                    episode: Some(ptn_proto::Episode {
-                        total_reward: episode.total_reward,
-                        length: episode.length as u32,
-                        truncated: episode.truncated,
-                    }),
-                    summary: None,
-                };
-                // A closed stream means the client went away: stop the job.
-                if tx.blocking_send(Ok(message)).is_err() {
-                    cancel.store(true, Ordering::Relaxed);
-                }
-            });
+            let result = run_evaluation(
+                &agent.0,
+                total,
+                req.seed,
+                &policy,
+                &cancel,
+                |done, episode| {
+                    let message = EvaluateProgress {
+                        episodes_done: done as u32,
+                        episodes_total: total,
+                        episode: Some(ptn_proto::Episode {
+                            total_reward: episode.total_reward,
+                            length: episode.length as u32,
+                            truncated: episode.truncated,
+                        }),
+                        summary: None,
+                    };
+                    // A closed stream means the client went away: stop the job.
+                    if tx.blocking_send(Ok(message)).is_err() {
+                        cancel.store(true, Ordering::Relaxed);
+                    }
+                },
+            );
             let last = match result {
                 Ok(episodes) => {
                     let returns: Vec<f64> = episodes.iter().map(|e| e.total_reward).collect();
@@ -159,10 +183,15 @@ impl Evaluator for EvaluatorService {
             };
             let _ = tx.blocking_send(last);
         });
-        Ok(Response::new(Box::pin(ReceiverStream::new(rx)) as ProgressStream))
+        Ok(Response::new(
+            Box::pin(ReceiverStream::new(rx)) as ProgressStream
+        ))
     }
 
-    async fn status(&self, request: Request<StatusRequest>) -> Result<Response<StatusResponse>, Status> {
+    async fn status(
+        &self,
+        request: Request<StatusRequest>,
+    ) -> Result<Response<StatusResponse>, Status> {
         check_protocol(request.into_inner().protocol)?;
         let status = self.core.status();
         let mut response = StatusResponse {

@@ -30,34 +30,40 @@ pub struct Options {
 
 /// Receives segments from the shared-memory data plane on its own thread, checks them like
 /// gRPC uploads and queues them; polls with a short sleep when nothing waits.
-fn spawn_shm_receiver(ports: Arc<ptn_transport::shm::LearnerPorts>, shared: Arc<Shared>, mut expect: ptn_transport::Expect) {
-    std::thread::spawn(move || loop {
-        match ports.receive() {
-            Ok(Some(bytes)) => {
-                expect.newest_version = shared.version();
-                let decoded = <ptn_proto::Segment as prost::Message>::decode(bytes.as_slice())
-                    .map_err(|e| format!("undecodable segment: {e}"))
-                    .and_then(|m| ptn_transport::decode_segment(&m, &expect));
-                match decoded {
-                    Ok(segment) => {
-                        shared.offer_blocking(segment);
-                    }
-                    Err(reason) => {
-                        shared.reject();
-                        tracing::warn!("shared-memory segment rejected: {reason}");
+fn spawn_shm_receiver(
+    ports: Arc<ptn_transport::shm::LearnerPorts>,
+    shared: Arc<Shared>,
+    mut expect: ptn_transport::Expect,
+) {
+    std::thread::spawn(move || {
+        loop {
+            match ports.receive() {
+                Ok(Some(bytes)) => {
+                    expect.newest_version = shared.version();
+                    let decoded = <ptn_proto::Segment as prost::Message>::decode(bytes.as_slice())
+                        .map_err(|e| format!("undecodable segment: {e}"))
+                        .and_then(|m| ptn_transport::decode_segment(&m, &expect));
+                    match decoded {
+                        Ok(segment) => {
+                            shared.offer_blocking(segment);
+                        }
+                        Err(reason) => {
+                            shared.reject();
+                            tracing::warn!("shared-memory segment rejected: {reason}");
+                        }
                     }
                 }
-            }
-            Ok(None) => {
-                // Idle: let actors that joined since get the current weights, then rest briefly.
-                if let Err(err) = ports.update_connections() {
-                    tracing::warn!("shared-memory weights: {err}");
+                Ok(None) => {
+                    // Idle: let actors that joined since get the current weights, then rest briefly.
+                    if let Err(err) = ports.update_connections() {
+                        tracing::warn!("shared-memory weights: {err}");
+                    }
+                    std::thread::sleep(std::time::Duration::from_millis(1));
                 }
-                std::thread::sleep(std::time::Duration::from_millis(1));
-            }
-            Err(err) => {
-                tracing::error!("shared-memory receive failed: {err}");
-                std::thread::sleep(std::time::Duration::from_millis(100));
+                Err(err) => {
+                    tracing::error!("shared-memory receive failed: {err}");
+                    std::thread::sleep(std::time::Duration::from_millis(100));
+                }
             }
         }
     });
@@ -71,7 +77,10 @@ pub fn train_distributed(
     listening: impl FnOnce(SocketAddr) -> Result<()>,
     report: impl FnMut(&IterationReport),
 ) -> Result<Trainer> {
-    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()?;
     let listener = runtime
         .block_on(tokio::net::TcpListener::bind(opts.listen))
         .with_context(|| format!("binding {}", opts.listen))?;
@@ -81,22 +90,35 @@ pub fn train_distributed(
     let shared = Shared::new(opts.mode, usize::MAX);
     let shm_key = format!("{}-{}", std::process::id(), local.port());
     let shm = if opts.shm {
-        Some(Arc::new(ptn_transport::shm::LearnerPorts::create(&shm_key).map_err(anyhow::Error::msg)?))
+        Some(Arc::new(
+            ptn_transport::shm::LearnerPorts::create(&shm_key).map_err(anyhow::Error::msg)?,
+        ))
     } else {
         None
     };
-    let mut trainer = make(Box::new(RemoteSource { shared: shared.clone(), shm: shm.clone() }))?;
+    let mut trainer = make(Box::new(RemoteSource {
+        shared: shared.clone(),
+        shm: shm.clone(),
+    }))?;
     shared.set_max_pending(2 * trainer.cfg.steps_per_iteration);
     let act_dim = trainer.act_dim();
-    let mut service = LearnerService::new(trainer.cfg.clone(), shared.clone(), act_dim, opts.sync_wait_ms);
+    let mut service = LearnerService::new(
+        trainer.cfg.clone(),
+        shared.clone(),
+        act_dim,
+        opts.sync_wait_ms,
+    );
     if let Some(ports) = shm {
         service.shm_key = shm_key.clone();
         spawn_shm_receiver(ports, shared.clone(), service.expect_template());
     }
     let check = TokenCheck::new(opts.token.clone());
     let limit = opts.max_message_mib << 20;
-    let learner = LearnerServer::new(service).max_decoding_message_size(limit).max_encoding_message_size(limit);
-    let learner = tonic::service::interceptor::InterceptedService::new(learner, move |r| check.check(r));
+    let learner = LearnerServer::new(service)
+        .max_decoding_message_size(limit)
+        .max_encoding_message_size(limit);
+    let learner =
+        tonic::service::interceptor::InterceptedService::new(learner, move |r| check.check(r));
     let (health, health_service) = tonic_health::server::health_reporter();
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(ptn_proto::FILE_DESCRIPTOR_SET)
@@ -117,7 +139,10 @@ pub fn train_distributed(
     // Actors hold their weights and upload streams open for good, so the server is not
     // drained gracefully: it stops with the runtime, and actors see the connection go.
     if server.is_finished() {
-        runtime.block_on(server).context("learner server task")?.context("learner server")?;
+        runtime
+            .block_on(server)
+            .context("learner server task")?
+            .context("learner server")?;
     }
     runtime.shutdown_timeout(std::time::Duration::from_millis(500));
     trained?;

@@ -6,8 +6,8 @@ use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 
 use ptn_proto::learner_server::Learner;
 use ptn_proto::{
-    LearnerStatusRequest, LearnerStatusResponse, Protocol, RegisterRequest, RegisterResponse, Segment, UploadSummary,
-    WatchWeightsRequest, Weights,
+    LearnerStatusRequest, LearnerStatusResponse, RegisterRequest, RegisterResponse, Segment,
+    UploadSummary, WatchWeightsRequest, Weights, check_protocol,
 };
 use ptn_rl::Config;
 use ptn_transport::{Expect, decode_segment};
@@ -64,15 +64,6 @@ impl LearnerService {
     }
 }
 
-#[allow(clippy::result_large_err)]
-fn check_protocol(protocol: i32) -> Result<(), Status> {
-    if protocol == Protocol::V1 as i32 {
-        Ok(())
-    } else {
-        Err(Status::invalid_argument(format!("protocol: this server speaks PROTOCOL_V1 (1), the request says {protocol}")))
-    }
-}
-
 /// Counts an open upload for as long as it lives.
 struct Connected(Arc<AtomicU32>);
 
@@ -86,11 +77,17 @@ type WeightsStream = Pin<Box<dyn Stream<Item = Result<Weights, Status>> + Send>>
 
 #[tonic::async_trait]
 impl Learner for LearnerService {
-    async fn register(&self, request: Request<RegisterRequest>) -> Result<Response<RegisterResponse>, Status> {
+    async fn register(
+        &self,
+        request: Request<RegisterRequest>,
+    ) -> Result<Response<RegisterResponse>, Status> {
         let req = request.into_inner();
         check_protocol(req.protocol)?;
         if req.num_envs == 0 || req.num_envs as usize > self.max_envs {
-            return Err(Status::invalid_argument(format!("num_envs must lie in 1..={}, got {}", self.max_envs, req.num_envs)));
+            return Err(Status::invalid_argument(format!(
+                "num_envs must lie in 1..={}, got {}",
+                self.max_envs, req.num_envs
+            )));
         }
         let index = self.registered.fetch_add(1, Ordering::Relaxed);
         // The actor learns the run's settings, with its own index as the seed offset.
@@ -102,12 +99,19 @@ impl Learner for LearnerService {
             config_toml: cfg.to_toml(),
             segment_steps: self.cfg.horizon() as u32,
             weights_version: self.shared.version(),
-            sync_wait_ms: if self.shared.mode == Mode::Sync { self.sync_wait_ms } else { 0 },
+            sync_wait_ms: if self.shared.mode == Mode::Sync {
+                self.sync_wait_ms
+            } else {
+                0
+            },
             shm_key: self.shm_key.clone(),
         }))
     }
 
-    async fn upload_segments(&self, request: Request<Streaming<Segment>>) -> Result<Response<UploadSummary>, Status> {
+    async fn upload_segments(
+        &self,
+        request: Request<Streaming<Segment>>,
+    ) -> Result<Response<UploadSummary>, Status> {
         let mut stream = request.into_inner();
         self.connected.fetch_add(1, Ordering::Relaxed);
         let _connected = Connected(self.connected.clone());
@@ -129,7 +133,7 @@ impl Learner for LearnerService {
                     Offer::Accepted => accepted += 1,
                     Offer::Stale => stale += 1,
                     Offer::Full(back) => {
-                        offered = back;
+                        offered = *back;
                         tokio::time::sleep(std::time::Duration::from_millis(2)).await;
                         continue;
                     }
@@ -137,20 +141,35 @@ impl Learner for LearnerService {
                 break;
             }
         }
-        Ok(Response::new(UploadSummary { accepted, dropped_stale: stale }))
+        Ok(Response::new(UploadSummary {
+            accepted,
+            dropped_stale: stale,
+        }))
     }
 
     type WatchWeightsStream = WeightsStream;
 
-    async fn watch_weights(&self, request: Request<WatchWeightsRequest>) -> Result<Response<Self::WatchWeightsStream>, Status> {
+    async fn watch_weights(
+        &self,
+        request: Request<WatchWeightsRequest>,
+    ) -> Result<Response<Self::WatchWeightsStream>, Status> {
         check_protocol(request.into_inner().protocol)?;
         let receiver = self.shared.weights.subscribe();
-        let stream = tokio_stream::wrappers::WatchStream::new(receiver)
-            .filter_map(|w| w.map(|w| Ok(Weights { version: w.0, safetensors: w.1.clone() })));
+        let stream = tokio_stream::wrappers::WatchStream::new(receiver).filter_map(|w| {
+            w.map(|w| {
+                Ok(Weights {
+                    version: w.0,
+                    safetensors: w.1.clone(),
+                })
+            })
+        });
         Ok(Response::new(Box::pin(stream) as WeightsStream))
     }
 
-    async fn status(&self, request: Request<LearnerStatusRequest>) -> Result<Response<LearnerStatusResponse>, Status> {
+    async fn status(
+        &self,
+        request: Request<LearnerStatusRequest>,
+    ) -> Result<Response<LearnerStatusResponse>, Status> {
         check_protocol(request.into_inner().protocol)?;
         let c = &self.shared.counters;
         Ok(Response::new(LearnerStatusResponse {

@@ -55,7 +55,7 @@ pub enum Offer {
     /// Too old for the learner's mode; counted and dropped.
     Stale,
     /// The queue is full: the segment comes back, for the sender to offer again later.
-    Full(Segment),
+    Full(Box<Segment>),
 }
 
 impl Shared {
@@ -73,7 +73,9 @@ impl Shared {
     fn acceptable(&self, segment_version: u64, version: u64) -> bool {
         match self.mode {
             Mode::Sync => segment_version == version,
-            Mode::Async { max_staleness } => version.saturating_sub(segment_version) <= max_staleness,
+            Mode::Async { max_staleness } => {
+                version.saturating_sub(segment_version) <= max_staleness
+            }
         }
     }
 
@@ -87,7 +89,7 @@ impl Shared {
         loop {
             match self.offer(segment) {
                 Offer::Full(back) => {
-                    segment = back;
+                    segment = *back;
                     std::thread::sleep(std::time::Duration::from_millis(2));
                 }
                 done => return done,
@@ -102,7 +104,7 @@ impl Shared {
             return Offer::Stale;
         }
         if q.samples >= self.max_pending.load(Ordering::Relaxed) {
-            return Offer::Full(segment);
+            return Offer::Full(Box::new(segment));
         }
         q.samples += segment.samples();
         q.segments.push_back(segment);
@@ -134,9 +136,13 @@ impl SegmentSource for RemoteSource {
         loop {
             // Drop what this iteration may no longer learn from.
             let before = q.segments.len();
-            q.segments.retain(|s| shared.acceptable(s.weights_version, version));
+            q.segments
+                .retain(|s| shared.acceptable(s.weights_version, version));
             let dropped = before - q.segments.len();
-            shared.counters.dropped_stale.fetch_add(dropped as u64, Ordering::Relaxed);
+            shared
+                .counters
+                .dropped_stale
+                .fetch_add(dropped as u64, Ordering::Relaxed);
             q.samples = q.segments.iter().map(Segment::samples).sum();
             if q.samples >= samples {
                 let mut batch = Vec::new();
@@ -150,7 +156,10 @@ impl SegmentSource for RemoteSource {
                 if shared.mode == Mode::Sync {
                     // Exactly n steps of weights v: the surplus of this version is stale now.
                     let surplus = q.segments.len() as u64;
-                    shared.counters.dropped_stale.fetch_add(surplus, Ordering::Relaxed);
+                    shared
+                        .counters
+                        .dropped_stale
+                        .fetch_add(surplus, Ordering::Relaxed);
                     q.segments.clear();
                     q.samples = 0;
                 }
@@ -162,13 +171,17 @@ impl SegmentSource for RemoteSource {
 
     fn publish(&mut self, version: u64, weights: &Contents) -> Result<()> {
         let mut weights = weights.clone();
-        weights.metadata.insert("weights_version".into(), version.to_string());
+        weights
+            .metadata
+            .insert("weights_version".into(), version.to_string());
         let bytes = checkpoint::to_bytes(&weights)?;
         if let Some(shm) = &self.shm {
             shm.publish_weights(&bytes).map_err(anyhow::Error::msg)?;
         }
         self.shared.queue.lock().expect("queue lock").version = version;
-        self.shared.weights.send_replace(Some(Arc::new((version, bytes.into()))));
+        self.shared
+            .weights
+            .send_replace(Some(Arc::new((version, bytes.into()))));
         Ok(())
     }
 }

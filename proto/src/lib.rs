@@ -8,48 +8,109 @@ pub mod v1 {
 
 pub use v1::*;
 
+/// Refuses requests that do not speak this file's protocol version.
+#[allow(clippy::result_large_err)]
+pub fn check_protocol(protocol: i32) -> Result<(), tonic::Status> {
+    if protocol == Protocol::V1 as i32 {
+        Ok(())
+    } else {
+        Err(tonic::Status::invalid_argument(format!(
+            "protocol: this server speaks PROTOCOL_V1 (1), the request says {protocol}"
+        )))
+    }
+}
+
 /// `ptn.proto`'s descriptors, for the reflection service.
-pub const FILE_DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/ptn_descriptor.bin"));
+pub const FILE_DESCRIPTOR_SET: &[u8] =
+    include_bytes!(concat!(env!("OUT_DIR"), "/ptn_descriptor.bin"));
 
 /// Why a [`Matrix`] was refused.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum MatrixError {
     #[error("{field}: expected {expected} columns, got {got}")]
-    Columns { field: &'static str, expected: usize, got: usize },
+    Columns {
+        field: &'static str,
+        expected: usize,
+        got: usize,
+    },
     #[error("{field}: rows must be between 1 and {max}, got {got}")]
-    Rows { field: &'static str, max: usize, got: usize },
+    Rows {
+        field: &'static str,
+        max: usize,
+        got: usize,
+    },
     #[error("{field}: {rows}×{cols} {dtype} values need {expected} bytes, got {got}")]
-    Length { field: &'static str, rows: usize, cols: usize, dtype: &'static str, expected: usize, got: usize },
+    Length {
+        field: &'static str,
+        rows: usize,
+        cols: usize,
+        dtype: &'static str,
+        expected: usize,
+        got: usize,
+    },
     #[error("{field}: dtype must be DTYPE_F32 or DTYPE_F64")]
     DType { field: &'static str },
     #[error("{field}: value at row {row}, column {col} is {value}, not a finite number")]
-    NonFinite { field: &'static str, row: usize, col: usize, value: f64 },
+    NonFinite {
+        field: &'static str,
+        row: usize,
+        col: usize,
+        value: f64,
+    },
     #[error("{field} is missing")]
     Missing { field: &'static str },
 }
 
 impl Matrix {
     pub fn from_f32(rows: usize, cols: usize, values: &[f32]) -> Matrix {
-        Matrix::from_bytes(rows, cols, Dtype::F32, values.iter().flat_map(|v| v.to_le_bytes()).collect())
+        Matrix::from_bytes(
+            rows,
+            cols,
+            Dtype::F32,
+            values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        )
     }
 
     pub fn from_f64(rows: usize, cols: usize, values: &[f64]) -> Matrix {
-        Matrix::from_bytes(rows, cols, Dtype::F64, values.iter().flat_map(|v| v.to_le_bytes()).collect())
+        Matrix::from_bytes(
+            rows,
+            cols,
+            Dtype::F64,
+            values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        )
     }
 
     fn from_bytes(rows: usize, cols: usize, dtype: Dtype, data: Vec<u8>) -> Matrix {
-        Matrix { rows: rows as u32, cols: cols as u32, dtype: dtype as i32, data: data.into() }
+        Matrix {
+            rows: rows as u32,
+            cols: cols as u32,
+            dtype: dtype as i32,
+            data: data.into(),
+        }
     }
 
     /// The values as f64, checking the shape against `cols` and `max_rows`, the byte length
     /// against the shape, and that every value is finite. `field` names the matrix in errors.
-    pub fn to_f64_checked(&self, field: &'static str, cols: usize, max_rows: usize) -> Result<Vec<f64>, MatrixError> {
+    pub fn to_f64_checked(
+        &self,
+        field: &'static str,
+        cols: usize,
+        max_rows: usize,
+    ) -> Result<Vec<f64>, MatrixError> {
         let (rows, got_cols) = (self.rows as usize, self.cols as usize);
         if got_cols != cols {
-            return Err(MatrixError::Columns { field, expected: cols, got: got_cols });
+            return Err(MatrixError::Columns {
+                field,
+                expected: cols,
+                got: got_cols,
+            });
         }
         if rows == 0 || rows > max_rows {
-            return Err(MatrixError::Rows { field, max: max_rows, got: rows });
+            return Err(MatrixError::Rows {
+                field,
+                max: max_rows,
+                got: rows,
+            });
         }
         let (width, dtype) = match Dtype::try_from(self.dtype) {
             Ok(Dtype::F32) => (4, "f32"),
@@ -58,14 +119,34 @@ impl Matrix {
         };
         let expected = rows * cols * width;
         if self.data.len() != expected {
-            return Err(MatrixError::Length { field, rows, cols, dtype, expected, got: self.data.len() });
+            return Err(MatrixError::Length {
+                field,
+                rows,
+                cols,
+                dtype,
+                expected,
+                got: self.data.len(),
+            });
         }
         let values: Vec<f64> = match width {
-            4 => self.data.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap()) as f64).collect(),
-            _ => self.data.chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().unwrap())).collect(),
+            4 => self
+                .data
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes(b.try_into().unwrap()) as f64)
+                .collect(),
+            _ => self
+                .data
+                .chunks_exact(8)
+                .map(|b| f64::from_le_bytes(b.try_into().unwrap()))
+                .collect(),
         };
         if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-            return Err(MatrixError::NonFinite { field, row: i / cols, col: i % cols, value: values[i] });
+            return Err(MatrixError::NonFinite {
+                field,
+                row: i / cols,
+                col: i % cols,
+                value: values[i],
+            });
         }
         Ok(values)
     }
@@ -73,8 +154,16 @@ impl Matrix {
     /// The values as f32 (for matrices this side produced or already checked).
     pub fn to_f32(&self) -> Vec<f32> {
         match Dtype::try_from(self.dtype) {
-            Ok(Dtype::F64) => self.data.chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().unwrap()) as f32).collect(),
-            _ => self.data.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect(),
+            Ok(Dtype::F64) => self
+                .data
+                .chunks_exact(8)
+                .map(|b| f64::from_le_bytes(b.try_into().unwrap()) as f32)
+                .collect(),
+            _ => self
+                .data
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+                .collect(),
         }
     }
 }
@@ -86,18 +175,53 @@ mod tests {
     #[test]
     fn round_trips_and_checks() {
         let m = Matrix::from_f64(2, 2, &[1.0, -2.0, 3.5, 0.25]);
-        assert_eq!(m.to_f64_checked("obs", 2, 10).unwrap(), vec![1.0, -2.0, 3.5, 0.25]);
-        assert_eq!(Matrix::from_f32(1, 2, &[1.5, 2.0]).to_f64_checked("obs", 2, 1).unwrap(), vec![1.5, 2.0]);
-        assert_eq!(m.to_f64_checked("obs", 3, 10), Err(MatrixError::Columns { field: "obs", expected: 3, got: 2 }));
-        assert_eq!(m.to_f64_checked("obs", 2, 1), Err(MatrixError::Rows { field: "obs", max: 1, got: 2 }));
+        assert_eq!(
+            m.to_f64_checked("obs", 2, 10).unwrap(),
+            vec![1.0, -2.0, 3.5, 0.25]
+        );
+        assert_eq!(
+            Matrix::from_f32(1, 2, &[1.5, 2.0])
+                .to_f64_checked("obs", 2, 1)
+                .unwrap(),
+            vec![1.5, 2.0]
+        );
+        assert_eq!(
+            m.to_f64_checked("obs", 3, 10),
+            Err(MatrixError::Columns {
+                field: "obs",
+                expected: 3,
+                got: 2
+            })
+        );
+        assert_eq!(
+            m.to_f64_checked("obs", 2, 1),
+            Err(MatrixError::Rows {
+                field: "obs",
+                max: 1,
+                got: 2
+            })
+        );
         let mut short = m.clone();
         short.data = short.data.slice(..8);
-        assert!(matches!(short.to_f64_checked("obs", 2, 10), Err(MatrixError::Length { expected: 32, got: 8, .. })));
+        assert!(matches!(
+            short.to_f64_checked("obs", 2, 10),
+            Err(MatrixError::Length {
+                expected: 32,
+                got: 8,
+                ..
+            })
+        ));
         let nan = Matrix::from_f64(1, 2, &[0.0, f64::NAN]);
         let err = nan.to_f64_checked("obs", 2, 10).unwrap_err().to_string();
-        assert_eq!(err, "obs: value at row 0, column 1 is NaN, not a finite number");
+        assert_eq!(
+            err,
+            "obs: value at row 0, column 1 is NaN, not a finite number"
+        );
         let mut bad = m.clone();
         bad.dtype = 0;
-        assert_eq!(bad.to_f64_checked("obs", 2, 10), Err(MatrixError::DType { field: "obs" }));
+        assert_eq!(
+            bad.to_f64_checked("obs", 2, 10),
+            Err(MatrixError::DType { field: "obs" })
+        );
     }
 }

@@ -40,7 +40,11 @@ pub fn run(args: Args) -> Result<()> {
 
 /// One real segment of the task (T = 2048 steps of one environment), sent over and over.
 fn transfer(args: &Args) -> Result<()> {
-    let cfg = Config { env: args.env, eval_every: 0, ..Config::default() };
+    let cfg = Config {
+        env: args.env,
+        eval_every: 0,
+        ..Config::default()
+    };
     let act_dim = ptn_tasks::Assets::locate()?.load(args.env)?.ffi().nu as usize;
     let learner = Learner::new(&cfg, args.env.obs_dim(), act_dim);
     let mut collector = Collector::new(&cfg, 0, 0)?;
@@ -58,7 +62,10 @@ fn transfer(args: &Args) -> Result<()> {
         newest_version: 0,
     };
 
-    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()?;
     runtime.block_on(async {
         let shared = Shared::new(Mode::Async { max_staleness: u64::MAX }, usize::MAX);
         // Drain the queue as the trainer would, so it never fills.
@@ -92,10 +99,7 @@ fn transfer(args: &Args) -> Result<()> {
         report("gRPC on loopback", args.segments, bytes, seconds);
         Ok::<_, anyhow::Error>(seconds)
     })
-    .map(|grpc_seconds| {
-        runtime.shutdown_timeout(Duration::from_millis(200));
-        grpc_seconds
-    })
+    .inspect(|_| runtime.shutdown_timeout(Duration::from_millis(200)))
     .and_then(|grpc_seconds| {
         // The same bytes through iceoryx2 shared memory, sender and receiver on two threads.
         let key = format!("bench-{}", std::process::id());
@@ -151,7 +155,11 @@ fn peak_rss_mb(pid: u32) -> Option<f64> {
 
 fn children(pid: u32) -> Vec<u32> {
     std::fs::read_to_string(format!("/proc/{pid}/task/{pid}/children"))
-        .map(|s| s.split_whitespace().filter_map(|p| p.parse().ok()).collect())
+        .map(|s| {
+            s.split_whitespace()
+                .filter_map(|p| p.parse().ok())
+                .collect()
+        })
         .unwrap_or_default()
 }
 
@@ -162,19 +170,39 @@ fn end_to_end(args: &Args) -> Result<()> {
         "end to end, PTN d=2 on {}, {} steps, n = 2048, K = 10, M = 64, num_envs = 2, this machine:",
         args.env, args.steps
     );
-    println!("{:<28} {:>10} {:>8} {:>16} {:>18}", "setting", "wall s", "SPS", "learner peak MB", "actor peak MB (max)");
+    println!(
+        "{:<28} {:>10} {:>8} {:>16} {:>18}",
+        "setting", "wall s", "SPS", "learner peak MB", "actor peak MB (max)"
+    );
     let runs: [(&str, Vec<&str>); 6] = [
         ("one process", vec![]),
         ("1 actor, sync, shm", vec!["--actors", "1"]),
         ("2 actors, sync, shm", vec!["--actors", "2"]),
-        ("2 actors, sync, gRPC", vec!["--actors", "2", "--transport", "grpc"]),
-        ("1 actor, async, shm", vec!["--actors", "1", "--mode", "async"]),
-        ("2 actors, async, shm", vec!["--actors", "2", "--mode", "async"]),
+        (
+            "2 actors, sync, gRPC",
+            vec!["--actors", "2", "--transport", "grpc"],
+        ),
+        (
+            "1 actor, async, shm",
+            vec!["--actors", "1", "--mode", "async"],
+        ),
+        (
+            "2 actors, async, shm",
+            vec!["--actors", "2", "--mode", "async"],
+        ),
     ];
     for (i, (name, extra)) in runs.iter().enumerate() {
         let dir: PathBuf = scratch.path().join(format!("run{i}"));
         let mut child = Command::new(&exe)
-            .args(["train", "--env", args.env.name(), "--algo", "ptn", "--steps", &args.steps.to_string()])
+            .args([
+                "train",
+                "--env",
+                args.env.name(),
+                "--algo",
+                "ptn",
+                "--steps",
+                &args.steps.to_string(),
+            ])
             .args(["--set", "num_envs=2", "--set", "eval_every=0", "--run-dir"])
             .arg(&dir)
             .args(extra)
@@ -201,9 +229,24 @@ fn end_to_end(args: &Args) -> Result<()> {
             bail!("the '{name}' run failed");
         }
         let learner = peaks.get(&child.id()).copied().unwrap_or(f64::NAN);
-        let actor = peaks.iter().filter(|(p, _)| **p != child.id()).map(|(_, m)| *m).fold(f64::NAN, f64::max);
-        let actor = if actor.is_nan() { "-".to_owned() } else { format!("{actor:.0}") };
-        println!("{:<28} {:>10.1} {:>8.0} {:>16.0} {:>18}", name, seconds, args.steps as f64 / seconds, learner, actor);
+        let actor = peaks
+            .iter()
+            .filter(|(p, _)| **p != child.id())
+            .map(|(_, m)| *m)
+            .fold(f64::NAN, f64::max);
+        let actor = if actor.is_nan() {
+            "-".to_owned()
+        } else {
+            format!("{actor:.0}")
+        };
+        println!(
+            "{:<28} {:>10.1} {:>8.0} {:>16.0} {:>18}",
+            name,
+            seconds,
+            args.steps as f64 / seconds,
+            learner,
+            actor
+        );
     }
     println!("wall time includes start-up; peak memory is VmHWM, sampled every 100 ms");
     Ok(())

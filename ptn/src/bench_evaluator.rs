@@ -26,7 +26,9 @@ fn percentile(sorted: &[Duration], p: f64) -> f64 {
 }
 
 pub fn run(args: Args) -> Result<()> {
-    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
     runtime.block_on(async move {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
         let addr = listener.local_addr()?;
@@ -51,15 +53,26 @@ pub fn run(args: Args) -> Result<()> {
                 Err(_) => tokio::time::sleep(Duration::from_millis(20)).await,
             }
         };
-        let status = client.status(ptn_proto::StatusRequest { protocol: Protocol::V1 as i32 }).await?.into_inner();
-        let task: ptn_tasks::TaskId = status.task.parse().context("served weights name an unknown task")?;
+        let status = client
+            .status(ptn_proto::StatusRequest {
+                protocol: Protocol::V1 as i32,
+            })
+            .await?
+            .into_inner();
+        let task: ptn_tasks::TaskId = status
+            .task
+            .parse()
+            .context("served weights name an unknown task")?;
         let envs = VecEnv::new(task, 64, 0, &Assets::locate()?)?;
         let obs_dim = envs.obs_dim();
         println!(
             "Act over loopback gRPC, {} (version {}), {} calls each, one client in series",
             task, status.weights_version, args.calls
         );
-        println!("{:<22} {:>6} {:>10} {:>10} {:>10} {:>12}", "policy", "batch", "p50 ms", "p99 ms", "calls/s", "obs/s");
+        println!(
+            "{:<22} {:>6} {:>10} {:>10} {:>10} {:>12}",
+            "policy", "batch", "p50 ms", "p99 ms", "calls/s", "obs/s"
+        );
         let tree = policy::Kind::Tree(TreeParams {
             depth: 2,
             branches: 5,
@@ -70,7 +83,10 @@ pub fn run(args: Args) -> Result<()> {
         let mut p50 = std::collections::HashMap::new();
         for batch in [1usize, 64] {
             let observations = Matrix::from_f64(batch, obs_dim, &envs.obs()[..batch * obs_dim]);
-            for (name, kind) in [("mean", policy::Kind::Mean(Default::default())), ("tree d=2 b=5 π-Q", tree)] {
+            for (name, kind) in [
+                ("mean", policy::Kind::Mean(Default::default())),
+                ("tree d=2 b=5 π-Q", tree),
+            ] {
                 let request = ActRequest {
                     protocol: Protocol::V1 as i32,
                     observations: Some(observations.clone()),

@@ -39,9 +39,21 @@ pub fn run(args: Args) -> Result<()> {
     );
     println!(
         "{:<8} {:>11} {:>10} {:>14} {:>13} {:>13} {:>15}",
-        "algo", "collect s", "update s", "grad step ms", "grad steps/s", "samples/s", "1M steps (min)"
+        "algo",
+        "collect s",
+        "update s",
+        "grad step ms",
+        "grad steps/s",
+        "samples/s",
+        "1M steps (min)"
     );
-    for (algo, depth) in [(Algo::Ppo, 2), (Algo::Ppn, 2), (Algo::Ptn, 1), (Algo::Ptn, 2), (Algo::Ptn, 3)] {
+    for (algo, depth) in [
+        (Algo::Ppo, 2),
+        (Algo::Ppn, 2),
+        (Algo::Ptn, 1),
+        (Algo::Ptn, 2),
+        (Algo::Ptn, 3),
+    ] {
         let cfg = Config {
             env: args.env,
             algo,
@@ -54,13 +66,23 @@ pub fn run(args: Args) -> Result<()> {
         let run = RunDir::create(&scratch.path().join(format!("{algo}-{depth}")))?;
         let mut trainer = Trainer::new(cfg, run)?;
         trainer.iteration_step()?; // warm-up
-        let reports: Vec<IterationReport> =
-            (0..args.iterations).map(|_| trainer.iteration_step()).collect::<Result<_>>()?;
+        let reports: Vec<IterationReport> = (0..args.iterations)
+            .map(|_| trainer.iteration_step())
+            .collect::<Result<_>>()?;
         let collect = median(reports.iter().map(|r| r.collect_seconds).collect());
         let update = median(reports.iter().map(|r| r.update_seconds).collect());
-        let step_ms = median(reports.iter().map(|r| 1e3 * r.update_seconds / r.gradient_steps as f64).collect());
+        let step_ms = median(
+            reports
+                .iter()
+                .map(|r| 1e3 * r.update_seconds / r.gradient_steps as f64)
+                .collect(),
+        );
         let iteration = median(reports.iter().map(|r| 2048.0 / r.sps).collect());
-        let name = if algo == Algo::Ppo { "ppo".to_owned() } else { format!("{algo} d={depth}") };
+        let name = if algo == Algo::Ppo {
+            "ppo".to_owned()
+        } else {
+            format!("{algo} d={depth}")
+        };
         println!(
             "{:<8} {:>11.3} {:>10.3} {:>14.3} {:>13.0} {:>13.0} {:>15.1}",
             name,
@@ -74,14 +96,26 @@ pub fn run(args: Args) -> Result<()> {
     }
     if let Some(steps) = args.full_run {
         // Training alone is timed: periodic evaluation of the test policies is off.
-        let cfg = Config { env: args.env, algo: Algo::Ptn, depth: 2, total_steps: steps, eval_every: 0, ..Config::default() };
+        let cfg = Config {
+            env: args.env,
+            algo: Algo::Ptn,
+            depth: 2,
+            total_steps: steps,
+            eval_every: 0,
+            ..Config::default()
+        };
         let run = RunDir::create_under(&args.runs, &cfg)?;
         let mut trainer = Trainer::new(cfg, run)?;
         let started = Instant::now();
         let mut last_print = Instant::now();
         trainer.train(|r| {
             if last_print.elapsed().as_secs() >= 30 {
-                eprintln!("  step {}/{} ({:.0} s)", r.global_step, r.total_steps, started.elapsed().as_secs_f64());
+                eprintln!(
+                    "  step {}/{} ({:.0} s)",
+                    r.global_step,
+                    r.total_steps,
+                    started.elapsed().as_secs_f64()
+                );
                 last_print = Instant::now();
             }
         })?;

@@ -34,7 +34,11 @@ struct Schedule {
 
 pub fn run(args: Args) -> Result<()> {
     let assets = Assets::locate()?;
-    let tasks = if args.tasks.is_empty() { TaskId::ALL.to_vec() } else { args.tasks.clone() };
+    let tasks = if args.tasks.is_empty() {
+        TaskId::ALL.to_vec()
+    } else {
+        args.tasks.clone()
+    };
     println!(
         "single thread, {} env steps per run, best of {}, random actions (uniform in the box)",
         args.steps, args.repeats
@@ -91,7 +95,11 @@ fn record(env: &mut Env, steps: usize) -> Result<Schedule> {
             resets.push((i, env.qpos().to_vec(), env.qvel().to_vec()));
         }
     }
-    Ok(Schedule { actions, resets, start })
+    Ok(Schedule {
+        actions,
+        resets,
+        start,
+    })
 }
 
 fn time_env(env: &mut Env, schedule: &Schedule) -> Result<f64> {

@@ -85,11 +85,17 @@ impl PolicyArgs {
 }
 
 fn status_error(status: tonic::Status) -> anyhow::Error {
-    anyhow::anyhow!("evaluator answered {:?}: {}", status.code(), status.message())
+    anyhow::anyhow!(
+        "evaluator answered {:?}: {}",
+        status.code(),
+        status.message()
+    )
 }
 
 pub fn run(args: Args) -> Result<()> {
-    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
     runtime.block_on(async move {
         let mut client = EvaluatorClient::connect(args.addr.clone())
             .await
@@ -98,7 +104,11 @@ pub fn run(args: Args) -> Result<()> {
         let protocol = Protocol::V1 as i32;
         match args.query {
             Query::Status => {
-                let s = client.status(StatusRequest { protocol }).await.map_err(status_error)?.into_inner();
+                let s = client
+                    .status(StatusRequest { protocol })
+                    .await
+                    .map_err(status_error)?
+                    .into_inner();
                 println!("weights version   {}", s.weights_version);
                 println!("task              {}", s.task);
                 println!("algorithm         {} (plans: {})", s.algo, s.can_plan);
@@ -107,13 +117,21 @@ pub fn run(args: Args) -> Result<()> {
                 println!("queries served    {}", s.queries_served);
                 println!("evaluations now   {}", s.running_evaluations);
             }
-            Query::Act { observations, policy, seed } => {
+            Query::Act {
+                observations,
+                policy,
+                seed,
+            } => {
                 let rows: Vec<Vec<f64>> = observations
                     .iter()
                     .enumerate()
                     .map(|(i, text)| {
                         text.split(',')
-                            .map(|v| v.trim().parse::<f64>().with_context(|| format!("--obs #{}: '{}' is not a number", i + 1, v.trim())))
+                            .map(|v| {
+                                v.trim().parse::<f64>().with_context(|| {
+                                    format!("--obs #{}: '{}' is not a number", i + 1, v.trim())
+                                })
+                            })
                             .collect()
                     })
                     .collect::<Result<_>>()?;
@@ -135,17 +153,40 @@ pub fn run(args: Args) -> Result<()> {
                 let actions = reply.actions.context("reply without actions")?;
                 println!("weights version {}", reply.weights_version);
                 for row in actions.to_f32().chunks(actions.cols as usize) {
-                    println!("action {}", row.iter().map(|v| format!("{v:.5}")).collect::<Vec<_>>().join(","));
+                    println!(
+                        "action {}",
+                        row.iter()
+                            .map(|v| format!("{v:.5}"))
+                            .collect::<Vec<_>>()
+                            .join(",")
+                    );
                 }
                 if let Some(values) = reply.root_values {
                     for row in values.to_f32().chunks(values.cols as usize) {
-                        println!("root values {}", row.iter().map(|v| format!("{v:.4}")).collect::<Vec<_>>().join(","));
+                        println!(
+                            "root values {}",
+                            row.iter()
+                                .map(|v| format!("{v:.4}"))
+                                .collect::<Vec<_>>()
+                                .join(",")
+                        );
                     }
                 }
             }
-            Query::Evaluate { task, episodes, seed, policy } => {
+            Query::Evaluate {
+                task,
+                episodes,
+                seed,
+                policy,
+            } => {
                 let mut stream = client
-                    .evaluate(EvaluateRequest { protocol, task, episodes, seed, policy: Some(policy.to_wire()?) })
+                    .evaluate(EvaluateRequest {
+                        protocol,
+                        task,
+                        episodes,
+                        seed,
+                        policy: Some(policy.to_wire()?),
+                    })
                     .await
                     .map_err(status_error)?
                     .into_inner();
@@ -153,7 +194,10 @@ pub fn run(args: Args) -> Result<()> {
                     if let Some(e) = progress.episode {
                         println!(
                             "episode {:>4}/{}  return {:>10.2}  length {:>4}",
-                            progress.episodes_done, progress.episodes_total, e.total_reward, e.length
+                            progress.episodes_done,
+                            progress.episodes_total,
+                            e.total_reward,
+                            e.length
                         );
                     }
                     if let Some(s) = progress.summary {

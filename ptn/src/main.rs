@@ -31,6 +31,7 @@ struct Cli {
 }
 
 #[derive(Subcommand)]
+#[allow(clippy::large_enum_variant)] // parsed once
 enum Command {
     /// Train PPO, PPN or PTN on one task (one process, local environments).
     Train(train::Args),
@@ -66,7 +67,10 @@ enum BenchCommand {
 
 fn run_actor(args: ptn_actor::Args) -> anyhow::Result<()> {
     ptn_evaluator::init_logging();
-    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()?;
     runtime.block_on(async {
         tokio::select! {
             result = ptn_actor::run(args) => result,
@@ -77,7 +81,9 @@ fn run_actor(args: ptn_actor::Args) -> anyhow::Result<()> {
 
 fn serve_evaluator(args: ptn_evaluator::Args) -> anyhow::Result<()> {
     ptn_evaluator::init_logging();
-    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
     runtime.block_on(ptn_evaluator::serve(args, ptn_evaluator::shutdown_signal()))
 }
 
@@ -89,7 +95,11 @@ pub(crate) fn parse_task(name: &str) -> Result<TaskId, String> {
 /// A path argument that must name an existing file.
 pub(crate) fn existing_file(path: &str) -> Result<PathBuf, String> {
     let path = PathBuf::from(path);
-    if path.is_file() { Ok(path) } else { Err(format!("no such file: {}", path.display())) }
+    if path.is_file() {
+        Ok(path)
+    } else {
+        Err(format!("no such file: {}", path.display()))
+    }
 }
 
 fn main() -> ExitCode {

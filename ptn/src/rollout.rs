@@ -32,7 +32,10 @@ pub fn run(args: Args) -> Result<()> {
     let (low, high) = (low.to_vec(), high.to_vec());
     let mut rng = ChaCha8Rng::seed_from_u64(args.seed ^ 0x05ee_dac7_10a5);
     let mut actions = vec![0.0; envs.num_envs() * envs.act_dim()];
-    println!("{}: random policy, {} environment(s), seed {}", args.env, args.num_envs, args.seed);
+    println!(
+        "{}: random policy, {} environment(s), seed {}",
+        args.env, args.num_envs, args.seed
+    );
 
     let start = Instant::now();
     let mut steps = 0u64;
@@ -53,7 +56,11 @@ pub fn run(args: Args) -> Result<()> {
                 returns.len(),
                 episode.total_reward,
                 episode.length,
-                if episode.truncated { "time limit" } else { "termination" },
+                if episode.truncated {
+                    "time limit"
+                } else {
+                    "termination"
+                },
             );
         }
     }

@@ -47,10 +47,16 @@ pub fn run(args: Args) -> Result<()> {
     let mut obs = vec![0.0; env.obs_dim()];
     env.reset(&mut obs);
     if let Some(path) = &args.init {
-        let text = fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let init: InitialState = serde_json::from_str(&text)
-            .with_context(|| format!("{}: expected {{\"qpos\": [...], \"qvel\": [...]}}", path.display()))?;
-        env.set_state(&init.qpos, &init.qvel).with_context(|| format!("{}", path.display()))?;
+        let text =
+            fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let init: InitialState = serde_json::from_str(&text).with_context(|| {
+            format!(
+                "{}: expected {{\"qpos\": [...], \"qvel\": [...]}}",
+                path.display()
+            )
+        })?;
+        env.set_state(&init.qpos, &init.qvel)
+            .with_context(|| format!("{}", path.display()))?;
         env.observe(&mut obs);
     }
 
@@ -69,13 +75,27 @@ pub fn run(args: Args) -> Result<()> {
     write_row(&mut out, 0, 0.0, false, false, &obs)?;
     for (index, action) in actions.iter().enumerate() {
         let step = env.step(action, &mut obs)?;
-        write_row(&mut out, index + 1, step.reward, step.terminated, step.truncated, &obs)?;
+        write_row(
+            &mut out,
+            index + 1,
+            step.reward,
+            step.terminated,
+            step.truncated,
+            &obs,
+        )?;
     }
     out.flush()?;
     Ok(())
 }
 
-fn write_row(out: &mut impl Write, step: usize, reward: f64, terminated: bool, truncated: bool, obs: &[f64]) -> io::Result<()> {
+fn write_row(
+    out: &mut impl Write,
+    step: usize,
+    reward: f64,
+    terminated: bool,
+    truncated: bool,
+    obs: &[f64],
+) -> io::Result<()> {
     // `{}` prints the shortest decimal that reads back as the same f64.
     write!(out, "{step},{reward},{terminated},{truncated}")?;
     for value in obs {
@@ -99,13 +119,25 @@ fn read_actions(path: &Path, width: usize) -> Result<Vec<Vec<f64>>> {
                 let field = field.trim();
                 match field.parse::<f64>() {
                     Ok(value) if value.is_finite() => Ok(value),
-                    Ok(_) => bail!("{}:{number}: column {}: '{field}' is not a finite number", path.display(), column + 1),
-                    Err(_) => bail!("{}:{number}: column {}: '{field}' is not a number", path.display(), column + 1),
+                    Ok(_) => bail!(
+                        "{}:{number}: column {}: '{field}' is not a finite number",
+                        path.display(),
+                        column + 1
+                    ),
+                    Err(_) => bail!(
+                        "{}:{number}: column {}: '{field}' is not a number",
+                        path.display(),
+                        column + 1
+                    ),
                 }
             })
             .collect::<Result<_>>()?;
         if row.len() != width {
-            bail!("{}:{number}: {} values, the task's actions have {width}", path.display(), row.len());
+            bail!(
+                "{}:{number}: {} values, the task's actions have {width}",
+                path.display(),
+                row.len()
+            );
         }
         actions.push(row);
     }
@@ -128,7 +160,10 @@ mod tests {
     #[test]
     fn reads_actions_skipping_comments_and_blank_lines() {
         let f = file("# a header\n0.5, -1\n\n1e-3,2\n");
-        assert_eq!(read_actions(f.path(), 2).unwrap(), vec![vec![0.5, -1.0], vec![1e-3, 2.0]]);
+        assert_eq!(
+            read_actions(f.path(), 2).unwrap(),
+            vec![vec![0.5, -1.0], vec![1e-3, 2.0]]
+        );
     }
 
     #[test]

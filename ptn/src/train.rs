@@ -81,7 +81,11 @@ impl Args {
             ("seed", self.seed.map(|v| v.to_string())),
             ("total_steps", self.steps.map(|v| v.to_string())),
         ];
-        all.extend(flags.into_iter().filter_map(|(k, v)| v.map(|v| format!("{k}={v}"))));
+        all.extend(
+            flags
+                .into_iter()
+                .filter_map(|(k, v)| v.map(|v| format!("{k}={v}"))),
+        );
         all
     }
 }
@@ -114,7 +118,8 @@ pub fn run(args: Args) -> Result<()> {
             Trainer::new(cfg, run)?
         }
     };
-    let train = |trainer: &mut Trainer, report: &mut dyn FnMut(&IterationReport)| trainer.train(report);
+    let train =
+        |trainer: &mut Trainer, report: &mut dyn FnMut(&IterationReport)| trainer.train(report);
     let trainer = with_progress(trainer, train)?;
     finish(&trainer)
 }
@@ -123,12 +128,17 @@ pub fn run(args: Args) -> Result<()> {
 fn run_distributed(args: Args) -> Result<()> {
     let mode = match args.mode.as_str() {
         "sync" => ptn_learner::Mode::Sync,
-        "async" => ptn_learner::Mode::Async { max_staleness: args.max_staleness },
+        "async" => ptn_learner::Mode::Async {
+            max_staleness: args.max_staleness,
+        },
         other => anyhow::bail!("unknown mode '{other}'; use sync or async"),
     };
-    let token = ptn_transport::load_token(args.token_file.as_deref()).map_err(anyhow::Error::msg)?;
+    let token =
+        ptn_transport::load_token(args.token_file.as_deref()).map_err(anyhow::Error::msg)?;
     let opts = ptn_learner::Options {
-        listen: args.listen.unwrap_or_else(|| "127.0.0.1:0".parse().expect("address")),
+        listen: args
+            .listen
+            .unwrap_or_else(|| "127.0.0.1:0".parse().expect("address")),
         mode,
         sync_wait_ms: args.sync_wait_ms,
         token: token.clone(),
@@ -144,13 +154,19 @@ fn run_distributed(args: Args) -> Result<()> {
         && args.actors > 0
         && cfg.num_envs % args.actors != 0
     {
-        anyhow::bail!("num_envs ({}) must be a multiple of --actors ({})", cfg.num_envs, args.actors);
+        anyhow::bail!(
+            "num_envs ({}) must be a multiple of --actors ({})",
+            cfg.num_envs,
+            args.actors
+        );
     }
     let mut children: Vec<std::process::Child> = Vec::new();
     let result = ptn_learner::train_distributed(
         &opts,
         |source| match (&args.resume, cfg_for_new.clone()) {
-            (Some(dir), _) => Trainer::resume_with(RunDir::open(dir)?, &overrides, |_, _| Ok(source)),
+            (Some(dir), _) => {
+                Trainer::resume_with(RunDir::open(dir)?, &overrides, |_, _| Ok(source))
+            }
             (None, Some(cfg)) => {
                 let run = match &args.run_dir {
                     Some(dir) => RunDir::create(dir)?,
@@ -162,11 +178,24 @@ fn run_distributed(args: Args) -> Result<()> {
         },
         |addr| {
             eprintln!("learner listening on {addr}");
-            let envs_each = cfg_for_new.as_ref().map_or(1, |c| (c.num_envs / args.actors.max(1)).max(1));
+            let envs_each = cfg_for_new
+                .as_ref()
+                .map_or(1, |c| (c.num_envs / args.actors.max(1)).max(1));
             for i in 0..args.actors {
                 let mut command = std::process::Command::new(std::env::current_exe()?);
-                command.args(["actor", "--learner", &format!("http://{addr}"), "--num-envs", &envs_each.to_string()]);
-                command.args(["--actor-id", &format!("local-{i}"), "--transport", &args.transport]);
+                command.args([
+                    "actor",
+                    "--learner",
+                    &format!("http://{addr}"),
+                    "--num-envs",
+                    &envs_each.to_string(),
+                ]);
+                command.args([
+                    "--actor-id",
+                    &format!("local-{i}"),
+                    "--transport",
+                    &args.transport,
+                ]);
                 if let Some(t) = &token {
                     command.env("PTN_TOKEN", t);
                 }
@@ -197,7 +226,11 @@ fn with_progress(
     train: impl FnOnce(&mut Trainer, &mut dyn FnMut(&IterationReport)) -> Result<()>,
 ) -> Result<Trainer> {
     let cfg = trainer.cfg.clone();
-    let depth = if cfg.algo == ptn_rl::Algo::Ppo { String::new() } else { format!("depth {}, ", cfg.depth) };
+    let depth = if cfg.algo == ptn_rl::Algo::Ppo {
+        String::new()
+    } else {
+        format!("depth {}, ", cfg.depth)
+    };
     eprintln!(
         "training {} on {} ({depth}seed {}) for {} steps → {}",
         cfg.algo.to_string().to_uppercase(),
@@ -219,14 +252,23 @@ fn with_progress(
     }
     let line = |r: &IterationReport| {
         let recent = r.recent_return.map_or("-".into(), |x| format!("{x:.1}"));
-        format!("iter {}/{} | {:.0} SPS | recent return {recent}", r.iteration, r.iterations, r.sps)
+        format!(
+            "iter {}/{} | {:.0} SPS | recent return {recent}",
+            r.iteration, r.iterations, r.sps
+        )
     };
     train(&mut trainer, &mut |r| {
         bar.set_position(r.global_step);
         bar.set_message(line(r));
         // Without a terminal, a line every 10 iterations (and the last) shows progress in logs.
         if !interactive && (r.iteration % 10 == 0 || r.iteration == r.iterations) {
-            eprintln!("{} | step {}/{} | {:.0} s", line(r), r.global_step, r.total_steps, r.wall_seconds);
+            eprintln!(
+                "{} | step {}/{} | {:.0} s",
+                line(r),
+                r.global_step,
+                r.total_steps,
+                r.wall_seconds
+            );
         }
     })?;
     bar.finish_and_clear();

@@ -72,7 +72,11 @@ impl Adam {
                 .iter()
                 .map(|(_, var, _, len)| {
                     let g = var.grad();
-                    if g.defined() { g.view([-1]) } else { Tensor::zeros([*len], (Kind::Float, tch::Device::Cpu)) }
+                    if g.defined() {
+                        g.view([-1])
+                    } else {
+                        Tensor::zeros([*len], (Kind::Float, tch::Device::Cpu))
+                    }
                 })
                 .collect();
             let mut grad = Tensor::cat(&grads, 0);
@@ -85,7 +89,10 @@ impl Adam {
             let _ = self.m.lerp_(&grad, 1.0 - self.beta1);
             let _ = self.v.lerp_(&grad.square(), 1.0 - self.beta2);
             let mut denom = self.v.sqrt();
-            let _ = denom.g_div_scalar_(bias2.sqrt()).g_add_scalar_(self.epsilon).g_mul_scalar_(-bias1 / lr);
+            let _ = denom
+                .g_div_scalar_(bias2.sqrt())
+                .g_add_scalar_(self.epsilon)
+                .g_mul_scalar_(-bias1 / lr);
             let _ = self.params.addcdiv_(&self.m, &denom);
             norm
         })
@@ -98,8 +105,14 @@ impl Adam {
             .flat_map(|(name, var, offset, len)| {
                 let shape = var.size();
                 [
-                    (format!("m.{name}"), self.m.narrow(0, *offset, *len).view(shape.as_slice())),
-                    (format!("v.{name}"), self.v.narrow(0, *offset, *len).view(shape.as_slice())),
+                    (
+                        format!("m.{name}"),
+                        self.m.narrow(0, *offset, *len).view(shape.as_slice()),
+                    ),
+                    (
+                        format!("v.{name}"),
+                        self.v.narrow(0, *offset, *len).view(shape.as_slice()),
+                    ),
                 ]
             })
             .collect()
@@ -112,7 +125,8 @@ impl Adam {
             for (name, var, offset, len) in &self.vars {
                 for (prefix, moments) in [("m", &self.m), ("v", &self.v)] {
                     let key = format!("{prefix}.{name}");
-                    let saved = find(&key).ok_or_else(|| anyhow::anyhow!("optimiser state lacks {key}"))?;
+                    let saved =
+                        find(&key).ok_or_else(|| anyhow::anyhow!("optimiser state lacks {key}"))?;
                     anyhow::ensure!(
                         saved.size() == var.size(),
                         "optimiser state {key} has shape {:?}, expected {:?}",
@@ -166,7 +180,10 @@ mod tests {
         assert!((norm - 20.0).abs() < 1e-4, "{norm}");
         for (name, v) in adam.state().iter().filter(|(n, _)| n.starts_with("v.")) {
             let got = Vec::<f32>::try_from(v.view([-1])).unwrap();
-            assert!(got.iter().all(|x| (x - 0.001 * 0.0625).abs() < 1e-7), "{name}: {got:?}");
+            assert!(
+                got.iter().all(|x| (x - 0.001 * 0.0625).abs() < 1e-7),
+                "{name}: {got:?}"
+            );
         }
         // The variables are views of the optimiser's buffer: the update reached them.
         let after = Vec::<f32>::try_from(&a).unwrap();

@@ -56,11 +56,16 @@ pub struct Agent {
 impl Agent {
     /// Loads a checkpoint file, or the latest checkpoint of a run folder.
     pub fn load(path: &Path) -> Result<Agent> {
-        let file = if path.is_dir() { RunDir::open(path)?.latest_checkpoint()? } else { path.to_owned() };
+        let file = if path.is_dir() {
+            RunDir::open(path)?.latest_checkpoint()?
+        } else {
+            path.to_owned()
+        };
         let contents = checkpoint::read(&file)?;
         let cfg: Config = toml::from_str(contents.meta("config")?)
             .with_context(|| format!("{}: unreadable configuration", file.display()))?;
-        cfg.validate().with_context(|| format!("{}: configuration", file.display()))?;
+        cfg.validate()
+            .with_context(|| format!("{}: configuration", file.display()))?;
         let version = contents
             .meta("train_state")
             .ok()
@@ -71,14 +76,40 @@ impl Agent {
     }
 
     /// An agent over weights already in memory (see [`crate::weights::export`]).
-    pub fn from_contents(cfg: Config, version: u64, source: PathBuf, contents: &Contents) -> Result<Agent> {
+    pub fn from_contents(
+        cfg: Config,
+        version: u64,
+        source: PathBuf,
+        contents: &Contents,
+    ) -> Result<Agent> {
         let obs_dim = cfg.env.obs_dim();
-        let act_dim = *contents.get("model.log_std")?.shape().first().context("model.log_std is a scalar")?;
+        let act_dim = *contents
+            .get("model.log_std")?
+            .shape()
+            .first()
+            .context("model.log_std is a scalar")?;
         let vs = nn::VarStore::new(Device::Cpu);
-        let model = Model::new(&vs.root(), cfg.algo, obs_dim, act_dim, cfg.hidden_dim, cfg.latent_dim);
+        let model = Model::new(
+            &vs.root(),
+            cfg.algo,
+            obs_dim,
+            act_dim,
+            cfg.hidden_dim,
+            cfg.latent_dim,
+        );
         let mut obs_norm = ObsNormalizer::new(obs_dim, cfg.obs_clip, cfg.normalize_observations);
-        weights::import(&vs, &mut obs_norm, contents).with_context(|| format!("loading {}", source.display()))?;
-        Ok(Agent { cfg, version, source, _vs: vs, model, obs_norm, obs_dim, act_dim })
+        weights::import(&vs, &mut obs_norm, contents)
+            .with_context(|| format!("loading {}", source.display()))?;
+        Ok(Agent {
+            cfg,
+            version,
+            source,
+            _vs: vs,
+            model,
+            obs_norm,
+            obs_dim,
+            act_dim,
+        })
     }
 
     pub fn obs_dim(&self) -> usize {
@@ -112,21 +143,37 @@ impl Agent {
     /// Acts on `rows` raw observations (row-major, `obs_dim` each), drawing any randomness from
     /// `rng`. The caller validates sizes and values.
     pub fn act(&self, raw_obs: &[f64], policy: &TestPolicy, rng: &mut ChaCha8Rng) -> Result<Acted> {
-        ensure!(raw_obs.len().is_multiple_of(self.obs_dim) && !raw_obs.is_empty(), "observations must be rows of {}", self.obs_dim);
+        ensure!(
+            raw_obs.len().is_multiple_of(self.obs_dim) && !raw_obs.is_empty(),
+            "observations must be rows of {}",
+            self.obs_dim
+        );
         let rows = (raw_obs.len() / self.obs_dim) as i64;
         let obs = self.normalize(raw_obs);
-        let to_vec = |t: Tensor| Vec::<f32>::try_from(t.contiguous().view([-1])).expect("float tensor");
+        let to_vec =
+            |t: Tensor| Vec::<f32>::try_from(t.contiguous().view([-1])).expect("float tensor");
         tch::no_grad(|| match policy {
-            TestPolicy::Mean => Ok(Acted { actions: to_vec(self.model.policy_mean(&obs)), root_actions: vec![], root_values: vec![] }),
+            TestPolicy::Mean => Ok(Acted {
+                actions: to_vec(self.model.policy_mean(&obs)),
+                root_actions: vec![],
+                root_values: vec![],
+            }),
             TestPolicy::Sample => {
                 let noise = normal(rng, rows as usize * self.act_dim);
                 let z = Tensor::from_slice(&noise).view([rows, self.act_dim as i64]);
                 let actions = self.model.policy_mean(&obs) + z * self.model.log_std().exp();
-                Ok(Acted { actions: to_vec(actions), root_actions: vec![], root_values: vec![] })
+                Ok(Acted {
+                    actions: to_vec(actions),
+                    root_actions: vec![],
+                    root_values: vec![],
+                })
             }
             TestPolicy::Tree(params) => {
                 let Model::Tree(net) = &self.model else {
-                    bail!("a {} model has no transition model to plan with", self.cfg.algo);
+                    bail!(
+                        "a {} model has no transition model to plan with",
+                        self.cfg.algo
+                    );
                 };
                 let plan = planner::plan(net, &obs, params, &mut |n| normal(rng, n));
                 Ok(Acted {
@@ -159,7 +206,10 @@ impl Agent {
         let mut finished = Vec::with_capacity(episodes);
         while finished.len() < episodes {
             if cancel.load(Ordering::Relaxed) {
-                bail!("evaluation cancelled after {} of {episodes} episodes", finished.len());
+                bail!(
+                    "evaluation cancelled after {} of {episodes} episodes",
+                    finished.len()
+                );
             }
             let acted = self.act(envs.obs(), policy, &mut rng)?;
             for (i, a) in acted.actions.iter().enumerate() {
@@ -186,5 +236,8 @@ fn normal(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
 pub fn mean_std(xs: &[f64]) -> (f64, f64) {
     let n = xs.len().max(1) as f64;
     let mean = xs.iter().sum::<f64>() / n;
-    (mean, (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n).sqrt())
+    (
+        mean,
+        (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n).sqrt(),
+    )
 }

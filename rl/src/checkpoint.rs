@@ -31,7 +31,10 @@ impl Array {
     }
 
     pub fn vector(values: &[f64]) -> Array {
-        Array::F64 { shape: vec![values.len()], data: values.to_vec() }
+        Array::F64 {
+            shape: vec![values.len()],
+            data: values.to_vec(),
+        }
     }
 
     pub fn shape(&self) -> &[usize] {
@@ -90,15 +93,21 @@ impl Contents {
     pub fn with_prefix(&self, prefix: &str) -> Vec<(String, Array)> {
         self.arrays
             .iter()
-            .filter_map(|(n, a)| n.strip_prefix(prefix).map(|rest| (rest.to_owned(), a.clone())))
+            .filter_map(|(n, a)| {
+                n.strip_prefix(prefix)
+                    .map(|rest| (rest.to_owned(), a.clone()))
+            })
             .collect()
     }
 }
 
 /// `contents` as the bytes of a safetensors file.
 pub fn to_bytes(contents: &Contents) -> Result<Vec<u8>> {
-    let bytes: Vec<(String, Vec<u8>, &Array)> =
-        contents.arrays.iter().map(|(n, a)| (n.clone(), a.bytes(), a)).collect();
+    let bytes: Vec<(String, Vec<u8>, &Array)> = contents
+        .arrays
+        .iter()
+        .map(|(n, a)| (n.clone(), a.bytes(), a))
+        .collect();
     let views = bytes
         .iter()
         .map(|(name, data, array)| {
@@ -116,25 +125,34 @@ pub fn to_bytes(contents: &Contents) -> Result<Vec<u8>> {
 
 /// Reads the bytes of a file written by [`to_bytes`]; `origin` names them in errors.
 pub fn from_bytes(buffer: &[u8], origin: &str) -> Result<Contents> {
-    let (_, header) =
-        SafeTensors::read_metadata(buffer).with_context(|| format!("{origin} is not a safetensors file"))?;
+    let (_, header) = SafeTensors::read_metadata(buffer)
+        .with_context(|| format!("{origin} is not a safetensors file"))?;
     let metadata = header.metadata().clone().unwrap_or_default();
     ensure!(
         metadata.get("format").map(String::as_str) == Some(FORMAT),
         "{origin} is not a PTN checkpoint (format marker missing or different)"
     );
-    let tensors = SafeTensors::deserialize(buffer).with_context(|| format!("{origin} is corrupt"))?;
+    let tensors =
+        SafeTensors::deserialize(buffer).with_context(|| format!("{origin} is corrupt"))?;
     let mut arrays = Vec::new();
     for (name, view) in tensors.tensors() {
         let shape = view.shape().to_vec();
         let array = match view.dtype() {
             Dtype::F32 => Array::F32 {
                 shape,
-                data: view.data().chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect(),
+                data: view
+                    .data()
+                    .chunks_exact(4)
+                    .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+                    .collect(),
             },
             Dtype::F64 => Array::F64 {
                 shape,
-                data: view.data().chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().unwrap())).collect(),
+                data: view
+                    .data()
+                    .chunks_exact(8)
+                    .map(|b| f64::from_le_bytes(b.try_into().unwrap()))
+                    .collect(),
             },
             other => bail!("{origin}: array '{name}' has unsupported dtype {other:?}"),
         };
@@ -147,19 +165,26 @@ pub fn from_bytes(buffer: &[u8], origin: &str) -> Result<Contents> {
 /// Writes `contents` to `path` atomically (temporary file, fsync, rename, fsync of the folder).
 pub fn write_atomic(path: &Path, contents: &Contents) -> Result<()> {
     let serialized = to_bytes(contents)?;
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
     fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let tmp = dir.join(format!(
         ".{}.tmp-{}",
-        path.file_name().and_then(|n| n.to_str()).unwrap_or("checkpoint"),
+        path.file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or("checkpoint"),
         std::process::id()
     ));
     {
-        let mut file = fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        let mut file =
+            fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
         file.write_all(&serialized)?;
         file.sync_all()?;
     }
-    fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
+    fs::rename(&tmp, path)
+        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
     if let Ok(d) = fs::File::open(dir) {
         let _ = d.sync_all();
     }
@@ -182,7 +207,13 @@ mod tests {
         let path = dir.path().join("c.safetensors");
         let contents = Contents {
             arrays: vec![
-                ("a".into(), Array::F32 { shape: vec![2, 2], data: vec![1.0, -2.0, 3.5, 0.0] }),
+                (
+                    "a".into(),
+                    Array::F32 {
+                        shape: vec![2, 2],
+                        data: vec![1.0, -2.0, 3.5, 0.0],
+                    },
+                ),
                 ("b".into(), Array::vector(&[0.1, 1e300])),
             ],
             metadata: HashMap::from([("k".to_owned(), "v".to_owned())]),
@@ -191,7 +222,10 @@ mod tests {
         let back = read(&path).unwrap();
         assert_eq!(back.arrays, contents.arrays);
         assert_eq!(back.meta("k").unwrap(), "v");
-        assert!(fs::read_dir(dir.path()).unwrap().count() == 1, "no temporary file left behind");
+        assert!(
+            fs::read_dir(dir.path()).unwrap().count() == 1,
+            "no temporary file left behind"
+        );
     }
 
     #[test]
@@ -204,7 +238,11 @@ mod tests {
         let foreign = dir.path().join("f.safetensors");
         let data = [0u8; 4];
         let view = TensorView::new(Dtype::F32, vec![1], &data).unwrap();
-        fs::write(&foreign, safetensors::serialize([("x", view)], None).unwrap()).unwrap();
+        fs::write(
+            &foreign,
+            safetensors::serialize([("x", view)], None).unwrap(),
+        )
+        .unwrap();
         assert!(format!("{:#}", read(&foreign).unwrap_err()).contains("not a PTN checkpoint"));
     }
 }

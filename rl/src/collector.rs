@@ -41,12 +41,24 @@ impl Collector {
         tch::set_num_threads(cfg.torch_threads as i32);
         let envs = VecEnv::new(cfg.env, cfg.num_envs, env_seed, &Assets::locate()?)?;
         let vs = nn::VarStore::new(Device::Cpu);
-        let model = Model::new(&vs.root(), cfg.algo, envs.obs_dim(), envs.act_dim(), cfg.hidden_dim, cfg.latent_dim);
+        let model = Model::new(
+            &vs.root(),
+            cfg.algo,
+            envs.obs_dim(),
+            envs.act_dim(),
+            cfg.hidden_dim,
+            cfg.latent_dim,
+        );
         let (low, high) = envs.action_bounds();
         let (action_low, action_high) = (low.to_vec(), high.to_vec());
         Ok(Collector {
             obs_norm: ObsNormalizer::new(envs.obs_dim(), cfg.obs_clip, cfg.normalize_observations),
-            reward_scaler: RewardScaler::new(cfg.num_envs, cfg.gamma, cfg.reward_clip, cfg.scale_rewards),
+            reward_scaler: RewardScaler::new(
+                cfg.num_envs,
+                cfg.gamma,
+                cfg.reward_clip,
+                cfg.scale_rewards,
+            ),
             envs,
             _vs: vs,
             model,
@@ -76,7 +88,11 @@ impl Collector {
     /// Runs π_θ' for `steps` steps of every environment: a ~ N(μ, σ), the task steps with `a`
     /// clipped to the action box, the segment keeps the unclipped `a` and its log-prob.
     pub fn collect(&mut self, steps: usize) -> Result<Segment> {
-        let (n_envs, obs_dim, act_dim) = (self.envs.num_envs(), self.envs.obs_dim(), self.envs.act_dim());
+        let (n_envs, obs_dim, act_dim) = (
+            self.envs.num_envs(),
+            self.envs.obs_dim(),
+            self.envs.act_dim(),
+        );
         let n = steps * n_envs;
         let mut s = Segment {
             weights_version: self.version,
@@ -97,7 +113,8 @@ impl Collector {
             episodes: Vec::new(),
         };
         let mut raw_seen = Vec::with_capacity(n * obs_dim);
-        let log_std: Vec<f32> = Vec::try_from(self.model.log_std().detach()).expect("log-std converts");
+        let log_std: Vec<f32> =
+            Vec::try_from(self.model.log_std().detach()).expect("log-std converts");
         let std: Vec<f32> = log_std.iter().map(|l| l.exp()).collect();
         let log_norm = -0.5 * (2.0 * std::f32::consts::PI).ln();
         let mut clipped = vec![0.0f64; n_envs * act_dim];
@@ -109,8 +126,9 @@ impl Collector {
             let obs_t = &mut s.obs[rows.start * obs_dim..rows.end * obs_dim];
             self.obs_norm.normalize(self.envs.obs(), obs_t);
             let input = Tensor::from_slice(obs_t).view([n_envs as i64, obs_dim as i64]);
-            let mean: Vec<f32> = tch::no_grad(|| Vec::try_from(self.model.policy_mean(&input).view([-1])))
-                .expect("policy mean converts");
+            let mean: Vec<f32> =
+                tch::no_grad(|| Vec::try_from(self.model.policy_mean(&input).view([-1])))
+                    .expect("policy mean converts");
             for e in 0..n_envs {
                 let mut log_prob = 0.0f32;
                 for j in 0..act_dim {
@@ -118,26 +136,40 @@ impl Collector {
                     let a = mean[e * act_dim + j] + std[j] * z;
                     log_prob += -0.5 * z * z - log_std[j] + log_norm;
                     s.actions.push(a);
-                    clipped[e * act_dim + j] = (a as f64).clamp(self.action_low[j], self.action_high[j]);
+                    clipped[e * act_dim + j] =
+                        (a as f64).clamp(self.action_low[j], self.action_high[j]);
                 }
                 s.log_probs.push(log_prob);
             }
             self.envs.step(&clipped)?;
 
-            for ((d, te), tr) in done.iter_mut().zip(self.envs.terminated()).zip(self.envs.truncated()) {
+            for ((d, te), tr) in done
+                .iter_mut()
+                .zip(self.envs.terminated())
+                .zip(self.envs.truncated())
+            {
                 *d = *te || *tr;
             }
-            self.reward_scaler.scale(self.envs.rewards(), &done, &mut s.rewards[rows.clone()]);
+            self.reward_scaler
+                .scale(self.envs.rewards(), &done, &mut s.rewards[rows.clone()]);
             s.terminated.extend_from_slice(self.envs.terminated());
             s.truncated.extend_from_slice(self.envs.truncated());
             for e in 0..n_envs {
                 if self.envs.truncated()[e] && !self.envs.terminated()[e] {
                     let mut final_obs = vec![0.0f32; obs_dim];
-                    self.obs_norm.normalize(self.envs.final_obs(e).expect("episode ended"), &mut final_obs);
+                    self.obs_norm.normalize(
+                        self.envs.final_obs(e).expect("episode ended"),
+                        &mut final_obs,
+                    );
                     s.truncated_obs.push((rows.start + e, final_obs));
                 }
             }
-            s.episodes.extend(self.envs.take_episodes().into_iter().map(|episode| (t, episode)));
+            s.episodes.extend(
+                self.envs
+                    .take_episodes()
+                    .into_iter()
+                    .map(|episode| (t, episode)),
+            );
         }
         self.obs_norm.normalize(self.envs.obs(), &mut s.last_obs);
         s.obs_stats = RunningMeanStd::of_batch(&raw_seen, n);

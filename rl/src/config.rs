@@ -211,7 +211,11 @@ impl Config {
             }
         }
         if self.algo != Algo::Ppo && !(1..=16).contains(&self.depth) {
-            bail!("depth must lie in 1..=16 for {}, got {}", self.algo, self.depth);
+            bail!(
+                "depth must lie in 1..=16 for {}, got {}",
+                self.algo,
+                self.depth
+            );
         }
         if !self.steps_per_iteration.is_multiple_of(self.num_envs) {
             bail!(
@@ -273,8 +277,14 @@ mod tests {
     #[test]
     fn defaults_are_ppo2_mujoco() {
         let c = Config::default();
-        assert_eq!((c.steps_per_iteration, c.epochs, c.minibatch_size), (2048, 10, 64));
-        assert_eq!((c.learning_rate, c.gamma, c.gae_lambda, c.clip_epsilon), (3e-4, 0.99, 0.95, 0.2));
+        assert_eq!(
+            (c.steps_per_iteration, c.epochs, c.minibatch_size),
+            (2048, 10, 64)
+        );
+        assert_eq!(
+            (c.learning_rate, c.gamma, c.gae_lambda, c.clip_epsilon),
+            (3e-4, 0.99, 0.95, 0.2)
+        );
         assert_eq!(c.depth, 2);
         c.validate().unwrap();
     }
@@ -284,7 +294,11 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("c.toml");
         std::fs::write(&path, "env = \"InvertedPendulum-v4\"\nepochs = 4\n").unwrap();
-        let c = Config::load(Some(&path), &["algo=ppo".into(), "learning_rate = 1e-3".into()]).unwrap();
+        let c = Config::load(
+            Some(&path),
+            &["algo=ppo".into(), "learning_rate = 1e-3".into()],
+        )
+        .unwrap();
         assert_eq!(c.env, TaskId::InvertedPendulum);
         assert_eq!(c.epochs, 4);
         assert_eq!(c.algo, Algo::Ppo);
@@ -303,8 +317,14 @@ mod tests {
             ("learning_rate=0", "learning_rate must be a positive number"),
             ("depth=0", "depth must lie in 1..=16"),
             ("num_envs=3", "must be a multiple of num_envs (3)"),
-            ("minibatch_size=4096", "minibatch_size (4096) must not exceed"),
-            ("total_steps=100", "total_steps (100) must be at least steps_per_iteration (2048)"),
+            (
+                "minibatch_size=4096",
+                "minibatch_size (4096) must not exceed",
+            ),
+            (
+                "total_steps=100",
+                "total_steps (100) must be at least steps_per_iteration (2048)",
+            ),
             ("epochs=-1", "invalid config"),
             ("no_equals_sign", "is not key=value"),
         ];

@@ -42,7 +42,9 @@ pub fn pearson(x: &[f64], y: &[f64]) -> f64 {
 /// Collects `steps` states with the model-free policy (sampling, as during training) and, at
 /// each, correlates π(a|s) with Q⁰(s, a) over `actions` actions drawn uniformly from the box.
 pub fn correlation(agent: &Agent, steps: usize, actions: usize, seed: u64) -> Result<Correlation> {
-    let net = agent.tree_net().context("Table 1 needs a PTN or PPN model (it uses the transition model)")?;
+    let net = agent
+        .tree_net()
+        .context("Table 1 needs a PTN or PPN model (it uses the transition model)")?;
     let gamma = agent.cfg.gamma;
     let assets = Assets::locate()?;
     let mut envs = VecEnv::new(agent.cfg.env, 8, seed, &assets)?;
@@ -57,16 +59,25 @@ pub fn correlation(agent: &Agent, steps: usize, actions: usize, seed: u64) -> Re
         let rows = envs.num_envs();
         // The uniform actions of every state of this step, as one batch.
         let uniform: Vec<f32> = (0..rows * actions)
-            .flat_map(|_| low.iter().zip(&high).map(|(lo, hi)| rng.random_range(*lo..=*hi) as f32).collect::<Vec<_>>())
+            .flat_map(|_| {
+                low.iter()
+                    .zip(&high)
+                    .map(|(lo, hi)| rng.random_range(*lo..=*hi) as f32)
+                    .collect::<Vec<_>>()
+            })
             .collect();
         let (q, log_pi) = tch::no_grad(|| {
             let state = net.encode(&agent.normalize(&obs));
             let latent = state.size()[1];
-            let state = state.unsqueeze(1).expand([rows as i64, actions as i64, latent], false).reshape([-1, latent]);
+            let state = state
+                .unsqueeze(1)
+                .expand([rows as i64, actions as i64, latent], false)
+                .reshape([-1, latent]);
             let a = Tensor::from_slice(&uniform).view([-1, act_dim as i64]);
             let q = net.reward(&state, &a) + net.value(&net.transition(&state, &a)) * gamma;
             let log_pi = gaussian_log_prob(&a, &net.policy_mean(&state), net.log_std());
-            let to_vec = |t: Tensor| Vec::<f32>::try_from(t.to_kind(Kind::Float)).expect("converts");
+            let to_vec =
+                |t: Tensor| Vec::<f32>::try_from(t.to_kind(Kind::Float)).expect("converts");
             (to_vec(q), to_vec(log_pi))
         });
         for r in 0..rows {
@@ -85,7 +96,12 @@ pub fn correlation(agent: &Agent, steps: usize, actions: usize, seed: u64) -> Re
         envs.step(&clipped)?;
     }
     let (mean, std) = mean_std(&correlations);
-    Ok(Correlation { states: correlations.len(), actions_per_state: actions, mean, variance: std * std })
+    Ok(Correlation {
+        states: correlations.len(),
+        actions_per_state: actions,
+        mean,
+        variance: std * std,
+    })
 }
 
 /// One cell of Table 2.
@@ -110,9 +126,21 @@ pub fn branching(
     let mut results = Vec::new();
     for backup in [Backup::PiQ, Backup::Q] {
         for &b in branches {
-            let params = TreeParams { depth, branches: b, lambda, delta: 1e-3, gamma: agent.cfg.gamma, backup };
-            let finished = agent.evaluate(episodes, seed, &TestPolicy::Tree(params), &never, |_, _| {})?;
-            let result = BranchingResult { backup, branches: b, returns: finished.iter().map(|e| e.total_reward).collect() };
+            let params = TreeParams {
+                depth,
+                branches: b,
+                lambda,
+                delta: 1e-3,
+                gamma: agent.cfg.gamma,
+                backup,
+            };
+            let finished =
+                agent.evaluate(episodes, seed, &TestPolicy::Tree(params), &never, |_, _| {})?;
+            let result = BranchingResult {
+                backup,
+                branches: b,
+                returns: finished.iter().map(|e| e.total_reward).collect(),
+            };
             progress(&result);
             results.push(result);
         }

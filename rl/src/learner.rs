@@ -54,7 +54,14 @@ impl Learner {
         tch::set_num_threads(cfg.torch_threads as i32);
         tch::manual_seed(cfg.seed as i64);
         let vs = nn::VarStore::new(Device::Cpu);
-        let model = Model::new(&vs.root(), cfg.algo, obs_dim, act_dim, cfg.hidden_dim, cfg.latent_dim);
+        let model = Model::new(
+            &vs.root(),
+            cfg.algo,
+            obs_dim,
+            act_dim,
+            cfg.hidden_dim,
+            cfg.latent_dim,
+        );
         Learner {
             adam: Adam::new(&vs, cfg.adam_epsilon),
             obs_stats: RunningMeanStd::new(obs_dim),
@@ -75,17 +82,24 @@ impl Learner {
 
     /// The current weights: network, observation statistics, return statistics.
     pub fn weights(&self) -> Contents {
-        Contents { arrays: weights::export(&self.vs, &self.obs_stats, &self.return_stats), metadata: Default::default() }
+        Contents {
+            arrays: weights::export(&self.vs, &self.obs_stats, &self.return_stats),
+            metadata: Default::default(),
+        }
     }
 
     /// Restores weights (and, when present, optimiser moments) saved from a learner.
     pub fn load(&mut self, contents: &Contents, version: u64, adam_steps: u64) -> Result<()> {
-        let mut obs_norm = crate::normalize::ObsNormalizer::new(self.obs_dim, self.cfg.obs_clip, true);
+        let mut obs_norm =
+            crate::normalize::ObsNormalizer::new(self.obs_dim, self.cfg.obs_clip, true);
         weights::import(&self.vs, &mut obs_norm, contents)?;
         self.obs_stats = obs_norm.stats;
         self.return_stats = weights::stats(contents, "return_norm", 1)?;
-        let moments: Vec<(String, Tensor)> =
-            contents.with_prefix("adam.").into_iter().map(|(n, a)| (n, a.to_tensor())).collect();
+        let moments: Vec<(String, Tensor)> = contents
+            .with_prefix("adam.")
+            .into_iter()
+            .map(|(n, a)| (n, a.to_tensor()))
+            .collect();
         self.adam.load_state(&moments, adam_steps)?;
         self.version = version;
         Ok(())
@@ -94,7 +108,12 @@ impl Learner {
     /// Weights plus optimiser moments, for checkpoints.
     pub fn checkpoint_arrays(&self) -> Vec<(String, Array)> {
         let mut arrays = self.weights().arrays;
-        arrays.extend(self.adam.state().into_iter().map(|(name, t)| (format!("adam.{name}"), Array::from_tensor(&t))));
+        arrays.extend(
+            self.adam
+                .state()
+                .into_iter()
+                .map(|(name, t)| (format!("adam.{name}"), Array::from_tensor(&t))),
+        );
         arrays
     }
 
@@ -104,7 +123,9 @@ impl Learner {
         ensure!(!segments.is_empty(), "an update needs at least one segment");
         let first = &segments[0];
         ensure!(
-            segments.iter().all(|s| s.steps == first.steps && s.obs_dim == self.obs_dim && s.act_dim == self.act_dim),
+            segments.iter().all(|s| s.steps == first.steps
+                && s.obs_dim == self.obs_dim
+                && s.act_dim == self.act_dim),
             "segments of one update must have equal length and the task's widths"
         );
         let started = Instant::now();
@@ -124,7 +145,11 @@ impl Learner {
             gradient_steps,
             targets_seconds: (targeted - started).as_secs_f64(),
             update_seconds: targeted.elapsed().as_secs_f64(),
-            reward_scale: if self.cfg.scale_rewards { RewardScaler::std_of(&self.return_stats) } else { 1.0 },
+            reward_scale: if self.cfg.scale_rewards {
+                RewardScaler::std_of(&self.return_stats)
+            } else {
+                1.0
+            },
         })
     }
 
@@ -138,26 +163,43 @@ impl Learner {
         let actions = Tensor::from_slice(&r.actions).view([n as i64, act_dim]);
 
         let (values, old_rewards, last_values, truncated_values) = tch::no_grad(|| {
-            let to_vec = |t: Tensor| Vec::<f32>::try_from(t.contiguous().view([-1])).expect("converts");
+            let to_vec =
+                |t: Tensor| Vec::<f32>::try_from(t.contiguous().view([-1])).expect("converts");
             let values = self.model.value(&obs);
             let old_rewards = match &self.model {
                 Model::Tree(net) => net.reward(&net.encode(&obs), &actions),
                 Model::Ppo(_) => Tensor::zeros([n as i64], (Kind::Float, Device::Cpu)),
             };
-            let last = self.model.value(&Tensor::from_slice(&r.last_obs).view([n_envs as i64, obs_dim]));
+            let last = self
+                .model
+                .value(&Tensor::from_slice(&r.last_obs).view([n_envs as i64, obs_dim]));
             let truncated: Vec<f32> = if r.truncated_obs.is_empty() {
                 Vec::new()
             } else {
-                let rows: Vec<f32> = r.truncated_obs.iter().flat_map(|(_, o)| o.iter().copied()).collect();
-                to_vec(self.model.value(&Tensor::from_slice(&rows).view([-1, obs_dim])))
+                let rows: Vec<f32> = r
+                    .truncated_obs
+                    .iter()
+                    .flat_map(|(_, o)| o.iter().copied())
+                    .collect();
+                to_vec(
+                    self.model
+                        .value(&Tensor::from_slice(&rows).view([-1, obs_dim])),
+                )
             };
             (values, old_rewards, to_vec(last), truncated)
         });
         let value_list: Vec<f32> = Vec::try_from(&values).expect("values convert");
 
         // The value of the state each step led to (see `targets::gae`).
-        let mut next_values: Vec<f32> =
-            (0..n).map(|k| if k + n_envs < n { value_list[k + n_envs] } else { last_values[k % n_envs] }).collect();
+        let mut next_values: Vec<f32> = (0..n)
+            .map(|k| {
+                if k + n_envs < n {
+                    value_list[k + n_envs]
+                } else {
+                    last_values[k % n_envs]
+                }
+            })
+            .collect();
         for ((k, _), v) in r.truncated_obs.iter().zip(&truncated_values) {
             next_values[*k] = *v;
         }
@@ -181,7 +223,11 @@ impl Learner {
                 *a = (*a - mean) / std;
             }
         }
-        let depth = if self.cfg.algo == Algo::Ppo { 0 } else { self.cfg.depth };
+        let depth = if self.cfg.algo == Algo::Ppo {
+            0
+        } else {
+            self.cfg.depth
+        };
         let masks = lookahead_masks(&r.terminated, &r.truncated, n_envs, depth);
         let old_values: Vec<f32> = value_list;
         let old_rewards: Vec<f32> = Vec::try_from(&old_rewards).expect("rewards convert");
@@ -236,7 +282,6 @@ impl Learner {
         let (stats, grad_norm) = mean.finish();
         (stats, grad_norm, gradient_steps)
     }
-
 }
 
 /// `1 − Var(R − V) / Var(R)`.

@@ -13,14 +13,14 @@ pub use config::{Algo, Config};
 pub mod checkpoint;
 pub mod collector;
 pub mod learner;
-pub mod segment;
 pub mod plot;
 pub mod run;
+pub mod segment;
 pub mod trainer;
 
 pub use run::RunDir;
 pub use trainer::{IterationReport, Trainer};
-pub mod planner;
 pub mod agent;
-pub mod weights;
 pub mod experiments;
+pub mod planner;
+pub mod weights;

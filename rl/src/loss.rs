@@ -71,7 +71,11 @@ impl Batch {
                 Tensor::from_slice(&packed).view([n as i64, row_len as i64])
             })
             .collect();
-        Batch { obs: s.obs, lookahead, act_dim: act_dim as i64 }
+        Batch {
+            obs: s.obs,
+            lookahead,
+            act_dim: act_dim as i64,
+        }
     }
 }
 
@@ -190,24 +194,52 @@ pub fn tree_loss(net: &TreeNet, batch: &Batch, rows: &Tensor, cfg: &LossConfig) 
     }
 
     let state = Tensor::cat(&states[..d], 0);
-    let action = Tensor::cat(&depths[..d].iter().map(|x| x.action.shallow_clone()).collect::<Vec<_>>(), 0);
-    let targets = Tensor::cat(&depths[..d].iter().map(|x| x.targets.shallow_clone()).collect::<Vec<_>>(), 0);
+    let action = Tensor::cat(
+        &depths[..d]
+            .iter()
+            .map(|x| x.action.shallow_clone())
+            .collect::<Vec<_>>(),
+        0,
+    );
+    let targets = Tensor::cat(
+        &depths[..d]
+            .iter()
+            .map(|x| x.targets.shallow_clone())
+            .collect::<Vec<_>>(),
+        0,
+    );
     let column = |c: i64| targets.select(1, c);
     let mask = column(MASK);
 
     let log_std = net.log_std();
     let entropy = gaussian_entropy(log_std);
-    let log_ratio = gaussian_log_prob(&action, &net.policy_mean(&state), log_std) - column(OLD_LOG_PROB);
+    let log_ratio =
+        gaussian_log_prob(&action, &net.policy_mean(&state), log_std) - column(OLD_LOG_PROB);
     let mut policy = policy_term(&log_ratio.exp(), &column(ADVANTAGE), eps);
     if cfg.entropy_coef != 0.0 {
         policy -= &entropy * cfg.entropy_coef;
     }
     let value = clipped_huber(&net.value(&state), &column(OLD_VALUE), &column(RETURN), eps);
-    let reward = clipped_huber(&net.reward(&state, &action), &column(OLD_REWARD), &column(REWARD), eps);
+    let reward = clipped_huber(
+        &net.reward(&state, &action),
+        &column(OLD_REWARD),
+        &column(REWARD),
+        eps,
+    );
 
-    let beta: Vec<f32> = (0..d).map(|i| if cfg.algo == Algo::Ptn && i == 0 { d as f32 } else { 1.0 }).collect();
+    let beta: Vec<f32> = (0..d)
+        .map(|i| {
+            if cfg.algo == Algo::Ptn && i == 0 {
+                d as f32
+            } else {
+                1.0
+            }
+        })
+        .collect();
     let by_depth = mask.view([d as i64, m]);
-    let present = by_depth.sum_dim_intlist([1].as_slice(), false, Kind::Float).clamp_min(1.0);
+    let present = by_depth
+        .sum_dim_intlist([1].as_slice(), false, Kind::Float)
+        .clamp_min(1.0);
     let weight = (&by_depth * (Tensor::from_slice(&beta) / &present).unsqueeze(1)).view([-1]);
     let per_row = &policy + &value * cfg.value_coef + &reward * cfg.reward_coef;
     let mut total = (per_row * &weight).sum(Kind::Float);
@@ -216,7 +248,12 @@ pub fn tree_loss(net: &TreeNet, batch: &Batch, rows: &Tensor, cfg: &LossConfig) 
     let extra_value = (cfg.algo == Algo::Ppn).then(|| {
         let last = &depths[d];
         masked_mean(
-            &clipped_huber(&net.value(&states[d]), &last.column(OLD_VALUE), &last.column(RETURN), eps),
+            &clipped_huber(
+                &net.value(&states[d]),
+                &last.column(OLD_VALUE),
+                &last.column(RETURN),
+                eps,
+            ),
             &last.column(MASK),
         )
     });
@@ -227,8 +264,16 @@ pub fn tree_loss(net: &TreeNet, batch: &Batch, rows: &Tensor, cfg: &LossConfig) 
     let stats = move || {
         tch::no_grad(|| {
             let depth_means = |x: &Tensor| -> Vec<f64> {
-                let sums = (x.view([d as i64, m]) * &by_depth).sum_dim_intlist([1].as_slice(), false, Kind::Float);
-                Vec::<f32>::try_from(sums / &present).expect("converts").into_iter().map(f64::from).collect()
+                let sums = (x.view([d as i64, m]) * &by_depth).sum_dim_intlist(
+                    [1].as_slice(),
+                    false,
+                    Kind::Float,
+                );
+                Vec::<f32>::try_from(sums / &present)
+                    .expect("converts")
+                    .into_iter()
+                    .map(f64::from)
+                    .collect()
             };
             let first = |x: &Tensor| x.narrow(0, 0, m);
             let (approx_kl, clip_fraction) = ratio_stats(&first(&log_ratio), &first(&mask), eps);
@@ -245,7 +290,10 @@ pub fn tree_loss(net: &TreeNet, batch: &Batch, rows: &Tensor, cfg: &LossConfig) 
             }
         })
     };
-    Loss { total, stats: Box::new(stats) }
+    Loss {
+        total,
+        stats: Box::new(stats),
+    }
 }
 
 /// PPO's clipped surrogate with a clipped squared-error value loss (as in baselines' PPO2).
@@ -254,22 +302,28 @@ pub fn ppo_loss(net: &PpoNet, batch: &Batch, rows: &Tensor, cfg: &LossConfig) ->
     let obs = batch.obs.index_select(0, rows);
     let now = Depth::gather(batch, 0, rows);
     let advantage = now.column(ADVANTAGE);
-    let log_ratio =
-        gaussian_log_prob(&now.action, &net.policy_mean(&obs), net.log_std()) - now.column(OLD_LOG_PROB);
+    let log_ratio = gaussian_log_prob(&now.action, &net.policy_mean(&obs), net.log_std())
+        - now.column(OLD_LOG_PROB);
     let ratio = log_ratio.exp();
-    let surrogate = (-(&ratio * &advantage)).maximum(&-(ratio.clamp(1.0 - eps, 1.0 + eps) * &advantage));
+    let surrogate =
+        (-(&ratio * &advantage)).maximum(&-(ratio.clamp(1.0 - eps, 1.0 + eps) * &advantage));
     let policy = surrogate.mean(Kind::Float);
 
     let value = net.value(&obs);
     let old = now.column(OLD_VALUE);
     let returns = now.column(RETURN);
     let clipped = &old + (&value - &old).clamp(-eps, eps);
-    let value_loss = (&value - &returns).square().maximum(&(clipped - &returns).square()).mean(Kind::Float) * 0.5;
+    let value_loss = (&value - &returns)
+        .square()
+        .maximum(&(clipped - &returns).square())
+        .mean(Kind::Float)
+        * 0.5;
     let entropy = gaussian_entropy(net.log_std());
 
     let total = &policy + &value_loss * cfg.value_coef - &entropy * cfg.entropy_coef;
     let stats = move || {
-        let (approx_kl, clip_fraction) = ratio_stats(&log_ratio, &Tensor::ones_like(&advantage), eps);
+        let (approx_kl, clip_fraction) =
+            ratio_stats(&log_ratio, &Tensor::ones_like(&advantage), eps);
         LossStats {
             total: 0.0,
             policy: vec![scalar(&policy)],
@@ -280,7 +334,10 @@ pub fn ppo_loss(net: &PpoNet, batch: &Batch, rows: &Tensor, cfg: &LossConfig) ->
             clip_fraction,
         }
     };
-    Loss { total, stats: Box::new(stats) }
+    Loss {
+        total,
+        stats: Box::new(stats),
+    }
 }
 
 #[cfg(test)]
@@ -298,7 +355,8 @@ mod tests {
 
     fn assert_close(got: &[f32], expected: &[f32]) {
         assert!(
-            got.len() == expected.len() && got.iter().zip(expected).all(|(a, b)| (a - b).abs() < 1e-5),
+            got.len() == expected.len()
+                && got.iter().zip(expected).all(|(a, b)| (a - b).abs() < 1e-5),
             "{got:?} vs {expected:?}"
         );
     }
@@ -343,10 +401,19 @@ mod tests {
         tch::manual_seed(0);
         let vs = nn::VarStore::new(Device::Cpu);
         let net = TreeNet::new(&vs.root(), 3, 2, 8, 4);
-        let random = |len: i64| Vec::<f32>::try_from(Tensor::randn([len], (Kind::Float, Device::Cpu))).unwrap();
+        let random = |len: i64| {
+            Vec::<f32>::try_from(Tensor::randn([len], (Kind::Float, Device::Cpu))).unwrap()
+        };
         let terminated = [false, false, false, true, false, false];
         let masks = crate::targets::lookahead_masks(&terminated, &[false; 6], 1, depth);
-        let (actions, adv, ret, rew, old_v, old_r) = (random(12), random(6), random(6), random(6), random(6), random(6));
+        let (actions, adv, ret, rew, old_v, old_r) = (
+            random(12),
+            random(6),
+            random(6),
+            random(6),
+            random(6),
+            random(6),
+        );
         let old_logp: Vec<f32> = random(6).iter().map(|x| x - 2.0).collect();
         let batch = Batch::new(Samples {
             obs: Tensor::randn([6, 3], (Kind::Float, Device::Cpu)),
@@ -360,7 +427,14 @@ mod tests {
             masks: &masks,
             num_envs: 1,
         });
-        let cfg = LossConfig { algo, depth, clip_epsilon: 0.2, value_coef: 0.5, reward_coef: 0.7, entropy_coef: 0.01 };
+        let cfg = LossConfig {
+            algo,
+            depth,
+            clip_epsilon: 0.2,
+            value_coef: 0.5,
+            reward_coef: 0.7,
+            entropy_coef: 0.01,
+        };
         (vs, net, batch, cfg)
     }
 
@@ -372,7 +446,11 @@ mod tests {
         let term = |i: usize| stats.policy[i] + 0.5 * stats.value[i] + 0.7 * stats.reward[i];
         let expected = 3.0 * term(0) + term(1) + term(2);
         assert_eq!(stats.policy.len(), 3);
-        assert!((stats.total - expected).abs() < 1e-5, "{} vs {expected}", stats.total);
+        assert!(
+            (stats.total - expected).abs() < 1e-5,
+            "{} vs {expected}",
+            stats.total
+        );
     }
 
     #[test]
@@ -380,10 +458,18 @@ mod tests {
         let (_vs, net, batch, cfg) = fixture(Algo::Ppn, 2);
         let rows = Tensor::from_slice(&[0i64, 1, 2, 3, 4, 5]);
         let stats = tree_loss(&net, &batch, &rows, &cfg).stats();
-        assert_eq!(stats.value.len(), 3, "values at depths 0, 1 and the extra depth 2");
+        assert_eq!(
+            stats.value.len(),
+            3,
+            "values at depths 0, 1 and the extra depth 2"
+        );
         let term = |i: usize| stats.policy[i] + 0.5 * stats.value[i] + 0.7 * stats.reward[i];
         let expected = term(0) + term(1) + 0.5 * stats.value[2];
-        assert!((stats.total - expected).abs() < 1e-5, "{} vs {expected}", stats.total);
+        assert!(
+            (stats.total - expected).abs() < 1e-5,
+            "{} vs {expected}",
+            stats.total
+        );
     }
 
     fn transition_grad_norm(vs: &nn::VarStore) -> f64 {
@@ -404,8 +490,12 @@ mod tests {
         let rows = Tensor::from_slice(&[0i64, 1, 2, 3, 4, 5]);
         tree_loss(&net, &batch, &rows, &cfg).total.backward();
         assert_eq!(transition_grad_norm(&vs), 0.0);
-        let encoder_grad: f64 = vs.variables().iter().filter(|(n, _)| n.starts_with("encoder"))
-            .map(|(_, v)| scalar(&v.grad().norm())).sum();
+        let encoder_grad: f64 = vs
+            .variables()
+            .iter()
+            .filter(|(n, _)| n.starts_with("encoder"))
+            .map(|(_, v)| scalar(&v.grad().norm()))
+            .sum();
         assert!(encoder_grad > 0.0);
 
         // d = 2: the i = 1 terms read ŝ¹ = f_tr(ŝ⁰, a_t).
@@ -421,7 +511,10 @@ mod tests {
         let (_vs, net, batch, cfg) = fixture(Algo::Ptn, 2);
         let rows = Tensor::from_slice(&[3i64, 5]);
         let stats = tree_loss(&net, &batch, &rows, &cfg).stats();
-        assert_eq!((stats.policy[1], stats.value[1], stats.reward[1]), (0.0, 0.0, 0.0));
+        assert_eq!(
+            (stats.policy[1], stats.value[1], stats.reward[1]),
+            (0.0, 0.0, 0.0)
+        );
         assert!(stats.policy[0] != 0.0, "depth 0 is present for both rows");
         assert!(stats.value[0] > 0.0);
     }

@@ -9,7 +9,9 @@ use crate::config::Algo;
 
 /// Normalises each row of `x` to unit length (TreeQN's projection of the abstract state).
 fn unit_length(x: &Tensor) -> Tensor {
-    let norm = x.norm_scalaropt_dim(2, [-1].as_slice(), true).clamp_min(1e-6);
+    let norm = x
+        .norm_scalaropt_dim(2, [-1].as_slice(), true)
+        .clamp_min(1e-6);
     x / norm
 }
 
@@ -23,7 +25,12 @@ struct Head {
 impl Head {
     fn new(p: &nn::Path, input: usize, hidden: usize, output: usize) -> Head {
         Head {
-            hidden: nn::linear(p / "hidden", input as i64, hidden as i64, Default::default()),
+            hidden: nn::linear(
+                p / "hidden",
+                input as i64,
+                hidden as i64,
+                Default::default(),
+            ),
             out: nn::linear(p / "out", hidden as i64, output as i64, Default::default()),
         }
     }
@@ -46,7 +53,13 @@ pub struct TreeNet {
 }
 
 impl TreeNet {
-    pub fn new(p: &nn::Path, obs_dim: usize, act_dim: usize, hidden: usize, latent: usize) -> TreeNet {
+    pub fn new(
+        p: &nn::Path,
+        obs_dim: usize,
+        act_dim: usize,
+        hidden: usize,
+        latent: usize,
+    ) -> TreeNet {
         let (o, a, h, l) = (obs_dim as i64, act_dim as i64, hidden as i64, latent as i64);
         let enc = p / "encoder";
         let tr = p / "transition";
@@ -92,7 +105,9 @@ impl TreeNet {
 
     /// `r̂(ŝ, a)`, shape `[B]`.
     pub fn reward(&self, state: &Tensor, action: &Tensor) -> Tensor {
-        self.reward.forward(&Tensor::cat(&[state, action], -1)).squeeze_dim(-1)
+        self.reward
+            .forward(&Tensor::cat(&[state, action], -1))
+            .squeeze_dim(-1)
     }
 
     pub fn log_std(&self) -> &Tensor {
@@ -150,7 +165,14 @@ pub enum Model {
 }
 
 impl Model {
-    pub fn new(p: &nn::Path, algo: Algo, obs_dim: usize, act_dim: usize, hidden: usize, latent: usize) -> Model {
+    pub fn new(
+        p: &nn::Path,
+        algo: Algo,
+        obs_dim: usize,
+        act_dim: usize,
+        hidden: usize,
+        latent: usize,
+    ) -> Model {
         match algo {
             Algo::Ppo => Model::Ppo(PpoNet::new(p, obs_dim, act_dim, hidden)),
             Algo::Ppn | Algo::Ptn => Model::Tree(TreeNet::new(p, obs_dim, act_dim, hidden, latent)),
@@ -186,7 +208,10 @@ pub fn gaussian_log_prob(action: &Tensor, mean: &Tensor, log_std: &Tensor) -> Te
     let z = (action - mean) * (-log_std).exp();
     let dims = mean.size().last().copied().unwrap_or(1) as f64;
     let constant = log_std.sum(Kind::Float) + 0.5 * dims * (2.0 * std::f64::consts::PI).ln();
-    z.square().sum_dim_intlist([-1].as_slice(), false, Kind::Float) * -0.5 - constant
+    z.square()
+        .sum_dim_intlist([-1].as_slice(), false, Kind::Float)
+        * -0.5
+        - constant
 }
 
 /// Entropy of the state-independent Gaussian (a scalar).
@@ -212,7 +237,14 @@ mod tests {
             let err = f64::try_from((norms - 1.0).abs().max()).unwrap();
             assert!(err < 1e-5, "norm error {err}");
         }
-        assert_eq!(net.reward(&net.encode(&obs), &Tensor::zeros([4, 2], (Kind::Float, Device::Cpu))).size(), vec![4]);
+        assert_eq!(
+            net.reward(
+                &net.encode(&obs),
+                &Tensor::zeros([4, 2], (Kind::Float, Device::Cpu))
+            )
+            .size(),
+            vec![4]
+        );
     }
 
     #[test]

@@ -16,7 +16,11 @@ pub struct RunningMeanStd {
 impl RunningMeanStd {
     pub fn new(dim: usize) -> Self {
         // The tiny prior count keeps the first division finite, as baselines does.
-        RunningMeanStd { mean: vec![0.0; dim], var: vec![1.0; dim], count: 1e-4 }
+        RunningMeanStd {
+            mean: vec![0.0; dim],
+            var: vec![1.0; dim],
+            count: 1e-4,
+        }
     }
 
     pub fn dim(&self) -> usize {
@@ -34,7 +38,11 @@ impl RunningMeanStd {
             mean[j] = column.clone().sum::<f64>() / n;
             var[j] = column.map(|x| (x - mean[j]).powi(2)).sum::<f64>() / n;
         }
-        RunningMeanStd { mean, var, count: n }
+        RunningMeanStd {
+            mean,
+            var,
+            count: n,
+        }
     }
 
     /// Folds in another set of statistics (Chan et al.'s parallel update).
@@ -45,7 +53,9 @@ impl RunningMeanStd {
         let total = self.count + other.count;
         for j in 0..self.dim() {
             let delta = other.mean[j] - self.mean[j];
-            let m2 = self.var[j] * self.count + other.var[j] * other.count + delta * delta * self.count * other.count / total;
+            let m2 = self.var[j] * self.count
+                + other.var[j] * other.count
+                + delta * delta * self.count * other.count / total;
             self.mean[j] += delta * other.count / total;
             self.var[j] = m2 / total;
         }
@@ -68,7 +78,11 @@ pub struct ObsNormalizer {
 
 impl ObsNormalizer {
     pub fn new(dim: usize, clip: f64, enabled: bool) -> Self {
-        ObsNormalizer { stats: RunningMeanStd::new(dim), clip, enabled }
+        ObsNormalizer {
+            stats: RunningMeanStd::new(dim),
+            clip,
+            enabled,
+        }
     }
 
     /// Normalises `rows` raw observations into `out` (as f32 for the network).
@@ -77,7 +91,8 @@ impl ObsNormalizer {
         for (i, (x, y)) in raw.iter().zip(out.iter_mut()).enumerate() {
             *y = if self.enabled {
                 let j = i % dim;
-                ((x - self.stats.mean[j]) / (self.stats.var[j] + 1e-8).sqrt()).clamp(-self.clip, self.clip) as f32
+                ((x - self.stats.mean[j]) / (self.stats.var[j] + 1e-8).sqrt())
+                    .clamp(-self.clip, self.clip) as f32
             } else {
                 *x as f32
             };
@@ -102,7 +117,14 @@ pub struct RewardScaler {
 
 impl RewardScaler {
     pub fn new(num_envs: usize, gamma: f64, clip: f64, enabled: bool) -> Self {
-        RewardScaler { returns: vec![0.0; num_envs], seen: Vec::new(), std: 1.0, gamma, clip, enabled }
+        RewardScaler {
+            returns: vec![0.0; num_envs],
+            seen: Vec::new(),
+            std: 1.0,
+            gamma,
+            clip,
+            enabled,
+        }
     }
 
     /// The scale for return statistics `stats` (as the learner keeps them).
@@ -136,7 +158,11 @@ impl RewardScaler {
     pub fn take_returns(&mut self) -> RunningMeanStd {
         let seen = std::mem::take(&mut self.seen);
         if seen.is_empty() {
-            return RunningMeanStd { mean: vec![0.0], var: vec![0.0], count: 0.0 };
+            return RunningMeanStd {
+                mean: vec![0.0],
+                var: vec![0.0],
+                count: 0.0,
+            };
         }
         RunningMeanStd::of_batch(&seen, seen.len())
     }
@@ -156,7 +182,11 @@ mod tests {
             let column: Vec<f64> = data.iter().skip(j).step_by(2).copied().collect();
             let mean = column.iter().sum::<f64>() / 20.0;
             let var = column.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / 20.0;
-            assert!((rms.mean[j] - mean).abs() < 1e-4, "{} vs {mean}", rms.mean[j]);
+            assert!(
+                (rms.mean[j] - mean).abs() < 1e-4,
+                "{} vs {mean}",
+                rms.mean[j]
+            );
             assert!((rms.var[j] - var).abs() < 1e-3, "{} vs {var}", rms.var[j]);
         }
     }
@@ -164,10 +194,17 @@ mod tests {
     #[test]
     fn observations_are_centred_scaled_and_clipped() {
         let mut norm = ObsNormalizer::new(1, 2.0, true);
-        norm.stats = RunningMeanStd { mean: vec![1.0], var: vec![4.0], count: 10.0 };
+        norm.stats = RunningMeanStd {
+            mean: vec![1.0],
+            var: vec![4.0],
+            count: 10.0,
+        };
         let mut out = [0.0f32; 3];
         norm.normalize(&[3.0, 1.0, 100.0], &mut out);
-        assert!((out[0] - 1.0).abs() < 1e-6 && out[1] == 0.0 && out[2] == 2.0, "{out:?}");
+        assert!(
+            (out[0] - 1.0).abs() < 1e-6 && out[1] == 0.0 && out[2] == 2.0,
+            "{out:?}"
+        );
     }
 
     #[test]
@@ -181,7 +218,10 @@ mod tests {
         // Returns seen: 1, then 1·0.5 + 1 = 1.5; the episode ended, so the next starts at 0.
         assert_eq!(scaler.returns, vec![0.0]);
         let stats = scaler.take_returns();
-        assert_eq!((stats.count, stats.mean[0], stats.var[0]), (2.0, 1.25, 0.0625));
+        assert_eq!(
+            (stats.count, stats.mean[0], stats.var[0]),
+            (2.0, 1.25, 0.0625)
+        );
         assert_eq!(scaler.take_returns().count, 0.0, "handed out once");
     }
 
@@ -191,6 +231,9 @@ mod tests {
         let mut parts = RunningMeanStd::of_batch(&data[..4], 4);
         parts.merge(&RunningMeanStd::of_batch(&data[4..], 8));
         let whole = RunningMeanStd::of_batch(&data, 12);
-        assert!((parts.mean[0] - whole.mean[0]).abs() < 1e-12 && (parts.var[0] - whole.var[0]).abs() < 1e-12);
+        assert!(
+            (parts.mean[0] - whole.mean[0]).abs() < 1e-12
+                && (parts.var[0] - whole.var[0]).abs() < 1e-12
+        );
     }
 }

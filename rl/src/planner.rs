@@ -72,7 +72,14 @@ pub struct TreeParams {
 impl TreeParams {
     /// The paper's test policy: π-Q-backup, d = 2, b = 5, λ = 0.95.
     pub fn paper(gamma: f64) -> TreeParams {
-        TreeParams { depth: 2, branches: 5, lambda: 0.95, delta: 1e-3, gamma, backup: Backup::PiQ }
+        TreeParams {
+            depth: 2,
+            branches: 5,
+            lambda: 0.95,
+            delta: 1e-3,
+            gamma,
+            backup: Backup::PiQ,
+        }
     }
 
     /// Leaves of one observation's tree, b^d.
@@ -115,21 +122,35 @@ pub fn expand(
     let log_std = model.log_std();
     let std = log_std.exp();
     let act_dim = log_std.size()[0];
-    let log_norm = log_std.sum(Kind::Float) + 0.5 * act_dim as f64 * (2.0 * std::f64::consts::PI).ln();
+    let log_norm =
+        log_std.sum(Kind::Float) + 0.5 * act_dim as f64 * (2.0 * std::f64::consts::PI).ln();
     let mut states = model.encode(obs);
     let mut levels = Vec::with_capacity(params.depth);
     for _ in 0..params.depth {
         let nodes = states.size()[0];
         let latent = states.size()[1];
-        let z = Tensor::from_slice(&noise((nodes * b * act_dim) as usize)).view([nodes, b, act_dim]);
+        let z =
+            Tensor::from_slice(&noise((nodes * b * act_dim) as usize)).view([nodes, b, act_dim]);
         let actions = model.policy_mean(&states).unsqueeze(1) + &z * &std;
-        let log_density = z.square().sum_dim_intlist([-1].as_slice(), false, Kind::Float) * -0.5 - &log_norm;
-        let parents = states.unsqueeze(1).expand([nodes, b, latent], false).reshape([nodes * b, latent]);
+        let log_density = z
+            .square()
+            .sum_dim_intlist([-1].as_slice(), false, Kind::Float)
+            * -0.5
+            - &log_norm;
+        let parents = states
+            .unsqueeze(1)
+            .expand([nodes, b, latent], false)
+            .reshape([nodes * b, latent]);
         let flat_actions = actions.reshape([nodes * b, act_dim]);
         let rewards = model.reward(&parents, &flat_actions).view([nodes, b]);
         states = model.transition(&parents, &flat_actions);
         let values = model.value(&states).view([nodes, b]);
-        levels.push(Level { actions, log_density, rewards, values });
+        levels.push(Level {
+            actions,
+            log_density,
+            rewards,
+            values,
+        });
     }
     levels
 }
@@ -179,7 +200,11 @@ pub fn plan(
         let act_dim = root_actions.size()[2];
         let index = best.view([-1, 1, 1]).expand([-1, 1, act_dim], false);
         let actions = root_actions.gather(1, &index, false).squeeze_dim(1);
-        Plan { actions, root_actions, root_values }
+        Plan {
+            actions,
+            root_actions,
+            root_values,
+        }
     })
 }
 
@@ -196,7 +221,10 @@ mod tests {
     }
 
     fn close(a: &[f32], b: &[f32]) -> bool {
-        a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-4 * (1.0 + y.abs()))
+        a.len() == b.len()
+            && a.iter()
+                .zip(b)
+                .all(|(x, y)| (x - y).abs() < 1e-4 * (1.0 + y.abs()))
     }
 
     /// One observation, b = 2, d = 2: root children A, B; A's children A1, A2; B's B1, B2.
@@ -219,7 +247,14 @@ mod tests {
     }
 
     fn params(backup: Backup, lambda: f64) -> TreeParams {
-        TreeParams { depth: 2, branches: 2, lambda, delta: 0.1, gamma: 0.5, backup }
+        TreeParams {
+            depth: 2,
+            branches: 2,
+            lambda,
+            delta: 0.1,
+            gamma: 0.5,
+            backup,
+        }
     }
 
     #[test]
@@ -288,12 +323,22 @@ mod tests {
         let obs = Tensor::ones([256, 2], (Kind::Float, tch::Device::Cpu));
         let mut errors = vec![];
         for b in [1, 2, 5, 20] {
-            let params = TreeParams { depth: 1, branches: b, lambda: 0.95, delta: 1e-3, gamma: 0.99, backup: Backup::Q };
+            let params = TreeParams {
+                depth: 1,
+                branches: b,
+                lambda: 0.95,
+                delta: 1e-3,
+                gamma: 0.99,
+                backup: Backup::Q,
+            };
             let plan = plan(&Bowl, &obs, &params, &mut normal_noise(b as u64));
             let error = f64::try_from((plan.actions - 0.7).abs().mean(Kind::Float)).unwrap();
             errors.push(error);
         }
-        assert!(errors.windows(2).all(|w| w[1] < w[0]), "mean |a − 0.7| shrinks with b: {errors:?}");
+        assert!(
+            errors.windows(2).all(|w| w[1] < w[0]),
+            "mean |a − 0.7| shrinks with b: {errors:?}"
+        );
         assert!(errors[3] < 0.15, "{errors:?}");
     }
 
@@ -301,7 +346,14 @@ mod tests {
     fn one_branch_is_a_plain_sample_from_pi() {
         let obs = Tensor::ones([4, 2], (Kind::Float, tch::Device::Cpu));
         for backup in [Backup::Q, Backup::PiQ] {
-            let params = TreeParams { depth: 3, branches: 1, lambda: 0.95, delta: 1e-3, gamma: 0.99, backup };
+            let params = TreeParams {
+                depth: 3,
+                branches: 1,
+                lambda: 0.95,
+                delta: 1e-3,
+                gamma: 0.99,
+                backup,
+            };
             let planned = plan(&Bowl, &obs, &params, &mut normal_noise(9));
             // π = N(0, 1): a plain sample is the first normal draws themselves.
             let sample = normal_noise(9)(4);
@@ -312,14 +364,25 @@ mod tests {
     #[test]
     fn expansion_is_batched_level_by_level() {
         let obs = Tensor::ones([3, 2], (Kind::Float, tch::Device::Cpu));
-        let params = TreeParams { depth: 2, branches: 5, lambda: 0.95, delta: 1e-3, gamma: 0.99, backup: Backup::PiQ };
+        let params = TreeParams {
+            depth: 2,
+            branches: 5,
+            lambda: 0.95,
+            delta: 1e-3,
+            gamma: 0.99,
+            backup: Backup::PiQ,
+        };
         let mut calls = vec![];
         let mut noise = |n: usize| {
             calls.push(n);
             vec![0.0; n]
         };
         let levels = expand(&Bowl, &obs, &params, &mut noise);
-        assert_eq!(calls, vec![3 * 5, 3 * 25], "one draw per level, for every node of the level");
+        assert_eq!(
+            calls,
+            vec![3 * 5, 3 * 25],
+            "one draw per level, for every node of the level"
+        );
         assert_eq!(levels[1].rewards.size(), vec![15, 5]);
     }
 }

@@ -23,9 +23,14 @@ fn register_font() -> Result<()> {
                 .ok()
                 .or_else(|| option_env!("PTN_FONT").map(str::to_owned))
                 .ok_or("no font configured: run deploy/setup.sh or set PTN_FONT to a .ttf file")?;
-            let bytes = std::fs::read(&path).map_err(|e| format!("font {path}: {e} (run deploy/setup.sh)"))?;
-            plotters::style::register_font("sans-serif", FontStyle::Normal, Box::leak(bytes.into_boxed_slice()))
-                .map_err(|_| format!("font {path} is not a usable TrueType font"))
+            let bytes = std::fs::read(&path)
+                .map_err(|e| format!("font {path}: {e} (run deploy/setup.sh)"))?;
+            plotters::style::register_font(
+                "sans-serif",
+                FontStyle::Normal,
+                Box::leak(bytes.into_boxed_slice()),
+            )
+            .map_err(|_| format!("font {path} is not a usable TrueType font"))
         })
         .clone()
         .map_err(anyhow::Error::msg)
@@ -81,10 +86,16 @@ pub fn learning_curve(path: &Path, title: &str, y_label: &str, series: &[Series]
         // Consecutive pairs (faint raw data, its smoothed line) share a colour.
         for (i, s) in series.iter().enumerate() {
             let color = Palette99::pick(i / 2).to_rgba();
-            let style = if s.faint { color.mix(0.3).stroke_width(1) } else { color.stroke_width(3) };
+            let style = if s.faint {
+                color.mix(0.3).stroke_width(1)
+            } else {
+                color.stroke_width(3)
+            };
             let line = chart.draw_series(LineSeries::new(s.points.iter().copied(), style))?;
             if !s.faint {
-                line.label(&s.label).legend(move |(x, y)| PathElement::new([(x, y), (x + 24, y)], color.stroke_width(3)));
+                line.label(&s.label).legend(move |(x, y)| {
+                    PathElement::new([(x, y), (x + 24, y)], color.stroke_width(3))
+                });
             }
         }
         chart
@@ -97,7 +108,9 @@ pub fn learning_curve(path: &Path, title: &str, y_label: &str, series: &[Series]
         root.present()?;
         Ok(())
     };
-    draw().map_err(|e| anyhow::anyhow!("drawing {}: {e}", path.display())).context("plotting")
+    draw()
+        .map_err(|e| anyhow::anyhow!("drawing {}: {e}", path.display()))
+        .context("plotting")
 }
 
 #[cfg(test)]
@@ -107,21 +120,38 @@ mod tests {
     #[test]
     fn moving_average_uses_a_trailing_window() {
         let pts = [(0.0, 1.0), (1.0, 3.0), (2.0, 5.0), (3.0, 7.0)];
-        assert_eq!(moving_average(&pts, 2), vec![(0.0, 1.0), (1.0, 2.0), (2.0, 4.0), (3.0, 6.0)]);
+        assert_eq!(
+            moving_average(&pts, 2),
+            vec![(0.0, 1.0), (1.0, 2.0), (2.0, 4.0), (3.0, 6.0)]
+        );
     }
 
     #[test]
     fn writes_a_png() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("c.png");
-        let raw: Vec<(f64, f64)> = (0..50).map(|i| (i as f64 * 100.0, (i as f64).sin() * 10.0 + i as f64)).collect();
+        let raw: Vec<(f64, f64)> = (0..50)
+            .map(|i| (i as f64 * 100.0, (i as f64).sin() * 10.0 + i as f64))
+            .collect();
         let series = [
-            Series { label: "return".into(), points: raw.clone(), faint: true },
-            Series { label: "return (mean of 20)".into(), points: moving_average(&raw, 20), faint: false },
+            Series {
+                label: "return".into(),
+                points: raw.clone(),
+                faint: true,
+            },
+            Series {
+                label: "return (mean of 20)".into(),
+                points: moving_average(&raw, 20),
+                faint: false,
+            },
         ];
         learning_curve(&path, "test", "episode return", &series).unwrap();
         let bytes = std::fs::read(&path).unwrap();
         assert_eq!(&bytes[1..4], b"PNG");
-        assert!(bytes.len() > 5_000, "a drawn figure, not an empty canvas: {} bytes", bytes.len());
+        assert!(
+            bytes.len() > 5_000,
+            "a drawn figure, not an empty canvas: {} bytes",
+            bytes.len()
+        );
     }
 }

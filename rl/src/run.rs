@@ -43,18 +43,33 @@ fn loss_columns(cfg: &Config) -> (usize, usize, usize) {
 impl RunDir {
     /// A new run folder under `root`, named after the task, algorithm, depth, seed and time.
     pub fn create_under(root: &Path, cfg: &Config) -> Result<RunDir> {
-        let stamp = humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string().replace(':', "-");
-        let depth = if cfg.algo == Algo::Ppo { String::new() } else { format!("-d{}", cfg.depth) };
-        RunDir::create(&root.join(format!("{}-{}{depth}-s{}-{stamp}", cfg.env, cfg.algo, cfg.seed)))
+        let stamp = humantime::format_rfc3339_seconds(std::time::SystemTime::now())
+            .to_string()
+            .replace(':', "-");
+        let depth = if cfg.algo == Algo::Ppo {
+            String::new()
+        } else {
+            format!("-d{}", cfg.depth)
+        };
+        RunDir::create(&root.join(format!(
+            "{}-{}{depth}-s{}-{stamp}",
+            cfg.env, cfg.algo, cfg.seed
+        )))
     }
 
     /// A new run folder at `path`; refuses one that already holds a run.
     pub fn create(path: &Path) -> Result<RunDir> {
         if path.join("config.toml").exists() {
-            bail!("{} already holds a run; use --resume to continue it", path.display());
+            bail!(
+                "{} already holds a run; use --resume to continue it",
+                path.display()
+            );
         }
-        fs::create_dir_all(path.join("checkpoints")).with_context(|| format!("creating {}", path.display()))?;
-        Ok(RunDir { path: path.to_owned() })
+        fs::create_dir_all(path.join("checkpoints"))
+            .with_context(|| format!("creating {}", path.display()))?;
+        Ok(RunDir {
+            path: path.to_owned(),
+        })
     }
 
     /// An existing run folder, to resume.
@@ -62,7 +77,9 @@ impl RunDir {
         if !path.join("config.toml").is_file() {
             bail!("{} is not a run folder (no config.toml)", path.display());
         }
-        Ok(RunDir { path: path.to_owned() })
+        Ok(RunDir {
+            path: path.to_owned(),
+        })
     }
 
     pub fn path(&self) -> &Path {
@@ -94,7 +111,14 @@ impl RunDir {
         self.save_config(cfg)?;
         let (p, v, r) = loss_columns(cfg);
         let mut header = vec![
-            "iteration", "global_step", "wall_seconds", "sps", "episodes", "recent_return", "learning_rate", "loss",
+            "iteration",
+            "global_step",
+            "wall_seconds",
+            "sps",
+            "episodes",
+            "recent_return",
+            "learning_rate",
+            "loss",
         ]
         .into_iter()
         .map(String::from)
@@ -104,13 +128,22 @@ impl RunDir {
         header.extend((0..r).map(|i| format!("reward_loss_{i}")));
         header.extend(
             [
-                "entropy", "approx_kl", "clip_fraction", "explained_variance", "grad_norm", "reward_scale",
-                "collect_seconds", "update_seconds",
+                "entropy",
+                "approx_kl",
+                "clip_fraction",
+                "explained_variance",
+                "grad_norm",
+                "reward_scale",
+                "collect_seconds",
+                "update_seconds",
             ]
             .map(String::from),
         );
         fs::write(self.progress_path(), header.join(",") + "\n")?;
-        fs::write(self.episodes_path(), "global_step,env,return,length,truncated\n")?;
+        fs::write(
+            self.episodes_path(),
+            "global_step,env,return,length,truncated\n",
+        )?;
         fs::write(self.evaluations_path(), EVALUATIONS_HEADER)?;
         Ok(())
     }
@@ -119,7 +152,12 @@ impl RunDir {
     pub(crate) fn log_evaluations(&self, iteration: u64, evaluations: &[Evaluation]) -> Result<()> {
         let rows: String = evaluations
             .iter()
-            .map(|e| format!("{iteration},{},{},{},{},{}\n", e.global_step, e.policy, e.episodes, e.mean, e.std))
+            .map(|e| {
+                format!(
+                    "{iteration},{},{},{},{},{}\n",
+                    e.global_step, e.policy, e.episodes, e.mean, e.std
+                )
+            })
             .collect();
         append(&self.evaluations_path(), &rows)
     }
@@ -130,8 +168,12 @@ impl RunDir {
         let mut curves: Vec<Curve> = Vec::new();
         for line in text.lines().skip(1) {
             let f: Vec<&str> = line.split(',').collect();
-            let (Some(step), Some(policy), Some(mean)) = (f.get(1), f.get(2), f.get(4)) else { continue };
-            let (Ok(step), Ok(mean)) = (step.parse::<f64>(), mean.parse::<f64>()) else { continue };
+            let (Some(step), Some(policy), Some(mean)) = (f.get(1), f.get(2), f.get(4)) else {
+                continue;
+            };
+            let (Ok(step), Ok(mean)) = (step.parse::<f64>(), mean.parse::<f64>()) else {
+                continue;
+            };
             match curves.iter_mut().find(|(p, _)| p == policy) {
                 Some((_, points)) => points.push((step, mean)),
                 None => curves.push((policy.to_string(), vec![(step, mean)])),
@@ -142,7 +184,8 @@ impl RunDir {
 
     pub(crate) fn save_config(&self, cfg: &Config) -> Result<()> {
         let text = format!("# Resolved configuration of this run.\n{}", cfg.to_toml());
-        fs::write(self.config_path(), text).with_context(|| format!("writing {}", self.config_path().display()))
+        fs::write(self.config_path(), text)
+            .with_context(|| format!("writing {}", self.config_path().display()))
     }
 
     /// Appends the iteration's row and its finished episodes.
@@ -178,19 +221,30 @@ impl RunDir {
         let episodes: String = r
             .episodes
             .iter()
-            .map(|(step, e)| format!("{step},{},{},{},{}\n", e.env, e.total_reward, e.length, e.truncated))
+            .map(|(step, e)| {
+                format!(
+                    "{step},{},{},{},{}\n",
+                    e.env, e.total_reward, e.length, e.truncated
+                )
+            })
             .collect();
         append(&self.episodes_path(), &episodes)
     }
 
     /// Drops log rows written after the checkpoint a resumed run continues from.
     pub(crate) fn truncate_logs(&self, iteration: u64, global_step: u64) -> Result<()> {
-        keep_rows(&self.progress_path(), |first| first.parse::<u64>().is_ok_and(|i| i <= iteration))?;
+        keep_rows(&self.progress_path(), |first| {
+            first.parse::<u64>().is_ok_and(|i| i <= iteration)
+        })?;
         if !self.evaluations_path().exists() {
             fs::write(self.evaluations_path(), EVALUATIONS_HEADER)?;
         }
-        keep_rows(&self.evaluations_path(), |first| first.parse::<u64>().is_ok_and(|i| i <= iteration))?;
-        keep_rows(&self.episodes_path(), |first| first.parse::<u64>().is_ok_and(|s| s <= global_step))
+        keep_rows(&self.evaluations_path(), |first| {
+            first.parse::<u64>().is_ok_and(|i| i <= iteration)
+        })?;
+        keep_rows(&self.episodes_path(), |first| {
+            first.parse::<u64>().is_ok_and(|s| s <= global_step)
+        })
     }
 
     /// Writes `checkpoints/checkpoint-NNNNNN.safetensors`, then points `checkpoints/latest`
@@ -205,7 +259,9 @@ impl RunDir {
         let mut old: Vec<PathBuf> = fs::read_dir(&dir)?
             .filter_map(|e| e.ok().map(|e| e.path()))
             .filter(|p| {
-                p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("checkpoint-") && n != name)
+                p.file_name()
+                    .and_then(|n| n.to_str())
+                    .is_some_and(|n| n.starts_with("checkpoint-") && n != name)
             })
             .collect();
         old.sort();
@@ -218,11 +274,20 @@ impl RunDir {
     /// The checkpoint `checkpoints/latest` names.
     pub fn latest_checkpoint(&self) -> Result<PathBuf> {
         let pointer = self.path.join("checkpoints/latest");
-        let name = fs::read_to_string(&pointer)
-            .with_context(|| format!("{} has no checkpoint yet ({} missing)", self.path.display(), pointer.display()))?;
+        let name = fs::read_to_string(&pointer).with_context(|| {
+            format!(
+                "{} has no checkpoint yet ({} missing)",
+                self.path.display(),
+                pointer.display()
+            )
+        })?;
         let path = self.path.join("checkpoints").join(name.trim());
         if !path.is_file() {
-            bail!("{} names {}, which is missing", pointer.display(), path.display());
+            bail!(
+                "{} names {}, which is missing",
+                pointer.display(),
+                path.display()
+            );
         }
         Ok(path)
     }
@@ -248,22 +313,46 @@ impl RunDir {
         if returns.is_empty() {
             return Ok(());
         }
-        let title = format!("{} {} (seed {})", cfg.env, cfg.algo.to_string().to_uppercase(), cfg.seed);
+        let title = format!(
+            "{} {} (seed {})",
+            cfg.env,
+            cfg.algo.to_string().to_uppercase(),
+            cfg.seed
+        );
         let mut series = vec![
-            Series { label: "episode return".into(), points: returns.clone(), faint: true },
-            Series { label: "behaviour policy (mean of 20 episodes)".into(), points: plot::moving_average(&returns, 20), faint: false },
+            Series {
+                label: "episode return".into(),
+                points: returns.clone(),
+                faint: true,
+            },
+            Series {
+                label: "behaviour policy (mean of 20 episodes)".into(),
+                points: plot::moving_average(&returns, 20),
+                faint: false,
+            },
         ];
         for (policy, points) in self.evaluation_curves()? {
             // Each evaluated test policy: its points (faint) and the line through them.
-            series.push(Series { label: String::new(), points: points.clone(), faint: true });
-            series.push(Series { label: format!("test: {policy}"), points, faint: false });
+            series.push(Series {
+                label: String::new(),
+                points: points.clone(),
+                faint: true,
+            });
+            series.push(Series {
+                label: format!("test: {policy}"),
+                points,
+                faint: false,
+            });
         }
         plot::learning_curve(&self.curve_path(), &title, "episode return", &series)
     }
 }
 
 fn append(path: &Path, text: &str) -> Result<()> {
-    let mut file = OpenOptions::new().append(true).open(path).with_context(|| format!("opening {}", path.display()))?;
+    let mut file = OpenOptions::new()
+        .append(true)
+        .open(path)
+        .with_context(|| format!("opening {}", path.display()))?;
     file.write_all(text.as_bytes())?;
     file.flush()?;
     Ok(())

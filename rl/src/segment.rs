@@ -75,8 +75,10 @@ pub fn join(segments: &[Segment]) -> Joined {
     for t in 0..steps {
         for s in segments {
             let rows = t * s.num_envs..(t + 1) * s.num_envs;
-            j.obs.extend_from_slice(&s.obs[rows.start * obs_dim..rows.end * obs_dim]);
-            j.actions.extend_from_slice(&s.actions[rows.start * act_dim..rows.end * act_dim]);
+            j.obs
+                .extend_from_slice(&s.obs[rows.start * obs_dim..rows.end * obs_dim]);
+            j.actions
+                .extend_from_slice(&s.actions[rows.start * act_dim..rows.end * act_dim]);
             j.log_probs.extend_from_slice(&s.log_probs[rows.clone()]);
             j.rewards.extend_from_slice(&s.rewards[rows.clone()]);
             j.terminated.extend_from_slice(&s.terminated[rows.clone()]);

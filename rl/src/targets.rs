@@ -24,14 +24,29 @@ pub struct Steps<'a> {
 /// terminated step bootstraps nothing; any episode end (terminated or truncated) cuts the GAE
 /// chain.
 pub fn gae(steps: &Steps, gamma: f32, lambda: f32) -> (Vec<f32>, Vec<f32>) {
-    let Steps { rewards, values, next_values, terminated, truncated, num_envs } = *steps;
+    let Steps {
+        rewards,
+        values,
+        next_values,
+        terminated,
+        truncated,
+        num_envs,
+    } = *steps;
     let n = rewards.len();
     let mut advantages = vec![0.0f32; n];
     for k in (0..n).rev() {
-        let bootstrap = if terminated[k] { 0.0 } else { gamma * next_values[k] };
+        let bootstrap = if terminated[k] {
+            0.0
+        } else {
+            gamma * next_values[k]
+        };
         let delta = rewards[k] + bootstrap - values[k];
         let continues = !(terminated[k] || truncated[k]) && k + num_envs < n;
-        let later = if continues { advantages[k + num_envs] } else { 0.0 };
+        let later = if continues {
+            advantages[k + num_envs]
+        } else {
+            0.0
+        };
         advantages[k] = delta + gamma * lambda * later;
     }
     let returns = advantages.iter().zip(values).map(|(a, v)| a + v).collect();
@@ -40,7 +55,12 @@ pub fn gae(steps: &Steps, gamma: f32, lambda: f32) -> (Vec<f32>, Vec<f32>) {
 
 /// `masks[i][k]`: whether sample `k` has a depth-`i` term, for `i` in `0..=depth` — that is,
 /// step `t + i` lies inside the data and no episode ended at `t … t+i−1`.
-pub fn lookahead_masks(terminated: &[bool], truncated: &[bool], num_envs: usize, depth: usize) -> Vec<Vec<bool>> {
+pub fn lookahead_masks(
+    terminated: &[bool],
+    truncated: &[bool],
+    num_envs: usize,
+    depth: usize,
+) -> Vec<Vec<bool>> {
     let n = terminated.len();
     let mut masks = vec![vec![true; n]];
     for i in 1..=depth {
@@ -79,7 +99,14 @@ mod tests {
     const TRUNCATED: [bool; 5] = [false, false, false, true, false];
 
     fn alone() -> Steps<'static> {
-        Steps { rewards: &REWARDS, values: &VALUES, next_values: &NEXT, terminated: &TERMINATED, truncated: &TRUNCATED, num_envs: 1 }
+        Steps {
+            rewards: &REWARDS,
+            values: &VALUES,
+            next_values: &NEXT,
+            terminated: &TERMINATED,
+            truncated: &TRUNCATED,
+            num_envs: 1,
+        }
     }
 
     #[test]
@@ -105,14 +132,23 @@ mod tests {
             te.extend([TERMINATED[t], false]);
             tr.extend([TRUNCATED[t], false]);
         }
-        let steps = Steps { rewards: &r, values: &v, next_values: &nv, terminated: &te, truncated: &tr, num_envs: 2 };
+        let steps = Steps {
+            rewards: &r,
+            values: &v,
+            next_values: &nv,
+            terminated: &te,
+            truncated: &tr,
+            num_envs: 2,
+        };
         let (adv, _) = gae(&steps, 0.9, 0.8);
         let (alone, _) = gae(&alone(), 0.9, 0.8);
         let env0: Vec<f32> = adv.iter().step_by(2).copied().collect();
         assert!(close(&env0, &alone), "{env0:?} vs {alone:?}");
         // Environment 1: δ = 1 everywhere, A_t = Σ (.72)^j over the remaining steps.
         let env1: Vec<f32> = adv.iter().skip(1).step_by(2).copied().collect();
-        let expected: Vec<f32> = (0..5).map(|t| (0..5 - t).map(|j| 0.72f32.powi(j)).sum()).collect();
+        let expected: Vec<f32> = (0..5)
+            .map(|t| (0..5 - t).map(|j| 0.72f32.powi(j)).sum())
+            .collect();
         assert!(close(&env1, &expected), "{env1:?}");
     }
 
@@ -125,13 +161,22 @@ mod tests {
         // depth 2 also needs no end at t+1: t0 (end at 1), t2 (end at 3) are masked too.
         assert_eq!(masks[2], vec![false; 5]);
 
-        let long = lookahead_masks(&[false; 6], &[false, false, false, true, false, false], 1, 2);
+        let long = lookahead_masks(
+            &[false; 6],
+            &[false, false, false, true, false, false],
+            1,
+            2,
+        );
         assert_eq!(long[2], vec![true, true, false, false, false, false]);
     }
 
     #[test]
     fn shifted_indices_follow_the_same_environment() {
-        let shifted = |i| (0..6).map(|k| shifted_index(k, 6, 2, i)).collect::<Vec<_>>();
+        let shifted = |i| {
+            (0..6)
+                .map(|k| shifted_index(k, 6, 2, i))
+                .collect::<Vec<_>>()
+        };
         assert_eq!(shifted(1), vec![2, 3, 4, 5, 5, 5]);
         assert_eq!(shifted(0), vec![0, 1, 2, 3, 4, 5]);
     }

@@ -50,7 +50,10 @@ pub struct LocalCollector {
 
 impl LocalCollector {
     pub fn new(cfg: &Config, env_seed: u64) -> Result<LocalCollector> {
-        Ok(LocalCollector { collector: Collector::new(cfg, env_seed, cfg.seed ^ 0xac70_0000)?, steps: cfg.horizon() })
+        Ok(LocalCollector {
+            collector: Collector::new(cfg, env_seed, cfg.seed ^ 0xac70_0000)?,
+            steps: cfg.horizon(),
+        })
     }
 }
 
@@ -68,7 +71,8 @@ impl SegmentSource for LocalCollector {
     }
 
     fn restore_state(&mut self, state: &serde_json::Value) -> Result<()> {
-        self.collector.rng = serde_json::from_value(state.clone()).context("collector random state")?;
+        self.collector.rng =
+            serde_json::from_value(state.clone()).context("collector random state")?;
         Ok(())
     }
 }
@@ -143,7 +147,11 @@ impl Trainer {
     }
 
     /// A fresh run learning from `source`.
-    pub fn with_source(cfg: Config, run: RunDir, source: Box<dyn SegmentSource>) -> Result<Trainer> {
+    pub fn with_source(
+        cfg: Config,
+        run: RunDir,
+        source: Box<dyn SegmentSource>,
+    ) -> Result<Trainer> {
         cfg.validate()?;
         let mut trainer = Trainer::assemble(cfg, run, source)?;
         trainer.run.start(&trainer.cfg)?;
@@ -157,7 +165,9 @@ impl Trainer {
     pub fn resume(run: RunDir, overrides: &[String]) -> Result<Trainer> {
         Trainer::resume_with(run, overrides, |cfg, state_iteration| {
             // Episodes restart on resume; a seed apart from the run's first keeps them fresh.
-            let env_seed = cfg.seed.wrapping_add(state_iteration.wrapping_mul(0x9e37_79b9));
+            let env_seed = cfg
+                .seed
+                .wrapping_add(state_iteration.wrapping_mul(0x9e37_79b9));
             Ok(Box::new(LocalCollector::new(cfg, env_seed)?))
         })
     }
@@ -188,7 +198,9 @@ impl Trainer {
 
         let source = source(&cfg, state.iteration)?;
         let mut trainer = Trainer::assemble(cfg, run, source)?;
-        trainer.learner.load(&contents, state.iteration, state.adam_steps)?;
+        trainer
+            .learner
+            .load(&contents, state.iteration, state.adam_steps)?;
         trainer.learner.rng = state.learner_rng;
         trainer.source.restore_state(&state.source_state)?;
         let weights = trainer.learner.weights();
@@ -198,7 +210,9 @@ impl Trainer {
         trainer.episodes = state.episodes;
         trainer.recent_returns = state.recent_returns;
         trainer.wall_seconds = state.wall_seconds;
-        trainer.run.truncate_logs(state.iteration, state.global_step)?;
+        trainer
+            .run
+            .truncate_logs(state.iteration, state.global_step)?;
         trainer.run.save_config(&trainer.cfg)?;
         Ok(trainer)
     }
@@ -245,10 +259,16 @@ impl Trainer {
             self.run.log_iteration(&r)?;
             report(&r);
             let last = self.iteration == self.cfg.iterations();
-            if self.cfg.eval_every > 0 && (self.iteration.is_multiple_of(self.cfg.eval_every as u64) || last) {
+            if self.cfg.eval_every > 0
+                && (self.iteration.is_multiple_of(self.cfg.eval_every as u64) || last)
+            {
                 self.evaluate()?;
             }
-            if self.iteration.is_multiple_of(self.cfg.checkpoint_every as u64) && !last {
+            if self
+                .iteration
+                .is_multiple_of(self.cfg.checkpoint_every as u64)
+                && !last
+            {
                 self.save_checkpoint()?;
             }
         }
@@ -259,19 +279,34 @@ impl Trainer {
     /// Runs the test policies on the current weights and logs them beside the training curve:
     /// the model-free mean, and for PTN/PPN the paper's tree policy.
     pub fn evaluate(&mut self) -> Result<Vec<Evaluation>> {
-        let agent = Agent::from_contents(self.cfg.clone(), self.iteration, self.run.path().to_owned(), &self.learner.weights())?;
+        let agent = Agent::from_contents(
+            self.cfg.clone(),
+            self.iteration,
+            self.run.path().to_owned(),
+            &self.learner.weights(),
+        )?;
         let mut policies = vec![("mean", TestPolicy::Mean)];
         if agent.can_plan() {
-            policies.push(("tree π-Q d=2 b=5", TestPolicy::Tree(TreeParams::paper(self.cfg.gamma))));
+            policies.push((
+                "tree π-Q d=2 b=5",
+                TestPolicy::Tree(TreeParams::paper(self.cfg.gamma)),
+            ));
         }
         let never = AtomicBool::new(false);
         let seed = self.cfg.seed.wrapping_add(1_000_000 + self.iteration);
         let mut evaluations = Vec::new();
         for (name, policy) in policies {
-            let episodes = agent.evaluate(self.cfg.eval_episodes, seed, &policy, &never, |_, _| {})?;
+            let episodes =
+                agent.evaluate(self.cfg.eval_episodes, seed, &policy, &never, |_, _| {})?;
             let returns: Vec<f64> = episodes.iter().map(|e| e.total_reward).collect();
             let (mean, std) = mean_std(&returns);
-            evaluations.push(Evaluation { policy: name, global_step: self.global_step, episodes: returns.len(), mean, std });
+            evaluations.push(Evaluation {
+                policy: name,
+                global_step: self.global_step,
+                episodes: returns.len(),
+                mean,
+                std,
+            });
         }
         self.run.log_evaluations(self.iteration, &evaluations)?;
         Ok(evaluations)
@@ -288,7 +323,9 @@ impl Trainer {
             self.cfg.learning_rate
         };
 
-        let segments = self.source.next_batch(self.learner.version, self.cfg.steps_per_iteration)?;
+        let segments = self
+            .source
+            .next_batch(self.learner.version, self.cfg.steps_per_iteration)?;
         let collected = Instant::now();
         let update = self.learner.update(&segments, learning_rate)?;
         let weights = self.learner.weights();
@@ -300,7 +337,11 @@ impl Trainer {
         self.global_step += segments.iter().map(|s| s.samples() as u64).sum::<u64>();
         let mut episodes: Vec<(u64, Episode)> = segments
             .iter()
-            .flat_map(|s| s.episodes.iter().map(|(t, e)| (start_step + ((t + 1) * num_envs) as u64, *e)))
+            .flat_map(|s| {
+                s.episodes
+                    .iter()
+                    .map(|(t, e)| (start_step + ((t + 1) * num_envs) as u64, *e))
+            })
             .collect();
         episodes.sort_by_key(|(step, _)| *step);
         for (_, episode) in &episodes {
@@ -319,8 +360,9 @@ impl Trainer {
             total_steps: self.cfg.iterations() * self.cfg.steps_per_iteration as u64,
             wall_seconds: self.wall_seconds,
             sps: (self.global_step - start_step) as f64 / seconds,
-            recent_return: (!self.recent_returns.is_empty())
-                .then(|| self.recent_returns.iter().sum::<f64>() / self.recent_returns.len() as f64),
+            recent_return: (!self.recent_returns.is_empty()).then(|| {
+                self.recent_returns.iter().sum::<f64>() / self.recent_returns.len() as f64
+            }),
             episodes,
             learning_rate,
             loss: update.loss,
@@ -357,7 +399,13 @@ impl Trainer {
             ("config".to_owned(), self.cfg.to_toml()),
         ]
         .into();
-        self.run.write_checkpoint(self.iteration, &Contents { arrays: self.learner.checkpoint_arrays(), metadata })?;
+        self.run.write_checkpoint(
+            self.iteration,
+            &Contents {
+                arrays: self.learner.checkpoint_arrays(),
+                metadata,
+            },
+        )?;
         self.run.plot_curve(&self.cfg)?;
         Ok(())
     }

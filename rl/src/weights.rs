@@ -8,9 +8,16 @@ use tch::nn;
 use crate::checkpoint::{Array, Contents};
 use crate::normalize::{ObsNormalizer, RunningMeanStd};
 
-pub fn export(vs: &nn::VarStore, obs_stats: &RunningMeanStd, return_stats: &RunningMeanStd) -> Vec<(String, Array)> {
-    let mut arrays: Vec<(String, Array)> =
-        vs.variables().into_iter().map(|(name, t)| (format!("model.{name}"), Array::from_tensor(&t))).collect();
+pub fn export(
+    vs: &nn::VarStore,
+    obs_stats: &RunningMeanStd,
+    return_stats: &RunningMeanStd,
+) -> Vec<(String, Array)> {
+    let mut arrays: Vec<(String, Array)> = vs
+        .variables()
+        .into_iter()
+        .map(|(name, t)| (format!("model.{name}"), Array::from_tensor(&t)))
+        .collect();
     for (prefix, stats) in [("obs_norm", obs_stats), ("return_norm", return_stats)] {
         arrays.push((format!("{prefix}.mean"), Array::vector(&stats.mean)));
         arrays.push((format!("{prefix}.var"), Array::vector(&stats.var)));
@@ -30,10 +37,15 @@ pub fn stats(contents: &Contents, prefix: &str, dim: usize) -> Result<RunningMea
         mean.len()
     );
     ensure!(
-        mean.iter().chain(&var).chain(&count).all(|x| x.is_finite()) && var.iter().chain(&count).all(|v| *v >= 0.0),
+        mean.iter().chain(&var).chain(&count).all(|x| x.is_finite())
+            && var.iter().chain(&count).all(|v| *v >= 0.0),
         "weights' {prefix} holds non-finite or negative entries"
     );
-    Ok(RunningMeanStd { mean, var, count: count[0] })
+    Ok(RunningMeanStd {
+        mean,
+        var,
+        count: count[0],
+    })
 }
 
 /// Copies saved weights into `vs` and `obs_norm`, checking every name and shape first.

@@ -27,13 +27,31 @@ pub enum TaskError {
     #[error("MuJoCo could not load {path}: {reason}")]
     ModelLoad { path: PathBuf, reason: String },
     #[error("{task}: action has {got} values, the task takes {expected}")]
-    ActionWidth { task: TaskId, expected: usize, got: usize },
+    ActionWidth {
+        task: TaskId,
+        expected: usize,
+        got: usize,
+    },
     #[error("{task}: action value {index} is {value}, not a finite number")]
-    NonFiniteAction { task: TaskId, index: usize, value: f64 },
+    NonFiniteAction {
+        task: TaskId,
+        index: usize,
+        value: f64,
+    },
     #[error("{task}: {field} has {got} values, the model has {expected}")]
-    StateWidth { task: TaskId, field: &'static str, expected: usize, got: usize },
+    StateWidth {
+        task: TaskId,
+        field: &'static str,
+        expected: usize,
+        got: usize,
+    },
     #[error("{task}: {field}[{index}] is {value}, not a finite number")]
-    NonFiniteState { task: TaskId, field: &'static str, index: usize, value: f64 },
+    NonFiniteState {
+        task: TaskId,
+        field: &'static str,
+        index: usize,
+        value: f64,
+    },
 }
 
 /// The folder holding Gymnasium's model files.
@@ -69,7 +87,10 @@ impl Assets {
         }
         MjModel::from_xml(&path)
             .map(Arc::new)
-            .map_err(|err| TaskError::ModelLoad { path, reason: err.to_string() })
+            .map_err(|err| TaskError::ModelLoad {
+                path,
+                reason: err.to_string(),
+            })
     }
 }
 
@@ -142,7 +163,9 @@ impl Env {
             .unzip();
         let dt = model.ffi().opt.timestep * task.frame_skip() as f64;
         let torso_body = if task == TaskId::Ant {
-            model.name_to_id(MjtObjBase::mjOBJ_BODY, "torso").unwrap_or(1)
+            model
+                .name_to_id(MjtObjBase::mjOBJ_BODY, "torso")
+                .unwrap_or(1)
         } else {
             0
         };
@@ -288,7 +311,11 @@ impl Env {
             }
         };
         self.elapsed_steps += 1;
-        Ok(Step { reward, terminated, truncated: self.elapsed_steps >= MAX_EPISODE_STEPS })
+        Ok(Step {
+            reward,
+            terminated,
+            truncated: self.elapsed_steps >= MAX_EPISODE_STEPS,
+        })
     }
 
     /// The x coordinate whose velocity the task rewards (0 for the pendulums, which reward
@@ -302,8 +329,11 @@ impl Env {
             TaskId::Ant => self.data.xpos()[self.torso_body][0],
             TaskId::Humanoid => {
                 let masses = self.data.model().body_mass();
-                let weighted: f64 =
-                    masses.iter().zip(self.data.xipos()).map(|(m, p)| m * p[0]).sum();
+                let weighted: f64 = masses
+                    .iter()
+                    .zip(self.data.xipos())
+                    .map(|(m, p)| m * p[0])
+                    .sum();
                 weighted / masses.iter().sum::<f64>()
             }
             TaskId::InvertedPendulum | TaskId::InvertedDoublePendulum => 0.0,
@@ -370,9 +400,19 @@ impl Env {
         }
     }
 
-    fn check_state(&self, field: &'static str, values: &[f64], expected: usize) -> Result<(), TaskError> {
+    fn check_state(
+        &self,
+        field: &'static str,
+        values: &[f64],
+        expected: usize,
+    ) -> Result<(), TaskError> {
         if values.len() != expected {
-            return Err(TaskError::StateWidth { task: self.task, field, expected, got: values.len() });
+            return Err(TaskError::StateWidth {
+                task: self.task,
+                field,
+                expected,
+                got: values.len(),
+            });
         }
         match values.iter().position(|v| !v.is_finite()) {
             Some(index) => Err(TaskError::NonFiniteState {
@@ -408,7 +448,10 @@ impl Writer<'_> {
     }
 
     fn put_map(&mut self, values: &[f64], f: impl Fn(&f64) -> f64) {
-        for (slot, value) in self.obs[self.at..self.at + values.len()].iter_mut().zip(values) {
+        for (slot, value) in self.obs[self.at..self.at + values.len()]
+            .iter_mut()
+            .zip(values)
+        {
             *slot = f(value);
         }
         self.at += values.len();

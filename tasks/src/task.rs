@@ -64,7 +64,10 @@ impl TaskId {
         match self {
             TaskId::Hopper | TaskId::Walker2d | TaskId::Swimmer => 4,
             TaskId::InvertedPendulum => 2,
-            TaskId::HalfCheetah | TaskId::InvertedDoublePendulum | TaskId::Ant | TaskId::Humanoid => 5,
+            TaskId::HalfCheetah
+            | TaskId::InvertedDoublePendulum
+            | TaskId::Ant
+            | TaskId::Humanoid => 5,
         }
     }
 
@@ -113,7 +116,9 @@ impl FromStr for TaskId {
         TaskId::ALL
             .into_iter()
             .find(|task| task.name() == name)
-            .ok_or_else(|| UnknownTask { name: name.to_owned() })
+            .ok_or_else(|| UnknownTask {
+                name: name.to_owned(),
+            })
     }
 }
 
@@ -135,6 +140,9 @@ mod tests {
         for task in TaskId::ALL {
             assert!(err.contains(task.name()), "{err} lacks {task}");
         }
-        assert!("hopper-v4".parse::<TaskId>().is_err(), "names are case-sensitive as in Gymnasium");
+        assert!(
+            "hopper-v4".parse::<TaskId>().is_err(),
+            "names are case-sensitive as in Gymnasium"
+        );
     }
 }

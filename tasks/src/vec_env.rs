@@ -34,7 +34,12 @@ pub struct VecEnv {
 
 impl VecEnv {
     /// `num_envs` environments of `task` sharing one loaded model, all reset.
-    pub fn new(task: TaskId, num_envs: usize, seed: u64, assets: &Assets) -> Result<VecEnv, TaskError> {
+    pub fn new(
+        task: TaskId,
+        num_envs: usize,
+        seed: u64,
+        assets: &Assets,
+    ) -> Result<VecEnv, TaskError> {
         let model = assets.load(task)?;
         let envs: Vec<Env> = (0..num_envs as u64)
             .map(|i| Env::new(task, model.clone(), seed.wrapping_add(i)))
@@ -99,7 +104,11 @@ impl VecEnv {
             });
         }
         if let Some(index) = actions.iter().position(|a| !a.is_finite()) {
-            return Err(TaskError::NonFiniteAction { task: self.task, index, value: actions[index] });
+            return Err(TaskError::NonFiniteAction {
+                task: self.task,
+                index,
+                value: actions[index],
+            });
         }
         let dim = self.obs_dim();
         for (i, env) in self.envs.iter_mut().enumerate() {
@@ -178,14 +187,23 @@ mod tests {
             if envs.terminated()[0] {
                 break;
             }
-            assert!(envs.final_obs(0).is_none(), "no final observation while the episode runs");
+            assert!(
+                envs.final_obs(0).is_none(),
+                "no final observation while the episode runs"
+            );
             assert!(steps < 200, "pole never fell");
         }
         assert!(!envs.truncated()[0]);
         let final_obs = envs.final_obs(0).unwrap();
-        assert!(final_obs[1].abs() > 0.2, "final observation is the fallen state: {final_obs:?}");
+        assert!(
+            final_obs[1].abs() > 0.2,
+            "final observation is the fallen state: {final_obs:?}"
+        );
         let next = &envs.obs()[..4];
-        assert!(next[1].abs() <= 0.01 && next[0].abs() <= 0.01, "reset state expected: {next:?}");
+        assert!(
+            next[1].abs() <= 0.01 && next[0].abs() <= 0.01,
+            "reset state expected: {next:?}"
+        );
         assert_eq!(envs.envs()[0].elapsed_steps(), 0);
         assert_eq!(envs.rewards()[0], 1.0);
 
@@ -194,7 +212,10 @@ mod tests {
         assert_eq!(first.length, steps);
         assert_eq!(first.total_reward, steps as f64);
         assert!(!first.truncated);
-        assert!(envs.take_episodes().is_empty(), "episodes are handed out once");
+        assert!(
+            envs.take_episodes().is_empty(),
+            "episodes are handed out once"
+        );
     }
 
     #[test]
@@ -204,13 +225,19 @@ mod tests {
         let action = [0.5, -0.5];
         for step in 1..=999 {
             envs.step(&action).unwrap();
-            assert!(!envs.truncated()[0] && !envs.terminated()[0], "ended early at {step}");
+            assert!(
+                !envs.truncated()[0] && !envs.terminated()[0],
+                "ended early at {step}"
+            );
         }
         let before_last = envs.obs().to_vec();
         envs.step(&action).unwrap();
         assert!(envs.truncated()[0] && !envs.terminated()[0]);
         let final_obs = envs.final_obs(0).unwrap().to_vec();
-        assert_ne!(final_obs, before_last, "the final observation is the state after step 1000");
+        assert_ne!(
+            final_obs, before_last,
+            "the final observation is the state after step 1000"
+        );
         assert_ne!(final_obs, envs.obs(), "the environment was reset");
         let episodes = envs.take_episodes();
         assert_eq!(episodes.len(), 1);
@@ -244,6 +271,10 @@ mod tests {
         assert_eq!(a.obs(), b.obs(), "same seed, same start");
         let dim = a.obs_dim();
         assert_ne!(a.obs()[..dim], a.obs()[dim..], "environments start apart");
-        assert_eq!(a.obs()[dim..], c.obs()[..], "environment 1 of seed 11 is seeded 12");
+        assert_eq!(
+            a.obs()[dim..],
+            c.obs()[..],
+            "environment 1 of seed 11 is seeded 12"
+        );
     }
 }

@@ -5,7 +5,10 @@ use std::process::Command;
 use std::sync::OnceLock;
 
 pub fn repo_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .to_path_buf()
 }
 
 /// The interpreter of the tests' Python environment (Gymnasium, safetensors); the set-up
@@ -14,9 +17,15 @@ pub fn python() -> &'static Path {
     static PYTHON: OnceLock<PathBuf> = OnceLock::new();
     PYTHON.get_or_init(|| {
         let setup = repo_root().join("tests/python/setup.sh");
-        let output = Command::new("bash").arg(&setup).output().unwrap_or_else(|err| {
-            panic!("this test needs the tests' Python environment: could not run {}: {err}", setup.display())
-        });
+        let output = Command::new("bash")
+            .arg(&setup)
+            .output()
+            .unwrap_or_else(|err| {
+                panic!(
+                    "this test needs the tests' Python environment: could not run {}: {err}",
+                    setup.display()
+                )
+            });
         assert!(
             output.status.success(),
             "this test needs the tests' Python environment; {} failed:\n{}",

@@ -25,7 +25,11 @@ pub struct Expect {
 pub fn encode_segment(s: &Segment, actor_id: &str, task: TaskId) -> pb::Segment {
     let n = s.samples();
     let flags = |v: &[bool]| v.iter().map(|&b| b as u8).collect::<Vec<u8>>().into();
-    let truncated_rows: Vec<f32> = s.truncated_obs.iter().flat_map(|(_, o)| o.iter().copied()).collect();
+    let truncated_rows: Vec<f32> = s
+        .truncated_obs
+        .iter()
+        .flat_map(|(_, o)| o.iter().copied())
+        .collect();
     pb::Segment {
         protocol: pb::Protocol::V1 as i32,
         actor_id: actor_id.to_owned(),
@@ -40,7 +44,11 @@ pub fn encode_segment(s: &Segment, actor_id: &str, task: TaskId) -> pb::Segment 
         terminated: flags(&s.terminated),
         truncated: flags(&s.truncated),
         truncated_samples: s.truncated_obs.iter().map(|(k, _)| *k as u32).collect(),
-        truncated_obs: Some(pb::Matrix::from_f32(s.truncated_obs.len(), s.obs_dim, &truncated_rows)),
+        truncated_obs: Some(pb::Matrix::from_f32(
+            s.truncated_obs.len(),
+            s.obs_dim,
+            &truncated_rows,
+        )),
         last_obs: Some(pb::Matrix::from_f32(s.num_envs, s.obs_dim, &s.last_obs)),
         obs_stats: Some(encode_stats(&s.obs_stats)),
         return_stats: Some(encode_stats(&s.return_stats)),
@@ -71,7 +79,12 @@ fn matrix<'a>(m: &'a Option<pb::Matrix>, field: &'static str) -> Result<&'a pb::
 }
 
 /// Checks a matrix's shape exactly and returns its finite values at full precision.
-fn values_f64(m: &Option<pb::Matrix>, field: &'static str, rows: usize, cols: usize) -> Result<Vec<f64>, String> {
+fn values_f64(
+    m: &Option<pb::Matrix>,
+    field: &'static str,
+    rows: usize,
+    cols: usize,
+) -> Result<Vec<f64>, String> {
     let m = matrix(m, field)?;
     if m.rows as usize != rows {
         return Err(format!("{field}: expected {rows} rows, got {}", m.rows));
@@ -79,17 +92,29 @@ fn values_f64(m: &Option<pb::Matrix>, field: &'static str, rows: usize, cols: us
     if rows == 0 {
         return Ok(Vec::new());
     }
-    m.to_f64_checked(field, cols, rows).map_err(|e| e.to_string())
+    m.to_f64_checked(field, cols, rows)
+        .map_err(|e| e.to_string())
 }
 
 /// [`values_f64`] as f32, for the sample arrays (sent as f32).
-fn values(m: &Option<pb::Matrix>, field: &'static str, rows: usize, cols: usize) -> Result<Vec<f32>, String> {
-    Ok(values_f64(m, field, rows, cols)?.into_iter().map(|x| x as f32).collect())
+fn values(
+    m: &Option<pb::Matrix>,
+    field: &'static str,
+    rows: usize,
+    cols: usize,
+) -> Result<Vec<f32>, String> {
+    Ok(values_f64(m, field, rows, cols)?
+        .into_iter()
+        .map(|x| x as f32)
+        .collect())
 }
 
 fn flags(bytes: &[u8], field: &'static str, n: usize) -> Result<Vec<bool>, String> {
     if bytes.len() != n {
-        return Err(format!("{field}: expected {n} bytes (one per sample), got {}", bytes.len()));
+        return Err(format!(
+            "{field}: expected {n} bytes (one per sample), got {}",
+            bytes.len()
+        ));
     }
     bytes
         .iter()
@@ -102,27 +127,44 @@ fn flags(bytes: &[u8], field: &'static str, n: usize) -> Result<Vec<bool>, Strin
         .collect()
 }
 
-fn decode_stats(s: &Option<pb::Stats>, field: &'static str, dim: usize) -> Result<RunningMeanStd, String> {
+fn decode_stats(
+    s: &Option<pb::Stats>,
+    field: &'static str,
+    dim: usize,
+) -> Result<RunningMeanStd, String> {
     let s = s.as_ref().ok_or_else(|| format!("{field} is missing"))?;
     if !(s.count.is_finite() && s.count >= 0.0) {
-        return Err(format!("{field}.count must be a finite count, got {}", s.count));
+        return Err(format!(
+            "{field}.count must be a finite count, got {}",
+            s.count
+        ));
     }
     let mean = values_f64(&s.mean, field, 1, dim)?;
     let var = values_f64(&s.var, field, 1, dim)?;
     if var.iter().any(|v| *v < 0.0) {
         return Err(format!("{field}: variances must not be negative"));
     }
-    Ok(RunningMeanStd { mean, var, count: s.count })
+    Ok(RunningMeanStd {
+        mean,
+        var,
+        count: s.count,
+    })
 }
 
 /// Checks an arriving segment against `expect` and converts it, or says what is wrong.
 pub fn decode_segment(m: &pb::Segment, expect: &Expect) -> Result<Segment, String> {
     if m.protocol != pb::Protocol::V1 as i32 {
-        return Err(format!("protocol: this learner speaks PROTOCOL_V1 (1), the segment says {}", m.protocol));
+        return Err(format!(
+            "protocol: this learner speaks PROTOCOL_V1 (1), the segment says {}",
+            m.protocol
+        ));
     }
     let task: TaskId = m.task.parse().map_err(|e| format!("task: {e}"))?;
     if task != expect.task {
-        return Err(format!("task: this learner trains {}, the segment is from {task}", expect.task));
+        return Err(format!(
+            "task: this learner trains {}, the segment is from {task}",
+            expect.task
+        ));
     }
     if m.weights_version > expect.newest_version {
         return Err(format!(
@@ -132,21 +174,34 @@ pub fn decode_segment(m: &pb::Segment, expect: &Expect) -> Result<Segment, Strin
     }
     let (envs, steps) = (m.num_envs as usize, m.steps as usize);
     if envs == 0 || envs > expect.max_envs {
-        return Err(format!("num_envs must lie in 1..={}, got {envs}", expect.max_envs));
+        return Err(format!(
+            "num_envs must lie in 1..={}, got {envs}",
+            expect.max_envs
+        ));
     }
     if steps != expect.steps {
-        return Err(format!("steps: this learner takes segments of {} steps, got {steps}", expect.steps));
+        return Err(format!(
+            "steps: this learner takes segments of {} steps, got {steps}",
+            expect.steps
+        ));
     }
     let n = envs * steps;
     let (obs_dim, act_dim) = (expect.obs_dim, expect.act_dim);
     let terminated = flags(&m.terminated, "terminated", n)?;
     let truncated = flags(&m.truncated, "truncated", n)?;
-    let truncated_rows = values(&m.truncated_obs, "truncated_obs", m.truncated_samples.len(), obs_dim)?;
+    let truncated_rows = values(
+        &m.truncated_obs,
+        "truncated_obs",
+        m.truncated_samples.len(),
+        obs_dim,
+    )?;
     let mut truncated_obs = Vec::with_capacity(m.truncated_samples.len());
     for (i, &k) in m.truncated_samples.iter().enumerate() {
         let k = k as usize;
         if k >= n || !truncated[k] {
-            return Err(format!("truncated_samples[{i}] = {k} is not a truncated sample"));
+            return Err(format!(
+                "truncated_samples[{i}] = {k} is not a truncated sample"
+            ));
         }
         truncated_obs.push((k, truncated_rows[i * obs_dim..(i + 1) * obs_dim].to_vec()));
     }
@@ -156,11 +211,18 @@ pub fn decode_segment(m: &pb::Segment, expect: &Expect) -> Result<Segment, Strin
         .enumerate()
         .map(|(i, e)| {
             if e.step as usize >= steps || e.env as usize >= envs || !e.total_reward.is_finite() {
-                return Err(format!("episodes[{i}] names a step, environment or return outside the segment"));
+                return Err(format!(
+                    "episodes[{i}] names a step, environment or return outside the segment"
+                ));
             }
             Ok((
                 e.step as usize,
-                Episode { env: e.env as usize, total_reward: e.total_reward, length: e.length as usize, truncated: e.truncated },
+                Episode {
+                    env: e.env as usize,
+                    total_reward: e.total_reward,
+                    length: e.length as usize,
+                    truncated: e.truncated,
+                },
             ))
         })
         .collect::<Result<_, String>>()?;
@@ -193,18 +255,24 @@ pub struct TokenCheck {
 
 impl TokenCheck {
     pub fn new(token: Option<String>) -> Self {
-        TokenCheck { token: token.map(|t| t.into_bytes()) }
+        TokenCheck {
+            token: token.map(|t| t.into_bytes()),
+        }
     }
 
     #[allow(clippy::result_large_err)]
     pub fn check(&self, request: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
-        let Some(expected) = &self.token else { return Ok(request) };
+        let Some(expected) = &self.token else {
+            return Ok(request);
+        };
         let given = request
             .metadata()
             .get("authorization")
             .and_then(|v| v.to_str().ok())
             .and_then(|v| v.strip_prefix("Bearer "))
-            .ok_or_else(|| tonic::Status::unauthenticated("missing authorization: Bearer <token>"))?;
+            .ok_or_else(|| {
+                tonic::Status::unauthenticated("missing authorization: Bearer <token>")
+            })?;
         if given.as_bytes().ct_eq(expected).into() {
             Ok(request)
         } else {
@@ -217,7 +285,8 @@ impl TokenCheck {
 pub fn load_token(file: Option<&std::path::Path>) -> Result<Option<String>, String> {
     match file {
         Some(path) => {
-            let text = std::fs::read_to_string(path).map_err(|e| format!("token file {}: {e}", path.display()))?;
+            let text = std::fs::read_to_string(path)
+                .map_err(|e| format!("token file {}: {e}", path.display()))?;
             let token = text.trim().to_owned();
             if token.is_empty() {
                 return Err(format!("token file {} is empty", path.display()));
@@ -248,16 +317,49 @@ mod tests {
             truncated: vec![false, false, false, true],
             truncated_obs: vec![(3, vec![9.0])],
             last_obs: vec![7.0, 8.0],
-            obs_stats: RunningMeanStd { mean: vec![0.123456789012345], var: vec![2.5], count: 4.0 },
-            return_stats: RunningMeanStd { mean: vec![1.0], var: vec![0.5], count: 4.0 },
-            episodes: vec![(0, Episode { env: 1, total_reward: 1.5, length: 7, truncated: false })],
+            obs_stats: RunningMeanStd {
+                mean: vec![0.123456789012345],
+                var: vec![2.5],
+                count: 4.0,
+            },
+            return_stats: RunningMeanStd {
+                mean: vec![1.0],
+                var: vec![0.5],
+                count: 4.0,
+            },
+            episodes: vec![(
+                0,
+                Episode {
+                    env: 1,
+                    total_reward: 1.5,
+                    length: 7,
+                    truncated: false,
+                },
+            )],
         };
-        let expect = Expect { task: TaskId::InvertedPendulum, obs_dim: 1, act_dim: 1, steps: 2, max_envs: 8, newest_version: 3 };
-        let back = decode_segment(&encode_segment(&segment, "a", TaskId::InvertedPendulum), &expect).unwrap();
+        let expect = Expect {
+            task: TaskId::InvertedPendulum,
+            obs_dim: 1,
+            act_dim: 1,
+            steps: 2,
+            max_envs: 8,
+            newest_version: 3,
+        };
+        let back = decode_segment(
+            &encode_segment(&segment, "a", TaskId::InvertedPendulum),
+            &expect,
+        )
+        .unwrap();
         assert_eq!(back.obs, segment.obs);
-        assert_eq!((back.terminated, back.truncated), (segment.terminated, segment.truncated));
+        assert_eq!(
+            (back.terminated, back.truncated),
+            (segment.terminated, segment.truncated)
+        );
         assert_eq!(back.truncated_obs, segment.truncated_obs);
-        assert_eq!(back.obs_stats, segment.obs_stats, "statistics keep full precision");
+        assert_eq!(
+            back.obs_stats, segment.obs_stats,
+            "statistics keep full precision"
+        );
         assert_eq!(back.episodes, segment.episodes);
     }
 
@@ -265,9 +367,13 @@ mod tests {
     fn tokens_are_checked() {
         let check = TokenCheck::new(Some("k".into()));
         let mut ok = tonic::Request::new(());
-        ok.metadata_mut().insert("authorization", "Bearer k".parse().unwrap());
+        ok.metadata_mut()
+            .insert("authorization", "Bearer k".parse().unwrap());
         assert!(check.check(ok).is_ok());
-        assert_eq!(check.check(tonic::Request::new(())).unwrap_err().code(), tonic::Code::Unauthenticated);
+        assert_eq!(
+            check.check(tonic::Request::new(())).unwrap_err().code(),
+            tonic::Code::Unauthenticated
+        );
         assert!(TokenCheck::new(None).check(tonic::Request::new(())).is_ok());
     }
 }

@@ -21,15 +21,47 @@ fn names(key: &str) -> (String, String) {
 fn node() -> Result<Node<Svc>, String> {
     // iceoryx2 warns that it runs on its default configuration, which is what we want.
     set_log_level(LogLevel::Error);
-    NodeBuilder::new().create::<Svc>().map_err(|e| format!("iceoryx2 node: {e:?}"))
+    NodeBuilder::new()
+        .create::<Svc>()
+        .map_err(|e| format!("iceoryx2 node: {e:?}"))
 }
 
 fn service_name(name: &str) -> Result<ServiceName, String> {
-    name.try_into().map_err(|e| format!("iceoryx2 service name {name}: {e:?}"))
+    name.try_into()
+        .map_err(|e| format!("iceoryx2 service name {name}: {e:?}"))
 }
 
 /// Segment and weights services are created with these bounds by whichever side comes first.
 const MAX_ACTORS: usize = 64;
+
+type Factory = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], ()>;
+
+/// Actors → learner: back-pressure instead of overwriting unread segments.
+fn segments_service(node: &Node<Svc>, key: &str) -> Result<Factory, String> {
+    let name = names(key).0;
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<[u8]>()
+        .max_publishers(MAX_ACTORS)
+        .max_subscribers(4)
+        .subscriber_max_buffer_size(8)
+        .enable_safe_overflow(false)
+        .open_or_create()
+        .map_err(|e| format!("iceoryx2 service {name}: {e:?}"))
+}
+
+/// Learner → actors: only the newest version matters, and it is kept for late joiners.
+fn weights_service(node: &Node<Svc>, key: &str) -> Result<Factory, String> {
+    let name = names(key).1;
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<[u8]>()
+        .max_publishers(1)
+        .max_subscribers(MAX_ACTORS)
+        .history_size(1)
+        .subscriber_max_buffer_size(2)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(|e| format!("iceoryx2 service {name}: {e:?}"))
+}
 
 /// The learner's end: receives segments, publishes weights.
 pub struct LearnerPorts {
@@ -41,35 +73,21 @@ pub struct LearnerPorts {
 impl LearnerPorts {
     pub fn create(key: &str) -> Result<LearnerPorts, String> {
         let node = node()?;
-        let (segments_name, weights_name) = names(key);
-        let segments = node
-            .service_builder(&service_name(&segments_name)?)
-            .publish_subscribe::<[u8]>()
-            .max_publishers(MAX_ACTORS)
-            .max_subscribers(4)
-            .subscriber_max_buffer_size(8)
-            .enable_safe_overflow(false)
-            .open_or_create()
-            .map_err(|e| format!("iceoryx2 service {segments_name}: {e:?}"))?
+        let segments = segments_service(&node, key)?
             .subscriber_builder()
             .create()
             .map_err(|e| format!("iceoryx2 subscriber: {e:?}"))?;
-        let weights = node
-            .service_builder(&service_name(&weights_name)?)
-            .publish_subscribe::<[u8]>()
-            .max_publishers(1)
-            .max_subscribers(MAX_ACTORS)
-            .history_size(1)
-            .subscriber_max_buffer_size(2)
-            .enable_safe_overflow(true)
-            .open_or_create()
-            .map_err(|e| format!("iceoryx2 service {weights_name}: {e:?}"))?
+        let weights = weights_service(&node, key)?
             .publisher_builder()
             .initial_max_slice_len(1 << 20)
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .create()
             .map_err(|e| format!("iceoryx2 publisher: {e:?}"))?;
-        Ok(LearnerPorts { _node: node, segments, weights })
+        Ok(LearnerPorts {
+            _node: node,
+            segments,
+            weights,
+        })
     }
 
     /// The next segment's bytes, if one is waiting.
@@ -84,12 +102,20 @@ impl LearnerPorts {
     /// Hands the last weights to subscribers that joined since (iceoryx2 delivers a service's
     /// history when the publisher next looks at its connections).
     pub fn update_connections(&self) -> Result<(), String> {
-        self.weights.update_connections().map_err(|e| format!("iceoryx2 connections: {e:?}"))
+        self.weights
+            .update_connections()
+            .map_err(|e| format!("iceoryx2 connections: {e:?}"))
     }
 
     pub fn publish_weights(&self, bytes: &[u8]) -> Result<(), String> {
-        let sample = self.weights.loan_slice_uninit(bytes.len()).map_err(|e| format!("iceoryx2 loan: {e:?}"))?;
-        sample.write_from_slice(bytes).send().map_err(|e| format!("iceoryx2 send: {e:?}"))?;
+        let sample = self
+            .weights
+            .loan_slice_uninit(bytes.len())
+            .map_err(|e| format!("iceoryx2 loan: {e:?}"))?;
+        sample
+            .write_from_slice(bytes)
+            .send()
+            .map_err(|e| format!("iceoryx2 send: {e:?}"))?;
         Ok(())
     }
 }
@@ -104,41 +130,33 @@ pub struct ActorPorts {
 impl ActorPorts {
     pub fn open(key: &str) -> Result<ActorPorts, String> {
         let node = node()?;
-        let (segments_name, weights_name) = names(key);
-        let segments = node
-            .service_builder(&service_name(&segments_name)?)
-            .publish_subscribe::<[u8]>()
-            .max_publishers(MAX_ACTORS)
-            .max_subscribers(4)
-            .subscriber_max_buffer_size(8)
-            .enable_safe_overflow(false)
-            .open_or_create()
-            .map_err(|e| format!("iceoryx2 service {segments_name}: {e:?}"))?
+        let segments = segments_service(&node, key)?
             .publisher_builder()
             .initial_max_slice_len(1 << 18)
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
             .create()
             .map_err(|e| format!("iceoryx2 publisher: {e:?}"))?;
-        let weights = node
-            .service_builder(&service_name(&weights_name)?)
-            .publish_subscribe::<[u8]>()
-            .max_publishers(1)
-            .max_subscribers(MAX_ACTORS)
-            .history_size(1)
-            .subscriber_max_buffer_size(2)
-            .enable_safe_overflow(true)
-            .open_or_create()
-            .map_err(|e| format!("iceoryx2 service {weights_name}: {e:?}"))?
+        let weights = weights_service(&node, key)?
             .subscriber_builder()
             .create()
             .map_err(|e| format!("iceoryx2 subscriber: {e:?}"))?;
-        Ok(ActorPorts { _node: node, segments, weights })
+        Ok(ActorPorts {
+            _node: node,
+            segments,
+            weights,
+        })
     }
 
     pub fn send_segment(&self, bytes: &[u8]) -> Result<(), String> {
-        let sample = self.segments.loan_slice_uninit(bytes.len()).map_err(|e| format!("iceoryx2 loan: {e:?}"))?;
-        sample.write_from_slice(bytes).send().map_err(|e| format!("iceoryx2 send: {e:?}"))?;
+        let sample = self
+            .segments
+            .loan_slice_uninit(bytes.len())
+            .map_err(|e| format!("iceoryx2 loan: {e:?}"))?;
+        sample
+            .write_from_slice(bytes)
+            .send()
+            .map_err(|e| format!("iceoryx2 send: {e:?}"))?;
         Ok(())
     }
 
