@@ -13,9 +13,8 @@ use ptn_proto::{Protocol, RegisterRequest, WatchWeightsRequest};
 use ptn_rl::Config;
 use ptn_rl::checkpoint;
 use ptn_rl::collector::Collector;
-use ptn_transport::encode_segment;
+use ptn_transport::{BearerToken, encode_segment};
 use tokio::sync::watch;
-use tonic::metadata::MetadataValue;
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Channel;
 
@@ -41,35 +40,12 @@ pub struct Args {
     pub transport: String,
 }
 
-type Client = LearnerClient<InterceptedService<Channel, Auth>>;
-
-/// Adds `authorization: Bearer <token>` to every call when a token is configured.
-#[derive(Clone)]
-pub struct Auth(Option<MetadataValue<tonic::metadata::Ascii>>);
-
-impl tonic::service::Interceptor for Auth {
-    fn call(
-        &mut self,
-        mut request: tonic::Request<()>,
-    ) -> Result<tonic::Request<()>, tonic::Status> {
-        if let Some(value) = &self.0 {
-            request
-                .metadata_mut()
-                .insert("authorization", value.clone());
-        }
-        Ok(request)
-    }
-}
+type Client = LearnerClient<InterceptedService<Channel, BearerToken>>;
 
 /// Runs until the process is stopped: connects, works, and reconnects with back-off.
 pub async fn run(args: Args) -> Result<()> {
     let token = ptn_transport::load_token(args.token_file.as_deref()).map_err(|e| anyhow!(e))?;
-    let auth = Auth(
-        token
-            .map(|t| format!("Bearer {t}").parse())
-            .transpose()
-            .context("token is not valid ASCII")?,
-    );
+    let auth = BearerToken::new(token).map_err(|e| anyhow!(e))?;
     let actor_id = args
         .actor_id
         .clone()
@@ -149,7 +125,7 @@ fn shm_session(
 }
 
 /// One connection's worth of work.
-async fn session(args: &Args, actor_id: &str, auth: Auth) -> Result<()> {
+async fn session(args: &Args, actor_id: &str, auth: BearerToken) -> Result<()> {
     let channel = Channel::from_shared(args.learner.clone())?
         .tcp_nodelay(true)
         .connect()

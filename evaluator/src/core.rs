@@ -277,6 +277,47 @@ pub fn load(core: &Core, source: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Follows a learner's weights stream: each published version is loaded as it arrives; the
+/// connection is retried with back-off while the learner is away.
+pub async fn follow_learner(core: Arc<Core>, url: String, auth: ptn_transport::BearerToken) {
+    use ptn_proto::learner_client::LearnerClient;
+    let mut backoff = Duration::from_millis(200);
+    loop {
+        let session = async {
+            let channel = tonic::transport::Channel::from_shared(url.clone())?.connect().await?;
+            let mut client = LearnerClient::with_interceptor(channel, auth.clone()).max_decoding_message_size(256 << 20);
+            let request = ptn_proto::WatchWeightsRequest { protocol: ptn_proto::Protocol::V1 as i32 };
+            let mut stream = client.watch_weights(request).await?.into_inner();
+            while let Some(w) = stream.message().await? {
+                let source = PathBuf::from(&url);
+                let loaded = tokio::task::spawn_blocking(move || -> anyhow::Result<Agent> {
+                    let contents = ptn_rl::checkpoint::from_bytes(&w.safetensors, "published weights")?;
+                    let cfg: ptn_rl::Config = toml_config(&contents)?;
+                    Agent::from_contents(cfg, w.version, source, &contents)
+                })
+                .await?;
+                match loaded {
+                    Ok(agent) => core.install(agent),
+                    Err(err) => tracing::warn!("cannot load published weights: {err:#}"),
+                }
+            }
+            Ok::<(), anyhow::Error>(())
+        };
+        match session.await {
+            Ok(()) => backoff = Duration::from_millis(200),
+            Err(err) => tracing::debug!(%url, "learner weights stream: {err:#}"),
+        }
+        tokio::time::sleep(backoff).await;
+        backoff = (backoff * 2).min(Duration::from_secs(5));
+    }
+}
+
+fn toml_config(contents: &ptn_rl::checkpoint::Contents) -> anyhow::Result<ptn_rl::Config> {
+    let cfg: ptn_rl::Config = toml::from_str(contents.meta("config")?)?;
+    cfg.validate()?;
+    Ok(cfg)
+}
+
 /// Follows the weights a run publishes: polls `source` and loads each new checkpoint.
 /// Unreadable checkpoints are reported and skipped; the previous weights stay in use.
 pub async fn follow(core: Arc<Core>, source: PathBuf, every: Duration) {

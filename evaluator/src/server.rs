@@ -20,8 +20,14 @@ pub struct Args {
     #[arg(long, default_value = "127.0.0.1:50052")]
     pub listen: SocketAddr,
     /// A checkpoint file, or a run folder whose latest checkpoint is used.
+    #[arg(long, required_unless_present = "learner", conflicts_with = "learner")]
+    pub weights: Option<PathBuf>,
+    /// Follow a learner's published weights over gRPC instead (e.g. http://127.0.0.1:50051).
     #[arg(long)]
-    pub weights: PathBuf,
+    pub learner: Option<String>,
+    /// File holding the learner's shared secret (else PTN_TOKEN, else none).
+    #[arg(long)]
+    pub token_file: Option<PathBuf>,
     /// Keep following the run folder (or file) and load each new checkpoint it publishes.
     #[arg(long)]
     pub follow: bool,
@@ -76,19 +82,26 @@ pub async fn serve_on(
         .set_not_serving::<EvaluatorServer<EvaluatorService>>()
         .await;
 
-    if args.follow {
-        let (core, source) = (core.clone(), args.weights.clone());
-        tokio::spawn(core::follow(
-            core,
-            source,
-            Duration::from_millis(args.poll_ms),
-        ));
-    } else {
-        let (c, source) = (core.clone(), args.weights.clone());
-        tokio::task::spawn_blocking(move || core::load(&c, &source))
-            .await?
-            .with_context(|| format!("loading weights from {}", args.weights.display()))?;
-    }
+    let source = match (&args.learner, &args.weights) {
+        (Some(url), _) => {
+            let token = ptn_transport::load_token(args.token_file.as_deref()).map_err(anyhow::Error::msg)?;
+            let auth = ptn_transport::BearerToken::new(token).map_err(anyhow::Error::msg)?;
+            tokio::spawn(core::follow_learner(core.clone(), url.clone(), auth));
+            url.clone()
+        }
+        (None, Some(path)) if args.follow => {
+            tokio::spawn(core::follow(core.clone(), path.clone(), Duration::from_millis(args.poll_ms)));
+            path.display().to_string()
+        }
+        (None, Some(path)) => {
+            let (c, p) = (core.clone(), path.clone());
+            tokio::task::spawn_blocking(move || core::load(&c, &p))
+                .await?
+                .with_context(|| format!("loading weights from {}", path.display()))?;
+            path.display().to_string()
+        }
+        (None, None) => anyhow::bail!("give --weights or --learner"),
+    };
     // Report SERVING once weights are in (at once unless following a run with none yet).
     {
         let (core, health) = (core.clone(), health.clone());
@@ -112,7 +125,7 @@ pub async fn serve_on(
         .max_encoding_message_size(limit);
 
     let local = listener.local_addr()?;
-    tracing::info!(%local, weights = %args.weights.display(), follow = args.follow, "evaluator serving");
+    tracing::info!(%local, weights = %source, follow = args.follow, "evaluator serving");
     tonic::transport::Server::builder()
         .add_service(health_service)
         .add_service(reflection)

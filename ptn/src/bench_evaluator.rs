@@ -34,7 +34,9 @@ pub fn run(args: Args) -> Result<()> {
         let addr = listener.local_addr()?;
         let server_args = ptn_evaluator::Args {
             listen: addr,
-            weights: args.weights.clone(),
+            weights: Some(args.weights.clone()),
+            learner: None,
+            token_file: None,
             follow: false,
             poll_ms: 1000,
             max_rows: 4096,

@@ -84,7 +84,8 @@ impl Learner {
     pub fn weights(&self) -> Contents {
         Contents {
             arrays: weights::export(&self.vs, &self.obs_stats, &self.return_stats),
-            metadata: Default::default(),
+            // Subscribers that never registered (evaluators) learn the run's settings here.
+            metadata: [("config".to_owned(), self.cfg.to_toml())].into(),
         }
     }
 

@@ -281,6 +281,28 @@ impl TokenCheck {
     }
 }
 
+/// Adds `authorization: Bearer <token>` to every call a client makes, when a token is set.
+#[derive(Clone)]
+pub struct BearerToken(Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>);
+
+impl BearerToken {
+    pub fn new(token: Option<String>) -> Result<Self, String> {
+        token
+            .map(|t| format!("Bearer {t}").parse().map_err(|_| "the token is not valid ASCII".to_owned()))
+            .transpose()
+            .map(BearerToken)
+    }
+}
+
+impl tonic::service::Interceptor for BearerToken {
+    fn call(&mut self, mut request: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        if let Some(value) = &self.0 {
+            request.metadata_mut().insert("authorization", value.clone());
+        }
+        Ok(request)
+    }
+}
+
 /// Reads the shared secret from a file (trailing white space trimmed) or `PTN_TOKEN`.
 pub fn load_token(file: Option<&std::path::Path>) -> Result<Option<String>, String> {
     match file {
