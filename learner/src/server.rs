@@ -37,22 +37,23 @@ fn spawn_shm_receiver(
 ) {
     std::thread::spawn(move || {
         loop {
-            match ports.receive() {
-                Ok(Some(bytes)) => {
-                    expect.newest_version = shared.version();
-                    let decoded = <ptn_proto::Segment as prost::Message>::decode(bytes.as_slice())
-                        .map_err(|e| format!("undecodable segment: {e}"))
-                        .and_then(|m| ptn_transport::decode_segment(&m, &expect));
-                    match decoded {
-                        Ok(segment) => {
-                            shared.offer_blocking(segment);
-                        }
-                        Err(reason) => {
-                            shared.reject();
-                            tracing::warn!("shared-memory segment rejected: {reason}");
-                        }
+            expect.newest_version = shared.version();
+            // Decoded straight from shared memory; the sample is released right after.
+            let received = ports.receive_with(|bytes| {
+                <ptn_proto::Segment as prost::Message>::decode(bytes)
+                    .map_err(|e| format!("undecodable segment: {e}"))
+                    .and_then(|m| ptn_transport::decode_segment(&m, &expect))
+            });
+            match received {
+                Ok(Some(decoded)) => match decoded {
+                    Ok(segment) => {
+                        shared.offer_blocking(segment);
                     }
-                }
+                    Err(reason) => {
+                        shared.reject();
+                        tracing::warn!("shared-memory segment rejected: {reason}");
+                    }
+                },
                 Ok(None) => {
                     // Idle: let actors that joined since get the current weights, then rest briefly.
                     if let Err(err) = ports.update_connections() {

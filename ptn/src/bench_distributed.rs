@@ -120,10 +120,16 @@ fn transfer(args: &Args) -> Result<()> {
         let started = Instant::now();
         let mut received = 0;
         while received < args.segments {
-            match learner_ports.receive().map_err(anyhow::Error::msg)? {
-                Some(bytes) => {
-                    let m = <ptn_proto::Segment as prost::Message>::decode(bytes.as_slice())?;
+            let got = learner_ports
+                .receive_with(|bytes| -> Result<()> {
+                    let m = <ptn_proto::Segment as prost::Message>::decode(bytes)?;
                     ptn_transport::decode_segment(&m, &expect).map_err(anyhow::Error::msg)?;
+                    Ok(())
+                })
+                .map_err(anyhow::Error::msg)?;
+            match got {
+                Some(result) => {
+                    result?;
                     received += 1;
                 }
                 None => std::thread::yield_now(),

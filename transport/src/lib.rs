@@ -96,17 +96,16 @@ fn values_f64(
         .map_err(|e| e.to_string())
 }
 
-/// [`values_f64`] as f32, for the sample arrays (sent as f32).
-fn values(
-    m: &Option<pb::Matrix>,
-    field: &'static str,
-    rows: usize,
-    cols: usize,
-) -> Result<Vec<f32>, String> {
-    Ok(values_f64(m, field, rows, cols)?
-        .into_iter()
-        .map(|x| x as f32)
-        .collect())
+/// Like [`values_f64`], for the sample arrays (sent as f32).
+fn values(m: &Option<pb::Matrix>, field: &'static str, rows: usize, cols: usize) -> Result<Vec<f32>, String> {
+    let m = matrix(m, field)?;
+    if m.rows as usize != rows {
+        return Err(format!("{field}: expected {rows} rows, got {}", m.rows));
+    }
+    if rows == 0 {
+        return Ok(Vec::new());
+    }
+    m.to_f32_checked(field, cols, rows).map_err(|e| e.to_string())
 }
 
 fn flags(bytes: &[u8], field: &'static str, n: usize) -> Result<Vec<bool>, String> {

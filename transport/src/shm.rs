@@ -90,10 +90,11 @@ impl LearnerPorts {
         })
     }
 
-    /// The next segment's bytes, if one is waiting.
-    pub fn receive(&self) -> Result<Option<Vec<u8>>, String> {
+    /// Hands the next segment's bytes, in shared memory, to `read` (if one is waiting); the
+    /// sample is released when `read` returns.
+    pub fn receive_with<T>(&self, read: impl FnOnce(&[u8]) -> T) -> Result<Option<T>, String> {
         match self.segments.receive() {
-            Ok(Some(sample)) => Ok(Some(sample.payload().to_vec())),
+            Ok(Some(sample)) => Ok(Some(read(sample.payload()))),
             Ok(None) => Ok(None),
             Err(e) => Err(format!("iceoryx2 receive: {e:?}")),
         }
