@@ -558,7 +558,16 @@ async fn the_evaluator_follows_the_learners_published_weights() {
     use ptn_proto::evaluator_client::EvaluatorClient;
     let dir = tempfile::tempdir().unwrap();
     let (_learner, url) = learner(
-        &["--algo", "ptn", "--steps", "40960", "--set", "steps_per_iteration=512", "--run-dir", dir.path().join("run").to_str().unwrap()],
+        &[
+            "--algo",
+            "ptn",
+            "--steps",
+            "40960",
+            "--set",
+            "steps_per_iteration=512",
+            "--run-dir",
+            dir.path().join("run").to_str().unwrap(),
+        ],
         &[("PTN_TOKEN", "t0k")],
     );
     let _actor = actor(&url, 1, &[("PTN_TOKEN", "t0k")]);
@@ -570,14 +579,24 @@ async fn the_evaluator_follows_the_learners_published_weights() {
         .spawn()
         .unwrap();
     let mut line = String::new();
-    BufReader::new(evaluator.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    BufReader::new(evaluator.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
     let _evaluator = Proc(evaluator);
-    let addr = format!("http://{}", line.trim().strip_prefix("evaluator listening on ").unwrap());
-    let mut client = EvaluatorClient::new(Channel::from_shared(addr).unwrap().connect().await.unwrap());
+    let addr = format!(
+        "http://{}",
+        line.trim().strip_prefix("evaluator listening on ").unwrap()
+    );
+    let mut client =
+        EvaluatorClient::new(Channel::from_shared(addr).unwrap().connect().await.unwrap());
     let deadline = Instant::now() + Duration::from_secs(60);
     let mut versions = Vec::new();
     loop {
-        let s = client.status(ptn_proto::StatusRequest { protocol: V1 }).await.unwrap().into_inner();
+        let s = client
+            .status(ptn_proto::StatusRequest { protocol: V1 })
+            .await
+            .unwrap()
+            .into_inner();
         if versions.last() != Some(&s.weights_version) {
             versions.push(s.weights_version);
         }
@@ -585,13 +604,18 @@ async fn the_evaluator_follows_the_learners_published_weights() {
             assert_eq!(s.task, "InvertedPendulum-v4");
             break;
         }
-        assert!(Instant::now() < deadline, "the evaluator saw versions {versions:?}");
+        assert!(
+            Instant::now() < deadline,
+            "the evaluator saw versions {versions:?}"
+        );
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     let request = ptn_proto::ActRequest {
         protocol: V1,
         observations: Some(Matrix::from_f64(1, 4, &[0.0; 4])),
-        policy: Some(ptn_proto::Policy { kind: Some(ptn_proto::policy::Kind::Mean(Default::default())) }),
+        policy: Some(ptn_proto::Policy {
+            kind: Some(ptn_proto::policy::Kind::Mean(Default::default())),
+        }),
         seed: 0,
     };
     let reply = client.act(request).await.unwrap().into_inner();

@@ -284,14 +284,20 @@ pub async fn follow_learner(core: Arc<Core>, url: String, auth: ptn_transport::B
     let mut backoff = Duration::from_millis(200);
     loop {
         let session = async {
-            let channel = tonic::transport::Channel::from_shared(url.clone())?.connect().await?;
-            let mut client = LearnerClient::with_interceptor(channel, auth.clone()).max_decoding_message_size(256 << 20);
-            let request = ptn_proto::WatchWeightsRequest { protocol: ptn_proto::Protocol::V1 as i32 };
+            let channel = tonic::transport::Channel::from_shared(url.clone())?
+                .connect()
+                .await?;
+            let mut client = LearnerClient::with_interceptor(channel, auth.clone())
+                .max_decoding_message_size(256 << 20);
+            let request = ptn_proto::WatchWeightsRequest {
+                protocol: ptn_proto::Protocol::V1 as i32,
+            };
             let mut stream = client.watch_weights(request).await?.into_inner();
             while let Some(w) = stream.message().await? {
                 let source = PathBuf::from(&url);
                 let loaded = tokio::task::spawn_blocking(move || -> anyhow::Result<Agent> {
-                    let contents = ptn_rl::checkpoint::from_bytes(&w.safetensors, "published weights")?;
+                    let contents =
+                        ptn_rl::checkpoint::from_bytes(&w.safetensors, "published weights")?;
                     let cfg: ptn_rl::Config = toml_config(&contents)?;
                     Agent::from_contents(cfg, w.version, source, &contents)
                 })

@@ -84,13 +84,18 @@ pub async fn serve_on(
 
     let source = match (&args.learner, &args.weights) {
         (Some(url), _) => {
-            let token = ptn_transport::load_token(args.token_file.as_deref()).map_err(anyhow::Error::msg)?;
+            let token = ptn_transport::load_token(args.token_file.as_deref())
+                .map_err(anyhow::Error::msg)?;
             let auth = ptn_transport::BearerToken::new(token).map_err(anyhow::Error::msg)?;
             tokio::spawn(core::follow_learner(core.clone(), url.clone(), auth));
             url.clone()
         }
         (None, Some(path)) if args.follow => {
-            tokio::spawn(core::follow(core.clone(), path.clone(), Duration::from_millis(args.poll_ms)));
+            tokio::spawn(core::follow(
+                core.clone(),
+                path.clone(),
+                Duration::from_millis(args.poll_ms),
+            ));
             path.display().to_string()
         }
         (None, Some(path)) => {

@@ -111,7 +111,7 @@ pub fn train_distributed(
     );
     if let Some(ports) = shm {
         service.shm_key = shm_key.clone();
-        spawn_shm_receiver(ports, shared.clone(), service.expect_template());
+        spawn_shm_receiver(ports, shared.clone(), service.expect());
     }
     let check = TokenCheck::new(opts.token.clone());
     let limit = opts.max_message_mib << 20;

@@ -46,11 +46,6 @@ impl LearnerService {
 }
 
 impl LearnerService {
-    /// What arriving segments must match (the newest version is filled in per segment).
-    pub fn expect_template(&self) -> Expect {
-        self.expect()
-    }
-
     /// What every arriving segment must match now.
     pub fn expect(&self) -> Expect {
         Expect {

@@ -91,13 +91,26 @@ impl Matrix {
 
     /// Checks the shape against `cols` and `max_rows` and the byte length against the shape;
     /// returns (rows, bytes per value).
-    fn check_shape(&self, field: &'static str, cols: usize, max_rows: usize) -> Result<(usize, usize), MatrixError> {
+    fn check_shape(
+        &self,
+        field: &'static str,
+        cols: usize,
+        max_rows: usize,
+    ) -> Result<(usize, usize), MatrixError> {
         let (rows, got_cols) = (self.rows as usize, self.cols as usize);
         if got_cols != cols {
-            return Err(MatrixError::Columns { field, expected: cols, got: got_cols });
+            return Err(MatrixError::Columns {
+                field,
+                expected: cols,
+                got: got_cols,
+            });
         }
         if rows == 0 || rows > max_rows {
-            return Err(MatrixError::Rows { field, max: max_rows, got: rows });
+            return Err(MatrixError::Rows {
+                field,
+                max: max_rows,
+                got: rows,
+            });
         }
         let (width, dtype) = match Dtype::try_from(self.dtype) {
             Ok(Dtype::F32) => (4, "f32"),
@@ -106,18 +119,38 @@ impl Matrix {
         };
         let expected = rows * cols * width;
         if self.data.len() != expected {
-            return Err(MatrixError::Length { field, rows, cols, dtype, expected, got: self.data.len() });
+            return Err(MatrixError::Length {
+                field,
+                rows,
+                cols,
+                dtype,
+                expected,
+                got: self.data.len(),
+            });
         }
         Ok((rows, width))
     }
 
     /// The values as f64, checking the shape against `cols` and `max_rows`, the byte length
     /// against the shape, and that every value is finite. `field` names the matrix in errors.
-    pub fn to_f64_checked(&self, field: &'static str, cols: usize, max_rows: usize) -> Result<Vec<f64>, MatrixError> {
+    pub fn to_f64_checked(
+        &self,
+        field: &'static str,
+        cols: usize,
+        max_rows: usize,
+    ) -> Result<Vec<f64>, MatrixError> {
         let (_, width) = self.check_shape(field, cols, max_rows)?;
         let values: Vec<f64> = match width {
-            4 => self.data.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap()) as f64).collect(),
-            _ => self.data.chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().unwrap())).collect(),
+            4 => self
+                .data
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes(b.try_into().unwrap()) as f64)
+                .collect(),
+            _ => self
+                .data
+                .chunks_exact(8)
+                .map(|b| f64::from_le_bytes(b.try_into().unwrap()))
+                .collect(),
         };
         finite(field, cols, &values, |v| *v)?;
         Ok(values)
@@ -125,12 +158,25 @@ impl Matrix {
 
     /// [`Matrix::to_f64_checked`] for values wanted as f32: f32 data is read without a detour
     /// through f64 (bulk sample arrays), f64 data is narrowed after its checks.
-    pub fn to_f32_checked(&self, field: &'static str, cols: usize, max_rows: usize) -> Result<Vec<f32>, MatrixError> {
+    pub fn to_f32_checked(
+        &self,
+        field: &'static str,
+        cols: usize,
+        max_rows: usize,
+    ) -> Result<Vec<f32>, MatrixError> {
         let (_, width) = self.check_shape(field, cols, max_rows)?;
         if width == 8 {
-            return Ok(self.to_f64_checked(field, cols, max_rows)?.into_iter().map(|v| v as f32).collect());
+            return Ok(self
+                .to_f64_checked(field, cols, max_rows)?
+                .into_iter()
+                .map(|v| v as f32)
+                .collect());
         }
-        let values: Vec<f32> = self.data.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect();
+        let values: Vec<f32> = self
+            .data
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+            .collect();
         finite(field, cols, &values, |v| *v as f64)?;
         Ok(values)
     }
@@ -153,9 +199,19 @@ impl Matrix {
 }
 
 /// The first non-finite value, as an error naming its row and column.
-fn finite<T>(field: &'static str, cols: usize, values: &[T], as_f64: impl Fn(&T) -> f64) -> Result<(), MatrixError> {
+fn finite<T>(
+    field: &'static str,
+    cols: usize,
+    values: &[T],
+    as_f64: impl Fn(&T) -> f64,
+) -> Result<(), MatrixError> {
     match values.iter().position(|v| !as_f64(v).is_finite()) {
-        Some(i) => Err(MatrixError::NonFinite { field, row: i / cols, col: i % cols, value: as_f64(&values[i]) }),
+        Some(i) => Err(MatrixError::NonFinite {
+            field,
+            row: i / cols,
+            col: i % cols,
+            value: as_f64(&values[i]),
+        }),
         None => Ok(()),
     }
 }
@@ -203,9 +259,17 @@ mod tests {
                 ..
             })
         ));
-        assert_eq!(Matrix::from_f32(1, 2, &[1.5, -2.0]).to_f32_checked("obs", 2, 1).unwrap(), vec![1.5, -2.0]);
+        assert_eq!(
+            Matrix::from_f32(1, 2, &[1.5, -2.0])
+                .to_f32_checked("obs", 2, 1)
+                .unwrap(),
+            vec![1.5, -2.0]
+        );
         let inf = Matrix::from_f32(2, 1, &[0.0, f32::INFINITY]);
-        assert!(matches!(inf.to_f32_checked("obs", 1, 2), Err(MatrixError::NonFinite { row: 1, col: 0, .. })));
+        assert!(matches!(
+            inf.to_f32_checked("obs", 1, 2),
+            Err(MatrixError::NonFinite { row: 1, col: 0, .. })
+        ));
         let nan = Matrix::from_f64(1, 2, &[0.0, f64::NAN]);
         let err = nan.to_f64_checked("obs", 2, 10).unwrap_err().to_string();
         assert_eq!(

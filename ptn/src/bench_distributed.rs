@@ -45,7 +45,7 @@ fn transfer(args: &Args) -> Result<()> {
         eval_every: 0,
         ..Config::default()
     };
-    let act_dim = ptn_tasks::Assets::locate()?.load(args.env)?.ffi().nu as usize;
+    let act_dim = args.env.act_dim();
     let learner = Learner::new(&cfg, args.env.obs_dim(), act_dim);
     let mut collector = Collector::new(&cfg, 0, 0)?;
     collector.set_weights(0, &learner.weights())?;

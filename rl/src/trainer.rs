@@ -220,8 +220,7 @@ impl Trainer {
     /// Source and learner for `cfg`, with counters at zero.
     fn assemble(cfg: Config, run: RunDir, source: Box<dyn SegmentSource>) -> Result<Trainer> {
         let task = cfg.env;
-        let act_dim = ptn_tasks::Assets::locate()?.load(task)?.ffi().nu as usize;
-        let learner = Learner::new(&cfg, task.obs_dim(), act_dim);
+        let learner = Learner::new(&cfg, task.obs_dim(), task.act_dim());
         Ok(Trainer {
             cfg,
             run,

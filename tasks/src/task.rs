@@ -84,6 +84,18 @@ impl TaskId {
         }
     }
 
+    /// Length of the action vector (the model's actuators).
+    pub fn act_dim(self) -> usize {
+        match self {
+            TaskId::InvertedPendulum | TaskId::InvertedDoublePendulum => 1,
+            TaskId::Swimmer => 2,
+            TaskId::Hopper => 3,
+            TaskId::Walker2d | TaskId::HalfCheetah => 6,
+            TaskId::Ant => 8,
+            TaskId::Humanoid => 17,
+        }
+    }
+
     /// Whether the observation or reward reads forces that only `mj_rnePostConstraint` computes
     /// (`cfrc_ext`). Gymnasium calls it after every step; it changes no state, so tasks that do
     /// not read its outputs skip it.

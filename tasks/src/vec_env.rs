@@ -264,6 +264,17 @@ mod tests {
     }
 
     #[test]
+    fn declared_widths_match_the_models() {
+        for task in TaskId::ALL {
+            let env = Env::open(task, &assets(), 0).unwrap();
+            let mut obs = vec![0.0; task.obs_dim()];
+            let mut env = env;
+            env.reset(&mut obs);
+            assert_eq!(env.act_dim(), task.act_dim(), "{task}");
+        }
+    }
+
+    #[test]
     fn environments_are_seeded_apart_and_reproducibly() {
         let a = VecEnv::new(TaskId::HalfCheetah, 2, 11, &assets()).unwrap();
         let b = VecEnv::new(TaskId::HalfCheetah, 2, 11, &assets()).unwrap();

@@ -97,7 +97,12 @@ fn values_f64(
 }
 
 /// Like [`values_f64`], for the sample arrays (sent as f32).
-fn values(m: &Option<pb::Matrix>, field: &'static str, rows: usize, cols: usize) -> Result<Vec<f32>, String> {
+fn values(
+    m: &Option<pb::Matrix>,
+    field: &'static str,
+    rows: usize,
+    cols: usize,
+) -> Result<Vec<f32>, String> {
     let m = matrix(m, field)?;
     if m.rows as usize != rows {
         return Err(format!("{field}: expected {rows} rows, got {}", m.rows));
@@ -105,7 +110,8 @@ fn values(m: &Option<pb::Matrix>, field: &'static str, rows: usize, cols: usize)
     if rows == 0 {
         return Ok(Vec::new());
     }
-    m.to_f32_checked(field, cols, rows).map_err(|e| e.to_string())
+    m.to_f32_checked(field, cols, rows)
+        .map_err(|e| e.to_string())
 }
 
 fn flags(bytes: &[u8], field: &'static str, n: usize) -> Result<Vec<bool>, String> {
@@ -287,16 +293,25 @@ pub struct BearerToken(Option<tonic::metadata::MetadataValue<tonic::metadata::As
 impl BearerToken {
     pub fn new(token: Option<String>) -> Result<Self, String> {
         token
-            .map(|t| format!("Bearer {t}").parse().map_err(|_| "the token is not valid ASCII".to_owned()))
+            .map(|t| {
+                format!("Bearer {t}")
+                    .parse()
+                    .map_err(|_| "the token is not valid ASCII".to_owned())
+            })
             .transpose()
             .map(BearerToken)
     }
 }
 
 impl tonic::service::Interceptor for BearerToken {
-    fn call(&mut self, mut request: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+    fn call(
+        &mut self,
+        mut request: tonic::Request<()>,
+    ) -> Result<tonic::Request<()>, tonic::Status> {
         if let Some(value) = &self.0 {
-            request.metadata_mut().insert("authorization", value.clone());
+            request
+                .metadata_mut()
+                .insert("authorization", value.clone());
         }
         Ok(request)
     }
