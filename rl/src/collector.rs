@@ -69,14 +69,6 @@ impl Collector {
         })
     }
 
-    pub fn version(&self) -> u64 {
-        self.version
-    }
-
-    pub fn num_envs(&self) -> usize {
-        self.envs.num_envs()
-    }
-
     /// Adopts published weights: the network, the observation statistics, the reward scale.
     pub fn set_weights(&mut self, version: u64, contents: &Contents) -> Result<()> {
         weights::import(&self._vs, &mut self.obs_norm, contents)?;

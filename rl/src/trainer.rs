@@ -375,11 +375,6 @@ impl Trainer {
         })
     }
 
-    /// The network and normalisers as arrays: what actors and evaluators load.
-    pub fn weights(&self) -> Contents {
-        self.learner.weights()
-    }
-
     /// Writes a checkpoint of everything needed to continue: weights, optimiser moments,
     /// normalisers, random state, counters.
     pub fn save_checkpoint(&mut self) -> Result<()> {

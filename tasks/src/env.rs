@@ -4,7 +4,7 @@
 //! `frame_skip` physics steps, then read positions, rewards and termination from the same
 //! `mjData` fields the Python environment reads, in the same order.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 
 use mujoco_rs::prelude::*;
@@ -73,10 +73,6 @@ impl Assets {
 
     pub fn at(dir: impl Into<PathBuf>) -> Assets {
         Assets { dir: dir.into() }
-    }
-
-    pub fn dir(&self) -> &Path {
-        &self.dir
     }
 
     /// Loads the task's model; environments of one task can share it.
