@@ -4,12 +4,14 @@
 //! in synchronous mode the actor waits for the next version after each segment.
 
 use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use anyhow::{Context, Result, anyhow};
 use clap::Parser;
 use ptn_proto::learner_client::LearnerClient;
-use ptn_proto::{Protocol, RegisterRequest, WatchWeightsRequest};
+use ptn_proto::{LearnerStatusRequest, Protocol, RegisterRequest, WatchWeightsRequest};
 use ptn_rl::Config;
 use ptn_rl::checkpoint;
 use ptn_rl::collector::Collector;
@@ -80,13 +82,14 @@ fn weights_version(contents: &ptn_rl::checkpoint::Contents) -> Result<u64> {
 }
 
 /// The shared-memory data plane: weights and segments through iceoryx2, polled with short
-/// sleeps (never a bare spin), on this blocking thread.
+/// sleeps (never a bare spin), on this blocking thread, until `stop` is set.
 fn shm_session(
     key: &str,
     cfg: &Config,
     steps: usize,
     sync_wait: Duration,
     actor_id: &str,
+    stop: &AtomicBool,
 ) -> Result<()> {
     let ports = ptn_transport::shm::ActorPorts::open(key).map_err(|e| anyhow!(e))?;
     let mut collector = Collector::new(cfg, cfg.seed, cfg.seed ^ 0xac70_0000)?;
@@ -104,7 +107,7 @@ fn shm_session(
         }
         Ok(false)
     };
-    loop {
+    while !stop.load(Ordering::Relaxed) {
         adopt(&mut collector, &mut current)?;
         let Some(version) = current else {
             std::thread::sleep(Duration::from_millis(1));
@@ -115,12 +118,30 @@ fn shm_session(
         ports.send_segment(&bytes).map_err(|e| anyhow!(e))?;
         if !sync_wait.is_zero() {
             let deadline = std::time::Instant::now() + sync_wait;
-            while current == Some(version) && std::time::Instant::now() < deadline {
+            while current == Some(version)
+                && std::time::Instant::now() < deadline
+                && !stop.load(Ordering::Relaxed)
+            {
                 if !adopt(&mut collector, &mut current)? {
                     std::thread::sleep(Duration::from_millis(1));
                 }
             }
         }
+    }
+    Ok(())
+}
+
+/// Resolves once the learner stops answering `Status` (two misses in a row, half a second
+/// apart): shared memory alone cannot tell a live learner from a dead one.
+async fn learner_lost(mut client: Client, protocol: i32) {
+    let mut misses = 0;
+    while misses < 2 {
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        let request = LearnerStatusRequest { protocol };
+        misses = match client.status(request).await {
+            Ok(_) => 0,
+            Err(_) => misses + 1,
+        };
     }
 }
 
@@ -154,10 +175,19 @@ async fn session(args: &Args, actor_id: &str, auth: BearerToken) -> Result<()> {
             ));
         }
         let (key, actor_id) = (reply.shm_key.clone(), actor_id.to_owned());
-        return tokio::task::spawn_blocking(move || {
-            shm_session(&key, &cfg, steps, sync_wait, &actor_id)
-        })
-        .await?;
+        let stop = Arc::new(AtomicBool::new(false));
+        let mut work = tokio::task::spawn_blocking({
+            let stop = stop.clone();
+            move || shm_session(&key, &cfg, steps, sync_wait, &actor_id, &stop)
+        });
+        return tokio::select! {
+            done = &mut work => done?,
+            () = learner_lost(client.clone(), protocol) => {
+                stop.store(true, Ordering::Relaxed);
+                work.await??;
+                Err(anyhow!("the learner stopped answering"))
+            }
+        };
     }
 
     // Weights arrive on their own stream; the latest is kept in a watch channel.

@@ -7,6 +7,8 @@ mod bench_learner;
 mod bench_tasks;
 mod eval;
 mod experiment;
+mod paper;
+mod reproduce;
 mod rollout;
 mod trace;
 mod train;
@@ -44,6 +46,9 @@ enum Command {
     Eval(eval::Args),
     /// The paper's planning tables (1: π–Q correlation, 2: branching and backup) for a model.
     Experiment(experiment::Args),
+    /// The paper's comparison grid (algorithms × tasks × seeds), resumable, with a report and
+    /// figures beside the paper's numbers.
+    Reproduce(reproduce::Args),
     /// Run a uniformly random policy and print episode returns and steps/s.
     Rollout(rollout::Args),
     /// Step a task through a CSV of actions and write one CSV row per step.
@@ -71,12 +76,15 @@ fn run_actor(args: ptn_actor::Args) -> anyhow::Result<()> {
         .worker_threads(1)
         .enable_all()
         .build()?;
-    runtime.block_on(async {
+    let result = runtime.block_on(async {
         tokio::select! {
             result = ptn_actor::run(args) => result,
             _ = ptn_evaluator::shutdown_signal() => Ok(()),
         }
-    })
+    });
+    // A segment being collected on a blocking thread is dropped, not waited for.
+    runtime.shutdown_timeout(std::time::Duration::from_millis(200));
+    result
 }
 
 fn serve_evaluator(args: ptn_evaluator::Args) -> anyhow::Result<()> {
@@ -90,6 +98,21 @@ fn serve_evaluator(args: ptn_evaluator::Args) -> anyhow::Result<()> {
 /// Parses a Gymnasium task name; the error lists the known ones.
 pub(crate) fn parse_task(name: &str) -> Result<TaskId, String> {
     name.parse::<TaskId>().map_err(|err| err.to_string())
+}
+
+/// Makes a child process get SIGTERM when the thread that started it ends (the parent was
+/// killed, say), so that no orphaned trainer or actor keeps running on its own.
+pub(crate) fn die_with_parent(command: &mut std::process::Command) {
+    use std::os::unix::process::CommandExt;
+    // SAFETY: prctl is async-signal-safe and touches no memory of the parent.
+    unsafe {
+        command.pre_exec(|| {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) == -1 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
 }
 
 /// A path argument that must name an existing file.
@@ -110,6 +133,7 @@ fn main() -> ExitCode {
         Command::Evaluator(args) => serve_evaluator(args),
         Command::Eval(args) => eval::run(args),
         Command::Experiment(args) => experiment::run(args),
+        Command::Reproduce(args) => reproduce::run(args),
         Command::Rollout(args) => rollout::run(args),
         Command::Trace(args) => trace::run(args),
         Command::Bench(BenchCommand::Tasks(args)) => bench_tasks::run(args),

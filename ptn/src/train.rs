@@ -150,13 +150,16 @@ fn run_distributed(args: Args) -> Result<()> {
         Some(_) => None,
         None => Some(Config::load(args.config.as_deref(), &overrides)?),
     };
-    if let Some(cfg) = &cfg_for_new
-        && args.actors > 0
-        && cfg.num_envs % args.actors != 0
-    {
+    let num_envs = match (&cfg_for_new, &args.resume) {
+        (Some(cfg), _) => cfg.num_envs,
+        (None, Some(dir)) => {
+            Config::load(Some(&RunDir::open(dir)?.config_path()), &overrides)?.num_envs
+        }
+        (None, None) => unreachable!("a config exists for a new run"),
+    };
+    if args.actors > 0 && num_envs % args.actors != 0 {
         anyhow::bail!(
-            "num_envs ({}) must be a multiple of --actors ({})",
-            cfg.num_envs,
+            "num_envs ({num_envs}) must be a multiple of --actors ({})",
             args.actors
         );
     }
@@ -178,9 +181,7 @@ fn run_distributed(args: Args) -> Result<()> {
         },
         |addr| {
             eprintln!("learner listening on {addr}");
-            let envs_each = cfg_for_new
-                .as_ref()
-                .map_or(1, |c| (c.num_envs / args.actors.max(1)).max(1));
+            let envs_each = (num_envs / args.actors.max(1)).max(1);
             for i in 0..args.actors {
                 let mut command = std::process::Command::new(std::env::current_exe()?);
                 command.args([
@@ -199,6 +200,7 @@ fn run_distributed(args: Args) -> Result<()> {
                 if let Some(t) = &token {
                     command.env("PTN_TOKEN", t);
                 }
+                crate::die_with_parent(&mut command);
                 children.push(command.spawn().context("starting an actor process")?);
             }
             Ok(())

@@ -113,6 +113,154 @@ pub fn learning_curve(path: &Path, title: &str, y_label: &str, series: &[Series]
         .context("plotting")
 }
 
+/// One line of a Figure 5-style plot: the mean over seeds with a ± std band around it.
+pub struct Band {
+    pub label: String,
+    /// (environment step, mean, standard deviation).
+    pub points: Vec<(f64, f64, f64)>,
+}
+
+/// Draws each band as a dark mean line over a shaded region one std above and below it.
+pub fn band_figure(path: &Path, title: &str, y_label: &str, bands: &[Band]) -> Result<()> {
+    register_font()?;
+    let all = bands.iter().flat_map(|b| b.points.iter());
+    let (mut x_max, mut y_min, mut y_max) = (1.0f64, f64::INFINITY, f64::NEG_INFINITY);
+    for &(x, m, s) in all {
+        x_max = x_max.max(x);
+        y_min = y_min.min(m - s);
+        y_max = y_max.max(m + s);
+    }
+    if !y_min.is_finite() {
+        bail!("no data to plot for {}", path.display());
+    }
+    let pad = ((y_max - y_min) * 0.05).max(1e-3);
+    let root = BitMapBackend::new(path, (960, 600)).into_drawing_area();
+    let draw = || -> Result<(), Box<dyn std::error::Error>> {
+        root.fill(&WHITE)?;
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 26))
+            .margin(16)
+            .x_label_area_size(48)
+            .y_label_area_size(72)
+            .build_cartesian_2d(0.0..x_max, (y_min - pad)..(y_max + pad))?;
+        chart
+            .configure_mesh()
+            .x_desc("environment steps")
+            .y_desc(y_label)
+            .label_style(("sans-serif", 16))
+            .x_label_formatter(&|x| format!("{:.0}k", x / 1000.0))
+            .y_label_formatter(&|y| format!("{y:.0}"))
+            .draw()?;
+        for (i, band) in bands.iter().enumerate() {
+            let color = Palette99::pick(i).to_rgba();
+            let upper = band.points.iter().map(|&(x, m, s)| (x, m + s));
+            let lower = band.points.iter().rev().map(|&(x, m, s)| (x, m - s));
+            chart.draw_series(std::iter::once(Polygon::new(
+                upper.chain(lower).collect::<Vec<_>>(),
+                color.mix(0.2).filled(),
+            )))?;
+            chart
+                .draw_series(LineSeries::new(
+                    band.points.iter().map(|&(x, m, _)| (x, m)),
+                    color.stroke_width(3),
+                ))?
+                .label(&band.label)
+                .legend(move |(x, y)| {
+                    PathElement::new([(x, y), (x + 24, y)], color.stroke_width(3))
+                });
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 16))
+            .position(SeriesLabelPosition::UpperLeft)
+            .draw()?;
+        root.present()?;
+        Ok(())
+    };
+    draw()
+        .map_err(|e| anyhow::anyhow!("drawing {}: {e}", path.display()))
+        .context("plotting")
+}
+
+/// One bar of a grouped bar chart: mean ± std, drawn hatched-light when it is a reference
+/// (e.g. the paper's figure) rather than a measurement.
+pub struct Bar {
+    pub label: String,
+    pub mean: f64,
+    pub std: f64,
+    pub reference: bool,
+}
+
+/// Grouped bars with ± std whiskers, one group per panel (tasks have incomparable scales, so
+/// each group gets its own y axis), laid out side by side; each panel's legend names its bars.
+pub fn bar_panels(path: &Path, title: &str, groups: &[(String, Vec<Bar>)]) -> Result<()> {
+    register_font()?;
+    if groups.is_empty() {
+        bail!("no data to plot for {}", path.display());
+    }
+    let width = (440 * groups.len() as u32).max(720);
+    let root = BitMapBackend::new(path, (width, 560)).into_drawing_area();
+    let draw = || -> Result<(), Box<dyn std::error::Error>> {
+        root.fill(&WHITE)?;
+        let root = root.titled(title, ("sans-serif", 24))?;
+        let panels = root.split_evenly((1, groups.len()));
+        for (panel, (name, bars)) in panels.iter().zip(groups) {
+            let top = bars.iter().map(|b| b.mean + b.std).fold(1.0f64, f64::max);
+            let bottom = bars.iter().map(|b| b.mean - b.std).fold(0.0f64, f64::min);
+            let mut chart = ChartBuilder::on(panel)
+                .caption(name, ("sans-serif", 20))
+                .margin(12)
+                .x_label_area_size(8)
+                .y_label_area_size(64)
+                .build_cartesian_2d(0.0..bars.len() as f64, bottom..top * 1.45)?;
+            chart
+                .configure_mesh()
+                .disable_x_mesh()
+                .x_labels(0)
+                .y_desc("return")
+                .label_style(("sans-serif", 14))
+                .y_label_formatter(&|y| format!("{y:.0}"))
+                .draw()?;
+            for (i, bar) in bars.iter().enumerate() {
+                let color = Palette99::pick(i).to_rgba();
+                let fill = if bar.reference {
+                    color.mix(0.35)
+                } else {
+                    color
+                };
+                let x = i as f64;
+                chart
+                    .draw_series(std::iter::once(Rectangle::new(
+                        [(x + 0.1, 0.0), (x + 0.9, bar.mean)],
+                        fill.filled(),
+                    )))?
+                    .label(&bar.label)
+                    .legend(move |(x, y)| {
+                        Rectangle::new([(x, y - 6), (x + 16, y + 6)], fill.filled())
+                    });
+                chart.draw_series(std::iter::once(PathElement::new(
+                    [(x + 0.5, bar.mean - bar.std), (x + 0.5, bar.mean + bar.std)],
+                    BLACK.stroke_width(2),
+                )))?;
+            }
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .label_font(("sans-serif", 14))
+                .position(SeriesLabelPosition::UpperLeft)
+                .draw()?;
+        }
+        root.present()?;
+        Ok(())
+    };
+    draw()
+        .map_err(|e| anyhow::anyhow!("drawing {}: {e}", path.display()))
+        .context("plotting")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -153,5 +301,46 @@ mod tests {
             "a drawn figure, not an empty canvas: {} bytes",
             bytes.len()
         );
+    }
+
+    #[test]
+    fn draws_bands_and_bars() {
+        let dir = tempfile::tempdir().unwrap();
+        let bands = [Band {
+            label: "ptn".into(),
+            points: (0..20)
+                .map(|i| (i as f64 * 1e4, i as f64 * 10.0, 5.0))
+                .collect(),
+        }];
+        let band_path = dir.path().join("band.png");
+        band_figure(&band_path, "bands", "return", &bands).unwrap();
+        let bars = vec![
+            Bar {
+                label: "ppo".into(),
+                mean: 100.0,
+                std: 10.0,
+                reference: false,
+            },
+            Bar {
+                label: "paper".into(),
+                mean: 150.0,
+                std: 20.0,
+                reference: true,
+            },
+        ];
+        let bar_path = dir.path().join("bars.png");
+        bar_panels(&bar_path, "bars", &[("Hopper-v4".into(), bars)]).unwrap();
+        for path in [band_path, bar_path] {
+            let bytes = std::fs::read(&path).unwrap();
+            assert_eq!(&bytes[1..4], b"PNG");
+            assert!(
+                bytes.len() > 5_000,
+                "{}: {} bytes",
+                path.display(),
+                bytes.len()
+            );
+        }
+        assert!(band_figure(&dir.path().join("e.png"), "empty", "return", &[]).is_err());
+        assert!(bar_panels(&dir.path().join("e.png"), "empty", &[]).is_err());
     }
 }

@@ -1,0 +1,668 @@
+//! `ptn reproduce`: the paper's comparison grid (algorithms × tasks × seeds at a step budget)
+//! trained with the distributed trainer, then evaluated and summarised beside the paper.
+//!
+//! Each run is its own `ptn train --actors N` process writing `<out>/runs/<task>-<algo>-s<seed>`;
+//! a finished run leaves `final.json` there and is skipped next time, an interrupted one is
+//! resumed from its latest checkpoint, so a crash loses at most the iterations since then.
+
+use std::collections::VecDeque;
+use std::fmt::Write as _;
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::Mutex;
+use std::sync::atomic::AtomicBool;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail, ensure};
+use clap::Parser;
+use ptn_rl::agent::{Agent, TestPolicy, mean_std};
+use ptn_rl::planner::TreeParams;
+use ptn_rl::plot::{self, Band, Bar};
+use ptn_rl::{Algo, RunDir};
+use ptn_tasks::TaskId;
+use serde::{Deserialize, Serialize};
+
+use crate::paper;
+
+#[derive(Parser)]
+pub struct Args {
+    /// Tasks, comma-separated Gymnasium names.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "Hopper-v4,InvertedDoublePendulum-v4,HalfCheetah-v4"
+    )]
+    tasks: Vec<String>,
+    /// Algorithms, comma-separated: ppo, ppn, ptn.
+    #[arg(long, value_delimiter = ',', default_value = "ppo,ppn,ptn")]
+    algos: Vec<String>,
+    /// Seeds, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "0,1,2")]
+    seeds: Vec<u64>,
+    /// Environment steps of every run.
+    #[arg(long, default_value_t = 1_000_000)]
+    steps: u64,
+    /// Results folder: runs/, logs/, results.csv, report.md and the figures.
+    #[arg(long, default_value = "results/reproduce")]
+    out: PathBuf,
+    /// Runs trained at the same time.
+    #[arg(long, default_value_t = 1)]
+    jobs: usize,
+    /// Local actor processes of each run's learner.
+    #[arg(long, default_value_t = 1)]
+    actors: usize,
+    /// Episodes of each final evaluation (model-free mean action; π-Q tree for PTN).
+    #[arg(long, default_value_t = 10)]
+    eval_episodes: usize,
+    /// A setting for every run, `key=value` (repeatable), as for `ptn train --set`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    overrides: Vec<String>,
+    /// Only rebuild results.csv, report.md and the figures from the finished runs.
+    #[arg(long)]
+    report_only: bool,
+}
+
+/// One cell of the grid for one seed.
+#[derive(Clone, Debug)]
+struct RunSpec {
+    task: TaskId,
+    algo: Algo,
+    seed: u64,
+}
+
+impl RunSpec {
+    fn name(&self) -> String {
+        format!("{}-{}-s{}", self.task, self.algo, self.seed)
+    }
+}
+
+/// What a finished run leaves in `final.json`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+struct Outcome {
+    task: String,
+    algo: String,
+    seed: u64,
+    steps: u64,
+    /// Wall time of training (all sessions of it), seconds.
+    train_seconds: f64,
+    /// Mean return of the last 100 training episodes (the behaviour policy, as Figure 5 plots).
+    train_return: f64,
+    /// The model-free policy's mean action, `eval_episodes` episodes.
+    model_free_return: f64,
+    model_free_std: f64,
+    /// PTN only: π-Q-backup tree policy, d = 2, b = 5, λ = 0.95.
+    tree_return: Option<f64>,
+    tree_std: Option<f64>,
+    eval_episodes: usize,
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let specs = grid(&args)?;
+    ensure!(args.jobs >= 1, "--jobs must be at least 1");
+    ensure!(
+        args.eval_episodes >= 1,
+        "--eval-episodes must be at least 1"
+    );
+    let runs = args.out.join("runs");
+    let logs = args.out.join("logs");
+    for dir in [&runs, &logs] {
+        fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let mut failures = Vec::new();
+    if !args.report_only {
+        let mut pending = VecDeque::new();
+        for spec in &specs {
+            match read_outcome(&runs.join(spec.name()))? {
+                Some(done) if done.steps != args.steps => bail!(
+                    "{} was trained for {} steps, not {}; use another --out",
+                    spec.name(),
+                    done.steps,
+                    args.steps
+                ),
+                Some(_) => eprintln!("{}: finished earlier, kept", spec.name()),
+                None => pending.push_back(spec.clone()),
+            }
+        }
+        eprintln!(
+            "reproduce: {} runs, {} to train, {} at a time → {}",
+            specs.len(),
+            pending.len(),
+            args.jobs,
+            args.out.display()
+        );
+        let total = pending.len();
+        let queue = Mutex::new(pending);
+        let failed = Mutex::new(Vec::new());
+        let started = Mutex::new(0usize);
+        std::thread::scope(|scope| {
+            for _ in 0..args.jobs.min(total.max(1)) {
+                scope.spawn(|| {
+                    loop {
+                        let Some(spec) = queue.lock().expect("queue").pop_front() else {
+                            break;
+                        };
+                        let k = {
+                            let mut n = started.lock().expect("counter");
+                            *n += 1;
+                            *n
+                        };
+                        eprintln!("[{k}/{total}] {}: training", spec.name());
+                        match train_and_evaluate(&args, &spec, &runs, &logs) {
+                            Ok(o) => eprintln!(
+                                "[{k}/{total}] {}: done in {:.0} s; training return {:.1}, \
+                                 model-free {:.1}{}",
+                                spec.name(),
+                                o.train_seconds,
+                                o.train_return,
+                                o.model_free_return,
+                                o.tree_return
+                                    .map_or(String::new(), |t| format!(", π-Q d2 b5 {t:.1}"))
+                            ),
+                            Err(err) => {
+                                eprintln!("[{k}/{total}] {}: FAILED: {err:#}", spec.name());
+                                failed.lock().expect("failures").push(spec.name());
+                            }
+                        }
+                    }
+                });
+            }
+        });
+        failures = failed.into_inner().expect("failures");
+    }
+    let mut outcomes = Vec::new();
+    for spec in &specs {
+        if let Some(o) = read_outcome(&runs.join(spec.name()))? {
+            outcomes.push((spec.clone(), o));
+        }
+    }
+    write_results(&args.out, &outcomes)?;
+    eprintln!(
+        "reproduce: {} of {} runs finished; report {}",
+        outcomes.len(),
+        specs.len(),
+        args.out.join("report.md").display()
+    );
+    if !failures.is_empty() {
+        bail!(
+            "{} runs failed (logs in {}): {}",
+            failures.len(),
+            logs.display(),
+            failures.join(", ")
+        );
+    }
+    Ok(())
+}
+
+fn grid(args: &Args) -> Result<Vec<RunSpec>> {
+    let tasks = args
+        .tasks
+        .iter()
+        .map(|t| crate::parse_task(t).map_err(anyhow::Error::msg))
+        .collect::<Result<Vec<_>>>()?;
+    let algos = args
+        .algos
+        .iter()
+        .map(|a| {
+            a.parse::<Algo>()
+                .map_err(|e| anyhow::anyhow!("--algos: {e}"))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    ensure!(
+        !tasks.is_empty() && !algos.is_empty() && !args.seeds.is_empty(),
+        "the grid is empty: give --tasks, --algos and --seeds"
+    );
+    ensure!(args.steps > 0, "--steps must be positive");
+    let mut specs = Vec::new();
+    for &task in &tasks {
+        for &algo in &algos {
+            for &seed in &args.seeds {
+                specs.push(RunSpec { task, algo, seed });
+            }
+        }
+    }
+    Ok(specs)
+}
+
+fn read_outcome(run: &Path) -> Result<Option<Outcome>> {
+    let path = run.join("final.json");
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let text = fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let outcome = serde_json::from_str(&text).with_context(|| {
+        format!(
+            "{} is not a run outcome; delete it to redo the run",
+            path.display()
+        )
+    })?;
+    Ok(Some(outcome))
+}
+
+/// Trains one run to its end (resuming it if an earlier attempt left a checkpoint), then
+/// evaluates it and writes `final.json`.
+fn train_and_evaluate(args: &Args, spec: &RunSpec, runs: &Path, logs: &Path) -> Result<Outcome> {
+    let dir = runs.join(spec.name());
+    let resumable = dir.join("config.toml").is_file()
+        && RunDir::open(&dir)
+            .and_then(|r| r.latest_checkpoint())
+            .is_ok();
+    if !resumable && dir.exists() {
+        // Stopped before its first checkpoint: nothing worth keeping.
+        fs::remove_dir_all(&dir).with_context(|| format!("clearing {}", dir.display()))?;
+    }
+    let mut command = Command::new(std::env::current_exe()?);
+    command.args(["train", "--actors", &args.actors.to_string()]);
+    if resumable {
+        command.arg("--resume").arg(&dir);
+    } else {
+        command.arg("--run-dir").arg(&dir).args([
+            "--env",
+            &spec.task.to_string(),
+            "--algo",
+            &spec.algo.to_string(),
+            "--seed",
+            &spec.seed.to_string(),
+            "--steps",
+            &args.steps.to_string(),
+        ]);
+        // Training is timed and compared on the behaviour policy; the final evaluation
+        // below measures the test policies.
+        command.args(["--set", "eval_every=0"]);
+        for o in &args.overrides {
+            command.args(["--set", o]);
+        }
+    }
+    let log_path = logs.join(format!("{}.log", spec.name()));
+    let log = fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .with_context(|| format!("opening {}", log_path.display()))?;
+    command
+        .stdin(Stdio::null())
+        .stdout(log.try_clone()?)
+        .stderr(log);
+    crate::die_with_parent(&mut command);
+    let started = Instant::now();
+    let status = command.status().context("starting `ptn train`")?;
+    ensure!(
+        status.success(),
+        "`ptn train` ended with {status}; see {}",
+        log_path.display()
+    );
+    let seconds_before = fs::read_to_string(dir.join("train_seconds"))
+        .ok()
+        .and_then(|s| s.trim().parse::<f64>().ok())
+        .unwrap_or(0.0);
+    let train_seconds = seconds_before + started.elapsed().as_secs_f64();
+    fs::write(dir.join("train_seconds"), format!("{train_seconds}\n"))?;
+    let outcome = evaluate(spec, &dir, train_seconds, args.eval_episodes)?;
+    let tmp = dir.join("final.json.tmp");
+    fs::write(&tmp, serde_json::to_string_pretty(&outcome)?)?;
+    fs::rename(&tmp, dir.join("final.json"))?;
+    Ok(outcome)
+}
+
+fn evaluate(spec: &RunSpec, dir: &Path, train_seconds: f64, episodes: usize) -> Result<Outcome> {
+    let run = RunDir::open(dir)?;
+    let returns = run.episode_returns()?;
+    ensure!(!returns.is_empty(), "{} logged no episodes", dir.display());
+    let last: Vec<f64> = returns.iter().rev().take(100).map(|(_, r)| *r).collect();
+    let agent = Agent::load(dir)?;
+    // Evaluation episodes get seeds of their own, apart from every training seed.
+    let seed = 1_000_000 + spec.seed;
+    let never = AtomicBool::new(false);
+    let returns_of = |policy: &TestPolicy| -> Result<(f64, f64)> {
+        let episodes = agent.evaluate(episodes, seed, policy, &never, |_, _| {})?;
+        Ok(mean_std(
+            &episodes.iter().map(|e| e.total_reward).collect::<Vec<_>>(),
+        ))
+    };
+    let (model_free_return, model_free_std) = returns_of(&TestPolicy::Mean)?;
+    let tree = if spec.algo == Algo::Ptn {
+        Some(returns_of(&TestPolicy::Tree(TreeParams::paper(
+            agent.cfg.gamma,
+        )))?)
+    } else {
+        None
+    };
+    Ok(Outcome {
+        task: spec.task.to_string(),
+        algo: spec.algo.to_string(),
+        seed: spec.seed,
+        steps: agent.cfg.total_steps,
+        train_seconds,
+        train_return: last.iter().sum::<f64>() / last.len() as f64,
+        model_free_return,
+        model_free_std,
+        tree_return: tree.map(|t| t.0),
+        tree_std: tree.map(|t| t.1),
+        eval_episodes: episodes,
+    })
+}
+
+/// Points of a Figure 5 curve: the mean training return of each seed in equal step bins
+/// (a bin with no finished episode repeats the last value), then mean ± std over seeds.
+fn seed_band(per_seed: &[Vec<(f64, f64)>], steps: f64, bins: usize) -> Vec<(f64, f64, f64)> {
+    let width = steps / bins as f64;
+    let binned: Vec<Vec<Option<f64>>> = per_seed
+        .iter()
+        .map(|episodes| {
+            let mut sums = vec![(0.0, 0usize); bins];
+            for &(step, ret) in episodes {
+                let b = ((step / width).ceil() as usize).clamp(1, bins) - 1;
+                sums[b].0 += ret;
+                sums[b].1 += 1;
+            }
+            let mut last = None;
+            sums.iter()
+                .map(|&(sum, n)| {
+                    if n > 0 {
+                        last = Some(sum / n as f64);
+                    }
+                    last
+                })
+                .collect()
+        })
+        .collect();
+    (0..bins)
+        .filter_map(|b| {
+            let values: Vec<f64> = binned.iter().filter_map(|s| s[b]).collect();
+            // A point only once every seed has one, so the band is over all seeds.
+            (values.len() == per_seed.len()).then(|| {
+                let (m, s) = mean_std(&values);
+                ((b + 1) as f64 * width, m, s)
+            })
+        })
+        .collect()
+}
+
+fn cell(outcomes: &[(RunSpec, Outcome)], task: TaskId, algo: Algo) -> Vec<&Outcome> {
+    outcomes
+        .iter()
+        .filter(|(s, _)| s.task == task && s.algo == algo)
+        .map(|(_, o)| o)
+        .collect()
+}
+
+fn pm((mean, std): (f64, f64)) -> String {
+    format!("{mean:.1} ± {std:.1}")
+}
+
+/// results.csv, report.md, figure5-<task>.png and final-returns.png.
+fn write_results(out: &Path, outcomes: &[(RunSpec, Outcome)]) -> Result<()> {
+    let mut csv = String::from(
+        "task,algo,seed,steps,train_seconds,train_return,model_free_return,model_free_std,\
+         tree_return,tree_std,eval_episodes\n",
+    );
+    for (_, o) in outcomes {
+        let opt = |x: Option<f64>| x.map_or(String::new(), |v| format!("{v:.3}"));
+        writeln!(
+            csv,
+            "{},{},{},{},{:.1},{:.3},{:.3},{:.3},{},{},{}",
+            o.task,
+            o.algo,
+            o.seed,
+            o.steps,
+            o.train_seconds,
+            o.train_return,
+            o.model_free_return,
+            o.model_free_std,
+            opt(o.tree_return),
+            opt(o.tree_std),
+            o.eval_episodes
+        )?;
+    }
+    fs::write(out.join("results.csv"), csv)?;
+
+    let mut tasks: Vec<TaskId> = outcomes.iter().map(|(s, _)| s.task).collect();
+    tasks.dedup();
+    tasks.sort_by_key(|t| t.to_string());
+    tasks.dedup();
+    let algos = [Algo::Ppo, Algo::Ppn, Algo::Ptn];
+    let mut md = String::from(
+        "# Reproduction grid\n\n\
+         Mean ± std over seeds (each seed's value is one run's mean). *Training* is the mean \
+         return of the last 100 training episodes (the behaviour policy, as Figure 5 plots); \
+         *model-free* evaluates the mean action and *π-Q d2 b5* the paper's tree policy \
+         (π-Q-backup, d = 2, b = 5, λ = 0.95) on fresh episodes. Paper columns: Table 2 \
+         (PTN π-Q, b = 5) and Table 3 (model-free PTN and PPN at two training depths; the paper \
+         ran the -v2 tasks).\n\n\
+         | task | algo | seeds | steps | training | model-free | π-Q d2 b5 | paper π-Q b5 | paper model-free (Table 3) |\n\
+         |---|---|---:|---:|---:|---:|---:|---:|---:|\n",
+    );
+    let mut claims = String::new();
+    let mut bar_groups = Vec::new();
+    for &task in &tasks {
+        let mut bars = Vec::new();
+        let mut score: Vec<(Algo, f64)> = Vec::new();
+        for algo in algos {
+            let runs = cell(outcomes, task, algo);
+            if runs.is_empty() {
+                continue;
+            }
+            let stat = |f: &dyn Fn(&Outcome) -> Option<f64>| {
+                let xs: Vec<f64> = runs.iter().filter_map(|o| f(o)).collect();
+                (!xs.is_empty()).then(|| mean_std(&xs))
+            };
+            let train = stat(&|o| Some(o.train_return)).expect("runs");
+            let model_free = stat(&|o| Some(o.model_free_return)).expect("runs");
+            let tree = stat(&|o| o.tree_return);
+            let paper_tree = (algo == Algo::Ptn).then(|| paper::branching(task)[3]);
+            let paper_mf = paper::model_free(task).and_then(|t| match algo {
+                Algo::Ptn => Some(format!("{} / {}", pm(t[0]), pm(t[2]))),
+                Algo::Ppn => Some(format!("{} / {}", pm(t[1]), pm(t[3]))),
+                Algo::Ppo => None,
+            });
+            writeln!(
+                md,
+                "| {task} | {algo} | {} | {} | {} | {} | {} | {} | {} |",
+                runs.len(),
+                runs[0].steps,
+                pm(train),
+                pm(model_free),
+                tree.map_or("–".into(), pm),
+                paper_tree.map_or("–".into(), pm),
+                paper_mf.unwrap_or_else(|| "–".into())
+            )?;
+            let upper = algo.to_string().to_uppercase();
+            bars.push(Bar {
+                label: format!("{upper} model-free"),
+                mean: model_free.0,
+                std: model_free.1,
+                reference: false,
+            });
+            score.push((algo, model_free.0));
+            if let Some(t) = tree {
+                bars.push(Bar {
+                    label: format!("{upper} π-Q d2 b5"),
+                    mean: t.0,
+                    std: t.1,
+                    reference: false,
+                });
+                score.push((algo, t.0));
+            }
+            if let Some(p) = paper_tree {
+                bars.push(Bar {
+                    label: "paper PTN π-Q b5".into(),
+                    mean: p.0,
+                    std: p.1,
+                    reference: true,
+                });
+            }
+        }
+        bar_groups.push((task.to_string(), bars));
+        claims.push_str(&claim(task, outcomes));
+        figure5(out, task, outcomes)?;
+    }
+    md.push_str("\n## The paper's claims on this grid\n\n");
+    md.push_str(&claims);
+    md.push_str("\n## Figures\n\n");
+    for task in &tasks {
+        writeln!(md, "![{task}](figure5-{task}.png)")?;
+    }
+    md.push_str("\n![final returns](final-returns.png)\n");
+    fs::write(out.join("report.md"), md)?;
+    if !bar_groups.is_empty() {
+        plot::bar_panels(
+            &out.join("final-returns.png"),
+            "Final returns (mean ± std over seeds)",
+            &bar_groups,
+        )?;
+    }
+    Ok(())
+}
+
+/// Checks, from the numbers, the paper's claim on one task: PTN's tree policy beats PPO and
+/// PPN, and lands within one paper std of the paper's Table 2 figure.
+fn claim(task: TaskId, outcomes: &[(RunSpec, Outcome)]) -> String {
+    let mean_of = |algo: Algo, f: fn(&Outcome) -> Option<f64>| {
+        let xs: Vec<f64> = cell(outcomes, task, algo)
+            .iter()
+            .filter_map(|o| f(o))
+            .collect();
+        (!xs.is_empty()).then(|| mean_std(&xs).0)
+    };
+    let Some(tree) = mean_of(Algo::Ptn, |o| o.tree_return) else {
+        return format!("* {task}: no PTN runs, nothing to check.\n");
+    };
+    let mut line = format!("* {task}: PTN π-Q d2 b5 {tree:.1}");
+    for (algo, name) in [(Algo::Ppo, "PPO"), (Algo::Ppn, "PPN")] {
+        if let Some(other) = mean_of(algo, |o| Some(o.model_free_return)) {
+            let verdict = if tree > other {
+                "beats"
+            } else {
+                "does not beat"
+            };
+            let _ = write!(line, "; {verdict} {name} ({other:.1})");
+        }
+    }
+    let (paper_mean, paper_std) = paper::branching(task)[3];
+    let within = (tree - paper_mean).abs() <= paper_std;
+    let _ = writeln!(
+        line,
+        "; paper {paper_mean:.1} ± {paper_std:.1}: {}.",
+        if within {
+            "within one paper std"
+        } else if tree < paper_mean {
+            "below it by more than one paper std"
+        } else {
+            "above it by more than one paper std"
+        }
+    );
+    line
+}
+
+fn figure5(out: &Path, task: TaskId, outcomes: &[(RunSpec, Outcome)]) -> Result<()> {
+    let mut bands = Vec::new();
+    for algo in [Algo::Ppo, Algo::Ppn, Algo::Ptn] {
+        let runs: Vec<&(RunSpec, Outcome)> = outcomes
+            .iter()
+            .filter(|(s, _)| s.task == task && s.algo == algo)
+            .collect();
+        if runs.is_empty() {
+            continue;
+        }
+        let mut per_seed = Vec::new();
+        for (spec, _) in &runs {
+            per_seed.push(RunDir::open(&out.join("runs").join(spec.name()))?.episode_returns()?);
+        }
+        let steps = runs.iter().map(|(_, o)| o.steps).max().unwrap_or(1) as f64;
+        bands.push(Band {
+            label: format!("{} ({} seeds)", algo.to_string().to_uppercase(), runs.len()),
+            points: seed_band(&per_seed, steps, 50),
+        });
+    }
+    plot::band_figure(
+        &out.join(format!("figure5-{task}.png")),
+        &format!("{task}: training return, mean ± std over seeds"),
+        "episode return",
+        &bands,
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bands_average_bins_over_seeds_and_carry_empty_bins() {
+        let seeds = vec![
+            vec![(10.0, 1.0), (20.0, 3.0), (40.0, 5.0)],
+            vec![(15.0, 3.0), (35.0, 7.0)],
+        ];
+        // Bins of width 20: (0, 20], (20, 40].
+        let band = seed_band(&seeds, 40.0, 2);
+        assert_eq!(band.len(), 2);
+        assert_eq!(band[0], (20.0, 2.5, 0.5)); // seed 0: mean(1, 3) = 2; seed 1: 3
+        assert_eq!(band[1], (40.0, 6.0, 1.0)); // seed 0: 5; seed 1: 7
+        // Seed 1 has nothing in the first of four bins: no point until every seed has one,
+        // and an empty later bin repeats the last value.
+        let band = seed_band(&[vec![(5.0, 2.0)], vec![(15.0, 4.0)]], 40.0, 4);
+        assert_eq!(
+            band.iter().map(|p| p.0).collect::<Vec<_>>(),
+            [20.0, 30.0, 40.0]
+        );
+        assert_eq!(band[2], (40.0, 3.0, 1.0));
+    }
+
+    fn outcome(
+        task: TaskId,
+        algo: Algo,
+        seed: u64,
+        model_free: f64,
+        tree: Option<f64>,
+    ) -> (RunSpec, Outcome) {
+        (
+            RunSpec { task, algo, seed },
+            Outcome {
+                task: task.to_string(),
+                algo: algo.to_string(),
+                seed,
+                steps: 1000,
+                train_seconds: 1.0,
+                train_return: model_free,
+                model_free_return: model_free,
+                model_free_std: 0.0,
+                tree_return: tree,
+                tree_std: tree.map(|_| 0.0),
+                eval_episodes: 1,
+            },
+        )
+    }
+
+    #[test]
+    fn claims_compare_the_tree_policy_with_the_baselines_and_the_paper() {
+        let t = TaskId::Hopper;
+        let outcomes = [
+            outcome(t, Algo::Ppo, 0, 2000.0, None),
+            outcome(t, Algo::Ppn, 0, 3500.0, None),
+            outcome(t, Algo::Ptn, 0, 2000.0, Some(3000.0)),
+        ];
+        let line = claim(t, &outcomes);
+        assert!(line.contains("beats PPO (2000.0)"), "{line}");
+        assert!(line.contains("does not beat PPN (3500.0)"), "{line}");
+        assert!(line.contains("within one paper std"), "{line}"); // 3083.5 ± 244.1
+        let low = [outcome(t, Algo::Ptn, 0, 100.0, Some(100.0))];
+        assert!(claim(t, &low).contains("below it by more than one paper std"));
+        assert!(claim(t, &low[..0]).contains("no PTN runs"));
+    }
+
+    #[test]
+    fn the_grid_rejects_unknown_names() {
+        let args = |tasks: &str, algos: &str| {
+            Args::try_parse_from(["reproduce", "--tasks", tasks, "--algos", algos]).unwrap()
+        };
+        assert_eq!(
+            grid(&args("Hopper-v4,Swimmer-v4", "ppo,ptn"))
+                .unwrap()
+                .len(),
+            2 * 2 * 3
+        );
+        let err = grid(&args("Hoppr-v4", "ppo")).unwrap_err().to_string();
+        assert!(err.contains("Hoppr-v4"), "{err}");
+        let err = grid(&args("Hopper-v4", "dqn")).unwrap_err().to_string();
+        assert!(err.contains("dqn"), "{err}");
+    }
+}

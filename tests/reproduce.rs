@@ -1,0 +1,131 @@
+//! `ptn reproduce` on a tiny grid (two runs of a few thousand steps): the runs train through
+//! the distributed trainer, the results folder holds every output, finished runs are kept on
+//! a second call, an interrupted grid resumes, and bad names are refused.
+
+use std::fs;
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn reproduce(out: &Path, extra: &[&str]) -> Output {
+    reproduce_for(out, "4096", extra)
+}
+
+fn reproduce_for(out: &Path, steps: &str, extra: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_ptn"))
+        .args([
+            "reproduce",
+            "--tasks",
+            "InvertedPendulum-v4",
+            "--algos",
+            "ppo,ptn",
+            "--seeds",
+            "3",
+            "--steps",
+            steps,
+            "--eval-episodes",
+            "2",
+            "--out",
+        ])
+        .arg(out)
+        .args(extra)
+        .output()
+        .expect("ptn runs")
+}
+
+fn ok(output: Output) -> String {
+    let stderr = String::from_utf8_lossy(&output.stderr).into_owned();
+    assert!(output.status.success(), "ptn reproduce failed:\n{stderr}");
+    stderr
+}
+
+#[test]
+fn a_tiny_grid_trains_reports_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("grid");
+    let log = ok(reproduce(&out, &["--jobs", "2"]));
+    assert!(log.contains("2 runs, 2 to train"), "{log}");
+
+    let csv = fs::read_to_string(out.join("results.csv")).unwrap();
+    let rows: Vec<Vec<&str>> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect())
+        .collect();
+    assert_eq!(rows.len(), 2, "{csv}");
+    for row in &rows {
+        assert_eq!(row[0], "InvertedPendulum-v4");
+        assert_eq!(row[3], "4096", "steps column: {csv}");
+        let model_free: f64 = row[6].parse().unwrap();
+        assert!(model_free > 0.0, "a return is positive on this task: {csv}");
+        // The tree policy is evaluated for PTN only.
+        assert_eq!(row[8].is_empty(), row[1] == "ppo", "{csv}");
+    }
+    for run in ["InvertedPendulum-v4-ppo-s3", "InvertedPendulum-v4-ptn-s3"] {
+        let run = out.join("runs").join(run);
+        assert!(run.join("final.json").is_file());
+        // Trained by a learner with a local actor: the learner logs every iteration.
+        let progress = fs::read_to_string(run.join("progress.csv")).unwrap();
+        assert_eq!(
+            progress.lines().count(),
+            1 + 2,
+            "two iterations of 2048:\n{progress}"
+        );
+    }
+    let report = fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(
+        report.contains("| InvertedPendulum-v4 | ptn | 1 | 4096 |"),
+        "{report}"
+    );
+    assert!(report.contains("paper 1000.0 ± 0.0"), "{report}");
+    for figure in ["figure5-InvertedPendulum-v4.png", "final-returns.png"] {
+        let bytes = fs::read(out.join(figure)).unwrap();
+        assert_eq!(&bytes[1..4], b"PNG", "{figure}");
+    }
+
+    // A second call keeps both finished runs untouched.
+    let before = fs::read(out.join("runs/InvertedPendulum-v4-ptn-s3/final.json")).unwrap();
+    let log = ok(reproduce(&out, &[]));
+    assert!(log.contains("2 runs, 0 to train"), "{log}");
+    assert_eq!(
+        before,
+        fs::read(out.join("runs/InvertedPendulum-v4-ptn-s3/final.json")).unwrap()
+    );
+
+    // A run interrupted after its checkpoint (no final.json yet) resumes from it and is
+    // evaluated; its log rows are not duplicated.
+    fs::remove_file(out.join("runs/InvertedPendulum-v4-ppo-s3/final.json")).unwrap();
+    let log = ok(reproduce(&out, &[]));
+    assert!(log.contains("2 runs, 1 to train"), "{log}");
+    let progress =
+        fs::read_to_string(out.join("runs/InvertedPendulum-v4-ppo-s3/progress.csv")).unwrap();
+    assert_eq!(progress.lines().count(), 3, "{progress}");
+    assert!(
+        out.join("runs/InvertedPendulum-v4-ppo-s3/final.json")
+            .is_file()
+    );
+
+    // Asking the same folder for another budget is refused, naming the run.
+    let refused = reproduce_for(&out, "8192", &[]);
+    assert!(!refused.status.success());
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        err.contains("was trained for 4096 steps, not 8192"),
+        "{err}"
+    );
+}
+
+#[test]
+fn unknown_tasks_and_algorithms_are_refused_before_anything_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("grid");
+    for (flag, value) in [("--tasks", "Hoppr-v4"), ("--algos", "dqn")] {
+        let output = reproduce(&out, &[flag, value]);
+        assert!(!output.status.success());
+        let err = String::from_utf8_lossy(&output.stderr);
+        assert!(err.contains(value), "{flag} {value}: {err}");
+        assert!(
+            !out.join("runs").exists(),
+            "nothing was created for {flag} {value}"
+        );
+    }
+}
