@@ -28,7 +28,7 @@ pub struct Args {
     /// Environments this actor steps together.
     #[arg(long, default_value_t = 1)]
     pub num_envs: u32,
-    /// A name for the logs (default: host and process id).
+    /// A name for the logs (default: host name and process id).
     #[arg(long)]
     pub actor_id: Option<String>,
     /// File holding the shared secret (else PTN_TOKEN, else none).
@@ -48,10 +48,7 @@ type Client = LearnerClient<InterceptedService<Channel, BearerToken>>;
 pub async fn run(args: Args) -> Result<()> {
     let token = ptn_transport::load_token(args.token_file.as_deref()).map_err(|e| anyhow!(e))?;
     let auth = BearerToken::new(token).map_err(|e| anyhow!(e))?;
-    let actor_id = args
-        .actor_id
-        .clone()
-        .unwrap_or_else(|| format!("actor-{}", std::process::id()));
+    let actor_id = args.actor_id.clone().unwrap_or_else(default_actor_id);
     let mut backoff = Duration::from_millis(200);
     loop {
         match session(&args, &actor_id, auth.clone()).await {
@@ -71,6 +68,19 @@ pub async fn run(args: Args) -> Result<()> {
         tokio::time::sleep(backoff).await;
         backoff = (backoff * 2).min(Duration::from_secs(5));
     }
+}
+
+/// `<host>-<pid>`: unique across containers too, where every actor may be process 1.
+fn default_actor_id() -> String {
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|h| h.trim().to_owned())
+        .unwrap_or_default();
+    let host = if host.is_empty() {
+        "actor".into()
+    } else {
+        host
+    };
+    format!("{host}-{}", std::process::id())
 }
 
 /// The version a weights blob carries in its metadata.

@@ -227,6 +227,38 @@ impl Core {
         Ok((agent, policy, slot))
     }
 
+    /// The counters in the Prometheus text format (a scrape is not counted as a query).
+    pub fn metrics(&self) -> String {
+        let agent = self.agent.read().expect("agent lock").clone();
+        ptn_metrics::Exposition::new()
+            .gauge(
+                "ptn_evaluator_weights_loaded",
+                "1 once weights are loaded and queries are answered.",
+                agent.is_some() as u8 as f64,
+            )
+            .gauge(
+                "ptn_evaluator_weights_version",
+                "Training iteration of the weights served (0 before any).",
+                agent.map_or(0, |a| a.0.version) as f64,
+            )
+            .counter(
+                "ptn_evaluator_queries_total",
+                "Act, Evaluate and Status calls answered.",
+                self.queries.load(Ordering::Relaxed) as f64,
+            )
+            .gauge(
+                "ptn_evaluator_evaluations_running",
+                "Evaluate jobs running now.",
+                self.running.load(Ordering::SeqCst) as f64,
+            )
+            .gauge(
+                "ptn_evaluator_uptime_seconds",
+                "Seconds since the service started.",
+                self.started.elapsed().as_secs_f64(),
+            )
+            .finish()
+    }
+
     pub fn status(&self) -> Status {
         self.queries.fetch_add(1, Ordering::Relaxed);
         Status {

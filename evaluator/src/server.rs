@@ -49,6 +49,9 @@ pub struct Args {
     /// Largest request accepted, in MiB.
     #[arg(long, default_value_t = 64)]
     pub max_message_mib: usize,
+    /// Serve the counters in the Prometheus text format on this address (`GET /metrics`).
+    #[arg(long)]
+    pub metrics_listen: Option<SocketAddr>,
 }
 
 /// Binds `args.listen`, prints the address, and serves until `shutdown` completes.
@@ -120,6 +123,17 @@ pub async fn serve_on(
         });
     }
 
+    if let Some(addr) = args.metrics_listen {
+        let metrics = TcpListener::bind(addr)
+            .await
+            .with_context(|| format!("binding the metrics address {addr}"))?;
+        tracing::info!(addr = %metrics.local_addr()?, "metrics on /metrics");
+        let core = core.clone();
+        tokio::spawn(ptn_metrics::serve(
+            metrics,
+            Arc::new(move || core.metrics()),
+        ));
+    }
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(ptn_proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)

@@ -26,6 +26,8 @@ pub struct Options {
     pub max_message_mib: usize,
     /// Also serve the same-host shared-memory data plane (iceoryx2).
     pub shm: bool,
+    /// Serve the counters in the Prometheus text format on this address (`GET /metrics`).
+    pub metrics_listen: Option<SocketAddr>,
 }
 
 /// Receives segments from the shared-memory data plane on its own thread, checks them like
@@ -76,7 +78,7 @@ pub fn train_distributed(
     opts: &Options,
     make: impl FnOnce(Box<dyn SegmentSource>) -> Result<Trainer>,
     listening: impl FnOnce(SocketAddr) -> Result<()>,
-    report: impl FnMut(&IterationReport),
+    mut report: impl FnMut(&IterationReport),
 ) -> Result<Trainer> {
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
@@ -113,6 +115,17 @@ pub fn train_distributed(
         service.shm_key = shm_key.clone();
         spawn_shm_receiver(ports, shared.clone(), service.expect());
     }
+    if let Some(addr) = opts.metrics_listen {
+        let metrics = runtime
+            .block_on(tokio::net::TcpListener::bind(addr))
+            .with_context(|| format!("binding the metrics address {addr}"))?;
+        tracing::info!(addr = %metrics.local_addr()?, "metrics on /metrics");
+        let board = service.board();
+        runtime.spawn(ptn_metrics::serve(
+            metrics,
+            Arc::new(move || board.metrics()),
+        ));
+    }
     let check = TokenCheck::new(opts.token.clone());
     let limit = opts.max_message_mib << 20;
     let learner = LearnerServer::new(service)
@@ -136,7 +149,10 @@ pub fn train_distributed(
     });
     tracing::info!(%local, mode = ?opts.mode, "learner serving");
     listening(local)?;
-    let trained = trainer.train(report);
+    let trained = trainer.train(|r| {
+        shared.counters.set_sps(r.sps);
+        report(r)
+    });
     // Actors hold their weights and upload streams open for good, so the server is not
     // drained gracefully: it stops with the runtime, and actors see the connection go.
     if server.is_finished() {

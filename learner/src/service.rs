@@ -166,10 +166,36 @@ impl Learner for LearnerService {
         request: Request<LearnerStatusRequest>,
     ) -> Result<Response<LearnerStatusResponse>, Status> {
         check_protocol(request.into_inner().protocol)?;
+        Ok(Response::new(self.board().status()))
+    }
+}
+
+/// What `Status` and the metrics endpoint report, readable apart from the service.
+#[derive(Clone)]
+pub struct StatusBoard {
+    shared: Arc<Shared>,
+    connected: Arc<AtomicU32>,
+    steps_per_iteration: u64,
+    task: &'static str,
+}
+
+impl LearnerService {
+    pub fn board(&self) -> StatusBoard {
+        StatusBoard {
+            shared: self.shared.clone(),
+            connected: self.connected.clone(),
+            steps_per_iteration: self.cfg.steps_per_iteration as u64,
+            task: self.cfg.env.name(),
+        }
+    }
+}
+
+impl StatusBoard {
+    pub fn status(&self) -> LearnerStatusResponse {
         let c = &self.shared.counters;
-        Ok(Response::new(LearnerStatusResponse {
+        LearnerStatusResponse {
             weights_version: self.shared.version(),
-            global_step: self.shared.version() * self.cfg.steps_per_iteration as u64,
+            global_step: self.shared.version() * self.steps_per_iteration,
             segments_accepted: c.accepted.load(Ordering::Relaxed),
             segments_rejected: c.rejected.load(Ordering::Relaxed),
             segments_dropped_stale: c.dropped_stale.load(Ordering::Relaxed),
@@ -178,7 +204,49 @@ impl Learner for LearnerService {
                 Mode::Sync => "sync".into(),
                 Mode::Async { max_staleness } => format!("async (max staleness {max_staleness})"),
             },
-            task: self.cfg.env.name().into(),
-        }))
+            task: self.task.into(),
+        }
+    }
+
+    /// The same counters in the Prometheus text format.
+    pub fn metrics(&self) -> String {
+        let s = self.status();
+        ptn_metrics::Exposition::new()
+            .gauge(
+                "ptn_learner_weights_version",
+                "Newest published weights version (training iteration).",
+                s.weights_version as f64,
+            )
+            .counter(
+                "ptn_learner_env_steps_total",
+                "Environment steps learned from.",
+                s.global_step as f64,
+            )
+            .gauge(
+                "ptn_learner_steps_per_second",
+                "Environment steps per second over the last iteration.",
+                self.shared.counters.sps(),
+            )
+            .counter(
+                "ptn_learner_segments_accepted_total",
+                "Segments accepted into the queue.",
+                s.segments_accepted as f64,
+            )
+            .counter(
+                "ptn_learner_segments_rejected_total",
+                "Segments refused as malformed.",
+                s.segments_rejected as f64,
+            )
+            .counter(
+                "ptn_learner_segments_dropped_stale_total",
+                "Segments dropped as too old for the mode.",
+                s.segments_dropped_stale as f64,
+            )
+            .gauge(
+                "ptn_learner_actors_connected",
+                "Actors with an upload stream open (gRPC).",
+                s.actors_connected as f64,
+            )
+            .finish()
     }
 }

@@ -37,6 +37,18 @@ pub struct Counters {
     pub accepted: AtomicU64,
     pub rejected: AtomicU64,
     pub dropped_stale: AtomicU64,
+    /// Steps per second of the last iteration, as f64 bits.
+    sps_bits: AtomicU64,
+}
+
+impl Counters {
+    pub fn set_sps(&self, sps: f64) {
+        self.sps_bits.store(sps.to_bits(), Ordering::Relaxed);
+    }
+
+    pub fn sps(&self) -> f64 {
+        f64::from_bits(self.sps_bits.load(Ordering::Relaxed))
+    }
 }
 
 pub struct Shared {
@@ -165,7 +177,14 @@ impl SegmentSource for RemoteSource {
                 }
                 return Ok(batch);
             }
-            q = shared.arrived.wait(q).expect("queue lock");
+            if ptn_rl::stop::requested() {
+                return Err(ptn_rl::stop::Stopped.into());
+            }
+            q = shared
+                .arrived
+                .wait_timeout(q, std::time::Duration::from_millis(200))
+                .expect("queue lock")
+                .0;
         }
     }
 

@@ -44,6 +44,7 @@ pub fn run(args: Args) -> Result<()> {
             max_episodes: 1000,
             max_jobs: 2,
             max_message_mib: 64,
+            metrics_listen: None,
         };
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
         let server = tokio::spawn(ptn_evaluator::serve_on(listener, server_args, async {

@@ -7,6 +7,7 @@ mod bench_learner;
 mod bench_tasks;
 mod eval;
 mod experiment;
+mod health;
 mod paper;
 mod reproduce;
 mod rollout;
@@ -49,6 +50,8 @@ enum Command {
     /// The paper's comparison grid (algorithms × tasks × seeds), resumable, with a report and
     /// figures beside the paper's numbers.
     Reproduce(reproduce::Args),
+    /// Exit 0 when a server's gRPC health service reports SERVING (container health checks).
+    Health(health::Args),
     /// Run a uniformly random policy and print episode returns and steps/s.
     Rollout(rollout::Args),
     /// Step a task through a CSV of actions and write one CSV row per step.
@@ -115,6 +118,22 @@ pub(crate) fn die_with_parent(command: &mut std::process::Command) {
     }
 }
 
+/// SIGTERM or Ctrl-C asks training to stop at the next iteration boundary, with a final
+/// checkpoint (`ptn_rl::stop`); a second one ends the process at once.
+pub(crate) fn stop_on_signals() {
+    extern "C" fn on_signal(_: libc::c_int) {
+        if ptn_rl::stop::requested() {
+            // SAFETY: _exit is async-signal-safe.
+            unsafe { libc::_exit(130) };
+        }
+        ptn_rl::stop::request();
+    }
+    for signal in [libc::SIGTERM, libc::SIGINT] {
+        // SAFETY: the handler only touches an atomic or exits.
+        unsafe { libc::signal(signal, on_signal as *const () as libc::sighandler_t) };
+    }
+}
+
 /// A path argument that must name an existing file.
 pub(crate) fn existing_file(path: &str) -> Result<PathBuf, String> {
     let path = PathBuf::from(path);
@@ -134,6 +153,7 @@ fn main() -> ExitCode {
         Command::Eval(args) => eval::run(args),
         Command::Experiment(args) => experiment::run(args),
         Command::Reproduce(args) => reproduce::run(args),
+        Command::Health(args) => health::run(args),
         Command::Rollout(args) => rollout::run(args),
         Command::Trace(args) => trace::run(args),
         Command::Bench(BenchCommand::Tasks(args)) => bench_tasks::run(args),

@@ -40,6 +40,10 @@ pub struct Args {
     /// Continue the run in this folder from its latest checkpoint (--set may extend total_steps).
     #[arg(long)]
     resume: Option<PathBuf>,
+    /// With --run-dir: resume the run there if it has a checkpoint, else start it (for a
+    /// service that is restarted).
+    #[arg(long, requires = "run_dir")]
+    resume_if_exists: bool,
     /// Print the resolved configuration as TOML and exit.
     #[arg(long)]
     print_config: bool,
@@ -68,6 +72,10 @@ pub struct Args {
     /// learner also serves gRPC for actors on other hosts.
     #[arg(long, default_value = "shm", value_parser = ["shm", "grpc"])]
     transport: String,
+    /// Serve the learner's counters in the Prometheus text format on this address
+    /// (`GET /metrics`; with --actors or --listen).
+    #[arg(long)]
+    metrics_listen: Option<std::net::SocketAddr>,
 }
 
 impl Args {
@@ -90,8 +98,15 @@ impl Args {
     }
 }
 
-pub fn run(args: Args) -> Result<()> {
+pub fn run(mut args: Args) -> Result<()> {
+    crate::stop_on_signals();
+    if args.resume_if_exists
+        && let Some(dir) = args.run_dir.take_if(|d| d.join("config.toml").is_file())
+    {
+        args.resume = Some(dir);
+    }
     if args.actors > 0 || args.listen.is_some() {
+        ptn_evaluator::init_logging();
         return run_distributed(args);
     }
     let trainer = match &args.resume {
@@ -144,6 +159,7 @@ fn run_distributed(args: Args) -> Result<()> {
         token: token.clone(),
         max_message_mib: 64,
         shm: args.transport == "shm",
+        metrics_listen: args.metrics_listen,
     };
     let overrides = args.overrides();
     let cfg_for_new = match &args.resume {
@@ -278,6 +294,15 @@ fn with_progress(
 }
 
 fn finish(trainer: &Trainer) -> Result<()> {
+    if ptn_rl::stop::requested() && trainer.global_step() < trainer.cfg.total_steps {
+        println!(
+            "stopped at step {} of {}; checkpoint written; continue with --resume {}",
+            trainer.global_step(),
+            trainer.cfg.total_steps,
+            trainer.run_dir().path().display()
+        );
+        return Ok(());
+    }
     let returns = trainer.run_dir().episode_returns()?;
     let last: Vec<f64> = returns.iter().rev().take(100).map(|(_, r)| *r).collect();
     let mean = last.iter().sum::<f64>() / last.len().max(1) as f64;

@@ -16,6 +16,7 @@ pub mod learner;
 pub mod plot;
 pub mod run;
 pub mod segment;
+pub mod stop;
 pub mod trainer;
 
 pub use run::RunDir;

@@ -252,9 +252,17 @@ impl Trainer {
 
     /// Trains to `total_steps`, calling `report` after every iteration; writes checkpoints,
     /// evaluations and the learning curve along the way and at the end.
+    /// A stop request ([`crate::stop`]) ends training at the next iteration boundary with a
+    /// checkpoint of the last finished iteration.
     pub fn train(&mut self, mut report: impl FnMut(&IterationReport)) -> Result<()> {
         while self.iteration < self.cfg.iterations() {
-            let r = self.iteration_step()?;
+            if crate::stop::requested() {
+                break;
+            }
+            let r = match self.iteration_step() {
+                Err(err) if err.is::<crate::stop::Stopped>() => break,
+                r => r?,
+            };
             self.run.log_iteration(&r)?;
             report(&r);
             let last = self.iteration == self.cfg.iterations();
@@ -314,6 +322,11 @@ impl Trainer {
     /// One iteration: collect → update → publish.
     pub fn iteration_step(&mut self) -> Result<IterationReport> {
         let started = Instant::now();
+        // Collected first: a source that gives up (a stop request) leaves the state as it was.
+        let segments = self
+            .source
+            .next_batch(self.learner.version, self.cfg.steps_per_iteration)?;
+        let collected = Instant::now();
         self.iteration += 1;
         let learning_rate = if self.cfg.anneal_lr {
             let frac = 1.0 - (self.iteration - 1) as f64 / self.cfg.iterations() as f64;
@@ -322,10 +335,6 @@ impl Trainer {
             self.cfg.learning_rate
         };
 
-        let segments = self
-            .source
-            .next_batch(self.learner.version, self.cfg.steps_per_iteration)?;
-        let collected = Instant::now();
         let update = self.learner.update(&segments, learning_rate)?;
         let weights = self.learner.weights();
         self.source.publish(self.learner.version, &weights)?;

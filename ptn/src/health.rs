@@ -1,0 +1,53 @@
+//! `ptn health`: asks a server's gRPC health service whether it is serving (the containers'
+//! health check); exit status 0 only when it is.
+
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+use clap::Parser;
+use tonic_health::pb::HealthCheckRequest;
+use tonic_health::pb::health_check_response::ServingStatus;
+use tonic_health::pb::health_client::HealthClient;
+
+#[derive(Parser)]
+pub struct Args {
+    /// The server, e.g. http://127.0.0.1:50051.
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    addr: String,
+    /// A service name (e.g. ptn.v1.Evaluator); the server as a whole when left out.
+    #[arg(long, default_value = "")]
+    service: String,
+    /// Give up after this many milliseconds.
+    #[arg(long, default_value_t = 3000)]
+    timeout_ms: u64,
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    let status = runtime.block_on(async {
+        tokio::time::timeout(Duration::from_millis(args.timeout_ms), async {
+            let channel = tonic::transport::Endpoint::from_shared(args.addr.clone())
+                .with_context(|| format!("not a server address: {}", args.addr))?
+                .connect()
+                .await
+                .with_context(|| format!("connecting to {}", args.addr))?;
+            let mut client = HealthClient::new(channel);
+            let reply = client
+                .check(HealthCheckRequest {
+                    service: args.service.clone(),
+                })
+                .await
+                .with_context(|| format!("health check of {}", args.addr))?;
+            anyhow::Ok(reply.into_inner().status())
+        })
+        .await
+        .with_context(|| format!("{} did not answer in {} ms", args.addr, args.timeout_ms))?
+    })?;
+    if status != ServingStatus::Serving {
+        bail!("{} is {}", args.addr, status.as_str_name());
+    }
+    println!("{} SERVING", args.addr);
+    Ok(())
+}
