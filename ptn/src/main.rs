@@ -4,6 +4,7 @@
 mod bench_distributed;
 mod bench_evaluator;
 mod bench_learner;
+mod bench_peer;
 mod bench_tasks;
 mod eval;
 mod experiment;
@@ -71,6 +72,8 @@ enum BenchCommand {
     Evaluator(bench_evaluator::Args),
     /// Segment transfer over gRPC, end-to-end SPS with local actors, peak memory per process.
     Distributed(bench_distributed::Args),
+    /// Stable-Baselines3 PPO against our PPO and PTN on Hopper-v4: SPS and ratios.
+    Peer(bench_peer::Args),
 }
 
 fn run_actor(args: ptn_actor::Args) -> anyhow::Result<()> {
@@ -160,6 +163,7 @@ fn main() -> ExitCode {
         Command::Bench(BenchCommand::Learner(args)) => bench_learner::run(args),
         Command::Bench(BenchCommand::Evaluator(args)) => bench_evaluator::run(args),
         Command::Bench(BenchCommand::Distributed(args)) => bench_distributed::run(args),
+        Command::Bench(BenchCommand::Peer(args)) => bench_peer::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
