@@ -6,6 +6,8 @@
 #   deploy/base-image.sh makes (ptn-base:bookworm).
 ARG BASE=debian:bookworm-slim
 FROM ${BASE}
+ARG BASE
+LABEL ptn.base=${BASE}
 
 # Named volumes mounted on these folders start out owned by the service user.
 RUN useradd --system --uid 10001 --user-group --home-dir /var/lib/ptn --create-home \

@@ -98,7 +98,6 @@ fn shm_session(
     cfg: &Config,
     steps: usize,
     sync_wait: Duration,
-    actor_id: &str,
     stop: &AtomicBool,
 ) -> Result<()> {
     let ports = ptn_transport::shm::ActorPorts::open(key).map_err(|e| anyhow!(e))?;
@@ -124,8 +123,9 @@ fn shm_session(
             continue;
         };
         let segment = collector.collect(steps)?;
-        let bytes = prost::Message::encode_to_vec(&encode_segment(&segment, actor_id, cfg.env));
-        ports.send_segment(&bytes).map_err(|e| anyhow!(e))?;
+        ports
+            .send_segment(&segment, cfg.env)
+            .map_err(|e| anyhow!(e))?;
         if !sync_wait.is_zero() {
             let deadline = std::time::Instant::now() + sync_wait;
             while current == Some(version)
@@ -184,11 +184,11 @@ async fn session(args: &Args, actor_id: &str, auth: BearerToken) -> Result<()> {
                 "the learner serves no shared-memory data plane; use --transport grpc"
             ));
         }
-        let (key, actor_id) = (reply.shm_key.clone(), actor_id.to_owned());
+        let key = reply.shm_key.clone();
         let stop = Arc::new(AtomicBool::new(false));
         let mut work = tokio::task::spawn_blocking({
             let stop = stop.clone();
-            move || shm_session(&key, &cfg, steps, sync_wait, &actor_id, &stop)
+            move || shm_session(&key, &cfg, steps, sync_wait, &stop)
         });
         return tokio::select! {
             done = &mut work => done?,

@@ -41,11 +41,8 @@ fn spawn_shm_receiver(
         loop {
             expect.newest_version = shared.version();
             // Decoded straight from shared memory; the sample is released right after.
-            let received = ports.receive_with(|bytes| {
-                <ptn_proto::Segment as prost::Message>::decode(bytes)
-                    .map_err(|e| format!("undecodable segment: {e}"))
-                    .and_then(|m| ptn_transport::decode_segment(&m, &expect))
-            });
+            let received =
+                ports.receive_with(|bytes| ptn_transport::layout::decode(bytes, &expect));
             match received {
                 Ok(Some(decoded)) => match decoded {
                     Ok(segment) => {

@@ -31,10 +31,16 @@ pub struct Args {
     /// Environment steps of each end-to-end run.
     #[arg(long, default_value_t = 61_440)]
     steps: u64,
+    /// Only the segment transfer measurement.
+    #[arg(long)]
+    transfer_only: bool,
 }
 
 pub fn run(args: Args) -> Result<()> {
     transfer(&args)?;
+    if args.transfer_only {
+        return Ok(());
+    }
     end_to_end(&args)
 }
 
@@ -51,7 +57,6 @@ fn transfer(args: &Args) -> Result<()> {
     collector.set_weights(0, &learner.weights())?;
     let segment = collector.collect(cfg.horizon())?;
     let message = ptn_transport::encode_segment(&segment, "bench", args.env);
-    let message_for_shm = message.clone();
     let bytes = prost::Message::encoded_len(&message);
     let expect = ptn_transport::Expect {
         task: args.env,
@@ -101,18 +106,20 @@ fn transfer(args: &Args) -> Result<()> {
     })
     .inspect(|_| runtime.shutdown_timeout(Duration::from_millis(200)))
     .and_then(|grpc_seconds| {
-        // The same bytes through iceoryx2 shared memory, sender and receiver on two threads.
+        // The same segment through iceoryx2 shared memory, sender and receiver on two threads:
+        // written in the fixed layout straight into shared memory, checked and copied out there.
         let key = format!("bench-{}", std::process::id());
         let learner_ports = ptn_transport::shm::LearnerPorts::create(&key).map_err(anyhow::Error::msg)?;
-        let encoded = prost::Message::encode_to_vec(&message_for_shm);
+        let shm_bytes = ptn_transport::layout::encoded_len(&segment);
         let expect = expect.clone();
         let sender = std::thread::spawn({
             let key = key.clone();
             let count = args.segments;
+            let (segment, task) = (segment.clone(), args.env);
             move || -> Result<()> {
                 let ports = ptn_transport::shm::ActorPorts::open(&key).map_err(anyhow::Error::msg)?;
                 for _ in 0..count {
-                    ports.send_segment(&encoded).map_err(anyhow::Error::msg)?;
+                    ports.send_segment(&segment, task).map_err(anyhow::Error::msg)?;
                 }
                 Ok(())
             }
@@ -121,15 +128,11 @@ fn transfer(args: &Args) -> Result<()> {
         let mut received = 0;
         while received < args.segments {
             let got = learner_ports
-                .receive_with(|bytes| -> Result<()> {
-                    let m = <ptn_proto::Segment as prost::Message>::decode(bytes)?;
-                    ptn_transport::decode_segment(&m, &expect).map_err(anyhow::Error::msg)?;
-                    Ok(())
-                })
+                .receive_with(|bytes| ptn_transport::layout::decode(bytes, &expect).map(|_| ()))
                 .map_err(anyhow::Error::msg)?;
             match got {
                 Some(result) => {
-                    result?;
+                    result.map_err(anyhow::Error::msg)?;
                     received += 1;
                 }
                 None => std::thread::yield_now(),
@@ -137,7 +140,7 @@ fn transfer(args: &Args) -> Result<()> {
         }
         let seconds = started.elapsed().as_secs_f64();
         sender.join().expect("sender thread")?;
-        report("iceoryx2 shared memory", args.segments, bytes, seconds);
+        report("iceoryx2 shared memory", args.segments, shm_bytes, seconds);
         println!("  shared memory / gRPC: {:.1}× the segments per second", grpc_seconds / seconds);
         Ok(())
     })

@@ -8,6 +8,7 @@ use ptn_rl::segment::Segment;
 use ptn_tasks::{Episode, TaskId};
 use subtle::ConstantTimeEq;
 
+pub mod layout;
 pub mod shm;
 
 /// What a receiving learner expects of every segment.
@@ -156,28 +157,26 @@ fn decode_stats(
     })
 }
 
-/// Checks an arriving segment against `expect` and converts it, or says what is wrong.
-pub fn decode_segment(m: &pb::Segment, expect: &Expect) -> Result<Segment, String> {
-    if m.protocol != pb::Protocol::V1 as i32 {
-        return Err(format!(
-            "protocol: this learner speaks PROTOCOL_V1 (1), the segment says {}",
-            m.protocol
-        ));
-    }
-    let task: TaskId = m.task.parse().map_err(|e| format!("task: {e}"))?;
+/// The checks of a segment's identity and size, shared by both encodings.
+fn check_header(
+    task: TaskId,
+    version: u64,
+    envs: usize,
+    steps: usize,
+    expect: &Expect,
+) -> Result<(), String> {
     if task != expect.task {
         return Err(format!(
             "task: this learner trains {}, the segment is from {task}",
             expect.task
         ));
     }
-    if m.weights_version > expect.newest_version {
+    if version > expect.newest_version {
         return Err(format!(
-            "weights_version {} is unknown: the newest is {}",
-            m.weights_version, expect.newest_version
+            "weights_version {version} is unknown: the newest is {}",
+            expect.newest_version
         ));
     }
-    let (envs, steps) = (m.num_envs as usize, m.steps as usize);
     if envs == 0 || envs > expect.max_envs {
         return Err(format!(
             "num_envs must lie in 1..={}, got {envs}",
@@ -190,6 +189,37 @@ pub fn decode_segment(m: &pb::Segment, expect: &Expect) -> Result<Segment, Strin
             expect.steps
         ));
     }
+    Ok(())
+}
+
+/// A finished episode must end inside the segment with a finite return; gives its step.
+fn check_episode(
+    i: usize,
+    step: u32,
+    env: u32,
+    total_reward: f64,
+    steps: usize,
+    envs: usize,
+) -> Result<usize, String> {
+    if step as usize >= steps || env as usize >= envs || !total_reward.is_finite() {
+        return Err(format!(
+            "episodes[{i}] names a step, environment or return outside the segment"
+        ));
+    }
+    Ok(step as usize)
+}
+
+/// Checks an arriving segment against `expect` and converts it, or says what is wrong.
+pub fn decode_segment(m: &pb::Segment, expect: &Expect) -> Result<Segment, String> {
+    if m.protocol != pb::Protocol::V1 as i32 {
+        return Err(format!(
+            "protocol: this learner speaks PROTOCOL_V1 (1), the segment says {}",
+            m.protocol
+        ));
+    }
+    let task: TaskId = m.task.parse().map_err(|e| format!("task: {e}"))?;
+    let (envs, steps) = (m.num_envs as usize, m.steps as usize);
+    check_header(task, m.weights_version, envs, steps, expect)?;
     let n = envs * steps;
     let (obs_dim, act_dim) = (expect.obs_dim, expect.act_dim);
     let terminated = flags(&m.terminated, "terminated", n)?;
@@ -215,13 +245,8 @@ pub fn decode_segment(m: &pb::Segment, expect: &Expect) -> Result<Segment, Strin
         .iter()
         .enumerate()
         .map(|(i, e)| {
-            if e.step as usize >= steps || e.env as usize >= envs || !e.total_reward.is_finite() {
-                return Err(format!(
-                    "episodes[{i}] names a step, environment or return outside the segment"
-                ));
-            }
             Ok((
-                e.step as usize,
+                check_episode(i, e.step, e.env, e.total_reward, steps, envs)?,
                 Episode {
                     env: e.env as usize,
                     total_reward: e.total_reward,

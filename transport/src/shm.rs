@@ -1,7 +1,8 @@
 //! The same-host data plane over iceoryx2 shared memory: actors publish encoded segments into
 //! a service the learner subscribes to, and the learner publishes each weights version into a
 //! service that keeps the last one for late subscribers. Registration and status stay on
-//! gRPC; the bytes are the same `ptn.proto` messages and go through the same checks.
+//! gRPC. Segments travel in the fixed layout of [`crate::layout`] (written in place by the
+//! actor, checked in place by the learner); weights are the same safetensors bytes as on gRPC.
 //!
 //! Nodes of processes that died (an actor killed with SIGKILL) are cleaned up by iceoryx2
 //! when the next node is created.
@@ -10,6 +11,11 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
+
+use ptn_rl::segment::Segment;
+use ptn_tasks::TaskId;
+
+use crate::layout;
 
 type Svc = ipc_threadsafe::Service;
 
@@ -149,15 +155,16 @@ impl ActorPorts {
         })
     }
 
-    pub fn send_segment(&self, bytes: &[u8]) -> Result<(), String> {
-        let sample = self
+    /// Publishes a segment written straight into shared memory in the fixed layout.
+    pub fn send_segment(&self, segment: &Segment, task: TaskId) -> Result<(), String> {
+        let mut sample = self
             .segments
-            .loan_slice_uninit(bytes.len())
+            .loan_slice_uninit(layout::encoded_len(segment))
             .map_err(|e| format!("iceoryx2 loan: {e:?}"))?;
-        sample
-            .write_from_slice(bytes)
-            .send()
-            .map_err(|e| format!("iceoryx2 send: {e:?}"))?;
+        layout::encode_into(segment, task, sample.payload_mut());
+        // SAFETY: encode_into wrote every byte of the payload.
+        let sample = unsafe { sample.assume_init() };
+        sample.send().map_err(|e| format!("iceoryx2 send: {e:?}"))?;
         Ok(())
     }
 

@@ -1,0 +1,526 @@
+//! A fixed little-endian layout of a segment for the shared-memory data plane: a 64-byte
+//! header of counts, then each array back to back. The learner checks it where it lies in
+//! shared memory and copies each array out once (no protobuf parse in between); every
+//! length is computed from the header and must match the payload exactly, and every value
+//! gets the same checks as a gRPC upload.
+//!
+//! ```text
+//! 0   magic "PTNSEG01"          8   weights_version u64     16  task u32 (TaskId::ALL index)
+//! 20  num_envs u32              24  steps u32               28  obs_dim u32
+//! 32  act_dim u32               36  truncations u32         40  episodes u32
+//! 44  (zero) u32                48  obs_stats.count f64     56  return_stats.count f64
+//! 64  obs f32[n·obs_dim] · actions f32[n·act_dim] · log_probs f32[n] · rewards f32[n]
+//!     last_obs f32[envs·obs_dim] · truncated_obs f32[truncations·obs_dim]
+//!     obs_stats mean, var f64[obs_dim] · return_stats mean, var f64[1]
+//!     truncated_samples u32[truncations] · terminated u8[n] · truncated u8[n]
+//!     episodes × 24 bytes: step u32, env u32, length u32, truncated u8, 3 zero bytes,
+//!     total_reward f64
+//! ```
+
+use std::mem::MaybeUninit;
+
+use ptn_rl::normalize::RunningMeanStd;
+use ptn_rl::segment::Segment;
+use ptn_tasks::{Episode, TaskId};
+
+use crate::{Expect, check_episode, check_header, flags};
+
+const MAGIC: &[u8; 8] = b"PTNSEG01";
+const HEADER: usize = 64;
+const EPISODE: usize = 24;
+
+/// Sizes of every part, from the header's counts.
+struct Sizes {
+    n: usize,
+    envs: usize,
+    obs_dim: usize,
+    act_dim: usize,
+    truncations: usize,
+    episodes: usize,
+}
+
+impl Sizes {
+    fn of(s: &Segment) -> Sizes {
+        Sizes {
+            n: s.samples(),
+            envs: s.num_envs,
+            obs_dim: s.obs_dim,
+            act_dim: s.act_dim,
+            truncations: s.truncated_obs.len(),
+            episodes: s.episodes.len(),
+        }
+    }
+
+    /// Total bytes, or None when the counts overflow.
+    fn total(&self) -> Option<usize> {
+        let floats = self
+            .n
+            .checked_mul(self.obs_dim + self.act_dim + 2)?
+            .checked_add(self.envs.checked_mul(self.obs_dim)?)?
+            .checked_add(self.truncations.checked_mul(self.obs_dim)?)?;
+        let doubles = 2 * self.obs_dim + 2;
+        HEADER
+            .checked_add(floats.checked_mul(4)?)?
+            .checked_add(doubles * 8)?
+            .checked_add(self.truncations.checked_mul(4)?)?
+            .checked_add(self.n.checked_mul(2)?)?
+            .checked_add(self.episodes.checked_mul(EPISODE)?)
+    }
+}
+
+/// The bytes [`encode_into`] writes for `s`.
+pub fn encoded_len(s: &Segment) -> usize {
+    Sizes::of(s)
+        .total()
+        .expect("a segment this process holds fits in memory")
+}
+
+/// Writes every byte of `out` (exactly [`encoded_len`] bytes long), e.g. a loaned
+/// shared-memory sample, with `s`.
+pub fn encode_into(s: &Segment, task: TaskId, out: &mut [MaybeUninit<u8>]) {
+    assert_eq!(out.len(), encoded_len(s), "output buffer size");
+    let task_index = TaskId::ALL
+        .iter()
+        .position(|t| *t == task)
+        .expect("a known task");
+    let mut w = Writer { out, at: 0 };
+    w.bytes(MAGIC);
+    w.u64(s.weights_version);
+    for v in [
+        task_index,
+        s.num_envs,
+        s.steps,
+        s.obs_dim,
+        s.act_dim,
+        s.truncated_obs.len(),
+        s.episodes.len(),
+        0,
+    ] {
+        w.u32(v as u32);
+    }
+    w.f64(s.obs_stats.count);
+    w.f64(s.return_stats.count);
+    for part in [&s.obs, &s.actions, &s.log_probs, &s.rewards, &s.last_obs] {
+        w.f32s(part);
+    }
+    for (_, row) in &s.truncated_obs {
+        w.f32s(row);
+    }
+    for stats in [&s.obs_stats, &s.return_stats] {
+        w.f64s(&stats.mean);
+        w.f64s(&stats.var);
+    }
+    for (k, _) in &s.truncated_obs {
+        w.u32(*k as u32);
+    }
+    for part in [&s.terminated, &s.truncated] {
+        for &b in part.iter() {
+            w.bytes(&[b as u8]);
+        }
+    }
+    for (t, e) in &s.episodes {
+        w.u32(*t as u32);
+        w.u32(e.env as u32);
+        w.u32(e.length as u32);
+        w.bytes(&[e.truncated as u8, 0, 0, 0]);
+        w.f64(e.total_reward);
+    }
+    debug_assert_eq!(w.at, w.out.len());
+}
+
+/// [`encode_into`] a new buffer.
+pub fn encode(s: &Segment, task: TaskId) -> Vec<u8> {
+    let len = encoded_len(s);
+    let mut out = Vec::with_capacity(len);
+    encode_into(s, task, &mut out.spare_capacity_mut()[..len]);
+    // SAFETY: encode_into wrote all `len` bytes.
+    unsafe { out.set_len(len) };
+    out
+}
+
+struct Writer<'a> {
+    out: &'a mut [MaybeUninit<u8>],
+    at: usize,
+}
+
+impl Writer<'_> {
+    fn bytes(&mut self, b: &[u8]) {
+        self.out[self.at..self.at + b.len()].write_copy_of_slice(b);
+        self.at += b.len();
+    }
+    fn u32(&mut self, v: u32) {
+        self.bytes(&v.to_le_bytes());
+    }
+    fn u64(&mut self, v: u64) {
+        self.bytes(&v.to_le_bytes());
+    }
+    fn f64(&mut self, v: f64) {
+        self.bytes(&v.to_le_bytes());
+    }
+    fn f32s(&mut self, v: &[f32]) {
+        let dst = &mut self.out[self.at..self.at + 4 * v.len()];
+        if cfg!(target_endian = "little") {
+            // SAFETY: f32 has no padding, and u8 no alignment; the bytes are v's own.
+            let bytes = unsafe { std::slice::from_raw_parts(v.as_ptr().cast::<u8>(), 4 * v.len()) };
+            dst.write_copy_of_slice(bytes);
+        } else {
+            for (d, x) in dst.chunks_exact_mut(4).zip(v) {
+                d.write_copy_of_slice(&x.to_le_bytes());
+            }
+        }
+        self.at += 4 * v.len();
+    }
+    fn f64s(&mut self, v: &[f64]) {
+        for x in v {
+            self.f64(*x);
+        }
+    }
+}
+
+/// Reads parts in order; the caller has checked the total length first.
+struct Reader<'a> {
+    bytes: &'a [u8],
+    at: usize,
+}
+
+impl<'a> Reader<'a> {
+    fn take(&mut self, len: usize) -> &'a [u8] {
+        let part = &self.bytes[self.at..self.at + len];
+        self.at += len;
+        part
+    }
+    fn u32_at(bytes: &[u8], at: usize) -> u32 {
+        u32::from_le_bytes(bytes[at..at + 4].try_into().expect("4 bytes"))
+    }
+    fn u32(&mut self) -> u32 {
+        Self::u32_at(self.take(4), 0)
+    }
+    fn f64(&mut self) -> f64 {
+        f64::from_le_bytes(self.take(8).try_into().expect("8 bytes"))
+    }
+
+    /// `len` f32 values, refused (naming `field` and the first bad index) unless all finite.
+    fn f32s(&mut self, field: &str, len: usize) -> Result<Vec<f32>, String> {
+        let raw = self.take(4 * len);
+        let mut values: Vec<f32> = Vec::with_capacity(len);
+        if cfg!(target_endian = "little") {
+            // The layout's byte order is this machine's: one memcpy.
+            // SAFETY: raw holds exactly 4·len bytes and values has room for len f32s.
+            unsafe {
+                std::ptr::copy_nonoverlapping(raw.as_ptr(), values.as_mut_ptr().cast(), raw.len());
+                values.set_len(len);
+            }
+        } else {
+            values.extend(
+                raw.chunks_exact(4)
+                    .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes"))),
+            );
+        }
+        // A branch-free (vectorised) pass for NaN/Inf, all exponent bits set; where the bad
+        // value is is looked up only on failure.
+        let bad = values.iter().fold(0u32, |bad, v| {
+            bad | (v.to_bits() & 0x7f80_0000 == 0x7f80_0000) as u32
+        });
+        if bad != 0 {
+            let i = values
+                .iter()
+                .position(|v| !v.is_finite())
+                .expect("a bad value");
+            return Err(format!(
+                "{field}[{i}] is {}; values must be finite",
+                values[i]
+            ));
+        }
+        Ok(values)
+    }
+
+    fn stats(&mut self, field: &str, dim: usize, count: f64) -> Result<RunningMeanStd, String> {
+        let mut read = |part: &str| -> Result<Vec<f64>, String> {
+            (0..dim)
+                .map(|i| {
+                    let v = self.f64();
+                    if v.is_finite() {
+                        Ok(v)
+                    } else {
+                        Err(format!("{field}.{part}[{i}] is {v}; values must be finite"))
+                    }
+                })
+                .collect()
+        };
+        let mean = read("mean")?;
+        let var = read("var")?;
+        if !(count.is_finite() && count >= 0.0) {
+            return Err(format!("{field}.count must be a finite count, got {count}"));
+        }
+        if var.iter().any(|v| *v < 0.0) {
+            return Err(format!("{field}: variances must not be negative"));
+        }
+        Ok(RunningMeanStd { mean, var, count })
+    }
+}
+
+/// Checks a segment in the fixed layout against `expect` and copies it out, or says what is
+/// wrong (the same refusals as [`crate::decode_segment`] where the fields are the same).
+pub fn decode(bytes: &[u8], expect: &Expect) -> Result<Segment, String> {
+    if bytes.len() < HEADER {
+        return Err(format!(
+            "segment: {} bytes is shorter than the {HEADER}-byte header",
+            bytes.len()
+        ));
+    }
+    if &bytes[..8] != MAGIC {
+        return Err("segment: not a PTNSEG01 segment (wrong magic bytes)".into());
+    }
+    let header = |i: usize| Reader::u32_at(bytes, 16 + 4 * i) as usize;
+    let version = u64::from_le_bytes(bytes[8..16].try_into().expect("8 bytes"));
+    let task = *TaskId::ALL
+        .get(header(0))
+        .ok_or_else(|| format!("task: index {} names no task", header(0)))?;
+    let (envs, steps, obs_dim, act_dim) = (header(1), header(2), header(3), header(4));
+    check_header(task, version, envs, steps, expect)?;
+    if obs_dim != expect.obs_dim || act_dim != expect.act_dim {
+        return Err(format!(
+            "widths: {task} has observations of {} and actions of {}, the segment says {obs_dim} and {act_dim}",
+            expect.obs_dim, expect.act_dim
+        ));
+    }
+    if header(7) != 0 {
+        return Err("segment: header bytes 44..48 must be zero".into());
+    }
+    let sizes = Sizes {
+        n: envs * steps,
+        envs,
+        obs_dim,
+        act_dim,
+        truncations: header(5),
+        episodes: header(6),
+    };
+    let n = sizes.n;
+    if sizes.truncations > n || sizes.episodes > n {
+        return Err(format!(
+            "segment: {} truncations and {} episodes in {n} samples",
+            sizes.truncations, sizes.episodes
+        ));
+    }
+    let total = sizes.total().ok_or("segment: sizes overflow")?;
+    if bytes.len() != total {
+        return Err(format!(
+            "segment: the header's counts make {total} bytes, the payload has {}",
+            bytes.len()
+        ));
+    }
+    let mut r = Reader {
+        bytes,
+        at: HEADER - 16,
+    };
+    let obs_count = r.f64();
+    let return_count = r.f64();
+    let obs = r.f32s("obs", n * obs_dim)?;
+    let actions = r.f32s("actions", n * act_dim)?;
+    let log_probs = r.f32s("log_probs", n)?;
+    let rewards = r.f32s("rewards", n)?;
+    let last_obs = r.f32s("last_obs", envs * obs_dim)?;
+    let truncated_rows = r.f32s("truncated_obs", sizes.truncations * obs_dim)?;
+    let obs_stats = r.stats("obs_stats", obs_dim, obs_count)?;
+    let return_stats = r.stats("return_stats", 1, return_count)?;
+    let truncated_samples: Vec<usize> = (0..sizes.truncations).map(|_| r.u32() as usize).collect();
+    let terminated = flags(r.take(n), "terminated", n)?;
+    let truncated = flags(r.take(n), "truncated", n)?;
+    let mut truncated_obs = Vec::with_capacity(sizes.truncations);
+    for (i, &k) in truncated_samples.iter().enumerate() {
+        if k >= n || !truncated[k] {
+            return Err(format!(
+                "truncated_samples[{i}] = {k} is not a truncated sample"
+            ));
+        }
+        truncated_obs.push((k, truncated_rows[i * obs_dim..(i + 1) * obs_dim].to_vec()));
+    }
+    let mut episodes = Vec::with_capacity(sizes.episodes);
+    for i in 0..sizes.episodes {
+        let (step, env, length) = (r.u32(), r.u32(), r.u32());
+        let tail = r.take(4);
+        if tail[0] > 1 || tail[1..] != [0, 0, 0] {
+            return Err(format!(
+                "episodes[{i}]: the truncated flag is 0 or 1, then 3 zero bytes"
+            ));
+        }
+        let total_reward = r.f64();
+        let episode = check_episode(i, step, env, total_reward, steps, envs)?;
+        episodes.push((
+            episode,
+            Episode {
+                env: env as usize,
+                total_reward,
+                length: length as usize,
+                truncated: tail[0] == 1,
+            },
+        ));
+    }
+    debug_assert_eq!(r.at, bytes.len());
+    Ok(Segment {
+        weights_version: version,
+        num_envs: envs,
+        steps,
+        obs_dim,
+        act_dim,
+        obs,
+        actions,
+        log_probs,
+        rewards,
+        terminated,
+        truncated,
+        truncated_obs,
+        last_obs,
+        obs_stats,
+        return_stats,
+        episodes,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn segment() -> Segment {
+        let (envs, steps, obs_dim, act_dim) = (2, 3, 11, 3);
+        let n = envs * steps;
+        let ramp = |len: usize, scale: f32| (0..len).map(|i| i as f32 * scale).collect::<Vec<_>>();
+        let mut truncated = vec![false; n];
+        truncated[4] = true;
+        Segment {
+            weights_version: 7,
+            num_envs: envs,
+            steps,
+            obs_dim,
+            act_dim,
+            obs: ramp(n * obs_dim, 0.5),
+            actions: ramp(n * act_dim, -0.25),
+            log_probs: ramp(n, -1.0),
+            rewards: ramp(n, 2.0),
+            terminated: vec![false, true, false, false, false, false],
+            truncated,
+            truncated_obs: vec![(4, ramp(obs_dim, 3.0))],
+            last_obs: ramp(envs * obs_dim, 0.1),
+            obs_stats: RunningMeanStd {
+                mean: vec![0.5; obs_dim],
+                var: vec![2.0; obs_dim],
+                count: 6.0,
+            },
+            return_stats: RunningMeanStd {
+                mean: vec![1.0],
+                var: vec![4.0],
+                count: 6.0,
+            },
+            episodes: vec![(
+                1,
+                Episode {
+                    env: 1,
+                    total_reward: 12.5,
+                    length: 40,
+                    truncated: false,
+                },
+            )],
+        }
+    }
+
+    fn expect() -> Expect {
+        Expect {
+            task: TaskId::Hopper,
+            obs_dim: 11,
+            act_dim: 3,
+            steps: 3,
+            max_envs: 16,
+            newest_version: 7,
+        }
+    }
+
+    #[test]
+    fn round_trips_every_field() {
+        let s = segment();
+        let bytes = encode(&s, TaskId::Hopper);
+        assert_eq!(bytes.len(), encoded_len(&s));
+        let back = decode(&bytes, &expect()).unwrap();
+        assert_eq!(format!("{back:?}"), format!("{s:?}"));
+    }
+
+    /// Flips one thing in a good segment's bytes and returns the refusal.
+    fn refusal(edit: impl FnOnce(&mut Vec<u8>)) -> String {
+        let mut bytes = encode(&segment(), TaskId::Hopper);
+        edit(&mut bytes);
+        decode(&bytes, &expect()).unwrap_err()
+    }
+
+    #[test]
+    fn refuses_bad_segments_naming_what_is_wrong() {
+        let obs_at = HEADER;
+        type Edit = Box<dyn FnOnce(&mut Vec<u8>)>;
+        let cases: Vec<(Edit, &str)> = vec![
+            (
+                Box::new(|b| b.truncate(10)),
+                "shorter than the 64-byte header",
+            ),
+            (Box::new(|b| b[0] = b'X'), "wrong magic"),
+            (Box::new(|b| b[16] = 200), "task: index 200"),
+            (Box::new(|b| b[16] = 1), "this learner trains Hopper-v4"),
+            (Box::new(|b| b[8] = 9), "weights_version 9 is unknown"),
+            (Box::new(|b| b[20] = 0), "num_envs must lie in 1..=16"),
+            (Box::new(|b| b[24] = 4), "segments of 3 steps"),
+            (Box::new(|b| b[28] = 12), "widths"),
+            (Box::new(|b| b.push(0)), "the payload has"),
+            (
+                Box::new(|b| b.pop().map(|_| ()).unwrap()),
+                "the payload has",
+            ),
+            (
+                Box::new(|b| b[36..40].copy_from_slice(&u32::MAX.to_le_bytes())),
+                "truncations",
+            ),
+            (
+                Box::new(move |b| {
+                    b[obs_at + 8..obs_at + 12].copy_from_slice(&f32::NAN.to_le_bytes())
+                }),
+                "obs[2] is NaN",
+            ),
+            (
+                Box::new(|b| {
+                    let at = b.len() - 24 - 1;
+                    b[at] = 2; // the last truncated flag
+                }),
+                "truncated[5] is 2",
+            ),
+            (
+                Box::new(|b| {
+                    let at = b.len() - 24;
+                    b[at] = 3; // the episode's step
+                }),
+                "episodes[0]",
+            ),
+            (
+                Box::new(|b| {
+                    let at = b.len() - 8;
+                    b[at..].copy_from_slice(&f64::INFINITY.to_le_bytes());
+                }),
+                "episodes[0]",
+            ),
+        ];
+        for (edit, want) in cases {
+            let err = refusal(edit);
+            assert!(err.contains(want), "wanted '{want}', got '{err}'");
+        }
+    }
+
+    #[test]
+    fn refuses_negative_variances_and_truncations_of_untruncated_samples() {
+        let mut s = segment();
+        s.obs_stats.var[3] = -1.0;
+        let err = decode(&encode(&s, TaskId::Hopper), &expect()).unwrap_err();
+        assert!(
+            err.contains("obs_stats: variances must not be negative"),
+            "{err}"
+        );
+        let mut s = segment();
+        s.truncated_obs[0].0 = 2;
+        let err = decode(&encode(&s, TaskId::Hopper), &expect()).unwrap_err();
+        assert!(err.contains("truncated_samples[0] = 2"), "{err}");
+    }
+}
