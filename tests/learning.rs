@@ -213,6 +213,73 @@ fn killed_run_resumes_from_its_checkpoint_with_a_continuing_curve() {
     assert!(*steps.last().unwrap() <= 20480);
 }
 
+/// SIGTERM to a learner with a local actor: the iteration in progress ends, a checkpoint of
+/// the last logged iteration is written, the process exits 0 and says how to continue, and
+/// `--resume-if-exists` picks the run up again.
+#[test]
+fn sigterm_writes_a_final_checkpoint_and_the_run_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut child = ptn()
+        .args(["train", "--actors", "1", "--run-dir"])
+        .arg(dir.path())
+        .args(SMALL)
+        .args(["--set", "checkpoint_every=1000", "--steps", "16384"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while progress_rows(dir.path()) < 3 {
+        assert!(Instant::now() < deadline, "run made no progress");
+        assert!(child.try_wait().unwrap().is_none(), "run ended early");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let pid = child.id().to_string();
+    assert!(
+        Command::new("kill")
+            .args(["-TERM", &pid])
+            .status()
+            .unwrap()
+            .success()
+    );
+    let output = child.wait_with_output().unwrap();
+    assert!(
+        output.status.success(),
+        "SIGTERM is a clean stop: {:?}",
+        output.status
+    );
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(
+        stdout.contains("checkpoint written; continue with --resume"),
+        "{stdout}"
+    );
+    // No periodic checkpoint was due (every 1000 iterations): this one is the final one.
+    let logged = progress(dir.path()).len() as u64;
+    let latest = std::fs::read_to_string(dir.path().join("checkpoints/latest")).unwrap();
+    assert_eq!(latest.trim(), format!("checkpoint-{logged:06}.safetensors"));
+    assert!(logged < 32, "stopped before the end");
+
+    let output = ptn()
+        .args(["train", "--resume-if-exists", "--run-dir"])
+        .arg(dir.path())
+        .args(SMALL)
+        .args(["--steps", "16384"])
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let expected: Vec<(u64, u64)> = (1..=32).map(|i| (i, i * 512)).collect();
+    assert_eq!(progress(dir.path()), expected);
+}
+
+fn progress_rows(dir: &Path) -> usize {
+    std::fs::read_to_string(dir.join("progress.csv"))
+        .map_or(0, |t| t.lines().count().saturating_sub(1))
+}
+
 #[test]
 fn finished_run_extends_with_more_steps() {
     let dir = tempfile::tempdir().unwrap();

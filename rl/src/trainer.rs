@@ -71,8 +71,12 @@ impl SegmentSource for LocalCollector {
     }
 
     fn restore_state(&mut self, state: &serde_json::Value) -> Result<()> {
-        self.collector.rng =
-            serde_json::from_value(state.clone()).context("collector random state")?;
+        // A run trained with actors keeps no collector state (the actors' is theirs): the
+        // collector then goes on from its seed.
+        if !state.is_null() {
+            self.collector.rng =
+                serde_json::from_value(state.clone()).context("collector random state")?;
+        }
         Ok(())
     }
 }
