@@ -157,19 +157,7 @@ fn killed_run_resumes_from_its_checkpoint_with_a_continuing_curve() {
         .spawn()
         .unwrap();
     // Kill it hard once it has checkpointed and logged past that checkpoint.
-    let deadline = Instant::now() + Duration::from_secs(120);
-    let logged_rows = || {
-        std::fs::read_to_string(dir.path().join("progress.csv"))
-            .map_or(0, |t| t.lines().count().saturating_sub(1))
-    };
-    while logged_rows() < 5 {
-        assert!(Instant::now() < deadline, "run made no progress");
-        assert!(
-            child.try_wait().unwrap().is_none(),
-            "run ended before it was killed"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_for_rows(dir.path(), &mut child, 5);
     child.kill().unwrap();
     child.wait().unwrap();
     let logged = progress(dir.path()).len() as u64;
@@ -228,12 +216,7 @@ fn sigterm_writes_a_final_checkpoint_and_the_run_resumes() {
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
-    let deadline = Instant::now() + Duration::from_secs(120);
-    while progress_rows(dir.path()) < 3 {
-        assert!(Instant::now() < deadline, "run made no progress");
-        assert!(child.try_wait().unwrap().is_none(), "run ended early");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_for_rows(dir.path(), &mut child, 3);
     let pid = child.id().to_string();
     assert!(
         Command::new("kill")
@@ -275,9 +258,18 @@ fn sigterm_writes_a_final_checkpoint_and_the_run_resumes() {
     assert_eq!(progress(dir.path()), expected);
 }
 
-fn progress_rows(dir: &Path) -> usize {
-    std::fs::read_to_string(dir.join("progress.csv"))
-        .map_or(0, |t| t.lines().count().saturating_sub(1))
+/// Waits until a running `ptn train` has logged `rows` iterations (and is still running).
+fn wait_for_rows(dir: &Path, child: &mut std::process::Child, rows: usize) {
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let logged = || {
+        std::fs::read_to_string(dir.join("progress.csv"))
+            .map_or(0, |t| t.lines().count().saturating_sub(1))
+    };
+    while logged() < rows {
+        assert!(Instant::now() < deadline, "run made no progress");
+        assert!(child.try_wait().unwrap().is_none(), "run ended early");
+        std::thread::sleep(Duration::from_millis(50));
+    }
 }
 
 #[test]

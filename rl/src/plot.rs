@@ -5,6 +5,7 @@ use std::path::Path;
 use std::sync::OnceLock;
 
 use anyhow::{Context, Result, bail};
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 
 /// One line of a figure.
@@ -52,22 +53,33 @@ pub fn moving_average(points: &[(f64, f64)], window: usize) -> Vec<(f64, f64)> {
         .collect()
 }
 
-/// Draws `series` against environment steps into a PNG at `path`.
-pub fn learning_curve(path: &Path, title: &str, y_label: &str, series: &[Series]) -> Result<()> {
+type StepsChart<'a, 'b> =
+    ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+type DrawResult = Result<(), Box<dyn std::error::Error>>;
+
+/// A 960×600 figure against environment steps, its axes fitted to `extent` ((x, low, high)
+/// triples); `draw_series` draws into it, then the legend goes at `legend`.
+fn steps_figure(
+    path: &Path,
+    title: &str,
+    y_label: &str,
+    extent: impl Iterator<Item = (f64, f64, f64)>,
+    legend: SeriesLabelPosition,
+    draw_series: impl FnOnce(&mut StepsChart<'_, '_>) -> DrawResult,
+) -> Result<()> {
     register_font()?;
-    let all = series.iter().flat_map(|s| s.points.iter());
     let (mut x_max, mut y_min, mut y_max) = (1.0f64, f64::INFINITY, f64::NEG_INFINITY);
-    for &(x, y) in all {
+    for (x, low, high) in extent {
         x_max = x_max.max(x);
-        y_min = y_min.min(y);
-        y_max = y_max.max(y);
+        y_min = y_min.min(low);
+        y_max = y_max.max(high);
     }
     if !y_min.is_finite() {
         bail!("no data to plot for {}", path.display());
     }
     let pad = ((y_max - y_min) * 0.05).max(1e-3);
     let root = BitMapBackend::new(path, (960, 600)).into_drawing_area();
-    let draw = || -> Result<(), Box<dyn std::error::Error>> {
+    let draw = || -> DrawResult {
         root.fill(&WHITE)?;
         let mut chart = ChartBuilder::on(&root)
             .caption(title, ("sans-serif", 26))
@@ -83,27 +95,13 @@ pub fn learning_curve(path: &Path, title: &str, y_label: &str, series: &[Series]
             .x_label_formatter(&|x| format!("{:.0}k", x / 1000.0))
             .y_label_formatter(&|y| format!("{y:.0}"))
             .draw()?;
-        // Consecutive pairs (faint raw data, its smoothed line) share a colour.
-        for (i, s) in series.iter().enumerate() {
-            let color = Palette99::pick(i / 2).to_rgba();
-            let style = if s.faint {
-                color.mix(0.3).stroke_width(1)
-            } else {
-                color.stroke_width(3)
-            };
-            let line = chart.draw_series(LineSeries::new(s.points.iter().copied(), style))?;
-            if !s.faint {
-                line.label(&s.label).legend(move |(x, y)| {
-                    PathElement::new([(x, y), (x + 24, y)], color.stroke_width(3))
-                });
-            }
-        }
+        draw_series(&mut chart)?;
         chart
             .configure_series_labels()
             .background_style(WHITE.mix(0.85))
             .border_style(BLACK)
             .label_font(("sans-serif", 16))
-            .position(SeriesLabelPosition::LowerRight)
+            .position(legend)
             .draw()?;
         root.present()?;
         Ok(())
@@ -111,6 +109,38 @@ pub fn learning_curve(path: &Path, title: &str, y_label: &str, series: &[Series]
     draw()
         .map_err(|e| anyhow::anyhow!("drawing {}: {e}", path.display()))
         .context("plotting")
+}
+
+/// Draws `series` against environment steps into a PNG at `path`.
+pub fn learning_curve(path: &Path, title: &str, y_label: &str, series: &[Series]) -> Result<()> {
+    let extent = series
+        .iter()
+        .flat_map(|s| s.points.iter().map(|&(x, y)| (x, y, y)));
+    steps_figure(
+        path,
+        title,
+        y_label,
+        extent,
+        SeriesLabelPosition::LowerRight,
+        |chart| {
+            // Consecutive pairs (faint raw data, its smoothed line) share a colour.
+            for (i, s) in series.iter().enumerate() {
+                let color = Palette99::pick(i / 2).to_rgba();
+                let style = if s.faint {
+                    color.mix(0.3).stroke_width(1)
+                } else {
+                    color.stroke_width(3)
+                };
+                let line = chart.draw_series(LineSeries::new(s.points.iter().copied(), style))?;
+                if !s.faint {
+                    line.label(&s.label).legend(move |(x, y)| {
+                        PathElement::new([(x, y), (x + 24, y)], color.stroke_width(3))
+                    });
+                }
+            }
+            Ok(())
+        },
+    )
 }
 
 /// One line of a Figure 5-style plot: the mean over seeds with a ± std band around it.
@@ -122,66 +152,37 @@ pub struct Band {
 
 /// Draws each band as a dark mean line over a shaded region one std above and below it.
 pub fn band_figure(path: &Path, title: &str, y_label: &str, bands: &[Band]) -> Result<()> {
-    register_font()?;
-    let all = bands.iter().flat_map(|b| b.points.iter());
-    let (mut x_max, mut y_min, mut y_max) = (1.0f64, f64::INFINITY, f64::NEG_INFINITY);
-    for &(x, m, s) in all {
-        x_max = x_max.max(x);
-        y_min = y_min.min(m - s);
-        y_max = y_max.max(m + s);
-    }
-    if !y_min.is_finite() {
-        bail!("no data to plot for {}", path.display());
-    }
-    let pad = ((y_max - y_min) * 0.05).max(1e-3);
-    let root = BitMapBackend::new(path, (960, 600)).into_drawing_area();
-    let draw = || -> Result<(), Box<dyn std::error::Error>> {
-        root.fill(&WHITE)?;
-        let mut chart = ChartBuilder::on(&root)
-            .caption(title, ("sans-serif", 26))
-            .margin(16)
-            .x_label_area_size(48)
-            .y_label_area_size(72)
-            .build_cartesian_2d(0.0..x_max, (y_min - pad)..(y_max + pad))?;
-        chart
-            .configure_mesh()
-            .x_desc("environment steps")
-            .y_desc(y_label)
-            .label_style(("sans-serif", 16))
-            .x_label_formatter(&|x| format!("{:.0}k", x / 1000.0))
-            .y_label_formatter(&|y| format!("{y:.0}"))
-            .draw()?;
-        for (i, band) in bands.iter().enumerate() {
-            let color = Palette99::pick(i).to_rgba();
-            let upper = band.points.iter().map(|&(x, m, s)| (x, m + s));
-            let lower = band.points.iter().rev().map(|&(x, m, s)| (x, m - s));
-            chart.draw_series(std::iter::once(Polygon::new(
-                upper.chain(lower).collect::<Vec<_>>(),
-                color.mix(0.2).filled(),
-            )))?;
-            chart
-                .draw_series(LineSeries::new(
-                    band.points.iter().map(|&(x, m, _)| (x, m)),
-                    color.stroke_width(3),
-                ))?
-                .label(&band.label)
-                .legend(move |(x, y)| {
-                    PathElement::new([(x, y), (x + 24, y)], color.stroke_width(3))
-                });
-        }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 16))
-            .position(SeriesLabelPosition::UpperLeft)
-            .draw()?;
-        root.present()?;
-        Ok(())
-    };
-    draw()
-        .map_err(|e| anyhow::anyhow!("drawing {}: {e}", path.display()))
-        .context("plotting")
+    let extent = bands
+        .iter()
+        .flat_map(|b| b.points.iter().map(|&(x, m, s)| (x, m - s, m + s)));
+    steps_figure(
+        path,
+        title,
+        y_label,
+        extent,
+        SeriesLabelPosition::UpperLeft,
+        |chart| {
+            for (i, band) in bands.iter().enumerate() {
+                let color = Palette99::pick(i).to_rgba();
+                let upper = band.points.iter().map(|&(x, m, s)| (x, m + s));
+                let lower = band.points.iter().rev().map(|&(x, m, s)| (x, m - s));
+                chart.draw_series(std::iter::once(Polygon::new(
+                    upper.chain(lower).collect::<Vec<_>>(),
+                    color.mix(0.2).filled(),
+                )))?;
+                chart
+                    .draw_series(LineSeries::new(
+                        band.points.iter().map(|&(x, m, _)| (x, m)),
+                        color.stroke_width(3),
+                    ))?
+                    .label(&band.label)
+                    .legend(move |(x, y)| {
+                        PathElement::new([(x, y), (x + 24, y)], color.stroke_width(3))
+                    });
+            }
+            Ok(())
+        },
+    )
 }
 
 /// One bar of a grouped bar chart: mean ± std, drawn hatched-light when it is a reference
