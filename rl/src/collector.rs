@@ -11,19 +11,23 @@ use ptn_tasks::{Assets, VecEnv};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
-use tch::{Device, Tensor, nn};
+use tch::{Device, nn};
 
 use crate::checkpoint::Contents;
 use crate::config::Config;
 use crate::model::Model;
 use crate::normalize::{ObsNormalizer, RewardScaler, RunningMeanStd};
+use crate::policy_mean::PolicyMean;
 use crate::segment::Segment;
 use crate::weights;
 
 pub struct Collector {
     envs: VecEnv,
-    _vs: nn::VarStore,
+    vs: nn::VarStore,
     model: Model,
+    algo: crate::config::Algo,
+    /// The policy's mean of the weights adopted last, computed without libtorch.
+    policy: PolicyMean,
     obs_norm: ObsNormalizer,
     reward_scaler: RewardScaler,
     pub rng: ChaCha8Rng,
@@ -51,6 +55,7 @@ impl Collector {
         );
         let (low, high) = envs.action_bounds();
         let (action_low, action_high) = (low.to_vec(), high.to_vec());
+        let policy = PolicyMean::from_vars(&vs, cfg.algo)?;
         Ok(Collector {
             obs_norm: ObsNormalizer::new(envs.obs_dim(), cfg.obs_clip, cfg.normalize_observations),
             reward_scaler: RewardScaler::new(
@@ -60,8 +65,10 @@ impl Collector {
                 cfg.scale_rewards,
             ),
             envs,
-            _vs: vs,
+            vs,
             model,
+            algo: cfg.algo,
+            policy,
             rng: ChaCha8Rng::seed_from_u64(rng_seed),
             version: 0,
             action_low,
@@ -71,7 +78,8 @@ impl Collector {
 
     /// Adopts published weights: the network, the observation statistics, the reward scale.
     pub fn set_weights(&mut self, version: u64, contents: &Contents) -> Result<()> {
-        weights::import(&self._vs, &mut self.obs_norm, contents)?;
+        weights::import(&self.vs, &mut self.obs_norm, contents)?;
+        self.policy = PolicyMean::from_vars(&self.vs, self.algo)?;
         self.reward_scaler.std = RewardScaler::std_of(&weights::stats(contents, "return_norm", 1)?);
         self.version = version;
         Ok(())
@@ -117,10 +125,7 @@ impl Collector {
             raw_seen.extend_from_slice(self.envs.obs());
             let obs_t = &mut s.obs[rows.start * obs_dim..rows.end * obs_dim];
             self.obs_norm.normalize(self.envs.obs(), obs_t);
-            let input = Tensor::from_slice(obs_t).view([n_envs as i64, obs_dim as i64]);
-            let mean: Vec<f32> =
-                tch::no_grad(|| Vec::try_from(self.model.policy_mean(&input).view([-1])))
-                    .expect("policy mean converts");
+            let mean = self.policy.forward(obs_t, n_envs);
             for e in 0..n_envs {
                 let mut log_prob = 0.0f32;
                 for j in 0..act_dim {

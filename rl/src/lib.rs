@@ -14,6 +14,7 @@ pub mod checkpoint;
 pub mod collector;
 pub mod learner;
 pub mod plot;
+pub mod policy_mean;
 pub mod run;
 pub mod segment;
 pub mod stop;

@@ -1,0 +1,138 @@
+//! The behaviour policy's mean in plain Rust, for the collector. At the one to a few rows a
+//! step it acts on, libtorch's cost per operation (a dozen small ops a step) outweighs the
+//! arithmetic; the same layers as [`crate::model`] here take a fraction of that. The learner
+//! and the planner keep using libtorch; a test holds both paths to the same outputs.
+
+use anyhow::{Context, Result};
+use tch::nn::VarStore;
+
+use crate::config::Algo;
+
+enum Stage {
+    /// `y = x·W + b` with W stored input-major (`[inputs][outputs]`), so that each input adds
+    /// a scaled row to the outputs: independent lanes the compiler vectorises.
+    Linear {
+        weights: Vec<f32>,
+        bias: Vec<f32>,
+        inputs: usize,
+    },
+    Tanh,
+    /// Rows scaled to unit length (the abstract state's projection), norm clamped at 1e-6.
+    UnitLength,
+}
+
+pub struct PolicyMean {
+    stages: Vec<Stage>,
+}
+
+impl PolicyMean {
+    /// Reads the policy's layers out of a network's variables (names as `crate::model`
+    /// gives them).
+    pub fn from_vars(vs: &VarStore, algo: Algo) -> Result<PolicyMean> {
+        let vars = vs.variables();
+        let linear = |name: &str| -> Result<Stage> {
+            let weight = vars
+                .get(&format!("{name}.weight"))
+                .with_context(|| format!("no {name}.weight in the network"))?;
+            let bias = vars
+                .get(&format!("{name}.bias"))
+                .with_context(|| format!("no {name}.bias in the network"))?;
+            let inputs = weight.size()[1] as usize;
+            Ok(Stage::Linear {
+                weights: Vec::try_from(weight.detach().transpose(0, 1).contiguous().view([-1]))?,
+                bias: Vec::try_from(bias.detach().view([-1]))?,
+                inputs,
+            })
+        };
+        let stages = match algo {
+            Algo::Ppo => vec![
+                linear("actor.0")?,
+                Stage::Tanh,
+                linear("actor.1")?,
+                Stage::Tanh,
+                linear("actor.2")?,
+                Stage::Tanh,
+                linear("actor.out")?,
+            ],
+            Algo::Ppn | Algo::Ptn => vec![
+                linear("encoder.0")?,
+                Stage::Tanh,
+                linear("encoder.1")?,
+                Stage::Tanh,
+                Stage::UnitLength,
+                linear("policy.hidden")?,
+                Stage::Tanh,
+                linear("policy.out")?,
+            ],
+        };
+        Ok(PolicyMean { stages })
+    }
+
+    /// The means of `rows` observations (`x` row-major), row-major.
+    pub fn forward(&self, x: &[f32], rows: usize) -> Vec<f32> {
+        let mut current = x.to_vec();
+        let mut width = x.len() / rows.max(1);
+        for stage in &self.stages {
+            match stage {
+                Stage::Linear {
+                    weights,
+                    bias,
+                    inputs,
+                } => {
+                    debug_assert_eq!(*inputs, width);
+                    let outputs = bias.len();
+                    let mut next = Vec::with_capacity(rows * outputs);
+                    for row in current.chunks_exact(width) {
+                        let mut y = bias.clone();
+                        for (xi, w_row) in row.iter().zip(weights.chunks_exact(outputs)) {
+                            for (yo, w) in y.iter_mut().zip(w_row) {
+                                *yo += xi * w;
+                            }
+                        }
+                        next.extend_from_slice(&y);
+                    }
+                    current = next;
+                    width = outputs;
+                }
+                Stage::Tanh => current.iter_mut().for_each(|v| *v = v.tanh()),
+                Stage::UnitLength => {
+                    for row in current.chunks_exact_mut(width) {
+                        let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-6);
+                        row.iter_mut().for_each(|v| *v /= norm);
+                    }
+                }
+            }
+        }
+        current
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::Model;
+    use tch::{Device, Tensor};
+
+    #[test]
+    fn matches_the_libtorch_policy_of_every_architecture() {
+        tch::manual_seed(3);
+        for algo in [Algo::Ppo, Algo::Ptn] {
+            let vs = VarStore::new(Device::Cpu);
+            let model = Model::new(&vs.root(), algo, 11, 3, 128, 128);
+            let fast = PolicyMean::from_vars(&vs, algo).unwrap();
+            for rows in [1, 4] {
+                let x = Tensor::randn([rows as i64, 11], (tch::Kind::Float, Device::Cpu)) * 3.0;
+                let want: Vec<f32> =
+                    Vec::try_from(tch::no_grad(|| model.policy_mean(&x)).view([-1])).unwrap();
+                let got = fast.forward(&Vec::<f32>::try_from(x.view([-1])).unwrap(), rows);
+                assert_eq!(got.len(), want.len());
+                for (g, w) in got.iter().zip(&want) {
+                    assert!(
+                        (g - w).abs() <= 1e-5 * (1.0 + w.abs()),
+                        "{algo}: {g} vs {w}"
+                    );
+                }
+            }
+        }
+    }
+}
