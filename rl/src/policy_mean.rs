@@ -23,6 +23,10 @@ enum Stage {
 
 pub struct PolicyMean {
     stages: Vec<Stage>,
+    /// Activations in and out of the stage being run, kept between calls (no per-step
+    /// allocation).
+    current: Vec<f32>,
+    next: Vec<f32>,
 }
 
 impl PolicyMean {
@@ -65,12 +69,17 @@ impl PolicyMean {
                 linear("policy.out")?,
             ],
         };
-        Ok(PolicyMean { stages })
+        Ok(PolicyMean {
+            stages,
+            current: Vec::new(),
+            next: Vec::new(),
+        })
     }
 
     /// The means of `rows` observations (`x` row-major), row-major.
-    pub fn forward(&self, x: &[f32], rows: usize) -> Vec<f32> {
-        let mut current = x.to_vec();
+    pub fn forward(&mut self, x: &[f32], rows: usize) -> &[f32] {
+        self.current.clear();
+        self.current.extend_from_slice(x);
         let mut width = x.len() / rows.max(1);
         for stage in &self.stages {
             match stage {
@@ -81,29 +90,30 @@ impl PolicyMean {
                 } => {
                     debug_assert_eq!(*inputs, width);
                     let outputs = bias.len();
-                    let mut next = Vec::with_capacity(rows * outputs);
-                    for row in current.chunks_exact(width) {
-                        let mut y = bias.clone();
+                    self.next.clear();
+                    for row in self.current.chunks_exact(width) {
+                        let start = self.next.len();
+                        self.next.extend_from_slice(bias);
+                        let y = &mut self.next[start..];
                         for (xi, w_row) in row.iter().zip(weights.chunks_exact(outputs)) {
                             for (yo, w) in y.iter_mut().zip(w_row) {
                                 *yo += xi * w;
                             }
                         }
-                        next.extend_from_slice(&y);
                     }
-                    current = next;
+                    std::mem::swap(&mut self.current, &mut self.next);
                     width = outputs;
                 }
-                Stage::Tanh => current.iter_mut().for_each(|v| *v = v.tanh()),
+                Stage::Tanh => self.current.iter_mut().for_each(|v| *v = v.tanh()),
                 Stage::UnitLength => {
-                    for row in current.chunks_exact_mut(width) {
+                    for row in self.current.chunks_exact_mut(width) {
                         let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-6);
                         row.iter_mut().for_each(|v| *v /= norm);
                     }
                 }
             }
         }
-        current
+        &self.current
     }
 }
 
@@ -119,12 +129,14 @@ mod tests {
         for algo in [Algo::Ppo, Algo::Ptn] {
             let vs = VarStore::new(Device::Cpu);
             let model = Model::new(&vs.root(), algo, 11, 3, 128, 128);
-            let fast = PolicyMean::from_vars(&vs, algo).unwrap();
+            let mut fast = PolicyMean::from_vars(&vs, algo).unwrap();
             for rows in [1, 4] {
                 let x = Tensor::randn([rows as i64, 11], (tch::Kind::Float, Device::Cpu)) * 3.0;
                 let want: Vec<f32> =
                     Vec::try_from(tch::no_grad(|| model.policy_mean(&x)).view([-1])).unwrap();
-                let got = fast.forward(&Vec::<f32>::try_from(x.view([-1])).unwrap(), rows);
+                let got = fast
+                    .forward(&Vec::<f32>::try_from(x.view([-1])).unwrap(), rows)
+                    .to_vec();
                 assert_eq!(got.len(), want.len());
                 for (g, w) in got.iter().zip(&want) {
                     assert!(
