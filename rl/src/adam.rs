@@ -4,12 +4,13 @@
 use tch::{Kind, Tensor, nn};
 
 /// Adam over all variables of a `VarStore`, which it moves into one flat buffer (each variable
-/// becomes a view of it): an update is then a handful of whole-buffer operations instead of a
-/// handful per variable, which matters for networks this small.
+/// becomes a view of it), with the gradients in a second flat buffer of the same layout: an
+/// update is then one pass over whole buffers, which matters for networks this small.
 pub struct Adam {
     /// (name, variable, offset, length), sorted by name.
     vars: Vec<(String, Tensor, i64, i64)>,
     params: Tensor,
+    grads: Tensor,
     m: Tensor,
     v: Tensor,
     pub beta1: f64,
@@ -17,6 +18,14 @@ pub struct Adam {
     pub epsilon: f64,
     /// Updates taken so far (for the bias corrections).
     pub steps: u64,
+}
+
+/// The data of a flat float buffer.
+fn flat(t: &mut Tensor) -> &mut [f32] {
+    debug_assert!(t.is_contiguous() && t.kind() == Kind::Float && t.dim() == 1);
+    // SAFETY: the optimiser's buffers are contiguous float tensors of numel() f32s; the
+    // exclusive borrow stands for exclusive access to the data.
+    unsafe { std::slice::from_raw_parts_mut(t.data_ptr() as *mut f32, t.numel()) }
 }
 
 impl Adam {
@@ -41,6 +50,7 @@ impl Adam {
         });
         Adam {
             vars,
+            grads: params.zeros_like(),
             m: params.zeros_like(),
             v: params.zeros_like(),
             params,
@@ -51,13 +61,22 @@ impl Adam {
         }
     }
 
+    /// The slot of variable `name` in the gradient buffer (a view with its shape): what is
+    /// added there is what the next [`Adam::step`] follows.
+    pub fn gradient(&self, name: &str) -> anyhow::Result<Tensor> {
+        let (_, var, offset, len) = self
+            .vars
+            .iter()
+            .find(|(n, ..)| n == name)
+            .ok_or_else(|| anyhow::anyhow!("the optimiser has no variable {name}"))?;
+        Ok(self
+            .grads
+            .narrow(0, *offset, *len)
+            .view(var.size().as_slice()))
+    }
+
     pub fn zero_grad(&mut self) {
-        for (_, var, _, _) in &mut self.vars {
-            let mut grad = var.grad();
-            if grad.defined() {
-                let _ = grad.zero_();
-            }
-        }
+        flat(&mut self.grads).fill(0.0);
     }
 
     /// One Adam step at learning rate `lr` after scaling the gradients to a global L2 norm of
@@ -66,36 +85,39 @@ impl Adam {
         self.steps += 1;
         let bias1 = 1.0 - self.beta1.powi(self.steps as i32);
         let bias2 = 1.0 - self.beta2.powi(self.steps as i32);
-        tch::no_grad(|| {
-            let grads: Vec<Tensor> = self
-                .vars
-                .iter()
-                .map(|(_, var, _, len)| {
-                    let g = var.grad();
-                    if g.defined() {
-                        g.view([-1])
-                    } else {
-                        Tensor::zeros([*len], (Kind::Float, tch::Device::Cpu))
-                    }
-                })
-                .collect();
-            let mut grad = Tensor::cat(&grads, 0);
-            let norm = f64::try_from(grad.norm()).unwrap_or(f64::NAN);
-            if norm > max_grad_norm {
-                let _ = grad.g_mul_scalar_(max_grad_norm / (norm + 1e-6));
+        let grads = flat(&mut self.grads);
+        // Sixteen partial sums: lanes the compiler vectorises, and less rounding than one.
+        let mut partial = [0f32; 16];
+        let mut chunks = grads.chunks_exact(16);
+        for chunk in &mut chunks {
+            for (p, g) in partial.iter_mut().zip(chunk) {
+                *p += g * g;
             }
-            // In-place forms, to touch the buffers as few times as possible:
-            // m ← β₁m + (1−β₁)g;  v ← β₂v + (1−β₂)g²;  θ ← θ − (lr/b₁)·m / (√v/√b₂ + ε).
-            let _ = self.m.lerp_(&grad, 1.0 - self.beta1);
-            let _ = self.v.lerp_(&grad.square(), 1.0 - self.beta2);
-            let mut denom = self.v.sqrt();
-            let _ = denom
-                .g_div_scalar_(bias2.sqrt())
-                .g_add_scalar_(self.epsilon)
-                .g_mul_scalar_(-bias1 / lr);
-            let _ = self.params.addcdiv_(&self.m, &denom);
-            norm
-        })
+        }
+        let tail: f64 = chunks.remainder().iter().map(|&g| (g * g) as f64).sum();
+        let norm = (partial.iter().map(|&p| p as f64).sum::<f64>() + tail).sqrt();
+        let scale = if norm > max_grad_norm {
+            (max_grad_norm / (norm + 1e-6)) as f32
+        } else {
+            1.0
+        };
+        // m ← β₁m + (1−β₁)g;  v ← β₂v + (1−β₂)g²;  θ ← θ − (lr/b₁)·m / (√v/√b₂ + ε).
+        let (b1, b2) = ((1.0 - self.beta1) as f32, (1.0 - self.beta2) as f32);
+        let step_size = (lr / bias1) as f32;
+        let root_bias2 = bias2.sqrt() as f32;
+        let epsilon = self.epsilon as f32;
+        for (((p, m), v), g) in flat(&mut self.params)
+            .iter_mut()
+            .zip(flat(&mut self.m).iter_mut())
+            .zip(flat(&mut self.v).iter_mut())
+            .zip(grads.iter())
+        {
+            let g = g * scale;
+            *m += b1 * (g - *m);
+            *v += b2 * (g * g - *v);
+            *p -= step_size * *m / (v.sqrt() / root_bias2 + epsilon);
+        }
+        norm
     }
 
     /// Moments as named tensors (`m.<var>`, `v.<var>`), for checkpoints.
@@ -159,7 +181,8 @@ mod tests {
         let mut adam = Adam::new(&vs, 1e-8);
         for _ in 0..2 {
             adam.zero_grad();
-            (&x - 3.0).square().sum(Kind::Float).backward();
+            let g = 2.0 * (f64::try_from(&x).unwrap() - 3.0);
+            let _ = adam.gradient("x").unwrap().fill_(g);
             adam.step(0.1, f64::INFINITY);
         }
         let got = f64::try_from(x.squeeze()).unwrap();
@@ -173,9 +196,11 @@ mod tests {
         // in the second moment: v = 0.001·g² with g = 10·0.5/20 = 0.25.
         let vs = nn::VarStore::new(Device::Cpu);
         let a = vs.root().ones("a", &[3]);
-        let b = vs.root().ones("b", &[1]);
+        let _b = vs.root().ones("b", &[1]);
         let mut adam = Adam::new(&vs, 1e-8);
-        ((&a * 10.0).sum(Kind::Float) + (&b * 10.0).sum(Kind::Float)).backward();
+        for name in ["a", "b"] {
+            let _ = adam.gradient(name).unwrap().fill_(10.0);
+        }
         let norm = adam.step(0.1, 0.5);
         assert!((norm - 20.0).abs() < 1e-4, "{norm}");
         for (name, v) in adam.state().iter().filter(|(n, _)| n.starts_with("v.")) {
@@ -188,5 +213,11 @@ mod tests {
         // The variables are views of the optimiser's buffer: the update reached them.
         let after = Vec::<f32>::try_from(&a).unwrap();
         assert!(after.iter().all(|x| (x - 0.9).abs() < 1e-5), "{after:?}");
+        assert!(
+            adam.gradient("c")
+                .unwrap_err()
+                .to_string()
+                .contains("no variable c")
+        );
     }
 }

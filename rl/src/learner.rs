@@ -11,9 +11,10 @@ use rand_chacha::ChaCha8Rng;
 use tch::{Device, Kind, Tensor, nn};
 
 use crate::adam::Adam;
+use crate::backprop::Objective;
 use crate::checkpoint::{Array, Contents};
 use crate::config::{Algo, Config};
-use crate::loss::{Batch, LossConfig, LossStats, Samples, ppo_loss, tree_loss};
+use crate::loss::{Batch, LossConfig, LossStats, Samples};
 use crate::model::Model;
 use crate::normalize::{RewardScaler, RunningMeanStd};
 use crate::segment::{Joined, Segment, join};
@@ -38,6 +39,8 @@ pub struct Learner {
     vs: nn::VarStore,
     model: Model,
     pub adam: Adam,
+    /// The loss and its gradient on a minibatch.
+    objective: Objective,
     pub obs_stats: RunningMeanStd,
     pub return_stats: RunningMeanStd,
     /// Minibatch shuffles.
@@ -62,8 +65,12 @@ impl Learner {
             cfg.hidden_dim,
             cfg.latent_dim,
         );
+        let adam = Adam::new(&vs, cfg.adam_epsilon);
+        let objective = Objective::new(&vs, &adam, LossConfig::of(cfg), act_dim)
+            .expect("the network has the layers its objective reads");
         Learner {
-            adam: Adam::new(&vs, cfg.adam_epsilon),
+            adam,
+            objective,
             obs_stats: RunningMeanStd::new(obs_dim),
             return_stats: RunningMeanStd::new(1),
             rng: ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x7e57_0000),
@@ -251,32 +258,19 @@ impl Learner {
     /// norm (before clipping) averaged over the last epoch, and the number of gradient steps.
     fn optimise(&mut self, batch: &Batch, learning_rate: f64) -> (LossStats, f64, usize) {
         let n = batch.obs.size()[0] as usize;
-        let cfg = LossConfig {
-            algo: self.cfg.algo,
-            depth: self.cfg.depth,
-            clip_epsilon: self.cfg.clip_epsilon,
-            value_coef: self.cfg.value_coef,
-            reward_coef: self.cfg.reward_coef,
-            entropy_coef: self.cfg.entropy_coef,
-        };
         let mut order: Vec<i64> = (0..n as i64).collect();
         let mut mean = StatsMean::default();
         let mut gradient_steps = 0;
         for epoch in 0..self.cfg.epochs {
             order.shuffle(&mut self.rng);
-            for chunk in order.chunks(self.cfg.minibatch_size) {
-                let rows = Tensor::from_slice(chunk);
-                let loss = match &self.model {
-                    Model::Tree(net) => tree_loss(net, batch, &rows, &cfg),
-                    Model::Ppo(net) => ppo_loss(net, batch, &rows, &cfg),
-                };
+            for rows in order.chunks(self.cfg.minibatch_size) {
                 self.adam.zero_grad();
-                loss.total.backward();
+                let stats = self.objective.minibatch(batch, rows);
                 let norm = self.adam.step(learning_rate, self.cfg.max_grad_norm);
                 gradient_steps += 1;
-                // Statistics of the last epoch only: they are a diagnostic, and not free.
+                // Statistics of the last epoch only, as a diagnostic of where the update ended.
                 if epoch + 1 == self.cfg.epochs {
-                    mean.add(&loss.stats(), norm);
+                    mean.add(&stats, norm);
                 }
             }
         }

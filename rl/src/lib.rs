@@ -3,6 +3,7 @@
 //! PPO2-style normalisers, and the single-process trainer (Algorithm 2) with checkpoints.
 
 pub mod adam;
+pub mod backprop;
 pub mod config;
 pub mod loss;
 pub mod model;

@@ -2,6 +2,10 @@
 //! β_{i>0} = 1), PPN's Eq. (1), and PPO's clipped objective. PTN and PPN use Huber losses and
 //! the grounded clipping of A.3: every depth-i estimate is clipped against the depth-0 estimate
 //! at t+i under the parameters θ' that collected the data.
+//!
+//! Written here with libtorch's autograd, as the plain statement of each objective; the
+//! learner takes its steps through [`crate::backprop`], which computes the same losses and
+//! their gradients by hand, and whose tests hold it to these.
 
 use tch::{Kind, Reduction, Tensor};
 
@@ -35,14 +39,18 @@ pub struct Samples<'a> {
 }
 
 /// Columns after the action in a look-ahead row.
-const ADVANTAGE: i64 = 0;
-const RETURN: i64 = 1;
-const REWARD: i64 = 2;
-const OLD_LOG_PROB: i64 = 3;
-const OLD_VALUE: i64 = 4;
-const OLD_REWARD: i64 = 5;
-const MASK: i64 = 6;
-const TARGET_COLUMNS: i64 = 7;
+pub mod columns {
+    pub const ADVANTAGE: usize = 0;
+    pub const RETURN: usize = 1;
+    pub const REWARD: usize = 2;
+    pub const OLD_LOG_PROB: usize = 3;
+    pub const OLD_VALUE: usize = 4;
+    pub const OLD_REWARD: usize = 5;
+    pub const MASK: usize = 6;
+    pub const COUNT: usize = 7;
+}
+use columns::{ADVANTAGE, MASK, OLD_LOG_PROB, OLD_REWARD, OLD_VALUE, RETURN, REWARD};
+const TARGET_COLUMNS: i64 = columns::COUNT as i64;
 
 impl Batch {
     pub fn new(s: Samples) -> Batch {
@@ -94,8 +102,8 @@ impl Depth {
         }
     }
 
-    fn column(&self, c: i64) -> Tensor {
-        self.targets.select(1, c)
+    fn column(&self, c: usize) -> Tensor {
+        self.targets.select(1, c as i64)
     }
 }
 
@@ -108,6 +116,19 @@ pub struct LossConfig {
     pub value_coef: f64,
     pub reward_coef: f64,
     pub entropy_coef: f64,
+}
+
+impl LossConfig {
+    pub fn of(cfg: &crate::Config) -> LossConfig {
+        LossConfig {
+            algo: cfg.algo,
+            depth: cfg.depth,
+            clip_epsilon: cfg.clip_epsilon,
+            value_coef: cfg.value_coef,
+            reward_coef: cfg.reward_coef,
+            entropy_coef: cfg.entropy_coef,
+        }
+    }
 }
 
 /// Scalars logged per gradient step; per-depth lists hold one entry per depth.
@@ -208,7 +229,7 @@ pub fn tree_loss(net: &TreeNet, batch: &Batch, rows: &Tensor, cfg: &LossConfig) 
             .collect::<Vec<_>>(),
         0,
     );
-    let column = |c: i64| targets.select(1, c);
+    let column = |c: usize| targets.select(1, c as i64);
     let mask = column(MASK);
 
     let log_std = net.log_std();

@@ -1,0 +1,941 @@
+//! The learner's minibatch step with the backward pass written out: the same objectives as
+//! [`crate::loss`] (which states them with libtorch's autograd and stays the reference the
+//! tests hold this module to), their gradients accumulated straight into the optimiser's flat
+//! gradient buffer. At these sizes (M = 64 rows, 128 units) autograd spends most of a step on
+//! bookkeeping: here the matrix products still go through libtorch's GEMM, one call each,
+//! and everything elementwise runs in plain Rust over whole activations.
+
+use anyhow::{Context, Result};
+use tch::{Kind, Tensor, nn};
+
+use crate::adam::Adam;
+use crate::config::Algo;
+use crate::loss::{Batch, LossConfig, LossStats, columns};
+
+/// The contiguous `f32` data of a tensor.
+fn values(t: &Tensor) -> &[f32] {
+    debug_assert!(t.is_contiguous() && t.kind() == Kind::Float);
+    // SAFETY: a contiguous CPU float tensor holds numel() f32s at data_ptr(), alive as long
+    // as the borrowed tensor.
+    unsafe { std::slice::from_raw_parts(t.data_ptr() as *const f32, t.numel()) }
+}
+
+fn values_mut(t: &mut Tensor) -> &mut [f32] {
+    debug_assert!(t.is_contiguous() && t.kind() == Kind::Float);
+    // SAFETY: as in `values`; the exclusive borrow stands for exclusive access to the data.
+    unsafe { std::slice::from_raw_parts_mut(t.data_ptr() as *mut f32, t.numel()) }
+}
+
+/// A `[rows, cols]` tensor of `data`.
+fn matrix(data: &[f32], cols: usize) -> Tensor {
+    Tensor::from_slice(data).view([(data.len() / cols) as i64, cols as i64])
+}
+
+/// `tanh`, vectorised: `tanh(x) = (1 − e)/(1 + e)` with `e = exp(−2|x|)` from a degree-7
+/// polynomial after range reduction, and its odd Taylor series near zero where that form
+/// cancels. Absolute error below 2e-7; NaN stays NaN. (libtorch's own tanh, through MKL's
+/// accurate vector path, costs several times a whole layer's GEMM here.)
+#[inline(always)]
+fn tanh_scalar(x: f32) -> f32 {
+    let a = x.abs();
+    let a = if a > 9.0 { 9.0 } else { a };
+    // exp(−2a) = 2ⁿ·exp(r), n = round(−2a / ln 2), |r| ≤ ln 2 / 2.
+    // Adding 1.5·2²³ rounds to an integer and leaves it in the low mantissa bits, which
+    // give 2ⁿ's exponent without a float-to-int conversion (that one would not vectorise).
+    const ROUND: f32 = 12_582_912.0;
+    let t = -2.0 * a;
+    let shifted = t * std::f32::consts::LOG2_E + ROUND;
+    let n = shifted - ROUND;
+    let r = (t - n * 0.693_359_4) + n * 2.121_944_4e-4;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0
+                    + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r / 5040.0))))));
+    let exponent = (shifted.to_bits() as i32 - ROUND.to_bits() as i32 + 127) << 23;
+    let e = p * f32::from_bits(exponent as u32);
+    let far = ((1.0 - e) / (1.0 + e)).copysign(x);
+    let x2 = x * x;
+    let near = x
+        * (1.0
+            + x2 * (-1.0 / 3.0 + x2 * (2.0 / 15.0 + x2 * (-17.0 / 315.0 + x2 * (62.0 / 2835.0)))));
+    if a < 0.3 { near } else { far }
+}
+
+#[inline(always)]
+fn tanh_each(xs: &mut [f32]) {
+    for x in xs {
+        *x = tanh_scalar(*x);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn tanh_each_avx2(xs: &mut [f32]) {
+    tanh_each(xs)
+}
+
+/// `tanh` of every element, in place.
+pub(crate) fn tanh_in_place(xs: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has the features the function is compiled for.
+        return unsafe { tanh_each_avx2(xs) };
+    }
+    tanh_each(xs)
+}
+
+/// `dy ⊙ (1 − y²)`, in place in `dy`: the gradient through `y = tanh(x)`.
+fn through_tanh(dy: &mut Tensor, y: &Tensor) {
+    for (g, y) in values_mut(dy).iter_mut().zip(values(y)) {
+        *g *= 1.0 - y * y;
+    }
+}
+
+/// Rows scaled to unit length, the norm clamped at 1e-6 (the abstract state's projection);
+/// returns the norms.
+fn unit_rows(x: &mut Tensor, cols: usize) -> Vec<f32> {
+    values_mut(x)
+        .chunks_exact_mut(cols)
+        .map(|row| {
+            let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-6);
+            row.iter_mut().for_each(|v| *v /= norm);
+            norm
+        })
+        .collect()
+}
+
+/// The gradient through `s = u / max(‖u‖, 1e-6)` given `ds` and `s`: `(ds − s·⟨s, ds⟩)/‖u‖`,
+/// or `ds / 1e-6` where the norm was clamped.
+fn through_unit_rows(ds: &Tensor, s: &Tensor, norms: &[f32]) -> Tensor {
+    let cols = s.size()[1] as usize;
+    let mut du = ds.copy();
+    for ((g, s), &norm) in values_mut(&mut du)
+        .chunks_exact_mut(cols)
+        .zip(values(s).chunks_exact(cols))
+        .zip(norms)
+    {
+        let along = if norm > 1e-6 {
+            g.iter().zip(s).map(|(g, s)| g * s).sum::<f32>()
+        } else {
+            0.0
+        };
+        for (g, s) in g.iter_mut().zip(s) {
+            *g = (*g - s * along) / norm;
+        }
+    }
+    du
+}
+
+/// Rows of `[left | right]`.
+fn side_by_side(left: &[f32], left_cols: usize, right: &[f32], right_cols: usize) -> Tensor {
+    let mut out = Vec::with_capacity(left.len() + right.len());
+    for (l, r) in left
+        .chunks_exact(left_cols)
+        .zip(right.chunks_exact(right_cols))
+    {
+        out.extend_from_slice(l);
+        out.extend_from_slice(r);
+    }
+    matrix(&out, left_cols + right_cols)
+}
+
+/// The first `cols` columns of every row.
+fn left_columns(x: &Tensor, cols: usize) -> Tensor {
+    x.narrow(1, 0, cols as i64).contiguous()
+}
+
+/// A linear layer's weight `[out, in]` and bias (the network's variables) with their slots
+/// in the optimiser's flat gradient buffer.
+struct Dense {
+    weight: Tensor,
+    bias: Tensor,
+    weight_grad: Tensor,
+    bias_grad: Tensor,
+}
+
+impl Dense {
+    fn new(vs: &nn::VarStore, adam: &Adam, name: &str) -> Result<Dense> {
+        let vars = vs.variables();
+        let var = |part: &str| {
+            let key = format!("{name}.{part}");
+            let var = vars
+                .get(&key)
+                .with_context(|| format!("no {key} in the network"))?;
+            Ok::<_, anyhow::Error>((var.shallow_clone(), adam.gradient(&key)?))
+        };
+        let (weight, weight_grad) = var("weight")?;
+        let (bias, bias_grad) = var("bias")?;
+        Ok(Dense {
+            weight,
+            bias,
+            weight_grad,
+            bias_grad,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> Tensor {
+        x.linear(&self.weight, Some(&self.bias))
+    }
+
+    /// Adds this layer's share of the gradient, `dW = dyᵀ·x` and `db = Σ_rows dy`.
+    fn accumulate(&mut self, x: &Tensor, dy: &Tensor) {
+        let _ = self.weight_grad.addmm_(&dy.tr(), x);
+        let width = dy.size()[1] as usize;
+        let bias_grad = values_mut(&mut self.bias_grad);
+        for row in values(dy).chunks_exact(width) {
+            for (b, g) in bias_grad.iter_mut().zip(row) {
+                *b += g;
+            }
+        }
+    }
+
+    /// `dx = dy·W`.
+    fn input_grad(&self, dy: &Tensor) -> Tensor {
+        dy.mm(&self.weight)
+    }
+}
+
+/// Tanh layers, the last one linear unless `tanh_out`.
+struct Mlp {
+    layers: Vec<Dense>,
+    tanh_out: bool,
+}
+
+/// What an [`Mlp`]'s forward pass keeps for its backward pass.
+struct MlpPass {
+    /// The input of every layer.
+    inputs: Vec<Tensor>,
+    out: Tensor,
+}
+
+impl Mlp {
+    fn new(vs: &nn::VarStore, adam: &Adam, names: &[String], tanh_out: bool) -> Result<Mlp> {
+        Ok(Mlp {
+            layers: names
+                .iter()
+                .map(|n| Dense::new(vs, adam, n))
+                .collect::<Result<_>>()?,
+            tanh_out,
+        })
+    }
+
+    fn forward(&self, x: Tensor) -> MlpPass {
+        let mut inputs = Vec::with_capacity(self.layers.len());
+        let mut h = x;
+        for (i, layer) in self.layers.iter().enumerate() {
+            let mut next = layer.forward(&h);
+            if i + 1 < self.layers.len() || self.tanh_out {
+                tanh_in_place(values_mut(&mut next));
+            }
+            inputs.push(h);
+            h = next;
+        }
+        MlpPass { inputs, out: h }
+    }
+
+    /// Accumulates the layers' gradients from `d_out`; returns the input's gradient when
+    /// asked for.
+    fn backward(&mut self, pass: &MlpPass, mut d_out: Tensor, input_grad: bool) -> Option<Tensor> {
+        if self.tanh_out {
+            through_tanh(&mut d_out, &pass.out);
+        }
+        let mut g = d_out;
+        for (i, layer) in self.layers.iter_mut().enumerate().rev() {
+            layer.accumulate(&pass.inputs[i], &g);
+            if i == 0 {
+                return input_grad.then(|| layer.input_grad(&g));
+            }
+            g = layer.input_grad(&g);
+            through_tanh(&mut g, &pass.inputs[i]);
+        }
+        None
+    }
+}
+
+/// `huber(x)` with δ = 1 and its derivative.
+fn huber(x: f32) -> (f32, f32) {
+    if x.abs() < 1.0 {
+        (0.5 * x * x, x)
+    } else {
+        (x.abs() - 0.5, x.signum())
+    }
+}
+
+/// PyTorch's gradient split of `max(a, b)`/`min(a, b)`: the chosen side takes it all, ties
+/// share it.
+fn chosen(first_wins: bool, tie: bool) -> (f32, f32) {
+    if tie {
+        (0.5, 0.5)
+    } else if first_wins {
+        (1.0, 0.0)
+    } else {
+        (0.0, 1.0)
+    }
+}
+
+/// [`crate::loss::clipped_huber`] of one row and its derivative in the prediction.
+fn clipped_huber(prediction: f32, old: f32, target: f32, epsilon: f32) -> (f32, f32) {
+    let step = prediction - old;
+    let inside = (-epsilon..=epsilon).contains(&step) as u8 as f32;
+    let clipped = old + step.clamp(-epsilon, epsilon);
+    let (a, da) = huber(prediction - target);
+    let (b, db) = huber(clipped - target);
+    let (wa, wb) = chosen(a > b, a == b);
+    (a.max(b), wa * da + wb * db * inside)
+}
+
+/// `½·max((v − R)², (v_clip − R)²)` of one row (PPO2's value loss) and its derivative in v.
+fn clipped_square(value: f32, old: f32, target: f32, epsilon: f32) -> (f32, f32) {
+    let step = value - old;
+    let inside = (-epsilon..=epsilon).contains(&step) as u8 as f32;
+    let clipped = old + step.clamp(-epsilon, epsilon);
+    let (a, b) = ((value - target).powi(2), (clipped - target).powi(2));
+    let (wa, wb) = chosen(a > b, a == b);
+    (
+        0.5 * a.max(b),
+        wa * (value - target) + wb * (clipped - target) * inside,
+    )
+}
+
+/// The clipped surrogate `−min(ρ·A, clip(ρ, 1±ε)·A)` of one row and its derivative in ρ.
+fn surrogate(ratio: f32, advantage: f32, epsilon: f32) -> (f32, f32) {
+    let inside = (1.0 - epsilon..=1.0 + epsilon).contains(&ratio) as u8 as f32;
+    let unclipped = ratio * advantage;
+    let clipped = ratio.clamp(1.0 - epsilon, 1.0 + epsilon) * advantage;
+    let (wu, wc) = chosen(unclipped < clipped, unclipped == clipped);
+    (
+        -unclipped.min(clipped),
+        -(wu * advantage + wc * advantage * inside),
+    )
+}
+
+/// The Gaussian policy's log-density terms for one row: `z = (a − μ)·e^{−log σ}`.
+struct Gaussian<'a> {
+    log_std: &'a [f32],
+    inv_std: Vec<f32>,
+    /// `Σ log σ + ½·dims·ln 2π`.
+    constant: f32,
+    /// The entropy `Σ (log σ + ½·ln 2πe)`.
+    entropy: f32,
+}
+
+impl<'a> Gaussian<'a> {
+    fn new(log_std: &'a [f32]) -> Gaussian<'a> {
+        let ln_2pi = (2.0 * std::f32::consts::PI).ln();
+        let sum: f32 = log_std.iter().sum();
+        Gaussian {
+            log_std,
+            inv_std: log_std.iter().map(|l| (-l).exp()).collect(),
+            constant: sum + 0.5 * log_std.len() as f32 * ln_2pi,
+            entropy: sum + log_std.len() as f32 * 0.5 * (ln_2pi + 1.0),
+        }
+    }
+
+    fn log_prob(&self, action: &[f32], mean: &[f32]) -> f32 {
+        let squares: f32 = action
+            .iter()
+            .zip(mean)
+            .zip(&self.inv_std)
+            .map(|((a, m), s)| ((a - m) * s).powi(2))
+            .sum();
+        -0.5 * squares - self.constant
+    }
+
+    /// Adds `g·∂log π/∂μ` to `d_mean` and `g·∂log π/∂log σ` to `d_log_std`.
+    fn backward(
+        &self,
+        g: f32,
+        action: &[f32],
+        mean: &[f32],
+        d_mean: &mut [f32],
+        d_log_std: &mut [f32],
+    ) {
+        for j in 0..self.log_std.len() {
+            let z = (action[j] - mean[j]) * self.inv_std[j];
+            d_mean[j] += g * z * self.inv_std[j];
+            d_log_std[j] += g * (z * z - 1.0);
+        }
+    }
+}
+
+/// The rows of a minibatch, gathered from the iteration's batch.
+struct Rows {
+    /// `[M, obs_dim]` observations.
+    obs: Tensor,
+    /// Per depth 0..=d: `[M, act_dim]` actions and `M` rows of the target columns.
+    actions: Vec<Vec<f32>>,
+    targets: Vec<Vec<f32>>,
+}
+
+impl Rows {
+    fn gather(batch: &Batch, rows: &[i64], depths: usize) -> Rows {
+        let obs_dim = batch.obs.size()[1] as usize;
+        let act_dim = batch.act_dim as usize;
+        let obs = values(&batch.obs);
+        let mut x = Vec::with_capacity(rows.len() * obs_dim);
+        for &r in rows {
+            let r = r as usize;
+            x.extend_from_slice(&obs[r * obs_dim..(r + 1) * obs_dim]);
+        }
+        let width = act_dim + columns::COUNT;
+        let (mut actions, mut targets) = (Vec::new(), Vec::new());
+        for table in &batch.lookahead[..depths] {
+            let table = values(table);
+            let (mut a, mut t) = (Vec::new(), Vec::new());
+            for &r in rows {
+                let row = &table[r as usize * width..(r as usize + 1) * width];
+                a.extend_from_slice(&row[..act_dim]);
+                t.extend_from_slice(&row[act_dim..]);
+            }
+            actions.push(a);
+            targets.push(t);
+        }
+        Rows {
+            obs: matrix(&x, obs_dim),
+            actions,
+            targets,
+        }
+    }
+
+    fn target(&self, depth: usize, row: usize, column: usize) -> f32 {
+        self.targets[depth][row * columns::COUNT + column]
+    }
+}
+
+/// PTN's and PPN's network seen as layers, for the hand-written pass.
+struct TreeLayers {
+    encoder: Mlp,
+    transition: [Dense; 2],
+    policy: Mlp,
+    value: Mlp,
+    reward: Mlp,
+}
+
+/// PPO's actor and critic.
+struct PpoLayers {
+    actor: Mlp,
+    critic: Mlp,
+}
+
+enum Layers {
+    Tree(TreeLayers),
+    Ppo(PpoLayers),
+}
+
+/// The objective of a run with its gradient, by hand.
+pub struct Objective {
+    layers: Layers,
+    log_std: Tensor,
+    log_std_grad: Tensor,
+    cfg: LossConfig,
+    act_dim: usize,
+}
+
+/// One transition's forward pass, kept for its backward pass.
+struct Transition {
+    /// `[u_j, a]`, the input of layer j.
+    inputs: [Tensor; 2],
+    /// `tanh` outputs of the two layers.
+    outputs: [Tensor; 2],
+    norms: Vec<f32>,
+    next: Tensor,
+}
+
+impl TreeLayers {
+    fn transition(
+        &self,
+        state: &Tensor,
+        action: &[f32],
+        latent: usize,
+        act_dim: usize,
+    ) -> Transition {
+        let mut u = state.shallow_clone();
+        let mut inputs = Vec::with_capacity(2);
+        let mut outputs = Vec::with_capacity(2);
+        for layer in &self.transition {
+            let input = side_by_side(values(&u), latent, action, act_dim);
+            let mut out = layer.forward(&input);
+            tanh_in_place(values_mut(&mut out));
+            u = &u + &out;
+            inputs.push(input);
+            outputs.push(out);
+        }
+        let norms = unit_rows(&mut u, latent);
+        Transition {
+            inputs: [inputs.remove(0), inputs.remove(0)],
+            outputs: [outputs.remove(0), outputs.remove(0)],
+            norms,
+            next: u,
+        }
+    }
+
+    /// The gradient on the transition's input state, accumulating its layers' gradients.
+    fn transition_backward(&mut self, pass: &Transition, d_next: &Tensor, latent: usize) -> Tensor {
+        let mut du = through_unit_rows(d_next, &pass.next, &pass.norms);
+        for j in (0..2).rev() {
+            let mut dq = du.copy();
+            through_tanh(&mut dq, &pass.outputs[j]);
+            self.transition[j].accumulate(&pass.inputs[j], &dq);
+            du += left_columns(&self.transition[j].input_grad(&dq), latent);
+        }
+        du
+    }
+}
+
+impl Objective {
+    /// The layers of `vs`'s network (as [`crate::model::Model`] names them), their gradients
+    /// landing in `adam`'s buffer.
+    pub fn new(
+        vs: &nn::VarStore,
+        adam: &Adam,
+        cfg: LossConfig,
+        act_dim: usize,
+    ) -> Result<Objective> {
+        let names = |prefix: &str, parts: &[&str]| -> Vec<String> {
+            parts.iter().map(|p| format!("{prefix}.{p}")).collect()
+        };
+        let head = |name: &str| Mlp::new(vs, adam, &names(name, &["hidden", "out"]), false);
+        let layers = match cfg.algo {
+            Algo::Ppo => {
+                let parts = ["0", "1", "2", "out"];
+                Layers::Ppo(PpoLayers {
+                    actor: Mlp::new(vs, adam, &names("actor", &parts), false)?,
+                    critic: Mlp::new(vs, adam, &names("critic", &parts), false)?,
+                })
+            }
+            Algo::Ppn | Algo::Ptn => Layers::Tree(TreeLayers {
+                encoder: Mlp::new(vs, adam, &names("encoder", &["0", "1"]), true)?,
+                transition: [
+                    Dense::new(vs, adam, "transition.0")?,
+                    Dense::new(vs, adam, "transition.1")?,
+                ],
+                policy: head("policy")?,
+                value: head("value")?,
+                reward: head("reward")?,
+            }),
+        };
+        let log_std = vs
+            .variables()
+            .get("log_std")
+            .context("no log_std in the network")?
+            .shallow_clone();
+        Ok(Objective {
+            layers,
+            log_std,
+            log_std_grad: adam.gradient("log_std")?,
+            cfg,
+            act_dim,
+        })
+    }
+
+    /// Adds the gradient of the loss on the minibatch `rows` to the optimiser's buffer;
+    /// returns the loss and its statistics.
+    pub fn minibatch(&mut self, batch: &Batch, rows: &[i64]) -> LossStats {
+        tch::no_grad(|| match &mut self.layers {
+            Layers::Tree(net) => tree_step(
+                net,
+                &self.log_std,
+                &mut self.log_std_grad,
+                &self.cfg,
+                self.act_dim,
+                batch,
+                rows,
+            ),
+            Layers::Ppo(net) => ppo_step(
+                net,
+                &self.log_std,
+                &mut self.log_std_grad,
+                &self.cfg,
+                self.act_dim,
+                batch,
+                rows,
+            ),
+        })
+    }
+}
+
+/// [`crate::loss::tree_loss`] and its gradient: ŝ⁰ … ŝ^{V−1} unrolled along the actions
+/// taken (V = d for PTN, d + 1 for PPN), the heads on all depths at once, then back.
+fn tree_step(
+    net: &mut TreeLayers,
+    log_std: &Tensor,
+    log_std_grad: &mut Tensor,
+    cfg: &LossConfig,
+    act_dim: usize,
+    batch: &Batch,
+    rows: &[i64],
+) -> LossStats {
+    let d = cfg.depth;
+    let m = rows.len();
+    let eps = cfg.clip_epsilon as f32;
+    let ppn = cfg.algo == Algo::Ppn;
+    let states_count = if ppn { d + 1 } else { d };
+    let input = Rows::gather(batch, rows, d + 1);
+
+    // Forward: encoder, transitions, heads.
+    let encoded = net.encoder.forward(input.obs.shallow_clone());
+    let latent = encoded.out.size()[1] as usize;
+    let mut s0 = encoded.out.copy();
+    let encoder_norms = unit_rows(&mut s0, latent);
+    let mut transitions: Vec<Transition> = Vec::with_capacity(states_count - 1);
+    for i in 0..states_count - 1 {
+        let from = transitions.last().map_or(&s0, |t| &t.next);
+        let pass = net.transition(from, &input.actions[i], latent, act_dim);
+        transitions.push(pass);
+    }
+    let states: Vec<&Tensor> = std::iter::once(&s0)
+        .chain(transitions.iter().map(|t| &t.next))
+        .collect();
+    let all_states = Tensor::cat(&states, 0);
+    let head_states = all_states.narrow(0, 0, (d * m) as i64);
+    let head_actions: Vec<f32> = input.actions[..d].concat();
+    let policy = net.policy.forward(head_states.shallow_clone());
+    let value = net.value.forward(all_states.shallow_clone());
+    let reward = net.reward.forward(side_by_side(
+        values(&head_states.contiguous()),
+        latent,
+        &head_actions,
+        act_dim,
+    ));
+
+    // Per-row losses, their weights β_i·mask/present_i, and the gradients on the heads.
+    let log_std_values = values(log_std).to_vec();
+    let gaussian = Gaussian::new(&log_std_values);
+    let (means, values_out, rewards_out) =
+        (values(&policy.out), values(&value.out), values(&reward.out));
+    let mut d_mean = vec![0f32; d * m * act_dim];
+    let mut d_value = vec![0f32; states_count * m];
+    let mut d_reward = vec![0f32; d * m];
+    let mut d_log_std = vec![0f32; act_dim];
+    let mut stats = LossStats {
+        policy: vec![0.0; d],
+        value: vec![0.0; states_count],
+        reward: vec![0.0; d],
+        entropy: gaussian.entropy as f64,
+        ..LossStats::default()
+    };
+    let (mut kl, mut clipped) = (0.0f64, 0.0f64);
+    let mut total = 0.0f64;
+    for i in 0..states_count {
+        let present: f32 = (0..m).map(|j| input.target(i, j, columns::MASK)).sum();
+        let present = present.max(1.0);
+        let has_heads = i < d;
+        // PPN's extra depth-d value term carries no β.
+        let beta = if cfg.algo == Algo::Ptn && i == 0 {
+            d as f32
+        } else {
+            1.0
+        };
+        for j in 0..m {
+            let k = i * m + j;
+            let t = |c| input.target(i, j, c);
+            let mask = t(columns::MASK);
+            let share = mask / present;
+            let weight = if has_heads { beta * share } else { share };
+            let (v_loss, dv) = clipped_huber(
+                values_out[k],
+                t(columns::OLD_VALUE),
+                t(columns::RETURN),
+                eps,
+            );
+            d_value[k] = weight * cfg.value_coef as f32 * dv;
+            stats.value[i] += (share * v_loss) as f64;
+            let mut row = cfg.value_coef as f32 * v_loss;
+            if has_heads {
+                let action = &head_actions[k * act_dim..(k + 1) * act_dim];
+                let mean = &means[k * act_dim..(k + 1) * act_dim];
+                let log_ratio = gaussian.log_prob(action, mean) - t(columns::OLD_LOG_PROB);
+                let ratio = log_ratio.exp();
+                let (p_loss, dp) = surrogate(ratio, t(columns::ADVANTAGE), eps);
+                let p_loss = 0.5 * p_loss - cfg.entropy_coef as f32 * gaussian.entropy;
+                gaussian.backward(
+                    weight * 0.5 * dp * ratio,
+                    action,
+                    mean,
+                    &mut d_mean[k * act_dim..(k + 1) * act_dim],
+                    &mut d_log_std,
+                );
+                for g in &mut d_log_std {
+                    *g -= weight * cfg.entropy_coef as f32;
+                }
+                let (r_loss, dr) = clipped_huber(
+                    rewards_out[k],
+                    t(columns::OLD_REWARD),
+                    t(columns::REWARD),
+                    eps,
+                );
+                d_reward[k] = weight * cfg.reward_coef as f32 * dr;
+                stats.policy[i] += (share * p_loss) as f64;
+                stats.reward[i] += (share * r_loss) as f64;
+                row += p_loss + cfg.reward_coef as f32 * r_loss;
+                if i == 0 {
+                    kl += (share * (ratio - 1.0 - log_ratio)) as f64;
+                    clipped += (share * ((ratio - 1.0).abs() > eps) as u8 as f32) as f64;
+                }
+            }
+            total += (weight * row) as f64;
+        }
+    }
+    stats.total = total;
+    stats.approx_kl = kl;
+    stats.clip_fraction = clipped;
+    for (g, d) in values_mut(log_std_grad).iter_mut().zip(&d_log_std) {
+        *g += d;
+    }
+
+    // Backward: heads → states of every depth → transitions, deepest first → encoder.
+    let d_head_states = net
+        .policy
+        .backward(&policy, matrix(&d_mean, act_dim), true)
+        .expect("asked for")
+        + left_columns(
+            &net.reward
+                .backward(&reward, matrix(&d_reward, 1), true)
+                .expect("asked for"),
+            latent,
+        );
+    let d_states = net
+        .value
+        .backward(&value, matrix(&d_value, 1), true)
+        .expect("asked for");
+    let _ = d_states.narrow(0, 0, (d * m) as i64).g_add_(&d_head_states);
+    let mut d_state = d_states
+        .narrow(0, ((states_count - 1) * m) as i64, m as i64)
+        .contiguous();
+    for i in (1..states_count).rev() {
+        d_state = net.transition_backward(&transitions[i - 1], &d_state, latent)
+            + d_states.narrow(0, ((i - 1) * m) as i64, m as i64);
+    }
+    let d_encoded = through_unit_rows(&d_state, &s0, &encoder_norms);
+    net.encoder.backward(&encoded, d_encoded, false);
+    stats
+}
+
+/// [`crate::loss::ppo_loss`] and its gradient.
+fn ppo_step(
+    net: &mut PpoLayers,
+    log_std: &Tensor,
+    log_std_grad: &mut Tensor,
+    cfg: &LossConfig,
+    act_dim: usize,
+    batch: &Batch,
+    rows: &[i64],
+) -> LossStats {
+    let m = rows.len();
+    let eps = cfg.clip_epsilon as f32;
+    let input = Rows::gather(batch, rows, 1);
+    let actor = net.actor.forward(input.obs.shallow_clone());
+    let critic = net.critic.forward(input.obs.shallow_clone());
+    let log_std_values = values(log_std).to_vec();
+    let gaussian = Gaussian::new(&log_std_values);
+    let (means, value_out) = (values(&actor.out), values(&critic.out));
+    let mut d_mean = vec![0f32; m * act_dim];
+    let mut d_value = vec![0f32; m];
+    let mut d_log_std = vec![-(cfg.entropy_coef as f32); act_dim];
+    let (mut policy, mut value, mut kl, mut clipped) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+    let share = 1.0 / m as f32;
+    for k in 0..m {
+        let t = |c| input.target(0, k, c);
+        let action = &input.actions[0][k * act_dim..(k + 1) * act_dim];
+        let mean = &means[k * act_dim..(k + 1) * act_dim];
+        let log_ratio = gaussian.log_prob(action, mean) - t(columns::OLD_LOG_PROB);
+        let ratio = log_ratio.exp();
+        let (p_loss, dp) = surrogate(ratio, t(columns::ADVANTAGE), eps);
+        gaussian.backward(
+            share * dp * ratio,
+            action,
+            mean,
+            &mut d_mean[k * act_dim..(k + 1) * act_dim],
+            &mut d_log_std,
+        );
+        let (v_loss, dv) =
+            clipped_square(value_out[k], t(columns::OLD_VALUE), t(columns::RETURN), eps);
+        d_value[k] = share * cfg.value_coef as f32 * dv;
+        policy += (share * p_loss) as f64;
+        value += (share * v_loss) as f64;
+        kl += (share * (ratio - 1.0 - log_ratio)) as f64;
+        clipped += (share * ((ratio - 1.0).abs() > eps) as u8 as f32) as f64;
+    }
+    for (g, d) in values_mut(log_std_grad).iter_mut().zip(&d_log_std) {
+        *g += d;
+    }
+    net.actor.backward(&actor, matrix(&d_mean, act_dim), false);
+    net.critic.backward(&critic, matrix(&d_value, 1), false);
+    LossStats {
+        total: policy + cfg.value_coef * value - cfg.entropy_coef * gaussian.entropy as f64,
+        policy: vec![policy],
+        value: vec![value],
+        reward: vec![],
+        entropy: gaussian.entropy as f64,
+        approx_kl: kl,
+        clip_fraction: clipped,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::loss::{Samples, ppo_loss, tree_loss};
+    use crate::model::Model;
+    use tch::Device;
+
+    #[test]
+    fn tanh_is_within_2e7_of_the_exact_one() {
+        let xs: Vec<f32> = (-200_000..=200_000)
+            .map(|i| i as f32 * 1e-4)
+            .chain([1e-30, -0.0, 50.0, -1e30])
+            .collect();
+        let mut got = xs.clone();
+        tanh_in_place(&mut got);
+        for (x, g) in xs.iter().zip(&got) {
+            let want = (*x as f64).tanh();
+            assert!(
+                (*g as f64 - want).abs() < 2e-7,
+                "tanh({x}) = {g}, want {want}"
+            );
+        }
+        let mut nan = [f32::NAN];
+        tanh_in_place(&mut nan);
+        assert!(nan[0].is_nan());
+    }
+
+    /// A random network and a 48-step batch of 2 environments with episode ends, as the
+    /// learner builds it; rows drawn with repeats.
+    fn fixture(
+        algo: Algo,
+        depth: usize,
+        entropy_coef: f64,
+    ) -> (nn::VarStore, Model, Batch, LossConfig) {
+        tch::manual_seed(11);
+        let (n, obs_dim, act_dim, envs) = (48usize, 5usize, 2usize, 2usize);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let model = Model::new(&vs.root(), algo, obs_dim, act_dim, 16, 8);
+        tch::no_grad(|| {
+            vs.variables()
+                .get_mut("log_std")
+                .expect("has log_std")
+                .copy_(&Tensor::from_slice(&[-0.3f32, 0.2]))
+        });
+        let random = |len: usize, scale: f64| {
+            Vec::<f32>::try_from(Tensor::randn([len as i64], (Kind::Float, Device::Cpu)) * scale)
+                .unwrap()
+        };
+        let terminated: Vec<bool> = (0..n).map(|k| k % 13 == 5).collect();
+        let truncated: Vec<bool> = (0..n).map(|k| k % 17 == 9).collect();
+        let masks = crate::targets::lookahead_masks(&terminated, &truncated, envs, depth);
+        let (actions, adv, ret, rew, old_v, old_r) = (
+            random(n * act_dim, 1.0),
+            random(n, 1.0),
+            random(n, 1.0),
+            random(n, 0.5),
+            random(n, 1.0),
+            random(n, 0.5),
+        );
+        // Old log-probabilities near the current ones, so that ratios fall on both sides of
+        // the clip range.
+        let obs = Tensor::randn([n as i64, obs_dim as i64], (Kind::Float, Device::Cpu));
+        let current = tch::no_grad(|| {
+            crate::model::gaussian_log_prob(
+                &Tensor::from_slice(&actions).view([n as i64, act_dim as i64]),
+                &model.policy_mean(&obs),
+                model.log_std(),
+            )
+        });
+        let old_logp: Vec<f32> = Vec::<f32>::try_from(current)
+            .unwrap()
+            .iter()
+            .zip(random(n, 0.25))
+            .map(|(c, noise)| c + noise)
+            .collect();
+        let batch = Batch::new(Samples {
+            obs,
+            actions: &actions,
+            advantages: &adv,
+            returns: &ret,
+            rewards: &rew,
+            old_log_probs: &old_logp,
+            old_values: &old_v,
+            old_rewards: &old_r,
+            masks: &masks,
+            num_envs: envs,
+        });
+        let cfg = LossConfig {
+            algo,
+            depth,
+            clip_epsilon: 0.2,
+            value_coef: 0.5,
+            reward_coef: 0.7,
+            entropy_coef,
+        };
+        (vs, model, batch, cfg)
+    }
+
+    #[test]
+    fn gradients_match_libtorch_autograd() {
+        for (algo, depth, entropy_coef) in [
+            (Algo::Ptn, 1, 0.0),
+            (Algo::Ptn, 2, 0.01),
+            (Algo::Ptn, 3, 0.0),
+            (Algo::Ppn, 2, 0.01),
+            (Algo::Ppo, 0, 0.01),
+        ] {
+            let (vs, model, batch, cfg) = fixture(algo, depth, entropy_coef);
+            let mut adam = Adam::new(&vs, 1e-5);
+            let mut objective = Objective::new(&vs, &adam, cfg, 2).unwrap();
+            let rows: Vec<i64> = (0..40).map(|k| (k * 7 + 3) % 48).collect();
+            let rows_t = Tensor::from_slice(&rows);
+            let reference = match &model {
+                Model::Tree(net) => tree_loss(net, &batch, &rows_t, &cfg),
+                Model::Ppo(net) => ppo_loss(net, &batch, &rows_t, &cfg),
+            };
+            reference.total.backward();
+            let want = reference.stats();
+            adam.zero_grad();
+            let got = objective.minibatch(&batch, &rows);
+            let case = format!("{algo} d={depth}");
+            let close = |a: f64, b: f64, what: &str| {
+                assert!(
+                    (a - b).abs() <= 1e-5 * (1.0 + b.abs()),
+                    "{case} {what}: {a} vs {b}"
+                );
+            };
+            assert!(
+                want.clip_fraction > 0.2 && want.clip_fraction < 0.8,
+                "{case}: both sides of the clip range are exercised ({})",
+                want.clip_fraction
+            );
+            close(got.total, want.total, "total");
+            close(got.entropy, want.entropy, "entropy");
+            close(got.approx_kl, want.approx_kl, "approx KL");
+            close(got.clip_fraction, want.clip_fraction, "clip fraction");
+            for (what, g, w) in [
+                ("policy", &got.policy, &want.policy),
+                ("value", &got.value, &want.value),
+                ("reward", &got.reward, &want.reward),
+            ] {
+                assert_eq!(g.len(), w.len(), "{case} {what}");
+                for (a, b) in g.iter().zip(w) {
+                    close(*a, *b, what);
+                }
+            }
+            for (name, var) in vs.variables() {
+                let want = var.grad();
+                let want: Vec<f32> = if want.defined() {
+                    Vec::try_from(want.view([-1])).unwrap()
+                } else {
+                    vec![0.0; var.numel()]
+                };
+                let got: Vec<f32> =
+                    Vec::try_from(adam.gradient(&name).unwrap().view([-1])).unwrap();
+                let scale = want.iter().fold(0f32, |a, b| a.max(b.abs())).max(1e-3);
+                for (g, w) in got.iter().zip(&want) {
+                    assert!(
+                        (g - w).abs() <= 2e-4 * scale,
+                        "{case} {name}: {g} vs {w} (largest {scale})"
+                    );
+                }
+            }
+        }
+    }
+}
