@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
 use clap::Parser;
+use clap::builder::TypedValueParser;
 use ptn_learner::Mode;
 use ptn_learner::service::LearnerService;
 use ptn_learner::source::{RemoteSource, Shared};
@@ -25,9 +26,12 @@ use ptn_tasks::TaskId;
 pub struct Args {
     #[arg(long, default_value = "Hopper-v4", value_parser = crate::parse_task)]
     env: TaskId,
-    /// Segments sent in the transfer measurement.
-    #[arg(long, default_value_t = 200)]
+    /// Segments sent in each round of the transfer measurement.
+    #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..).map(|v| v as usize))]
     segments: usize,
+    /// Rounds of the transfer measurement over each transport.
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u64).range(1..=100).map(|v| v as usize))]
+    rounds: usize,
     /// Environment steps of each end-to-end run.
     #[arg(long, default_value_t = 61_440)]
     steps: u64,
@@ -44,7 +48,9 @@ pub fn run(args: Args) -> Result<()> {
     end_to_end(&args)
 }
 
-/// One real segment of the task (T = 2048 steps of one environment), sent over and over.
+/// One real segment of the task (T = 2048 steps of one environment), sent over and over, in
+/// alternating rounds over each transport (this machine's speed drifts; the median round
+/// of each is compared).
 fn transfer(args: &Args) -> Result<()> {
     let cfg = Config {
         env: args.env,
@@ -57,7 +63,8 @@ fn transfer(args: &Args) -> Result<()> {
     collector.set_weights(0, &learner.weights())?;
     let segment = collector.collect(cfg.horizon())?;
     let message = ptn_transport::encode_segment(&segment, "bench", args.env);
-    let bytes = prost::Message::encoded_len(&message);
+    let grpc_bytes = prost::Message::encoded_len(&message);
+    let shm_bytes = ptn_transport::layout::encoded_len(&segment);
     let expect = ptn_transport::Expect {
         task: args.env,
         obs_dim: args.env.obs_dim(),
@@ -66,15 +73,71 @@ fn transfer(args: &Args) -> Result<()> {
         max_envs: 4096,
         newest_version: 0,
     };
+    println!(
+        "segment transfer, {} rounds of {} segments of {} steps ({:.1} kB over gRPC, {:.1} kB in shared memory), decoded and checked on arrival:",
+        args.rounds,
+        args.segments,
+        segment.samples(),
+        grpc_bytes as f64 / 1e3,
+        shm_bytes as f64 / 1e3
+    );
+    let (mut grpc, mut shm) = (Vec::new(), Vec::new());
+    for round in 1..=args.rounds {
+        let g = grpc_round(&cfg, act_dim, &message, args.segments)?;
+        let s = shm_round(&segment, args.env, &expect, args.segments)?;
+        report(
+            &format!("round {round}, gRPC on loopback"),
+            args.segments,
+            grpc_bytes,
+            g,
+        );
+        report(
+            &format!("round {round}, iceoryx2"),
+            args.segments,
+            shm_bytes,
+            s,
+        );
+        grpc.push(g);
+        shm.push(s);
+    }
+    let (g, s) = (median(grpc), median(shm));
+    report("median, gRPC on loopback", args.segments, grpc_bytes, g);
+    report("median, iceoryx2", args.segments, shm_bytes, s);
+    println!(
+        "  shared memory / gRPC (medians): {:.1}× the segments per second",
+        g / s
+    );
+    Ok(())
+}
 
+fn median(mut xs: Vec<f64>) -> f64 {
+    xs.sort_by(f64::total_cmp);
+    xs[xs.len() / 2]
+}
+
+/// Seconds to upload `count` copies of `message` in one client stream into the real learner
+/// service (decoded, checked, queued; a thread drains the queue as the trainer would).
+fn grpc_round(
+    cfg: &Config,
+    act_dim: usize,
+    message: &ptn_proto::Segment,
+    count: usize,
+) -> Result<f64> {
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
         .enable_all()
         .build()?;
-    runtime.block_on(async {
-        let shared = Shared::new(Mode::Async { max_staleness: u64::MAX }, usize::MAX);
-        // Drain the queue as the trainer would, so it never fills.
-        let mut source = RemoteSource { shared: shared.clone(), shm: None };
+    let seconds = runtime.block_on(async {
+        let shared = Shared::new(
+            Mode::Async {
+                max_staleness: u64::MAX,
+            },
+            usize::MAX,
+        );
+        let mut source = RemoteSource {
+            shared: shared.clone(),
+            shm: None,
+        };
         std::thread::spawn(move || while source.next_batch(0, 2048).is_ok() {});
         let service = LearnerService::new(cfg.clone(), shared.clone(), act_dim, 0);
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
@@ -82,73 +145,90 @@ fn transfer(args: &Args) -> Result<()> {
         tokio::spawn(
             tonic::transport::Server::builder()
                 .add_service(LearnerServer::new(service).max_decoding_message_size(64 << 20))
-                .serve_with_incoming(tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true))),
+                .serve_with_incoming(
+                    tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)),
+                ),
         );
-        let channel = tonic::transport::Channel::from_shared(format!("http://{addr}"))?.connect().await?;
+        let channel = tonic::transport::Channel::from_shared(format!("http://{addr}"))?
+            .connect()
+            .await?;
         let mut client = LearnerClient::new(channel).max_encoding_message_size(64 << 20);
         let warm = vec![message.clone(); 10];
         client.upload_segments(tokio_stream::iter(warm)).await?;
-        let all = vec![message; args.segments];
+        let all = vec![message.clone(); count];
         let started = Instant::now();
-        let summary = client.upload_segments(tokio_stream::iter(all)).await?.into_inner();
+        let summary = client
+            .upload_segments(tokio_stream::iter(all))
+            .await?
+            .into_inner();
         let seconds = started.elapsed().as_secs_f64();
-        if summary.accepted as usize != args.segments {
-            bail!("only {} of {} segments were accepted", summary.accepted, args.segments);
+        if summary.accepted as usize != count {
+            bail!(
+                "only {} of {count} segments were accepted",
+                summary.accepted
+            );
         }
-        println!(
-            "segment transfer, {} segments of {} steps ({:.1} kB each), decoded and checked on arrival:",
-            args.segments,
-            segment.samples(),
-            bytes as f64 / 1e3
-        );
-        report("gRPC on loopback", args.segments, bytes, seconds);
         Ok::<_, anyhow::Error>(seconds)
-    })
-    .inspect(|_| runtime.shutdown_timeout(Duration::from_millis(200)))
-    .and_then(|grpc_seconds| {
-        // The same segment through iceoryx2 shared memory, sender and receiver on two threads:
-        // written in the fixed layout straight into shared memory, checked and copied out there.
-        let key = format!("bench-{}", std::process::id());
-        let learner_ports = ptn_transport::shm::LearnerPorts::create(&key).map_err(anyhow::Error::msg)?;
-        let shm_bytes = ptn_transport::layout::encoded_len(&segment);
-        let expect = expect.clone();
-        let sender = std::thread::spawn({
-            let key = key.clone();
-            let count = args.segments;
-            let (segment, task) = (segment.clone(), args.env);
-            move || -> Result<()> {
-                let ports = ptn_transport::shm::ActorPorts::open(&key).map_err(anyhow::Error::msg)?;
-                for _ in 0..count {
-                    ports.send_segment(&segment, task).map_err(anyhow::Error::msg)?;
-                }
-                Ok(())
+    });
+    runtime.shutdown_timeout(Duration::from_millis(200));
+    seconds
+}
+
+/// Seconds to pass `count` copies of `segment` through iceoryx2 shared memory, sender and
+/// receiver on two threads: written in the fixed layout straight into shared memory, checked
+/// and copied out there.
+fn shm_round(
+    segment: &ptn_rl::segment::Segment,
+    task: TaskId,
+    expect: &ptn_transport::Expect,
+    count: usize,
+) -> Result<f64> {
+    let key = format!(
+        "bench-{}-{}",
+        std::process::id(),
+        Instant::now().elapsed().as_nanos()
+    );
+    let learner_ports =
+        ptn_transport::shm::LearnerPorts::create(&key).map_err(anyhow::Error::msg)?;
+    let sender = std::thread::spawn({
+        let key = key.clone();
+        let segment = segment.clone();
+        move || -> Result<()> {
+            let ports = ptn_transport::shm::ActorPorts::open(&key).map_err(anyhow::Error::msg)?;
+            for _ in 0..count {
+                ports
+                    .send_segment(&segment, task)
+                    .map_err(anyhow::Error::msg)?;
             }
-        });
-        let started = Instant::now();
-        let mut received = 0;
-        while received < args.segments {
-            let got = learner_ports
-                .receive_with(|bytes| ptn_transport::layout::decode(bytes, &expect).map(|_| ()))
-                .map_err(anyhow::Error::msg)?;
-            match got {
-                Some(result) => {
-                    result.map_err(anyhow::Error::msg)?;
-                    received += 1;
-                }
-                None => std::thread::yield_now(),
-            }
+            Ok(())
         }
-        let seconds = started.elapsed().as_secs_f64();
-        sender.join().expect("sender thread")?;
-        report("iceoryx2 shared memory", args.segments, shm_bytes, seconds);
-        println!("  shared memory / gRPC: {:.1}× the segments per second", grpc_seconds / seconds);
-        Ok(())
-    })
+    });
+    let started = Instant::now();
+    let mut received = 0;
+    while received < count {
+        let got = learner_ports
+            .receive_with(|bytes| ptn_transport::layout::decode(bytes, expect).map(|_| ()))
+            .map_err(anyhow::Error::msg)?;
+        match got {
+            Some(result) => {
+                result.map_err(anyhow::Error::msg)?;
+                received += 1;
+            }
+            None if sender.is_finished() => {
+                sender.join().expect("sender thread")?;
+                bail!("the sender stopped after {received} of {count} segments arrived");
+            }
+            None => std::thread::yield_now(),
+        }
+    }
+    let seconds = started.elapsed().as_secs_f64();
+    sender.join().expect("sender thread")?;
+    Ok(seconds)
 }
 
 fn report(name: &str, segments: usize, bytes: usize, seconds: f64) {
     println!(
-        "  {name:<24} {:>8.0} segments/s {:>9.1} MB/s",
+        "  {name:<28} {:>8.0} segments/s {:>9.1} MB/s",
         segments as f64 / seconds,
         (segments * bytes) as f64 / seconds / 1e6
     );

@@ -177,6 +177,35 @@ impl Writer<'_> {
     }
 }
 
+/// Copies little-endian f32s out of `raw` into `out` (as long) in one pass that also notes
+/// whether any is NaN or infinite (all exponent bits set): branch-free, so it vectorises, and
+/// the data is read once. Where a bad value is is looked up only on failure.
+#[inline(always)]
+fn copy_checked_each(raw: &[u8], out: &mut [MaybeUninit<f32>]) -> bool {
+    let mut bad = 0u32;
+    for (bytes, slot) in raw.chunks_exact(4).zip(out) {
+        let bits = u32::from_le_bytes(bytes.try_into().expect("4 bytes"));
+        bad |= (bits & 0x7f80_0000 == 0x7f80_0000) as u32;
+        slot.write(f32::from_bits(bits));
+    }
+    bad != 0
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn copy_checked_avx2(raw: &[u8], out: &mut [MaybeUninit<f32>]) -> bool {
+    copy_checked_each(raw, out)
+}
+
+fn copy_checked(raw: &[u8], out: &mut [MaybeUninit<f32>]) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has the feature the function is compiled for.
+        return unsafe { copy_checked_avx2(raw, out) };
+    }
+    copy_checked_each(raw, out)
+}
+
 /// Reads parts in order; the caller has checked the total length first.
 struct Reader<'a> {
     bytes: &'a [u8],
@@ -203,25 +232,10 @@ impl<'a> Reader<'a> {
     fn f32s(&mut self, field: &str, len: usize) -> Result<Vec<f32>, String> {
         let raw = self.take(4 * len);
         let mut values: Vec<f32> = Vec::with_capacity(len);
-        if cfg!(target_endian = "little") {
-            // The layout's byte order is this machine's: one memcpy.
-            // SAFETY: raw holds exactly 4·len bytes and values has room for len f32s.
-            unsafe {
-                std::ptr::copy_nonoverlapping(raw.as_ptr(), values.as_mut_ptr().cast(), raw.len());
-                values.set_len(len);
-            }
-        } else {
-            values.extend(
-                raw.chunks_exact(4)
-                    .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes"))),
-            );
-        }
-        // A branch-free (vectorised) pass for NaN/Inf, all exponent bits set; where the bad
-        // value is is looked up only on failure.
-        let bad = values.iter().fold(0u32, |bad, v| {
-            bad | (v.to_bits() & 0x7f80_0000 == 0x7f80_0000) as u32
-        });
-        if bad != 0 {
+        let bad = copy_checked(raw, &mut values.spare_capacity_mut()[..len]);
+        // SAFETY: copy_checked wrote all len values.
+        unsafe { values.set_len(len) };
+        if bad {
             let i = values
                 .iter()
                 .position(|v| !v.is_finite())
@@ -233,7 +247,6 @@ impl<'a> Reader<'a> {
         }
         Ok(values)
     }
-
     fn stats(&mut self, field: &str, dim: usize, count: f64) -> Result<RunningMeanStd, String> {
         let mut read = |part: &str| -> Result<Vec<f64>, String> {
             (0..dim)

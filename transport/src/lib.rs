@@ -122,15 +122,13 @@ fn flags(bytes: &[u8], field: &'static str, n: usize) -> Result<Vec<bool>, Strin
             bytes.len()
         ));
     }
-    bytes
-        .iter()
-        .enumerate()
-        .map(|(i, b)| match b {
-            0 => Ok(false),
-            1 => Ok(true),
-            other => Err(format!("{field}[{i}] is {other}; flags are 0 or 1")),
-        })
-        .collect()
+    // One branch-free pass to check, one to convert (both vectorise); the bad index is
+    // looked up only on failure.
+    if bytes.iter().fold(0u8, |bad, &b| bad | (b > 1) as u8) != 0 {
+        let i = bytes.iter().position(|&b| b > 1).expect("a bad flag");
+        return Err(format!("{field}[{i}] is {}; flags are 0 or 1", bytes[i]));
+    }
+    Ok(bytes.iter().map(|&b| b == 1).collect())
 }
 
 fn decode_stats(
