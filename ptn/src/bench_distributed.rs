@@ -27,7 +27,7 @@ pub struct Args {
     #[arg(long, default_value = "Hopper-v4", value_parser = crate::parse_task)]
     env: TaskId,
     /// Segments sent in each round of the transfer measurement.
-    #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..).map(|v| v as usize))]
+    #[arg(long, default_value_t = 3000, value_parser = clap::value_parser!(u64).range(1..).map(|v| v as usize))]
     segments: usize,
     /// Rounds of the transfer measurement over each transport.
     #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u64).range(1..=100).map(|v| v as usize))]
@@ -176,18 +176,18 @@ fn grpc_round(
 
 /// Seconds to pass `count` copies of `segment` through iceoryx2 shared memory, sender and
 /// receiver on two threads: written in the fixed layout straight into shared memory, checked
-/// and copied out there.
+/// and copied out there. Like the gRPC round, the clock starts after a few warm-up segments
+/// (here they also fault in the fresh service's shared-memory pages).
 fn shm_round(
     segment: &ptn_rl::segment::Segment,
     task: TaskId,
     expect: &ptn_transport::Expect,
     count: usize,
 ) -> Result<f64> {
-    let key = format!(
-        "bench-{}-{}",
-        std::process::id(),
-        Instant::now().elapsed().as_nanos()
-    );
+    const WARM: usize = 10;
+    static ROUND: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let round = ROUND.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let key = format!("bench-{}-{round}", std::process::id());
     let learner_ports =
         ptn_transport::shm::LearnerPorts::create(&key).map_err(anyhow::Error::msg)?;
     let sender = std::thread::spawn({
@@ -195,7 +195,7 @@ fn shm_round(
         let segment = segment.clone();
         move || -> Result<()> {
             let ports = ptn_transport::shm::ActorPorts::open(&key).map_err(anyhow::Error::msg)?;
-            for _ in 0..count {
+            for _ in 0..WARM + count {
                 ports
                     .send_segment(&segment, task)
                     .map_err(anyhow::Error::msg)?;
@@ -203,9 +203,9 @@ fn shm_round(
             Ok(())
         }
     });
-    let started = Instant::now();
+    let mut started = Instant::now();
     let mut received = 0;
-    while received < count {
+    while received < WARM + count {
         let got = learner_ports
             .receive_with(|bytes| ptn_transport::layout::decode(bytes, expect).map(|_| ()))
             .map_err(anyhow::Error::msg)?;
@@ -213,10 +213,16 @@ fn shm_round(
             Some(result) => {
                 result.map_err(anyhow::Error::msg)?;
                 received += 1;
+                if received == WARM {
+                    started = Instant::now();
+                }
             }
             None if sender.is_finished() => {
                 sender.join().expect("sender thread")?;
-                bail!("the sender stopped after {received} of {count} segments arrived");
+                bail!(
+                    "the sender stopped after {received} of {} segments arrived",
+                    WARM + count
+                );
             }
             None => std::thread::yield_now(),
         }
