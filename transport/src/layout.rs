@@ -114,9 +114,7 @@ pub fn encode_into(s: &Segment, task: TaskId, out: &mut [MaybeUninit<u8>]) {
         w.u32(*k as u32);
     }
     for part in [&s.terminated, &s.truncated] {
-        for &b in part.iter() {
-            w.bytes(&[b as u8]);
-        }
+        w.flags(part);
     }
     for (t, e) in &s.episodes {
         w.u32(*t as u32);
@@ -156,6 +154,12 @@ impl Writer<'_> {
     }
     fn f64(&mut self, v: f64) {
         self.bytes(&v.to_le_bytes());
+    }
+    fn flags(&mut self, v: &[bool]) {
+        for (d, &b) in self.out[self.at..self.at + v.len()].iter_mut().zip(v) {
+            d.write(b as u8);
+        }
+        self.at += v.len();
     }
     fn f32s(&mut self, v: &[f32]) {
         let dst = &mut self.out[self.at..self.at + 4 * v.len()];
