@@ -3,6 +3,8 @@
 //! several actors, an actor killed with SIGKILL and restarted, a learner killed and resumed,
 //! every kind of bad segment refused and counted, and the shared token.
 
+mod common;
+
 use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
@@ -176,7 +178,7 @@ fn one_actor_in_sync_mode_reproduces_the_single_process_trainer_over_grpc() {
 fn reproduces_the_single_process_trainer(transport: &str) {
     let dir = tempfile::tempdir().unwrap();
     let (single, distributed) = (dir.path().join("single"), dir.path().join("distributed"));
-    let common = [
+    let settings = [
         "--env",
         "InvertedPendulum-v4",
         "--algo",
@@ -188,34 +190,24 @@ fn reproduces_the_single_process_trainer(transport: &str) {
         "--set",
         "eval_every=0",
     ];
-    let out = ptn()
-        .args(["train", "--run-dir"])
-        .arg(&single)
-        .args(common)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    common::succeed(
+        ptn()
+            .args(["train", "--run-dir"])
+            .arg(&single)
+            .args(settings),
     );
-    let out = ptn()
-        .args([
-            "train",
-            "--actors",
-            "1",
-            "--transport",
-            transport,
-            "--run-dir",
-        ])
-        .arg(&distributed)
-        .args(common)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    common::succeed(
+        ptn()
+            .args([
+                "train",
+                "--actors",
+                "1",
+                "--transport",
+                transport,
+                "--run-dir",
+            ])
+            .arg(&distributed)
+            .args(settings),
     );
 
     // Same counters, same episodes (steps, lengths), returns within float tolerance.

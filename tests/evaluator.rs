@@ -2,6 +2,8 @@
 //! trained here, every RPC called through a gRPC client, and every refusal checked for its
 //! status code and a message naming the field.
 
+mod common;
+
 use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
@@ -19,30 +21,25 @@ fn ptn() -> Command {
 }
 
 fn train(dir: &Path, algo: &str) {
-    let output = ptn()
-        .args([
-            "train",
-            "--env",
-            "InvertedPendulum-v4",
-            "--algo",
-            algo,
-            "--steps",
-            "4096",
-            "--run-dir",
-        ])
-        .arg(dir)
-        .args([
-            "--set",
-            "steps_per_iteration=1024",
-            "--set",
-            "checkpoint_every=1",
-        ])
-        .output()
-        .unwrap();
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
+    common::succeed(
+        ptn()
+            .args([
+                "train",
+                "--env",
+                "InvertedPendulum-v4",
+                "--algo",
+                algo,
+                "--steps",
+                "4096",
+                "--run-dir",
+            ])
+            .arg(dir)
+            .args([
+                "--set",
+                "steps_per_iteration=1024",
+                "--set",
+                "checkpoint_every=1",
+            ]),
     );
 }
 

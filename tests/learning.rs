@@ -15,17 +15,7 @@ fn ptn() -> Command {
 }
 
 fn train(dir: &Path, args: &[&str]) {
-    let output = ptn()
-        .args(["train", "--run-dir"])
-        .arg(dir)
-        .args(args)
-        .output()
-        .expect("ptn runs");
-    assert!(
-        output.status.success(),
-        "ptn train {args:?} failed:\n{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
+    common::succeed(ptn().args(["train", "--run-dir"]).arg(dir).args(args));
 }
 
 /// Two numeric columns of every row of a run's CSV log.
@@ -242,17 +232,12 @@ fn sigterm_writes_a_final_checkpoint_and_the_run_resumes() {
     assert_eq!(latest.trim(), format!("checkpoint-{logged:06}.safetensors"));
     assert!(logged < 32, "stopped before the end");
 
-    let output = ptn()
-        .args(["train", "--resume-if-exists", "--run-dir"])
-        .arg(dir.path())
-        .args(SMALL)
-        .args(["--steps", "16384"])
-        .output()
-        .unwrap();
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
+    common::succeed(
+        ptn()
+            .args(["train", "--resume-if-exists", "--run-dir"])
+            .arg(dir.path())
+            .args(SMALL)
+            .args(["--steps", "16384"]),
     );
     let expected: Vec<(u64, u64)> = (1..=32).map(|i| (i, i * 512)).collect();
     assert_eq!(progress(dir.path()), expected);
@@ -277,16 +262,11 @@ fn finished_run_extends_with_more_steps() {
     let dir = tempfile::tempdir().unwrap();
     train(dir.path(), &[&SMALL[..], &["--steps", "2048"]].concat());
     assert_eq!(progress(dir.path()).len(), 4);
-    let output = ptn()
-        .args(["train", "--resume"])
-        .arg(dir.path())
-        .args(["--set", "total_steps=4096"])
-        .output()
-        .unwrap();
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
+    common::succeed(
+        ptn()
+            .args(["train", "--resume"])
+            .arg(dir.path())
+            .args(["--set", "total_steps=4096"]),
     );
     let expected: Vec<(u64, u64)> = (1..=8).map(|i| (i, i * 512)).collect();
     assert_eq!(progress(dir.path()), expected);
@@ -298,15 +278,10 @@ fn finished_run_extends_with_more_steps() {
     let checkpoint = dir.path().join("checkpoints").join(latest.trim());
     let script = "import sys; from safetensors.numpy import load_file; d = load_file(sys.argv[1]); \
                   print(d['model.encoder.0.weight'].shape, d['obs_norm.mean'].dtype, len(d))";
-    let output = Command::new(common::python())
-        .args(["-c", script])
-        .arg(&checkpoint)
-        .output()
-        .unwrap();
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
+    let output = common::succeed(
+        Command::new(common::python())
+            .args(["-c", script])
+            .arg(&checkpoint),
     );
     let printed = String::from_utf8_lossy(&output.stdout);
     assert!(printed.starts_with("(128, 11) float64"), "{printed}");

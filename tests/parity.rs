@@ -32,17 +32,6 @@ fn read_trace(path: &Path) -> Trace {
     Trace { header, rows }
 }
 
-fn run(command: &mut Command, what: &str) {
-    let output = command
-        .output()
-        .unwrap_or_else(|err| panic!("{what}: {err}"));
-    assert!(
-        output.status.success(),
-        "{what} failed:\n{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-}
-
 fn check_parity(task: TaskId) {
     let python = common::python();
     let dir = tempfile::tempdir().unwrap();
@@ -73,7 +62,7 @@ fn check_parity(task: TaskId) {
 
     let ours = dir.path().join("rust.csv");
     let theirs = dir.path().join("gymnasium.csv");
-    run(
+    common::succeed(
         Command::new(env!("CARGO_BIN_EXE_ptn"))
             .args(["trace", "--env", task.name(), "--init"])
             .args([
@@ -83,9 +72,8 @@ fn check_parity(task: TaskId) {
                 Path::new("--out"),
                 &ours,
             ]),
-        "ptn trace",
     );
-    run(
+    common::succeed(
         Command::new(python)
             .arg(common::repo_root().join("tests/python/gym_trace.py"))
             .args(["--env", task.name(), "--init"])
@@ -96,7 +84,6 @@ fn check_parity(task: TaskId) {
                 Path::new("--out"),
                 &theirs,
             ]),
-        "gym_trace.py",
     );
 
     let (ours, theirs) = (read_trace(&ours), read_trace(&theirs));

@@ -92,17 +92,17 @@ fn through_tanh(dy: &mut Tensor, y: &Tensor) {
     }
 }
 
-/// Rows scaled to unit length, the norm clamped at 1e-6 (the abstract state's projection);
-/// returns the norms.
+/// Scales a row to unit length, the norm clamped at 1e-6 (the abstract state's projection);
+/// returns the norm.
+pub(crate) fn unit_row(row: &mut [f32]) -> f32 {
+    let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-6);
+    row.iter_mut().for_each(|v| *v /= norm);
+    norm
+}
+
+/// [`unit_row`] of every row; returns the norms.
 fn unit_rows(x: &mut Tensor, cols: usize) -> Vec<f32> {
-    values_mut(x)
-        .chunks_exact_mut(cols)
-        .map(|row| {
-            let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-6);
-            row.iter_mut().for_each(|v| *v /= norm);
-            norm
-        })
-        .collect()
+    values_mut(x).chunks_exact_mut(cols).map(unit_row).collect()
 }
 
 /// The gradient through `s = u / max(‖u‖, 1e-6)` given `ds` and `s`: `(ds − s·⟨s, ds⟩)/‖u‖`,
@@ -357,6 +357,39 @@ impl<'a> Gaussian<'a> {
             d_log_std[j] += g * (z * z - 1.0);
         }
     }
+
+    /// One row's clipped surrogate `−min(ρ·A, clip(ρ, 1±ε)·A)`, ρ = π(a)/π_old(a), with
+    /// `scale` times its gradient added to `d_mean` and `d_log_std`.
+    #[allow(clippy::too_many_arguments)]
+    fn surrogate_row(
+        &self,
+        action: &[f32],
+        mean: &[f32],
+        old_log_prob: f32,
+        advantage: f32,
+        epsilon: f32,
+        scale: f32,
+        d_mean: &mut [f32],
+        d_log_std: &mut [f32],
+    ) -> PolicyRow {
+        let log_ratio = self.log_prob(action, mean) - old_log_prob;
+        let ratio = log_ratio.exp();
+        let (loss, d_ratio) = surrogate(ratio, advantage, epsilon);
+        self.backward(scale * d_ratio * ratio, action, mean, d_mean, d_log_std);
+        PolicyRow {
+            loss,
+            approx_kl: ratio - 1.0 - log_ratio,
+            clipped: ((ratio - 1.0).abs() > epsilon) as u8 as f32,
+        }
+    }
+}
+
+/// A row's surrogate loss and its depth-0 diagnostics: `(ρ − 1) − ln ρ` and whether ρ left
+/// the clip range.
+struct PolicyRow {
+    loss: f32,
+    approx_kl: f32,
+    clipped: f32,
 }
 
 /// The rows of a minibatch, gathered from the iteration's batch.
@@ -429,7 +462,6 @@ pub struct Objective {
     log_std: Tensor,
     log_std_grad: Tensor,
     cfg: LossConfig,
-    act_dim: usize,
 }
 
 /// One transition's forward pass, kept for its backward pass.
@@ -486,12 +518,7 @@ impl TreeLayers {
 impl Objective {
     /// The layers of `vs`'s network (as [`crate::model::Model`] names them), their gradients
     /// landing in `adam`'s buffer.
-    pub fn new(
-        vs: &nn::VarStore,
-        adam: &Adam,
-        cfg: LossConfig,
-        act_dim: usize,
-    ) -> Result<Objective> {
+    pub fn new(vs: &nn::VarStore, adam: &Adam, cfg: LossConfig) -> Result<Objective> {
         let names = |prefix: &str, parts: &[&str]| -> Vec<String> {
             parts.iter().map(|p| format!("{prefix}.{p}")).collect()
         };
@@ -525,7 +552,6 @@ impl Objective {
             log_std,
             log_std_grad: adam.gradient("log_std")?,
             cfg,
-            act_dim,
         })
     }
 
@@ -538,7 +564,6 @@ impl Objective {
                 &self.log_std,
                 &mut self.log_std_grad,
                 &self.cfg,
-                self.act_dim,
                 batch,
                 rows,
             ),
@@ -547,7 +572,6 @@ impl Objective {
                 &self.log_std,
                 &mut self.log_std_grad,
                 &self.cfg,
-                self.act_dim,
                 batch,
                 rows,
             ),
@@ -562,10 +586,10 @@ fn tree_step(
     log_std: &Tensor,
     log_std_grad: &mut Tensor,
     cfg: &LossConfig,
-    act_dim: usize,
     batch: &Batch,
     rows: &[i64],
 ) -> LossStats {
+    let act_dim = batch.act_dim as usize;
     let d = cfg.depth;
     let m = rows.len();
     let eps = cfg.clip_epsilon as f32;
@@ -643,19 +667,18 @@ fn tree_step(
             stats.value[i] += (share * v_loss) as f64;
             let mut row = cfg.value_coef as f32 * v_loss;
             if has_heads {
-                let action = &head_actions[k * act_dim..(k + 1) * act_dim];
-                let mean = &means[k * act_dim..(k + 1) * act_dim];
-                let log_ratio = gaussian.log_prob(action, mean) - t(columns::OLD_LOG_PROB);
-                let ratio = log_ratio.exp();
-                let (p_loss, dp) = surrogate(ratio, t(columns::ADVANTAGE), eps);
-                let p_loss = 0.5 * p_loss - cfg.entropy_coef as f32 * gaussian.entropy;
-                gaussian.backward(
-                    weight * 0.5 * dp * ratio,
-                    action,
-                    mean,
-                    &mut d_mean[k * act_dim..(k + 1) * act_dim],
+                let rows = k * act_dim..(k + 1) * act_dim;
+                let surrogate = gaussian.surrogate_row(
+                    &head_actions[rows.clone()],
+                    &means[rows.clone()],
+                    t(columns::OLD_LOG_PROB),
+                    t(columns::ADVANTAGE),
+                    eps,
+                    weight * 0.5,
+                    &mut d_mean[rows],
                     &mut d_log_std,
                 );
+                let p_loss = 0.5 * surrogate.loss - cfg.entropy_coef as f32 * gaussian.entropy;
                 for g in &mut d_log_std {
                     *g -= weight * cfg.entropy_coef as f32;
                 }
@@ -670,8 +693,8 @@ fn tree_step(
                 stats.reward[i] += (share * r_loss) as f64;
                 row += p_loss + cfg.reward_coef as f32 * r_loss;
                 if i == 0 {
-                    kl += (share * (ratio - 1.0 - log_ratio)) as f64;
-                    clipped += (share * ((ratio - 1.0).abs() > eps) as u8 as f32) as f64;
+                    kl += (share * surrogate.approx_kl) as f64;
+                    clipped += (share * surrogate.clipped) as f64;
                 }
             }
             total += (weight * row) as f64;
@@ -718,10 +741,10 @@ fn ppo_step(
     log_std: &Tensor,
     log_std_grad: &mut Tensor,
     cfg: &LossConfig,
-    act_dim: usize,
     batch: &Batch,
     rows: &[i64],
 ) -> LossStats {
+    let act_dim = batch.act_dim as usize;
     let m = rows.len();
     let eps = cfg.clip_epsilon as f32;
     let input = Rows::gather(batch, rows, 1);
@@ -737,25 +760,24 @@ fn ppo_step(
     let share = 1.0 / m as f32;
     for k in 0..m {
         let t = |c| input.target(0, k, c);
-        let action = &input.actions[0][k * act_dim..(k + 1) * act_dim];
-        let mean = &means[k * act_dim..(k + 1) * act_dim];
-        let log_ratio = gaussian.log_prob(action, mean) - t(columns::OLD_LOG_PROB);
-        let ratio = log_ratio.exp();
-        let (p_loss, dp) = surrogate(ratio, t(columns::ADVANTAGE), eps);
-        gaussian.backward(
-            share * dp * ratio,
-            action,
-            mean,
-            &mut d_mean[k * act_dim..(k + 1) * act_dim],
+        let rows = k * act_dim..(k + 1) * act_dim;
+        let surrogate = gaussian.surrogate_row(
+            &input.actions[0][rows.clone()],
+            &means[rows.clone()],
+            t(columns::OLD_LOG_PROB),
+            t(columns::ADVANTAGE),
+            eps,
+            share,
+            &mut d_mean[rows],
             &mut d_log_std,
         );
         let (v_loss, dv) =
             clipped_square(value_out[k], t(columns::OLD_VALUE), t(columns::RETURN), eps);
         d_value[k] = share * cfg.value_coef as f32 * dv;
-        policy += (share * p_loss) as f64;
+        policy += (share * surrogate.loss) as f64;
         value += (share * v_loss) as f64;
-        kl += (share * (ratio - 1.0 - log_ratio)) as f64;
-        clipped += (share * ((ratio - 1.0).abs() > eps) as u8 as f32) as f64;
+        kl += (share * surrogate.approx_kl) as f64;
+        clipped += (share * surrogate.clipped) as f64;
     }
     for (g, d) in values_mut(log_std_grad).iter_mut().zip(&d_log_std) {
         *g += d;
@@ -882,7 +904,7 @@ mod tests {
         ] {
             let (vs, model, batch, cfg) = fixture(algo, depth, entropy_coef);
             let mut adam = Adam::new(&vs, 1e-5);
-            let mut objective = Objective::new(&vs, &adam, cfg, 2).unwrap();
+            let mut objective = Objective::new(&vs, &adam, cfg).unwrap();
             let rows: Vec<i64> = (0..40).map(|k| (k * 7 + 3) % 48).collect();
             let rows_t = Tensor::from_slice(&rows);
             let reference = match &model {

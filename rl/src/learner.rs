@@ -66,7 +66,7 @@ impl Learner {
             cfg.latent_dim,
         );
         let adam = Adam::new(&vs, cfg.adam_epsilon);
-        let objective = Objective::new(&vs, &adam, LossConfig::of(cfg), act_dim)
+        let objective = Objective::new(&vs, &adam, LossConfig::of(cfg))
             .expect("the network has the layers its objective reads");
         Learner {
             adam,

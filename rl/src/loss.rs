@@ -166,8 +166,8 @@ pub fn clipped_huber(prediction: &Tensor, old: &Tensor, target: &Tensor, epsilon
     a.maximum(&b)
 }
 
-/// A minibatch's loss, and its logged statistics on demand (computing them costs as much as
-/// a good part of the loss itself at these network sizes, so the trainer asks only for some).
+/// A minibatch's loss, and its logged statistics on demand (kept apart so that a backward
+/// pass can consume the total first).
 pub struct Loss {
     pub total: Tensor,
     stats: Box<dyn FnOnce() -> LossStats>,

@@ -104,11 +104,10 @@ impl PolicyMean {
                     std::mem::swap(&mut self.current, &mut self.next);
                     width = outputs;
                 }
-                Stage::Tanh => self.current.iter_mut().for_each(|v| *v = v.tanh()),
+                Stage::Tanh => crate::backprop::tanh_in_place(&mut self.current),
                 Stage::UnitLength => {
                     for row in self.current.chunks_exact_mut(width) {
-                        let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-6);
-                        row.iter_mut().for_each(|v| *v /= norm);
+                        crate::backprop::unit_row(row);
                     }
                 }
             }

@@ -1,7 +1,8 @@
-//! Helpers shared by the tests in this folder.
+//! Helpers shared by the tests in this folder (each test binary uses some of them).
+#![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::process::{Command, Output};
 use std::sync::OnceLock;
 
 pub fn repo_root() -> PathBuf {
@@ -34,4 +35,19 @@ pub fn python() -> &'static Path {
         );
         PathBuf::from(String::from_utf8(output.stdout).unwrap().trim())
     })
+}
+
+/// Runs `command` to its end and returns its output; fails the test, with the command and its
+/// stderr, unless it succeeded.
+pub fn succeed(command: &mut Command) -> Output {
+    let output = command
+        .output()
+        .unwrap_or_else(|err| panic!("could not run {command:?}: {err}"));
+    assert!(
+        output.status.success(),
+        "{command:?} failed ({}):\n{}",
+        output.status,
+        String::from_utf8_lossy(&output.stderr)
+    );
+    output
 }
