@@ -613,3 +613,42 @@ async fn the_evaluator_follows_the_learners_published_weights() {
     let reply = client.act(request).await.unwrap().into_inner();
     assert!(reply.weights_version >= 3, "acts with the followed weights");
 }
+
+/// The transfer benchmark runs all three hand-offs to their end and prints a figure for each
+/// and the ratios between them (a short run: its numbers mean nothing here).
+#[test]
+fn the_transfer_benchmark_measures_every_transport() {
+    let output = common::succeed(ptn().args([
+        "bench",
+        "distributed",
+        "--transfer-only",
+        "--env",
+        "InvertedPendulum-v4",
+        "--segments",
+        "40",
+        "--rounds",
+        "3",
+    ]));
+    let text = String::from_utf8(output.stdout).unwrap();
+    for transport in ["gRPC on loopback", "iceoryx2", "plain memory"] {
+        let line = text
+            .lines()
+            .find(|l| l.contains(&format!("median, {transport}")))
+            .unwrap_or_else(|| panic!("no median for {transport} in:\n{text}"));
+        let rate: f64 = line
+            .split_whitespace()
+            .rev()
+            .nth(3)
+            .unwrap()
+            .parse()
+            .unwrap();
+        assert!(rate > 0.0, "{line}");
+        assert_eq!(
+            text.matches(&format!(", {transport}")).count(),
+            4,
+            "three rounds and a median of {transport} in:\n{text}"
+        );
+    }
+    assert!(text.contains("shared memory / gRPC (medians):"), "{text}");
+    assert!(text.contains("against the plain memory hand-off"), "{text}");
+}

@@ -1,7 +1,8 @@
 //! The distributed trainer's costs: segment transfer over gRPC (segments/s, MB/s into the real
-//! learner service, checked and queued) and over iceoryx2 shared memory, and end-to-end SPS of whole training runs with 1 and
-//! 2 local actor processes in both modes beside the single-process trainer, with the peak
-//! resident memory of every process.
+//! learner service, checked and queued) and over iceoryx2 shared memory, beside a plain
+//! hand-off of the same bytes between two threads (what this machine's cores allow), and end-to-end
+//! SPS of whole training runs with 1 and 2 local actor processes in both modes beside the
+//! single-process trainer, with the peak resident memory of every process.
 
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -30,7 +31,7 @@ pub struct Args {
     #[arg(long, default_value_t = 3000, value_parser = clap::value_parser!(u64).range(1..).map(|v| v as usize))]
     segments: usize,
     /// Rounds of the transfer measurement over each transport.
-    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u64).range(1..=100).map(|v| v as usize))]
+    #[arg(long, default_value_t = 9, value_parser = clap::value_parser!(u64).range(1..=100).map(|v| v as usize))]
     rounds: usize,
     /// Environment steps of each end-to-end run.
     #[arg(long, default_value_t = 61_440)]
@@ -62,8 +63,8 @@ fn transfer(args: &Args) -> Result<()> {
     let mut collector = Collector::new(&cfg, 0, 0)?;
     collector.set_weights(0, &learner.weights())?;
     let segment = collector.collect(cfg.horizon())?;
-    let message = ptn_transport::encode_segment(&segment, "bench", args.env);
-    let grpc_bytes = prost::Message::encoded_len(&message);
+    let grpc_bytes =
+        prost::Message::encoded_len(&ptn_transport::encode_segment(&segment, "bench", args.env));
     let shm_bytes = ptn_transport::layout::encoded_len(&segment);
     let expect = ptn_transport::Expect {
         task: args.env,
@@ -81,10 +82,12 @@ fn transfer(args: &Args) -> Result<()> {
         grpc_bytes as f64 / 1e3,
         shm_bytes as f64 / 1e3
     );
-    let (mut grpc, mut shm) = (Vec::new(), Vec::new());
+    let encoded = ptn_transport::layout::encode(&segment, args.env);
+    let (mut grpc, mut shm, mut plain) = (Vec::new(), Vec::new(), Vec::new());
     for round in 1..=args.rounds {
-        let g = grpc_round(&cfg, act_dim, &message, args.segments)?;
+        let g = grpc_round(&cfg, &segment, args.segments)?;
         let s = shm_round(&segment, args.env, &expect, args.segments)?;
+        let p = plain_memory_round(&encoded, args.segments)?;
         report(
             &format!("round {round}, gRPC on loopback"),
             args.segments,
@@ -97,15 +100,28 @@ fn transfer(args: &Args) -> Result<()> {
             shm_bytes,
             s,
         );
+        report(
+            &format!("round {round}, plain memory"),
+            args.segments,
+            shm_bytes,
+            p,
+        );
         grpc.push(g);
         shm.push(s);
+        plain.push(p);
     }
-    let (g, s) = (median(grpc), median(shm));
+    let (g, s, p) = (median(grpc), median(shm), median(plain));
     report("median, gRPC on loopback", args.segments, grpc_bytes, g);
     report("median, iceoryx2", args.segments, shm_bytes, s);
+    report("median, plain memory", args.segments, shm_bytes, p);
     println!(
         "  shared memory / gRPC (medians): {:.1}× the segments per second",
         g / s
+    );
+    println!(
+        "  against the plain memory hand-off (medians): iceoryx2 {:.0}%, gRPC {:.0}%",
+        100.0 * p / s,
+        100.0 * p / g
     );
     Ok(())
 }
@@ -115,14 +131,13 @@ fn median(mut xs: Vec<f64>) -> f64 {
     xs[xs.len() / 2]
 }
 
-/// Seconds to upload `count` copies of `message` in one client stream into the real learner
-/// service (decoded, checked, queued; a thread drains the queue as the trainer would).
-fn grpc_round(
-    cfg: &Config,
-    act_dim: usize,
-    message: &ptn_proto::Segment,
-    count: usize,
-) -> Result<f64> {
+/// Seconds to upload `count` copies of `segment` in one client stream into the real learner
+/// service: each converted to its message as an actor does (the shared-memory round writes
+/// its layout likewise), then decoded, checked and queued (a thread drains the queue as the
+/// trainer would).
+fn grpc_round(cfg: &Config, segment: &ptn_rl::segment::Segment, count: usize) -> Result<f64> {
+    let task = cfg.env;
+    let act_dim = task.act_dim();
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
         .enable_all()
@@ -153,14 +168,16 @@ fn grpc_round(
             .connect()
             .await?;
         let mut client = LearnerClient::new(channel).max_encoding_message_size(64 << 20);
-        let warm = vec![message.clone(); 10];
-        client.upload_segments(tokio_stream::iter(warm)).await?;
-        let all = vec![message.clone(); count];
+        let segment = std::sync::Arc::new(segment.clone());
+        let messages = |count| {
+            let segment = segment.clone();
+            tokio_stream::iter(
+                (0..count).map(move |_| ptn_transport::encode_segment(&segment, "bench", task)),
+            )
+        };
+        client.upload_segments(messages(10)).await?;
         let started = Instant::now();
-        let summary = client
-            .upload_segments(tokio_stream::iter(all))
-            .await?
-            .into_inner();
+        let summary = client.upload_segments(messages(count)).await?.into_inner();
         let seconds = started.elapsed().as_secs_f64();
         if summary.accepted as usize != count {
             bail!(
@@ -229,6 +246,62 @@ fn shm_round(
     }
     let seconds = started.elapsed().as_secs_f64();
     sender.join().expect("sender thread")?;
+    Ok(seconds)
+}
+
+/// Seconds to hand `count` copies of `bytes` from one thread to another through a ring of
+/// buffers as deep as the segment service's queue, the writer copying them in and the reader
+/// checking every 4-byte word once (the learner's finite-value test), polling and warmed up
+/// like the shared-memory round. No transport and no layout: what moving these bytes between two cores
+/// costs on this machine, for the transports to be read against.
+fn plain_memory_round(bytes: &[u8], count: usize) -> Result<f64> {
+    use std::sync::mpsc::{TryRecvError, sync_channel};
+    const DEPTH: usize = 8;
+    const WARM: usize = 10;
+    let (full_tx, full_rx) = sync_channel::<Vec<u8>>(DEPTH);
+    let (free_tx, free_rx) = sync_channel::<Vec<u8>>(DEPTH);
+    for _ in 0..DEPTH {
+        free_tx.send(vec![0u8; bytes.len()])?;
+    }
+    let source = bytes.to_vec();
+    let writer = std::thread::spawn(move || {
+        for _ in 0..WARM + count {
+            let mut buffer = loop {
+                match free_rx.try_recv() {
+                    Ok(buffer) => break buffer,
+                    Err(TryRecvError::Empty) => std::thread::yield_now(),
+                    Err(TryRecvError::Disconnected) => return,
+                }
+            };
+            buffer.copy_from_slice(&source);
+            if full_tx.send(buffer).is_err() {
+                return;
+            }
+        }
+    });
+    let mut started = Instant::now();
+    let mut bad = 0u32;
+    for received in 1..=WARM + count {
+        let buffer = loop {
+            match full_rx.try_recv() {
+                Ok(buffer) => break buffer,
+                Err(TryRecvError::Empty) => std::thread::yield_now(),
+                Err(TryRecvError::Disconnected) => bail!("the plain-memory writer stopped"),
+            }
+        };
+        for word in buffer.chunks_exact(4) {
+            let bits = u32::from_le_bytes(word.try_into().expect("4 bytes"));
+            bad |= (bits & 0x7f80_0000 == 0x7f80_0000) as u32;
+        }
+        // The writer may be done and gone; the last buffers are simply dropped then.
+        let _ = free_tx.send(buffer);
+        if received == WARM {
+            started = Instant::now();
+        }
+    }
+    let seconds = started.elapsed().as_secs_f64();
+    std::hint::black_box(bad);
+    writer.join().expect("plain-memory writer");
     Ok(seconds)
 }
 
