@@ -126,6 +126,10 @@ fn transfer(args: &Args) -> Result<()> {
     Ok(())
 }
 
+/// Segments sent before each round's clock starts (a connection's first messages, a fresh
+/// service's first pages).
+const WARM: usize = 10;
+
 fn median(mut xs: Vec<f64>) -> f64 {
     xs.sort_by(f64::total_cmp);
     xs[xs.len() / 2]
@@ -175,7 +179,7 @@ fn grpc_round(cfg: &Config, segment: &ptn_rl::segment::Segment, count: usize) ->
                 (0..count).map(move |_| ptn_transport::encode_segment(&segment, "bench", task)),
             )
         };
-        client.upload_segments(messages(10)).await?;
+        client.upload_segments(messages(WARM)).await?;
         let started = Instant::now();
         let summary = client.upload_segments(messages(count)).await?.into_inner();
         let seconds = started.elapsed().as_secs_f64();
@@ -201,7 +205,6 @@ fn shm_round(
     expect: &ptn_transport::Expect,
     count: usize,
 ) -> Result<f64> {
-    const WARM: usize = 10;
     static ROUND: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
     let round = ROUND.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     let key = format!("bench-{}-{round}", std::process::id());
@@ -257,7 +260,6 @@ fn shm_round(
 fn plain_memory_round(bytes: &[u8], count: usize) -> Result<f64> {
     use std::sync::mpsc::{TryRecvError, sync_channel};
     const DEPTH: usize = 8;
-    const WARM: usize = 10;
     let (full_tx, full_rx) = sync_channel::<Vec<u8>>(DEPTH);
     let (free_tx, free_rx) = sync_channel::<Vec<u8>>(DEPTH);
     for _ in 0..DEPTH {
