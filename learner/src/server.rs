@@ -30,29 +30,40 @@ pub struct Options {
     pub metrics_listen: Option<SocketAddr>,
 }
 
+/// Empty polls of the shared-memory data plane answered with a yield before its receiver
+/// rests a millisecond at a time: segments streaming in back to back are taken at once, and
+/// an idle learner costs next to nothing.
+const EAGER_POLLS: u32 = 200;
+
 /// Receives segments from the shared-memory data plane on its own thread, checks them like
-/// gRPC uploads and queues them; polls with a short sleep when nothing waits.
+/// gRPC uploads and queues them, until `shared` closes.
 fn spawn_shm_receiver(
     ports: Arc<ptn_transport::shm::LearnerPorts>,
     shared: Arc<Shared>,
     mut expect: ptn_transport::Expect,
 ) {
     std::thread::spawn(move || {
-        loop {
+        let mut idle = 0;
+        while !shared.is_closed() {
             expect.newest_version = shared.version();
-            // Decoded straight from shared memory; the sample is released right after.
-            let received =
-                ports.receive_with(|bytes| ptn_transport::layout::decode(bytes, &expect));
-            match received {
-                Ok(Some(decoded)) => match decoded {
-                    Ok(segment) => {
-                        shared.offer_blocking(segment);
+            // Checked where it lies; the segment keeps reading the sample until it drops.
+            match ports.receive_segment(&expect) {
+                Ok(Some(decoded)) => {
+                    idle = 0;
+                    match decoded {
+                        Ok(segment) => {
+                            shared.offer_blocking(segment);
+                        }
+                        Err(reason) => {
+                            shared.reject();
+                            tracing::warn!("shared-memory segment rejected: {reason}");
+                        }
                     }
-                    Err(reason) => {
-                        shared.reject();
-                        tracing::warn!("shared-memory segment rejected: {reason}");
-                    }
-                },
+                }
+                Ok(None) if idle < EAGER_POLLS => {
+                    idle += 1;
+                    std::thread::yield_now();
+                }
                 Ok(None) => {
                     // Idle: let actors that joined since get the current weights, then rest briefly.
                     if let Err(err) = ports.update_connections() {
@@ -150,6 +161,7 @@ pub fn train_distributed(
         shared.counters.set_sps(r.sps);
         report(r)
     });
+    shared.close();
     // Actors hold their weights and upload streams open for good, so the server is not
     // drained gracefully: it stops with the runtime, and actors see the connection go.
     if server.is_finished() {

@@ -132,6 +132,9 @@ impl Learner for LearnerService {
                         tokio::time::sleep(std::time::Duration::from_millis(2)).await;
                         continue;
                     }
+                    Offer::Closed => {
+                        return Err(Status::unavailable("the learner has stopped training"));
+                    }
                 }
                 break;
             }

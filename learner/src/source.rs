@@ -2,7 +2,7 @@
 //! from any number of actors, and that the trainer drains one iteration at a time.
 
 use std::collections::VecDeque;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 
 use anyhow::Result;
@@ -59,6 +59,8 @@ pub struct Shared {
     pub counters: Counters,
     /// Samples held at most; beyond that uploads wait (back-pressure on the actors' streams).
     max_pending: std::sync::atomic::AtomicUsize,
+    /// Set when the trainer is done: offers are refused and waits end.
+    closed: AtomicBool,
 }
 
 /// Whether the queue took a segment.
@@ -68,6 +70,8 @@ pub enum Offer {
     Stale,
     /// The queue is full: the segment comes back, for the sender to offer again later.
     Full(Box<Segment>),
+    /// The trainer is done; nothing more is taken.
+    Closed,
 }
 
 impl Shared {
@@ -79,7 +83,22 @@ impl Shared {
             weights: watch::channel(None).0,
             counters: Counters::default(),
             max_pending: max_pending.into(),
+            closed: AtomicBool::new(false),
         })
+    }
+
+    /// Ends the queue: what it holds is dropped (handing shared-memory samples back), later
+    /// offers are refused, and every wait for segments returns.
+    pub fn close(&self) {
+        let mut q = self.queue.lock().expect("queue lock");
+        self.closed.store(true, Ordering::Release);
+        q.segments.clear();
+        q.samples = 0;
+        self.arrived.notify_all();
+    }
+
+    pub fn is_closed(&self) -> bool {
+        self.closed.load(Ordering::Acquire)
     }
 
     fn acceptable(&self, segment_version: u64, version: u64) -> bool {
@@ -111,6 +130,9 @@ impl Shared {
 
     pub fn offer(&self, segment: Segment) -> Offer {
         let mut q = self.queue.lock().expect("queue lock");
+        if self.is_closed() {
+            return Offer::Closed;
+        }
         if !self.acceptable(segment.weights_version, q.version) {
             self.counters.dropped_stale.fetch_add(1, Ordering::Relaxed);
             return Offer::Stale;
@@ -180,6 +202,9 @@ impl SegmentSource for RemoteSource {
             if ptn_rl::stop::requested() {
                 return Err(ptn_rl::stop::Stopped.into());
             }
+            if shared.is_closed() {
+                anyhow::bail!("the segment queue is closed");
+            }
             q = shared
                 .arrived
                 .wait_timeout(q, std::time::Duration::from_millis(200))
@@ -202,5 +227,58 @@ impl SegmentSource for RemoteSource {
             .weights
             .send_replace(Some(Arc::new((version, bytes.into()))));
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use ptn_rl::normalize::RunningMeanStd;
+
+    use super::*;
+
+    fn segment(version: u64) -> Segment {
+        let n = 4;
+        Segment {
+            weights_version: version,
+            num_envs: 1,
+            steps: n,
+            obs_dim: 1,
+            act_dim: 1,
+            obs: vec![0.0; n].into(),
+            actions: vec![0.0; n].into(),
+            log_probs: vec![0.0; n].into(),
+            rewards: vec![0.0; n].into(),
+            terminated: vec![false; n],
+            truncated: vec![false; n],
+            truncated_obs: vec![],
+            last_obs: vec![0.0].into(),
+            obs_stats: RunningMeanStd::new(1),
+            return_stats: RunningMeanStd::new(1),
+            episodes: vec![],
+        }
+    }
+
+    #[test]
+    fn closing_drops_the_queue_refuses_offers_and_ends_waits() {
+        let shared = Shared::new(Mode::Sync, usize::MAX);
+        let mut source = RemoteSource {
+            shared: shared.clone(),
+            shm: None,
+        };
+        assert!(matches!(shared.offer(segment(0)), Offer::Accepted));
+        assert_eq!(source.next_batch(0, 4).unwrap().len(), 1);
+        assert!(matches!(shared.offer(segment(0)), Offer::Accepted));
+        let waiting = std::thread::spawn(move || source.next_batch(0, 1000));
+        std::thread::sleep(std::time::Duration::from_millis(50));
+        shared.close();
+        let err = waiting.join().unwrap().unwrap_err();
+        assert!(err.to_string().contains("closed"), "{err}");
+        assert_eq!(
+            shared.queue.lock().unwrap().segments.len(),
+            0,
+            "queue dropped"
+        );
+        assert!(matches!(shared.offer(segment(0)), Offer::Closed));
+        assert!(matches!(shared.offer_blocking(segment(0)), Offer::Closed));
     }
 }

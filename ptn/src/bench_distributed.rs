@@ -1,5 +1,5 @@
 //! The distributed trainer's costs: segment transfer over gRPC (segments/s, MB/s into the real
-//! learner service, checked and queued) and over iceoryx2 shared memory, beside a plain
+//! learner service, decoded and checked) and over iceoryx2 shared memory, beside a plain
 //! hand-off of the same bytes between two threads (what this machine's cores allow), and end-to-end
 //! SPS of whole training runs with 1 and 2 local actor processes in both modes beside the
 //! single-process trainer, with the peak resident memory of every process.
@@ -75,7 +75,7 @@ fn transfer(args: &Args) -> Result<()> {
         newest_version: 0,
     };
     println!(
-        "segment transfer, {} rounds of {} segments of {} steps ({:.1} kB over gRPC, {:.1} kB in shared memory), decoded and checked on arrival:",
+        "segment transfer, {} rounds of {} segments of {} steps ({:.1} kB over gRPC, {:.1} kB in shared memory), each checked in the learner:",
         args.rounds,
         args.segments,
         segment.samples(),
@@ -85,7 +85,7 @@ fn transfer(args: &Args) -> Result<()> {
     let encoded = ptn_transport::layout::encode(&segment, args.env);
     let (mut grpc, mut shm, mut plain) = (Vec::new(), Vec::new(), Vec::new());
     for round in 1..=args.rounds {
-        let g = grpc_round(&cfg, &segment, args.segments)?;
+        let g = grpc_round(&cfg, &segment, &learner.weights(), args.segments)?;
         let s = shm_round(&segment, args.env, &expect, args.segments)?;
         let p = plain_memory_round(&encoded, args.segments)?;
         report(
@@ -137,27 +137,28 @@ fn median(mut xs: Vec<f64>) -> f64 {
 
 /// Seconds to upload `count` copies of `segment` in one client stream into the real learner
 /// service: each converted to its message as an actor does (the shared-memory round writes
-/// its layout likewise), then decoded, checked and queued (a thread drains the queue as the
-/// trainer would).
-fn grpc_round(cfg: &Config, segment: &ptn_rl::segment::Segment, count: usize) -> Result<f64> {
+/// its layout likewise), then decoded and checked. The learner has published a newer
+/// version, so synchronous mode drops each checked segment as stale instead of queueing it:
+/// like the shared-memory round, no trainer thread takes part.
+fn grpc_round(
+    cfg: &Config,
+    segment: &ptn_rl::segment::Segment,
+    weights: &ptn_rl::checkpoint::Contents,
+    count: usize,
+) -> Result<f64> {
     let task = cfg.env;
     let act_dim = task.act_dim();
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
         .enable_all()
         .build()?;
+    let shared = Shared::new(Mode::Sync, usize::MAX);
+    RemoteSource {
+        shared: shared.clone(),
+        shm: None,
+    }
+    .publish(segment.weights_version + 1, weights)?;
     let seconds = runtime.block_on(async {
-        let shared = Shared::new(
-            Mode::Async {
-                max_staleness: u64::MAX,
-            },
-            usize::MAX,
-        );
-        let mut source = RemoteSource {
-            shared: shared.clone(),
-            shm: None,
-        };
-        std::thread::spawn(move || while source.next_batch(0, 2048).is_ok() {});
         let service = LearnerService::new(cfg.clone(), shared.clone(), act_dim, 0);
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
         let addr = listener.local_addr()?;
@@ -183,10 +184,10 @@ fn grpc_round(cfg: &Config, segment: &ptn_rl::segment::Segment, count: usize) ->
         let started = Instant::now();
         let summary = client.upload_segments(messages(count)).await?.into_inner();
         let seconds = started.elapsed().as_secs_f64();
-        if summary.accepted as usize != count {
+        if summary.dropped_stale as usize != count {
             bail!(
-                "only {} of {count} segments were accepted",
-                summary.accepted
+                "only {} of {count} segments were checked and dropped",
+                summary.dropped_stale
             );
         }
         Ok::<_, anyhow::Error>(seconds)
@@ -196,9 +197,10 @@ fn grpc_round(cfg: &Config, segment: &ptn_rl::segment::Segment, count: usize) ->
 }
 
 /// Seconds to pass `count` copies of `segment` through iceoryx2 shared memory, sender and
-/// receiver on two threads: written in the fixed layout straight into shared memory, checked
-/// and copied out there. Like the gRPC round, the clock starts after a few warm-up segments
-/// (here they also fault in the fresh service's shared-memory pages).
+/// receiver on two threads: written in the fixed layout straight into shared memory, and
+/// received as the learner's receiver does (checked there and viewed in place), then
+/// dropped, which hands the sample back. Like the gRPC round, the clock starts after a few
+/// warm-up segments (here they also fault in the fresh service's shared-memory pages).
 fn shm_round(
     segment: &ptn_rl::segment::Segment,
     task: TaskId,
@@ -227,11 +229,11 @@ fn shm_round(
     let mut received = 0;
     while received < WARM + count {
         let got = learner_ports
-            .receive_with(|bytes| ptn_transport::layout::decode(bytes, expect).map(|_| ()))
+            .receive_segment(expect)
             .map_err(anyhow::Error::msg)?;
         match got {
             Some(result) => {
-                result.map_err(anyhow::Error::msg)?;
+                drop(result.map_err(anyhow::Error::msg)?);
                 received += 1;
                 if received == WARM {
                     started = Instant::now();

@@ -94,24 +94,14 @@ impl Collector {
             self.envs.act_dim(),
         );
         let n = steps * n_envs;
-        let mut s = Segment {
-            weights_version: self.version,
-            num_envs: n_envs,
-            steps,
-            obs_dim,
-            act_dim,
-            obs: vec![0.0; n * obs_dim],
-            actions: Vec::with_capacity(n * act_dim),
-            log_probs: Vec::with_capacity(n),
-            rewards: vec![0.0; n],
-            terminated: Vec::with_capacity(n),
-            truncated: Vec::with_capacity(n),
-            truncated_obs: Vec::new(),
-            last_obs: vec![0.0; n_envs * obs_dim],
-            obs_stats: RunningMeanStd::new(obs_dim),
-            return_stats: RunningMeanStd::new(1),
-            episodes: Vec::new(),
-        };
+        let mut obs = vec![0.0; n * obs_dim];
+        let mut actions = Vec::with_capacity(n * act_dim);
+        let mut log_probs = Vec::with_capacity(n);
+        let mut rewards = vec![0.0; n];
+        let mut terminated = Vec::with_capacity(n);
+        let mut truncated = Vec::with_capacity(n);
+        let mut truncated_obs = Vec::new();
+        let mut episodes = Vec::new();
         let mut raw_seen = Vec::with_capacity(n * obs_dim);
         let log_std: Vec<f32> =
             Vec::try_from(self.model.log_std().detach()).expect("log-std converts");
@@ -123,7 +113,7 @@ impl Collector {
         for t in 0..steps {
             let rows = t * n_envs..(t + 1) * n_envs;
             raw_seen.extend_from_slice(self.envs.obs());
-            let obs_t = &mut s.obs[rows.start * obs_dim..rows.end * obs_dim];
+            let obs_t = &mut obs[rows.start * obs_dim..rows.end * obs_dim];
             self.obs_norm.normalize(self.envs.obs(), obs_t);
             let mean = self.policy.forward(obs_t, n_envs);
             for e in 0..n_envs {
@@ -132,11 +122,11 @@ impl Collector {
                     let z: f32 = StandardNormal.sample(&mut self.rng);
                     let a = mean[e * act_dim + j] + std[j] * z;
                     log_prob += -0.5 * z * z - log_std[j] + log_norm;
-                    s.actions.push(a);
+                    actions.push(a);
                     clipped[e * act_dim + j] =
                         (a as f64).clamp(self.action_low[j], self.action_high[j]);
                 }
-                s.log_probs.push(log_prob);
+                log_probs.push(log_prob);
             }
             self.envs.step(&clipped)?;
 
@@ -148,9 +138,9 @@ impl Collector {
                 *d = *te || *tr;
             }
             self.reward_scaler
-                .scale(self.envs.rewards(), &done, &mut s.rewards[rows.clone()]);
-            s.terminated.extend_from_slice(self.envs.terminated());
-            s.truncated.extend_from_slice(self.envs.truncated());
+                .scale(self.envs.rewards(), &done, &mut rewards[rows.clone()]);
+            terminated.extend_from_slice(self.envs.terminated());
+            truncated.extend_from_slice(self.envs.truncated());
             for e in 0..n_envs {
                 if self.envs.truncated()[e] && !self.envs.terminated()[e] {
                     let mut final_obs = vec![0.0f32; obs_dim];
@@ -158,19 +148,35 @@ impl Collector {
                         self.envs.final_obs(e).expect("episode ended"),
                         &mut final_obs,
                     );
-                    s.truncated_obs.push((rows.start + e, final_obs));
+                    truncated_obs.push((rows.start + e, final_obs));
                 }
             }
-            s.episodes.extend(
+            episodes.extend(
                 self.envs
                     .take_episodes()
                     .into_iter()
                     .map(|episode| (t, episode)),
             );
         }
-        self.obs_norm.normalize(self.envs.obs(), &mut s.last_obs);
-        s.obs_stats = RunningMeanStd::of_batch(&raw_seen, n);
-        s.return_stats = self.reward_scaler.take_returns();
-        Ok(s)
+        let mut last_obs = vec![0.0; n_envs * obs_dim];
+        self.obs_norm.normalize(self.envs.obs(), &mut last_obs);
+        Ok(Segment {
+            weights_version: self.version,
+            num_envs: n_envs,
+            steps,
+            obs_dim,
+            act_dim,
+            obs: obs.into(),
+            actions: actions.into(),
+            log_probs: log_probs.into(),
+            rewards: rewards.into(),
+            terminated,
+            truncated,
+            truncated_obs,
+            last_obs: last_obs.into(),
+            obs_stats: RunningMeanStd::of_batch(&raw_seen, n),
+            return_stats: self.reward_scaler.take_returns(),
+            episodes,
+        })
     }
 }

@@ -2,9 +2,94 @@
 //! weights version, step-major (`k = t·num_envs + e`), and the statistics the learner folds
 //! into the normalisers it publishes with the next weights.
 
+use std::ops::Deref;
+use std::sync::Arc;
+
 use ptn_tasks::Episode;
 
 use crate::normalize::RunningMeanStd;
+
+/// Bytes kept somewhere else that a segment may read in place: a shared-memory sample the
+/// learner received and checked, held (and so not reused by its sender) while any view of it
+/// lives.
+///
+/// # Safety
+/// `bytes` returns the same bytes at the same address on every call, unchanged, for as long
+/// as the value lives.
+pub unsafe trait Backing: Send + Sync {
+    fn bytes(&self) -> &[u8];
+}
+
+/// One of a segment's f32 arrays: its own, or a view into a [`Backing`] that it keeps alive,
+/// so a segment received in shared memory is copied once, into the learner's batch.
+#[derive(Clone)]
+pub struct Floats(Repr);
+
+#[derive(Clone)]
+enum Repr {
+    Owned(Vec<f32>),
+    View {
+        backing: Arc<dyn Backing>,
+        at: usize,
+        len: usize,
+    },
+}
+
+impl Floats {
+    /// `len` f32s at byte `at` of `backing`, read in place; None where they cannot be (out
+    /// of range, not 4-byte aligned, or a big-endian machine, where the little-endian bytes
+    /// are not this machine's floats).
+    pub fn view(backing: &Arc<dyn Backing>, at: usize, len: usize) -> Option<Floats> {
+        let end = at.checked_add(len.checked_mul(4)?)?;
+        let bytes = backing.bytes().get(at..end)?;
+        (cfg!(target_endian = "little") && bytes.as_ptr().cast::<f32>().is_aligned()).then(|| {
+            Floats(Repr::View {
+                backing: backing.clone(),
+                at,
+                len,
+            })
+        })
+    }
+
+    /// Whether the values are read in place from a [`Backing`].
+    pub fn is_view(&self) -> bool {
+        matches!(self.0, Repr::View { .. })
+    }
+}
+
+impl Deref for Floats {
+    type Target = [f32];
+
+    fn deref(&self) -> &[f32] {
+        match &self.0 {
+            Repr::Owned(values) => values,
+            Repr::View { backing, at, len } => {
+                let bytes = &backing.bytes()[*at..*at + 4 * len];
+                // SAFETY: `view` checked the range and the alignment, every bit pattern is
+                // an f32, and the backing's bytes stay put and unchanged while it lives.
+                unsafe { std::slice::from_raw_parts(bytes.as_ptr().cast(), *len) }
+            }
+        }
+    }
+}
+
+impl From<Vec<f32>> for Floats {
+    fn from(values: Vec<f32>) -> Floats {
+        Floats(Repr::Owned(values))
+    }
+}
+
+impl PartialEq for Floats {
+    fn eq(&self, other: &Floats) -> bool {
+        **self == **other
+    }
+}
+
+impl std::fmt::Debug for Floats {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        (**self).fmt(f)
+    }
+}
 
 #[derive(Clone, Debug)]
 pub struct Segment {
@@ -15,19 +100,19 @@ pub struct Segment {
     pub obs_dim: usize,
     pub act_dim: usize,
     /// `[steps·num_envs, obs_dim]` observations, normalised with the weights' statistics.
-    pub obs: Vec<f32>,
+    pub obs: Floats,
     /// `[steps·num_envs, act_dim]` sampled actions, before clipping to the box.
-    pub actions: Vec<f32>,
+    pub actions: Floats,
     /// Behaviour log-probabilities of those actions.
-    pub log_probs: Vec<f32>,
+    pub log_probs: Floats,
     /// Rewards, scaled with the weights' return statistics.
-    pub rewards: Vec<f32>,
+    pub rewards: Floats,
     pub terminated: Vec<bool>,
     pub truncated: Vec<bool>,
     /// Normalised final observations of time-limit truncations: (sample, observation).
     pub truncated_obs: Vec<(usize, Vec<f32>)>,
     /// `[num_envs, obs_dim]` normalised observations after the last step.
-    pub last_obs: Vec<f32>,
+    pub last_obs: Floats,
     /// Statistics of the raw observations acted on, and of the discounted returns.
     pub obs_stats: RunningMeanStd,
     pub return_stats: RunningMeanStd,
@@ -110,14 +195,17 @@ mod tests {
             steps,
             obs_dim: 1,
             act_dim: 1,
-            obs: (0..n).map(|k| tag + k as f32).collect(),
-            actions: vec![0.0; n],
-            log_probs: vec![0.0; n],
-            rewards: (0..n).map(|k| tag + k as f32).collect(),
+            obs: (0..n).map(|k| tag + k as f32).collect::<Vec<_>>().into(),
+            actions: vec![0.0; n].into(),
+            log_probs: vec![0.0; n].into(),
+            rewards: (0..n).map(|k| tag + k as f32).collect::<Vec<_>>().into(),
             terminated: vec![false; n],
             truncated: (0..n).map(|k| k == n - 1).collect(),
             truncated_obs: vec![(n - 1, vec![tag + 100.0])],
-            last_obs: (0..num_envs).map(|e| tag + 50.0 + e as f32).collect(),
+            last_obs: (0..num_envs)
+                .map(|e| tag + 50.0 + e as f32)
+                .collect::<Vec<_>>()
+                .into(),
             obs_stats: RunningMeanStd::new(1),
             return_stats: RunningMeanStd::new(1),
             episodes: vec![],

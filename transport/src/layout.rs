@@ -1,8 +1,9 @@
 //! A fixed little-endian layout of a segment for the shared-memory data plane: a 64-byte
 //! header of counts, then each array back to back. The learner checks it where it lies in
-//! shared memory and copies each array out once (no protobuf parse in between); every
-//! length is computed from the header and must match the payload exactly, and every value
-//! gets the same checks as a gRPC upload.
+//! shared memory and keeps its f32 arrays there (no protobuf parse, no copy until the
+//! batch); every length is computed from the header and must match the payload exactly, and
+//! every value gets the same checks as a gRPC upload. The header is 64 bytes and the f32
+//! arrays come first, so they are 4-byte aligned wherever the payload is.
 //!
 //! ```text
 //! 0   magic "PTNSEG01"          8   weights_version u64     16  task u32 (TaskId::ALL index)
@@ -18,9 +19,10 @@
 //! ```
 
 use std::mem::MaybeUninit;
+use std::sync::Arc;
 
 use ptn_rl::normalize::RunningMeanStd;
-use ptn_rl::segment::Segment;
+use ptn_rl::segment::{Backing, Floats, Segment};
 use ptn_tasks::{Episode, TaskId};
 
 use crate::{Expect, check_episode, check_header, flags};
@@ -181,39 +183,54 @@ impl Writer<'_> {
     }
 }
 
-/// Copies little-endian f32s out of `raw` into `out` (as long) in one pass that also notes
-/// whether any is NaN or infinite (all exponent bits set): branch-free, so it vectorises, and
-/// the data is read once. Where a bad value is is looked up only on failure.
+/// Notes whether any little-endian f32 of `raw` is NaN or infinite (all exponent bits set),
+/// copying them into `out` (as long) on the way when given: one branch-free pass, so it
+/// vectorises and the data is read once. Where a bad value is is looked up only on failure.
 #[inline(always)]
-fn copy_checked_each(raw: &[u8], out: &mut [MaybeUninit<f32>]) -> bool {
-    let mut bad = 0u32;
-    for (bytes, slot) in raw.chunks_exact(4).zip(out) {
+fn scan_each(raw: &[u8], out: Option<&mut [MaybeUninit<f32>]>) -> bool {
+    let bad_bits = |bytes: &[u8]| {
         let bits = u32::from_le_bytes(bytes.try_into().expect("4 bytes"));
-        bad |= (bits & 0x7f80_0000 == 0x7f80_0000) as u32;
-        slot.write(f32::from_bits(bits));
+        (bits, (bits & 0x7f80_0000 == 0x7f80_0000) as u32)
+    };
+    let mut bad = 0u32;
+    match out {
+        Some(out) => {
+            for (bytes, slot) in raw.chunks_exact(4).zip(out) {
+                let (bits, b) = bad_bits(bytes);
+                bad |= b;
+                slot.write(f32::from_bits(bits));
+            }
+        }
+        None => {
+            for bytes in raw.chunks_exact(4) {
+                bad |= bad_bits(bytes).1;
+            }
+        }
     }
     bad != 0
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-fn copy_checked_avx2(raw: &[u8], out: &mut [MaybeUninit<f32>]) -> bool {
-    copy_checked_each(raw, out)
+fn scan_avx2(raw: &[u8], out: Option<&mut [MaybeUninit<f32>]>) -> bool {
+    scan_each(raw, out)
 }
 
-fn copy_checked(raw: &[u8], out: &mut [MaybeUninit<f32>]) -> bool {
+fn scan(raw: &[u8], out: Option<&mut [MaybeUninit<f32>]>) -> bool {
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU has the feature the function is compiled for.
-        return unsafe { copy_checked_avx2(raw, out) };
+        return unsafe { scan_avx2(raw, out) };
     }
-    copy_checked_each(raw, out)
+    scan_each(raw, out)
 }
 
-/// Reads parts in order; the caller has checked the total length first.
+/// Reads parts in order; the caller has checked the total length first. With a backing
+/// (whose bytes these are), f32 arrays are checked where they lie and viewed there.
 struct Reader<'a> {
     bytes: &'a [u8],
     at: usize,
+    backing: Option<&'a Arc<dyn Backing>>,
 }
 
 impl<'a> Reader<'a> {
@@ -232,23 +249,31 @@ impl<'a> Reader<'a> {
         f64::from_le_bytes(self.take(8).try_into().expect("8 bytes"))
     }
 
-    /// `len` f32 values, refused (naming `field` and the first bad index) unless all finite.
-    fn f32s(&mut self, field: &str, len: usize) -> Result<Vec<f32>, String> {
+    /// `len` f32 values, refused (naming `field` and the first bad index) unless all finite:
+    /// viewed in the backing where one is given and the values can be read in place, else
+    /// copied out in the same pass that checks them.
+    fn f32s(&mut self, field: &str, len: usize) -> Result<Floats, String> {
+        let at = self.at;
         let raw = self.take(4 * len);
-        let mut values: Vec<f32> = Vec::with_capacity(len);
-        let bad = copy_checked(raw, &mut values.spare_capacity_mut()[..len]);
-        // SAFETY: copy_checked wrote all len values.
-        unsafe { values.set_len(len) };
-        if bad {
-            let i = values
-                .iter()
-                .position(|v| !v.is_finite())
-                .expect("a bad value");
-            return Err(format!(
-                "{field}[{i}] is {}; values must be finite",
-                values[i]
-            ));
-        }
+        let view = self.backing.and_then(|b| Floats::view(b, at, len));
+        let values = match view {
+            Some(view) => {
+                if scan(raw, None) {
+                    return Err(first_bad(field, &view));
+                }
+                view
+            }
+            None => {
+                let mut values: Vec<f32> = Vec::with_capacity(len);
+                let bad = scan(raw, Some(&mut values.spare_capacity_mut()[..len]));
+                // SAFETY: scan wrote all len values.
+                unsafe { values.set_len(len) };
+                if bad {
+                    return Err(first_bad(field, &values));
+                }
+                values.into()
+            }
+        };
         Ok(values)
     }
     fn stats(&mut self, field: &str, dim: usize, count: f64) -> Result<RunningMeanStd, String> {
@@ -276,9 +301,36 @@ impl<'a> Reader<'a> {
     }
 }
 
+/// The refusal of `values`, which hold a NaN or infinity.
+fn first_bad(field: &str, values: &[f32]) -> String {
+    let i = values
+        .iter()
+        .position(|v| !v.is_finite())
+        .expect("a bad value");
+    format!("{field}[{i}] is {}; values must be finite", values[i])
+}
+
 /// Checks a segment in the fixed layout against `expect` and copies it out, or says what is
 /// wrong (the same refusals as [`crate::decode_segment`] where the fields are the same).
 pub fn decode(bytes: &[u8], expect: &Expect) -> Result<Segment, String> {
+    read(bytes, None, expect)
+}
+
+/// [`decode`] without copying: the segment's f32 arrays are checked where they lie in
+/// `backing` and view it (keeping it alive), so the learner copies a shared-memory segment
+/// once, into its batch. Arrays that cannot be read in place are copied out.
+///
+/// A received sample is read-only to its sender under iceoryx2's contract; a process that
+/// could write it after the check could as well write the learner's own memory.
+pub fn decode_in_place(backing: Arc<dyn Backing>, expect: &Expect) -> Result<Segment, String> {
+    read(backing.bytes(), Some(&backing), expect)
+}
+
+fn read(
+    bytes: &[u8],
+    backing: Option<&Arc<dyn Backing>>,
+    expect: &Expect,
+) -> Result<Segment, String> {
     if bytes.len() < HEADER {
         return Err(format!(
             "segment: {} bytes is shorter than the {HEADER}-byte header",
@@ -329,6 +381,7 @@ pub fn decode(bytes: &[u8], expect: &Expect) -> Result<Segment, String> {
     let mut r = Reader {
         bytes,
         at: HEADER - 16,
+        backing,
     };
     let obs_count = r.f64();
     let return_count = r.f64();
@@ -410,14 +463,14 @@ mod tests {
             steps,
             obs_dim,
             act_dim,
-            obs: ramp(n * obs_dim, 0.5),
-            actions: ramp(n * act_dim, -0.25),
-            log_probs: ramp(n, -1.0),
-            rewards: ramp(n, 2.0),
+            obs: ramp(n * obs_dim, 0.5).into(),
+            actions: ramp(n * act_dim, -0.25).into(),
+            log_probs: ramp(n, -1.0).into(),
+            rewards: ramp(n, 2.0).into(),
             terminated: vec![false, true, false, false, false, false],
             truncated,
             truncated_obs: vec![(4, ramp(obs_dim, 3.0))],
-            last_obs: ramp(envs * obs_dim, 0.1),
+            last_obs: ramp(envs * obs_dim, 0.1).into(),
             obs_stats: RunningMeanStd {
                 mean: vec![0.5; obs_dim],
                 var: vec![2.0; obs_dim],
@@ -460,11 +513,81 @@ mod tests {
         assert_eq!(format!("{back:?}"), format!("{s:?}"));
     }
 
-    /// Flips one thing in a good segment's bytes and returns the refusal.
+    /// Bytes placed `misalign` bytes past a 4-byte boundary, as a backing.
+    struct Buffer {
+        raw: Vec<u8>,
+        start: usize,
+        len: usize,
+    }
+
+    // SAFETY: the bytes are never changed or moved while the buffer lives.
+    unsafe impl Backing for Buffer {
+        fn bytes(&self) -> &[u8] {
+            &self.raw[self.start..self.start + self.len]
+        }
+    }
+
+    fn backing(bytes: &[u8], misalign: usize) -> Arc<dyn Backing> {
+        let mut raw = vec![0u8; bytes.len() + 8];
+        let start = (0..4)
+            .find(|off| (raw.as_ptr() as usize + off) % 4 == misalign)
+            .expect("an offset");
+        raw[start..start + bytes.len()].copy_from_slice(bytes);
+        Arc::new(Buffer {
+            raw,
+            start,
+            len: bytes.len(),
+        })
+    }
+
+    #[test]
+    fn decodes_in_place_with_views_that_keep_the_bytes_alive() {
+        let s = segment();
+        let held = backing(&encode(&s, TaskId::Hopper), 0);
+        let back = decode_in_place(held.clone(), &expect()).unwrap();
+        assert_eq!(format!("{back:?}"), format!("{s:?}"));
+        for part in [
+            &back.obs,
+            &back.actions,
+            &back.log_probs,
+            &back.rewards,
+            &back.last_obs,
+        ] {
+            assert!(part.is_view(), "read in place");
+        }
+        let bytes = held.bytes().as_ptr_range();
+        assert!(
+            bytes.contains(&back.obs.as_ptr().cast()),
+            "obs lies in the backing"
+        );
+        assert_eq!(
+            Arc::strong_count(&held),
+            6,
+            "five views and this test hold it"
+        );
+        drop(back);
+        assert_eq!(Arc::strong_count(&held), 1, "the views let go");
+    }
+
+    #[test]
+    fn copies_out_what_cannot_be_read_in_place() {
+        let s = segment();
+        let held = backing(&encode(&s, TaskId::Hopper), 1);
+        let back = decode_in_place(held.clone(), &expect()).unwrap();
+        assert_eq!(format!("{back:?}"), format!("{s:?}"));
+        assert!(!back.obs.is_view(), "misaligned floats are copied");
+        assert_eq!(Arc::strong_count(&held), 1);
+    }
+
+    /// Flips one thing in a good segment's bytes and returns the refusal, which copying and
+    /// reading in place must agree on.
     fn refusal(edit: impl FnOnce(&mut Vec<u8>)) -> String {
         let mut bytes = encode(&segment(), TaskId::Hopper);
         edit(&mut bytes);
-        decode(&bytes, &expect()).unwrap_err()
+        let copied = decode(&bytes, &expect()).unwrap_err();
+        let in_place = decode_in_place(backing(&bytes, 0), &expect()).unwrap_err();
+        assert_eq!(copied, in_place);
+        copied
     }
 
     #[test]

@@ -2,20 +2,25 @@
 //! a service the learner subscribes to, and the learner publishes each weights version into a
 //! service that keeps the last one for late subscribers. Registration and status stay on
 //! gRPC. Segments travel in the fixed layout of [`crate::layout`] (written in place by the
-//! actor, checked in place by the learner); weights are the same safetensors bytes as on gRPC.
+//! actor, checked in place by the learner, whose segments then read the sample until its
+//! batch copies them out); weights are the same safetensors bytes as on gRPC.
 //!
 //! Nodes of processes that died (an actor killed with SIGKILL) are cleaned up by iceoryx2
 //! when the next node is created.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
 
-use ptn_rl::segment::Segment;
+use ptn_rl::segment::{Backing, Segment};
 use ptn_tasks::TaskId;
 
-use crate::layout;
+use crate::{Expect, layout};
 
 type Svc = ipc_threadsafe::Service;
 
@@ -40,6 +45,10 @@ fn service_name(name: &str) -> Result<ServiceName, String> {
 /// Segment and weights services are created with these bounds by whichever side comes first.
 const MAX_ACTORS: usize = 64;
 
+/// Segment samples the learner may hold at once (queued segments and the batch being learned
+/// from read them in place); iceoryx2 sizes every actor's pool of samples to cover them.
+const HELD_SEGMENTS: usize = 16;
+
 type Factory = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], ()>;
 
 /// Actors → learner: back-pressure instead of overwriting unread segments.
@@ -50,6 +59,8 @@ fn segments_service(node: &Node<Svc>, key: &str) -> Result<Factory, String> {
         .max_publishers(MAX_ACTORS)
         .max_subscribers(4)
         .subscriber_max_buffer_size(8)
+        .subscriber_max_borrowed_samples(HELD_SEGMENTS)
+        .payload_alignment(Alignment::new(8).expect("a power of two"))
         .enable_safe_overflow(false)
         .open_or_create()
         .map_err(|e| format!("iceoryx2 service {name}: {e:?}"))
@@ -74,6 +85,33 @@ pub struct LearnerPorts {
     _node: Node<Svc>,
     segments: Subscriber<Svc, [u8], ()>,
     weights: Publisher<Svc, [u8], ()>,
+    /// Received samples that segments still read.
+    held: Arc<AtomicUsize>,
+}
+
+/// A received segment sample that segments read in place; dropping the last of them hands it
+/// back to its actor.
+struct HeldSample {
+    sample: Sample<Svc, [u8], ()>,
+    held: Arc<AtomicUsize>,
+}
+
+// SAFETY: shared references only read the payload (immutable shared memory at a fixed
+// address); the sample is released once, on drop, which iceoryx2 allows on any thread
+// (`Sample` is `Send` for this service type).
+unsafe impl Sync for HeldSample {}
+
+// SAFETY: a received sample's payload stays mapped and unchanged until it is released.
+unsafe impl Backing for HeldSample {
+    fn bytes(&self) -> &[u8] {
+        self.sample.payload()
+    }
+}
+
+impl Drop for HeldSample {
+    fn drop(&mut self) {
+        self.held.fetch_sub(1, Ordering::Release);
+    }
 }
 
 impl LearnerPorts {
@@ -93,16 +131,32 @@ impl LearnerPorts {
             _node: node,
             segments,
             weights,
+            held: Arc::default(),
         })
     }
 
-    /// Hands the next segment's bytes, in shared memory, to `read` (if one is waiting); the
-    /// sample is released when `read` returns.
-    pub fn receive_with<T>(&self, read: impl FnOnce(&[u8]) -> T) -> Result<Option<T>, String> {
-        match self.segments.receive() {
-            Ok(Some(sample)) => Ok(Some(read(sample.payload()))),
-            Ok(None) => Ok(None),
-            Err(e) => Err(format!("iceoryx2 receive: {e:?}")),
+    /// The next segment waiting, if any, checked against `expect`: read in place while fewer
+    /// than [`HELD_SEGMENTS`] samples are held (the sample goes back to its actor when the
+    /// segment drops), copied out otherwise so receiving never stalls on the trainer.
+    pub fn receive_segment(
+        &self,
+        expect: &Expect,
+    ) -> Result<Option<Result<Segment, String>>, String> {
+        let sample = match self.segments.receive() {
+            Ok(Some(sample)) => sample,
+            Ok(None) => return Ok(None),
+            Err(e) => return Err(format!("iceoryx2 receive: {e:?}")),
+        };
+        // One borrow stays free for the next receive even when this sample is held.
+        if self.held.fetch_add(1, Ordering::AcqRel) + 1 < HELD_SEGMENTS {
+            let held = Arc::new(HeldSample {
+                sample,
+                held: self.held.clone(),
+            });
+            Ok(Some(layout::decode_in_place(held, expect)))
+        } else {
+            self.held.fetch_sub(1, Ordering::Release);
+            Ok(Some(layout::decode(sample.payload(), expect)))
         }
     }
 
@@ -178,5 +232,76 @@ impl ActorPorts {
                 Err(e) => return Err(format!("iceoryx2 receive: {e:?}")),
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use ptn_rl::normalize::RunningMeanStd;
+
+    use super::*;
+
+    fn segment(tag: f32) -> Segment {
+        let (steps, obs_dim, act_dim) = (4, 11, 3);
+        let floats = |len: usize| vec![tag; len].into();
+        Segment {
+            weights_version: 0,
+            num_envs: 1,
+            steps,
+            obs_dim,
+            act_dim,
+            obs: floats(steps * obs_dim),
+            actions: floats(steps * act_dim),
+            log_probs: floats(steps),
+            rewards: floats(steps),
+            terminated: vec![false; steps],
+            truncated: vec![false; steps],
+            truncated_obs: vec![],
+            last_obs: floats(obs_dim),
+            obs_stats: RunningMeanStd::new(obs_dim),
+            return_stats: RunningMeanStd::new(1),
+            episodes: vec![],
+        }
+    }
+
+    #[test]
+    fn held_segments_read_shared_memory_until_the_limit_then_are_copied() {
+        let key = format!("test-held-{}", std::process::id());
+        let learner = LearnerPorts::create(&key).unwrap();
+        let actor = ActorPorts::open(&key).unwrap();
+        let expect = Expect {
+            task: TaskId::Hopper,
+            obs_dim: 11,
+            act_dim: 3,
+            steps: 4,
+            max_envs: 1,
+            newest_version: 0,
+        };
+        let mut held = Vec::new();
+        for i in 0..HELD_SEGMENTS + 4 {
+            actor
+                .send_segment(&segment(i as f32), TaskId::Hopper)
+                .unwrap();
+            let received = learner
+                .receive_segment(&expect)
+                .unwrap()
+                .expect("one waiting");
+            held.push(received.unwrap());
+        }
+        for (i, s) in held.iter().enumerate() {
+            assert!(
+                s.obs.iter().all(|v| *v == i as f32),
+                "segment {i} kept its values"
+            );
+            assert_eq!(s.obs.is_view(), i < HELD_SEGMENTS - 1, "segment {i}");
+        }
+        held.clear();
+        actor.send_segment(&segment(7.0), TaskId::Hopper).unwrap();
+        let again = learner.receive_segment(&expect).unwrap().unwrap().unwrap();
+        assert!(
+            again.obs.is_view(),
+            "dropped segments handed their samples back"
+        );
+        assert_eq!(again.rewards[3], 7.0);
     }
 }
