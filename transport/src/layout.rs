@@ -540,12 +540,19 @@ mod tests {
         })
     }
 
-    #[test]
-    fn decodes_in_place_with_views_that_keep_the_bytes_alive() {
+    /// The test segment decoded in place from bytes `misalign` past a 4-byte boundary, which
+    /// must give back every field.
+    fn decoded_in_place(misalign: usize) -> (Arc<dyn Backing>, Segment) {
         let s = segment();
-        let held = backing(&encode(&s, TaskId::Hopper), 0);
+        let held = backing(&encode(&s, TaskId::Hopper), misalign);
         let back = decode_in_place(held.clone(), &expect()).unwrap();
         assert_eq!(format!("{back:?}"), format!("{s:?}"));
+        (held, back)
+    }
+
+    #[test]
+    fn decodes_in_place_with_views_that_keep_the_bytes_alive() {
+        let (held, back) = decoded_in_place(0);
         for part in [
             &back.obs,
             &back.actions,
@@ -571,12 +578,13 @@ mod tests {
 
     #[test]
     fn copies_out_what_cannot_be_read_in_place() {
-        let s = segment();
-        let held = backing(&encode(&s, TaskId::Hopper), 1);
-        let back = decode_in_place(held.clone(), &expect()).unwrap();
-        assert_eq!(format!("{back:?}"), format!("{s:?}"));
+        let (held, back) = decoded_in_place(1);
         assert!(!back.obs.is_view(), "misaligned floats are copied");
-        assert_eq!(Arc::strong_count(&held), 1);
+        assert_eq!(
+            Arc::strong_count(&held),
+            1,
+            "nothing but this test holds it"
+        );
     }
 
     /// Flips one thing in a good segment's bytes and returns the refusal, which copying and
