@@ -156,10 +156,11 @@ pub fn train_distributed(
             .await
     });
     tracing::info!(%local, mode = ?opts.mode, "learner serving");
-    listening(local)?;
-    let trained = trainer.train(|r| {
-        shared.counters.set_sps(r.sps);
-        report(r)
+    let trained = listening(local).and_then(|()| {
+        trainer.train(|r| {
+            shared.counters.set_sps(r.sps);
+            report(r)
+        })
     });
     shared.close();
     // Actors hold their weights and upload streams open for good, so the server is not

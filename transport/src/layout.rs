@@ -301,13 +301,13 @@ impl<'a> Reader<'a> {
     }
 }
 
-/// The refusal of `values`, which hold a NaN or infinity.
+/// The refusal of `values`, which held a NaN or infinity when they were checked.
 fn first_bad(field: &str, values: &[f32]) -> String {
-    let i = values
-        .iter()
-        .position(|v| !v.is_finite())
-        .expect("a bad value");
-    format!("{field}[{i}] is {}; values must be finite", values[i])
+    match values.iter().position(|v| !v.is_finite()) {
+        Some(i) => format!("{field}[{i}] is {}; values must be finite", values[i]),
+        // Shared memory that its sender changed again since.
+        None => format!("{field} holds a NaN or infinity; values must be finite"),
+    }
 }
 
 /// Checks a segment in the fixed layout against `expect` and copies it out, or says what is
@@ -320,8 +320,11 @@ pub fn decode(bytes: &[u8], expect: &Expect) -> Result<Segment, String> {
 /// `backing` and view it (keeping it alive), so the learner copies a shared-memory segment
 /// once, into its batch. Arrays that cannot be read in place are copied out.
 ///
-/// A received sample is read-only to its sender under iceoryx2's contract; a process that
-/// could write it after the check could as well write the learner's own memory.
+/// Lengths and offsets are fixed when `backing` arrives, so nothing its sender does later can
+/// make the learner read out of bounds. An actor that bypasses iceoryx2 to rewrite a sample
+/// it has sent could change values after their check: the shared-memory plane trusts the
+/// processes that can open the learner's services on its host, as it must, since any of
+/// them can publish segments there.
 pub fn decode_in_place(backing: Arc<dyn Backing>, expect: &Expect) -> Result<Segment, String> {
     read(backing.bytes(), Some(&backing), expect)
 }

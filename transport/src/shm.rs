@@ -83,34 +83,66 @@ fn weights_service(node: &Node<Svc>, key: &str) -> Result<Factory, String> {
 /// The learner's end: receives segments, publishes weights.
 pub struct LearnerPorts {
     _node: Node<Svc>,
-    segments: Subscriber<Svc, [u8], ()>,
+    segments: Arc<Subscriber<Svc, [u8], ()>>,
     weights: Publisher<Svc, [u8], ()>,
     /// Received samples that segments still read.
     held: Arc<AtomicUsize>,
 }
 
-/// A received segment sample that segments read in place; dropping the last of them hands it
-/// back to its actor.
-struct HeldSample {
-    sample: Sample<Svc, [u8], ()>,
-    held: Arc<AtomicUsize>,
-}
-
-// SAFETY: shared references only read the payload (immutable shared memory at a fixed
-// address); the sample is released once, on drop, which iceoryx2 allows on any thread
-// (`Sample` is `Send` for this service type).
-unsafe impl Sync for HeldSample {}
-
-// SAFETY: a received sample's payload stays mapped and unchanged until it is released.
-unsafe impl Backing for HeldSample {
-    fn bytes(&self) -> &[u8] {
-        self.sample.payload()
+/// One more held sample, counted until it drops; None when the learner holds all it may
+/// (one borrow stays free for the next receive).
+fn hold(held: &Arc<AtomicUsize>) -> Option<HeldCount> {
+    if held.fetch_add(1, Ordering::Relaxed) + 1 < HELD_SEGMENTS {
+        Some(HeldCount(held.clone()))
+    } else {
+        held.fetch_sub(1, Ordering::Relaxed);
+        None
     }
 }
 
-impl Drop for HeldSample {
+struct HeldCount(Arc<AtomicUsize>);
+
+impl Drop for HeldCount {
     fn drop(&mut self) {
-        self.held.fetch_sub(1, Ordering::Release);
+        self.0.fetch_sub(1, Ordering::Relaxed);
+    }
+}
+
+/// A received segment sample that segments read in place; dropping the last of them hands it
+/// back to its actor. Fields drop in order: the sample goes back while its subscriber still
+/// lives, and only then does the count fall.
+struct HeldSample {
+    /// The payload's address and length, read once on receipt (iceoryx2 keeps them in a
+    /// chunk header that the actor can write).
+    payload: *const u8,
+    len: usize,
+    /// Held, not read: `payload` points into it.
+    _sample: Sample<Svc, [u8], ()>,
+    /// A subscriber that is gone lets its publishers take back what it borrowed, so each
+    /// held sample keeps it alive.
+    _subscriber: Arc<Subscriber<Svc, [u8], ()>>,
+    _count: HeldCount,
+}
+
+const _: () = {
+    const fn send<T: Send>() {}
+    const fn send_sync<T: Send + Sync>() {}
+    send::<Sample<Svc, [u8], ()>>();
+    send_sync::<Subscriber<Svc, [u8], ()>>();
+};
+
+// SAFETY: besides the pointer (to the sample's read-only mapping, valid until the sample is
+// released), every field is Send (checked above), and shared references only read the
+// payload; the sample is released once, on drop, which iceoryx2 allows on any thread.
+unsafe impl Send for HeldSample {}
+unsafe impl Sync for HeldSample {}
+
+// SAFETY: the payload stays mapped at this address until the sample is released, and its
+// actor does not write it through iceoryx2 before then.
+unsafe impl Backing for HeldSample {
+    fn bytes(&self) -> &[u8] {
+        // SAFETY: the address and length iceoryx2 gave on receipt, of a live sample.
+        unsafe { std::slice::from_raw_parts(self.payload, self.len) }
     }
 }
 
@@ -129,14 +161,14 @@ impl LearnerPorts {
             .map_err(|e| format!("iceoryx2 publisher: {e:?}"))?;
         Ok(LearnerPorts {
             _node: node,
-            segments,
+            segments: Arc::new(segments),
             weights,
             held: Arc::default(),
         })
     }
 
     /// The next segment waiting, if any, checked against `expect`: read in place while fewer
-    /// than [`HELD_SEGMENTS`] samples are held (the sample goes back to its actor when the
+    /// than `HELD_SEGMENTS - 1` samples are held (the sample goes back to its actor when the
     /// segment drops), copied out otherwise so receiving never stalls on the trainer.
     pub fn receive_segment(
         &self,
@@ -147,17 +179,18 @@ impl LearnerPorts {
             Ok(None) => return Ok(None),
             Err(e) => return Err(format!("iceoryx2 receive: {e:?}")),
         };
-        // One borrow stays free for the next receive even when this sample is held.
-        if self.held.fetch_add(1, Ordering::AcqRel) + 1 < HELD_SEGMENTS {
-            let held = Arc::new(HeldSample {
-                sample,
-                held: self.held.clone(),
-            });
-            Ok(Some(layout::decode_in_place(held, expect)))
-        } else {
-            self.held.fetch_sub(1, Ordering::Release);
-            Ok(Some(layout::decode(sample.payload(), expect)))
-        }
+        let Some(count) = hold(&self.held) else {
+            return Ok(Some(layout::decode(sample.payload(), expect)));
+        };
+        let payload = sample.payload();
+        let held = Arc::new(HeldSample {
+            payload: payload.as_ptr(),
+            len: payload.len(),
+            _sample: sample,
+            _subscriber: self.segments.clone(),
+            _count: count,
+        });
+        Ok(Some(layout::decode_in_place(held, expect)))
     }
 
     /// Hands the last weights to subscribers that joined since (iceoryx2 delivers a service's
