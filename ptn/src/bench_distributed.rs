@@ -256,7 +256,7 @@ fn shm_round(
 
 /// Seconds to hand `count` copies of `bytes` from one thread to another through a ring of
 /// buffers as deep as the segment service's queue, the writer copying them in and the reader
-/// checking every 4-byte word once (the learner's finite-value test), polling and warmed up
+/// checking every 4-byte word once with the learner's finite-value test, polling and warmed up
 /// like the shared-memory round. No transport and no layout: what moving these bytes between two cores
 /// costs on this machine, for the transports to be read against.
 fn plain_memory_round(bytes: &[u8], count: usize) -> Result<f64> {
@@ -293,10 +293,7 @@ fn plain_memory_round(bytes: &[u8], count: usize) -> Result<f64> {
                 Err(TryRecvError::Disconnected) => bail!("the plain-memory writer stopped"),
             }
         };
-        for word in buffer.chunks_exact(4) {
-            let bits = u32::from_le_bytes(word.try_into().expect("4 bytes"));
-            bad |= (bits & 0x7f80_0000 == 0x7f80_0000) as u32;
-        }
+        bad |= ptn_transport::layout::any_non_finite(&buffer) as u32;
         // The writer may be done and gone; the last buffers are simply dropped then.
         let _ = free_tx.send(buffer);
         if received == WARM {

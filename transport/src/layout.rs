@@ -225,6 +225,12 @@ fn scan(raw: &[u8], out: Option<&mut [MaybeUninit<f32>]>) -> bool {
     scan_each(raw, out)
 }
 
+/// Whether any little-endian f32 of `raw` is NaN or infinite: the learner's finite-value
+/// test, in the one pass it makes over a segment's arrays.
+pub fn any_non_finite(raw: &[u8]) -> bool {
+    scan(raw, None)
+}
+
 /// Reads parts in order; the caller has checked the total length first. With a backing
 /// (whose bytes these are), f32 arrays are checked where they lie and viewed there.
 struct Reader<'a> {
@@ -258,7 +264,7 @@ impl<'a> Reader<'a> {
         let view = self.backing.and_then(|b| Floats::view(b, at, len));
         let values = match view {
             Some(view) => {
-                if scan(raw, None) {
+                if any_non_finite(raw) {
                     return Err(first_bad(field, &view));
                 }
                 view

@@ -9,7 +9,6 @@
 //! when the next node is created.
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
@@ -83,34 +82,14 @@ fn weights_service(node: &Node<Svc>, key: &str) -> Result<Factory, String> {
 /// The learner's end: receives segments, publishes weights.
 pub struct LearnerPorts {
     _node: Node<Svc>,
+    /// Every held sample holds a clone, so the count beyond this one is the samples held.
     segments: Arc<Subscriber<Svc, [u8], ()>>,
     weights: Publisher<Svc, [u8], ()>,
-    /// Received samples that segments still read.
-    held: Arc<AtomicUsize>,
-}
-
-/// One more held sample, counted until it drops; None when the learner holds all it may
-/// (one borrow stays free for the next receive).
-fn hold(held: &Arc<AtomicUsize>) -> Option<HeldCount> {
-    if held.fetch_add(1, Ordering::Relaxed) + 1 < HELD_SEGMENTS {
-        Some(HeldCount(held.clone()))
-    } else {
-        held.fetch_sub(1, Ordering::Relaxed);
-        None
-    }
-}
-
-struct HeldCount(Arc<AtomicUsize>);
-
-impl Drop for HeldCount {
-    fn drop(&mut self) {
-        self.0.fetch_sub(1, Ordering::Relaxed);
-    }
 }
 
 /// A received segment sample that segments read in place; dropping the last of them hands it
 /// back to its actor. Fields drop in order: the sample goes back while its subscriber still
-/// lives, and only then does the count fall.
+/// lives, and only then does the held count fall.
 struct HeldSample {
     /// The payload's address and length, read once on receipt (iceoryx2 keeps them in a
     /// chunk header that the actor can write).
@@ -119,9 +98,8 @@ struct HeldSample {
     /// Held, not read: `payload` points into it.
     _sample: Sample<Svc, [u8], ()>,
     /// A subscriber that is gone lets its publishers take back what it borrowed, so each
-    /// held sample keeps it alive.
+    /// held sample keeps it alive (and is counted by it).
     _subscriber: Arc<Subscriber<Svc, [u8], ()>>,
-    _count: HeldCount,
 }
 
 const _: () = {
@@ -163,7 +141,6 @@ impl LearnerPorts {
             _node: node,
             segments: Arc::new(segments),
             weights,
-            held: Arc::default(),
         })
     }
 
@@ -179,16 +156,17 @@ impl LearnerPorts {
             Ok(None) => return Ok(None),
             Err(e) => return Err(format!("iceoryx2 receive: {e:?}")),
         };
-        let Some(count) = hold(&self.held) else {
+        // Only this receive adds holds, and one borrow stays free for the next receive.
+        let held = Arc::strong_count(&self.segments) - 1;
+        if held + 1 >= HELD_SEGMENTS {
             return Ok(Some(layout::decode(sample.payload(), expect)));
-        };
+        }
         let payload = sample.payload();
         let held = Arc::new(HeldSample {
             payload: payload.as_ptr(),
             len: payload.len(),
             _sample: sample,
             _subscriber: self.segments.clone(),
-            _count: count,
         });
         Ok(Some(layout::decode_in_place(held, expect)))
     }
