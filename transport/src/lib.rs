@@ -125,8 +125,11 @@ fn flags(bytes: &[u8], field: &'static str, n: usize) -> Result<Vec<bool>, Strin
     // One branch-free pass to check, one to convert (both vectorise); the bad index is
     // looked up only on failure.
     if bytes.iter().fold(0u8, |bad, &b| bad | (b > 1) as u8) != 0 {
-        let i = bytes.iter().position(|&b| b > 1).expect("a bad flag");
-        return Err(format!("{field}[{i}] is {}; flags are 0 or 1", bytes[i]));
+        return Err(match bytes.iter().position(|&b| b > 1) {
+            Some(i) => format!("{field}[{i}] is {}; flags are 0 or 1", bytes[i]),
+            // Shared memory that its sender changed again since.
+            None => format!("{field} holds a byte other than 0 or 1"),
+        });
     }
     Ok(bytes.iter().map(|&b| b == 1).collect())
 }
