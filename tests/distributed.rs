@@ -651,4 +651,16 @@ fn the_transfer_benchmark_measures_every_transport() {
     }
     assert!(text.contains("shared memory / gRPC (medians):"), "{text}");
     assert!(text.contains("against the plain memory hand-off"), "{text}");
+    let cache = text
+        .lines()
+        .find(|l| l.contains("one segment in this core's cache"))
+        .unwrap_or_else(|| panic!("no in-cache check figures in:\n{text}"));
+    let micros: Vec<f64> = cache
+        .split_whitespace()
+        .filter_map(|w| w.parse().ok())
+        .collect();
+    assert!(
+        micros.len() == 2 && micros.iter().all(|&us| us > 0.0),
+        "{cache}"
+    );
 }

@@ -110,6 +110,7 @@ fn transfer(args: &Args) -> Result<()> {
         shm.push(s);
         plain.push(p);
     }
+    check_in_cache(&encoded, &expect, args.segments);
     let (g, s, p) = (median(grpc), median(shm), median(plain));
     report("median, gRPC on loopback", args.segments, grpc_bytes, g);
     report("median, iceoryx2", args.segments, shm_bytes, s);
@@ -304,6 +305,33 @@ fn plain_memory_round(bytes: &[u8], count: usize) -> Result<f64> {
     std::hint::black_box(bad);
     writer.join().expect("plain-memory writer");
     Ok(seconds)
+}
+
+/// The learner's check of a segment already in this core's cache, in place and as the bare
+/// finite-value scan of the same bytes: what receiving costs beyond moving the bytes here.
+fn check_in_cache(encoded: &[u8], expect: &ptn_transport::Expect, count: usize) {
+    let backing: std::sync::Arc<dyn ptn_rl::segment::Backing> =
+        std::sync::Arc::new(encoded.to_vec());
+    let per_segment_us = |f: &dyn Fn()| {
+        f();
+        let started = Instant::now();
+        for _ in 0..count {
+            f();
+        }
+        started.elapsed().as_secs_f64() / count as f64 * 1e6
+    };
+    let checked = per_segment_us(&|| {
+        let segment = ptn_transport::layout::decode_in_place(backing.clone(), expect);
+        std::hint::black_box(segment.expect("the benchmark's own segment"));
+    });
+    let scanned = per_segment_us(&|| {
+        std::hint::black_box(ptn_transport::layout::any_non_finite(std::hint::black_box(
+            encoded,
+        )));
+    });
+    println!(
+        "  one segment in this core's cache: checked in place {checked:.2} µs, its finite-value scan alone {scanned:.2} µs"
+    );
 }
 
 fn report(name: &str, segments: usize, bytes: usize, seconds: f64) {

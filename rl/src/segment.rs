@@ -20,6 +20,13 @@ pub unsafe trait Backing: Send + Sync {
     fn bytes(&self) -> &[u8];
 }
 
+// SAFETY: behind the `Arc` that views hold, the vector can be neither changed nor moved.
+unsafe impl Backing for Vec<u8> {
+    fn bytes(&self) -> &[u8] {
+        self
+    }
+}
+
 /// One of a segment's f32 arrays: its own, or a view into a [`Backing`] that it keeps alive,
 /// so a segment received in shared memory is copied once, into the learner's batch.
 #[derive(Clone)]

@@ -248,9 +248,6 @@ impl<'a> Reader<'a> {
     fn u32_at(bytes: &[u8], at: usize) -> u32 {
         u32::from_le_bytes(bytes[at..at + 4].try_into().expect("4 bytes"))
     }
-    fn u32(&mut self) -> u32 {
-        Self::u32_at(self.take(4), 0)
-    }
     fn f64(&mut self) -> f64 {
         f64::from_le_bytes(self.take(8).try_into().expect("8 bytes"))
     }
@@ -402,11 +399,12 @@ fn read(
     let truncated_rows = r.f32s("truncated_obs", sizes.truncations * obs_dim)?;
     let obs_stats = r.stats("obs_stats", obs_dim, obs_count)?;
     let return_stats = r.stats("return_stats", 1, return_count)?;
-    let truncated_samples: Vec<usize> = (0..sizes.truncations).map(|_| r.u32() as usize).collect();
+    let truncated_samples = r.take(4 * sizes.truncations);
     let terminated = flags(r.take(n), "terminated", n)?;
     let truncated = flags(r.take(n), "truncated", n)?;
     let mut truncated_obs = Vec::with_capacity(sizes.truncations);
-    for (i, &k) in truncated_samples.iter().enumerate() {
+    for (i, k) in truncated_samples.chunks_exact(4).enumerate() {
+        let k = Reader::u32_at(k, 0) as usize;
         if k >= n || !truncated[k] {
             return Err(format!(
                 "truncated_samples[{i}] = {k} is not a truncated sample"
@@ -415,15 +413,25 @@ fn read(
         truncated_obs.push((k, truncated_rows[i * obs_dim..(i + 1) * obs_dim].to_vec()));
     }
     let mut episodes = Vec::with_capacity(sizes.episodes);
-    for i in 0..sizes.episodes {
-        let (step, env, length) = (r.u32(), r.u32(), r.u32());
-        let tail = r.take(4);
+    // Fixed-size records: one bounds check for the part, none per field.
+    for (i, e) in r
+        .take(EPISODE * sizes.episodes)
+        .chunks_exact(EPISODE)
+        .enumerate()
+    {
+        let e: &[u8; EPISODE] = e.try_into().expect("EPISODE bytes");
+        let (step, env, length) = (
+            Reader::u32_at(e, 0),
+            Reader::u32_at(e, 4),
+            Reader::u32_at(e, 8),
+        );
+        let tail = &e[12..16];
         if tail[0] > 1 || tail[1..] != [0, 0, 0] {
             return Err(format!(
                 "episodes[{i}]: the truncated flag is 0 or 1, then 3 zero bytes"
             ));
         }
-        let total_reward = r.f64();
+        let total_reward = f64::from_le_bytes(e[16..].try_into().expect("8 bytes"));
         let episode = check_episode(i, step, env, total_reward, steps, envs)?;
         episodes.push((
             episode,
@@ -651,6 +659,13 @@ mod tests {
                     b[at] = 3; // the episode's step
                 }),
                 "episodes[0]",
+            ),
+            (
+                Box::new(|b| {
+                    let at = b.len() - 24 + 14;
+                    b[at] = 1; // a padding byte after the episode's truncated flag
+                }),
+                "episodes[0]: the truncated flag is 0 or 1, then 3 zero bytes",
             ),
             (
                 Box::new(|b| {
