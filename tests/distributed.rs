@@ -660,7 +660,7 @@ fn the_transfer_benchmark_measures_every_transport() {
         .filter_map(|w| w.parse().ok())
         .collect();
     assert!(
-        micros.len() == 2 && micros.iter().all(|&us| us > 0.0),
+        micros.len() == 4 && micros.iter().all(|&us| us > 0.0),
         "{cache}"
     );
 }

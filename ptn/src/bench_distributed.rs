@@ -110,7 +110,7 @@ fn transfer(args: &Args) -> Result<()> {
         shm.push(s);
         plain.push(p);
     }
-    check_in_cache(&encoded, &expect, args.segments);
+    in_cache(&segment, args.env, &encoded, &expect, args.segments);
     let (g, s, p) = (median(grpc), median(shm), median(plain));
     report("median, gRPC on loopback", args.segments, grpc_bytes, g);
     report("median, iceoryx2", args.segments, shm_bytes, s);
@@ -307,12 +307,17 @@ fn plain_memory_round(bytes: &[u8], count: usize) -> Result<f64> {
     Ok(seconds)
 }
 
-/// The learner's check of a segment already in this core's cache, in place and as the bare
-/// finite-value scan of the same bytes: what receiving costs beyond moving the bytes here.
-fn check_in_cache(encoded: &[u8], expect: &ptn_transport::Expect, count: usize) {
-    let backing: std::sync::Arc<dyn ptn_rl::segment::Backing> =
-        std::sync::Arc::new(encoded.to_vec());
-    let per_segment_us = |f: &dyn Fn()| {
+/// Both ends' own work on a segment already in this core's cache: the actor's write of the
+/// layout beside a plain copy of its bytes, the learner's check in place beside the bare
+/// finite-value scan. What a transfer costs beyond moving the bytes between cores.
+fn in_cache(
+    segment: &ptn_rl::segment::Segment,
+    task: TaskId,
+    encoded: &[u8],
+    expect: &ptn_transport::Expect,
+    count: usize,
+) {
+    let per_segment_us = |f: &mut dyn FnMut()| {
         f();
         let started = Instant::now();
         for _ in 0..count {
@@ -320,17 +325,33 @@ fn check_in_cache(encoded: &[u8], expect: &ptn_transport::Expect, count: usize) 
         }
         started.elapsed().as_secs_f64() / count as f64 * 1e6
     };
-    let checked = per_segment_us(&|| {
+    let mut slots = Vec::with_capacity(encoded.len());
+    let written = per_segment_us(&mut || {
+        ptn_transport::layout::encode_into(
+            segment,
+            task,
+            &mut slots.spare_capacity_mut()[..encoded.len()],
+        );
+        std::hint::black_box(&mut slots);
+    });
+    let mut out = vec![0u8; encoded.len()];
+    let copied = per_segment_us(&mut || {
+        out.copy_from_slice(std::hint::black_box(encoded));
+        std::hint::black_box(&mut out);
+    });
+    let backing: std::sync::Arc<dyn ptn_rl::segment::Backing> =
+        std::sync::Arc::new(encoded.to_vec());
+    let checked = per_segment_us(&mut || {
         let segment = ptn_transport::layout::decode_in_place(backing.clone(), expect);
         std::hint::black_box(segment.expect("the benchmark's own segment"));
     });
-    let scanned = per_segment_us(&|| {
+    let scanned = per_segment_us(&mut || {
         std::hint::black_box(ptn_transport::layout::any_non_finite(std::hint::black_box(
             encoded,
         )));
     });
     println!(
-        "  one segment in this core's cache: checked in place {checked:.2} µs, its finite-value scan alone {scanned:.2} µs"
+        "  one segment in this core's cache: written by the actor {written:.2} µs (a plain copy {copied:.2} µs), checked in place {checked:.2} µs (its finite-value scan alone {scanned:.2} µs)"
     );
 }
 
