@@ -110,7 +110,7 @@ fn transfer(args: &Args) -> Result<()> {
         shm.push(s);
         plain.push(p);
     }
-    in_cache(&segment, args.env, &encoded, &expect, args.segments);
+    in_cache(&segment, args.env, &encoded, &expect, args.segments)?;
     let (g, s, p) = (median(grpc), median(shm), median(plain));
     report("median, gRPC on loopback", args.segments, grpc_bytes, g);
     report("median, iceoryx2", args.segments, shm_bytes, s);
@@ -316,7 +316,7 @@ fn in_cache(
     encoded: &[u8],
     expect: &ptn_transport::Expect,
     count: usize,
-) {
+) -> Result<()> {
     let per_segment_us = |f: &mut dyn FnMut()| {
         f();
         let started = Instant::now();
@@ -341,9 +341,13 @@ fn in_cache(
     });
     let backing: std::sync::Arc<dyn ptn_rl::segment::Backing> =
         std::sync::Arc::new(encoded.to_vec());
+    ptn_transport::layout::decode_in_place(backing.clone(), expect).map_err(anyhow::Error::msg)?;
     let checked = per_segment_us(&mut || {
-        let segment = ptn_transport::layout::decode_in_place(backing.clone(), expect);
-        std::hint::black_box(segment.expect("the benchmark's own segment"));
+        std::hint::black_box(ptn_transport::layout::decode_in_place(
+            backing.clone(),
+            expect,
+        ))
+        .ok();
     });
     let scanned = per_segment_us(&mut || {
         std::hint::black_box(ptn_transport::layout::any_non_finite(std::hint::black_box(
@@ -353,6 +357,7 @@ fn in_cache(
     println!(
         "  one segment in this core's cache: written by the actor {written:.2} µs (a plain copy {copied:.2} µs), checked in place {checked:.2} µs (its finite-value scan alone {scanned:.2} µs)"
     );
+    Ok(())
 }
 
 fn report(name: &str, segments: usize, bytes: usize, seconds: f64) {
