@@ -243,6 +243,41 @@ fn sigterm_writes_a_final_checkpoint_and_the_run_resumes() {
     assert_eq!(progress(dir.path()), expected);
 }
 
+/// A run that stopped before its first checkpoint (here: its checkpoints removed, as if it
+/// was killed before the first was due) cannot be resumed: `--run-dir` says so and names the
+/// way out, and `--resume-if-exists` (a restarted service) starts it over, ending with one log
+/// row per iteration.
+#[test]
+fn a_run_with_no_checkpoint_is_started_over_by_resume_if_exists() {
+    let dir = tempfile::tempdir().unwrap();
+    let train = |extra: &[&str]| {
+        let mut command = ptn();
+        command
+            .args(["train", "--run-dir"])
+            .arg(dir.path())
+            .args(SMALL)
+            .args(["--steps", "2048"])
+            .args(extra);
+        command
+    };
+    common::succeed(&mut train(&[]));
+    std::fs::remove_dir_all(dir.path().join("checkpoints")).unwrap();
+    let refused = train(&[]).output().unwrap();
+    assert!(!refused.status.success());
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        stderr.contains("stopped before its first checkpoint")
+            && stderr.contains("--resume-if-exists"),
+        "{stderr}"
+    );
+    let output = common::succeed(&mut train(&["--resume-if-exists"]));
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("starting it over"), "{stderr}");
+    let expected: Vec<(u64, u64)> = (1..=4).map(|i| (i, i * 512)).collect();
+    assert_eq!(progress(dir.path()), expected);
+    assert!(dir.path().join("checkpoints/latest").is_file());
+}
+
 /// Waits until a running `ptn train` has logged `rows` iterations (and is still running).
 fn wait_for_rows(dir: &Path, child: &mut std::process::Child, rows: usize) {
     let deadline = Instant::now() + Duration::from_secs(120);

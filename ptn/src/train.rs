@@ -101,9 +101,18 @@ impl Args {
 pub fn run(mut args: Args) -> Result<()> {
     crate::stop_on_signals();
     if args.resume_if_exists
-        && let Some(dir) = args.run_dir.take_if(|d| d.join("config.toml").is_file())
+        && let Some(dir) = &args.run_dir
+        && dir.join("config.toml").is_file()
     {
-        args.resume = Some(dir);
+        if RunDir::has_checkpoint(dir) {
+            args.resume = args.run_dir.take();
+        } else {
+            eprintln!(
+                "{} holds a run that stopped before its first checkpoint; starting it over",
+                dir.display()
+            );
+            RunDir::clear_unstarted(dir)?;
+        }
     }
     if args.actors > 0 || args.listen.is_some() {
         ptn_evaluator::init_logging();

@@ -60,6 +60,13 @@ impl RunDir {
     /// A new run folder at `path`; refuses one that already holds a run.
     pub fn create(path: &Path) -> Result<RunDir> {
         if path.join("config.toml").exists() {
+            if !RunDir::has_checkpoint(path) {
+                bail!(
+                    "{} already holds a run that stopped before its first checkpoint; \
+                     use --resume-if-exists to start it over, or another folder",
+                    path.display()
+                );
+            }
             bail!(
                 "{} already holds a run; use --resume to continue it",
                 path.display()
@@ -70,6 +77,38 @@ impl RunDir {
         Ok(RunDir {
             path: path.to_owned(),
         })
+    }
+
+    /// Whether the run folder at `path` has a checkpoint to resume from.
+    pub fn has_checkpoint(path: &Path) -> bool {
+        path.join("checkpoints/latest").is_file()
+    }
+
+    /// Empties a run folder whose run stopped before its first checkpoint (killed, or failed
+    /// to start), so that the run can start there again: its config and logs describe
+    /// nothing that can be resumed. Refuses a folder with a checkpoint.
+    pub fn clear_unstarted(path: &Path) -> Result<()> {
+        if RunDir::has_checkpoint(path) {
+            bail!("{} has a checkpoint; resume it instead", path.display());
+        }
+        let run = RunDir {
+            path: path.to_owned(),
+        };
+        for file in [
+            run.config_path(),
+            run.progress_path(),
+            run.episodes_path(),
+            run.evaluations_path(),
+            run.curve_path(),
+        ] {
+            match fs::remove_file(&file) {
+                Err(err) if err.kind() != std::io::ErrorKind::NotFound => {
+                    return Err(err).with_context(|| format!("removing {}", file.display()));
+                }
+                _ => {}
+            }
+        }
+        Ok(())
     }
 
     /// An existing run folder, to resume.
