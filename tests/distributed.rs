@@ -306,6 +306,88 @@ async fn survive_a_kill_and_rejoin(transport: &str) {
     assert_eq!(progress.len(), 80, "every iteration logged once");
 }
 
+/// `train --actors 2` starts its actors again: one killed with SIGKILL is reported and
+/// replaced, and the run ends at full speed (were it not, every remaining synchronous
+/// iteration would wait out the 30 s grace for the dead actor's share).
+#[test]
+fn train_restarts_a_killed_local_actor() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let mut child = ptn()
+        .args(["train", "--actors", "2", "--env", "InvertedPendulum-v4"])
+        .args(["--algo", "ptn", "--steps", "20480", "--set", "num_envs=2"])
+        .args(["--set", "steps_per_iteration=512", "--set", "eval_every=0"])
+        .arg("--run-dir")
+        .arg(&run)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stderr = child.stderr.take().unwrap();
+    let log = std::thread::spawn(move || {
+        BufReader::new(stderr)
+            .lines()
+            .map_while(Result::ok)
+            .collect::<Vec<_>>()
+    });
+    let mut learner = Proc(child);
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let actors = loop {
+        let logged = std::fs::read_to_string(run.join("progress.csv"))
+            .map_or(0, |t| t.lines().count().saturating_sub(1));
+        let actors = child_pids(learner.0.id());
+        if logged >= 3 && actors.len() == 2 {
+            break actors;
+        }
+        assert!(Instant::now() < deadline, "no progress from two actors");
+        assert!(
+            learner.0.try_wait().unwrap().is_none(),
+            "the learner exited"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!(
+        Command::new("kill")
+            .args(["-KILL", &actors[0].to_string()])
+            .status()
+            .unwrap()
+            .success()
+    );
+    let started = Instant::now();
+    assert!(wait_exit(&mut learner, 120).success(), "the run finishes");
+    // 40 iterations; with one actor's share missing each would take over 30 s.
+    assert!(
+        started.elapsed() < Duration::from_secs(60),
+        "{:?}",
+        started.elapsed()
+    );
+    assert_eq!(
+        rows(&run, "progress.csv").len(),
+        40,
+        "every iteration logged once"
+    );
+    let log = log.join().unwrap().join("\n");
+    assert!(
+        log.contains("exited (signal: 9") && log.contains("started again"),
+        "{log}"
+    );
+}
+
+/// The child processes of `pid` (of any of its threads).
+fn child_pids(pid: u32) -> Vec<u32> {
+    let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) else {
+        return vec![];
+    };
+    tasks
+        .filter_map(|t| std::fs::read_to_string(t.ok()?.path().join("children")).ok())
+        .flat_map(|c| {
+            c.split_whitespace()
+                .filter_map(|p| p.parse().ok())
+                .collect::<Vec<u32>>()
+        })
+        .collect()
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn killed_learner_resumes_and_actors_reconnect() {
     let dir = tempfile::tempdir().unwrap();

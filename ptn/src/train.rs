@@ -3,6 +3,7 @@
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use clap::Parser;
@@ -188,7 +189,7 @@ fn run_distributed(args: Args) -> Result<()> {
             args.actors
         );
     }
-    let mut children: Vec<std::process::Child> = Vec::new();
+    let mut actors = None;
     let result = ptn_learner::train_distributed(
         &opts,
         |source| match (&args.resume, cfg_for_new.clone()) {
@@ -206,27 +207,14 @@ fn run_distributed(args: Args) -> Result<()> {
         },
         |addr| {
             eprintln!("learner listening on {addr}");
-            let envs_each = (num_envs / args.actors.max(1)).max(1);
-            for i in 0..args.actors {
-                let mut command = std::process::Command::new(std::env::current_exe()?);
-                command.args([
-                    "actor",
-                    "--learner",
-                    &format!("http://{addr}"),
-                    "--num-envs",
-                    &envs_each.to_string(),
-                ]);
-                command.args([
-                    "--actor-id",
-                    &format!("local-{i}"),
-                    "--transport",
-                    &args.transport,
-                ]);
-                if let Some(t) = &token {
-                    command.env("PTN_TOKEN", t);
-                }
-                crate::die_with_parent(&mut command);
-                children.push(command.spawn().context("starting an actor process")?);
+            if let Some(envs_each) = num_envs.checked_div(args.actors) {
+                let launch = ActorLaunch {
+                    learner: format!("http://{addr}"),
+                    num_envs: envs_each,
+                    transport: args.transport.clone(),
+                    token: token.clone(),
+                };
+                actors = Some(LocalActors::start(launch, args.actors)?);
             }
             Ok(())
         },
@@ -240,11 +228,126 @@ fn run_distributed(args: Args) -> Result<()> {
             }
         },
     );
-    for mut child in children {
+    if let Some(actors) = actors {
+        actors.stop();
+    }
+    finish(&result?)
+}
+
+/// How `train --actors N` starts each of its actor processes.
+struct ActorLaunch {
+    learner: String,
+    num_envs: usize,
+    transport: String,
+    token: Option<String>,
+}
+
+impl ActorLaunch {
+    fn spawn(&self, index: usize) -> Result<std::process::Child> {
+        let mut command = std::process::Command::new(std::env::current_exe()?);
+        command.args(["actor", "--learner", &self.learner]);
+        command.args(["--num-envs", &self.num_envs.to_string()]);
+        command.args(["--actor-id", &format!("local-{index}")]);
+        command.args(["--transport", &self.transport]);
+        if let Some(t) = &self.token {
+            command.env("PTN_TOKEN", t);
+        }
+        crate::die_with_parent(&mut command);
+        command.spawn().context("starting an actor process")
+    }
+}
+
+/// The local actors of `train --actors N`, watched while training goes on: one that exits
+/// (killed, crashed) is started again after a pause, so it costs only the segment it was
+/// collecting instead of leaving synchronous iterations to wait out every actor's share.
+struct LocalActors {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    watcher: std::thread::JoinHandle<()>,
+}
+
+/// The first pause before an exited actor is started again; it doubles while the actor
+/// keeps exiting within a minute of its start, up to the last.
+const RESTART_PAUSES: (Duration, Duration) = (Duration::from_secs(1), Duration::from_secs(30));
+
+impl LocalActors {
+    fn start(launch: ActorLaunch, count: usize) -> Result<LocalActors> {
+        let mut slots = Vec::with_capacity(count);
+        for index in 0..count {
+            slots.push(ActorSlot {
+                child: Some(launch.spawn(index)?),
+                started: Instant::now(),
+                pause: RESTART_PAUSES.0,
+                restart_at: None,
+            });
+        }
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let watcher = std::thread::spawn({
+            let stop = stop.clone();
+            move || watch_actors(&launch, &mut slots, &stop)
+        });
+        Ok(LocalActors { stop, watcher })
+    }
+
+    /// Stops watching and ends every actor.
+    fn stop(self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        let _ = self.watcher.join();
+    }
+}
+
+struct ActorSlot {
+    child: Option<std::process::Child>,
+    started: Instant,
+    pause: Duration,
+    restart_at: Option<Instant>,
+}
+
+fn watch_actors(
+    launch: &ActorLaunch,
+    slots: &mut [ActorSlot],
+    stop: &std::sync::atomic::AtomicBool,
+) {
+    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        std::thread::sleep(Duration::from_millis(200));
+        for (index, slot) in slots.iter_mut().enumerate() {
+            if let Some(child) = &mut slot.child
+                && let Ok(Some(status)) = child.try_wait()
+            {
+                slot.child = None;
+                if ptn_rl::stop::requested() {
+                    // Training is ending (Ctrl-C reaches the actors too).
+                    continue;
+                }
+                if slot.started.elapsed() >= Duration::from_secs(60) {
+                    slot.pause = RESTART_PAUSES.0;
+                }
+                tracing::warn!(
+                    "actor local-{index} exited ({status}); starting it again in {:?}",
+                    slot.pause
+                );
+                slot.restart_at = Some(Instant::now() + slot.pause);
+                slot.pause = (slot.pause * 2).min(RESTART_PAUSES.1);
+            }
+            if slot.restart_at.is_some_and(|at| Instant::now() >= at) {
+                match launch.spawn(index) {
+                    Ok(child) => {
+                        tracing::info!("actor local-{index} started again");
+                        slot.child = Some(child);
+                        slot.started = Instant::now();
+                        slot.restart_at = None;
+                    }
+                    Err(err) => {
+                        tracing::error!("actor local-{index}: {err:#}; trying again");
+                        slot.restart_at = Some(Instant::now() + slot.pause);
+                    }
+                }
+            }
+        }
+    }
+    for child in slots.iter_mut().filter_map(|s| s.child.as_mut()) {
         let _ = child.kill();
         let _ = child.wait();
     }
-    finish(&result?)
 }
 
 /// Trains with a progress bar (or a line every 10 iterations without a terminal).
