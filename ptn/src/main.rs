@@ -76,21 +76,31 @@ enum BenchCommand {
     Peer(bench_peer::Args),
 }
 
-fn run_actor(args: ptn_actor::Args) -> anyhow::Result<()> {
+fn run_actor(args: ptn_actor::Args) -> ! {
     ptn_evaluator::init_logging();
-    let runtime = tokio::runtime::Builder::new_multi_thread()
+    let result = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
         .enable_all()
-        .build()?;
-    let result = runtime.block_on(async {
-        tokio::select! {
-            result = ptn_actor::run(args) => result,
-            _ = ptn_evaluator::shutdown_signal() => Ok(()),
-        }
-    });
-    // A segment being collected on a blocking thread is dropped, not waited for.
-    runtime.shutdown_timeout(std::time::Duration::from_millis(200));
-    result
+        .build()
+        .map_err(anyhow::Error::from)
+        .and_then(|runtime| {
+            let result = runtime.block_on(async {
+                tokio::select! {
+                    result = ptn_actor::run(args) => result,
+                    _ = ptn_evaluator::shutdown_signal() => Ok(()),
+                }
+            });
+            // A segment being collected on a blocking thread is dropped, not waited for.
+            runtime.shutdown_timeout(std::time::Duration::from_millis(200));
+            result
+        });
+    let code = exit_code(result);
+    // That collection may still be calling libtorch: exiting normally would run libtorch's
+    // static destructors under it (an internal assertion, a panic). An actor holds nothing
+    // to save, so it ends without them.
+    let _ = std::io::Write::flush(&mut std::io::stdout());
+    // SAFETY: _exit ends the process at once; nothing after it runs.
+    unsafe { libc::_exit(code) }
 }
 
 fn serve_evaluator(args: ptn_evaluator::Args) -> anyhow::Result<()> {
@@ -165,11 +175,16 @@ fn main() -> ExitCode {
         Command::Bench(BenchCommand::Distributed(args)) => bench_distributed::run(args),
         Command::Bench(BenchCommand::Peer(args)) => bench_peer::run(args),
     };
+    ExitCode::from(exit_code(result) as u8)
+}
+
+/// 0, or 1 after printing the error.
+fn exit_code(result: anyhow::Result<()>) -> i32 {
     match result {
-        Ok(()) => ExitCode::SUCCESS,
+        Ok(()) => 0,
         Err(err) => {
             eprintln!("ptn: error: {err:#}");
-            ExitCode::FAILURE
+            1
         }
     }
 }
