@@ -148,6 +148,17 @@ async fn every_rpc_answers_and_every_bad_request_is_refused() {
     ]);
     let mut client = server.client().await;
 
+    // `ptn eval` whose reader is gone (`| head`): a quiet end, not a panic.
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let cut_off = ptn()
+        .args(["eval", "--addr", &server.addr, "status"])
+        .stdout(writer)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&cut_off.stderr);
+    assert!(cut_off.status.success() && stderr.is_empty(), "{stderr}");
+
     // Status.
     let status = client
         .status(StatusRequest { protocol: V1 })

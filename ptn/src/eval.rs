@@ -1,5 +1,7 @@
 //! `ptn eval`: a command-line client of the evaluator service.
 
+use std::io::Write;
+
 use anyhow::{Context, Result, bail};
 use clap::{Args as ClapArgs, Parser, Subcommand};
 use ptn_proto::evaluator_client::EvaluatorClient;
@@ -102,6 +104,7 @@ pub fn run(args: Args) -> Result<()> {
             .with_context(|| format!("cannot reach the evaluator at {}", args.addr))?
             .max_decoding_message_size(64 << 20);
         let protocol = Protocol::V1 as i32;
+        let mut out = std::io::stdout().lock();
         match args.query {
             Query::Status => {
                 let s = client
@@ -109,13 +112,13 @@ pub fn run(args: Args) -> Result<()> {
                     .await
                     .map_err(status_error)?
                     .into_inner();
-                println!("weights version   {}", s.weights_version);
-                println!("task              {}", s.task);
-                println!("algorithm         {} (plans: {})", s.algo, s.can_plan);
-                println!("weights source    {}", s.weights_source);
-                println!("uptime            {:.1} s", s.uptime_seconds);
-                println!("queries served    {}", s.queries_served);
-                println!("evaluations now   {}", s.running_evaluations);
+                writeln!(out, "weights version   {}", s.weights_version)?;
+                writeln!(out, "task              {}", s.task)?;
+                writeln!(out, "algorithm         {} (plans: {})", s.algo, s.can_plan)?;
+                writeln!(out, "weights source    {}", s.weights_source)?;
+                writeln!(out, "uptime            {:.1} s", s.uptime_seconds)?;
+                writeln!(out, "queries served    {}", s.queries_served)?;
+                writeln!(out, "evaluations now   {}", s.running_evaluations)?;
             }
             Query::Act {
                 observations,
@@ -151,25 +154,27 @@ pub fn run(args: Args) -> Result<()> {
                     .map_err(status_error)?
                     .into_inner();
                 let actions = reply.actions.context("reply without actions")?;
-                println!("weights version {}", reply.weights_version);
+                writeln!(out, "weights version {}", reply.weights_version)?;
                 for row in actions.to_f32().chunks(actions.cols as usize) {
-                    println!(
+                    writeln!(
+                        out,
                         "action {}",
                         row.iter()
                             .map(|v| format!("{v:.5}"))
                             .collect::<Vec<_>>()
                             .join(",")
-                    );
+                    )?;
                 }
                 if let Some(values) = reply.root_values {
                     for row in values.to_f32().chunks(values.cols as usize) {
-                        println!(
+                        writeln!(
+                            out,
                             "root values {}",
                             row.iter()
                                 .map(|v| format!("{v:.4}"))
                                 .collect::<Vec<_>>()
                                 .join(",")
-                        );
+                        )?;
                     }
                 }
             }
@@ -192,22 +197,24 @@ pub fn run(args: Args) -> Result<()> {
                     .into_inner();
                 while let Some(progress) = stream.message().await.map_err(status_error)? {
                     if let Some(e) = progress.episode {
-                        println!(
+                        writeln!(
+                            out,
                             "episode {:>4}/{}  return {:>10.2}  length {:>4}",
                             progress.episodes_done,
                             progress.episodes_total,
                             e.total_reward,
                             e.length
-                        );
+                        )?;
                     }
                     if let Some(s) = progress.summary {
-                        println!(
+                        writeln!(
+                            out,
                             "{} episodes: mean return {:.2} ± {:.2} (weights version {})",
                             s.returns.len(),
                             s.mean_return,
                             s.std_return,
                             s.weights_version
-                        );
+                        )?;
                     }
                 }
             }

@@ -1,6 +1,7 @@
 //! `ptn health`: asks a server's gRPC health service whether it is serving (the containers'
 //! health check); exit status 0 only when it is.
 
+use std::io::Write;
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
@@ -48,6 +49,6 @@ pub fn run(args: Args) -> Result<()> {
     if status != ServingStatus::Serving {
         bail!("{} is {}", args.addr, status.as_str_name());
     }
-    println!("{} SERVING", args.addr);
+    writeln!(std::io::stdout(), "{} SERVING", args.addr)?;
     Ok(())
 }

@@ -178,10 +178,17 @@ fn main() -> ExitCode {
     ExitCode::from(exit_code(result) as u8)
 }
 
-/// 0, or 1 after printing the error.
+/// 0, or 1 after printing the error. Output cut off by its reader (`| head`) is no error.
 fn exit_code(result: anyhow::Result<()>) -> i32 {
     match result {
         Ok(()) => 0,
+        Err(err)
+            if err
+                .downcast_ref::<std::io::Error>()
+                .is_some_and(|e| e.kind() == std::io::ErrorKind::BrokenPipe) =>
+        {
+            0
+        }
         Err(err) => {
             eprintln!("ptn: error: {err:#}");
             1

@@ -133,7 +133,7 @@ pub fn run(mut args: Args) -> Result<()> {
         None => {
             let cfg = Config::load(args.config.as_deref(), &args.overrides())?;
             if args.print_config {
-                print!("{}", cfg.to_toml());
+                std::io::Write::write_all(&mut std::io::stdout(), cfg.to_toml().as_bytes())?;
                 return Ok(());
             }
             let run = match &args.run_dir {
