@@ -306,6 +306,33 @@ async fn survive_a_kill_and_rejoin(transport: &str) {
     assert_eq!(progress.len(), 80, "every iteration logged once");
 }
 
+/// Addresses and sizes that no retry could fix end the actor at once with a message naming
+/// the flag, instead of a retry loop (an https:// address in particular: the learner speaks
+/// plain HTTP/2, and sending in the clear what was written as TLS would mislead).
+#[test]
+fn an_actor_refuses_addresses_and_sizes_that_cannot_work() {
+    for (args, needle) in [
+        (
+            ["--learner", "127.0.0.1:50051"],
+            "has no scheme; write http://127.0.0.1:50051",
+        ),
+        (["--learner", "https://127.0.0.1:50051"], "without TLS"),
+        (
+            ["--learner", "ftp://127.0.0.1:50051"],
+            "scheme 'ftp' is not http",
+        ),
+        (["--num-envs", "0"], "0 is not in 1..=4096"),
+        (["--num-envs", "5000"], "5000 is not in 1..=4096"),
+    ] {
+        let output = ptn().arg("actor").args(args).output().unwrap();
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(
+            !output.status.success() && stderr.contains(needle),
+            "{args:?}: {stderr}"
+        );
+    }
+}
+
 /// `train --actors 2` starts its actors again: one killed with SIGKILL is reported and
 /// replaced, and the run ends at full speed (were it not, every remaining synchronous
 /// iteration would wait out the 30 s grace for the dead actor's share).

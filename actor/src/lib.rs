@@ -23,10 +23,10 @@ use tonic::transport::Channel;
 #[derive(Parser, Clone, Debug)]
 pub struct Args {
     /// The learner's address.
-    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    #[arg(long, default_value = "http://127.0.0.1:50051", value_parser = ptn_transport::parse_http_url)]
     pub learner: String,
     /// Environments this actor steps together.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=ptn_transport::MAX_ACTOR_ENVS as i64))]
     pub num_envs: u32,
     /// A name for the logs (default: host name and process id).
     #[arg(long)]
@@ -54,6 +54,9 @@ pub async fn run(args: Args) -> Result<()> {
         match session(&args, &actor_id, auth.clone()).await {
             Ok(()) => backoff = Duration::from_millis(200),
             Err(err) => {
+                if let Some(refused) = err.downcast_ref::<Refused>() {
+                    return Err(anyhow!("{refused}"));
+                }
                 if let Some(status) = err.downcast_ref::<tonic::Status>()
                     && status.code() == tonic::Code::Unauthenticated
                 {
@@ -69,6 +72,23 @@ pub async fn run(args: Args) -> Result<()> {
         backoff = (backoff * 2).min(Duration::from_secs(5));
     }
 }
+
+/// A registration the learner refused for a reason that retrying cannot change.
+#[derive(Debug)]
+struct Refused(tonic::Status);
+
+impl std::fmt::Display for Refused {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "the learner refused to register this actor ({:?}): {}",
+            self.0.code(),
+            self.0.message()
+        )
+    }
+}
+
+impl std::error::Error for Refused {}
 
 /// `<host>-<pid>`: unique across containers too, where every actor may be process 1.
 fn default_actor_id() -> String {
@@ -172,7 +192,14 @@ async fn session(args: &Args, actor_id: &str, auth: BearerToken) -> Result<()> {
             actor_id: actor_id.to_owned(),
             num_envs: args.num_envs,
         })
-        .await?
+        .await
+        .map_err(|status| match status.code() {
+            tonic::Code::InvalidArgument
+            | tonic::Code::FailedPrecondition
+            | tonic::Code::PermissionDenied
+            | tonic::Code::Unimplemented => anyhow::Error::new(Refused(status)),
+            _ => status.into(),
+        })?
         .into_inner();
     let cfg: Config = toml::from_str(&reply.config_toml).context("the learner's configuration")?;
     let steps = reply.segment_steps as usize;

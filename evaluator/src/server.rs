@@ -23,7 +23,7 @@ pub struct Args {
     #[arg(long, required_unless_present = "learner", conflicts_with = "learner")]
     pub weights: Option<PathBuf>,
     /// Follow a learner's published weights over gRPC instead (e.g. http://127.0.0.1:50051).
-    #[arg(long)]
+    #[arg(long, value_parser = ptn_transport::parse_http_url)]
     pub learner: Option<String>,
     /// File holding the learner's shared secret (else PTN_TOKEN, else none).
     #[arg(long)]

@@ -34,7 +34,7 @@ impl LearnerService {
     pub fn new(cfg: Config, shared: Arc<Shared>, act_dim: usize, sync_wait_ms: u32) -> Self {
         LearnerService {
             shm_key: String::new(),
-            max_envs: 4096,
+            max_envs: ptn_transport::MAX_ACTOR_ENVS,
             cfg,
             shared,
             act_dim,

@@ -10,7 +10,7 @@ use ptn_proto::{ActRequest, EvaluateRequest, Matrix, Protocol, StatusRequest, Tr
 #[derive(Parser)]
 pub struct Args {
     /// The evaluator's address.
-    #[arg(long, default_value = "http://127.0.0.1:50052")]
+    #[arg(long, default_value = "http://127.0.0.1:50052", value_parser = ptn_transport::parse_http_url)]
     addr: String,
     #[command(subcommand)]
     query: Query,

@@ -13,7 +13,7 @@ use tonic_health::pb::health_client::HealthClient;
 #[derive(Parser)]
 pub struct Args {
     /// The server, e.g. http://127.0.0.1:50051.
-    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    #[arg(long, default_value = "http://127.0.0.1:50051", value_parser = ptn_transport::parse_http_url)]
     addr: String,
     /// A service name (e.g. ptn.v1.Evaluator); the server as a whole when left out.
     #[arg(long, default_value = "")]

@@ -343,6 +343,27 @@ impl tonic::service::Interceptor for BearerToken {
     }
 }
 
+/// Environments one actor may step: the learner refuses registrations beyond this.
+pub const MAX_ACTOR_ENVS: usize = 4096;
+
+/// A server address for a client flag (`--learner`): `http://host:port`. Servers speak plain
+/// HTTP/2, so `https://` is refused rather than silently sent in the clear.
+pub fn parse_http_url(text: &str) -> Result<String, String> {
+    let uri: tonic::transport::Uri = text
+        .parse()
+        .map_err(|e| format!("'{text}' is not a URL ({e}); write http://host:port"))?;
+    match uri.scheme_str() {
+        Some("http") if uri.authority().is_some() => Ok(text.to_owned()),
+        Some("http") => Err(format!("'{text}' names no host; write http://host:port")),
+        Some("https") => Err(format!(
+            "'{text}': the servers speak plain HTTP/2 without TLS; write http:// (across \
+             untrusted networks, put a TLS-terminating proxy or a VPN in between)"
+        )),
+        Some(other) => Err(format!("'{text}': scheme '{other}' is not http")),
+        None => Err(format!("'{text}' has no scheme; write http://{text}")),
+    }
+}
+
 /// Reads the shared secret from a file (trailing white space trimmed) or `PTN_TOKEN`.
 pub fn load_token(file: Option<&std::path::Path>) -> Result<Option<String>, String> {
     match file {
