@@ -243,6 +243,41 @@ fn sigterm_writes_a_final_checkpoint_and_the_run_resumes() {
     assert_eq!(progress(dir.path()), expected);
 }
 
+/// Flags of a learner serving actors are refused in a single-process run, which would
+/// otherwise ignore them (a token file nobody checks, metrics nobody serves), and before
+/// any run folder is made.
+#[test]
+fn learner_only_flags_are_refused_without_actors() {
+    let dir = tempfile::tempdir().unwrap();
+    for (flag, value) in [
+        ("--mode", "async"),
+        ("--max-staleness", "2"),
+        ("--sync-wait-ms", "100"),
+        ("--token-file", "/nonexistent"),
+        ("--transport", "grpc"),
+        ("--metrics-listen", "127.0.0.1:0"),
+    ] {
+        let output = ptn()
+            .args(["train", "--env", "InvertedPendulum-v4", "--steps", "4096"])
+            .arg("--runs")
+            .arg(dir.path())
+            .args([flag, value])
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(
+            !output.status.success()
+                && stderr.contains(&format!("{flag} applies to a learner serving actors")),
+            "{flag}: {stderr}"
+        );
+    }
+    assert_eq!(
+        std::fs::read_dir(dir.path()).unwrap().count(),
+        0,
+        "no run folder"
+    );
+}
+
 /// A run that stopped before its first checkpoint (here: its checkpoints removed, as if it
 /// was killed before the first was due) cannot be resumed: `--run-dir` says so and names the
 /// way out, and `--resume-if-exists` (a restarted service) starts it over, ending with one log

@@ -56,23 +56,25 @@ pub struct Args {
     /// implied as 127.0.0.1 with a free port when --actors is given.
     #[arg(long)]
     listen: Option<std::net::SocketAddr>,
-    /// sync (the paper's algorithm: iteration v learns only from weights v) or async.
-    #[arg(long, default_value = "sync")]
-    mode: String,
-    /// Asynchronous mode: oldest weights version a segment may come from, in versions back.
-    #[arg(long, default_value_t = 1)]
-    max_staleness: u64,
+    /// sync (the paper's algorithm: iteration v learns only from weights v; the default) or
+    /// async.
+    #[arg(long, value_parser = ["sync", "async"])]
+    mode: Option<String>,
+    /// Asynchronous mode: oldest weights version a segment may come from, in versions back
+    /// (default 1).
+    #[arg(long)]
+    max_staleness: Option<u64>,
     /// Synchronous mode: how long an actor waits for the next version before collecting
-    /// more with the old one (milliseconds).
-    #[arg(long, default_value_t = 30_000)]
-    sync_wait_ms: u32,
+    /// more with the old one (milliseconds; default 30 000).
+    #[arg(long)]
+    sync_wait_ms: Option<u32>,
     /// File holding the shared secret every RPC must carry (else PTN_TOKEN, else none).
     #[arg(long)]
     token_file: Option<PathBuf>,
     /// Data plane of the local actors: shm (iceoryx2 shared memory, the default) or grpc. The
     /// learner also serves gRPC for actors on other hosts.
-    #[arg(long, default_value = "shm", value_parser = ["shm", "grpc"])]
-    transport: String,
+    #[arg(long, value_parser = ["shm", "grpc"])]
+    transport: Option<String>,
     /// Serve the learner's counters in the Prometheus text format on this address
     /// (`GET /metrics`; with --actors or --listen).
     #[arg(long)]
@@ -80,6 +82,20 @@ pub struct Args {
 }
 
 impl Args {
+    /// The first given flag that only a learner serving actors uses.
+    fn learner_only_flag(&self) -> Option<&'static str> {
+        [
+            ("--mode", self.mode.is_some()),
+            ("--max-staleness", self.max_staleness.is_some()),
+            ("--sync-wait-ms", self.sync_wait_ms.is_some()),
+            ("--token-file", self.token_file.is_some()),
+            ("--transport", self.transport.is_some()),
+            ("--metrics-listen", self.metrics_listen.is_some()),
+        ]
+        .into_iter()
+        .find_map(|(flag, given)| given.then_some(flag))
+    }
+
     /// `--set` overrides, then the dedicated flags, which win.
     fn overrides(&self) -> Vec<String> {
         let mut all = self.overrides.clone();
@@ -119,6 +135,9 @@ pub fn run(mut args: Args) -> Result<()> {
         ptn_evaluator::init_logging();
         return run_distributed(args);
     }
+    if let Some(flag) = args.learner_only_flag() {
+        anyhow::bail!("{flag} applies to a learner serving actors (--actors N or --listen ADDR)");
+    }
     let trainer = match &args.resume {
         Some(dir) => {
             let trainer = Trainer::resume(RunDir::open(dir)?, &args.overrides())?;
@@ -151,13 +170,13 @@ pub fn run(mut args: Args) -> Result<()> {
 
 /// A learner serving gRPC actors: local ones it starts itself, and any that join.
 fn run_distributed(args: Args) -> Result<()> {
-    let mode = match args.mode.as_str() {
-        "sync" => ptn_learner::Mode::Sync,
-        "async" => ptn_learner::Mode::Async {
-            max_staleness: args.max_staleness,
+    let mode = match args.mode.as_deref() {
+        Some("async") => ptn_learner::Mode::Async {
+            max_staleness: args.max_staleness.unwrap_or(1),
         },
-        other => anyhow::bail!("unknown mode '{other}'; use sync or async"),
+        _ => ptn_learner::Mode::Sync,
     };
+    let transport = args.transport.clone().unwrap_or_else(|| "shm".into());
     let token =
         ptn_transport::load_token(args.token_file.as_deref()).map_err(anyhow::Error::msg)?;
     let opts = ptn_learner::Options {
@@ -165,10 +184,10 @@ fn run_distributed(args: Args) -> Result<()> {
             .listen
             .unwrap_or_else(|| "127.0.0.1:0".parse().expect("address")),
         mode,
-        sync_wait_ms: args.sync_wait_ms,
+        sync_wait_ms: args.sync_wait_ms.unwrap_or(30_000),
         token: token.clone(),
         max_message_mib: 64,
-        shm: args.transport == "shm",
+        shm: transport == "shm",
         metrics_listen: args.metrics_listen,
     };
     let overrides = args.overrides();
@@ -211,7 +230,7 @@ fn run_distributed(args: Args) -> Result<()> {
                 let launch = ActorLaunch {
                     learner: format!("http://{addr}"),
                     num_envs: envs_each,
-                    transport: args.transport.clone(),
+                    transport,
                     token: token.clone(),
                 };
                 actors = Some(LocalActors::start(launch, args.actors)?);
