@@ -623,6 +623,32 @@ async fn the_shared_token_is_required_on_every_call() {
     // An actor with the wrong token gives up with a clear error; with the right one it trains.
     let mut wrong = actor(&url, 1, &[("PTN_TOKEN", "nope")]);
     assert!(!wait_exit(&mut wrong, 30).success());
+
+    // An evaluator following with the wrong token says so (once), naming where tokens come from.
+    let mut evaluator = ptn()
+        .args(["evaluator", "--listen", "127.0.0.1:0", "--learner", &url])
+        .env("PTN_TOKEN", "nope")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stderr = evaluator.stderr.take().unwrap();
+    let _evaluator = Proc(evaluator);
+    let (lines, received) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            let _ = lines.send(line);
+        }
+    });
+    let refusal = loop {
+        let line = received
+            .recv_timeout(Duration::from_secs(30))
+            .expect("the evaluator reports the refusal within 30 s");
+        if line.contains("refused the weights stream") {
+            break line;
+        }
+    };
+    assert!(refusal.contains("PTN_TOKEN"), "{refusal}");
     let _right = actor(&url, 1, &[("PTN_TOKEN", "s3cret")]);
     let mut authed = LearnerClient::with_interceptor(
         Channel::from_shared(url.clone())

@@ -314,6 +314,7 @@ pub fn load(core: &Core, source: &Path) -> anyhow::Result<()> {
 pub async fn follow_learner(core: Arc<Core>, url: String, auth: ptn_transport::BearerToken) {
     use ptn_proto::learner_client::LearnerClient;
     let mut backoff = Duration::from_millis(200);
+    let mut reported: Option<String> = None;
     loop {
         let session = async {
             let channel = tonic::transport::Channel::from_shared(url.clone())?
@@ -342,8 +343,25 @@ pub async fn follow_learner(core: Arc<Core>, url: String, auth: ptn_transport::B
             Ok::<(), anyhow::Error>(())
         };
         match session.await {
-            Ok(()) => backoff = Duration::from_millis(200),
-            Err(err) => tracing::debug!(%url, "learner weights stream: {err:#}"),
+            Ok(()) => {
+                backoff = Duration::from_millis(200);
+                reported = None;
+            }
+            // Said once per distinct failure (not on every retry), and loudly where no retry helps.
+            Err(err) => {
+                let text = format!("{err:#}");
+                if reported.as_ref() != Some(&text) {
+                    let refused = err
+                        .downcast_ref::<tonic::Status>()
+                        .is_some_and(|s| s.code() == tonic::Code::Unauthenticated);
+                    if refused {
+                        tracing::error!(%url, "the learner refused the weights stream: {text}; check --token-file or PTN_TOKEN");
+                    } else {
+                        tracing::warn!(%url, "cannot follow the learner's weights ({text}); retrying");
+                    }
+                    reported = Some(text);
+                }
+            }
         }
         tokio::time::sleep(backoff).await;
         backoff = (backoff * 2).min(Duration::from_secs(5));
