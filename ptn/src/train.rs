@@ -211,18 +211,30 @@ fn run_distributed(args: Args) -> Result<()> {
     let mut actors = None;
     let result = ptn_learner::train_distributed(
         &opts,
-        |source| match (&args.resume, cfg_for_new.clone()) {
-            (Some(dir), _) => {
-                Trainer::resume_with(RunDir::open(dir)?, &overrides, |_, _| Ok(source))
-            }
-            (None, Some(cfg)) => {
-                let run = match &args.run_dir {
-                    Some(dir) => RunDir::create(dir)?,
-                    None => RunDir::create_under(&args.runs, &cfg)?,
-                };
-                Trainer::with_source(cfg, run, source)
-            }
-            (None, None) => unreachable!("a config exists for a new run"),
+        |source| {
+            let trainer = match (&args.resume, cfg_for_new.clone()) {
+                (Some(dir), _) => {
+                    let trainer =
+                        Trainer::resume_with(RunDir::open(dir)?, &overrides, |_, _| Ok(source))?;
+                    eprintln!(
+                        "resuming {} at iteration {}, step {}",
+                        dir.display(),
+                        trainer.iteration(),
+                        trainer.global_step()
+                    );
+                    trainer
+                }
+                (None, Some(cfg)) => {
+                    let run = match &args.run_dir {
+                        Some(dir) => RunDir::create(dir)?,
+                        None => RunDir::create_under(&args.runs, &cfg)?,
+                    };
+                    Trainer::with_source(cfg, run, source)?
+                }
+                (None, None) => unreachable!("a config exists for a new run"),
+            };
+            announce(&trainer);
+            Ok(trainer)
         },
         |addr| {
             eprintln!("learner listening on {addr}");
@@ -369,12 +381,9 @@ fn watch_actors(
     }
 }
 
-/// Trains with a progress bar (or a line every 10 iterations without a terminal).
-fn with_progress(
-    mut trainer: Trainer,
-    train: impl FnOnce(&mut Trainer, &mut dyn FnMut(&IterationReport)) -> Result<()>,
-) -> Result<Trainer> {
-    let cfg = trainer.cfg.clone();
+/// Says what is trained and where its folder is.
+fn announce(trainer: &Trainer) {
+    let cfg = &trainer.cfg;
     let depth = if cfg.algo == ptn_rl::Algo::Ppo {
         String::new()
     } else {
@@ -388,6 +397,15 @@ fn with_progress(
         cfg.total_steps,
         trainer.run_dir().path().display()
     );
+}
+
+/// Trains with a progress bar (or a line every 10 iterations without a terminal).
+fn with_progress(
+    mut trainer: Trainer,
+    train: impl FnOnce(&mut Trainer, &mut dyn FnMut(&IterationReport)) -> Result<()>,
+) -> Result<Trainer> {
+    let cfg = trainer.cfg.clone();
+    announce(&trainer);
 
     let interactive = std::io::stderr().is_terminal();
     let bar = ProgressBar::new(cfg.iterations() * cfg.steps_per_iteration as u64);
