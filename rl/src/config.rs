@@ -164,9 +164,20 @@ impl Config {
                 .unwrap_or_else(|| toml::Value::String(value.to_owned()));
             table.insert(key.to_owned(), parsed);
         }
-        let config: Config = toml::Value::Table(table)
-            .try_into()
-            .map_err(|err: toml::de::Error| anyhow::anyhow!("invalid config: {}", err.message()))?;
+        // Through a document, so that a wrong value's position names its key.
+        let text = toml::to_string(&table).context("writing the settings as TOML")?;
+        let config: Config = toml::from_str(&text).map_err(|err| {
+            let key = err.span().and_then(|span| {
+                let line_start = text[..span.start].rfind('\n').map_or(0, |i| i + 1);
+                let line = text[line_start..].lines().next()?;
+                let (key, _) = line.split_once('=')?;
+                (span.start > line_start + key.len()).then(|| key.trim().to_owned())
+            });
+            match key {
+                Some(key) => anyhow::anyhow!("invalid config: {key}: {}", err.message()),
+                None => anyhow::anyhow!("invalid config: {}", err.message()),
+            }
+        })?;
         config.validate()?;
         Ok(config)
     }
@@ -325,7 +336,11 @@ mod tests {
                 "total_steps=100",
                 "total_steps (100) must be at least steps_per_iteration (2048)",
             ),
-            ("epochs=-1", "invalid config"),
+            ("epochs=-1", "invalid config: epochs: "),
+            (
+                "epochs=abc",
+                "invalid config: epochs: invalid type: string \"abc\"",
+            ),
             ("no_equals_sign", "is not key=value"),
         ];
         for (item, expected) in cases {
