@@ -382,7 +382,9 @@ async fn every_rpc_answers_and_every_bad_request_is_refused() {
     drop(server);
 
     // A PPO model has no transition model: the tree policy is refused, the mean is fine.
-    let ppo = Server::start(&["--weights", ppo_run.to_str().unwrap()]);
+    // (Loaded through the run's `checkpoints/latest` pointer, which names its checkpoint.)
+    let latest = ppo_run.join("checkpoints/latest");
+    let ppo = Server::start(&["--weights", latest.to_str().unwrap()]);
     let mut client = ppo.client().await;
     assert_refused(
         client.act(act(1, 4, tree(2, 3, 0.95))).await,

@@ -295,6 +295,11 @@ pub fn run_evaluation(
 fn resolve_source(source: &Path) -> anyhow::Result<(PathBuf, Option<SystemTime>)> {
     let file = if source.is_dir() {
         RunDir::open(source)?.latest_checkpoint()?
+    } else if source.file_name().is_some_and(|n| n == "latest")
+        && let Some(run) = source.parent().and_then(Path::parent)
+    {
+        // A run's `checkpoints/latest` pointer: the checkpoint it names.
+        RunDir::open(run)?.latest_checkpoint()?
     } else {
         source.to_owned()
     };

@@ -87,6 +87,11 @@ impl PolicyArgs {
 }
 
 fn status_error(status: tonic::Status) -> anyhow::Error {
+    if status.code() == tonic::Code::Unimplemented {
+        return anyhow::anyhow!(
+            "the server serves no evaluator (it answered Unimplemented); is --addr a learner's?"
+        );
+    }
     anyhow::anyhow!(
         "evaluator answered {:?}: {}",
         status.code(),

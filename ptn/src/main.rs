@@ -152,6 +152,8 @@ pub(crate) fn existing_file(path: &str) -> Result<PathBuf, String> {
     let path = PathBuf::from(path);
     if path.is_file() {
         Ok(path)
+    } else if path.is_dir() {
+        Err(format!("{} is a folder, not a file", path.display()))
     } else {
         Err(format!("no such file: {}", path.display()))
     }
