@@ -60,11 +60,19 @@ impl LearnerService {
 }
 
 /// Counts an open upload for as long as it lives.
-struct Connected(Arc<AtomicU32>);
+/// An open upload stream, counted while it lasts; its end (the actor stopped, went away or
+/// sent a bad segment) is logged with the actor's name once a segment has given it.
+struct Connected {
+    count: Arc<AtomicU32>,
+    actor: Option<String>,
+}
 
 impl Drop for Connected {
     fn drop(&mut self) {
-        self.0.fetch_sub(1, Ordering::Relaxed);
+        self.count.fetch_sub(1, Ordering::Relaxed);
+        if let Some(actor) = &self.actor {
+            tracing::info!(%actor, "actor's upload stream ended");
+        }
     }
 }
 
@@ -109,10 +117,16 @@ impl Learner for LearnerService {
     ) -> Result<Response<UploadSummary>, Status> {
         let mut stream = request.into_inner();
         self.connected.fetch_add(1, Ordering::Relaxed);
-        let _connected = Connected(self.connected.clone());
+        let mut connected = Connected {
+            count: self.connected.clone(),
+            actor: None,
+        };
         let (mut accepted, mut stale) = (0u64, 0u64);
         while let Some(message) = stream.next().await {
             let message = message?;
+            if connected.actor.is_none() {
+                connected.actor = Some(message.actor_id.clone());
+            }
             let segment = match decode_segment(&message, &self.expect()) {
                 Ok(segment) => segment,
                 Err(reason) => {
