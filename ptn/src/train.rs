@@ -443,11 +443,12 @@ fn with_progress(
 }
 
 fn finish(trainer: &Trainer) -> Result<()> {
-    if ptn_rl::stop::requested() && trainer.global_step() < trainer.cfg.total_steps {
+    // Whole iterations only: the step the run ends at, as the progress line counts it.
+    let planned = trainer.cfg.iterations() * trainer.cfg.steps_per_iteration as u64;
+    if ptn_rl::stop::requested() && trainer.global_step() < planned {
         println!(
-            "stopped at step {} of {}; checkpoint written; continue with --resume {}",
+            "stopped at step {} of {planned}; checkpoint written; continue with --resume {}",
             trainer.global_step(),
-            trainer.cfg.total_steps,
             trainer.run_dir().path().display()
         );
         return Ok(());
