@@ -278,6 +278,28 @@ fn learner_only_flags_are_refused_without_actors() {
     );
 }
 
+/// A setting given by its flag and by `--set` at once is refused rather than one of them
+/// silently winning.
+#[test]
+fn a_setting_given_twice_is_refused() {
+    let output = ptn()
+        .args([
+            "train",
+            "--steps",
+            "100",
+            "--set",
+            "total_steps=200",
+            "--print-config",
+        ])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        !output.status.success() && stderr.contains("--steps and --set total_steps"),
+        "{stderr}"
+    );
+}
+
 /// A run that stopped before its first checkpoint (here: its checkpoints removed, as if it
 /// was killed before the first was due) cannot be resumed: `--run-dir` says so and names the
 /// way out, and `--resume-if-exists` (a restarted service) starts it over, ending with one log

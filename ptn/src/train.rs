@@ -96,20 +96,37 @@ impl Args {
         .find_map(|(flag, given)| given.then_some(flag))
     }
 
-    /// `--set` overrides, then the dedicated flags, which win.
-    fn overrides(&self) -> Vec<String> {
-        let mut all = self.overrides.clone();
-        let flags = [
+    /// The settings the dedicated flags give, as `--set` items.
+    fn flag_settings(&self) -> Vec<(&'static str, String)> {
+        [
             ("env", self.env.as_ref().map(|v| format!("\"{v}\""))),
             ("algo", self.algo.as_ref().map(|v| format!("\"{v}\""))),
             ("depth", self.depth.map(|v| v.to_string())),
             ("seed", self.seed.map(|v| v.to_string())),
             ("total_steps", self.steps.map(|v| v.to_string())),
-        ];
+        ]
+        .into_iter()
+        .filter_map(|(k, v)| v.map(|v| (k, v)))
+        .collect()
+    }
+
+    /// A setting given both by its flag and by `--set`, which would leave one silently unused.
+    fn conflicting_setting(&self) -> Option<&'static str> {
+        self.flag_settings().into_iter().find_map(|(key, _)| {
+            self.overrides
+                .iter()
+                .any(|item| item.split_once('=').is_some_and(|(k, _)| k.trim() == key))
+                .then_some(key)
+        })
+    }
+
+    /// `--set` overrides, then the dedicated flags.
+    fn overrides(&self) -> Vec<String> {
+        let mut all = self.overrides.clone();
         all.extend(
-            flags
+            self.flag_settings()
                 .into_iter()
-                .filter_map(|(k, v)| v.map(|v| format!("{k}={v}"))),
+                .map(|(k, v)| format!("{k}={v}")),
         );
         all
     }
@@ -117,6 +134,10 @@ impl Args {
 
 pub fn run(mut args: Args) -> Result<()> {
     crate::stop_on_signals();
+    if let Some(key) = args.conflicting_setting() {
+        let flag = if key == "total_steps" { "steps" } else { key };
+        anyhow::bail!("--{flag} and --set {key}=… both set {key}; give one");
+    }
     if args.resume_if_exists
         && let Some(dir) = &args.run_dir
         && dir.join("config.toml").is_file()
