@@ -117,10 +117,17 @@ pub fn run(args: Args) -> Result<()> {
                     .await
                     .map_err(status_error)?
                     .into_inner();
-                writeln!(out, "weights version   {}", s.weights_version)?;
-                writeln!(out, "task              {}", s.task)?;
-                writeln!(out, "algorithm         {} (plans: {})", s.algo, s.can_plan)?;
-                writeln!(out, "weights source    {}", s.weights_source)?;
+                if s.task.is_empty() {
+                    writeln!(
+                        out,
+                        "weights           none loaded yet (see the server's log)"
+                    )?;
+                } else {
+                    writeln!(out, "weights version   {}", s.weights_version)?;
+                    writeln!(out, "task              {}", s.task)?;
+                    writeln!(out, "algorithm         {} (plans: {})", s.algo, s.can_plan)?;
+                    writeln!(out, "weights source    {}", s.weights_source)?;
+                }
                 writeln!(out, "uptime            {:.1} s", s.uptime_seconds)?;
                 writeln!(out, "queries served    {}", s.queries_served)?;
                 writeln!(out, "evaluations now   {}", s.running_evaluations)?;
