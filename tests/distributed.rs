@@ -98,6 +98,15 @@ fn actor_on(url: &str, envs: u32, env: &[(&str, &str)], transport: &str) -> Proc
     )
 }
 
+/// `ptn evaluator` following the learner at `url` with `token`.
+fn evaluator_following(url: &str, token: &str) -> Command {
+    let mut command = ptn();
+    command
+        .args(["evaluator", "--listen", "127.0.0.1:0", "--learner", url])
+        .env("PTN_TOKEN", token);
+    command
+}
+
 async fn client(url: &str) -> LearnerClient<Channel> {
     let deadline = Instant::now() + Duration::from_secs(10);
     loop {
@@ -625,9 +634,7 @@ async fn the_shared_token_is_required_on_every_call() {
     assert!(!wait_exit(&mut wrong, 30).success());
 
     // An evaluator following with the wrong token says so (once), naming where tokens come from.
-    let mut evaluator = ptn()
-        .args(["evaluator", "--listen", "127.0.0.1:0", "--learner", &url])
-        .env("PTN_TOKEN", "nope")
+    let mut evaluator = evaluator_following(&url, "nope")
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
@@ -698,9 +705,7 @@ async fn the_evaluator_follows_the_learners_published_weights() {
         &[("PTN_TOKEN", "t0k")],
     );
     let _actor = actor(&url, 1, &[("PTN_TOKEN", "t0k")]);
-    let mut evaluator = ptn()
-        .args(["evaluator", "--listen", "127.0.0.1:0", "--learner", &url])
-        .env("PTN_TOKEN", "t0k")
+    let mut evaluator = evaluator_following(&url, "t0k")
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
         .spawn()

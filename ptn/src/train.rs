@@ -162,12 +162,7 @@ pub fn run(mut args: Args) -> Result<()> {
     let trainer = match &args.resume {
         Some(dir) => {
             let trainer = Trainer::resume(RunDir::open(dir)?, &args.overrides())?;
-            eprintln!(
-                "resuming {} at iteration {}, step {}",
-                dir.display(),
-                trainer.iteration(),
-                trainer.global_step()
-            );
+            announce_resume(dir, &trainer);
             trainer
         }
         None => {
@@ -237,12 +232,7 @@ fn run_distributed(args: Args) -> Result<()> {
                 (Some(dir), _) => {
                     let trainer =
                         Trainer::resume_with(RunDir::open(dir)?, &overrides, |_, _| Ok(source))?;
-                    eprintln!(
-                        "resuming {} at iteration {}, step {}",
-                        dir.display(),
-                        trainer.iteration(),
-                        trainer.global_step()
-                    );
+                    announce_resume(dir, &trainer);
                     trainer
                 }
                 (None, Some(cfg)) => {
@@ -400,6 +390,15 @@ fn watch_actors(
         let _ = child.kill();
         let _ = child.wait();
     }
+}
+
+fn announce_resume(dir: &std::path::Path, trainer: &Trainer) {
+    eprintln!(
+        "resuming {} at iteration {}, step {}",
+        dir.display(),
+        trainer.iteration(),
+        trainer.global_step()
+    );
 }
 
 /// Says what is trained and where its folder is.
