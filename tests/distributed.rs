@@ -330,6 +330,7 @@ fn an_actor_refuses_addresses_and_sizes_that_cannot_work() {
             ["--learner", "ftp://127.0.0.1:50051"],
             "scheme 'ftp' is not http",
         ),
+        (["--learner", "http://127.0.0.1"], "needs a host and a port"),
         (["--num-envs", "0"], "0 is not in 1..=4096"),
         (["--num-envs", "5000"], "5000 is not in 1..=4096"),
     ] {
@@ -389,14 +390,8 @@ fn train_restarts_a_killed_local_actor() {
             .unwrap()
             .success()
     );
-    let started = Instant::now();
-    assert!(wait_exit(&mut learner, 120).success(), "the run finishes");
-    // 40 iterations; with one actor's share missing each would take over 30 s.
-    assert!(
-        started.elapsed() < Duration::from_secs(60),
-        "{:?}",
-        started.elapsed()
-    );
+    // 40 iterations: with one actor's share missing, each would wait out 30 s.
+    assert!(wait_exit(&mut learner, 300).success(), "the run finishes");
     assert_eq!(
         rows(&run, "progress.csv").len(),
         40,

@@ -327,6 +327,13 @@ fn a_run_with_no_checkpoint_is_started_over_by_resume_if_exists() {
             && stderr.contains("--resume-if-exists"),
         "{stderr}"
     );
+    // A start that fails its checks leaves the folder as it was.
+    let failed = train(&["--resume-if-exists", "--set", "epochs=abc"])
+        .output()
+        .unwrap();
+    assert!(!failed.status.success());
+    assert!(dir.path().join("config.toml").is_file(), "nothing removed");
+    assert_eq!(progress(dir.path()).len(), 4);
     let output = common::succeed(&mut train(&["--resume-if-exists"]));
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(stderr.contains("starting it over"), "{stderr}");

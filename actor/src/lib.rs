@@ -196,8 +196,7 @@ async fn session(args: &Args, actor_id: &str, auth: BearerToken) -> Result<()> {
         .map_err(|status| match status.code() {
             tonic::Code::InvalidArgument
             | tonic::Code::FailedPrecondition
-            | tonic::Code::PermissionDenied
-            | tonic::Code::Unimplemented => anyhow::Error::new(Refused(status)),
+            | tonic::Code::PermissionDenied => anyhow::Error::new(Refused(status)),
             _ => status.into(),
         })?
         .into_inner();

@@ -296,7 +296,9 @@ fn resolve_source(source: &Path) -> anyhow::Result<(PathBuf, Option<SystemTime>)
     let file = if source.is_dir() {
         RunDir::open(source)?.latest_checkpoint()?
     } else if source.file_name().is_some_and(|n| n == "latest")
-        && let Some(run) = source.parent().and_then(Path::parent)
+        && let Some(checkpoints) = source.parent()
+        && checkpoints.file_name().is_some_and(|n| n == "checkpoints")
+        && let Some(run) = checkpoints.parent()
     {
         // A run's `checkpoints/latest` pointer: the checkpoint it names.
         RunDir::open(run)?.latest_checkpoint()?
@@ -321,7 +323,9 @@ pub async fn follow_learner(core: Arc<Core>, url: String, auth: ptn_transport::B
     let mut backoff = Duration::from_millis(200);
     let mut reported: Option<String> = None;
     loop {
+        let reported_in_session = &mut reported;
         let session = async {
+            let reported = reported_in_session;
             let channel = tonic::transport::Channel::from_shared(url.clone())?
                 .connect()
                 .await?;
@@ -341,7 +345,11 @@ pub async fn follow_learner(core: Arc<Core>, url: String, auth: ptn_transport::B
                 })
                 .await?;
                 match loaded {
-                    Ok(agent) => core.install(agent),
+                    Ok(agent) => {
+                        core.install(agent);
+                        // Following again: the next failure is news.
+                        *reported = None;
+                    }
                     Err(err) => tracing::warn!("cannot load published weights: {err:#}"),
                 }
             }

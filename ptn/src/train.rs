@@ -120,6 +120,23 @@ impl Args {
         })
     }
 
+    /// The folder of a new run: `--run-dir`, or a new one under `--runs`. With
+    /// `--resume-if-exists`, a run folder that holds no checkpoint (its run died before the
+    /// first, or never started) is emptied first, once everything else has been checked.
+    fn new_run_dir(&self, cfg: &Config) -> Result<RunDir> {
+        let Some(dir) = &self.run_dir else {
+            return RunDir::create_under(&self.runs, cfg);
+        };
+        if self.resume_if_exists && dir.join("config.toml").is_file() {
+            eprintln!(
+                "{} holds a run that stopped before its first checkpoint; starting it over",
+                dir.display()
+            );
+            RunDir::clear_unstarted(dir)?;
+        }
+        RunDir::create(dir)
+    }
+
     /// `--set` overrides, then the dedicated flags.
     fn overrides(&self) -> Vec<String> {
         let mut all = self.overrides.clone();
@@ -140,17 +157,9 @@ pub fn run(mut args: Args) -> Result<()> {
     }
     if args.resume_if_exists
         && let Some(dir) = &args.run_dir
-        && dir.join("config.toml").is_file()
+        && RunDir::has_checkpoint(dir)
     {
-        if RunDir::has_checkpoint(dir) {
-            args.resume = args.run_dir.take();
-        } else {
-            eprintln!(
-                "{} holds a run that stopped before its first checkpoint; starting it over",
-                dir.display()
-            );
-            RunDir::clear_unstarted(dir)?;
-        }
+        args.resume = args.run_dir.take();
     }
     if args.actors > 0 || args.listen.is_some() {
         ptn_evaluator::init_logging();
@@ -171,11 +180,7 @@ pub fn run(mut args: Args) -> Result<()> {
                 std::io::Write::write_all(&mut std::io::stdout(), cfg.to_toml().as_bytes())?;
                 return Ok(());
             }
-            let run = match &args.run_dir {
-                Some(dir) => RunDir::create(dir)?,
-                None => RunDir::create_under(&args.runs, &cfg)?,
-            };
-            Trainer::new(cfg, run)?
+            Trainer::new(cfg.clone(), args.new_run_dir(&cfg)?)?
         }
     };
     let train =
@@ -224,6 +229,13 @@ fn run_distributed(args: Args) -> Result<()> {
             args.actors
         );
     }
+    if args.actors > 0 && num_envs / args.actors > ptn_transport::MAX_ACTOR_ENVS {
+        anyhow::bail!(
+            "num_envs ({num_envs}) over --actors ({}) gives each actor more than {} environments; use more actors",
+            args.actors,
+            ptn_transport::MAX_ACTOR_ENVS
+        );
+    }
     let mut actors = None;
     let result = ptn_learner::train_distributed(
         &opts,
@@ -236,10 +248,7 @@ fn run_distributed(args: Args) -> Result<()> {
                     trainer
                 }
                 (None, Some(cfg)) => {
-                    let run = match &args.run_dir {
-                        Some(dir) => RunDir::create(dir)?,
-                        None => RunDir::create_under(&args.runs, &cfg)?,
-                    };
+                    let run = args.new_run_dir(&cfg)?;
                     Trainer::with_source(cfg, run, source)?
                 }
                 (None, None) => unreachable!("a config exists for a new run"),
@@ -313,14 +322,23 @@ const RESTART_PAUSES: (Duration, Duration) = (Duration::from_secs(1), Duration::
 
 impl LocalActors {
     fn start(launch: ActorLaunch, count: usize) -> Result<LocalActors> {
-        let mut slots = Vec::with_capacity(count);
+        let mut slots: Vec<ActorSlot> = Vec::with_capacity(count);
         for index in 0..count {
-            slots.push(ActorSlot {
-                child: Some(launch.spawn(index)?),
-                started: Instant::now(),
-                pause: RESTART_PAUSES.0,
-                restart_at: None,
-            });
+            match launch.spawn(index) {
+                Ok(child) => slots.push(ActorSlot {
+                    child: Some(child),
+                    started: Instant::now(),
+                    pause: RESTART_PAUSES.0,
+                    restart_at: None,
+                }),
+                Err(err) => {
+                    for child in slots.iter_mut().filter_map(|s| s.child.as_mut()) {
+                        let _ = child.kill();
+                        let _ = child.wait();
+                    }
+                    return Err(err);
+                }
+            }
         }
         let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
         let watcher = std::thread::spawn({
@@ -370,7 +388,8 @@ fn watch_actors(
                 slot.restart_at = Some(Instant::now() + slot.pause);
                 slot.pause = (slot.pause * 2).min(RESTART_PAUSES.1);
             }
-            if slot.restart_at.is_some_and(|at| Instant::now() >= at) {
+            if slot.restart_at.is_some_and(|at| Instant::now() >= at) && !ptn_rl::stop::requested()
+            {
                 match launch.spawn(index) {
                     Ok(child) => {
                         tracing::info!("actor local-{index} started again");

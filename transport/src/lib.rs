@@ -353,8 +353,12 @@ pub fn parse_http_url(text: &str) -> Result<String, String> {
         .parse()
         .map_err(|e| format!("'{text}' is not a URL ({e}); write http://host:port"))?;
     match uri.scheme_str() {
-        Some("http") if uri.authority().is_some() => Ok(text.to_owned()),
-        Some("http") => Err(format!("'{text}' names no host; write http://host:port")),
+        Some("http") if uri.host().is_some_and(|h| !h.is_empty()) && uri.port().is_some() => {
+            Ok(text.to_owned())
+        }
+        Some("http") => Err(format!(
+            "'{text}' needs a host and a port: http://host:port"
+        )),
         Some("https") => Err(format!(
             "'{text}': the servers speak plain HTTP/2 without TLS; write http:// (across \
              untrusted networks, put a TLS-terminating proxy or a VPN in between)"
