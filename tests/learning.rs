@@ -340,6 +340,20 @@ fn a_run_with_no_checkpoint_is_started_over_by_resume_if_exists() {
     let expected: Vec<(u64, u64)> = (1..=4).map(|i| (i, i * 512)).collect();
     assert_eq!(progress(dir.path()), expected);
     assert!(dir.path().join("checkpoints/latest").is_file());
+
+    // --print-config prints what a resumed run (here with actors) would use, and trains nothing.
+    let printed = common::succeed(
+        ptn()
+            .args(["train", "--actors", "2", "--print-config", "--resume"])
+            .arg(dir.path())
+            .args(["--set", "total_steps=8192"]),
+    );
+    let text = String::from_utf8_lossy(&printed.stdout);
+    assert!(
+        text.contains("total_steps = 8192") && text.contains("steps_per_iteration = 512"),
+        "{text}"
+    );
+    assert_eq!(progress(dir.path()), expected, "nothing trained");
 }
 
 /// Waits until a running `ptn train` has logged `rows` iterations (and is still running).

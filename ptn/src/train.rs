@@ -1,7 +1,7 @@
 //! `ptn train`: PPO, PPN or PTN on one task, in one process, with progress output, logs,
 //! checkpoints and the learning curve in a run folder.
 
-use std::io::IsTerminal;
+use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -161,6 +161,16 @@ pub fn run(mut args: Args) -> Result<()> {
     {
         args.resume = args.run_dir.take();
     }
+    if args.print_config {
+        // The configuration this command would run with, resumed or new, with or without actors.
+        let file = match &args.resume {
+            Some(dir) => Some(RunDir::open(dir)?.config_path()),
+            None => args.config.clone(),
+        };
+        let cfg = Config::load(file.as_deref(), &args.overrides())?;
+        std::io::stdout().write_all(cfg.to_toml().as_bytes())?;
+        return Ok(());
+    }
     if args.actors > 0 || args.listen.is_some() {
         ptn_evaluator::init_logging();
         return run_distributed(args);
@@ -176,10 +186,6 @@ pub fn run(mut args: Args) -> Result<()> {
         }
         None => {
             let cfg = Config::load(args.config.as_deref(), &args.overrides())?;
-            if args.print_config {
-                std::io::Write::write_all(&mut std::io::stdout(), cfg.to_toml().as_bytes())?;
-                return Ok(());
-            }
             Trainer::new(cfg.clone(), args.new_run_dir(&cfg)?)?
         }
     };
@@ -485,22 +491,24 @@ fn finish(trainer: &Trainer) -> Result<()> {
     // Whole iterations only: the step the run ends at, as the progress line counts it.
     let planned = trainer.cfg.iterations() * trainer.cfg.steps_per_iteration as u64;
     if ptn_rl::stop::requested() && trainer.global_step() < planned {
-        println!(
+        writeln!(
+            std::io::stdout(),
             "stopped at step {} of {planned}; checkpoint written; continue with --resume {}",
             trainer.global_step(),
             trainer.run_dir().path().display()
-        );
+        )?;
         return Ok(());
     }
     let returns = trainer.run_dir().episode_returns()?;
     let last: Vec<f64> = returns.iter().rev().take(100).map(|(_, r)| *r).collect();
     let mean = last.iter().sum::<f64>() / last.len().max(1) as f64;
-    println!(
+    writeln!(
+        std::io::stdout(),
         "done: {} steps; mean return of the last {} episodes {:.1}; run folder {}",
         trainer.global_step(),
         last.len(),
         mean,
         trainer.run_dir().path().display()
-    );
+    )?;
     Ok(())
 }
