@@ -295,12 +295,7 @@ pub fn run_evaluation(
 fn resolve_source(source: &Path) -> anyhow::Result<(PathBuf, Option<SystemTime>)> {
     let file = if source.is_dir() {
         RunDir::open(source)?.latest_checkpoint()?
-    } else if source.file_name().is_some_and(|n| n == "latest")
-        && let Some(checkpoints) = source.parent()
-        && checkpoints.file_name().is_some_and(|n| n == "checkpoints")
-        && let Some(run) = checkpoints.parent()
-    {
-        // A run's `checkpoints/latest` pointer: the checkpoint it names.
+    } else if let Some(run) = RunDir::of_latest_pointer(source) {
         RunDir::open(run)?.latest_checkpoint()?
     } else {
         source.to_owned()
@@ -323,9 +318,7 @@ pub async fn follow_learner(core: Arc<Core>, url: String, auth: ptn_transport::B
     let mut backoff = Duration::from_millis(200);
     let mut reported: Option<String> = None;
     loop {
-        let reported_in_session = &mut reported;
         let session = async {
-            let reported = reported_in_session;
             let channel = tonic::transport::Channel::from_shared(url.clone())?
                 .connect()
                 .await?;
@@ -348,7 +341,7 @@ pub async fn follow_learner(core: Arc<Core>, url: String, auth: ptn_transport::B
                     Ok(agent) => {
                         core.install(agent);
                         // Following again: the next failure is news.
-                        *reported = None;
+                        reported = None;
                     }
                     Err(err) => tracing::warn!("cannot load published weights: {err:#}"),
                 }

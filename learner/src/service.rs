@@ -59,7 +59,6 @@ impl LearnerService {
     }
 }
 
-/// Counts an open upload for as long as it lives.
 /// An open upload stream, counted while it lasts; its end (the actor stopped, went away or
 /// sent a bad segment) is logged with the actor's name once a segment has given it.
 struct Connected {

@@ -137,6 +137,16 @@ impl Args {
         RunDir::create(dir)
     }
 
+    /// The configuration this command runs with: the resumed run's, or a new one from
+    /// `--config`, each with the overrides.
+    fn config(&self) -> Result<Config> {
+        let file = match &self.resume {
+            Some(dir) => Some(RunDir::open(dir)?.config_path()),
+            None => self.config.clone(),
+        };
+        Config::load(file.as_deref(), &self.overrides())
+    }
+
     /// `--set` overrides, then the dedicated flags.
     fn overrides(&self) -> Vec<String> {
         let mut all = self.overrides.clone();
@@ -163,12 +173,7 @@ pub fn run(mut args: Args) -> Result<()> {
     }
     if args.print_config {
         // The configuration this command would run with, resumed or new, with or without actors.
-        let file = match &args.resume {
-            Some(dir) => Some(RunDir::open(dir)?.config_path()),
-            None => args.config.clone(),
-        };
-        let cfg = Config::load(file.as_deref(), &args.overrides())?;
-        std::io::stdout().write_all(cfg.to_toml().as_bytes())?;
+        std::io::stdout().write_all(args.config()?.to_toml().as_bytes())?;
         return Ok(());
     }
     if args.actors > 0 || args.listen.is_some() {
@@ -185,8 +190,9 @@ pub fn run(mut args: Args) -> Result<()> {
             trainer
         }
         None => {
-            let cfg = Config::load(args.config.as_deref(), &args.overrides())?;
-            Trainer::new(cfg.clone(), args.new_run_dir(&cfg)?)?
+            let cfg = args.config()?;
+            let run = args.new_run_dir(&cfg)?;
+            Trainer::new(cfg, run)?
         }
     };
     let train =
@@ -218,17 +224,8 @@ fn run_distributed(args: Args) -> Result<()> {
         metrics_listen: args.metrics_listen,
     };
     let overrides = args.overrides();
-    let cfg_for_new = match &args.resume {
-        Some(_) => None,
-        None => Some(Config::load(args.config.as_deref(), &overrides)?),
-    };
-    let num_envs = match (&cfg_for_new, &args.resume) {
-        (Some(cfg), _) => cfg.num_envs,
-        (None, Some(dir)) => {
-            Config::load(Some(&RunDir::open(dir)?.config_path()), &overrides)?.num_envs
-        }
-        (None, None) => unreachable!("a config exists for a new run"),
-    };
+    let cfg = args.config()?;
+    let num_envs = cfg.num_envs;
     if args.actors > 0 && num_envs % args.actors != 0 {
         anyhow::bail!(
             "num_envs ({num_envs}) must be a multiple of --actors ({})",
@@ -246,18 +243,14 @@ fn run_distributed(args: Args) -> Result<()> {
     let result = ptn_learner::train_distributed(
         &opts,
         |source| {
-            let trainer = match (&args.resume, cfg_for_new.clone()) {
-                (Some(dir), _) => {
+            let trainer = match &args.resume {
+                Some(dir) => {
                     let trainer =
                         Trainer::resume_with(RunDir::open(dir)?, &overrides, |_, _| Ok(source))?;
                     announce_resume(dir, &trainer);
                     trainer
                 }
-                (None, Some(cfg)) => {
-                    let run = args.new_run_dir(&cfg)?;
-                    Trainer::with_source(cfg, run, source)?
-                }
-                (None, None) => unreachable!("a config exists for a new run"),
+                None => Trainer::with_source(cfg.clone(), args.new_run_dir(&cfg)?, source)?,
             };
             announce(&trainer);
             Ok(trainer)
@@ -338,10 +331,7 @@ impl LocalActors {
                     restart_at: None,
                 }),
                 Err(err) => {
-                    for child in slots.iter_mut().filter_map(|s| s.child.as_mut()) {
-                        let _ = child.kill();
-                        let _ = child.wait();
-                    }
+                    end_actors(&mut slots);
                     return Err(err);
                 }
             }
@@ -411,6 +401,10 @@ fn watch_actors(
             }
         }
     }
+    end_actors(slots);
+}
+
+fn end_actors(slots: &mut [ActorSlot]) {
     for child in slots.iter_mut().filter_map(|s| s.child.as_mut()) {
         let _ = child.kill();
         let _ = child.wait();

@@ -23,6 +23,9 @@ pub type Curve = (String, Vec<(f64, f64)>);
 
 const EVALUATIONS_HEADER: &str = "iteration,global_step,policy,episodes,mean_return,std_return\n";
 
+/// The file naming a run's newest checkpoint, inside its folder.
+const LATEST: &str = "checkpoints/latest";
+
 /// Checkpoints kept besides the newest.
 const KEEP_CHECKPOINTS: usize = 3;
 
@@ -81,7 +84,12 @@ impl RunDir {
 
     /// Whether the run folder at `path` has a checkpoint to resume from.
     pub fn has_checkpoint(path: &Path) -> bool {
-        path.join("checkpoints/latest").is_file()
+        path.join(LATEST).is_file()
+    }
+
+    /// The run folder whose `checkpoints/latest` pointer `file` is, if it is one.
+    pub fn of_latest_pointer(file: &Path) -> Option<&Path> {
+        file.ends_with(LATEST).then(|| file.parent()?.parent())?
     }
 
     /// Empties a run folder whose run stopped before its first checkpoint (killed, or failed
@@ -312,7 +320,7 @@ impl RunDir {
 
     /// The checkpoint `checkpoints/latest` names.
     pub fn latest_checkpoint(&self) -> Result<PathBuf> {
-        let pointer = self.path.join("checkpoints/latest");
+        let pointer = self.path.join(LATEST);
         let name = fs::read_to_string(&pointer).with_context(|| {
             format!(
                 "{} has no checkpoint yet ({} missing)",
