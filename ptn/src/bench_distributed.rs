@@ -256,13 +256,14 @@ fn shm_round(
 }
 
 /// Seconds to hand `count` copies of `bytes` from one thread to another through a ring of
-/// buffers as deep as the segment service's queue, the writer copying them in and the reader
-/// checking every 4-byte word once with the learner's finite-value test, polling and warmed up
-/// like the shared-memory round. No transport and no layout: what moving these bytes between two cores
-/// costs on this machine, for the transports to be read against.
+/// buffers as many as the segment service keeps in flight (its queue and the samples cooling
+/// before they go back), the writer copying them in and the reader checking every 4-byte word
+/// once with the learner's finite-value test, polling and warmed up like the shared-memory
+/// round. No transport and no layout: what moving these bytes between two cores costs on this
+/// machine, for the transports to be read against.
 fn plain_memory_round(bytes: &[u8], count: usize) -> Result<f64> {
     use std::sync::mpsc::{TryRecvError, sync_channel};
-    const DEPTH: usize = 8;
+    const DEPTH: usize = ptn_transport::shm::QUEUED_SEGMENTS + ptn_transport::shm::COOLING_SEGMENTS;
     let (full_tx, full_rx) = sync_channel::<Vec<u8>>(DEPTH);
     let (free_tx, free_rx) = sync_channel::<Vec<u8>>(DEPTH);
     for _ in 0..DEPTH {

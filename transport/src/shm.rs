@@ -44,9 +44,22 @@ fn service_name(name: &str) -> Result<ServiceName, String> {
 /// Segment and weights services are created with these bounds by whichever side comes first.
 const MAX_ACTORS: usize = 64;
 
-/// Segment samples the learner may hold at once (queued segments and the batch being learned
-/// from read them in place); iceoryx2 sizes every actor's pool of samples to cover them.
-const HELD_SEGMENTS: usize = 16;
+/// Segment samples the learner may hold at once (queued segments, the batch being learned
+/// from, and released samples not yet handed back); iceoryx2 sizes every actor's pool of
+/// samples to cover them.
+const HELD_SEGMENTS: usize = 28;
+
+/// Released samples go back to their actor only after this many later ones have been
+/// released. Handed back at once, a sample is the next one its actor loans (iceoryx2 reuses
+/// the most recently returned), so the actor's write of the next segment lands on lines
+/// that the learner's core has just read and still caches, and every line has to be taken
+/// back from it. Measured on an AMD EPYC (two cores, 1 MiB of L2 each) with Hopper's 138 kB
+/// segments: 57 000 segments/s handed back at once, 142 000 after 8 later ones, 200 000
+/// after 12.
+pub const COOLING_SEGMENTS: usize = 12;
+
+/// Segments waiting in the learner's receive queue at most; an actor's send waits beyond.
+pub const QUEUED_SEGMENTS: usize = 8;
 
 type Factory = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], ()>;
 
@@ -57,7 +70,7 @@ fn segments_service(node: &Node<Svc>, key: &str) -> Result<Factory, String> {
         .publish_subscribe::<[u8]>()
         .max_publishers(MAX_ACTORS)
         .max_subscribers(4)
-        .subscriber_max_buffer_size(8)
+        .subscriber_max_buffer_size(QUEUED_SEGMENTS)
         .subscriber_max_borrowed_samples(HELD_SEGMENTS)
         .payload_alignment(Alignment::new(8).expect("a power of two"))
         .enable_safe_overflow(false)
@@ -83,35 +96,77 @@ fn weights_service(node: &Node<Svc>, key: &str) -> Result<Factory, String> {
 pub struct LearnerPorts {
     _node: Node<Svc>,
     /// Every held sample holds a clone, so the count beyond this one is the samples held.
-    segments: Arc<Subscriber<Svc, [u8], ()>>,
+    inbox: Arc<Inbox>,
     weights: Publisher<Svc, [u8], ()>,
 }
 
-/// A received segment sample that segments read in place; dropping the last of them hands it
-/// back to its actor. Fields drop in order: the sample goes back while its subscriber still
-/// lives, and only then does the held count fall.
+type SegmentSample = Sample<Svc, [u8], ()>;
+
+/// The segment subscriber and the samples released but not yet handed back. Fields drop in
+/// order: the cooling samples go back while the subscriber still lives.
+struct Inbox {
+    /// At most `COOLING_SEGMENTS`, oldest first.
+    cooling: std::sync::Mutex<std::collections::VecDeque<SegmentSample>>,
+    /// A subscriber that is gone lets its publishers take back what it borrowed, so each
+    /// held sample keeps it alive (and is counted by it).
+    subscriber: Subscriber<Svc, [u8], ()>,
+}
+
+impl Inbox {
+    fn cooling(&self) -> std::sync::MutexGuard<'_, std::collections::VecDeque<SegmentSample>> {
+        // A panic elsewhere while holding the lock leaves a valid queue.
+        self.cooling
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// Samples borrowed from the actors: held by segments, or cooling.
+    fn borrowed(self: &Arc<Self>) -> usize {
+        Arc::strong_count(self) - 1 + self.cooling().len()
+    }
+
+    /// Queues a released sample, handing back the oldest beyond `COOLING_SEGMENTS`.
+    fn release(&self, sample: SegmentSample) {
+        let oldest = {
+            let mut cooling = self.cooling();
+            cooling.push_back(sample);
+            (cooling.len() > COOLING_SEGMENTS).then(|| cooling.pop_front())
+        };
+        drop(oldest);
+    }
+}
+
+/// A received segment sample that segments read in place; dropping the last of them
+/// releases it to the inbox's cooling queue.
 struct HeldSample {
     /// The payload's address and length, read once on receipt (iceoryx2 keeps them in a
     /// chunk header that the actor can write).
     payload: *const u8,
     len: usize,
-    /// Held, not read: `payload` points into it.
-    _sample: Sample<Svc, [u8], ()>,
-    /// A subscriber that is gone lets its publishers take back what it borrowed, so each
-    /// held sample keeps it alive (and is counted by it).
-    _subscriber: Arc<Subscriber<Svc, [u8], ()>>,
+    /// Held, not read: `payload` points into it. Taken only on drop.
+    sample: Option<SegmentSample>,
+    inbox: Arc<Inbox>,
+}
+
+impl Drop for HeldSample {
+    fn drop(&mut self) {
+        if let Some(sample) = self.sample.take() {
+            self.inbox.release(sample);
+        }
+    }
 }
 
 const _: () = {
     const fn send<T: Send>() {}
     const fn send_sync<T: Send + Sync>() {}
-    send::<Sample<Svc, [u8], ()>>();
+    send::<SegmentSample>();
     send_sync::<Subscriber<Svc, [u8], ()>>();
 };
 
 // SAFETY: besides the pointer (to the sample's read-only mapping, valid until the sample is
-// released), every field is Send (checked above), and shared references only read the
-// payload; the sample is released once, on drop, which iceoryx2 allows on any thread.
+// handed back), every field is Send (checked above; the inbox's samples sit behind a
+// mutex), and shared references only read the payload; the sample is released once, on
+// drop, and handed back later, which iceoryx2 allows on any thread.
 unsafe impl Send for HeldSample {}
 unsafe impl Sync for HeldSample {}
 
@@ -139,34 +194,37 @@ impl LearnerPorts {
             .map_err(|e| format!("iceoryx2 publisher: {e:?}"))?;
         Ok(LearnerPorts {
             _node: node,
-            segments: Arc::new(segments),
+            inbox: Arc::new(Inbox {
+                cooling: Default::default(),
+                subscriber: segments,
+            }),
             weights,
         })
     }
 
     /// The next segment waiting, if any, checked against `expect`: read in place while fewer
-    /// than `HELD_SEGMENTS - 1` samples are held (the sample goes back to its actor when the
-    /// segment drops), copied out otherwise so receiving never stalls on the trainer.
+    /// than `HELD_SEGMENTS - 1` samples are borrowed (the sample cools once the segment
+    /// drops), copied out and handed back at once otherwise, so receiving never stalls on
+    /// the trainer.
     pub fn receive_segment(
         &self,
         expect: &Expect,
     ) -> Result<Option<Result<Segment, String>>, String> {
-        let sample = match self.segments.receive() {
+        let sample = match self.inbox.subscriber.receive() {
             Ok(Some(sample)) => sample,
             Ok(None) => return Ok(None),
             Err(e) => return Err(format!("iceoryx2 receive: {e:?}")),
         };
-        // Only this receive adds holds, and one borrow stays free for the next receive.
-        let held = Arc::strong_count(&self.segments) - 1;
-        if held + 1 >= HELD_SEGMENTS {
+        // Only this receive adds borrows, and one stays free for the next receive.
+        if self.inbox.borrowed() + 1 >= HELD_SEGMENTS {
             return Ok(Some(layout::decode(sample.payload(), expect)));
         }
         let payload = sample.payload();
         let held = Arc::new(HeldSample {
             payload: payload.as_ptr(),
             len: payload.len(),
-            _sample: sample,
-            _subscriber: self.segments.clone(),
+            sample: Some(sample),
+            inbox: self.inbox.clone(),
         });
         Ok(Some(layout::decode_in_place(held, expect)))
     }
@@ -275,30 +333,35 @@ mod tests {
         }
     }
 
-    #[test]
-    fn held_segments_read_shared_memory_until_the_limit_then_are_copied() {
-        let key = format!("test-held-{}", std::process::id());
-        let learner = LearnerPorts::create(&key).unwrap();
-        let actor = ActorPorts::open(&key).unwrap();
-        let expect = Expect {
+    fn expect() -> Expect {
+        Expect {
             task: TaskId::Hopper,
             obs_dim: 11,
             act_dim: 3,
             steps: 4,
             max_envs: 1,
             newest_version: 0,
-        };
-        let mut held = Vec::new();
-        for i in 0..HELD_SEGMENTS + 4 {
-            actor
-                .send_segment(&segment(i as f32), TaskId::Hopper)
-                .unwrap();
-            let received = learner
-                .receive_segment(&expect)
-                .unwrap()
-                .expect("one waiting");
-            held.push(received.unwrap());
         }
+    }
+
+    /// Sends one segment and receives it.
+    fn pass(actor: &ActorPorts, learner: &LearnerPorts, tag: f32) -> Segment {
+        actor.send_segment(&segment(tag), TaskId::Hopper).unwrap();
+        learner
+            .receive_segment(&expect())
+            .unwrap()
+            .expect("one waiting")
+            .unwrap()
+    }
+
+    #[test]
+    fn held_segments_read_shared_memory_until_the_limit_then_are_copied() {
+        let key = format!("test-held-{}", std::process::id());
+        let learner = LearnerPorts::create(&key).unwrap();
+        let actor = ActorPorts::open(&key).unwrap();
+        let held: Vec<_> = (0..HELD_SEGMENTS + 4)
+            .map(|i| pass(&actor, &learner, i as f32))
+            .collect();
         for (i, s) in held.iter().enumerate() {
             assert!(
                 s.obs.iter().all(|v| *v == i as f32),
@@ -306,13 +369,41 @@ mod tests {
             );
             assert_eq!(s.obs.is_view(), i < HELD_SEGMENTS - 1, "segment {i}");
         }
-        held.clear();
-        actor.send_segment(&segment(7.0), TaskId::Hopper).unwrap();
-        let again = learner.receive_segment(&expect).unwrap().unwrap().unwrap();
-        assert!(
-            again.obs.is_view(),
-            "dropped segments handed their samples back"
+        drop(held);
+        // The cooling samples still count against the limit.
+        let held: Vec<_> = (0..HELD_SEGMENTS)
+            .map(|i| pass(&actor, &learner, i as f32))
+            .collect();
+        let views = held.iter().filter(|s| s.obs.is_view()).count();
+        assert_eq!(views, HELD_SEGMENTS - 1 - COOLING_SEGMENTS);
+        assert!(held.iter().take(views).all(|s| s.obs.is_view()));
+        assert_eq!(
+            held[HELD_SEGMENTS - 1].rewards[3],
+            (HELD_SEGMENTS - 1) as f32
         );
-        assert_eq!(again.rewards[3], 7.0);
+    }
+
+    #[test]
+    fn a_released_sample_is_reused_only_after_the_cooling_ones() {
+        let key = format!("test-cooling-{}", std::process::id());
+        let learner = LearnerPorts::create(&key).unwrap();
+        let actor = ActorPorts::open(&key).unwrap();
+        let mut last_seen = std::collections::HashMap::new();
+        for i in 0..5 * HELD_SEGMENTS {
+            let s = pass(&actor, &learner, i as f32);
+            assert!(s.obs.is_view(), "segment {i} was read in place");
+            assert_eq!(s.rewards[0], i as f32);
+            if let Some(before) = last_seen.insert(s.obs.as_ptr() as usize, i) {
+                assert!(
+                    i - before > COOLING_SEGMENTS,
+                    "segment {i} reused the sample of segment {before}"
+                );
+            }
+        }
+        assert!(
+            last_seen.len() <= COOLING_SEGMENTS + 3,
+            "{} distinct samples: released ones are reused once cooled",
+            last_seen.len()
+        );
     }
 }
