@@ -471,3 +471,25 @@ async fn oversized_messages_are_refused_and_the_server_carries_on() {
         .await
         .expect("the server still answers");
 }
+
+#[test]
+fn weights_that_do_not_load_end_the_evaluator_before_it_says_it_listens() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("broken.safetensors");
+    std::fs::write(&bad, b"not a checkpoint").unwrap();
+    let out = ptn()
+        .args(["evaluator", "--listen", "127.0.0.1:0", "--weights"])
+        .arg(&bad)
+        .output()
+        .unwrap();
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(!out.status.success(), "it exited with {:?}", out.status);
+    assert!(
+        stderr.contains("loading weights from") && stderr.contains("broken.safetensors"),
+        "{stderr}"
+    );
+    assert!(!stdout.contains("listening"), "{stdout}");
+}

@@ -54,7 +54,8 @@ pub struct Args {
     pub metrics_listen: Option<SocketAddr>,
 }
 
-/// Binds `args.listen`, prints the address, and serves until `shutdown` completes.
+/// Binds `args.listen`, prints the address once the weights source is set up, and serves
+/// until `shutdown` completes.
 pub async fn serve(
     args: Args,
     shutdown: impl std::future::Future<Output = ()> + Send,
@@ -62,15 +63,20 @@ pub async fn serve(
     let listener = TcpListener::bind(args.listen)
         .await
         .with_context(|| format!("binding {}", args.listen))?;
-    println!("evaluator listening on {}", listener.local_addr()?);
-    serve_on(listener, args, shutdown).await
+    serve_on(listener, args, shutdown, |addr| {
+        println!("evaluator listening on {addr}")
+    })
+    .await
 }
 
-/// Serves on an already bound listener until `shutdown` completes.
+/// Serves on an already bound listener until `shutdown` completes; `ready` is told its
+/// address once everything that can fail at start-up (a `--weights` file that does not load,
+/// the metrics address) has succeeded.
 pub async fn serve_on(
     listener: TcpListener,
     args: Args,
     shutdown: impl std::future::Future<Output = ()> + Send,
+    ready: impl FnOnce(SocketAddr),
 ) -> Result<()> {
     let limits = Limits {
         max_rows: args.max_rows,
@@ -145,6 +151,7 @@ pub async fn serve_on(
 
     let local = listener.local_addr()?;
     tracing::info!(%local, weights = %source, follow = args.follow, "evaluator serving");
+    ready(local);
     tonic::transport::Server::builder()
         .add_service(health_service)
         .add_service(reflection)

@@ -47,9 +47,14 @@ pub fn run(args: Args) -> Result<()> {
             metrics_listen: None,
         };
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-        let server = tokio::spawn(ptn_evaluator::serve_on(listener, server_args, async {
-            let _ = stopped.await;
-        }));
+        let server = tokio::spawn(ptn_evaluator::serve_on(
+            listener,
+            server_args,
+            async {
+                let _ = stopped.await;
+            },
+            |_| (),
+        ));
         let mut client = loop {
             match EvaluatorClient::connect(format!("http://{addr}")).await {
                 Ok(c) => break c,
