@@ -3,6 +3,7 @@
 
 use std::net::SocketAddr;
 use std::sync::Arc;
+use std::sync::atomic::Ordering;
 
 use anyhow::{Context, Result};
 use ptn_proto::learner_server::LearnerServer;
@@ -163,6 +164,13 @@ pub fn train_distributed(
         })
     });
     shared.close();
+    let c = &shared.counters;
+    tracing::info!(
+        accepted = c.accepted.load(Ordering::Relaxed),
+        dropped_stale = c.dropped_stale.load(Ordering::Relaxed),
+        rejected = c.rejected.load(Ordering::Relaxed),
+        "segments received over the run"
+    );
     // Actors hold their weights and upload streams open for good, so the server is not
     // drained gracefully: it stops with the runtime, and actors see the connection go.
     if server.is_finished() {

@@ -395,8 +395,13 @@ fn end_to_end(args: &Args) -> Result<()> {
         args.env, args.steps
     );
     println!(
-        "{:<28} {:>10} {:>8} {:>16} {:>18}",
-        "setting", "wall s", "SPS", "learner peak MB", "actor peak MB (max)"
+        "{:<28} {:>10} {:>8} {:>16} {:>20} {:>24}",
+        "setting",
+        "wall s",
+        "SPS",
+        "learner peak MB",
+        "actor peak MB (max)",
+        "segments stale/accepted"
     );
     let runs: [(&str, Vec<&str>); 6] = [
         ("one process", vec![]),
@@ -417,6 +422,8 @@ fn end_to_end(args: &Args) -> Result<()> {
     ];
     for (i, (name, extra)) in runs.iter().enumerate() {
         let dir: PathBuf = scratch.path().join(format!("run{i}"));
+        let log_path = scratch.path().join(format!("run{i}.log"));
+        let log = std::fs::File::create(&log_path)?;
         let mut child = Command::new(&exe)
             .args([
                 "train",
@@ -431,7 +438,7 @@ fn end_to_end(args: &Args) -> Result<()> {
             .arg(&dir)
             .args(extra)
             .stdout(Stdio::null())
-            .stderr(Stdio::null())
+            .stderr(log)
             .spawn()
             .context("starting ptn train")?;
         let started = Instant::now();
@@ -449,9 +456,13 @@ fn end_to_end(args: &Args) -> Result<()> {
             std::thread::sleep(Duration::from_millis(100));
         };
         let seconds = started.elapsed().as_secs_f64();
+        let log = std::fs::read_to_string(&log_path)?;
         if !status.success() {
-            bail!("the '{name}' run failed");
+            bail!("the '{name}' run failed:\n{log}");
         }
+        let segments = segment_counts(&log).map_or("-".into(), |(accepted, stale)| {
+            format!("{stale}/{accepted}")
+        });
         let learner = peaks.get(&child.id()).copied().unwrap_or(f64::NAN);
         let actor = peaks
             .iter()
@@ -464,14 +475,44 @@ fn end_to_end(args: &Args) -> Result<()> {
             format!("{actor:.0}")
         };
         println!(
-            "{:<28} {:>10.1} {:>8.0} {:>16.0} {:>18}",
+            "{:<28} {:>10.1} {:>8.0} {:>16.0} {:>20} {:>24}",
             name,
             seconds,
             args.steps as f64 / seconds,
             learner,
-            actor
+            actor,
+            segments
         );
     }
-    println!("wall time includes start-up; peak memory is VmHWM, sampled every 100 ms");
+    println!(
+        "wall time includes start-up; peak memory is VmHWM, sampled every 100 ms; segments as the learner counted them (stale: dropped as too old)"
+    );
     Ok(())
+}
+
+/// (accepted, dropped as stale) from a distributed learner's closing log line.
+fn segment_counts(log: &str) -> Option<(u64, u64)> {
+    let line = log
+        .lines()
+        .rfind(|l| l.contains("segments received over the run"))?;
+    let field = |name: &str| -> Option<u64> {
+        let at = line.find(&format!("{name}="))? + name.len() + 1;
+        let digits: String = line[at..]
+            .chars()
+            .take_while(char::is_ascii_digit)
+            .collect();
+        digits.parse().ok()
+    };
+    Some((field("accepted")?, field("dropped_stale")?))
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn segment_counts_are_read_from_the_learners_closing_line() {
+        let log = "2026-12-12T20:11:48Z  INFO ptn_learner::server: learner serving\n\
+                   2026-12-12T20:11:48Z  INFO ptn_learner::server: segments received over the run accepted=62 dropped_stale=3 rejected=0\n";
+        assert_eq!(super::segment_counts(log), Some((62, 3)));
+        assert_eq!(super::segment_counts("no such line"), None);
+    }
 }
