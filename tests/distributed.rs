@@ -246,38 +246,42 @@ fn reproduces_the_single_process_trainer(transport: &str) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn actors_train_over_grpc_survive_a_kill_and_rejoin() {
-    survive_a_kill_and_rejoin("grpc").await;
+    survive_a_kill_and_rejoin("grpc", &["--sync-wait-ms", "300"]).await;
 }
 
 /// Over shared memory the killed actor's iceoryx2 node is left behind; the restarted actor's
 /// new node cleans it up and joins the same services.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn actors_train_over_shm_survive_a_kill_and_rejoin() {
-    survive_a_kill_and_rejoin("shm").await;
+    survive_a_kill_and_rejoin("shm", &["--sync-wait-ms", "300"]).await;
 }
 
-async fn survive_a_kill_and_rejoin(transport: &str) {
+/// In asynchronous mode the survivor of two actors learns, from waiting in vain, that it has
+/// to supply the whole iteration.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn async_actors_survive_a_kill_and_rejoin() {
+    survive_a_kill_and_rejoin("shm", &["--mode", "async"]).await;
+}
+
+async fn survive_a_kill_and_rejoin(transport: &str, mode: &[&str]) {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let (mut learner, url) = learner(
-        &[
-            "--algo",
-            "ptn",
-            "--steps",
-            "40960",
-            "--set",
-            "num_envs=2",
-            "--set",
-            "steps_per_iteration=512",
-            "--set",
-            "eval_every=0",
-            "--sync-wait-ms",
-            "300",
-            "--run-dir",
-            run.to_str().unwrap(),
-        ],
-        &[],
-    );
+    let mut args = vec![
+        "--algo",
+        "ptn",
+        "--steps",
+        "40960",
+        "--set",
+        "num_envs=2",
+        "--set",
+        "steps_per_iteration=512",
+        "--set",
+        "eval_every=0",
+        "--run-dir",
+        run.to_str().unwrap(),
+    ];
+    args.extend(mode);
+    let (mut learner, url) = learner(&args, &[]);
     let mut client = client(&url).await;
     let first = actor_on(&url, 1, &[], transport);
     let _second = actor_on(&url, 1, &[], transport);
@@ -313,6 +317,46 @@ async fn survive_a_kill_and_rejoin(transport: &str) {
     );
     let progress = rows(&run, "progress.csv");
     assert_eq!(progress.len(), 80, "every iteration logged once");
+}
+
+/// Asynchronous actors faster than the learner collect about what it learns from, instead
+/// of filling every queue on the way with segments that are too old by the time they are
+/// taken (before actors paced themselves, more segments were dropped as stale than learned
+/// from). One actor on each transport.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn async_actors_collect_about_what_the_learner_learns_from() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let (_learner, url) = learner(
+        &[
+            "--algo",
+            "ptn",
+            "--steps",
+            "204800",
+            "--set",
+            "num_envs=2",
+            "--set",
+            "eval_every=0",
+            "--mode",
+            "async",
+            "--run-dir",
+            run.to_str().unwrap(),
+        ],
+        &[],
+    );
+    let mut client = client(&url).await;
+    let _grpc = actor_on(&url, 1, &[], "grpc");
+    let _shm = actor_on(&url, 1, &[], "shm");
+    let s = wait_for(&mut client, 120, "sixteen versions", |s| {
+        s.weights_version >= 16
+    })
+    .await;
+    assert!(
+        s.segments_dropped_stale * 4 <= s.segments_accepted,
+        "{} segments dropped as stale beside {} accepted: {s:?}",
+        s.segments_dropped_stale,
+        s.segments_accepted
+    );
 }
 
 /// Addresses and sizes that no retry could fix end the actor at once with a message naming

@@ -1,12 +1,14 @@
 //! The actor: registers with the learner, follows its weights stream, steps N environments
 //! with the behaviour policy and streams segments of T steps, each tagged with the weights
 //! version that produced it. Connection losses (a learner restart) are retried with back-off;
-//! in synchronous mode the actor waits for the next version after each segment.
+//! [`pace`] decides when the next segment is collected.
+
+pub mod pace;
 
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow};
 use clap::Parser;
@@ -19,6 +21,8 @@ use ptn_transport::{BearerToken, encode_segment};
 use tokio::sync::watch;
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Channel;
+
+use crate::pace::Pacer;
 
 #[derive(Parser, Clone, Debug)]
 pub struct Args {
@@ -136,27 +140,39 @@ fn shm_session(
         }
         Ok(false)
     };
+    let mut pacer = Pacer::new(sync_wait);
     while !stop.load(Ordering::Relaxed) {
-        adopt(&mut collector, &mut current)?;
-        let Some(version) = current else {
+        if adopt(&mut collector, &mut current)? {
+            pacer.adopted(current.expect("adopted"), Instant::now());
+        }
+        if current.is_none() {
             std::thread::sleep(Duration::from_millis(1));
             continue;
-        };
+        }
+        let wait = pacer.wait();
+        if !wait.is_zero() {
+            let deadline = Instant::now() + wait;
+            loop {
+                if adopt(&mut collector, &mut current)? {
+                    pacer.adopted(current.expect("adopted"), Instant::now());
+                    break;
+                }
+                if Instant::now() >= deadline {
+                    pacer.timed_out();
+                    break;
+                }
+                if stop.load(Ordering::Relaxed) {
+                    return Ok(());
+                }
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            continue;
+        }
         let segment = collector.collect(steps)?;
         ports
             .send_segment(&segment, cfg.env)
             .map_err(|e| anyhow!(e))?;
-        if !sync_wait.is_zero() {
-            let deadline = std::time::Instant::now() + sync_wait;
-            while current == Some(version)
-                && std::time::Instant::now() < deadline
-                && !stop.load(Ordering::Relaxed)
-            {
-                if !adopt(&mut collector, &mut current)? {
-                    std::thread::sleep(Duration::from_millis(1));
-                }
-            }
-        }
+        pacer.sent();
     }
     Ok(())
 }
@@ -255,6 +271,7 @@ async fn session(args: &Args, actor_id: &str, auth: BearerToken) -> Result<()> {
     .await??;
     let mut current = 0u64;
     let mut have_weights = false;
+    let mut pacer = Pacer::new(sync_wait);
     let result: Result<()> = async {
         loop {
             // Adopt the newest weights between segments.
@@ -266,12 +283,35 @@ async fn session(args: &Args, actor_id: &str, auth: BearerToken) -> Result<()> {
                 collector.set_weights(w.version, &contents)?;
                 current = w.version;
                 have_weights = true;
+                pacer.adopted(current, Instant::now());
             }
             if !have_weights {
                 latest
                     .changed()
                     .await
                     .map_err(|_| anyhow!("weights stream ended"))?;
+                continue;
+            }
+            let wait = pacer.wait();
+            if !wait.is_zero() {
+                let newer = tokio::time::timeout(wait, async {
+                    while latest
+                        .borrow()
+                        .as_ref()
+                        .is_some_and(|w| w.version == current)
+                    {
+                        if latest.changed().await.is_err() {
+                            return false;
+                        }
+                    }
+                    true
+                })
+                .await;
+                match newer {
+                    Ok(true) => {}
+                    Ok(false) => return Err(anyhow!("weights stream ended")),
+                    Err(_) => pacer.timed_out(),
+                }
                 continue;
             }
             let (back, segment) = tokio::task::spawn_blocking(move || {
@@ -284,21 +324,7 @@ async fn session(args: &Args, actor_id: &str, auth: BearerToken) -> Result<()> {
             if segments_tx.send(message).await.is_err() {
                 break;
             }
-            if !sync_wait.is_zero() {
-                // Synchronous mode: the next segment should come from the next version.
-                let _ = tokio::time::timeout(sync_wait, async {
-                    while latest
-                        .borrow()
-                        .as_ref()
-                        .is_some_and(|w| w.version == current)
-                    {
-                        if latest.changed().await.is_err() {
-                            break;
-                        }
-                    }
-                })
-                .await;
-            }
+            pacer.sent();
         }
         Ok(())
     }
