@@ -8,10 +8,12 @@
 //! * **Asynchronous mode**: the actor keeps at most [`LEAD`] segments ahead of the versions it
 //!   has seen: every new version earns it `per_version` more segments (one at first: each
 //!   actor's segment is its share of an iteration). When no version comes within three times
-//!   the usual interval between versions, the learner is waiting on segments that are not
-//!   coming (a peer has died or is slow): the actor carries on and from then on earns one
-//!   more segment per version. After [`CALM_VERSIONS`] versions without such a wait it tries
-//!   one fewer again, so a peer that comes back is not met with a surplus for good.
+//!   the usual interval between versions, the actor carries on with one more segment: the
+//!   learner may be waiting for segments that are not coming, or only be slow this once (an
+//!   evaluation, a checkpoint). When that happens in two versions in a row, a peer has died or
+//!   lags, and the actor earns one more segment per version from then on. After
+//!   [`CALM_VERSIONS`] versions without such a wait it tries one fewer again, so a peer that
+//!   comes back is not met with a surplus for good.
 
 use std::time::{Duration, Instant};
 
@@ -44,7 +46,12 @@ pub struct Credit {
     /// Segments that may be collected before a newer version.
     credit: u32,
     per_version: u32,
+    /// Versions in a row without a timed-out wait.
     calm: u32,
+    /// Versions in a row with one, counting the current one if it has had one.
+    short: u32,
+    /// The current version has had a timed-out wait.
+    waited_in_vain: bool,
     last: Option<(u64, Instant)>,
     /// Smoothed interval between versions.
     interval: Option<Duration>,
@@ -58,6 +65,8 @@ impl Pacer {
                 credit: LEAD,
                 per_version: 1,
                 calm: 0,
+                short: 0,
+                waited_in_vain: false,
                 last: None,
                 interval: None,
             })
@@ -107,11 +116,7 @@ impl Pacer {
     pub fn timed_out(&mut self) {
         match self {
             Pacer::Sync { owed, .. } => *owed = false,
-            Pacer::Async(c) => {
-                c.credit += 1;
-                c.per_version = (c.per_version + 1).min(MAX_PER_VERSION);
-                c.calm = 0;
-            }
+            Pacer::Async(c) => c.timed_out(),
         }
     }
 
@@ -125,6 +130,19 @@ impl Pacer {
 }
 
 impl Credit {
+    fn timed_out(&mut self) {
+        self.credit += 1;
+        self.calm = 0;
+        if !self.waited_in_vain {
+            self.waited_in_vain = true;
+            self.short += 1;
+            if self.short >= 2 {
+                self.per_version = (self.per_version + 1).min(MAX_PER_VERSION);
+                self.short = 0;
+            }
+        }
+    }
+
     fn adopted(&mut self, version: u64, now: Instant) {
         let Some((last, at)) = self.last else {
             self.last = Some((version, now));
@@ -140,7 +158,11 @@ impl Credit {
         });
         let versions = (version - last).min(u64::from(LEAD)) as u32;
         self.credit = (self.credit + versions * self.per_version).min(LEAD.max(self.per_version));
-        self.calm += 1;
+        if !self.waited_in_vain {
+            self.short = 0;
+            self.calm += 1;
+        }
+        self.waited_in_vain = false;
         if self.calm >= CALM_VERSIONS && self.per_version > 1 {
             self.per_version -= 1;
             self.calm = 0;
@@ -201,34 +223,52 @@ mod tests {
         assert_eq!(collect(&mut p, 10), LEAD);
     }
 
+    /// Adopts `versions` more versions 100 ms apart, collecting what the pacer allows after each.
+    fn versions(p: &mut Pacer, from: u64, to: u64, t: &mut Instant) -> Vec<u32> {
+        (from..to)
+            .map(|v| {
+                *t += Duration::from_millis(100);
+                p.adopted(v, *t);
+                collect(p, 10)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn one_slow_iteration_earns_one_segment_and_no_more() {
+        let mut p = Pacer::new(ASYNC);
+        let mut t = Instant::now();
+        p.adopted(0, t);
+        collect(&mut p, 10);
+        versions(&mut p, 1, 5, &mut t);
+        p.timed_out();
+        assert_eq!(collect(&mut p, 10), 1);
+        assert_eq!(versions(&mut p, 5, 10, &mut t), [1; 5]);
+        assert_eq!(p.per_version(), 1);
+    }
+
     #[test]
     fn a_missing_peer_raises_the_segments_per_version_and_calm_lowers_them_again() {
         let mut p = Pacer::new(ASYNC);
         let mut t = Instant::now();
         p.adopted(0, t);
         collect(&mut p, 10);
-        for v in 1..5 {
-            t += Duration::from_millis(100);
-            p.adopted(v, t);
-            collect(&mut p, 10);
-        }
-        // The learner needs a second segment per version from this actor: the wait times out.
+        versions(&mut p, 1, 5, &mut t);
+        // The learner needs a second segment per version from this actor: waits time out in
+        // two versions in a row.
+        p.timed_out();
+        assert_eq!(collect(&mut p, 10), 1);
+        assert_eq!(versions(&mut p, 5, 6, &mut t), [1]);
         p.timed_out();
         assert_eq!(p.per_version(), 2);
         assert_eq!(collect(&mut p, 10), 1);
-        t += Duration::from_millis(100);
-        p.adopted(5, t);
-        assert_eq!(collect(&mut p, 10), 2, "two per version now");
-        for v in 6..5 + CALM_VERSIONS as u64 {
-            t += Duration::from_millis(100);
-            p.adopted(v, t);
-            assert_eq!(collect(&mut p, 10), 2, "version {v}");
-        }
-        t += Duration::from_millis(100);
-        p.adopted(5 + CALM_VERSIONS as u64, t);
+        // Version 6 came after the wait that timed out; the calm ones follow it.
+        let calm = versions(&mut p, 6, 7 + CALM_VERSIONS as u64, &mut t);
+        assert_eq!(calm, [2; 1 + CALM_VERSIONS as usize], "two per version now");
         assert_eq!(p.per_version(), 1, "calm for {CALM_VERSIONS} versions");
-        for _ in 0..20 {
+        for v in 0..40 {
             p.timed_out();
+            versions(&mut p, 100 + v, 101 + v, &mut t);
         }
         assert_eq!(p.per_version(), MAX_PER_VERSION);
     }
