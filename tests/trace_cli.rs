@@ -177,3 +177,23 @@ fn rollout_prints_returns_and_speed() {
         "{text}"
     );
 }
+
+/// Output whose reader is gone (`ptn rollout | head -1`) ends the command quietly with status
+/// 0, as for every command that prints results, instead of a panic.
+#[test]
+fn rollout_ends_quietly_when_its_reader_is_gone() {
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let output = Command::new(env!("CARGO_BIN_EXE_ptn"))
+        .args(["rollout", "--env", "InvertedPendulum-v4", "--episodes", "3"])
+        .stdout(writer)
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "{:?}: {}",
+        output.status,
+        stderr(&output)
+    );
+    assert!(stderr(&output).is_empty(), "{}", stderr(&output));
+}

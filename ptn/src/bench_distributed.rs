@@ -74,14 +74,14 @@ fn transfer(args: &Args) -> Result<()> {
         max_envs: 4096,
         newest_version: 0,
     };
-    println!(
+    out!(
         "segment transfer, {} rounds of {} segments of {} steps ({:.1} kB over gRPC, {:.1} kB in shared memory), each checked in the learner:",
         args.rounds,
         args.segments,
         segment.samples(),
         grpc_bytes as f64 / 1e3,
         shm_bytes as f64 / 1e3
-    );
+    )?;
     let encoded = ptn_transport::layout::encode(&segment, args.env);
     let (mut grpc, mut shm, mut plain) = (Vec::new(), Vec::new(), Vec::new());
     for round in 1..=args.rounds {
@@ -93,37 +93,37 @@ fn transfer(args: &Args) -> Result<()> {
             args.segments,
             grpc_bytes,
             g,
-        );
+        )?;
         report(
             &format!("round {round}, iceoryx2"),
             args.segments,
             shm_bytes,
             s,
-        );
+        )?;
         report(
             &format!("round {round}, plain memory"),
             args.segments,
             shm_bytes,
             p,
-        );
+        )?;
         grpc.push(g);
         shm.push(s);
         plain.push(p);
     }
     in_cache(&segment, args.env, &encoded, &expect, args.segments)?;
     let (g, s, p) = (median(grpc), median(shm), median(plain));
-    report("median, gRPC on loopback", args.segments, grpc_bytes, g);
-    report("median, iceoryx2", args.segments, shm_bytes, s);
-    report("median, plain memory", args.segments, shm_bytes, p);
-    println!(
+    report("median, gRPC on loopback", args.segments, grpc_bytes, g)?;
+    report("median, iceoryx2", args.segments, shm_bytes, s)?;
+    report("median, plain memory", args.segments, shm_bytes, p)?;
+    out!(
         "  shared memory / gRPC (medians): {:.1}× the segments per second",
         g / s
-    );
-    println!(
+    )?;
+    out!(
         "  against the plain memory hand-off (medians): iceoryx2 {:.0}%, gRPC {:.0}%",
         100.0 * p / s,
         100.0 * p / g
-    );
+    )?;
     Ok(())
 }
 
@@ -355,18 +355,18 @@ fn in_cache(
             encoded,
         )));
     });
-    println!(
+    out!(
         "  one segment in this core's cache: written by the actor {written:.2} µs (a plain copy {copied:.2} µs), checked in place {checked:.2} µs (its finite-value scan alone {scanned:.2} µs)"
-    );
+    )?;
     Ok(())
 }
 
-fn report(name: &str, segments: usize, bytes: usize, seconds: f64) {
-    println!(
+fn report(name: &str, segments: usize, bytes: usize, seconds: f64) -> std::io::Result<()> {
+    out!(
         "  {name:<28} {:>8.0} segments/s {:>9.1} MB/s",
         segments as f64 / seconds,
         (segments * bytes) as f64 / seconds / 1e6
-    );
+    )
 }
 
 /// Peak resident memory (VmHWM, MB) of a process, if it still exists.
@@ -390,11 +390,12 @@ fn children(pid: u32) -> Vec<u32> {
 fn end_to_end(args: &Args) -> Result<()> {
     let scratch = tempfile::tempdir()?;
     let exe = std::env::current_exe()?;
-    println!(
+    out!(
         "end to end, PTN d=2 on {}, {} steps, n = 2048, K = 10, M = 64, num_envs = 2, this machine:",
-        args.env, args.steps
-    );
-    println!(
+        args.env,
+        args.steps
+    )?;
+    out!(
         "{:<28} {:>10} {:>8} {:>16} {:>20} {:>24}",
         "setting",
         "wall s",
@@ -402,7 +403,7 @@ fn end_to_end(args: &Args) -> Result<()> {
         "learner peak MB",
         "actor peak MB (max)",
         "segments stale/accepted"
-    );
+    )?;
     let runs: [(&str, Vec<&str>); 6] = [
         ("one process", vec![]),
         ("1 actor, sync, shm", vec!["--actors", "1"]),
@@ -474,7 +475,7 @@ fn end_to_end(args: &Args) -> Result<()> {
         } else {
             format!("{actor:.0}")
         };
-        println!(
+        out!(
             "{:<28} {:>10.1} {:>8.0} {:>16.0} {:>20} {:>24}",
             name,
             seconds,
@@ -482,11 +483,11 @@ fn end_to_end(args: &Args) -> Result<()> {
             learner,
             actor,
             segments
-        );
+        )?;
     }
-    println!(
+    out!(
         "wall time includes start-up; peak memory is VmHWM, sampled every 100 ms; segments as the learner counted them (stale: dropped as too old)"
-    );
+    )?;
     Ok(())
 }
 

@@ -73,14 +73,21 @@ pub fn run(args: Args) -> Result<()> {
             .context("served weights name an unknown task")?;
         let envs = VecEnv::new(task, 64, 0, &Assets::locate()?)?;
         let obs_dim = envs.obs_dim();
-        println!(
+        out!(
             "Act over loopback gRPC, {} (version {}), {} calls each, one client in series",
-            task, status.weights_version, args.calls
-        );
-        println!(
+            task,
+            status.weights_version,
+            args.calls
+        )?;
+        out!(
             "{:<22} {:>6} {:>10} {:>10} {:>10} {:>12}",
-            "policy", "batch", "p50 ms", "p99 ms", "calls/s", "obs/s"
-        );
+            "policy",
+            "batch",
+            "p50 ms",
+            "p99 ms",
+            "calls/s",
+            "obs/s"
+        )?;
         let tree = policy::Kind::Tree(TreeParams {
             depth: 2,
             branches: 5,
@@ -115,7 +122,7 @@ pub fn run(args: Args) -> Result<()> {
                 latencies.sort();
                 let median = percentile(&latencies, 0.5);
                 p50.insert((name, batch), median);
-                println!(
+                out!(
                     "{:<22} {:>6} {:>10.3} {:>10.3} {:>10.0} {:>12.0}",
                     name,
                     batch,
@@ -123,14 +130,14 @@ pub fn run(args: Args) -> Result<()> {
                     percentile(&latencies, 0.99),
                     args.calls as f64 / seconds,
                     (args.calls * batch) as f64 / seconds
-                );
+                )?;
             }
         }
         for batch in [1usize, 64] {
-            println!(
+            out!(
                 "planning cost at batch {batch}: tree p50 / mean p50 = {:.2}×",
                 p50[&("tree d=2 b=5 π-Q", batch)] / p50[&("mean", batch)]
-            );
+            )?;
         }
         let _ = stop.send(());
         server.await??;

@@ -33,11 +33,12 @@ fn median(mut xs: Vec<f64>) -> f64 {
 
 pub fn run(args: Args) -> Result<()> {
     let scratch = tempfile::tempdir()?;
-    println!(
+    out!(
         "{}: n = 2048, K = 10, M = 64, one process, torch threads 1; median of {} iterations after a warm-up",
-        args.env, args.iterations
-    );
-    println!(
+        args.env,
+        args.iterations
+    )?;
+    out!(
         "{:<8} {:>11} {:>10} {:>14} {:>13} {:>13} {:>15}",
         "algo",
         "collect s",
@@ -46,7 +47,7 @@ pub fn run(args: Args) -> Result<()> {
         "grad steps/s",
         "samples/s",
         "1M steps (min)"
-    );
+    )?;
     for (algo, depth) in [
         (Algo::Ppo, 2),
         (Algo::Ppn, 2),
@@ -83,7 +84,7 @@ pub fn run(args: Args) -> Result<()> {
         } else {
             format!("{algo} d={depth}")
         };
-        println!(
+        out!(
             "{:<8} {:>11.3} {:>10.3} {:>14.3} {:>13.0} {:>13.0} {:>15.1}",
             name,
             collect,
@@ -92,7 +93,7 @@ pub fn run(args: Args) -> Result<()> {
             1e3 / step_ms,
             2048.0 / iteration,
             1e6 / 2048.0 * iteration / 60.0
-        );
+        )?;
     }
     if let Some(steps) = args.full_run {
         // Training alone is timed: periodic evaluation of the test policies is off.
@@ -122,7 +123,7 @@ pub fn run(args: Args) -> Result<()> {
         let seconds = started.elapsed().as_secs_f64();
         let returns = trainer.run_dir().episode_returns()?;
         let last: Vec<f64> = returns.iter().rev().take(100).map(|(_, r)| *r).collect();
-        println!(
+        out!(
             "full run, PTN d=2 on {}: {} steps in {:.1} s ({:.0} SPS); mean return of the last {} episodes {:.1}; run folder {}",
             args.env,
             trainer.global_step(),
@@ -131,7 +132,7 @@ pub fn run(args: Args) -> Result<()> {
             last.len(),
             last.iter().sum::<f64>() / last.len().max(1) as f64,
             trainer.run_dir().path().display()
-        );
+        )?;
     }
     Ok(())
 }

@@ -48,7 +48,7 @@ impl Timed {
 pub fn run(args: Args) -> Result<()> {
     let steps = args.steps / 2048 * 2048;
     ensure!(steps > 0, "--steps must be at least 2048 (one iteration)");
-    print_machine();
+    print_machine()?;
     let venv = match &args.venv {
         Some(v) => v.clone(),
         None => cache_dir()?.join("venv-peer"),
@@ -87,19 +87,24 @@ pub fn run(args: Args) -> Result<()> {
     let ppo = ours("ptn PPO", "ppo", steps, args.seed, scratch.path())?;
     let ptn = ours("ptn PTN d = 2", "ptn", steps, args.seed, scratch.path())?;
 
-    println!(
+    out!(
         "Stable-Baselines3 {} (torch {}, {} threads), Gymnasium {}; Hopper-v4, n 2048, M 64, K 10, lr 3e-4, one env",
         report["stable_baselines3"].as_str().unwrap_or("?"),
         report["torch"].as_str().unwrap_or("?"),
         report["torch_threads"],
         report["gymnasium"].as_str().unwrap_or("?"),
-    );
-    println!(
+    )?;
+    out!(
         "{:<22} {:>8} {:>11} {:>8} {:>9} {:>13}",
-        "", "steps", "training s", "SPS", "wall s", "SPS vs SB3"
-    );
+        "",
+        "steps",
+        "training s",
+        "SPS",
+        "wall s",
+        "SPS vs SB3"
+    )?;
     for t in [&sb3, &ppo, &ptn] {
-        println!(
+        out!(
             "{:<22} {:>8} {:>11.1} {:>8.0} {:>9.1} {:>12.2}×",
             t.name,
             t.steps,
@@ -107,11 +112,11 @@ pub fn run(args: Args) -> Result<()> {
             t.sps(),
             t.wall_seconds,
             t.sps() / sb3.sps()
-        );
+        )?;
     }
-    println!(
+    out!(
         "training s: the training loop (SB3's model.learn, our iterations); wall s: the whole process, start-up included"
-    );
+    )?;
     Ok(())
 }
 
@@ -219,7 +224,7 @@ fn fnv1a(bytes: &[u8]) -> u64 {
     })
 }
 
-fn print_machine() {
+fn print_machine() -> std::io::Result<()> {
     let cpuinfo = fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
     let model = cpuinfo
         .lines()
@@ -237,5 +242,5 @@ fn print_machine() {
                 .and_then(|v| v.trim().trim_end_matches(" kB").parse::<f64>().ok())
         })
         .map_or(0.0, |kb| kb / 1024.0 / 1024.0);
-    println!("machine: {model}, {cores} cores, {mem_gib:.0} GiB");
+    out!("machine: {model}, {cores} cores, {mem_gib:.0} GiB")
 }

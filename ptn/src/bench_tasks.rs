@@ -39,14 +39,19 @@ pub fn run(args: Args) -> Result<()> {
     } else {
         args.tasks.clone()
     };
-    println!(
+    out!(
         "single thread, {} env steps per run, best of {}, random actions (uniform in the box)",
-        args.steps, args.repeats
-    );
-    println!(
+        args.steps,
+        args.repeats
+    )?;
+    out!(
         "{:<26} {:>14} {:>14} {:>16} {:>10}",
-        "task", "env steps/s", "mj_step/s", "physics steps/s", "overhead"
-    );
+        "task",
+        "env steps/s",
+        "mj_step/s",
+        "physics steps/s",
+        "overhead"
+    )?;
     for task in tasks {
         let mut env = Env::open(task, &assets, 0)?;
         let schedule = record(&mut env, args.steps as usize)?;
@@ -58,17 +63,17 @@ pub fn run(args: Args) -> Result<()> {
         }
         let steps = args.steps as f64;
         let frame_skip = task.frame_skip() as f64;
-        println!(
+        out!(
             "{:<26} {:>14.0} {:>14.0} {:>16.0} {:>9.1}%",
             task.name(),
             steps / env_seconds,
             steps * frame_skip / raw_seconds,
             steps / raw_seconds,
             100.0 * (env_seconds / raw_seconds - 1.0),
-        );
+        )?;
     }
-    println!("physics steps/s: env-step equivalents of raw mj_step (frame skip steps each);");
-    println!("overhead: extra time of the task over that raw physics (target <= 10%)");
+    out!("physics steps/s: env-step equivalents of raw mj_step (frame skip steps each);")?;
+    out!("overhead: extra time of the task over that raw physics (target <= 10%)")?;
     Ok(())
 }
 

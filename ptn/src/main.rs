@@ -1,6 +1,15 @@
 //! `ptn`: the one command of the PTN system: training, random-policy rollouts, step-by-step
 //! traces for cross-checking against Gymnasium, and benchmarks.
 
+/// `println!` that hands back the write's error instead of panicking: output cut off by its
+/// reader (`| head`) then ends the command quietly (see `exit_code`).
+macro_rules! out {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        writeln!(std::io::stdout(), $($arg)*)
+    }};
+}
+
 mod bench_distributed;
 mod bench_evaluator;
 mod bench_learner;

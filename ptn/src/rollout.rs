@@ -32,10 +32,12 @@ pub fn run(args: Args) -> Result<()> {
     let (low, high) = (low.to_vec(), high.to_vec());
     let mut rng = ChaCha8Rng::seed_from_u64(args.seed ^ 0x05ee_dac7_10a5);
     let mut actions = vec![0.0; envs.num_envs() * envs.act_dim()];
-    println!(
+    out!(
         "{}: random policy, {} environment(s), seed {}",
-        args.env, args.num_envs, args.seed
-    );
+        args.env,
+        args.num_envs,
+        args.seed
+    )?;
 
     let start = Instant::now();
     let mut steps = 0u64;
@@ -51,7 +53,7 @@ pub fn run(args: Args) -> Result<()> {
                 break;
             }
             returns.push(episode.total_reward);
-            println!(
+            out!(
                 "episode {:>4}  return {:>10.3}  length {:>4}  ended by {}",
                 returns.len(),
                 episode.total_reward,
@@ -61,13 +63,13 @@ pub fn run(args: Args) -> Result<()> {
                 } else {
                     "termination"
                 },
-            );
+            )?;
         }
     }
     let seconds = start.elapsed().as_secs_f64();
     let mean = returns.iter().sum::<f64>() / returns.len() as f64;
     let var = returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / returns.len() as f64;
-    println!(
+    out!(
         "{} episodes: mean return {:.3} ± {:.3}; {} steps in {:.2} s ({:.0} steps/s)",
         returns.len(),
         mean,
@@ -75,6 +77,6 @@ pub fn run(args: Args) -> Result<()> {
         steps,
         seconds,
         steps as f64 / seconds
-    );
+    )?;
     Ok(())
 }
