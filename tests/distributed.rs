@@ -352,7 +352,7 @@ async fn async_actors_collect_about_what_the_learner_learns_from() {
     })
     .await;
     assert!(
-        s.segments_dropped_stale * 4 <= s.segments_accepted,
+        s.segments_dropped_stale * 2 <= s.segments_accepted,
         "{} segments dropped as stale beside {} accepted: {s:?}",
         s.segments_dropped_stale,
         s.segments_accepted

@@ -87,8 +87,9 @@ impl Shared {
         })
     }
 
-    /// Ends the queue: what it holds is dropped (handing shared-memory samples back), later
-    /// offers are refused, and every wait for segments returns.
+    /// Ends the queue: what it holds is dropped (releasing shared-memory samples to the
+    /// receiver, which hands them back as they cool), later offers are refused, and every
+    /// wait for segments returns.
     pub fn close(&self) {
         let mut q = self.queue.lock().expect("queue lock");
         self.closed.store(true, Ordering::Release);

@@ -127,9 +127,10 @@ fn transfer(args: &Args) -> Result<()> {
     Ok(())
 }
 
-/// Segments sent before each round's clock starts (a connection's first messages, a fresh
-/// service's first pages).
-const WARM: usize = 10;
+/// Segments sent before each round's clock starts (a connection's first messages; the first
+/// touch of every sample a fresh shared-memory service keeps in rotation, queued or cooling).
+const WARM: usize =
+    2 * (ptn_transport::shm::QUEUED_SEGMENTS + ptn_transport::shm::COOLING_SEGMENTS);
 
 fn median(mut xs: Vec<f64>) -> f64 {
     xs.sort_by(f64::total_cmp);
@@ -200,8 +201,9 @@ fn grpc_round(
 /// Seconds to pass `count` copies of `segment` through iceoryx2 shared memory, sender and
 /// receiver on two threads: written in the fixed layout straight into shared memory, and
 /// received as the learner's receiver does (checked there and viewed in place), then
-/// dropped, which hands the sample back. Like the gRPC round, the clock starts after a few
-/// warm-up segments (here they also fault in the fresh service's shared-memory pages).
+/// dropped, which releases the sample to cool before it goes back. Like the gRPC round, the
+/// clock starts after the warm-up segments (here they also fault in the pages of every sample
+/// the fresh service keeps in rotation).
 fn shm_round(
     segment: &ptn_rl::segment::Segment,
     task: TaskId,
@@ -438,6 +440,9 @@ fn end_to_end(args: &Args) -> Result<()> {
             .args(["--set", "num_envs=2", "--set", "eval_every=0", "--run-dir"])
             .arg(&dir)
             .args(extra)
+            // The closing line's counts are read from the default log format.
+            .env_remove("PTN_LOG_FORMAT")
+            .env("RUST_LOG", "info")
             .stdout(Stdio::null())
             .stderr(log)
             .spawn()
