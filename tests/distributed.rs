@@ -359,6 +359,39 @@ async fn async_actors_collect_about_what_the_learner_learns_from() {
     );
 }
 
+/// An asynchronous actor with a quarter of the run's environments (its peers never came, or
+/// died) learns to supply four segments per version instead of waiting for versions that
+/// only its own segments can bring.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_async_actor_alone_supplies_every_share_of_the_iteration() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let (_learner, url) = learner(
+        &[
+            "--algo",
+            "ppo",
+            "--steps",
+            "204800",
+            "--set",
+            "num_envs=4",
+            "--set",
+            "eval_every=0",
+            "--mode",
+            "async",
+            "--run-dir",
+            run.to_str().unwrap(),
+        ],
+        &[],
+    );
+    let mut client = client(&url).await;
+    let _actor = actor(&url, 1, &[]);
+    let s = wait_for(&mut client, 90, "ten versions from one actor", |s| {
+        s.weights_version >= 10
+    })
+    .await;
+    assert_eq!(s.segments_rejected, 0, "{s:?}");
+}
+
 /// Addresses and sizes that no retry could fix end the actor at once with a message naming
 /// the flag, instead of a retry loop (an https:// address in particular: the learner speaks
 /// plain HTTP/2, and sending in the clear what was written as TLS would mislead).
