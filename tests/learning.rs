@@ -278,6 +278,51 @@ fn learner_only_flags_are_refused_without_actors() {
     );
 }
 
+/// A mode's own flag given with the other mode is not silently ignored: `--sync-wait-ms` with
+/// `--mode async` is refused before anything starts, `--max-staleness` in synchronous mode
+/// (which the deploy files pass in either mode) is warned about.
+#[test]
+fn the_other_modes_flags_are_refused_or_warned_about() {
+    let dir = tempfile::tempdir().unwrap();
+    let refused = ptn()
+        .args(["train", "--env", "InvertedPendulum-v4", "--actors", "1"])
+        .args(["--mode", "async", "--sync-wait-ms", "100", "--runs"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        !refused.status.success() && stderr.contains("--sync-wait-ms applies to --mode sync"),
+        "{stderr}"
+    );
+    assert_eq!(
+        std::fs::read_dir(dir.path()).unwrap().count(),
+        0,
+        "no run folder"
+    );
+
+    let warned = ptn()
+        .args([
+            "train",
+            "--actors",
+            "1",
+            "--max-staleness",
+            "2",
+            "--run-dir",
+        ])
+        .arg(dir.path().join("run"))
+        .args(SMALL)
+        .args(["--steps", "1024"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&warned.stderr);
+    assert!(warned.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("--max-staleness applies to --mode async"),
+        "{stderr}"
+    );
+}
+
 /// A setting given by its flag and by `--set` at once is refused rather than one of them
 /// silently winning.
 #[test]

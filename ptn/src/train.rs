@@ -203,6 +203,18 @@ pub fn run(mut args: Args) -> Result<()> {
 
 /// A learner serving gRPC actors: local ones it starts itself, and any that join.
 fn run_distributed(args: Args) -> Result<()> {
+    let asynchronous = args.mode.as_deref() == Some("async");
+    if asynchronous && args.sync_wait_ms.is_some() {
+        anyhow::bail!(
+            "--sync-wait-ms applies to --mode sync; asynchronous actors pace themselves by the weights versions"
+        );
+    }
+    if !asynchronous && args.max_staleness.is_some() {
+        // A warning, not a refusal: the deploy files pass it in either mode.
+        tracing::warn!(
+            "--max-staleness applies to --mode async; a synchronous iteration learns only from its own version"
+        );
+    }
     let mode = match args.mode.as_deref() {
         Some("async") => ptn_learner::Mode::Async {
             max_staleness: args.max_staleness.unwrap_or(1),
