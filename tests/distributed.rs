@@ -319,22 +319,18 @@ async fn survive_a_kill_and_rejoin(transport: &str, mode: &[&str]) {
     assert_eq!(progress.len(), 80, "every iteration logged once");
 }
 
-/// Asynchronous actors faster than the learner collect about what it learns from, instead
-/// of filling every queue on the way with segments that are too old by the time they are
-/// taken (before actors paced themselves, more segments were dropped as stale than learned
-/// from). One actor on each transport.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn async_actors_collect_about_what_the_learner_learns_from() {
-    let dir = tempfile::tempdir().unwrap();
-    let run = dir.path().join("run");
-    let (_learner, url) = learner(
+/// An asynchronous learner of `algo` with the paper's n, far from its last step, for actors to
+/// join.
+fn async_learner(algo: &str, num_envs: usize, run: &Path) -> (Proc, String) {
+    let num_envs = format!("num_envs={num_envs}");
+    learner(
         &[
             "--algo",
-            "ptn",
+            algo,
             "--steps",
             "204800",
             "--set",
-            "num_envs=2",
+            &num_envs,
             "--set",
             "eval_every=0",
             "--mode",
@@ -343,7 +339,17 @@ async fn async_actors_collect_about_what_the_learner_learns_from() {
             run.to_str().unwrap(),
         ],
         &[],
-    );
+    )
+}
+
+/// Asynchronous actors faster than the learner collect about what it learns from, instead
+/// of filling every queue on the way with segments that are too old by the time they are
+/// taken (before actors paced themselves, more segments were dropped as stale than learned
+/// from). One actor on each transport.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn async_actors_collect_about_what_the_learner_learns_from() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_learner, url) = async_learner("ptn", 2, &dir.path().join("run"));
     let mut client = client(&url).await;
     let _grpc = actor_on(&url, 1, &[], "grpc");
     let _shm = actor_on(&url, 1, &[], "shm");
@@ -365,24 +371,7 @@ async fn async_actors_collect_about_what_the_learner_learns_from() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_async_actor_alone_supplies_every_share_of_the_iteration() {
     let dir = tempfile::tempdir().unwrap();
-    let run = dir.path().join("run");
-    let (_learner, url) = learner(
-        &[
-            "--algo",
-            "ppo",
-            "--steps",
-            "204800",
-            "--set",
-            "num_envs=4",
-            "--set",
-            "eval_every=0",
-            "--mode",
-            "async",
-            "--run-dir",
-            run.to_str().unwrap(),
-        ],
-        &[],
-    );
+    let (_learner, url) = async_learner("ppo", 4, &dir.path().join("run"));
     let mut client = client(&url).await;
     let _actor = actor(&url, 1, &[]);
     let s = wait_for(&mut client, 90, "ten versions from one actor", |s| {
