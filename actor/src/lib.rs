@@ -1,9 +1,9 @@
 //! The actor: registers with the learner, follows its weights stream, steps N environments
 //! with the behaviour policy and streams segments of T steps, each tagged with the weights
 //! version that produced it. Connection losses (a learner restart) are retried with back-off;
-//! [`pace`] decides when the next segment is collected.
+//! `pace` decides when the next segment is collected.
 
-pub mod pace;
+mod pace;
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -127,24 +127,25 @@ fn shm_session(
     let ports = ptn_transport::shm::ActorPorts::open(key).map_err(|e| anyhow!(e))?;
     let mut collector = Collector::new(cfg, cfg.seed, cfg.seed ^ 0xac70_0000)?;
     let mut current: Option<u64> = None;
-    let adopt = |collector: &mut Collector, current: &mut Option<u64>| -> Result<bool> {
-        let Some(bytes) = ports.latest_weights().map_err(|e| anyhow!(e))? else {
-            return Ok(false);
-        };
-        let contents = checkpoint::from_bytes(&bytes, "published weights")?;
-        let version = weights_version(&contents)?;
-        if *current != Some(version) {
+    let mut pacer = Pacer::new(sync_wait);
+    // Adopts the newest weights waiting, if newer; says whether it did.
+    let adopt =
+        |collector: &mut Collector, current: &mut Option<u64>, pacer: &mut Pacer| -> Result<bool> {
+            let Some(bytes) = ports.latest_weights().map_err(|e| anyhow!(e))? else {
+                return Ok(false);
+            };
+            let contents = checkpoint::from_bytes(&bytes, "published weights")?;
+            let version = weights_version(&contents)?;
+            if *current == Some(version) {
+                return Ok(false);
+            }
             collector.set_weights(version, &contents)?;
             *current = Some(version);
-            return Ok(true);
-        }
-        Ok(false)
-    };
-    let mut pacer = Pacer::new(sync_wait);
+            pacer.adopted(version, Instant::now());
+            Ok(true)
+        };
     while !stop.load(Ordering::Relaxed) {
-        if adopt(&mut collector, &mut current)? {
-            pacer.adopted(current.expect("adopted"), Instant::now());
-        }
+        adopt(&mut collector, &mut current, &mut pacer)?;
         if current.is_none() {
             std::thread::sleep(Duration::from_millis(1));
             continue;
@@ -152,11 +153,7 @@ fn shm_session(
         let wait = pacer.wait();
         if !wait.is_zero() {
             let deadline = Instant::now() + wait;
-            loop {
-                if adopt(&mut collector, &mut current)? {
-                    pacer.adopted(current.expect("adopted"), Instant::now());
-                    break;
-                }
+            while !adopt(&mut collector, &mut current, &mut pacer)? {
                 if Instant::now() >= deadline {
                     pacer.timed_out();
                     break;

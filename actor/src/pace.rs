@@ -20,11 +20,11 @@ use std::time::{Duration, Instant};
 
 /// Versions' worth of segments an asynchronous actor may be ahead of the newest version it
 /// has seen.
-pub const LEAD: u32 = 2;
+const LEAD: u32 = 2;
 
 /// Versions without a timed-out wait before an asynchronous actor first tries one segment
 /// fewer per version.
-pub const CALM_VERSIONS: u32 = 16;
+const CALM_VERSIONS: u32 = 16;
 
 /// The longest it waits between such tries.
 const MAX_CALM_VERSIONS: u32 = 256;
@@ -33,7 +33,7 @@ const MAX_CALM_VERSIONS: u32 = 256;
 const FIRST_WAIT: Duration = Duration::from_secs(1);
 
 #[derive(Debug)]
-pub enum Pacer {
+pub(crate) enum Pacer {
     Sync {
         wait: Duration,
         /// A segment of the current version has been sent.
@@ -43,7 +43,7 @@ pub enum Pacer {
 }
 
 #[derive(Debug)]
-pub struct Credit {
+pub(crate) struct Credit {
     /// Segments that may be collected before a newer version.
     credit: u32,
     per_version: u32,

@@ -129,8 +129,7 @@ fn transfer(args: &Args) -> Result<()> {
 
 /// Segments sent before each round's clock starts (a connection's first messages; the first
 /// touch of every sample a fresh shared-memory service keeps in rotation, queued or cooling).
-const WARM: usize =
-    2 * (ptn_transport::shm::QUEUED_SEGMENTS + ptn_transport::shm::COOLING_SEGMENTS);
+const WARM: usize = 2 * ptn_transport::shm::SEGMENTS_IN_ROTATION;
 
 fn median(mut xs: Vec<f64>) -> f64 {
     xs.sort_by(f64::total_cmp);
@@ -265,7 +264,7 @@ fn shm_round(
 /// machine, for the transports to be read against.
 fn plain_memory_round(bytes: &[u8], count: usize) -> Result<f64> {
     use std::sync::mpsc::{TryRecvError, sync_channel};
-    const DEPTH: usize = ptn_transport::shm::QUEUED_SEGMENTS + ptn_transport::shm::COOLING_SEGMENTS;
+    const DEPTH: usize = ptn_transport::shm::SEGMENTS_IN_ROTATION;
     let (full_tx, full_rx) = sync_channel::<Vec<u8>>(DEPTH);
     let (free_tx, free_rx) = sync_channel::<Vec<u8>>(DEPTH);
     for _ in 0..DEPTH {

@@ -1,7 +1,6 @@
 //! `ptn health`: asks a server's gRPC health service whether it is serving (the containers'
 //! health check); exit status 0 only when it is.
 
-use std::io::Write;
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
@@ -49,6 +48,6 @@ pub fn run(args: Args) -> Result<()> {
     if status != ServingStatus::Serving {
         bail!("{} is {}", args.addr, status.as_str_name());
     }
-    writeln!(std::io::stdout(), "{} SERVING", args.addr)?;
+    out!("{} SERVING", args.addr)?;
     Ok(())
 }

@@ -215,11 +215,12 @@ fn run_distributed(args: Args) -> Result<()> {
             "--max-staleness applies to --mode async; a synchronous iteration learns only from its own version"
         );
     }
-    let mode = match args.mode.as_deref() {
-        Some("async") => ptn_learner::Mode::Async {
+    let mode = if asynchronous {
+        ptn_learner::Mode::Async {
             max_staleness: args.max_staleness.unwrap_or(1),
-        },
-        _ => ptn_learner::Mode::Sync,
+        }
+    } else {
+        ptn_learner::Mode::Sync
     };
     let transport = args.transport.clone().unwrap_or_else(|| "shm".into());
     let token =
@@ -497,8 +498,7 @@ fn finish(trainer: &Trainer) -> Result<()> {
     // Whole iterations only: the step the run ends at, as the progress line counts it.
     let planned = trainer.cfg.iterations() * trainer.cfg.steps_per_iteration as u64;
     if ptn_rl::stop::requested() && trainer.global_step() < planned {
-        writeln!(
-            std::io::stdout(),
+        out!(
             "stopped at step {} of {planned}; checkpoint written; continue with --resume {}",
             trainer.global_step(),
             trainer.run_dir().path().display()
@@ -508,8 +508,7 @@ fn finish(trainer: &Trainer) -> Result<()> {
     let returns = trainer.run_dir().episode_returns()?;
     let last: Vec<f64> = returns.iter().rev().take(100).map(|(_, r)| *r).collect();
     let mean = last.iter().sum::<f64>() / last.len().max(1) as f64;
-    writeln!(
-        std::io::stdout(),
+    out!(
         "done: {} steps; mean return of the last {} episodes {:.1}; run folder {}",
         trainer.global_step(),
         last.len(),

@@ -56,10 +56,13 @@ const HELD_SEGMENTS: usize = 28;
 /// back from it. Measured on an AMD EPYC (two cores, 1 MiB of L2 each) with Hopper's 138 kB
 /// segments: 57 000 segments/s handed back at once, 142 000 after 8 later ones, 200 000
 /// after 12.
-pub const COOLING_SEGMENTS: usize = 12;
+const COOLING_SEGMENTS: usize = 12;
 
 /// Segments waiting in the learner's receive queue at most; an actor's send waits beyond.
-pub const QUEUED_SEGMENTS: usize = 8;
+const QUEUED_SEGMENTS: usize = 8;
+
+/// Samples an actor streaming to an idle learner keeps in rotation: queued, then cooling.
+pub const SEGMENTS_IN_ROTATION: usize = QUEUED_SEGMENTS + COOLING_SEGMENTS;
 
 type Factory = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], ()>;
 
@@ -95,7 +98,7 @@ fn weights_service(node: &Node<Svc>, key: &str) -> Result<Factory, String> {
 /// The learner's end: receives segments, publishes weights.
 pub struct LearnerPorts {
     _node: Node<Svc>,
-    /// Every held sample holds a clone, so the count beyond this one is the samples held.
+    /// Every sample held by segments holds a clone, so the count beyond this one is theirs.
     inbox: Arc<Inbox>,
     weights: Publisher<Svc, [u8], ()>,
 }
