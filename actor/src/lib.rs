@@ -12,11 +12,11 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow};
 use clap::Parser;
+use ptn_model::Config;
+use ptn_model::checkpoint;
 use ptn_proto::learner_client::LearnerClient;
 use ptn_proto::{LearnerStatusRequest, Protocol, RegisterRequest, WatchWeightsRequest};
-use ptn_rl::Config;
-use ptn_rl::checkpoint;
-use ptn_rl::collector::Collector;
+use ptn_sample::Collector;
 use ptn_transport::{BearerToken, encode_segment};
 use tokio::sync::watch;
 use tonic::service::interceptor::InterceptedService;
@@ -108,7 +108,7 @@ fn default_actor_id() -> String {
 }
 
 /// The version a weights blob carries in its metadata.
-fn weights_version(contents: &ptn_rl::checkpoint::Contents) -> Result<u64> {
+fn weights_version(contents: &ptn_model::checkpoint::Contents) -> Result<u64> {
     contents
         .meta("weights_version")?
         .parse()
@@ -125,7 +125,7 @@ fn shm_session(
     stop: &AtomicBool,
 ) -> Result<()> {
     let ports = ptn_transport::shm::ActorPorts::open(key).map_err(|e| anyhow!(e))?;
-    let mut collector = Collector::new(cfg, cfg.seed, cfg.seed ^ 0xac70_0000)?;
+    let mut collector = Collector::new(cfg, cfg.seed, ptn_sample::action_noise_seed(cfg.seed))?;
     let mut current: Option<u64> = None;
     let mut pacer = Pacer::new(sync_wait);
     // Adopts the newest weights waiting, if newer; says whether it did.
@@ -263,7 +263,7 @@ async fn session(args: &Args, actor_id: &str, auth: BearerToken) -> Result<()> {
     let seed = cfg.seed;
     let mut collector = tokio::task::spawn_blocking({
         let cfg = cfg.clone();
-        move || Collector::new(&cfg, seed, seed ^ 0xac70_0000)
+        move || Collector::new(&cfg, seed, ptn_sample::action_noise_seed(seed))
     })
     .await??;
     let mut current = 0u64;

@@ -6,8 +6,8 @@ use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::sync::{Arc, RwLock};
 use std::time::{Duration, Instant, SystemTime};
 
-use ptn_rl::RunDir;
-use ptn_rl::agent::{Acted, Agent, TestPolicy};
+use ptn_model::checkpoint;
+use ptn_plan::agent::{Acted, Agent, TestPolicy};
 use ptn_tasks::{Episode, TaskId};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -293,13 +293,7 @@ pub fn run_evaluation(
 /// The checkpoint a weights source currently points at: a file is itself; a run folder's
 /// is the one its `checkpoints/latest` names.
 fn resolve_source(source: &Path) -> anyhow::Result<(PathBuf, Option<SystemTime>)> {
-    let file = if source.is_dir() {
-        RunDir::open(source)?.latest_checkpoint()?
-    } else if let Some(run) = RunDir::of_latest_pointer(source) {
-        RunDir::open(run)?.latest_checkpoint()?
-    } else {
-        source.to_owned()
-    };
+    let file = checkpoint::resolve(source)?;
     let modified = std::fs::metadata(&file).and_then(|m| m.modified()).ok();
     Ok((file, modified))
 }
@@ -331,9 +325,8 @@ pub async fn follow_learner(core: Arc<Core>, url: String, auth: ptn_transport::B
             while let Some(w) = stream.message().await? {
                 let source = PathBuf::from(&url);
                 let loaded = tokio::task::spawn_blocking(move || -> anyhow::Result<Agent> {
-                    let contents =
-                        ptn_rl::checkpoint::from_bytes(&w.safetensors, "published weights")?;
-                    let cfg: ptn_rl::Config = toml_config(&contents)?;
+                    let contents = checkpoint::from_bytes(&w.safetensors, "published weights")?;
+                    let cfg: ptn_model::Config = toml_config(&contents)?;
                     Agent::from_contents(cfg, w.version, source, &contents)
                 })
                 .await?;
@@ -374,8 +367,8 @@ pub async fn follow_learner(core: Arc<Core>, url: String, auth: ptn_transport::B
     }
 }
 
-fn toml_config(contents: &ptn_rl::checkpoint::Contents) -> anyhow::Result<ptn_rl::Config> {
-    let cfg: ptn_rl::Config = toml::from_str(contents.meta("config")?)?;
+fn toml_config(contents: &checkpoint::Contents) -> anyhow::Result<ptn_model::Config> {
+    let cfg: ptn_model::Config = toml::from_str(contents.meta("config")?)?;
     cfg.validate()?;
     Ok(cfg)
 }

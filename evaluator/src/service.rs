@@ -5,13 +5,13 @@ use std::pin::Pin;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
+use ptn_plan::agent::{TestPolicy, mean_std};
+use ptn_plan::planner::{Backup, TreeParams};
 use ptn_proto::evaluator_server::Evaluator;
 use ptn_proto::{
     ActRequest, ActResponse, EvaluateProgress, EvaluateRequest, EvaluateSummary, Matrix,
     StatusRequest, StatusResponse, check_protocol, policy,
 };
-use ptn_rl::agent::{TestPolicy, mean_std};
-use ptn_rl::planner::{Backup, TreeParams};
 use ptn_tasks::TaskId;
 use tokio_stream::Stream;
 use tokio_stream::wrappers::ReceiverStream;

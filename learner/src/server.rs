@@ -7,8 +7,8 @@ use std::sync::atomic::Ordering;
 
 use anyhow::{Context, Result};
 use ptn_proto::learner_server::LearnerServer;
-use ptn_rl::trainer::SegmentSource;
-use ptn_rl::{IterationReport, Trainer};
+use ptn_train::trainer::SegmentSource;
+use ptn_train::{IterationReport, Trainer};
 use ptn_transport::TokenCheck;
 use tonic::transport::server::TcpIncoming;
 

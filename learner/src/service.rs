@@ -4,12 +4,12 @@ use std::pin::Pin;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 
+use ptn_model::Config;
 use ptn_proto::learner_server::Learner;
 use ptn_proto::{
     LearnerStatusRequest, LearnerStatusResponse, RegisterRequest, RegisterResponse, Segment,
     UploadSummary, WatchWeightsRequest, Weights, check_protocol,
 };
-use ptn_rl::Config;
 use ptn_transport::{Expect, decode_segment};
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};

@@ -6,9 +6,9 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 
 use anyhow::Result;
-use ptn_rl::checkpoint::{self, Contents};
-use ptn_rl::segment::Segment;
-use ptn_rl::trainer::SegmentSource;
+use ptn_model::checkpoint::{self, Contents};
+use ptn_segment::Segment;
+use ptn_train::trainer::SegmentSource;
 use tokio::sync::watch;
 
 /// Which segments an iteration may learn from.
@@ -200,8 +200,8 @@ impl SegmentSource for RemoteSource {
                 }
                 return Ok(batch);
             }
-            if ptn_rl::stop::requested() {
-                return Err(ptn_rl::stop::Stopped.into());
+            if ptn_model::stop::requested() {
+                return Err(ptn_model::stop::Stopped.into());
             }
             if shared.is_closed() {
                 anyhow::bail!("the segment queue is closed");
@@ -233,7 +233,7 @@ impl SegmentSource for RemoteSource {
 
 #[cfg(test)]
 mod tests {
-    use ptn_rl::normalize::RunningMeanStd;
+    use ptn_segment::normalize::RunningMeanStd;
 
     use super::*;
 

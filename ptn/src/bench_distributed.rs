@@ -15,13 +15,13 @@ use clap::builder::TypedValueParser;
 use ptn_learner::Mode;
 use ptn_learner::service::LearnerService;
 use ptn_learner::source::{RemoteSource, Shared};
+use ptn_model::Config;
 use ptn_proto::learner_client::LearnerClient;
 use ptn_proto::learner_server::LearnerServer;
-use ptn_rl::Config;
-use ptn_rl::collector::Collector;
-use ptn_rl::learner::Learner;
-use ptn_rl::trainer::SegmentSource;
+use ptn_sample::Collector;
 use ptn_tasks::TaskId;
+use ptn_train::trainer::SegmentSource;
+use ptn_train::update::Updater;
 
 #[derive(Parser)]
 pub struct Args {
@@ -59,9 +59,9 @@ fn transfer(args: &Args) -> Result<()> {
         ..Config::default()
     };
     let act_dim = args.env.act_dim();
-    let learner = Learner::new(&cfg, args.env.obs_dim(), act_dim);
+    let updater = Updater::new(&cfg, args.env.obs_dim(), act_dim);
     let mut collector = Collector::new(&cfg, 0, 0)?;
-    collector.set_weights(0, &learner.weights())?;
+    collector.set_weights(0, &updater.weights())?;
     let segment = collector.collect(cfg.horizon())?;
     let grpc_bytes =
         prost::Message::encoded_len(&ptn_transport::encode_segment(&segment, "bench", args.env));
@@ -85,7 +85,7 @@ fn transfer(args: &Args) -> Result<()> {
     let encoded = ptn_transport::layout::encode(&segment, args.env);
     let (mut grpc, mut shm, mut plain) = (Vec::new(), Vec::new(), Vec::new());
     for round in 1..=args.rounds {
-        let g = grpc_round(&cfg, &segment, &learner.weights(), args.segments)?;
+        let g = grpc_round(&cfg, &segment, &updater.weights(), args.segments)?;
         let s = shm_round(&segment, args.env, &expect, args.segments)?;
         let p = plain_memory_round(&encoded, args.segments)?;
         report(
@@ -143,8 +143,8 @@ fn median(mut xs: Vec<f64>) -> f64 {
 /// like the shared-memory round, no trainer thread takes part.
 fn grpc_round(
     cfg: &Config,
-    segment: &ptn_rl::segment::Segment,
-    weights: &ptn_rl::checkpoint::Contents,
+    segment: &ptn_segment::Segment,
+    weights: &ptn_model::checkpoint::Contents,
     count: usize,
 ) -> Result<f64> {
     let task = cfg.env;
@@ -204,7 +204,7 @@ fn grpc_round(
 /// clock starts after the warm-up segments (here they also fault in the pages of every sample
 /// the fresh service keeps in rotation).
 fn shm_round(
-    segment: &ptn_rl::segment::Segment,
+    segment: &ptn_segment::Segment,
     task: TaskId,
     expect: &ptn_transport::Expect,
     count: usize,
@@ -313,7 +313,7 @@ fn plain_memory_round(bytes: &[u8], count: usize) -> Result<f64> {
 /// layout beside a plain copy of its bytes, the learner's check in place beside the bare
 /// finite-value scan. What a transfer costs beyond moving the bytes between cores.
 fn in_cache(
-    segment: &ptn_rl::segment::Segment,
+    segment: &ptn_segment::Segment,
     task: TaskId,
     encoded: &[u8],
     expect: &ptn_transport::Expect,
@@ -341,8 +341,7 @@ fn in_cache(
         out.copy_from_slice(std::hint::black_box(encoded));
         std::hint::black_box(&mut out);
     });
-    let backing: std::sync::Arc<dyn ptn_rl::segment::Backing> =
-        std::sync::Arc::new(encoded.to_vec());
+    let backing: std::sync::Arc<dyn ptn_segment::Backing> = std::sync::Arc::new(encoded.to_vec());
     ptn_transport::layout::decode_in_place(backing.clone(), expect).map_err(anyhow::Error::msg)?;
     let checked = per_segment_us(&mut || {
         std::hint::black_box(ptn_transport::layout::decode_in_place(

@@ -6,8 +6,9 @@ use std::time::Instant;
 
 use anyhow::Result;
 use clap::Parser;
-use ptn_rl::{Algo, Config, IterationReport, RunDir, Trainer};
+use ptn_model::{Algo, Config};
 use ptn_tasks::TaskId;
+use ptn_train::{IterationReport, RunDir, Trainer};
 
 #[derive(Parser)]
 pub struct Args {

@@ -6,9 +6,9 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use ptn_rl::agent::{Agent, mean_std};
-use ptn_rl::experiments::{self, BranchingResult};
-use ptn_rl::planner::Backup;
+use ptn_plan::agent::{Agent, mean_std};
+use ptn_plan::planner::Backup;
+use ptn_plan::tables::{self, BranchingResult};
 
 use crate::paper;
 
@@ -64,7 +64,7 @@ pub fn run(args: Args) -> Result<()> {
                 "Table 1 on {} (version {}): {steps} states × {actions} uniform actions",
                 agent.cfg.env, agent.version
             );
-            let c = experiments::correlation(&agent, steps, actions, seed)?;
+            let c = tables::correlation(&agent, steps, actions, seed)?;
             let (paper_mean, paper_var) = paper::correlation(agent.cfg.env);
             let md = format!(
                 "| task | model | states × actions | correlation mean | correlation variance | paper mean | paper variance |\n\
@@ -103,7 +103,7 @@ pub fn run(args: Args) -> Result<()> {
                 "Table 2 on {} (version {}): {episodes} episodes per cell",
                 agent.cfg.env, agent.version
             );
-            let results = experiments::branching(
+            let results = tables::branching(
                 &agent,
                 &[1, 2, 3, 5],
                 2,

@@ -141,14 +141,14 @@ pub(crate) fn die_with_parent(command: &mut std::process::Command) {
 }
 
 /// SIGTERM or Ctrl-C asks training to stop at the next iteration boundary, with a final
-/// checkpoint (`ptn_rl::stop`); a second one ends the process at once.
+/// checkpoint (`ptn_model::stop`); a second one ends the process at once.
 pub(crate) fn stop_on_signals() {
     extern "C" fn on_signal(_: libc::c_int) {
-        if ptn_rl::stop::requested() {
+        if ptn_model::stop::requested() {
             // SAFETY: _exit is async-signal-safe.
             unsafe { libc::_exit(130) };
         }
-        ptn_rl::stop::request();
+        ptn_model::stop::request();
     }
     for signal in [libc::SIGTERM, libc::SIGINT] {
         // SAFETY: the handler only touches an atomic or exits.

@@ -16,11 +16,12 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail, ensure};
 use clap::Parser;
-use ptn_rl::agent::{Agent, TestPolicy, mean_std};
-use ptn_rl::planner::TreeParams;
-use ptn_rl::plot::{self, Band, Bar};
-use ptn_rl::{Algo, RunDir};
+use ptn_model::Algo;
+use ptn_plan::agent::{Agent, TestPolicy, mean_std};
+use ptn_plan::planner::TreeParams;
 use ptn_tasks::TaskId;
+use ptn_train::RunDir;
+use ptn_train::plot::{self, Band, Bar};
 use serde::{Deserialize, Serialize};
 
 use crate::paper;

@@ -8,7 +8,8 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use clap::Parser;
 use indicatif::{ProgressBar, ProgressStyle};
-use ptn_rl::{Config, IterationReport, RunDir, Trainer};
+use ptn_model::Config;
+use ptn_train::{IterationReport, RunDir, Trainer};
 
 #[derive(Parser)]
 pub struct Args {
@@ -383,7 +384,7 @@ fn watch_actors(
                 && let Ok(Some(status)) = child.try_wait()
             {
                 slot.child = None;
-                if ptn_rl::stop::requested() {
+                if ptn_model::stop::requested() {
                     // Training is ending (Ctrl-C reaches the actors too).
                     continue;
                 }
@@ -397,7 +398,8 @@ fn watch_actors(
                 slot.restart_at = Some(Instant::now() + slot.pause);
                 slot.pause = (slot.pause * 2).min(RESTART_PAUSES.1);
             }
-            if slot.restart_at.is_some_and(|at| Instant::now() >= at) && !ptn_rl::stop::requested()
+            if slot.restart_at.is_some_and(|at| Instant::now() >= at)
+                && !ptn_model::stop::requested()
             {
                 match launch.spawn(index) {
                     Ok(child) => {
@@ -436,7 +438,7 @@ fn announce_resume(dir: &std::path::Path, trainer: &Trainer) {
 /// Says what is trained and where its folder is.
 fn announce(trainer: &Trainer) {
     let cfg = &trainer.cfg;
-    let depth = if cfg.algo == ptn_rl::Algo::Ppo {
+    let depth = if cfg.algo == ptn_model::Algo::Ppo {
         String::new()
     } else {
         format!("depth {}, ", cfg.depth)
@@ -497,7 +499,7 @@ fn with_progress(
 fn finish(trainer: &Trainer) -> Result<()> {
     // Whole iterations only: the step the run ends at, as the progress line counts it.
     let planned = trainer.cfg.iterations() * trainer.cfg.steps_per_iteration as u64;
-    if ptn_rl::stop::requested() && trainer.global_step() < planned {
+    if ptn_model::stop::requested() && trainer.global_step() < planned {
         out!(
             "stopped at step {} of {planned}; checkpoint written; continue with --resume {}",
             trainer.global_step(),

@@ -21,8 +21,8 @@
 use std::mem::MaybeUninit;
 use std::sync::Arc;
 
-use ptn_rl::normalize::RunningMeanStd;
-use ptn_rl::segment::{Backing, Floats, Segment};
+use ptn_segment::normalize::RunningMeanStd;
+use ptn_segment::{Backing, Floats, Segment};
 use ptn_tasks::{Episode, TaskId};
 
 use crate::{Expect, check_episode, check_header, flags};

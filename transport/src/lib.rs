@@ -3,8 +3,8 @@
 //! names the field. Also the shared-secret check used by every server.
 
 use ptn_proto as pb;
-use ptn_rl::normalize::RunningMeanStd;
-use ptn_rl::segment::Segment;
+use ptn_segment::Segment;
+use ptn_segment::normalize::RunningMeanStd;
 use ptn_tasks::{Episode, TaskId};
 use subtle::ConstantTimeEq;
 

@@ -16,7 +16,7 @@ use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 
-use ptn_rl::segment::{Backing, Segment};
+use ptn_segment::{Backing, Segment};
 use ptn_tasks::TaskId;
 
 use crate::{Expect, layout};
@@ -309,7 +309,7 @@ impl ActorPorts {
 
 #[cfg(test)]
 mod tests {
-    use ptn_rl::normalize::RunningMeanStd;
+    use ptn_segment::normalize::RunningMeanStd;
 
     use super::*;
 

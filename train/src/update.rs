@@ -1,4 +1,4 @@
-//! The learner side of Algorithm 2: from the segments of one iteration, the targets and θ'
+//! The update step of Algorithm 2 (the learner side): from the segments of one iteration, the targets and θ'
 //! estimates, K epochs of shuffled minibatches of the PTN/PPN/PPO loss, and the next weights
 //! version, published with the normaliser statistics folded in from the segments.
 
@@ -12,29 +12,17 @@ use tch::{Device, Kind, Tensor, nn};
 
 use crate::adam::Adam;
 use crate::backprop::Objective;
-use crate::checkpoint::{Array, Contents};
-use crate::config::{Algo, Config};
-use crate::loss::{Batch, LossConfig, LossStats, Samples};
-use crate::model::Model;
-use crate::normalize::{RewardScaler, RunningMeanStd};
-use crate::segment::{Joined, Segment, join};
+use crate::loss::{Batch, LossConfig, Samples};
+use crate::report::{LossStats, UpdateReport};
 use crate::targets::{Steps, gae, lookahead_masks};
-use crate::weights;
+use ptn_model::checkpoint::{Array, Contents};
+use ptn_model::config::{Algo, Config};
+use ptn_model::networks::Model;
+use ptn_model::weights;
+use ptn_segment::normalize::{RewardScaler, RunningMeanStd};
+use ptn_segment::{Joined, Segment, join};
 
-/// What one update did.
-#[derive(Clone, Debug, Default)]
-pub struct UpdateReport {
-    pub loss: LossStats,
-    pub grad_norm: f64,
-    pub explained_variance: f64,
-    pub gradient_steps: usize,
-    pub targets_seconds: f64,
-    pub update_seconds: f64,
-    /// The std rewards of the next version are divided by.
-    pub reward_scale: f64,
-}
-
-pub struct Learner {
+pub struct Updater {
     pub cfg: Config,
     vs: nn::VarStore,
     model: Model,
@@ -51,9 +39,9 @@ pub struct Learner {
     act_dim: usize,
 }
 
-impl Learner {
+impl Updater {
     /// A fresh network for `cfg` (libtorch's generator seeded with `cfg.seed`), version 0.
-    pub fn new(cfg: &Config, obs_dim: usize, act_dim: usize) -> Learner {
+    pub fn new(cfg: &Config, obs_dim: usize, act_dim: usize) -> Updater {
         tch::set_num_threads(cfg.torch_threads as i32);
         tch::manual_seed(cfg.seed as i64);
         let vs = nn::VarStore::new(Device::Cpu);
@@ -68,7 +56,7 @@ impl Learner {
         let adam = Adam::new(&vs, cfg.adam_epsilon);
         let objective = Objective::new(&vs, &adam, LossConfig::of(cfg))
             .expect("the network has the layers its objective reads");
-        Learner {
+        Updater {
             adam,
             objective,
             obs_stats: RunningMeanStd::new(obs_dim),
@@ -99,7 +87,7 @@ impl Learner {
     /// Restores weights (and, when present, optimiser moments) saved from a learner.
     pub fn load(&mut self, contents: &Contents, version: u64, adam_steps: u64) -> Result<()> {
         let mut obs_norm =
-            crate::normalize::ObsNormalizer::new(self.obs_dim, self.cfg.obs_clip, true);
+            ptn_segment::normalize::ObsNormalizer::new(self.obs_dim, self.cfg.obs_clip, true);
         weights::import(&self.vs, &mut obs_norm, contents)?;
         self.obs_stats = obs_norm.stats;
         self.return_stats = weights::stats(contents, "return_norm", 1)?;

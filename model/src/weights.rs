@@ -6,7 +6,7 @@ use anyhow::{Result, ensure};
 use tch::nn;
 
 use crate::checkpoint::{Array, Contents};
-use crate::normalize::{ObsNormalizer, RunningMeanStd};
+use ptn_segment::normalize::{ObsNormalizer, RunningMeanStd};
 
 pub fn export(
     vs: &nn::VarStore,

@@ -14,7 +14,7 @@
 
 use tch::{Kind, Tensor};
 
-use crate::model::TreeNet;
+use ptn_model::networks::TreeNet;
 
 /// The pieces of the implicit model the planner calls.
 pub trait ImplicitModel {

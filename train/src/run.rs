@@ -13,18 +13,15 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 
-use crate::checkpoint::{self, Contents};
-use crate::config::{Algo, Config};
 use crate::plot::{self, Series};
-use crate::trainer::{Evaluation, IterationReport};
+use crate::report::{Evaluation, IterationReport};
+use ptn_model::checkpoint::{self, Contents};
+use ptn_model::config::{Algo, Config};
 
 /// A named line of (x, y) points.
 pub type Curve = (String, Vec<(f64, f64)>);
 
 const EVALUATIONS_HEADER: &str = "iteration,global_step,policy,episodes,mean_return,std_return\n";
-
-/// The file naming a run's newest checkpoint, inside its folder.
-const LATEST: &str = "checkpoints/latest";
 
 /// Checkpoints kept besides the newest.
 const KEEP_CHECKPOINTS: usize = 3;
@@ -84,12 +81,7 @@ impl RunDir {
 
     /// Whether the run folder at `path` has a checkpoint to resume from.
     pub fn has_checkpoint(path: &Path) -> bool {
-        path.join(LATEST).is_file()
-    }
-
-    /// The run folder whose `checkpoints/latest` pointer `file` is, if it is one.
-    pub fn of_latest_pointer(file: &Path) -> Option<&Path> {
-        file.ends_with(LATEST).then(|| file.parent()?.parent())?
+        path.join(checkpoint::LATEST).is_file()
     }
 
     /// Empties a run folder whose run stopped before its first checkpoint (killed, or failed
@@ -320,23 +312,7 @@ impl RunDir {
 
     /// The checkpoint `checkpoints/latest` names.
     pub fn latest_checkpoint(&self) -> Result<PathBuf> {
-        let pointer = self.path.join(LATEST);
-        let name = fs::read_to_string(&pointer).with_context(|| {
-            format!(
-                "{} has no checkpoint yet ({} missing)",
-                self.path.display(),
-                pointer.display()
-            )
-        })?;
-        let path = self.path.join("checkpoints").join(name.trim());
-        if !path.is_file() {
-            bail!(
-                "{} names {}, which is missing",
-                pointer.display(),
-                path.display()
-            );
-        }
-        Ok(path)
+        checkpoint::latest_in(&self.path)
     }
 
     /// Episode returns as (global step, return) from `episodes.csv`.

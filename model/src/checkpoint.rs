@@ -6,7 +6,7 @@
 use std::collections::HashMap;
 use std::fs;
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail, ensure};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
@@ -14,6 +14,50 @@ use tch::{Kind, Tensor};
 
 /// Identifies our files among other safetensors files.
 pub const FORMAT: &str = "ptn-checkpoint-1";
+
+/// The file naming a run folder's newest checkpoint, inside the folder.
+pub const LATEST: &str = "checkpoints/latest";
+
+/// The checkpoint file `source` stands for: a file is itself; a run folder's is the one its
+/// `checkpoints/latest` names, and so is that pointer file's.
+pub fn resolve(source: &Path) -> Result<PathBuf> {
+    if source.is_dir() {
+        return latest_in(source);
+    }
+    match run_of_latest_pointer(source) {
+        Some(run) => latest_in(run),
+        None => Ok(source.to_owned()),
+    }
+}
+
+/// The run folder whose `checkpoints/latest` pointer `file` is, if it is one.
+pub fn run_of_latest_pointer(file: &Path) -> Option<&Path> {
+    file.ends_with(LATEST).then(|| file.parent()?.parent())?
+}
+
+/// The checkpoint the run folder `run`'s `checkpoints/latest` names.
+pub fn latest_in(run: &Path) -> Result<PathBuf> {
+    if !run.join("config.toml").is_file() {
+        bail!("{} is not a run folder (no config.toml)", run.display());
+    }
+    let pointer = run.join(LATEST);
+    let name = fs::read_to_string(&pointer).with_context(|| {
+        format!(
+            "{} has no checkpoint yet ({} missing)",
+            run.display(),
+            pointer.display()
+        )
+    })?;
+    let path = run.join("checkpoints").join(name.trim());
+    if !path.is_file() {
+        bail!(
+            "{} names {}, which is missing",
+            pointer.display(),
+            path.display()
+        );
+    }
+    Ok(path)
+}
 
 /// A named array as stored: little-endian f32 or f64.
 #[derive(Clone, Debug, PartialEq)]

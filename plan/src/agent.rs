@@ -12,13 +12,12 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use tch::{Device, Tensor, nn};
 
-use crate::checkpoint::{self, Contents};
-use crate::config::Config;
-use crate::model::Model;
-use crate::normalize::ObsNormalizer;
 use crate::planner::{self, TreeParams};
-use crate::run::RunDir;
-use crate::weights;
+use ptn_model::checkpoint::{self, Contents};
+use ptn_model::config::Config;
+use ptn_model::networks::Model;
+use ptn_model::weights;
+use ptn_segment::normalize::ObsNormalizer;
 
 /// How the agent turns an observation into an action at test time.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -56,11 +55,7 @@ pub struct Agent {
 impl Agent {
     /// Loads a checkpoint file, or the latest checkpoint of a run folder.
     pub fn load(path: &Path) -> Result<Agent> {
-        let file = if path.is_dir() {
-            RunDir::open(path)?.latest_checkpoint()?
-        } else {
-            path.to_owned()
-        };
+        let file = checkpoint::resolve(path)?;
         let contents = checkpoint::read(&file)?;
         let cfg: Config = toml::from_str(contents.meta("config")?)
             .with_context(|| format!("{}: unreadable configuration", file.display()))?;
@@ -75,7 +70,7 @@ impl Agent {
         Agent::from_contents(cfg, version, file, &contents)
     }
 
-    /// An agent over weights already in memory (see [`crate::weights::export`]).
+    /// An agent over weights already in memory (see [`ptn_model::weights::export`]).
     pub fn from_contents(
         cfg: Config,
         version: u64,
@@ -126,7 +121,7 @@ impl Agent {
     }
 
     /// The implicit model, for PTN/PPN weights.
-    pub fn tree_net(&self) -> Option<&crate::model::TreeNet> {
+    pub fn tree_net(&self) -> Option<&ptn_model::networks::TreeNet> {
         match &self.model {
             Model::Tree(net) => Some(net),
             Model::Ppo(_) => None,

@@ -1,5 +1,5 @@
 //! The trainer (Algorithm 2), in CleanRL's order: gather n steps produced by π_θ' from a
-//! [`SegmentSource`], targets and K epochs of updates (the [`Learner`]), publish the new
+//! [`SegmentSource`], targets and K epochs of updates (the [`Updater`]), publish the new
 //! weights to the source, log, evaluate, checkpoint.
 //!
 //! The source is where the distributed system plugs in: [`LocalCollector`] steps the
@@ -15,15 +15,15 @@ use ptn_tasks::Episode;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::agent::{Agent, TestPolicy, mean_std};
-use crate::checkpoint::{self, Contents};
-use crate::collector::Collector;
-use crate::config::Config;
-use crate::learner::Learner;
-use crate::loss::LossStats;
-use crate::planner::TreeParams;
+use crate::report::{Evaluation, IterationReport};
 use crate::run::RunDir;
-use crate::segment::Segment;
+use crate::update::Updater;
+use ptn_model::checkpoint::{self, Contents};
+use ptn_model::config::Config;
+use ptn_plan::agent::{Agent, TestPolicy, mean_std};
+use ptn_plan::planner::TreeParams;
+use ptn_sample::Collector;
+use ptn_segment::Segment;
 
 /// Where an iteration's data comes from, and where new weights go.
 pub trait SegmentSource: Send {
@@ -51,7 +51,7 @@ pub struct LocalCollector {
 impl LocalCollector {
     pub fn new(cfg: &Config, env_seed: u64) -> Result<LocalCollector> {
         Ok(LocalCollector {
-            collector: Collector::new(cfg, env_seed, cfg.seed ^ 0xac70_0000)?,
+            collector: Collector::new(cfg, env_seed, ptn_sample::action_noise_seed(cfg.seed))?,
             steps: cfg.horizon(),
         })
     }
@@ -94,47 +94,11 @@ struct TrainState {
     wall_seconds: f64,
 }
 
-/// One test policy's returns at one point of training.
-#[derive(Clone, Debug)]
-pub struct Evaluation {
-    pub policy: &'static str,
-    pub global_step: u64,
-    pub episodes: usize,
-    pub mean: f64,
-    pub std: f64,
-}
-
-/// What one iteration did, for logs and progress output.
-#[derive(Clone, Debug)]
-pub struct IterationReport {
-    pub iteration: u64,
-    pub iterations: u64,
-    pub global_step: u64,
-    pub total_steps: u64,
-    pub wall_seconds: f64,
-    /// Environment steps per second over this iteration (collection and update).
-    pub sps: f64,
-    pub episodes: Vec<(u64, Episode)>,
-    /// Mean return of the last (up to) 100 finished episodes.
-    pub recent_return: Option<f64>,
-    pub learning_rate: f64,
-    pub loss: LossStats,
-    pub explained_variance: f64,
-    pub grad_norm: f64,
-    pub reward_scale: f64,
-    /// Seconds spent collecting, computing targets, and in the K epochs of updates.
-    pub collect_seconds: f64,
-    pub targets_seconds: f64,
-    pub update_seconds: f64,
-    /// Gradient steps taken this iteration.
-    pub gradient_steps: usize,
-}
-
 pub struct Trainer {
     pub cfg: Config,
     run: RunDir,
     source: Box<dyn SegmentSource>,
-    learner: Learner,
+    updater: Updater,
     global_step: u64,
     iteration: u64,
     episodes: u64,
@@ -159,8 +123,8 @@ impl Trainer {
         cfg.validate()?;
         let mut trainer = Trainer::assemble(cfg, run, source)?;
         trainer.run.start(&trainer.cfg)?;
-        let weights = trainer.learner.weights();
-        trainer.source.publish(trainer.learner.version, &weights)?;
+        let weights = trainer.updater.weights();
+        trainer.source.publish(trainer.updater.version, &weights)?;
         Ok(trainer)
     }
 
@@ -203,12 +167,12 @@ impl Trainer {
         let source = source(&cfg, state.iteration)?;
         let mut trainer = Trainer::assemble(cfg, run, source)?;
         trainer
-            .learner
+            .updater
             .load(&contents, state.iteration, state.adam_steps)?;
-        trainer.learner.rng = state.learner_rng;
+        trainer.updater.rng = state.learner_rng;
         trainer.source.restore_state(&state.source_state)?;
-        let weights = trainer.learner.weights();
-        trainer.source.publish(trainer.learner.version, &weights)?;
+        let weights = trainer.updater.weights();
+        trainer.source.publish(trainer.updater.version, &weights)?;
         trainer.global_step = state.global_step;
         trainer.iteration = state.iteration;
         trainer.episodes = state.episodes;
@@ -221,15 +185,15 @@ impl Trainer {
         Ok(trainer)
     }
 
-    /// Source and learner for `cfg`, with counters at zero.
+    /// Source and updater for `cfg`, with counters at zero.
     fn assemble(cfg: Config, run: RunDir, source: Box<dyn SegmentSource>) -> Result<Trainer> {
         let task = cfg.env;
-        let learner = Learner::new(&cfg, task.obs_dim(), task.act_dim());
+        let updater = Updater::new(&cfg, task.obs_dim(), task.act_dim());
         Ok(Trainer {
             cfg,
             run,
             source,
-            learner,
+            updater,
             global_step: 0,
             iteration: 0,
             episodes: 0,
@@ -247,7 +211,7 @@ impl Trainer {
     }
 
     pub fn act_dim(&self) -> usize {
-        self.learner.act_dim()
+        self.updater.act_dim()
     }
 
     pub fn run_dir(&self) -> &RunDir {
@@ -256,15 +220,15 @@ impl Trainer {
 
     /// Trains to `total_steps`, calling `report` after every iteration; writes checkpoints,
     /// evaluations and the learning curve along the way and at the end.
-    /// A stop request ([`crate::stop`]) ends training at the next iteration boundary with a
+    /// A stop request ([`ptn_model::stop`]) ends training at the next iteration boundary with a
     /// checkpoint of the last finished iteration.
     pub fn train(&mut self, mut report: impl FnMut(&IterationReport)) -> Result<()> {
         while self.iteration < self.cfg.iterations() {
-            if crate::stop::requested() {
+            if ptn_model::stop::requested() {
                 break;
             }
             let r = match self.iteration_step() {
-                Err(err) if err.is::<crate::stop::Stopped>() => break,
+                Err(err) if err.is::<ptn_model::stop::Stopped>() => break,
                 r => r?,
             };
             self.run.log_iteration(&r)?;
@@ -294,7 +258,7 @@ impl Trainer {
             self.cfg.clone(),
             self.iteration,
             self.run.path().to_owned(),
-            &self.learner.weights(),
+            &self.updater.weights(),
         )?;
         let mut policies = vec![("mean", TestPolicy::Mean)];
         if agent.can_plan() {
@@ -329,7 +293,7 @@ impl Trainer {
         // Collected first: a source that gives up (a stop request) leaves the state as it was.
         let segments = self
             .source
-            .next_batch(self.learner.version, self.cfg.steps_per_iteration)?;
+            .next_batch(self.updater.version, self.cfg.steps_per_iteration)?;
         let collected = Instant::now();
         self.iteration += 1;
         let learning_rate = if self.cfg.anneal_lr {
@@ -339,9 +303,9 @@ impl Trainer {
             self.cfg.learning_rate
         };
 
-        let update = self.learner.update(&segments, learning_rate)?;
-        let weights = self.learner.weights();
-        self.source.publish(self.learner.version, &weights)?;
+        let update = self.updater.update(&segments, learning_rate)?;
+        let weights = self.updater.weights();
+        self.source.publish(self.updater.version, &weights)?;
 
         // Episodes are logged at the step they ended, counting every segment's environments.
         let start_step = self.global_step;
@@ -395,8 +359,8 @@ impl Trainer {
             global_step: self.global_step,
             iteration: self.iteration,
             episodes: self.episodes,
-            adam_steps: self.learner.adam.steps,
-            learner_rng: self.learner.rng.clone(),
+            adam_steps: self.updater.adam.steps,
+            learner_rng: self.updater.rng.clone(),
             source_state: self.source.save_state(),
             recent_returns: self.recent_returns.clone(),
             wall_seconds: self.wall_seconds,
@@ -409,7 +373,7 @@ impl Trainer {
         self.run.write_checkpoint(
             self.iteration,
             &Contents {
-                arrays: self.learner.checkpoint_arrays(),
+                arrays: self.updater.checkpoint_arrays(),
                 metadata,
             },
         )?;

@@ -7,10 +7,11 @@
 //! learner takes its steps through [`crate::backprop`], which computes the same losses and
 //! their gradients by hand, and whose tests hold it to these.
 
+use crate::report::LossStats;
 use tch::{Kind, Reduction, Tensor};
 
-use crate::config::Algo;
-use crate::model::{PpoNet, TreeNet, gaussian_entropy, gaussian_log_prob};
+use ptn_model::config::Algo;
+use ptn_model::networks::{PpoNet, TreeNet, gaussian_entropy, gaussian_log_prob};
 
 /// One iteration's samples as tensors, packed per look-ahead depth so that a minibatch
 /// gathers each depth's targets with one `index_select`.
@@ -119,7 +120,7 @@ pub struct LossConfig {
 }
 
 impl LossConfig {
-    pub fn of(cfg: &crate::Config) -> LossConfig {
+    pub fn of(cfg: &ptn_model::Config) -> LossConfig {
         LossConfig {
             algo: cfg.algo,
             depth: cfg.depth,
@@ -129,19 +130,6 @@ impl LossConfig {
             entropy_coef: cfg.entropy_coef,
         }
     }
-}
-
-/// Scalars logged per gradient step; per-depth lists hold one entry per depth.
-#[derive(Clone, Debug, Default)]
-pub struct LossStats {
-    pub total: f64,
-    pub policy: Vec<f64>,
-    pub value: Vec<f64>,
-    pub reward: Vec<f64>,
-    pub entropy: f64,
-    /// At depth 0: approximate KL(θ'‖θ) and the fraction of clipped ratios.
-    pub approx_kl: f64,
-    pub clip_fraction: f64,
 }
 
 /// Mean of `x` over the rows where `mask` is 1 (masked rows leave the mean, not zero it).

@@ -13,19 +13,19 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use tch::{Device, nn};
 
-use crate::checkpoint::Contents;
-use crate::config::Config;
-use crate::model::Model;
-use crate::normalize::{ObsNormalizer, RewardScaler, RunningMeanStd};
-use crate::policy_mean::PolicyMean;
-use crate::segment::Segment;
-use crate::weights;
+use ptn_model::checkpoint::Contents;
+use ptn_model::config::Config;
+use ptn_model::networks::Model;
+use ptn_model::policy_mean::PolicyMean;
+use ptn_model::weights;
+use ptn_segment::Segment;
+use ptn_segment::normalize::{ObsNormalizer, RewardScaler, RunningMeanStd};
 
 pub struct Collector {
     envs: VecEnv,
     vs: nn::VarStore,
     model: Model,
-    algo: crate::config::Algo,
+    algo: ptn_model::config::Algo,
     /// The policy's mean of the weights adopted last, computed without libtorch.
     policy: PolicyMean,
     obs_norm: ObsNormalizer,
@@ -34,6 +34,12 @@ pub struct Collector {
     version: u64,
     action_low: Vec<f64>,
     action_high: Vec<f64>,
+}
+
+/// The seed of the action noise of a run or actor seeded `seed`: a stream apart from the
+/// environments', which are seeded from `seed` itself.
+pub fn action_noise_seed(seed: u64) -> u64 {
+    seed ^ 0xac70_0000
 }
 
 impl Collector {

@@ -15,8 +15,8 @@ use rand_chacha::ChaCha8Rng;
 use tch::{Kind, Tensor};
 
 use crate::agent::{Agent, TestPolicy, mean_std};
-use crate::model::gaussian_log_prob;
 use crate::planner::{Backup, TreeParams};
+use ptn_model::networks::gaussian_log_prob;
 
 /// Table 1's numbers for one model.
 pub struct Correlation {

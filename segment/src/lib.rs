@@ -7,6 +7,8 @@ use std::sync::Arc;
 
 use ptn_tasks::Episode;
 
+pub mod normalize;
+
 use crate::normalize::RunningMeanStd;
 
 /// Bytes kept somewhere else that a segment may read in place: a shared-memory sample the

@@ -1,6 +1,6 @@
 //! The behaviour policy's mean in plain Rust, for the collector. At the one to a few rows a
 //! step it acts on, libtorch's cost per operation (a dozen small ops a step) outweighs the
-//! arithmetic; the same layers as [`crate::model`] here take a fraction of that. The learner
+//! arithmetic; the same layers as [`crate::networks`] here take a fraction of that. The learner
 //! and the planner keep using libtorch; a test holds both paths to the same outputs.
 
 use anyhow::{Context, Result};
@@ -30,7 +30,7 @@ pub struct PolicyMean {
 }
 
 impl PolicyMean {
-    /// Reads the policy's layers out of a network's variables (names as `crate::model`
+    /// Reads the policy's layers out of a network's variables (names as `crate::networks`
     /// gives them).
     pub fn from_vars(vs: &VarStore, algo: Algo) -> Result<PolicyMean> {
         let vars = vs.variables();
@@ -104,10 +104,10 @@ impl PolicyMean {
                     std::mem::swap(&mut self.current, &mut self.next);
                     width = outputs;
                 }
-                Stage::Tanh => crate::backprop::tanh_in_place(&mut self.current),
+                Stage::Tanh => crate::kernels::tanh_in_place(&mut self.current),
                 Stage::UnitLength => {
                     for row in self.current.chunks_exact_mut(width) {
-                        crate::backprop::unit_row(row);
+                        crate::kernels::unit_row(row);
                     }
                 }
             }
@@ -119,7 +119,7 @@ impl PolicyMean {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::Model;
+    use crate::networks::Model;
     use tch::{Device, Tensor};
 
     #[test]

@@ -1,0 +1,13 @@
+//! What a trained policy is: every hyper-parameter of a run ([`Config`]), the networks of
+//! §4.1, their checkpoints and exported weights, and the plain-Rust kernels that run the
+//! policy's mean without libtorch's per-call overhead.
+
+pub mod checkpoint;
+pub mod config;
+pub mod kernels;
+pub mod networks;
+pub mod policy_mean;
+pub mod stop;
+pub mod weights;
+
+pub use config::{Algo, Config};
