@@ -7,7 +7,7 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
-    ptn_evaluator::init_logging();
+    ptn_process::init_logging();
     let args = ptn_evaluator::Args::parse();
-    ptn_evaluator::serve(args, ptn_evaluator::shutdown_signal()).await
+    ptn_evaluator::serve(args, ptn_process::shutdown_signal()).await
 }

@@ -11,7 +11,7 @@ use ptn_proto::evaluator_server::EvaluatorServer;
 use tokio::net::TcpListener;
 use tonic::transport::server::TcpIncoming;
 
-use crate::core::{self, Core, Limits};
+use crate::engine::{self, Engine, Limits};
 use crate::service::EvaluatorService;
 
 #[derive(Parser, Clone, Debug)]
@@ -85,7 +85,7 @@ pub async fn serve_on(
         max_jobs: args.max_jobs,
         ..Limits::default()
     };
-    let core = Arc::new(Core::new(limits));
+    let engine = Arc::new(Engine::new(limits));
     let (health, health_service) = tonic_health::server::health_reporter();
     health
         .set_not_serving::<EvaluatorServer<EvaluatorService>>()
@@ -96,20 +96,20 @@ pub async fn serve_on(
             let token = ptn_transport::load_token(args.token_file.as_deref())
                 .map_err(anyhow::Error::msg)?;
             let auth = ptn_transport::BearerToken::new(token).map_err(anyhow::Error::msg)?;
-            tokio::spawn(core::follow_learner(core.clone(), url.clone(), auth));
+            tokio::spawn(engine::follow_learner(engine.clone(), url.clone(), auth));
             url.clone()
         }
         (None, Some(path)) if args.follow => {
-            tokio::spawn(core::follow(
-                core.clone(),
+            tokio::spawn(engine::follow(
+                engine.clone(),
                 path.clone(),
                 Duration::from_millis(args.poll_ms),
             ));
             path.display().to_string()
         }
         (None, Some(path)) => {
-            let (c, p) = (core.clone(), path.clone());
-            tokio::task::spawn_blocking(move || core::load(&c, &p))
+            let (c, p) = (engine.clone(), path.clone());
+            tokio::task::spawn_blocking(move || engine::load(&c, &p))
                 .await?
                 .with_context(|| format!("loading weights from {}", path.display()))?;
             path.display().to_string()
@@ -118,9 +118,9 @@ pub async fn serve_on(
     };
     // Report SERVING once weights are in (at once unless following a run with none yet).
     {
-        let (core, health) = (core.clone(), health.clone());
+        let (engine, health) = (engine.clone(), health.clone());
         tokio::spawn(async move {
-            while core.current().is_err() {
+            while engine.current().is_err() {
                 tokio::time::sleep(Duration::from_millis(100)).await;
             }
             health
@@ -134,10 +134,10 @@ pub async fn serve_on(
             .await
             .with_context(|| format!("binding the metrics address {addr}"))?;
         tracing::info!(addr = %metrics.local_addr()?, "metrics on /metrics");
-        let core = core.clone();
+        let engine = engine.clone();
         tokio::spawn(ptn_metrics::serve(
             metrics,
-            Arc::new(move || core.metrics()),
+            Arc::new(move || engine.metrics()),
         ));
     }
     let reflection = tonic_reflection::server::Builder::configure()
@@ -145,7 +145,7 @@ pub async fn serve_on(
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()?;
     let limit = args.max_message_mib << 20;
-    let evaluator = EvaluatorServer::new(EvaluatorService::new(core))
+    let evaluator = EvaluatorServer::new(EvaluatorService::new(engine))
         .max_decoding_message_size(limit)
         .max_encoding_message_size(limit);
 
@@ -164,14 +164,4 @@ pub async fn serve_on(
         .await?;
     tracing::info!("evaluator stopped");
     Ok(())
-}
-
-/// Completes on SIGINT or SIGTERM.
-pub async fn shutdown_signal() {
-    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-        .expect("SIGTERM handler");
-    tokio::select! {
-        _ = tokio::signal::ctrl_c() => {}
-        _ = term.recv() => {}
-    }
 }

@@ -1,4 +1,4 @@
-//! The gRPC face of the evaluator: converts and checks wire messages, runs the core's queries
+//! The gRPC face of the evaluator: converts and checks wire messages, runs the engine's queries
 //! off the async threads, and maps refusals to gRPC statuses.
 
 use std::pin::Pin;
@@ -17,29 +17,29 @@ use tokio_stream::Stream;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status};
 
-use crate::core::{Core, CoreError, run_evaluation};
+use crate::engine::{Engine, EngineError, run_evaluation};
 
 pub struct EvaluatorService {
-    core: Arc<Core>,
+    engine: Arc<Engine>,
 }
 
 impl EvaluatorService {
-    pub fn new(core: Arc<Core>) -> Self {
-        EvaluatorService { core }
+    pub fn new(engine: Arc<Engine>) -> Self {
+        EvaluatorService { engine }
     }
 }
 
-fn to_status(err: CoreError) -> Status {
+fn to_status(err: EngineError) -> Status {
     match err {
-        CoreError::Invalid(m) => Status::invalid_argument(m),
-        CoreError::Unavailable(m) => Status::unavailable(m),
-        CoreError::Exhausted(m) => Status::resource_exhausted(m),
-        CoreError::Cancelled(m) => Status::cancelled(m),
-        CoreError::Internal(m) => Status::internal(m),
+        EngineError::Invalid(m) => Status::invalid_argument(m),
+        EngineError::Unavailable(m) => Status::unavailable(m),
+        EngineError::Exhausted(m) => Status::resource_exhausted(m),
+        EngineError::Cancelled(m) => Status::cancelled(m),
+        EngineError::Internal(m) => Status::internal(m),
     }
 }
 
-/// The wire policy as a test policy (γ is filled in by the core from the weights).
+/// The wire policy as a test policy (γ is filled in by the engine from the weights).
 fn parse_policy(policy: Option<&ptn_proto::Policy>) -> Result<TestPolicy, Status> {
     let kind = policy
         .and_then(|p| p.kind.as_ref())
@@ -94,11 +94,11 @@ impl Evaluator for EvaluatorService {
             .ok_or_else(|| Status::invalid_argument("observations is missing"))?;
         let cols = matrix.cols as usize;
         let obs = matrix
-            .to_f64_checked("observations", cols, self.core.limits.max_rows)
+            .to_f64_checked("observations", cols, self.engine.limits.max_rows)
             .map_err(|e| Status::invalid_argument(e.to_string()))?;
-        let core = self.core.clone();
+        let engine = self.engine.clone();
         let (acted, version) =
-            tokio::task::spawn_blocking(move || core.act(&obs, cols, policy, req.seed))
+            tokio::task::spawn_blocking(move || engine.act(&obs, cols, policy, req.seed))
                 .await
                 .map_err(|e| Status::internal(e.to_string()))?
                 .map_err(to_status)?;
@@ -128,10 +128,10 @@ impl Evaluator for EvaluatorService {
             .parse()
             .map_err(|e| Status::invalid_argument(format!("task: {e}")))?;
         let policy = parse_policy(req.policy.as_ref())?;
-        let core = self.core.clone();
+        let engine = self.engine.clone();
         // Take the slot and check everything before answering, so refusals come back as the
         // call's status rather than inside the stream.
-        let (agent, policy, slot) = core
+        let (agent, policy, slot) = engine
             .start_evaluation(task, req.episodes, policy)
             .map_err(to_status)?;
         let (tx, rx) = tokio::sync::mpsc::channel(16);
@@ -193,7 +193,7 @@ impl Evaluator for EvaluatorService {
         request: Request<StatusRequest>,
     ) -> Result<Response<StatusResponse>, Status> {
         check_protocol(request.into_inner().protocol)?;
-        let status = self.core.status();
+        let status = self.engine.status();
         let mut response = StatusResponse {
             uptime_seconds: status.uptime.as_secs_f64(),
             queries_served: status.queries,

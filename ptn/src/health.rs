@@ -1,6 +1,7 @@
 //! `ptn health`: asks a server's gRPC health service whether it is serving (the containers'
 //! health check); exit status 0 only when it is.
 
+use ptn_process::out;
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};

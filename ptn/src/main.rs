@@ -1,25 +1,10 @@
-//! `ptn`: the one command of the PTN system: training, random-policy rollouts, step-by-step
-//! traces for cross-checking against Gymnasium, and benchmarks.
+//! `ptn`: the one command of the PTN system: training (one process, or a learner with
+//! actors), actors, the evaluator and its client, health checks, random-policy rollouts and
+//! step-by-step traces for cross-checking against Gymnasium; with the default `lab` feature
+//! also the research harness (`ptn bench`, `ptn reproduce`, `ptn experiment`).
 
-/// `println!` that hands back the write's error instead of panicking: output cut off by its
-/// reader (`| head`) then ends the command quietly (see `exit_code`).
-macro_rules! out {
-    ($($arg:tt)*) => {{
-        use std::io::Write as _;
-        writeln!(std::io::stdout(), $($arg)*)
-    }};
-}
-
-mod bench_distributed;
-mod bench_evaluator;
-mod bench_learner;
-mod bench_peer;
-mod bench_tasks;
 mod eval;
-mod experiment;
 mod health;
-mod paper;
-mod reproduce;
 mod rollout;
 mod trace;
 mod train;
@@ -34,7 +19,6 @@ use clap::{Parser, Subcommand};
 /// several times faster than with glibc's allocator.
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
-use ptn_tasks::TaskId;
 
 #[derive(Parser)]
 #[command(name = "ptn", version, about = "Policy Tree Network on MuJoCo tasks")]
@@ -55,38 +39,20 @@ enum Command {
     Evaluator(ptn_evaluator::Args),
     /// Query an evaluator: status, act, evaluate.
     Eval(eval::Args),
-    /// The paper's planning tables (1: π–Q correlation, 2: branching and backup) for a model.
-    Experiment(experiment::Args),
-    /// The paper's comparison grid (algorithms × tasks × seeds), resumable, with a report and
-    /// figures beside the paper's numbers.
-    Reproduce(reproduce::Args),
     /// Exit 0 when a server's gRPC health service reports SERVING (container health checks).
     Health(health::Args),
     /// Run a uniformly random policy and print episode returns and steps/s.
     Rollout(rollout::Args),
     /// Step a task through a CSV of actions and write one CSV row per step.
     Trace(trace::Args),
-    /// Benchmarks.
-    #[command(subcommand)]
-    Bench(BenchCommand),
-}
-
-#[derive(Subcommand)]
-enum BenchCommand {
-    /// Single-thread env steps/s of each task against raw `mj_step`/s of the same model.
-    Tasks(bench_tasks::Args),
-    /// Learner cost: iteration phases, gradient steps/s and samples/s per algorithm.
-    Learner(bench_learner::Args),
-    /// Evaluator `Act` latency (p50/p99) and throughput, model-free against tree planning.
-    Evaluator(bench_evaluator::Args),
-    /// Segment transfer over gRPC, end-to-end SPS with local actors, peak memory per process.
-    Distributed(bench_distributed::Args),
-    /// Stable-Baselines3 PPO against our PPO and PTN on Hopper-v4: SPS and ratios.
-    Peer(bench_peer::Args),
+    /// The research harness: benchmarks, the reproduction grid, the paper's planning tables.
+    #[cfg(feature = "lab")]
+    #[command(flatten)]
+    Lab(ptn_lab::Command),
 }
 
 fn run_actor(args: ptn_actor::Args) -> ! {
-    ptn_evaluator::init_logging();
+    ptn_process::init_logging();
     let result = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
         .enable_all()
@@ -96,7 +62,7 @@ fn run_actor(args: ptn_actor::Args) -> ! {
             let result = runtime.block_on(async {
                 tokio::select! {
                     result = ptn_actor::run(args) => result,
-                    _ = ptn_evaluator::shutdown_signal() => Ok(()),
+                    _ = ptn_process::shutdown_signal() => Ok(()),
                 }
             });
             // A segment being collected on a blocking thread is dropped, not waited for.
@@ -113,31 +79,11 @@ fn run_actor(args: ptn_actor::Args) -> ! {
 }
 
 fn serve_evaluator(args: ptn_evaluator::Args) -> anyhow::Result<()> {
-    ptn_evaluator::init_logging();
+    ptn_process::init_logging();
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;
-    runtime.block_on(ptn_evaluator::serve(args, ptn_evaluator::shutdown_signal()))
-}
-
-/// Parses a Gymnasium task name; the error lists the known ones.
-pub(crate) fn parse_task(name: &str) -> Result<TaskId, String> {
-    name.parse::<TaskId>().map_err(|err| err.to_string())
-}
-
-/// Makes a child process get SIGTERM when the thread that started it ends (the parent was
-/// killed, say), so that no orphaned trainer or actor keeps running on its own.
-pub(crate) fn die_with_parent(command: &mut std::process::Command) {
-    use std::os::unix::process::CommandExt;
-    // SAFETY: prctl is async-signal-safe and touches no memory of the parent.
-    unsafe {
-        command.pre_exec(|| {
-            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) == -1 {
-                return Err(std::io::Error::last_os_error());
-            }
-            Ok(())
-        });
-    }
+    runtime.block_on(ptn_evaluator::serve(args, ptn_process::shutdown_signal()))
 }
 
 /// SIGTERM or Ctrl-C asks training to stop at the next iteration boundary, with a final
@@ -175,16 +121,11 @@ fn main() -> ExitCode {
         Command::Actor(args) => run_actor(args),
         Command::Evaluator(args) => serve_evaluator(args),
         Command::Eval(args) => eval::run(args),
-        Command::Experiment(args) => experiment::run(args),
-        Command::Reproduce(args) => reproduce::run(args),
         Command::Health(args) => health::run(args),
         Command::Rollout(args) => rollout::run(args),
         Command::Trace(args) => trace::run(args),
-        Command::Bench(BenchCommand::Tasks(args)) => bench_tasks::run(args),
-        Command::Bench(BenchCommand::Learner(args)) => bench_learner::run(args),
-        Command::Bench(BenchCommand::Evaluator(args)) => bench_evaluator::run(args),
-        Command::Bench(BenchCommand::Distributed(args)) => bench_distributed::run(args),
-        Command::Bench(BenchCommand::Peer(args)) => bench_peer::run(args),
+        #[cfg(feature = "lab")]
+        Command::Lab(command) => ptn_lab::run(command),
     };
     ExitCode::from(exit_code(result) as u8)
 }

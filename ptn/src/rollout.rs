@@ -1,6 +1,7 @@
 //! A uniformly random policy on N environments of one task: the quickest check that a task
 //! runs, and a measure of how fast the environments step.
 
+use ptn_process::out;
 use std::time::Instant;
 
 use anyhow::Result;
@@ -12,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 #[derive(Parser)]
 pub struct Args {
     /// Task, as Gymnasium names it (e.g. Hopper-v4).
-    #[arg(long, value_parser = crate::parse_task)]
+    #[arg(long, value_parser = ptn_tasks::TaskId::parse)]
     env: TaskId,
     /// Episodes to finish before stopping.
     #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..))]

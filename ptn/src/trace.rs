@@ -15,7 +15,7 @@ use serde::Deserialize;
 #[derive(Parser)]
 pub struct Args {
     /// Task, as Gymnasium names it (e.g. Hopper-v4).
-    #[arg(long, value_parser = crate::parse_task)]
+    #[arg(long, value_parser = ptn_tasks::TaskId::parse)]
     env: TaskId,
     /// Seed of the reset that gives the start state (ignored for qpos/qvel given by --init).
     #[arg(long, default_value_t = 0)]

@@ -1,6 +1,7 @@
 //! `ptn train`: PPO, PPN or PTN on one task, in one process, with progress output, logs,
 //! checkpoints and the learning curve in a run folder.
 
+use ptn_process::out;
 use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -178,7 +179,7 @@ pub fn run(mut args: Args) -> Result<()> {
         return Ok(());
     }
     if args.actors > 0 || args.listen.is_some() {
-        ptn_evaluator::init_logging();
+        ptn_process::init_logging();
         return run_distributed(args);
     }
     if let Some(flag) = args.learner_only_flag() {
@@ -316,7 +317,7 @@ impl ActorLaunch {
         if let Some(t) = &self.token {
             command.env("PTN_TOKEN", t);
         }
-        crate::die_with_parent(&mut command);
+        ptn_process::die_with_parent(&mut command);
         command.spawn().context("starting an actor process")
     }
 }

@@ -121,6 +121,14 @@ fn known_names() -> String {
     TaskId::ALL.map(TaskId::name).join(", ")
 }
 
+impl TaskId {
+    /// A task by its Gymnasium name (a command-line value parser); the error lists the known
+    /// ones.
+    pub fn parse(name: &str) -> Result<TaskId, UnknownTask> {
+        name.parse()
+    }
+}
+
 impl FromStr for TaskId {
     type Err = UnknownTask;
 

@@ -1,6 +1,7 @@
 //! `Act` latency and throughput of the evaluator over loopback gRPC: the model-free mean
 //! policy against the tree policy (d = 2, b = 5, π-Q), at batch 1 and batch 64.
 
+use ptn_process::out;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 

@@ -1,4 +1,4 @@
-//! The evaluator's core, which knows nothing of gRPC: the current weights, the limits on what
+//! The evaluator's engine, which knows nothing of gRPC: the current weights, the limits on what
 //! one query may ask for, and the queries themselves (act, evaluate, status).
 
 use std::path::{Path, PathBuf};
@@ -44,7 +44,7 @@ impl Default for Limits {
 
 /// Why a query was refused; each maps to one gRPC status.
 #[derive(Debug)]
-pub enum CoreError {
+pub enum EngineError {
     /// The request is malformed or asks for more than the limits allow (names the field).
     Invalid(String),
     /// No weights are loaded yet.
@@ -64,7 +64,7 @@ pub struct SharedAgent(pub Agent);
 // only because it may be mutated in place, which no path through SharedAgent does.
 unsafe impl Sync for SharedAgent {}
 
-pub struct Core {
+pub struct Engine {
     agent: RwLock<Option<Arc<SharedAgent>>>,
     pub limits: Limits,
     started: Instant,
@@ -73,7 +73,7 @@ pub struct Core {
 }
 
 /// Frees an evaluation slot when the job ends, however it ends.
-pub struct JobSlot(Arc<Core>);
+pub struct JobSlot(Arc<Engine>);
 
 impl Drop for JobSlot {
     fn drop(&mut self) {
@@ -89,9 +89,9 @@ pub struct Status {
     pub running: u32,
 }
 
-impl Core {
-    pub fn new(limits: Limits) -> Core {
-        Core {
+impl Engine {
+    pub fn new(limits: Limits) -> Engine {
+        Engine {
             agent: RwLock::new(None),
             limits,
             started: Instant::now(),
@@ -106,12 +106,12 @@ impl Core {
         *self.agent.write().expect("agent lock") = Some(Arc::new(SharedAgent(agent)));
     }
 
-    pub fn current(&self) -> Result<Arc<SharedAgent>, CoreError> {
+    pub fn current(&self) -> Result<Arc<SharedAgent>, EngineError> {
         self.agent
             .read()
             .expect("agent lock")
             .clone()
-            .ok_or_else(|| CoreError::Unavailable("no weights loaded yet".into()))
+            .ok_or_else(|| EngineError::Unavailable("no weights loaded yet".into()))
     }
 
     /// Fills in what the weights decide (γ) and checks the policy against the model and limits.
@@ -120,38 +120,38 @@ impl Core {
         agent: &Agent,
         policy: TestPolicy,
         rows: usize,
-    ) -> Result<TestPolicy, CoreError> {
+    ) -> Result<TestPolicy, EngineError> {
         let TestPolicy::Tree(mut params) = policy else {
             return Ok(policy);
         };
         let l = &self.limits;
         if !agent.can_plan() {
-            return Err(CoreError::Invalid(format!(
+            return Err(EngineError::Invalid(format!(
                 "policy.tree: the loaded {} model has no transition model to plan with; use mean or sample",
                 agent.cfg.algo
             )));
         }
         if !(1..=l.max_depth).contains(&params.depth) {
-            return Err(CoreError::Invalid(format!(
+            return Err(EngineError::Invalid(format!(
                 "policy.tree.depth must lie in 1..={}, got {}",
                 l.max_depth, params.depth
             )));
         }
         if !(1..=l.max_branches).contains(&params.branches) {
-            return Err(CoreError::Invalid(format!(
+            return Err(EngineError::Invalid(format!(
                 "policy.tree.branches must lie in 1..={}, got {}",
                 l.max_branches, params.branches
             )));
         }
         let leaves = params.leaves();
         if leaves > l.max_leaves {
-            return Err(CoreError::Invalid(format!(
+            return Err(EngineError::Invalid(format!(
                 "policy.tree: branches^depth = {}^{} = {leaves} leaves exceeds the limit of {}",
                 params.branches, params.depth, l.max_leaves
             )));
         }
         if leaves * rows as u128 > l.max_batch_leaves {
-            return Err(CoreError::Invalid(format!(
+            return Err(EngineError::Invalid(format!(
                 "observations: {rows} rows × {leaves} leaves exceeds the limit of {} leaves per call",
                 l.max_batch_leaves
             )));
@@ -168,11 +168,11 @@ impl Core {
         cols: usize,
         policy: TestPolicy,
         seed: u64,
-    ) -> Result<(Acted, u64), CoreError> {
+    ) -> Result<(Acted, u64), EngineError> {
         let agent = self.current()?;
         let agent = &agent.0;
         if cols != agent.obs_dim() {
-            return Err(CoreError::Invalid(format!(
+            return Err(EngineError::Invalid(format!(
                 "observations: {} has {}-wide observations, got {cols} columns",
                 agent.cfg.env,
                 agent.obs_dim()
@@ -180,7 +180,7 @@ impl Core {
         }
         let rows = obs.len() / cols;
         if rows == 0 || rows > self.limits.max_rows {
-            return Err(CoreError::Invalid(format!(
+            return Err(EngineError::Invalid(format!(
                 "observations: rows must lie in 1..={}, got {rows}",
                 self.limits.max_rows
             )));
@@ -189,7 +189,7 @@ impl Core {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let acted = agent
             .act(obs, &policy, &mut rng)
-            .map_err(|e| CoreError::Internal(format!("{e:#}")))?;
+            .map_err(|e| EngineError::Internal(format!("{e:#}")))?;
         self.queries.fetch_add(1, Ordering::Relaxed);
         Ok((acted, agent.version))
     }
@@ -200,16 +200,16 @@ impl Core {
         task: TaskId,
         episodes: u32,
         policy: TestPolicy,
-    ) -> Result<(Arc<SharedAgent>, TestPolicy, JobSlot), CoreError> {
+    ) -> Result<(Arc<SharedAgent>, TestPolicy, JobSlot), EngineError> {
         let agent = self.current()?;
         if task != agent.0.cfg.env {
-            return Err(CoreError::Invalid(format!(
+            return Err(EngineError::Invalid(format!(
                 "task: the loaded weights are for {}, not {task}",
                 agent.0.cfg.env
             )));
         }
         if episodes == 0 || episodes > self.limits.max_episodes {
-            return Err(CoreError::Invalid(format!(
+            return Err(EngineError::Invalid(format!(
                 "episodes must lie in 1..={}, got {episodes}",
                 self.limits.max_episodes
             )));
@@ -218,7 +218,7 @@ impl Core {
         let running = self.running.fetch_add(1, Ordering::SeqCst);
         let slot = JobSlot(self.clone());
         if running >= self.limits.max_jobs {
-            return Err(CoreError::Exhausted(format!(
+            return Err(EngineError::Exhausted(format!(
                 "{} evaluations are running, the limit; try again later",
                 self.limits.max_jobs
             )));
@@ -278,14 +278,14 @@ pub fn run_evaluation(
     policy: &TestPolicy,
     cancel: &AtomicBool,
     progress: impl FnMut(usize, &Episode),
-) -> Result<Vec<Episode>, CoreError> {
+) -> Result<Vec<Episode>, EngineError> {
     agent
         .evaluate(episodes as usize, seed, policy, cancel, progress)
         .map_err(|e| {
             if cancel.load(Ordering::Relaxed) {
-                CoreError::Cancelled(format!("{e:#}"))
+                EngineError::Cancelled(format!("{e:#}"))
             } else {
-                CoreError::Internal(format!("{e:#}"))
+                EngineError::Internal(format!("{e:#}"))
             }
         })
 }
@@ -299,15 +299,15 @@ fn resolve_source(source: &Path) -> anyhow::Result<(PathBuf, Option<SystemTime>)
 }
 
 /// Loads the weights at `source` now.
-pub fn load(core: &Core, source: &Path) -> anyhow::Result<()> {
+pub fn load(engine: &Engine, source: &Path) -> anyhow::Result<()> {
     let (file, _) = resolve_source(source)?;
-    core.install(Agent::load(&file)?);
+    engine.install(Agent::load(&file)?);
     Ok(())
 }
 
 /// Follows a learner's weights stream: each published version is loaded as it arrives; the
 /// connection is retried with back-off while the learner is away.
-pub async fn follow_learner(core: Arc<Core>, url: String, auth: ptn_transport::BearerToken) {
+pub async fn follow_learner(engine: Arc<Engine>, url: String, auth: ptn_transport::BearerToken) {
     use ptn_proto::learner_client::LearnerClient;
     let mut backoff = Duration::from_millis(200);
     let mut reported: Option<String> = None;
@@ -332,7 +332,7 @@ pub async fn follow_learner(core: Arc<Core>, url: String, auth: ptn_transport::B
                 .await?;
                 match loaded {
                     Ok(agent) => {
-                        core.install(agent);
+                        engine.install(agent);
                         // Following again: the next failure is news.
                         reported = None;
                     }
@@ -375,7 +375,7 @@ fn toml_config(contents: &checkpoint::Contents) -> anyhow::Result<ptn_model::Con
 
 /// Follows the weights a run publishes: polls `source` and loads each new checkpoint.
 /// Unreadable checkpoints are reported and skipped; the previous weights stay in use.
-pub async fn follow(core: Arc<Core>, source: PathBuf, every: Duration) {
+pub async fn follow(engine: Arc<Engine>, source: PathBuf, every: Duration) {
     let mut seen: Option<(PathBuf, Option<SystemTime>)> = None;
     loop {
         match resolve_source(&source) {
@@ -383,7 +383,7 @@ pub async fn follow(core: Arc<Core>, source: PathBuf, every: Duration) {
                 let file = current.0.clone();
                 let loaded = tokio::task::spawn_blocking(move || Agent::load(&file)).await;
                 match loaded {
-                    Ok(Ok(agent)) => core.install(agent),
+                    Ok(Ok(agent)) => engine.install(agent),
                     Ok(Err(err)) => {
                         tracing::warn!(file = %current.0.display(), "cannot load weights: {err:#}")
                     }

@@ -2,6 +2,7 @@
 //! task, gradient steps/s at the configured minibatch size, samples/s of a full iteration, and
 //! the wall time that projects to for a run; optionally a whole run, timed.
 
+use ptn_process::out;
 use std::time::Instant;
 
 use anyhow::Result;
@@ -13,7 +14,7 @@ use ptn_train::{IterationReport, RunDir, Trainer};
 #[derive(Parser)]
 pub struct Args {
     /// Task to learn on.
-    #[arg(long, default_value = "Hopper-v4", value_parser = crate::parse_task)]
+    #[arg(long, default_value = "Hopper-v4", value_parser = ptn_tasks::TaskId::parse)]
     env: TaskId,
     /// Iterations measured per algorithm (after one warm-up iteration).
     #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u64).range(1..=1000))]

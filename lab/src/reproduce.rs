@@ -199,7 +199,7 @@ fn grid(args: &Args) -> Result<Vec<RunSpec>> {
     let tasks = args
         .tasks
         .iter()
-        .map(|t| crate::parse_task(t).map_err(anyhow::Error::msg))
+        .map(|t| TaskId::parse(t).map_err(anyhow::Error::from))
         .collect::<Result<Vec<_>>>()?;
     let algos = args
         .algos
@@ -284,7 +284,7 @@ fn train_and_evaluate(args: &Args, spec: &RunSpec, runs: &Path, logs: &Path) -> 
         .stdin(Stdio::null())
         .stdout(log.try_clone()?)
         .stderr(log);
-    crate::die_with_parent(&mut command);
+    ptn_process::die_with_parent(&mut command);
     let started = Instant::now();
     let status = command.status().context("starting `ptn train`")?;
     ensure!(

@@ -4,6 +4,7 @@
 //! SPS of whole training runs with 1 and 2 local actor processes in both modes beside the
 //! single-process trainer, with the peak resident memory of every process.
 
+use ptn_process::out;
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
@@ -25,7 +26,7 @@ use ptn_train::update::Updater;
 
 #[derive(Parser)]
 pub struct Args {
-    #[arg(long, default_value = "Hopper-v4", value_parser = crate::parse_task)]
+    #[arg(long, default_value = "Hopper-v4", value_parser = ptn_tasks::TaskId::parse)]
     env: TaskId,
     /// Segments sent in each round of the transfer measurement.
     #[arg(long, default_value_t = 3000, value_parser = clap::value_parser!(u64).range(1..).map(|v| v as usize))]

@@ -5,6 +5,7 @@
 //! Stable-Baselines3 runs in a virtual environment of its own that this command makes on
 //! first use (`~/.cache/ptn/venv-peer`, from PyPI; the pins are in `bench/peer-requirements.txt`).
 
+use ptn_process::out;
 use std::fs;
 use std::path::{Path, PathBuf};
 use std::process::Command;

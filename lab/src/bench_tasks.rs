@@ -2,6 +2,7 @@
 //! steps/s of each task against raw `mj_step`/s of the same model, replaying the same actions
 //! and the same resets so both simulate exactly the same trajectory.
 
+use ptn_process::out;
 use std::time::Instant;
 
 use anyhow::Result;
@@ -14,7 +15,7 @@ use rand_chacha::ChaCha8Rng;
 #[derive(Parser)]
 pub struct Args {
     /// Tasks to measure (all eight when none is given).
-    #[arg(long = "env", value_parser = crate::parse_task)]
+    #[arg(long = "env", value_parser = ptn_tasks::TaskId::parse)]
     tasks: Vec<TaskId>,
     /// Environment steps per measurement.
     #[arg(long, default_value_t = 20_000, value_parser = clap::value_parser!(u64).range(100..))]

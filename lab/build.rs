@@ -1,0 +1,3 @@
+fn main() {
+    ptn_build::link_native_rpaths();
+}

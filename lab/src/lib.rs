@@ -1,0 +1,56 @@
+//! The research harness: benchmarks of every part against its peers and its limits
+//! (`ptn bench …`), the paper's comparison grid (`ptn reproduce`) and planning tables
+//! (`ptn experiment`), with the paper's own numbers to set beside ours. Linked into the
+//! `ptn` command by its default `lab` feature; the service image leaves it out.
+
+mod bench_distributed;
+mod bench_evaluator;
+mod bench_learner;
+mod bench_peer;
+mod bench_tasks;
+mod experiment;
+mod paper;
+mod reproduce;
+
+use clap::Subcommand;
+
+/// The harness's subcommands, flattened into `ptn`'s own.
+#[derive(Subcommand)]
+#[allow(clippy::large_enum_variant)] // parsed once
+pub enum Command {
+    /// The paper's planning tables (1: π–Q correlation, 2: branching and backup) for a model.
+    Experiment(experiment::Args),
+    /// The paper's comparison grid (algorithms × tasks × seeds), resumable, with a report and
+    /// figures beside the paper's numbers.
+    Reproduce(reproduce::Args),
+    /// Benchmarks.
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+#[derive(Subcommand)]
+pub enum BenchCommand {
+    /// Single-thread env steps/s of each task against raw `mj_step`/s of the same model.
+    Tasks(bench_tasks::Args),
+    /// Learner cost: iteration phases, gradient steps/s and samples/s per algorithm.
+    Learner(bench_learner::Args),
+    /// Evaluator `Act` latency (p50/p99) and throughput, model-free against tree planning.
+    Evaluator(bench_evaluator::Args),
+    /// Segment transfer over gRPC, end-to-end SPS with local actors, peak memory per process.
+    Distributed(bench_distributed::Args),
+    /// Stable-Baselines3 PPO against our PPO and PTN on Hopper-v4: SPS and ratios.
+    Peer(bench_peer::Args),
+}
+
+/// Runs one of the harness's subcommands.
+pub fn run(command: Command) -> anyhow::Result<()> {
+    match command {
+        Command::Experiment(args) => experiment::run(args),
+        Command::Reproduce(args) => reproduce::run(args),
+        Command::Bench(BenchCommand::Tasks(args)) => bench_tasks::run(args),
+        Command::Bench(BenchCommand::Learner(args)) => bench_learner::run(args),
+        Command::Bench(BenchCommand::Evaluator(args)) => bench_evaluator::run(args),
+        Command::Bench(BenchCommand::Distributed(args)) => bench_distributed::run(args),
+        Command::Bench(BenchCommand::Peer(args)) => bench_peer::run(args),
+    }
+}
