@@ -393,35 +393,10 @@ fn pm((mean, std): (f64, f64)) -> String {
 
 /// results.csv, report.md, figure5-<task>.png and final-returns.png.
 fn write_results(out: &Path, outcomes: &[(RunSpec, Outcome)]) -> Result<()> {
-    let mut csv = String::from(
-        "task,algo,seed,steps,train_seconds,train_return,model_free_return,model_free_std,\
-         tree_return,tree_std,eval_episodes\n",
-    );
-    for (_, o) in outcomes {
-        let opt = |x: Option<f64>| x.map_or(String::new(), |v| format!("{v:.3}"));
-        writeln!(
-            csv,
-            "{},{},{},{},{:.1},{:.3},{:.3},{:.3},{},{},{}",
-            o.task,
-            o.algo,
-            o.seed,
-            o.steps,
-            o.train_seconds,
-            o.train_return,
-            o.model_free_return,
-            o.model_free_std,
-            opt(o.tree_return),
-            opt(o.tree_std),
-            o.eval_episodes
-        )?;
-    }
-    fs::write(out.join("results.csv"), csv)?;
-
+    fs::write(out.join("results.csv"), results_csv(outcomes)?)?;
     let mut tasks: Vec<TaskId> = outcomes.iter().map(|(s, _)| s.task).collect();
-    tasks.dedup();
     tasks.sort_by_key(|t| t.to_string());
     tasks.dedup();
-    let algos = [Algo::Ppo, Algo::Ppn, Algo::Ptn];
     let mut md = String::from(
         "# Reproduction grid\n\n\
          Mean ± std over seeds (each seed's value is one run's mean). *Training* is the mean \
@@ -437,60 +412,10 @@ fn write_results(out: &Path, outcomes: &[(RunSpec, Outcome)]) -> Result<()> {
     let mut bar_groups = Vec::new();
     for &task in &tasks {
         let mut bars = Vec::new();
-        let mut score: Vec<(Algo, f64)> = Vec::new();
-        for algo in algos {
+        for algo in [Algo::Ppo, Algo::Ppn, Algo::Ptn] {
             let runs = cell(outcomes, task, algo);
-            if runs.is_empty() {
-                continue;
-            }
-            let stat = |f: &dyn Fn(&Outcome) -> Option<f64>| {
-                let xs: Vec<f64> = runs.iter().filter_map(|o| f(o)).collect();
-                (!xs.is_empty()).then(|| mean_std(&xs))
-            };
-            let train = stat(&|o| Some(o.train_return)).expect("runs");
-            let model_free = stat(&|o| Some(o.model_free_return)).expect("runs");
-            let tree = stat(&|o| o.tree_return);
-            let paper_tree = (algo == Algo::Ptn).then(|| paper::branching(task)[3]);
-            let paper_mf = paper::model_free(task).and_then(|t| match algo {
-                Algo::Ptn => Some(format!("{} / {}", pm(t[0]), pm(t[2]))),
-                Algo::Ppn => Some(format!("{} / {}", pm(t[1]), pm(t[3]))),
-                Algo::Ppo => None,
-            });
-            writeln!(
-                md,
-                "| {task} | {algo} | {} | {} | {} | {} | {} | {} | {} |",
-                runs.len(),
-                runs[0].steps,
-                pm(train),
-                pm(model_free),
-                tree.map_or("–".into(), pm),
-                paper_tree.map_or("–".into(), pm),
-                paper_mf.unwrap_or_else(|| "–".into())
-            )?;
-            let upper = algo.to_string().to_uppercase();
-            bars.push(Bar {
-                label: format!("{upper} model-free"),
-                mean: model_free.0,
-                std: model_free.1,
-                reference: false,
-            });
-            score.push((algo, model_free.0));
-            if let Some(t) = tree {
-                bars.push(Bar {
-                    label: format!("{upper} π-Q d2 b5"),
-                    mean: t.0,
-                    std: t.1,
-                    reference: false,
-                });
-                score.push((algo, t.0));
-            }
-            if let Some(p) = paper_tree {
-                bars.push(Bar {
-                    label: "paper PTN π-Q b5".into(),
-                    mean: p.0,
-                    std: p.1,
-                    reference: true,
-                });
+            if !runs.is_empty() {
+                bars.extend(summary_row(&mut md, task, algo, &runs)?);
             }
         }
         bar_groups.push((task.to_string(), bars));
@@ -513,6 +438,77 @@ fn write_results(out: &Path, outcomes: &[(RunSpec, Outcome)]) -> Result<()> {
         )?;
     }
     Ok(())
+}
+
+/// `results.csv`: one row per finished run.
+fn results_csv(outcomes: &[(RunSpec, Outcome)]) -> Result<String> {
+    let mut csv = String::from(
+        "task,algo,seed,steps,train_seconds,train_return,model_free_return,model_free_std,\
+         tree_return,tree_std,eval_episodes\n",
+    );
+    for (_, o) in outcomes {
+        let opt = |x: Option<f64>| x.map_or(String::new(), |v| format!("{v:.3}"));
+        writeln!(
+            csv,
+            "{},{},{},{},{:.1},{:.3},{:.3},{:.3},{},{},{}",
+            o.task,
+            o.algo,
+            o.seed,
+            o.steps,
+            o.train_seconds,
+            o.train_return,
+            o.model_free_return,
+            o.model_free_std,
+            opt(o.tree_return),
+            opt(o.tree_std),
+            o.eval_episodes
+        )?;
+    }
+    Ok(csv)
+}
+
+/// The report's row of one (task, algorithm) cell over its seeds, beside the paper's
+/// numbers; returns the cell's bars for the final-returns figure.
+fn summary_row(md: &mut String, task: TaskId, algo: Algo, runs: &[&Outcome]) -> Result<Vec<Bar>> {
+    let stat = |f: &dyn Fn(&Outcome) -> Option<f64>| {
+        let xs: Vec<f64> = runs.iter().filter_map(|o| f(o)).collect();
+        (!xs.is_empty()).then(|| mean_std(&xs))
+    };
+    let train = stat(&|o| Some(o.train_return)).expect("runs");
+    let model_free = stat(&|o| Some(o.model_free_return)).expect("runs");
+    let tree = stat(&|o| o.tree_return);
+    let paper_tree = (algo == Algo::Ptn).then(|| paper::branching(task)[3]);
+    let paper_mf = paper::model_free(task).and_then(|t| match algo {
+        Algo::Ptn => Some(format!("{} / {}", pm(t[0]), pm(t[2]))),
+        Algo::Ppn => Some(format!("{} / {}", pm(t[1]), pm(t[3]))),
+        Algo::Ppo => None,
+    });
+    writeln!(
+        md,
+        "| {task} | {algo} | {} | {} | {} | {} | {} | {} | {} |",
+        runs.len(),
+        runs[0].steps,
+        pm(train),
+        pm(model_free),
+        tree.map_or("–".into(), pm),
+        paper_tree.map_or("–".into(), pm),
+        paper_mf.unwrap_or_else(|| "–".into())
+    )?;
+    let upper = algo.to_string().to_uppercase();
+    let bar = |label: String, (mean, std): (f64, f64), reference| Bar {
+        label,
+        mean,
+        std,
+        reference,
+    };
+    let mut bars = vec![bar(format!("{upper} model-free"), model_free, false)];
+    if let Some(t) = tree {
+        bars.push(bar(format!("{upper} π-Q d2 b5"), t, false));
+    }
+    if let Some(p) = paper_tree {
+        bars.push(bar("paper PTN π-Q b5".into(), p, true));
+    }
+    Ok(bars)
 }
 
 /// Checks, from the numbers, the paper's claim on one task: PTN's tree policy beats PPO and

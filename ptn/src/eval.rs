@@ -6,6 +6,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Args as ClapArgs, Parser, Subcommand};
 use ptn_proto::evaluator_client::EvaluatorClient;
 use ptn_proto::{ActRequest, EvaluateRequest, Matrix, Protocol, StatusRequest, TreeParams, policy};
+use tonic::transport::Channel;
 
 #[derive(Parser)]
 pub struct Args {
@@ -108,129 +109,151 @@ pub fn run(args: Args) -> Result<()> {
             .await
             .with_context(|| format!("cannot reach the evaluator at {}", args.addr))?
             .max_decoding_message_size(64 << 20);
-        let protocol = Protocol::V1 as i32;
         let mut out = std::io::stdout().lock();
         match args.query {
-            Query::Status => {
-                let s = client
-                    .status(StatusRequest { protocol })
-                    .await
-                    .map_err(status_error)?
-                    .into_inner();
-                if s.task.is_empty() {
-                    writeln!(
-                        out,
-                        "weights           none loaded yet (see the server's log)"
-                    )?;
-                } else {
-                    writeln!(out, "weights version   {}", s.weights_version)?;
-                    writeln!(out, "task              {}", s.task)?;
-                    writeln!(out, "algorithm         {} (plans: {})", s.algo, s.can_plan)?;
-                    writeln!(out, "weights source    {}", s.weights_source)?;
-                }
-                writeln!(out, "uptime            {:.1} s", s.uptime_seconds)?;
-                writeln!(out, "queries served    {}", s.queries_served)?;
-                writeln!(out, "evaluations now   {}", s.running_evaluations)?;
-            }
+            Query::Status => status(&mut client, &mut out).await,
             Query::Act {
                 observations,
                 policy,
                 seed,
-            } => {
-                let rows: Vec<Vec<f64>> = observations
-                    .iter()
-                    .enumerate()
-                    .map(|(i, text)| {
-                        text.split(',')
-                            .map(|v| {
-                                v.trim().parse::<f64>().with_context(|| {
-                                    format!("--obs #{}: '{}' is not a number", i + 1, v.trim())
-                                })
-                            })
-                            .collect()
-                    })
-                    .collect::<Result<_>>()?;
-                let cols = rows[0].len();
-                if rows.iter().any(|r| r.len() != cols) {
-                    bail!("every --obs must have the same number of values");
-                }
-                let flat: Vec<f64> = rows.concat();
-                let reply = client
-                    .act(ActRequest {
-                        protocol,
-                        observations: Some(Matrix::from_f64(rows.len(), cols, &flat)),
-                        policy: Some(policy.to_wire()?),
-                        seed,
-                    })
-                    .await
-                    .map_err(status_error)?
-                    .into_inner();
-                let actions = reply.actions.context("reply without actions")?;
-                writeln!(out, "weights version {}", reply.weights_version)?;
-                for row in actions.to_f32().chunks(actions.cols as usize) {
-                    writeln!(
-                        out,
-                        "action {}",
-                        row.iter()
-                            .map(|v| format!("{v:.5}"))
-                            .collect::<Vec<_>>()
-                            .join(",")
-                    )?;
-                }
-                if let Some(values) = reply.root_values {
-                    for row in values.to_f32().chunks(values.cols as usize) {
-                        writeln!(
-                            out,
-                            "root values {}",
-                            row.iter()
-                                .map(|v| format!("{v:.4}"))
-                                .collect::<Vec<_>>()
-                                .join(",")
-                        )?;
-                    }
-                }
-            }
+            } => act(&mut client, &mut out, &observations, &policy, seed).await,
             Query::Evaluate {
                 task,
                 episodes,
                 seed,
                 policy,
             } => {
-                let mut stream = client
-                    .evaluate(EvaluateRequest {
-                        protocol,
-                        task,
-                        episodes,
-                        seed,
-                        policy: Some(policy.to_wire()?),
-                    })
-                    .await
-                    .map_err(status_error)?
-                    .into_inner();
-                while let Some(progress) = stream.message().await.map_err(status_error)? {
-                    if let Some(e) = progress.episode {
-                        writeln!(
-                            out,
-                            "episode {:>4}/{}  return {:>10.2}  length {:>4}",
-                            progress.episodes_done,
-                            progress.episodes_total,
-                            e.total_reward,
-                            e.length
-                        )?;
-                    }
-                    if let Some(s) = progress.summary {
-                        writeln!(
-                            out,
-                            "{} episodes: mean return {:.2} ± {:.2} (weights version {})",
-                            s.returns.len(),
-                            s.mean_return,
-                            s.std_return,
-                            s.weights_version
-                        )?;
-                    }
-                }
+                let request = EvaluateRequest {
+                    protocol: PROTOCOL,
+                    task,
+                    episodes,
+                    seed,
+                    policy: Some(policy.to_wire()?),
+                };
+                evaluate(&mut client, &mut out, request).await
             }
         }
-        Ok(())
     })
+}
+
+type Client = EvaluatorClient<Channel>;
+
+const PROTOCOL: i32 = Protocol::V1 as i32;
+
+async fn status(client: &mut Client, out: &mut impl Write) -> Result<()> {
+    let s = client
+        .status(StatusRequest { protocol: PROTOCOL })
+        .await
+        .map_err(status_error)?
+        .into_inner();
+    if s.task.is_empty() {
+        writeln!(
+            out,
+            "weights           none loaded yet (see the server's log)"
+        )?;
+    } else {
+        writeln!(out, "weights version   {}", s.weights_version)?;
+        writeln!(out, "task              {}", s.task)?;
+        writeln!(out, "algorithm         {} (plans: {})", s.algo, s.can_plan)?;
+        writeln!(out, "weights source    {}", s.weights_source)?;
+    }
+    writeln!(out, "uptime            {:.1} s", s.uptime_seconds)?;
+    writeln!(out, "queries served    {}", s.queries_served)?;
+    writeln!(out, "evaluations now   {}", s.running_evaluations)?;
+    Ok(())
+}
+
+async fn act(
+    client: &mut Client,
+    out: &mut impl Write,
+    observations: &[String],
+    policy: &PolicyArgs,
+    seed: u64,
+) -> Result<()> {
+    let rows = parse_observations(observations)?;
+    let cols = rows[0].len();
+    let reply = client
+        .act(ActRequest {
+            protocol: PROTOCOL,
+            observations: Some(Matrix::from_f64(rows.len(), cols, &rows.concat())),
+            policy: Some(policy.to_wire()?),
+            seed,
+        })
+        .await
+        .map_err(status_error)?
+        .into_inner();
+    let actions = reply.actions.context("reply without actions")?;
+    writeln!(out, "weights version {}", reply.weights_version)?;
+    for row in actions.to_f32().chunks(actions.cols as usize) {
+        writeln!(out, "action {}", joined(row, 5))?;
+    }
+    if let Some(values) = reply.root_values {
+        for row in values.to_f32().chunks(values.cols as usize) {
+            writeln!(out, "root values {}", joined(row, 4))?;
+        }
+    }
+    Ok(())
+}
+
+/// Each `--obs` value as a row of numbers; all rows of one width.
+fn parse_observations(observations: &[String]) -> Result<Vec<Vec<f64>>> {
+    let rows: Vec<Vec<f64>> = observations
+        .iter()
+        .enumerate()
+        .map(|(i, text)| {
+            text.split(',')
+                .map(|v| {
+                    v.trim().parse::<f64>().with_context(|| {
+                        format!("--obs #{}: '{}' is not a number", i + 1, v.trim())
+                    })
+                })
+                .collect()
+        })
+        .collect::<Result<_>>()?;
+    let cols = rows[0].len();
+    if rows.iter().any(|r| r.len() != cols) {
+        bail!("every --obs must have the same number of values");
+    }
+    Ok(rows)
+}
+
+/// `values` comma-separated with `decimals` decimals.
+fn joined(values: &[f32], decimals: usize) -> String {
+    values
+        .iter()
+        .map(|v| format!("{v:.decimals$}"))
+        .collect::<Vec<_>>()
+        .join(",")
+}
+
+async fn evaluate(
+    client: &mut Client,
+    out: &mut impl Write,
+    request: EvaluateRequest,
+) -> Result<()> {
+    let mut stream = client
+        .evaluate(request)
+        .await
+        .map_err(status_error)?
+        .into_inner();
+    while let Some(progress) = stream.message().await.map_err(status_error)? {
+        if let Some(e) = progress.episode {
+            writeln!(
+                out,
+                "episode {:>4}/{}  return {:>10.2}  length {:>4}",
+                progress.episodes_done, progress.episodes_total, e.total_reward, e.length
+            )?;
+        }
+        if let Some(s) = progress.summary {
+            writeln!(
+                out,
+                "{} episodes: mean return {:.2} ± {:.2} (weights version {})",
+                s.returns.len(),
+                s.mean_return,
+                s.std_return,
+                s.weights_version
+            )?;
+        }
+    }
+    Ok(())
 }

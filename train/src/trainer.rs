@@ -290,43 +290,24 @@ impl Trainer {
     /// One iteration: collect → update → publish.
     pub fn iteration_step(&mut self) -> Result<IterationReport> {
         let started = Instant::now();
-        // Collected first: a source that gives up (a stop request) leaves the state as it was.
+        // Collect. First: a source that gives up (a stop request) leaves the state as it was.
         let segments = self
             .source
             .next_batch(self.updater.version, self.cfg.steps_per_iteration)?;
         let collected = Instant::now();
         self.iteration += 1;
-        let learning_rate = if self.cfg.anneal_lr {
-            let frac = 1.0 - (self.iteration - 1) as f64 / self.cfg.iterations() as f64;
-            self.cfg.learning_rate * frac
-        } else {
-            self.cfg.learning_rate
-        };
+        let learning_rate = self.learning_rate();
 
+        // Targets, then K epochs of minibatch steps.
         let update = self.updater.update(&segments, learning_rate)?;
+
+        // Publish the next version.
         let weights = self.updater.weights();
         self.source.publish(self.updater.version, &weights)?;
 
-        // Episodes are logged at the step they ended, counting every segment's environments.
+        // Log.
         let start_step = self.global_step;
-        let num_envs: usize = segments.iter().map(|s| s.num_envs).sum();
-        self.global_step += segments.iter().map(|s| s.samples() as u64).sum::<u64>();
-        let mut episodes: Vec<(u64, Episode)> = segments
-            .iter()
-            .flat_map(|s| {
-                s.episodes
-                    .iter()
-                    .map(|(t, e)| (start_step + ((t + 1) * num_envs) as u64, *e))
-            })
-            .collect();
-        episodes.sort_by_key(|(step, _)| *step);
-        for (_, episode) in &episodes {
-            self.recent_returns.push_back(episode.total_reward);
-            if self.recent_returns.len() > 100 {
-                self.recent_returns.pop_front();
-            }
-        }
-        self.episodes += episodes.len() as u64;
+        let episodes = self.count_steps_and_episodes(&segments);
         let seconds = started.elapsed().as_secs_f64();
         self.wall_seconds += seconds;
         Ok(IterationReport {
@@ -350,6 +331,42 @@ impl Trainer {
             update_seconds: update.update_seconds,
             gradient_steps: update.gradient_steps,
         })
+    }
+
+    /// This iteration's Adam step size: annealed linearly to 0 over the run, or constant.
+    fn learning_rate(&self) -> f64 {
+        if self.cfg.anneal_lr {
+            let frac = 1.0 - (self.iteration - 1) as f64 / self.cfg.iterations() as f64;
+            self.cfg.learning_rate * frac
+        } else {
+            self.cfg.learning_rate
+        }
+    }
+
+    /// Advances the step and episode counters by what `segments` hold, and returns their
+    /// finished episodes stamped with the global step they ended at (every segment's
+    /// environments count), in order.
+    fn count_steps_and_episodes(&mut self, segments: &[Segment]) -> Vec<(u64, Episode)> {
+        let start_step = self.global_step;
+        let num_envs: usize = segments.iter().map(|s| s.num_envs).sum();
+        self.global_step += segments.iter().map(|s| s.samples() as u64).sum::<u64>();
+        let mut episodes: Vec<(u64, Episode)> = segments
+            .iter()
+            .flat_map(|s| {
+                s.episodes
+                    .iter()
+                    .map(|(t, e)| (start_step + ((t + 1) * num_envs) as u64, *e))
+            })
+            .collect();
+        episodes.sort_by_key(|(step, _)| *step);
+        for (_, episode) in &episodes {
+            self.recent_returns.push_back(episode.total_reward);
+            if self.recent_returns.len() > 100 {
+                self.recent_returns.pop_front();
+            }
+        }
+        self.episodes += episodes.len() as u64;
+        episodes
     }
 
     /// Writes a checkpoint of everything needed to continue: weights, optimiser moments,

@@ -153,23 +153,60 @@ impl Updater {
     /// rewards) the grounded clipping needs, all computed once for the iteration.
     fn targets(&self, r: &Joined) -> (Batch, f64) {
         let n = r.log_probs.len();
-        let n_envs = r.num_envs;
-        let (obs_dim, act_dim) = (self.obs_dim as i64, self.act_dim as i64);
-        let obs = Tensor::from_slice(&r.obs).view([n as i64, obs_dim]);
-        let actions = Tensor::from_slice(&r.actions).view([n as i64, act_dim]);
+        let obs = Tensor::from_slice(&r.obs).view([n as i64, self.obs_dim as i64]);
+        let estimates = self.estimates(r, &obs);
+        let next_values = next_values(r, &estimates);
+        let steps = Steps {
+            rewards: &r.rewards,
+            values: &estimates.values,
+            next_values: &next_values,
+            terminated: &r.terminated,
+            truncated: &r.truncated,
+            num_envs: r.num_envs,
+        };
+        let (gamma, lambda) = (self.cfg.gamma as f32, self.cfg.gae_lambda as f32);
+        let (mut advantages, returns) = gae(&steps, gamma, lambda);
+        let explained_variance = explained_variance(&estimates.values, &returns);
+        if self.cfg.normalize_advantages {
+            standardise(&mut advantages);
+        }
+        let depth = if self.cfg.algo == Algo::Ppo {
+            0
+        } else {
+            self.cfg.depth
+        };
+        let masks = lookahead_masks(&r.terminated, &r.truncated, r.num_envs, depth);
+        let batch = Batch::new(Samples {
+            obs,
+            actions: &r.actions,
+            advantages: &advantages,
+            returns: &returns,
+            rewards: &r.rewards,
+            old_log_probs: &r.log_probs,
+            old_values: &estimates.values,
+            old_rewards: &estimates.rewards,
+            masks: &masks,
+            num_envs: r.num_envs,
+        });
+        (batch, explained_variance)
+    }
 
-        let (values, old_rewards, last_values, truncated_values) = tch::no_grad(|| {
-            let to_vec =
-                |t: Tensor| Vec::<f32>::try_from(t.contiguous().view([-1])).expect("converts");
-            let values = self.model.value(&obs);
-            let old_rewards = match &self.model {
-                Model::Tree(net) => net.reward(&net.encode(&obs), &actions),
-                Model::Ppo(_) => Tensor::zeros([n as i64], (Kind::Float, Device::Cpu)),
+    /// The current (θ') network's values of every step, of each environment's last state and
+    /// of the truncated steps' final states, and its rewards of every step (zero for PPO).
+    fn estimates(&self, r: &Joined, obs: &Tensor) -> Estimates {
+        let n = r.log_probs.len() as i64;
+        let obs_dim = self.obs_dim as i64;
+        let to_vec = |t: Tensor| Vec::<f32>::try_from(t.contiguous().view([-1])).expect("converts");
+        tch::no_grad(|| {
+            let rewards = match &self.model {
+                Model::Tree(net) => {
+                    let actions = Tensor::from_slice(&r.actions).view([n, self.act_dim as i64]);
+                    net.reward(&net.encode(obs), &actions)
+                }
+                Model::Ppo(_) => Tensor::zeros([n], (Kind::Float, Device::Cpu)),
             };
-            let last = self
-                .model
-                .value(&Tensor::from_slice(&r.last_obs).view([n_envs as i64, obs_dim]));
-            let truncated: Vec<f32> = if r.truncated_obs.is_empty() {
+            let last_obs = Tensor::from_slice(&r.last_obs).view([r.num_envs as i64, obs_dim]);
+            let truncated = if r.truncated_obs.is_empty() {
                 Vec::new()
             } else {
                 let rows: Vec<f32> = r
@@ -182,64 +219,13 @@ impl Updater {
                         .value(&Tensor::from_slice(&rows).view([-1, obs_dim])),
                 )
             };
-            (values, old_rewards, to_vec(last), truncated)
-        });
-        let value_list: Vec<f32> = Vec::try_from(&values).expect("values convert");
-
-        // The value of the state each step led to (see `targets::gae`).
-        let mut next_values: Vec<f32> = (0..n)
-            .map(|k| {
-                if k + n_envs < n {
-                    value_list[k + n_envs]
-                } else {
-                    last_values[k % n_envs]
-                }
-            })
-            .collect();
-        for ((k, _), v) in r.truncated_obs.iter().zip(&truncated_values) {
-            next_values[*k] = *v;
-        }
-        let (gamma, lambda) = (self.cfg.gamma as f32, self.cfg.gae_lambda as f32);
-        let steps = Steps {
-            rewards: &r.rewards,
-            values: &value_list,
-            next_values: &next_values,
-            terminated: &r.terminated,
-            truncated: &r.truncated,
-            num_envs: n_envs,
-        };
-        let (mut advantages, returns) = gae(&steps, gamma, lambda);
-
-        let explained_variance = explained_variance(&value_list, &returns);
-        if self.cfg.normalize_advantages {
-            let mean = advantages.iter().sum::<f32>() / n as f32;
-            let var = advantages.iter().map(|a| (a - mean).powi(2)).sum::<f32>() / n as f32;
-            let std = var.sqrt() + 1e-8;
-            for a in &mut advantages {
-                *a = (*a - mean) / std;
+            Estimates {
+                values: to_vec(self.model.value(obs)),
+                rewards: to_vec(rewards),
+                last_values: to_vec(self.model.value(&last_obs)),
+                truncated_values: truncated,
             }
-        }
-        let depth = if self.cfg.algo == Algo::Ppo {
-            0
-        } else {
-            self.cfg.depth
-        };
-        let masks = lookahead_masks(&r.terminated, &r.truncated, n_envs, depth);
-        let old_values: Vec<f32> = value_list;
-        let old_rewards: Vec<f32> = Vec::try_from(&old_rewards).expect("rewards convert");
-        let batch = Batch::new(Samples {
-            obs,
-            actions: &r.actions,
-            advantages: &advantages,
-            returns: &returns,
-            rewards: &r.rewards,
-            old_log_probs: &r.log_probs,
-            old_values: &old_values,
-            old_rewards: &old_rewards,
-            masks: &masks,
-            num_envs: n_envs,
-        });
-        (batch, explained_variance)
+        })
     }
 
     /// K epochs of shuffled minibatches of M samples; returns the loss statistics and gradient
@@ -264,6 +250,44 @@ impl Updater {
         }
         let (stats, grad_norm) = mean.finish();
         (stats, grad_norm, gradient_steps)
+    }
+}
+
+/// What the network being updated (θ') says of an iteration's steps, before the update.
+struct Estimates {
+    values: Vec<f32>,
+    rewards: Vec<f32>,
+    last_values: Vec<f32>,
+    truncated_values: Vec<f32>,
+}
+
+/// The value of the state each step led to (see `targets::gae`): the next step's of the same
+/// environment, the last state's after the segment's end, or the truncated step's final state.
+fn next_values(r: &Joined, estimates: &Estimates) -> Vec<f32> {
+    let (n, n_envs) = (estimates.values.len(), r.num_envs);
+    let mut next: Vec<f32> = (0..n)
+        .map(|k| {
+            if k + n_envs < n {
+                estimates.values[k + n_envs]
+            } else {
+                estimates.last_values[k % n_envs]
+            }
+        })
+        .collect();
+    for ((k, _), v) in r.truncated_obs.iter().zip(&estimates.truncated_values) {
+        next[*k] = *v;
+    }
+    next
+}
+
+/// Shifts and scales to mean 0 and std 1 (the std offset by 1e-8), as PPO2 does advantages.
+fn standardise(xs: &mut [f32]) {
+    let n = xs.len() as f32;
+    let mean = xs.iter().sum::<f32>() / n;
+    let var = xs.iter().map(|a| (a - mean).powi(2)).sum::<f32>() / n;
+    let std = var.sqrt() + 1e-8;
+    for a in xs {
+        *a = (*a - mean) / std;
     }
 }
 
