@@ -337,6 +337,58 @@ fn read(
     backing: Option<&Arc<dyn Backing>>,
     expect: &Expect,
 ) -> Result<Segment, String> {
+    let (version, steps, sizes) = read_header(bytes, expect)?;
+    let Sizes {
+        n,
+        envs,
+        obs_dim,
+        act_dim,
+        ..
+    } = sizes;
+    let mut r = Reader {
+        bytes,
+        at: HEADER - 16,
+        backing,
+    };
+    let obs_count = r.f64();
+    let return_count = r.f64();
+    let obs = r.f32s("obs", n * obs_dim)?;
+    let actions = r.f32s("actions", n * act_dim)?;
+    let log_probs = r.f32s("log_probs", n)?;
+    let rewards = r.f32s("rewards", n)?;
+    let last_obs = r.f32s("last_obs", envs * obs_dim)?;
+    let truncated_rows = r.f32s("truncated_obs", sizes.truncations * obs_dim)?;
+    let obs_stats = r.stats("obs_stats", obs_dim, obs_count)?;
+    let return_stats = r.stats("return_stats", 1, return_count)?;
+    let truncated_samples = r.take(4 * sizes.truncations);
+    let terminated = flags(r.take(n), "terminated", n)?;
+    let truncated = flags(r.take(n), "truncated", n)?;
+    let truncated_obs = read_truncations(truncated_samples, &truncated, &truncated_rows, obs_dim)?;
+    let episodes = read_episodes(r.take(EPISODE * sizes.episodes), steps, envs)?;
+    debug_assert_eq!(r.at, bytes.len());
+    Ok(Segment {
+        weights_version: version,
+        num_envs: envs,
+        steps,
+        obs_dim,
+        act_dim,
+        obs,
+        actions,
+        log_probs,
+        rewards,
+        terminated,
+        truncated,
+        truncated_obs,
+        last_obs,
+        obs_stats,
+        return_stats,
+        episodes,
+    })
+}
+
+/// The header's weights version, steps and part sizes, checked against `expect` and
+/// against the length of `bytes`.
+fn read_header(bytes: &[u8], expect: &Expect) -> Result<(u64, usize, Sizes), String> {
     if bytes.len() < HEADER {
         return Err(format!(
             "segment: {} bytes is shorter than the {HEADER}-byte header",
@@ -384,41 +436,38 @@ fn read(
             bytes.len()
         ));
     }
-    let mut r = Reader {
-        bytes,
-        at: HEADER - 16,
-        backing,
-    };
-    let obs_count = r.f64();
-    let return_count = r.f64();
-    let obs = r.f32s("obs", n * obs_dim)?;
-    let actions = r.f32s("actions", n * act_dim)?;
-    let log_probs = r.f32s("log_probs", n)?;
-    let rewards = r.f32s("rewards", n)?;
-    let last_obs = r.f32s("last_obs", envs * obs_dim)?;
-    let truncated_rows = r.f32s("truncated_obs", sizes.truncations * obs_dim)?;
-    let obs_stats = r.stats("obs_stats", obs_dim, obs_count)?;
-    let return_stats = r.stats("return_stats", 1, return_count)?;
-    let truncated_samples = r.take(4 * sizes.truncations);
-    let terminated = flags(r.take(n), "terminated", n)?;
-    let truncated = flags(r.take(n), "truncated", n)?;
-    let mut truncated_obs = Vec::with_capacity(sizes.truncations);
-    for (i, k) in truncated_samples.chunks_exact(4).enumerate() {
+    Ok((version, steps, sizes))
+}
+
+/// The truncated samples' indices (u32 each), paired with their final observations' rows;
+/// each must name a sample flagged truncated.
+fn read_truncations(
+    samples: &[u8],
+    truncated: &[bool],
+    rows: &[f32],
+    obs_dim: usize,
+) -> Result<Vec<(usize, Vec<f32>)>, String> {
+    let mut truncated_obs = Vec::with_capacity(samples.len() / 4);
+    for (i, k) in samples.chunks_exact(4).enumerate() {
         let k = Reader::u32_at(k, 0) as usize;
-        if k >= n || !truncated[k] {
+        if k >= truncated.len() || !truncated[k] {
             return Err(format!(
                 "truncated_samples[{i}] = {k} is not a truncated sample"
             ));
         }
-        truncated_obs.push((k, truncated_rows[i * obs_dim..(i + 1) * obs_dim].to_vec()));
+        truncated_obs.push((k, rows[i * obs_dim..(i + 1) * obs_dim].to_vec()));
     }
-    let mut episodes = Vec::with_capacity(sizes.episodes);
-    // Fixed-size records: one bounds check for the part, none per field.
-    for (i, e) in r
-        .take(EPISODE * sizes.episodes)
-        .chunks_exact(EPISODE)
-        .enumerate()
-    {
+    Ok(truncated_obs)
+}
+
+/// The episode records: fixed-size, so one bounds check for the part and none per field.
+fn read_episodes(
+    records: &[u8],
+    steps: usize,
+    envs: usize,
+) -> Result<Vec<(usize, Episode)>, String> {
+    let mut episodes = Vec::with_capacity(records.len() / EPISODE);
+    for (i, e) in records.chunks_exact(EPISODE).enumerate() {
         let e: &[u8; EPISODE] = e.try_into().expect("EPISODE bytes");
         let (step, env, length) = (
             Reader::u32_at(e, 0),
@@ -443,25 +492,7 @@ fn read(
             },
         ));
     }
-    debug_assert_eq!(r.at, bytes.len());
-    Ok(Segment {
-        weights_version: version,
-        num_envs: envs,
-        steps,
-        obs_dim,
-        act_dim,
-        obs,
-        actions,
-        log_probs,
-        rewards,
-        terminated,
-        truncated,
-        truncated_obs,
-        last_obs,
-        obs_stats,
-        return_stats,
-        episodes,
-    })
+    Ok(episodes)
 }
 
 #[cfg(test)]
