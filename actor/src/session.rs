@@ -1,0 +1,200 @@
+//! One connection's worth of work, the same on every transport: register, then, on a thread of
+//! its own (collection stays off the async runtime), adopt the newest weights, let the pacer
+//! say whether to wait for newer ones, collect a segment, hand it to the transport, repeat.
+
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use ptn_model::Config;
+use ptn_model::checkpoint::Contents;
+use ptn_proto::learner_client::LearnerClient;
+use ptn_proto::{Protocol, RegisterRequest};
+use ptn_sample::Collector;
+use ptn_segment::Segment;
+use ptn_transport::BearerToken;
+use tokio::task::JoinHandle;
+use tonic::transport::Channel;
+
+use crate::pace::Pacer;
+use crate::{Args, Client, grpc, shm};
+
+/// The wire protocol this actor speaks.
+pub(crate) const PROTOCOL: i32 = Protocol::V1 as i32;
+
+/// How segments leave the loop and weights reach it, on the loop's thread. A lost learner
+/// shows as a failed wait or hand-over, or as [`Woke::Lost`] / `false` where the transport
+/// learns of it beside the loop.
+pub(crate) trait Transport {
+    /// The newest weights waiting, with their version, unless that is `current`.
+    fn newer(&mut self, current: Option<u64>) -> Result<Option<(u64, Contents)>>;
+    /// Blocks until newer weights may be waiting, or until `deadline`.
+    fn wait(&mut self, deadline: Option<Instant>) -> Result<Woke>;
+    /// Hands a segment to the learner; `false` once the learner is gone.
+    fn send(&mut self, segment: Segment) -> Result<bool>;
+}
+
+/// Why a [`Transport::wait`] ended.
+pub(crate) enum Woke {
+    /// Weights may be waiting.
+    Weights,
+    /// The deadline passed.
+    Deadline,
+    /// The learner is gone: the session is over.
+    Lost,
+}
+
+/// What registration tells the actor.
+pub(crate) struct Learner {
+    pub cfg: Config,
+    pub steps: usize,
+    pub sync_wait: Duration,
+    /// The learner's shared-memory services (empty: it serves none).
+    pub shm_key: String,
+}
+
+/// A registration the learner refused for a reason that retrying cannot change.
+#[derive(Debug)]
+pub(crate) struct Refused(tonic::Status);
+
+impl std::fmt::Display for Refused {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "the learner refused to register this actor ({:?}): {}",
+            self.0.code(),
+            self.0.message()
+        )
+    }
+}
+
+impl std::error::Error for Refused {}
+
+/// One connection's worth of work.
+pub(crate) async fn session(args: &Args, actor_id: &str, auth: BearerToken) -> Result<()> {
+    let mut client = connect(args, auth).await?;
+    let learner = register(&mut client, args, actor_id).await?;
+    tracing::info!(%actor_id, task = %learner.cfg.env, envs = args.num_envs, steps = learner.steps, transport = %args.transport, "registered");
+    if args.transport == "shm" {
+        shm::serve(client, &learner).await
+    } else {
+        grpc::serve(client, &learner, actor_id).await
+    }
+}
+
+async fn connect(args: &Args, auth: BearerToken) -> Result<Client> {
+    let channel = Channel::from_shared(args.learner.clone())?
+        .tcp_nodelay(true)
+        .connect()
+        .await?;
+    let limit = args.max_message_mib << 20;
+    Ok(LearnerClient::with_interceptor(channel, auth)
+        .max_decoding_message_size(limit)
+        .max_encoding_message_size(limit))
+}
+
+/// Registers; a refusal that retrying cannot change comes back as [`Refused`].
+async fn register(client: &mut Client, args: &Args, actor_id: &str) -> Result<Learner> {
+    let reply = client
+        .register(RegisterRequest {
+            protocol: PROTOCOL,
+            actor_id: actor_id.to_owned(),
+            num_envs: args.num_envs,
+        })
+        .await
+        .map_err(|status| match status.code() {
+            tonic::Code::InvalidArgument
+            | tonic::Code::FailedPrecondition
+            | tonic::Code::PermissionDenied => anyhow::Error::new(Refused(status)),
+            _ => status.into(),
+        })?
+        .into_inner();
+    Ok(Learner {
+        cfg: toml::from_str(&reply.config_toml).context("the learner's configuration")?,
+        steps: reply.segment_steps as usize,
+        sync_wait: Duration::from_millis(reply.sync_wait_ms as u64),
+        shm_key: reply.shm_key,
+    })
+}
+
+/// Starts the loop on a blocking thread with the transport `open` makes there.
+pub(crate) fn spawn<T: Transport>(
+    learner: &Learner,
+    open: impl FnOnce() -> Result<T> + Send + 'static,
+) -> JoinHandle<Result<()>> {
+    let (cfg, steps, sync_wait) = (learner.cfg.clone(), learner.steps, learner.sync_wait);
+    tokio::task::spawn_blocking(move || {
+        let transport = open()?;
+        let seed = cfg.seed;
+        let collector = Collector::new(&cfg, seed, ptn_sample::action_noise_seed(seed))?;
+        Actor {
+            transport,
+            collector,
+            current: None,
+            pacer: Pacer::new(sync_wait),
+        }
+        .work(steps)
+    })
+}
+
+/// The loop's state.
+struct Actor<T> {
+    transport: T,
+    collector: Collector,
+    /// The weights version it acts with, once it has one.
+    current: Option<u64>,
+    pacer: Pacer,
+}
+
+impl<T: Transport> Actor<T> {
+    /// The actor's loop, until the learner is lost.
+    fn work(mut self, steps: usize) -> Result<()> {
+        loop {
+            self.adopt()?;
+            if self.current.is_none() {
+                if let Woke::Lost = self.transport.wait(None)? {
+                    return Ok(());
+                }
+                continue;
+            }
+            let wait = self.pacer.wait();
+            if !wait.is_zero() {
+                if !self.await_newer(Instant::now() + wait)? {
+                    return Ok(());
+                }
+                continue;
+            }
+            let segment = self.collector.collect(steps)?;
+            if !self.transport.send(segment)? {
+                return Ok(());
+            }
+            self.pacer.sent();
+        }
+    }
+
+    /// Adopts the newest weights waiting, if newer; says whether it did.
+    fn adopt(&mut self) -> Result<bool> {
+        let Some((version, contents)) = self.transport.newer(self.current)? else {
+            return Ok(false);
+        };
+        self.collector.set_weights(version, &contents)?;
+        self.current = Some(version);
+        self.pacer.adopted(version, Instant::now());
+        Ok(true)
+    }
+
+    /// Waits for newer weights until `deadline`, then carries on with the old ones; `false`
+    /// once the learner is lost.
+    fn await_newer(&mut self, deadline: Instant) -> Result<bool> {
+        while !self.adopt()? {
+            match self.transport.wait(Some(deadline))? {
+                Woke::Weights => {}
+                Woke::Deadline => {
+                    self.pacer.timed_out();
+                    break;
+                }
+                Woke::Lost => return Ok(false),
+            }
+        }
+        Ok(true)
+    }
+}

@@ -1,0 +1,110 @@
+//! The shared-memory plane: the loop writes each segment straight into a loaned iceoryx2 sample
+//! and polls for weights with short sleeps (never a bare spin), while the runtime asks the
+//! learner's `Status` whether it is still there: shared memory alone cannot tell a live learner
+//! from a dead one.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, anyhow};
+use ptn_model::checkpoint::{self, Contents};
+use ptn_proto::LearnerStatusRequest;
+use ptn_segment::Segment;
+use ptn_tasks::TaskId;
+use ptn_transport::shm::ActorPorts;
+
+use crate::Client;
+use crate::session::{self, Learner, PROTOCOL, Transport, Woke};
+
+/// Runs the loop over shared memory until it fails or the learner stops answering.
+pub(crate) async fn serve(client: Client, learner: &Learner) -> Result<()> {
+    if learner.shm_key.is_empty() {
+        return Err(anyhow!(
+            "the learner serves no shared-memory data plane; use --transport grpc"
+        ));
+    }
+    let stop = Arc::new(AtomicBool::new(false));
+    let mut work = session::spawn(learner, {
+        let (key, task, stop) = (learner.shm_key.clone(), learner.cfg.env, stop.clone());
+        move || Shm::open(&key, task, stop)
+    });
+    tokio::select! {
+        done = &mut work => done?,
+        () = learner_lost(client) => {
+            stop.store(true, Ordering::Relaxed);
+            work.await??;
+            Err(anyhow!("the learner stopped answering"))
+        }
+    }
+}
+
+/// Resolves once the learner stops answering `Status` (two misses in a row, half a second
+/// apart).
+async fn learner_lost(mut client: Client) {
+    let mut misses = 0;
+    while misses < 2 {
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        let request = LearnerStatusRequest { protocol: PROTOCOL };
+        misses = match client.status(request).await {
+            Ok(_) => 0,
+            Err(_) => misses + 1,
+        };
+    }
+}
+
+/// The loop's end of the plane.
+struct Shm {
+    ports: ActorPorts,
+    task: TaskId,
+    /// Set once the learner stops answering.
+    stop: Arc<AtomicBool>,
+}
+
+impl Shm {
+    fn open(key: &str, task: TaskId, stop: Arc<AtomicBool>) -> Result<Shm> {
+        let ports = ActorPorts::open(key).map_err(|e| anyhow!(e))?;
+        Ok(Shm { ports, task, stop })
+    }
+
+    fn stopped(&self) -> bool {
+        self.stop.load(Ordering::Relaxed)
+    }
+}
+
+impl Transport for Shm {
+    fn newer(&mut self, current: Option<u64>) -> Result<Option<(u64, Contents)>> {
+        let Some(bytes) = self.ports.latest_weights().map_err(|e| anyhow!(e))? else {
+            return Ok(None);
+        };
+        let contents = checkpoint::from_bytes(&bytes, "published weights")?;
+        let version = weights_version(&contents)?;
+        Ok((current != Some(version)).then_some((version, contents)))
+    }
+
+    fn wait(&mut self, deadline: Option<Instant>) -> Result<Woke> {
+        if deadline.is_some_and(|deadline| Instant::now() >= deadline) {
+            return Ok(Woke::Deadline);
+        }
+        if self.stopped() {
+            return Ok(Woke::Lost);
+        }
+        std::thread::sleep(Duration::from_millis(1));
+        Ok(Woke::Weights)
+    }
+
+    fn send(&mut self, segment: Segment) -> Result<bool> {
+        self.ports
+            .send_segment(&segment, self.task)
+            .map_err(|e| anyhow!(e))?;
+        Ok(!self.stopped())
+    }
+}
+
+/// The version a weights blob carries in its metadata (shared memory carries no other).
+fn weights_version(contents: &Contents) -> Result<u64> {
+    contents
+        .meta("weights_version")?
+        .parse()
+        .context("weights_version is not a number")
+}
