@@ -340,6 +340,10 @@ struct Rows {
     /// Per depth 0..=d: `[M, act_dim]` actions and `M` rows of the target columns.
     actions: Vec<Vec<f32>>,
     targets: Vec<Vec<f32>>,
+    /// M, kept as a number: the per-row terms read it on every row, where asking the tensor
+    /// would cost a call into libtorch and an allocation each time.
+    len: usize,
+    act_dim: usize,
 }
 
 impl Rows {
@@ -369,6 +373,8 @@ impl Rows {
             obs: matrix(&x, obs_dim),
             actions,
             targets,
+            len: rows.len(),
+            act_dim,
         }
     }
 
@@ -520,8 +526,288 @@ impl Objective {
     }
 }
 
-/// [`crate::loss::tree_loss`] and its gradient: ŝ⁰ … ŝ^{V−1} unrolled along the actions
-/// taken (V = d for PTN, d + 1 for PPN), the heads on all depths at once, then back.
+/// How many abstract states a step unrolls (V): ŝ⁰ … ŝ^{d−1}, whose heads carry PTN's terms,
+/// and for PPN also ŝ^d, read only by Eq. (1)'s extra value term.
+fn unrolled_states(cfg: &LossConfig) -> usize {
+    if cfg.algo == Algo::Ppn {
+        cfg.depth + 1
+    } else {
+        cfg.depth
+    }
+}
+
+/// The sizes of one minibatch's pass: M rows, d head depths, V states.
+#[derive(Clone, Copy)]
+struct TreeShape {
+    rows: usize,
+    depth: usize,
+    states: usize,
+    latent: usize,
+    act_dim: usize,
+}
+
+/// The forward pass over one minibatch, kept for the backward pass. Every depth's rows are
+/// stacked depth-major (row `i·M + j` is row j at depth i), so that each head runs once.
+struct TreePass {
+    shape: TreeShape,
+    encoded: MlpPass,
+    /// ŝ⁰, the encoder's output projected onto the unit sphere, and the norms it divided by.
+    s0: Tensor,
+    encoder_norms: Vec<f32>,
+    /// `ŝ^{i+1} = f_tr(ŝ^i, a_{t+i})` for i < V − 1.
+    transitions: Vec<Transition>,
+    /// `a_{t+i}` for i < d: what the policy is scored on and the reward head reads.
+    head_actions: Vec<f32>,
+    /// The policy and reward heads on ŝ⁰ … ŝ^{d−1}, the value head on all V states.
+    policy: MlpPass,
+    value: MlpPass,
+    reward: MlpPass,
+}
+
+impl TreePass {
+    fn heads(&self) -> HeadOutputs<'_> {
+        HeadOutputs {
+            mean: values(&self.policy.out),
+            action: &self.head_actions,
+            value: values(&self.value.out),
+            reward: values(&self.reward.out),
+        }
+    }
+}
+
+/// What the per-row losses read of a [`TreePass`], depth-major: `[d·M, act_dim]` policy
+/// means and actions, V·M values and d·M rewards.
+struct HeadOutputs<'a> {
+    mean: &'a [f32],
+    action: &'a [f32],
+    value: &'a [f32],
+    reward: &'a [f32],
+}
+
+/// The loss's gradient on each output of [`HeadOutputs`] and on log σ: what the backward
+/// pass starts from.
+struct HeadGrads {
+    mean: Vec<f32>,
+    value: Vec<f32>,
+    reward: Vec<f32>,
+    log_std: Vec<f32>,
+}
+
+impl TreeLayers {
+    /// The network's forward pass as [`crate::loss::tree_loss`] runs it through
+    /// [`ptn_model::networks::TreeNet`]: ŝ⁰ = f_enc(x) on the unit sphere, V − 1 transitions
+    /// along the actions taken, then the heads on all depths at once.
+    fn forward(&self, input: &Rows, cfg: &LossConfig) -> TreePass {
+        let (d, states_count) = (cfg.depth, unrolled_states(cfg));
+        let (m, act_dim) = (input.len, input.act_dim);
+        let encoded = self.encoder.forward(input.obs.shallow_clone());
+        let latent = encoded.out.size()[1] as usize;
+        let mut s0 = encoded.out.copy();
+        let encoder_norms = unit_rows(&mut s0, latent);
+        let mut transitions: Vec<Transition> = Vec::with_capacity(states_count - 1);
+        for i in 0..states_count - 1 {
+            let from = transitions.last().map_or(&s0, |t| &t.next);
+            let pass = self.transition(from, &input.actions[i], latent, act_dim);
+            transitions.push(pass);
+        }
+        let states: Vec<&Tensor> = std::iter::once(&s0)
+            .chain(transitions.iter().map(|t| &t.next))
+            .collect();
+        let all_states = Tensor::cat(&states, 0);
+        let head_states = all_states.narrow(0, 0, (d * m) as i64);
+        let head_actions: Vec<f32> = input.actions[..d].concat();
+        let policy = self.policy.forward(head_states.shallow_clone());
+        let value = self.value.forward(all_states.shallow_clone());
+        let reward = self.reward.forward(side_by_side(
+            values(&head_states.contiguous()),
+            latent,
+            &head_actions,
+            act_dim,
+        ));
+        TreePass {
+            shape: TreeShape {
+                rows: m,
+                depth: d,
+                states: states_count,
+                latent,
+                act_dim,
+            },
+            encoded,
+            s0,
+            encoder_norms,
+            transitions,
+            head_actions,
+            policy,
+            value,
+            reward,
+        }
+    }
+
+    /// Accumulates the parameters' gradients from the heads' ones: back through the heads to
+    /// the states of every depth, then through the transitions deepest first (ŝ^i collects
+    /// its heads' gradient and ŝ^{i+1}'s through f_tr), then through the unit projection
+    /// into the encoder.
+    fn backward(&mut self, pass: &TreePass, grads: &HeadGrads) {
+        let TreeShape {
+            rows: m,
+            depth: d,
+            states,
+            latent,
+            act_dim,
+        } = pass.shape;
+        let d_head_states = self
+            .policy
+            .backward(&pass.policy, matrix(&grads.mean, act_dim), true)
+            .expect("asked for")
+            + left_columns(
+                &self
+                    .reward
+                    .backward(&pass.reward, matrix(&grads.reward, 1), true)
+                    .expect("asked for"),
+                latent,
+            );
+        let d_states = self
+            .value
+            .backward(&pass.value, matrix(&grads.value, 1), true)
+            .expect("asked for");
+        let _ = d_states.narrow(0, 0, (d * m) as i64).g_add_(&d_head_states);
+        let mut d_state = d_states
+            .narrow(0, ((states - 1) * m) as i64, m as i64)
+            .contiguous();
+        for i in (1..states).rev() {
+            d_state = self.transition_backward(&pass.transitions[i - 1], &d_state, latent)
+                + d_states.narrow(0, ((i - 1) * m) as i64, m as i64);
+        }
+        let d_encoded = through_unit_rows(&d_state, &pass.s0, &pass.encoder_norms);
+        self.encoder.backward(&pass.encoded, d_encoded, false);
+    }
+}
+
+/// The per-row terms of a minibatch under way: what they read and what they have summed so
+/// far (the loss and its statistics in `stats`, the gradients in `grads`).
+struct TreeTerms<'a> {
+    cfg: &'a LossConfig,
+    input: &'a Rows,
+    heads: &'a HeadOutputs<'a>,
+    gaussian: Gaussian<'a>,
+    grads: HeadGrads,
+    stats: LossStats,
+}
+
+/// [`crate::loss::tree_loss`]'s per-row terms on the heads' outputs and their gradients. Row
+/// j at depth i weighs `β_i·mask/present_i`, present_i being the rows with a depth-i term
+/// (at least 1), so that the sum is `Σ_i β_i (L^{i,π} + α_v L^{i,v} + α_r L^{i,r})` with
+/// β₀ = d for PTN, masked rows out of each depth's mean, and PPN's Eq. (1) value term at
+/// depth d without β.
+fn tree_terms(
+    cfg: &LossConfig,
+    input: &Rows,
+    heads: &HeadOutputs,
+    log_std: &[f32],
+) -> (LossStats, HeadGrads) {
+    let (d, m, states_count) = (cfg.depth, input.len, unrolled_states(cfg));
+    let gaussian = Gaussian::new(log_std);
+    let stats = LossStats {
+        policy: vec![0.0; d],
+        value: vec![0.0; states_count],
+        reward: vec![0.0; d],
+        entropy: gaussian.entropy as f64,
+        ..LossStats::default()
+    };
+    let grads = HeadGrads {
+        mean: vec![0.0; heads.mean.len()],
+        value: vec![0.0; heads.value.len()],
+        reward: vec![0.0; heads.reward.len()],
+        log_std: vec![0.0; log_std.len()],
+    };
+    let mut terms = TreeTerms {
+        cfg,
+        input,
+        heads,
+        gaussian,
+        grads,
+        stats,
+    };
+    for i in 0..states_count {
+        let present: f32 = (0..m).map(|j| input.target(i, j, columns::MASK)).sum();
+        let present = present.max(1.0);
+        let beta = if cfg.algo == Algo::Ptn && i == 0 {
+            d as f32
+        } else {
+            1.0
+        };
+        for j in 0..m {
+            let share = input.target(i, j, columns::MASK) / present;
+            terms.row(i, j, share, beta * share);
+        }
+    }
+    (terms.stats, terms.grads)
+}
+
+impl TreeTerms<'_> {
+    /// Row j at depth i: the grounded-clipped value loss (Eq. 3, Huber), and below depth d
+    /// the policy and reward terms; `share` = mask/present_i weighs the logged per-depth
+    /// means, `weight` = β_i·share the loss.
+    fn row(&mut self, i: usize, j: usize, share: f32, weight: f32) {
+        let (cfg, input) = (self.cfg, self.input);
+        let k = i * input.len + j;
+        let t = |c| input.target(i, j, c);
+        let (v_loss, dv) = clipped_huber(
+            self.heads.value[k],
+            t(columns::OLD_VALUE),
+            t(columns::RETURN),
+            cfg.clip_epsilon as f32,
+        );
+        self.grads.value[k] = weight * cfg.value_coef as f32 * dv;
+        self.stats.value[i] += (share * v_loss) as f64;
+        let mut row = cfg.value_coef as f32 * v_loss;
+        if i < cfg.depth {
+            row += self.head_terms(i, j, share, weight);
+        }
+        self.stats.total += (weight * row) as f64;
+    }
+
+    /// Row j's policy term at depth i (Eq. 2 with the entropy bonus) and its grounded-clipped
+    /// reward loss (Eq. 4, Huber); returns `L^π + α_r·L^r`.
+    fn head_terms(&mut self, i: usize, j: usize, share: f32, weight: f32) -> f32 {
+        let (cfg, input) = (self.cfg, self.input);
+        let (eps, entropy_coef) = (cfg.clip_epsilon as f32, cfg.entropy_coef as f32);
+        let k = i * input.len + j;
+        let t = |c| input.target(i, j, c);
+        let rows = k * input.act_dim..(k + 1) * input.act_dim;
+        let surrogate = self.gaussian.surrogate_row(
+            &self.heads.action[rows.clone()],
+            &self.heads.mean[rows.clone()],
+            t(columns::OLD_LOG_PROB),
+            t(columns::ADVANTAGE),
+            eps,
+            weight * 0.5,
+            &mut self.grads.mean[rows],
+            &mut self.grads.log_std,
+        );
+        let p_loss = 0.5 * surrogate.loss - entropy_coef * self.gaussian.entropy;
+        for g in &mut self.grads.log_std {
+            *g -= weight * entropy_coef;
+        }
+        let (r_loss, dr) = clipped_huber(
+            self.heads.reward[k],
+            t(columns::OLD_REWARD),
+            t(columns::REWARD),
+            eps,
+        );
+        self.grads.reward[k] = weight * cfg.reward_coef as f32 * dr;
+        self.stats.policy[i] += (share * p_loss) as f64;
+        self.stats.reward[i] += (share * r_loss) as f64;
+        if i == 0 {
+            self.stats.approx_kl += (share * surrogate.approx_kl) as f64;
+            self.stats.clip_fraction += (share * surrogate.clipped) as f64;
+        }
+        p_loss + cfg.reward_coef as f32 * r_loss
+    }
+}
+
+/// [`crate::loss::tree_loss`] and its gradient: the forward pass, the per-row terms with
+/// their gradients on the heads' outputs, then the backward pass from those.
 fn tree_step(
     net: &mut TreeLayers,
     log_std: &Tensor,
@@ -530,149 +816,14 @@ fn tree_step(
     batch: &Batch,
     rows: &[i64],
 ) -> LossStats {
-    let act_dim = batch.act_dim as usize;
-    let d = cfg.depth;
-    let m = rows.len();
-    let eps = cfg.clip_epsilon as f32;
-    let ppn = cfg.algo == Algo::Ppn;
-    let states_count = if ppn { d + 1 } else { d };
-    let input = Rows::gather(batch, rows, d + 1);
-
-    // Forward: encoder, transitions, heads.
-    let encoded = net.encoder.forward(input.obs.shallow_clone());
-    let latent = encoded.out.size()[1] as usize;
-    let mut s0 = encoded.out.copy();
-    let encoder_norms = unit_rows(&mut s0, latent);
-    let mut transitions: Vec<Transition> = Vec::with_capacity(states_count - 1);
-    for i in 0..states_count - 1 {
-        let from = transitions.last().map_or(&s0, |t| &t.next);
-        let pass = net.transition(from, &input.actions[i], latent, act_dim);
-        transitions.push(pass);
-    }
-    let states: Vec<&Tensor> = std::iter::once(&s0)
-        .chain(transitions.iter().map(|t| &t.next))
-        .collect();
-    let all_states = Tensor::cat(&states, 0);
-    let head_states = all_states.narrow(0, 0, (d * m) as i64);
-    let head_actions: Vec<f32> = input.actions[..d].concat();
-    let policy = net.policy.forward(head_states.shallow_clone());
-    let value = net.value.forward(all_states.shallow_clone());
-    let reward = net.reward.forward(side_by_side(
-        values(&head_states.contiguous()),
-        latent,
-        &head_actions,
-        act_dim,
-    ));
-
-    // Per-row losses, their weights β_i·mask/present_i, and the gradients on the heads.
+    let input = Rows::gather(batch, rows, cfg.depth + 1);
+    let pass = net.forward(&input, cfg);
     let log_std_values = values(log_std).to_vec();
-    let gaussian = Gaussian::new(&log_std_values);
-    let (means, values_out, rewards_out) =
-        (values(&policy.out), values(&value.out), values(&reward.out));
-    let mut d_mean = vec![0f32; d * m * act_dim];
-    let mut d_value = vec![0f32; states_count * m];
-    let mut d_reward = vec![0f32; d * m];
-    let mut d_log_std = vec![0f32; act_dim];
-    let mut stats = LossStats {
-        policy: vec![0.0; d],
-        value: vec![0.0; states_count],
-        reward: vec![0.0; d],
-        entropy: gaussian.entropy as f64,
-        ..LossStats::default()
-    };
-    let (mut kl, mut clipped) = (0.0f64, 0.0f64);
-    let mut total = 0.0f64;
-    for i in 0..states_count {
-        let present: f32 = (0..m).map(|j| input.target(i, j, columns::MASK)).sum();
-        let present = present.max(1.0);
-        let has_heads = i < d;
-        // PPN's extra depth-d value term carries no β.
-        let beta = if cfg.algo == Algo::Ptn && i == 0 {
-            d as f32
-        } else {
-            1.0
-        };
-        for j in 0..m {
-            let k = i * m + j;
-            let t = |c| input.target(i, j, c);
-            let mask = t(columns::MASK);
-            let share = mask / present;
-            let weight = if has_heads { beta * share } else { share };
-            let (v_loss, dv) = clipped_huber(
-                values_out[k],
-                t(columns::OLD_VALUE),
-                t(columns::RETURN),
-                eps,
-            );
-            d_value[k] = weight * cfg.value_coef as f32 * dv;
-            stats.value[i] += (share * v_loss) as f64;
-            let mut row = cfg.value_coef as f32 * v_loss;
-            if has_heads {
-                let rows = k * act_dim..(k + 1) * act_dim;
-                let surrogate = gaussian.surrogate_row(
-                    &head_actions[rows.clone()],
-                    &means[rows.clone()],
-                    t(columns::OLD_LOG_PROB),
-                    t(columns::ADVANTAGE),
-                    eps,
-                    weight * 0.5,
-                    &mut d_mean[rows],
-                    &mut d_log_std,
-                );
-                let p_loss = 0.5 * surrogate.loss - cfg.entropy_coef as f32 * gaussian.entropy;
-                for g in &mut d_log_std {
-                    *g -= weight * cfg.entropy_coef as f32;
-                }
-                let (r_loss, dr) = clipped_huber(
-                    rewards_out[k],
-                    t(columns::OLD_REWARD),
-                    t(columns::REWARD),
-                    eps,
-                );
-                d_reward[k] = weight * cfg.reward_coef as f32 * dr;
-                stats.policy[i] += (share * p_loss) as f64;
-                stats.reward[i] += (share * r_loss) as f64;
-                row += p_loss + cfg.reward_coef as f32 * r_loss;
-                if i == 0 {
-                    kl += (share * surrogate.approx_kl) as f64;
-                    clipped += (share * surrogate.clipped) as f64;
-                }
-            }
-            total += (weight * row) as f64;
-        }
-    }
-    stats.total = total;
-    stats.approx_kl = kl;
-    stats.clip_fraction = clipped;
-    for (g, d) in values_mut(log_std_grad).iter_mut().zip(&d_log_std) {
+    let (stats, grads) = tree_terms(cfg, &input, &pass.heads(), &log_std_values);
+    for (g, d) in values_mut(log_std_grad).iter_mut().zip(&grads.log_std) {
         *g += d;
     }
-
-    // Backward: heads → states of every depth → transitions, deepest first → encoder.
-    let d_head_states = net
-        .policy
-        .backward(&policy, matrix(&d_mean, act_dim), true)
-        .expect("asked for")
-        + left_columns(
-            &net.reward
-                .backward(&reward, matrix(&d_reward, 1), true)
-                .expect("asked for"),
-            latent,
-        );
-    let d_states = net
-        .value
-        .backward(&value, matrix(&d_value, 1), true)
-        .expect("asked for");
-    let _ = d_states.narrow(0, 0, (d * m) as i64).g_add_(&d_head_states);
-    let mut d_state = d_states
-        .narrow(0, ((states_count - 1) * m) as i64, m as i64)
-        .contiguous();
-    for i in (1..states_count).rev() {
-        d_state = net.transition_backward(&transitions[i - 1], &d_state, latent)
-            + d_states.narrow(0, ((i - 1) * m) as i64, m as i64);
-    }
-    let d_encoded = through_unit_rows(&d_state, &s0, &encoder_norms);
-    net.encoder.backward(&encoded, d_encoded, false);
+    net.backward(&pass, &grads);
     stats
 }
 
@@ -739,8 +890,8 @@ fn ppo_step(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::loss::{Samples, ppo_loss, tree_loss};
-    use ptn_model::networks::Model;
+    use crate::loss::{Samples, masked_mean, policy_term, ppo_loss, tree_loss};
+    use ptn_model::networks::{Model, TreeNet, gaussian_entropy, gaussian_log_prob};
     use tch::Device;
 
     /// A random network and a 48-step batch of 2 environments with episode ends, as the
@@ -779,7 +930,7 @@ mod tests {
         // the clip range.
         let obs = Tensor::randn([n as i64, obs_dim as i64], (Kind::Float, Device::Cpu));
         let current = tch::no_grad(|| {
-            ptn_model::networks::gaussian_log_prob(
+            gaussian_log_prob(
                 &Tensor::from_slice(&actions).view([n as i64, act_dim as i64]),
                 &model.policy_mean(&obs),
                 model.log_std(),
@@ -826,7 +977,7 @@ mod tests {
             let (vs, model, batch, cfg) = fixture(algo, depth, entropy_coef);
             let mut adam = Adam::new(&vs, 1e-5);
             let mut objective = Objective::new(&vs, &adam, cfg).unwrap();
-            let rows: Vec<i64> = (0..40).map(|k| (k * 7 + 3) % 48).collect();
+            let rows = minibatch_rows();
             let rows_t = Tensor::from_slice(&rows);
             let reference = match &model {
                 Model::Tree(net) => tree_loss(net, &batch, &rows_t, &cfg),
@@ -862,23 +1013,249 @@ mod tests {
                     close(*a, *b, what);
                 }
             }
-            for (name, var) in vs.variables() {
-                let want = var.grad();
-                let want: Vec<f32> = if want.defined() {
-                    Vec::try_from(want.view([-1])).unwrap()
-                } else {
-                    vec![0.0; var.numel()]
-                };
-                let got: Vec<f32> =
-                    Vec::try_from(adam.gradient(&name).unwrap().view([-1])).unwrap();
-                let scale = want.iter().fold(0f32, |a, b| a.max(b.abs())).max(1e-3);
-                for (g, w) in got.iter().zip(&want) {
-                    assert!(
-                        (g - w).abs() <= 2e-4 * scale,
-                        "{case} {name}: {g} vs {w} (largest {scale})"
-                    );
-                }
+            assert_gradients_match(&vs, &adam, &case);
+        }
+    }
+
+    /// The PTN/PPN cases every test runs: (algo, d, entropy coefficient).
+    const TREE_CASES: [(Algo, usize, f64); 4] = [
+        (Algo::Ptn, 1, 0.0),
+        (Algo::Ptn, 2, 0.01),
+        (Algo::Ptn, 3, 0.0),
+        (Algo::Ppn, 2, 0.01),
+    ];
+
+    /// The minibatch every test draws: 40 of the 48 rows, with repeats.
+    fn minibatch_rows() -> Vec<i64> {
+        (0..40).map(|k| (k * 7 + 3) % 48).collect()
+    }
+
+    /// Every variable's gradient in `adam`'s buffer against the one libtorch's backward
+    /// left on it (none: zero), to 2e-4 of the largest.
+    fn assert_gradients_match(vs: &nn::VarStore, adam: &Adam, case: &str) {
+        for (name, var) in vs.variables() {
+            let want = var.grad();
+            let want: Vec<f32> = if want.defined() {
+                Vec::try_from(want.view([-1])).unwrap()
+            } else {
+                vec![0.0; var.numel()]
+            };
+            let got: Vec<f32> = Vec::try_from(adam.gradient(&name).unwrap().view([-1])).unwrap();
+            assert_close(&got, &want, 2e-4, &format!("{case} {name}"));
+        }
+    }
+
+    /// `got` against `want` elementwise, to `tolerance` of the largest `want` (at least 1e-3).
+    fn assert_close(got: &[f32], want: &[f32], tolerance: f32, what: &str) {
+        assert_eq!(got.len(), want.len(), "{what}");
+        let scale = want.iter().fold(0f32, |a, b| a.max(b.abs())).max(1e-3);
+        for (g, w) in got.iter().zip(want) {
+            assert!(
+                (g - w).abs() <= tolerance * scale,
+                "{what}: {g} vs {w} (largest {scale})"
+            );
+        }
+    }
+
+    fn floats(t: &Tensor) -> Vec<f32> {
+        Vec::try_from(t.detach().contiguous().view([-1])).unwrap()
+    }
+
+    /// A PTN/PPN fixture seen both ways: libtorch's [`TreeNet`] and the hand-written layers
+    /// over the same variables, with the minibatch's rows gathered.
+    struct TreeCase {
+        vs: nn::VarStore,
+        model: Model,
+        adam: Adam,
+        layers: TreeLayers,
+        input: Rows,
+        cfg: LossConfig,
+    }
+
+    impl TreeCase {
+        fn new(algo: Algo, depth: usize, entropy_coef: f64) -> TreeCase {
+            let (vs, model, batch, cfg) = fixture(algo, depth, entropy_coef);
+            let adam = Adam::new(&vs, 1e-5);
+            let Layers::Tree(layers) = Objective::new(&vs, &adam, cfg).unwrap().layers else {
+                unreachable!("a tree algorithm")
+            };
+            let input = Rows::gather(&batch, &minibatch_rows(), depth + 1);
+            TreeCase {
+                vs,
+                model,
+                adam,
+                layers,
+                input,
+                cfg,
             }
+        }
+
+        fn net(&self) -> &TreeNet {
+            match &self.model {
+                Model::Tree(net) => net,
+                Model::Ppo(_) => unreachable!("a tree algorithm"),
+            }
+        }
+
+        fn action(&self, depth: usize) -> Tensor {
+            matrix(&self.input.actions[depth], self.input.act_dim)
+        }
+
+        /// The forward pass through libtorch (recording for autograd unless under
+        /// `no_grad`): ŝ⁰ … ŝ^{V−1}, and the heads stacked as [`TreePass`] stacks them.
+        fn libtorch_forward(&self) -> (Vec<Tensor>, [Tensor; 3]) {
+            let net = self.net();
+            let d = self.cfg.depth;
+            let mut states = vec![net.encode(&self.input.obs)];
+            for i in 0..unrolled_states(&self.cfg) - 1 {
+                let next = net.transition(&states[i], &self.action(i));
+                states.push(next);
+            }
+            let head_states = Tensor::cat(&states[..d], 0);
+            let head_actions = Tensor::cat(&(0..d).map(|i| self.action(i)).collect::<Vec<_>>(), 0);
+            let heads = [
+                net.policy_mean(&head_states),
+                net.value(&Tensor::cat(&states, 0)),
+                net.reward(&head_states, &head_actions),
+            ];
+            (states, heads)
+        }
+    }
+
+    #[test]
+    fn forward_matches_the_libtorch_network() {
+        for (algo, depth, entropy_coef) in TREE_CASES {
+            let case = TreeCase::new(algo, depth, entropy_coef);
+            let what = format!("{algo} d={depth}");
+            let (pass, (states, heads)) = tch::no_grad(|| {
+                (
+                    case.layers.forward(&case.input, &case.cfg),
+                    case.libtorch_forward(),
+                )
+            });
+            assert_eq!(pass.transitions.len() + 1, states.len(), "{what}");
+            let got_states =
+                std::iter::once(&pass.s0).chain(pass.transitions.iter().map(|t| &t.next));
+            for (i, (got, want)) in got_states.zip(&states).enumerate() {
+                assert_close(&floats(got), &floats(want), 1e-5, &format!("{what} ŝ{i}"));
+            }
+            for (name, got, want) in [
+                ("policy", &pass.policy.out, &heads[0]),
+                ("value", &pass.value.out, &heads[1]),
+                ("reward", &pass.reward.out, &heads[2]),
+            ] {
+                assert_close(&floats(got), &floats(want), 1e-5, &format!("{what} {name}"));
+            }
+        }
+    }
+
+    /// [`crate::loss::tree_loss`]'s objective on given head outputs, stated as the paper
+    /// writes it — per-depth masked means, `Σ_i β_i (L^{i,π} + α_v L^{i,v} + α_r L^{i,r})`
+    /// plus PPN's depth-d value term — rather than as per-row weights.
+    fn libtorch_terms(case: &TreeCase, heads: &[Tensor; 3], log_std: &Tensor) -> Tensor {
+        let (cfg, m) = (&case.cfg, case.input.len as i64);
+        let eps = cfg.clip_epsilon;
+        let mut total = Tensor::zeros([], (Kind::Float, Device::Cpu));
+        for i in 0..unrolled_states(cfg) {
+            let targets = matrix(&case.input.targets[i], columns::COUNT);
+            let column = |c: usize| targets.select(1, c as i64);
+            let at = |x: &Tensor| x.narrow(0, i as i64 * m, m);
+            let mean = |x: &Tensor| masked_mean(x, &column(columns::MASK));
+            let value = crate::loss::clipped_huber(
+                &at(&heads[1]),
+                &column(columns::OLD_VALUE),
+                &column(columns::RETURN),
+                eps,
+            );
+            if i == cfg.depth {
+                total += mean(&value) * cfg.value_coef;
+                continue;
+            }
+            let log_ratio = gaussian_log_prob(&case.action(i), &at(&heads[0]), log_std)
+                - column(columns::OLD_LOG_PROB);
+            let policy = policy_term(&log_ratio.exp(), &column(columns::ADVANTAGE), eps)
+                - gaussian_entropy(log_std) * cfg.entropy_coef;
+            let reward = crate::loss::clipped_huber(
+                &at(&heads[2]),
+                &column(columns::OLD_REWARD),
+                &column(columns::REWARD),
+                eps,
+            );
+            let beta = if cfg.algo == Algo::Ptn && i == 0 {
+                cfg.depth as f64
+            } else {
+                1.0
+            };
+            let depth_terms =
+                mean(&policy) + mean(&value) * cfg.value_coef + mean(&reward) * cfg.reward_coef;
+            total += depth_terms * beta;
+        }
+        total
+    }
+
+    #[test]
+    fn per_row_terms_give_the_head_gradients_of_libtorch_autograd() {
+        for (algo, depth, entropy_coef) in TREE_CASES {
+            let case = TreeCase::new(algo, depth, entropy_coef);
+            let what = format!("{algo} d={depth}");
+            let (_, heads) = tch::no_grad(|| case.libtorch_forward());
+            let log_std = case.net().log_std().detach().copy().set_requires_grad(true);
+            let leaves = heads
+                .each_ref()
+                .map(|h| h.detach().copy().set_requires_grad(true));
+            let want = libtorch_terms(&case, &leaves, &log_std);
+            want.backward();
+            let head_values = heads.each_ref().map(floats);
+            let outputs = HeadOutputs {
+                mean: &head_values[0],
+                action: &case.input.actions[..depth].concat(),
+                value: &head_values[1],
+                reward: &head_values[2],
+            };
+            let (stats, grads) = tree_terms(&case.cfg, &case.input, &outputs, &floats(&log_std));
+            let want_total = f64::try_from(want.detach()).unwrap();
+            assert!(
+                (stats.total - want_total).abs() <= 1e-5 * (1.0 + want_total.abs()),
+                "{what} total: {} vs {want_total}",
+                stats.total
+            );
+            for (name, got, leaf) in [
+                ("mean", &grads.mean, &leaves[0]),
+                ("value", &grads.value, &leaves[1]),
+                ("reward", &grads.reward, &leaves[2]),
+                ("log_std", &grads.log_std, &log_std),
+            ] {
+                assert_close(got, &floats(&leaf.grad()), 1e-5, &format!("{what} d{name}"));
+            }
+        }
+    }
+
+    #[test]
+    fn backward_gives_the_parameter_gradients_of_libtorch_autograd() {
+        for (algo, depth, entropy_coef) in TREE_CASES {
+            let mut case = TreeCase::new(algo, depth, entropy_coef);
+            // Arbitrary gradients on the heads' outputs: the backward pass is linear in them.
+            let (_, heads) = case.libtorch_forward();
+            let upstream = heads.each_ref().map(|h| h.randn_like().detach());
+            let surrogate = heads
+                .iter()
+                .zip(&upstream)
+                .map(|(h, g)| (h * g).sum(Kind::Float))
+                .reduce(|a, b| a + b)
+                .expect("three heads");
+            surrogate.backward();
+            let grads = HeadGrads {
+                mean: floats(&upstream[0]),
+                value: floats(&upstream[1]),
+                reward: floats(&upstream[2]),
+                log_std: vec![0.0; case.input.act_dim],
+            };
+            case.adam.zero_grad();
+            tch::no_grad(|| {
+                let pass = case.layers.forward(&case.input, &case.cfg);
+                case.layers.backward(&pass, &grads);
+            });
+            assert_gradients_match(&case.vs, &case.adam, &format!("{algo} d={depth}"));
         }
     }
 }
