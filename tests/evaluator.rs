@@ -493,3 +493,70 @@ fn weights_that_do_not_load_end_the_evaluator_before_it_says_it_listens() {
     );
     assert!(!stdout.contains("listening"), "{stdout}");
 }
+
+/// Every policy of the committed model zoo (`results/reproduce/zoo/`) loads in the evaluator
+/// as it stands, says what it is, answers `Act` with actions of its task's width and runs an
+/// `Evaluate` episode.
+#[tokio::test]
+async fn every_zoo_policy_is_served() {
+    let zoo = common::repo_root().join("results/reproduce/zoo");
+    let manifest: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(zoo.join("manifest.json")).unwrap()).unwrap();
+    assert!(!manifest.is_empty(), "the zoo's manifest lists no policy");
+    let listed: Vec<&str> = manifest
+        .iter()
+        .map(|e| e["file"].as_str().unwrap())
+        .collect();
+    for file in std::fs::read_dir(&zoo).unwrap() {
+        let name = file.unwrap().file_name().into_string().unwrap();
+        assert!(
+            !name.ends_with(".safetensors") || listed.contains(&name.as_str()),
+            "{name} is in the zoo but not in its manifest"
+        );
+    }
+    for entry in &manifest {
+        let file = zoo.join(entry["file"].as_str().unwrap());
+        let task: ptn_tasks::TaskId = entry["task"].as_str().unwrap().parse().unwrap();
+        let server = Server::start(&["--weights", file.to_str().unwrap()]);
+        let mut client = server.client().await;
+        let status = client
+            .status(StatusRequest { protocol: V1 })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(
+            (status.task.as_str(), status.algo.as_str()),
+            (
+                entry["task"].as_str().unwrap(),
+                entry["algo"].as_str().unwrap()
+            ),
+            "{}",
+            file.display()
+        );
+        let reply = client
+            .act(act(2, task.obs_dim(), mean()))
+            .await
+            .unwrap_or_else(|e| panic!("{}: {e}", file.display()))
+            .into_inner();
+        let actions = reply.actions.unwrap();
+        assert_eq!((actions.rows, actions.cols), (2, task.act_dim() as u32));
+        assert!(actions.to_f32().iter().all(|a| a.is_finite()));
+        let mut stream = client
+            .evaluate(EvaluateRequest {
+                protocol: V1,
+                task: task.to_string(),
+                episodes: 1,
+                seed: 1,
+                policy: mean(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let mut summary = None;
+        while let Some(progress) = stream.message().await.unwrap() {
+            summary = summary.or(progress.summary);
+        }
+        let summary = summary.expect("an evaluation ends with its summary");
+        assert!(summary.returns.len() == 1 && summary.mean_return.is_finite());
+    }
+}

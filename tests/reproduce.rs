@@ -60,8 +60,11 @@ fn a_tiny_grid_trains_reports_and_resumes() {
         // The tree policy is evaluated for PTN only.
         assert_eq!(row[8].is_empty(), row[1] == "ppo", "{csv}");
     }
-    for run in ["InvertedPendulum-v4-ppo-s3", "InvertedPendulum-v4-ptn-s3"] {
-        let run = out.join("runs").join(run);
+    for (name, row) in ["InvertedPendulum-v4-ppo-s3", "InvertedPendulum-v4-ptn-s3"]
+        .iter()
+        .zip(&rows)
+    {
+        let run = out.join("runs").join(name);
         assert!(run.join("final.json").is_file());
         // Trained by a learner with a local actor: the learner logs every iteration.
         let progress = fs::read_to_string(run.join("progress.csv")).unwrap();
@@ -70,6 +73,47 @@ fn a_tiny_grid_trains_reports_and_resumes() {
             1 + 2,
             "two iterations of 2048:\n{progress}"
         );
+        // results.csv's training time is the run's own, its last logged wall_seconds.
+        let wall: f64 = progress
+            .lines()
+            .last()
+            .unwrap()
+            .split(',')
+            .nth(2)
+            .unwrap()
+            .parse()
+            .unwrap();
+        let reported: f64 = row[4].parse().unwrap();
+        assert!(
+            (reported - wall).abs() < 0.051,
+            "{reported} vs {wall}: {csv}"
+        );
+        assert_eq!(
+            fs::read_to_string(run.join("commits"))
+                .unwrap()
+                .lines()
+                .count(),
+            1,
+            "the commit that trained {name}"
+        );
+    }
+    // Each finished run's final policy is in the zoo, without the optimiser's state, and
+    // listed in its manifest.
+    let manifest: Vec<serde_json::Value> =
+        serde_json::from_str(&fs::read_to_string(out.join("zoo/manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest.len(), 2, "{manifest:?}");
+    for entry in &manifest {
+        let file = out.join("zoo").join(entry["file"].as_str().unwrap());
+        let policy = fs::read(&file).unwrap();
+        let header_len = u64::from_le_bytes(policy[..8].try_into().unwrap()) as usize;
+        let header = String::from_utf8_lossy(&policy[8..8 + header_len]);
+        assert!(
+            header.contains("model.") && header.contains("obs_norm.mean"),
+            "{header}"
+        );
+        assert!(!header.contains("adam."), "{}: {header}", file.display());
+        assert_eq!(entry["steps"], 4096);
+        assert_eq!(entry["commits"].as_array().unwrap().len(), 1, "{entry}");
     }
     let report = fs::read_to_string(out.join("report.md")).unwrap();
     assert!(

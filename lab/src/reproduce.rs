@@ -12,7 +12,6 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::Mutex;
 use std::sync::atomic::AtomicBool;
-use std::time::Instant;
 
 use anyhow::{Context, Result, bail, ensure};
 use clap::Parser;
@@ -76,6 +75,11 @@ impl RunSpec {
     fn name(&self) -> String {
         format!("{}-{}-s{}", self.task, self.algo, self.seed)
     }
+
+    /// The run's final policy in the results folder's zoo.
+    fn zoo_file(&self) -> String {
+        format!("{}.safetensors", self.name())
+    }
 }
 
 /// What a finished run leaves in `final.json`.
@@ -85,7 +89,8 @@ struct Outcome {
     algo: String,
     seed: u64,
     steps: u64,
-    /// Wall time of training (all sessions of it), seconds.
+    /// Wall time of the training loop over all sessions of the run, seconds: the run's own
+    /// `progress.csv` says it (read again for every report, so older outcomes agree too).
     train_seconds: f64,
     /// Mean return of the last 100 training episodes (the behaviour policy, as Figure 5 plots).
     train_return: f64,
@@ -171,9 +176,17 @@ pub fn run(args: Args) -> Result<()> {
         });
         failures = failed.into_inner().expect("failures");
     }
+    let zoo = args.out.join(ZOO);
+    fs::create_dir_all(&zoo).with_context(|| format!("creating {}", zoo.display()))?;
     let mut outcomes = Vec::new();
     for spec in &specs {
-        if let Some(o) = read_outcome(&runs.join(spec.name()))? {
+        let dir = runs.join(spec.name());
+        if let Some(mut o) = read_outcome(&dir)? {
+            o.train_seconds = RunDir::open(&dir)?.training_seconds()?;
+            let entry = zoo.join(spec.zoo_file());
+            if export_policy(&dir, &entry)? {
+                eprintln!("{}: final policy → {}", spec.name(), entry.display());
+            }
             outcomes.push((spec.clone(), o));
         }
     }
@@ -274,6 +287,7 @@ fn train_and_evaluate(args: &Args, spec: &RunSpec, runs: &Path, logs: &Path) -> 
             command.args(["--set", o]);
         }
     }
+    record_commit(&dir)?;
     let log_path = logs.join(format!("{}.log", spec.name()));
     let log = fs::OpenOptions::new()
         .create(true)
@@ -285,28 +299,54 @@ fn train_and_evaluate(args: &Args, spec: &RunSpec, runs: &Path, logs: &Path) -> 
         .stdout(log.try_clone()?)
         .stderr(log);
     ptn_process::die_with_parent(&mut command);
-    let started = Instant::now();
     let status = command.status().context("starting `ptn train`")?;
     ensure!(
         status.success(),
         "`ptn train` ended with {status}; see {}",
         log_path.display()
     );
-    let seconds_before = fs::read_to_string(dir.join("train_seconds"))
-        .ok()
-        .and_then(|s| s.trim().parse::<f64>().ok())
-        .unwrap_or(0.0);
-    let train_seconds = seconds_before + started.elapsed().as_secs_f64();
-    fs::write(dir.join("train_seconds"), format!("{train_seconds}\n"))?;
-    let outcome = evaluate(spec, &dir, train_seconds, args.eval_episodes)?;
+    let outcome = evaluate(spec, &dir, args.eval_episodes)?;
     let tmp = dir.join("final.json.tmp");
     fs::write(&tmp, serde_json::to_string_pretty(&outcome)?)?;
     fs::rename(&tmp, dir.join("final.json"))?;
     Ok(outcome)
 }
 
-fn evaluate(spec: &RunSpec, dir: &Path, train_seconds: f64, episodes: usize) -> Result<Outcome> {
+/// The file of a run folder listing the commits of the binaries that trained it, one a line,
+/// in the order they took it up (a run resumed by a newer build lists both).
+const COMMITS: &str = "commits";
+
+/// Notes the commit this binary was built from as one that trains the run in `dir`.
+fn record_commit(dir: &Path) -> Result<()> {
+    let commit = env!("PTN_COMMIT");
+    let path = dir.join(COMMITS);
+    let known = fs::read_to_string(&path).unwrap_or_default();
+    if known.lines().last() != Some(commit) {
+        fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        fs::write(&path, format!("{known}{commit}\n"))
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// Writes the final policy of the finished run in `run` to the zoo as `entry` (network,
+/// normalisers and configuration, no optimiser state), unless it is there already or the
+/// run's checkpoints are gone; says whether it wrote one.
+fn export_policy(run: &Path, entry: &Path) -> Result<bool> {
+    if entry.is_file() {
+        return Ok(false);
+    }
+    let Ok(checkpoint) = RunDir::open(run).and_then(|r| r.latest_checkpoint()) else {
+        return Ok(false);
+    };
+    let policy = ptn_model::checkpoint::read(&checkpoint)?.policy_only()?;
+    ptn_model::checkpoint::write_atomic(entry, &policy)?;
+    Ok(true)
+}
+
+fn evaluate(spec: &RunSpec, dir: &Path, episodes: usize) -> Result<Outcome> {
     let run = RunDir::open(dir)?;
+    let train_seconds = run.training_seconds()?;
     let returns = run.episode_returns()?;
     ensure!(!returns.is_empty(), "{} logged no episodes", dir.display());
     let last: Vec<f64> = returns.iter().rev().take(100).map(|(_, r)| *r).collect();
@@ -394,6 +434,7 @@ fn pm((mean, std): (f64, f64)) -> String {
 /// results.csv, report.md, figure5-<task>.png and final-returns.png.
 fn write_results(out: &Path, outcomes: &[(RunSpec, Outcome)]) -> Result<()> {
     fs::write(out.join("results.csv"), results_csv(outcomes)?)?;
+    write_zoo_manifest(out, outcomes)?;
     let mut tasks: Vec<TaskId> = outcomes.iter().map(|(s, _)| s.task).collect();
     tasks.sort_by_key(|t| t.to_string());
     tasks.dedup();
@@ -438,6 +479,40 @@ fn write_results(out: &Path, outcomes: &[(RunSpec, Outcome)]) -> Result<()> {
         )?;
     }
     Ok(())
+}
+
+/// The folder of a results folder that holds the finished runs' final policies.
+const ZOO: &str = "zoo";
+
+/// `zoo/manifest.json`: what each policy in the zoo is, how it scored and which commits
+/// trained it.
+fn write_zoo_manifest(out: &Path, outcomes: &[(RunSpec, Outcome)]) -> Result<()> {
+    let mut entries = Vec::new();
+    for (spec, o) in outcomes {
+        let file = spec.zoo_file();
+        if !out.join(ZOO).join(&file).is_file() {
+            continue;
+        }
+        let commits = fs::read_to_string(out.join("runs").join(spec.name()).join(COMMITS))
+            .unwrap_or_default();
+        entries.push(serde_json::json!({
+            "file": file,
+            "task": o.task,
+            "algo": o.algo,
+            "seed": o.seed,
+            "steps": o.steps,
+            "train_return": o.train_return,
+            "model_free_return": o.model_free_return,
+            "model_free_std": o.model_free_std,
+            "tree_return": o.tree_return,
+            "tree_std": o.tree_std,
+            "eval_episodes": o.eval_episodes,
+            "commits": commits.lines().collect::<Vec<_>>(),
+        }));
+    }
+    let path = out.join(ZOO).join("manifest.json");
+    fs::write(&path, serde_json::to_string_pretty(&entries)? + "\n")
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 /// `results.csv`: one row per finished run.

@@ -133,6 +133,32 @@ impl Contents {
             .with_context(|| format!("checkpoint metadata lacks '{key}'"))
     }
 
+    /// The policy alone, to act with or to share: the network, the normalisers and the
+    /// configuration, without the optimiser's state and training's counters. The training
+    /// iteration stays, as the weights' version.
+    pub fn policy_only(&self) -> Result<Contents> {
+        const POLICY: [&str; 3] = ["model.", "obs_norm.", "return_norm."];
+        let arrays = self
+            .arrays
+            .iter()
+            .filter(|(name, _)| POLICY.iter().any(|p| name.starts_with(p)))
+            .cloned()
+            .collect();
+        let mut metadata = HashMap::from([("config".to_owned(), self.meta("config")?.to_owned())]);
+        if let Some(iteration) = self
+            .metadata
+            .get("train_state")
+            .and_then(|s| serde_json::from_str::<serde_json::Value>(s).ok())
+            .and_then(|v| v["iteration"].as_u64())
+        {
+            metadata.insert(
+                "train_state".into(),
+                format!("{{\"iteration\":{iteration}}}"),
+            );
+        }
+        Ok(Contents { arrays, metadata })
+    }
+
     /// Arrays whose name starts with `prefix`, with the prefix removed.
     pub fn with_prefix(&self, prefix: &str) -> Vec<(String, Array)> {
         self.arrays
@@ -270,6 +296,39 @@ mod tests {
             fs::read_dir(dir.path()).unwrap().count() == 1,
             "no temporary file left behind"
         );
+    }
+
+    #[test]
+    fn the_policy_alone_keeps_network_normalisers_config_and_version() {
+        let array = |v: f64| Array::vector(&[v]);
+        let contents = Contents {
+            arrays: [
+                "model.w",
+                "obs_norm.mean",
+                "return_norm.var",
+                "adam.m.model.w",
+            ]
+            .iter()
+            .map(|n| (n.to_string(), array(1.0)))
+            .collect(),
+            metadata: HashMap::from([
+                ("config".into(), "env = 'Hopper-v4'".into()),
+                (
+                    "train_state".into(),
+                    r#"{"iteration":7,"adam_steps":70,"learner_rng":[1,2]}"#.into(),
+                ),
+            ]),
+        };
+        let policy = contents.policy_only().unwrap();
+        let names: Vec<&str> = policy.arrays.iter().map(|(n, _)| n.as_str()).collect();
+        assert_eq!(names, ["model.w", "obs_norm.mean", "return_norm.var"]);
+        assert_eq!(policy.meta("config").unwrap(), "env = 'Hopper-v4'");
+        assert_eq!(policy.meta("train_state").unwrap(), r#"{"iteration":7}"#);
+        let no_config = Contents {
+            arrays: vec![],
+            metadata: HashMap::new(),
+        };
+        assert!(no_config.policy_only().is_err());
     }
 
     #[test]

@@ -315,6 +315,23 @@ impl RunDir {
         checkpoint::latest_in(&self.path)
     }
 
+    /// The training loop's wall time over every session of the run, as its last logged
+    /// iteration says (`progress.csv`'s `wall_seconds`, which a resumed run carries on).
+    pub fn training_seconds(&self) -> Result<f64> {
+        let path = self.progress_path();
+        let text =
+            fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+        let mut lines = text.lines();
+        let column = lines
+            .next()
+            .and_then(|header| header.split(',').position(|c| c == "wall_seconds"))
+            .with_context(|| format!("{} has no wall_seconds column", path.display()))?;
+        lines
+            .filter_map(|line| line.split(',').nth(column)?.parse::<f64>().ok())
+            .last()
+            .with_context(|| format!("{} logs no iteration", path.display()))
+    }
+
     /// Episode returns as (global step, return) from `episodes.csv`.
     pub fn episode_returns(&self) -> Result<Vec<(f64, f64)>> {
         let text = fs::read_to_string(self.episodes_path())?;
