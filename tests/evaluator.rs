@@ -560,3 +560,48 @@ async fn every_zoo_policy_is_served() {
         assert!(summary.returns.len() == 1 && summary.mean_return.is_finite());
     }
 }
+
+/// Server reflection answers in both protocols (v1, and v1alpha that Python's
+/// grpcio-reflection speaks), listing the services this port serves and no others.
+#[tokio::test]
+async fn reflection_lists_this_ports_services_in_v1_and_v1alpha() {
+    use tonic_reflection::pb::{v1, v1alpha};
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("ppo");
+    train(&run, "ppo");
+    let server = Server::start(&["--weights", run.to_str().unwrap()]);
+    let want = [
+        "grpc.health.v1.Health",
+        "grpc.reflection.v1.ServerReflection",
+        "grpc.reflection.v1alpha.ServerReflection",
+        "ptn.v1.Evaluator",
+    ];
+
+    // The two protocols' messages have the same shape in two packages.
+    macro_rules! services {
+        ($pb:ident) => {{
+            use $pb::server_reflection_request::MessageRequest;
+            use $pb::server_reflection_response::MessageResponse;
+            let mut client =
+                $pb::server_reflection_client::ServerReflectionClient::new(server.channel().await);
+            let request = $pb::ServerReflectionRequest {
+                host: String::new(),
+                message_request: Some(MessageRequest::ListServices(String::new())),
+            };
+            let mut replies = client
+                .server_reflection_info(tokio_stream::iter([request]))
+                .await
+                .unwrap()
+                .into_inner();
+            let reply = replies.message().await.unwrap().unwrap().message_response;
+            let Some(MessageResponse::ListServicesResponse(list)) = reply else {
+                panic!("{}: no service list", stringify!($pb));
+            };
+            let mut names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+            names.sort();
+            names
+        }};
+    }
+    assert_eq!(services!(v1), want, "v1");
+    assert_eq!(services!(v1alpha), want, "v1alpha");
+}

@@ -401,6 +401,37 @@ fn a_run_with_no_checkpoint_is_started_over_by_resume_if_exists() {
     assert_eq!(progress(dir.path()), expected, "nothing trained");
 }
 
+/// A second SIGTERM while the first one's stop is under way ends training at once, with the
+/// status a shell gives death by SIGTERM (143), not SIGINT's (130).
+#[test]
+fn a_second_sigterm_ends_training_at_once_with_status_143() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut child = ptn()
+        .args(["train", "--run-dir"])
+        .arg(dir.path())
+        .args(["--env", "Hopper-v4", "--algo", "ptn"])
+        // Iterations of several seconds: both signals land inside one.
+        .args([
+            "--set",
+            "steps_per_iteration=16384",
+            "--set",
+            "torch_threads=1",
+        ])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    wait_for_rows(dir.path(), &mut child, 1);
+    let pid = child.id().to_string();
+    for _ in 0..2 {
+        let kill = Command::new("kill").args(["-TERM", &pid]).status().unwrap();
+        assert!(kill.success());
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let status = child.wait().unwrap();
+    assert_eq!(status.code(), Some(143), "{status:?}");
+}
+
 /// Waits until a running `ptn train` has logged `rows` iterations (and is still running).
 fn wait_for_rows(dir: &Path, child: &mut std::process::Child, rows: usize) {
     let deadline = Instant::now() + Duration::from_secs(120);

@@ -140,10 +140,7 @@ pub async fn serve_on(
             Arc::new(move || engine.metrics()),
         ));
     }
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(ptn_proto::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()?;
+    let reflection = ptn_proto::reflection("ptn.v1.Evaluator")?;
     let limit = args.max_message_mib << 20;
     let evaluator = EvaluatorServer::new(EvaluatorService::new(engine))
         .max_decoding_message_size(limit)
@@ -153,8 +150,8 @@ pub async fn serve_on(
     tracing::info!(%local, weights = %source, follow = args.follow, "evaluator serving");
     ready(local);
     tonic::transport::Server::builder()
+        .add_routes(reflection)
         .add_service(health_service)
-        .add_service(reflection)
         .add_service(evaluator)
         // Small replies must not wait on Nagle's algorithm and delayed ACKs (tens of ms).
         .serve_with_incoming_shutdown(

@@ -143,15 +143,12 @@ pub fn train_distributed(
     let learner =
         tonic::service::interceptor::InterceptedService::new(learner, move |r| check.check(r));
     let (health, health_service) = tonic_health::server::health_reporter();
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(ptn_proto::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()?;
+    let reflection = ptn_proto::reflection("ptn.v1.Learner")?;
     let server = runtime.spawn(async move {
         health.set_serving::<LearnerServer<LearnerService>>().await;
         tonic::transport::Server::builder()
+            .add_routes(reflection)
             .add_service(health_service)
-            .add_service(reflection)
             .add_service(learner)
             .serve_with_incoming(TcpIncoming::from(listener).with_nodelay(Some(true)))
             .await

@@ -24,6 +24,30 @@ pub fn check_protocol(protocol: i32) -> Result<(), tonic::Status> {
 pub const FILE_DESCRIPTOR_SET: &[u8] =
     include_bytes!(concat!(env!("OUT_DIR"), "/ptn_descriptor.bin"));
 
+/// gRPC server reflection for a port that serves `service` (say `ptn.v1.Learner`) beside
+/// the health service: both reflection protocols, v1 and v1alpha (the one Python's
+/// `grpcio-reflection` client speaks), each listing only what the port serves.
+pub fn reflection(
+    service: &str,
+) -> Result<tonic::service::Routes, tonic_reflection::server::Error> {
+    let builder = || {
+        [
+            service,
+            "grpc.health.v1.Health",
+            "grpc.reflection.v1.ServerReflection",
+            "grpc.reflection.v1alpha.ServerReflection",
+        ]
+        .into_iter()
+        .fold(
+            tonic_reflection::server::Builder::configure()
+                .register_encoded_file_descriptor_set(FILE_DESCRIPTOR_SET)
+                .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET),
+            |builder, name| builder.with_service_name(name),
+        )
+    };
+    Ok(tonic::service::Routes::new(builder().build_v1()?).add_service(builder().build_v1alpha()?))
+}
+
 /// Why a [`Matrix`] was refused.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum MatrixError {

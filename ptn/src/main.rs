@@ -87,12 +87,13 @@ fn serve_evaluator(args: ptn_evaluator::Args) -> anyhow::Result<()> {
 }
 
 /// SIGTERM or Ctrl-C asks training to stop at the next iteration boundary, with a final
-/// checkpoint (`ptn_model::stop`); a second one ends the process at once.
+/// checkpoint (`ptn_model::stop`); a second one ends the process at once, with the status a
+/// shell gives death by that signal (143 for SIGTERM, 130 for SIGINT).
 pub(crate) fn stop_on_signals() {
-    extern "C" fn on_signal(_: libc::c_int) {
+    extern "C" fn on_signal(signal: libc::c_int) {
         if ptn_model::stop::requested() {
             // SAFETY: _exit is async-signal-safe.
-            unsafe { libc::_exit(130) };
+            unsafe { libc::_exit(128 + signal) };
         }
         ptn_model::stop::request();
     }

@@ -25,7 +25,7 @@ use ptn_segment::normalize::RunningMeanStd;
 use ptn_segment::{Backing, Floats, Segment};
 use ptn_tasks::{Episode, TaskId};
 
-use crate::{Expect, check_episode, check_header, flags};
+use crate::{Expect, check_episode, check_header, check_truncated_sample, flags};
 
 const MAGIC: &[u8; 8] = b"PTNSEG01";
 const HEADER: usize = 64;
@@ -440,21 +440,21 @@ fn read_header(bytes: &[u8], expect: &Expect) -> Result<(u64, usize, Sizes), Str
 }
 
 /// The truncated samples' indices (u32 each), paired with their final observations' rows;
-/// each must name a sample flagged truncated.
+/// each must name a sample flagged truncated, in rising order.
 fn read_truncations(
     samples: &[u8],
     truncated: &[bool],
     rows: &[f32],
     obs_dim: usize,
 ) -> Result<Vec<(usize, Vec<f32>)>, String> {
-    let mut truncated_obs = Vec::with_capacity(samples.len() / 4);
-    for (i, k) in samples.chunks_exact(4).enumerate() {
-        let k = Reader::u32_at(k, 0) as usize;
-        if k >= truncated.len() || !truncated[k] {
-            return Err(format!(
-                "truncated_samples[{i}] = {k} is not a truncated sample"
-            ));
-        }
+    let indices: Vec<u32> = samples
+        .chunks_exact(4)
+        .map(|k| Reader::u32_at(k, 0))
+        .collect();
+    let mut truncated_obs = Vec::with_capacity(indices.len());
+    for (i, &k) in indices.iter().enumerate() {
+        let k = k as usize;
+        check_truncated_sample(i, k, &indices, truncated)?;
         truncated_obs.push((k, rows[i * obs_dim..(i + 1) * obs_dim].to_vec()));
     }
     Ok(truncated_obs)
@@ -725,5 +725,13 @@ mod tests {
         s.truncated_obs[0].0 = 2;
         let err = decode(&encode(&s, TaskId::Hopper), &expect()).unwrap_err();
         assert!(err.contains("truncated_samples[0] = 2"), "{err}");
+        // The same truncation listed twice would be bootstrapped twice.
+        let mut s = segment();
+        s.truncated_obs.push(s.truncated_obs[0].clone());
+        let err = decode(&encode(&s, TaskId::Hopper), &expect()).unwrap_err();
+        assert!(
+            err.contains("truncated_samples[1] = 4 does not follow 4"),
+            "{err}"
+        );
     }
 }

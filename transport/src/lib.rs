@@ -193,6 +193,28 @@ fn check_header(
     Ok(())
 }
 
+/// The `i`-th truncated sample `k` must name a sample flagged truncated, and the list must
+/// rise strictly (each truncation is listed once, in sample order).
+fn check_truncated_sample(
+    i: usize,
+    k: usize,
+    samples: &[u32],
+    truncated: &[bool],
+) -> Result<(), String> {
+    if k >= truncated.len() || !truncated[k] {
+        return Err(format!(
+            "truncated_samples[{i}] = {k} is not a truncated sample"
+        ));
+    }
+    if i > 0 && samples[i - 1] as usize >= k {
+        return Err(format!(
+            "truncated_samples[{i}] = {k} does not follow {}: the list must rise strictly",
+            samples[i - 1]
+        ));
+    }
+    Ok(())
+}
+
 /// A finished episode must end inside the segment with a finite return; gives its step.
 fn check_episode(
     i: usize,
@@ -225,20 +247,15 @@ pub fn decode_segment(m: &pb::Segment, expect: &Expect) -> Result<Segment, Strin
     let (obs_dim, act_dim) = (expect.obs_dim, expect.act_dim);
     let terminated = flags(&m.terminated, "terminated", n)?;
     let truncated = flags(&m.truncated, "truncated", n)?;
-    let truncated_rows = values(
-        &m.truncated_obs,
-        "truncated_obs",
-        m.truncated_samples.len(),
-        obs_dim,
-    )?;
+    // A segment without truncated samples may leave their (empty) matrix out.
+    let truncated_rows = match &m.truncated_obs {
+        None if m.truncated_samples.is_empty() => Vec::new(),
+        rows => values(rows, "truncated_obs", m.truncated_samples.len(), obs_dim)?,
+    };
     let mut truncated_obs = Vec::with_capacity(m.truncated_samples.len());
     for (i, &k) in m.truncated_samples.iter().enumerate() {
         let k = k as usize;
-        if k >= n || !truncated[k] {
-            return Err(format!(
-                "truncated_samples[{i}] = {k} is not a truncated sample"
-            ));
-        }
+        check_truncated_sample(i, k, &m.truncated_samples, &truncated)?;
         truncated_obs.push((k, truncated_rows[i * obs_dim..(i + 1) * obs_dim].to_vec()));
     }
     let episodes = m
@@ -300,7 +317,7 @@ impl TokenCheck {
             .metadata()
             .get("authorization")
             .and_then(|v| v.to_str().ok())
-            .and_then(|v| v.strip_prefix("Bearer "))
+            .and_then(bearer_credentials)
             .ok_or_else(|| {
                 tonic::Status::unauthenticated("missing authorization: Bearer <token>")
             })?;
@@ -310,6 +327,15 @@ impl TokenCheck {
             Err(tonic::Status::unauthenticated("wrong token"))
         }
     }
+}
+
+/// The credentials of an `authorization: Bearer <token>` value; the scheme's name is
+/// case-insensitive and one or more spaces may follow it (RFC 6750 §2.1, RFC 9110 §11.1).
+fn bearer_credentials(value: &str) -> Option<&str> {
+    let (scheme, credentials) = value.split_once(' ')?;
+    scheme
+        .eq_ignore_ascii_case("bearer")
+        .then(|| credentials.trim_start_matches(' '))
 }
 
 /// Adds `authorization: Bearer <token>` to every call a client makes, when a token is set.
@@ -440,7 +466,7 @@ mod tests {
         assert_eq!(back.obs, segment.obs);
         assert_eq!(
             (back.terminated, back.truncated),
-            (segment.terminated, segment.truncated)
+            (segment.terminated.clone(), segment.truncated.clone())
         );
         assert_eq!(back.truncated_obs, segment.truncated_obs);
         assert_eq!(
@@ -448,6 +474,25 @@ mod tests {
             "statistics keep full precision"
         );
         assert_eq!(back.episodes, segment.episodes);
+
+        // Without truncated samples, their empty matrix may be left out.
+        let mut untruncated = segment.clone();
+        untruncated.truncated = vec![false; 4];
+        untruncated.truncated_obs.clear();
+        let mut message = encode_segment(&untruncated, "a", TaskId::InvertedPendulum);
+        message.truncated_obs = None;
+        let back = decode_segment(&message, &expect).unwrap();
+        assert!(back.truncated_obs.is_empty());
+
+        // A truncation listed twice is refused.
+        let mut message = encode_segment(&segment, "a", TaskId::InvertedPendulum);
+        message.truncated_samples = vec![3, 3];
+        message.truncated_obs = Some(pb::Matrix::from_f32(2, 1, &[9.0, 9.0]));
+        let err = decode_segment(&message, &expect).unwrap_err();
+        assert!(
+            err.contains("truncated_samples[1] = 3 does not follow 3"),
+            "{err}"
+        );
     }
 
     #[test]
@@ -462,5 +507,23 @@ mod tests {
             tonic::Code::Unauthenticated
         );
         assert!(TokenCheck::new(None).check(tonic::Request::new(())).is_ok());
+        let with = |value: &str| {
+            let mut request = tonic::Request::new(());
+            request
+                .metadata_mut()
+                .insert("authorization", value.parse().unwrap());
+            check.check(request).map(|_| ()).map_err(|s| s.code())
+        };
+        // The scheme's name is case-insensitive (RFC 6750); the token is not.
+        for accepted in ["bearer k", "BEARER k", "Bearer   k"] {
+            assert_eq!(with(accepted), Ok(()), "{accepted}");
+        }
+        for refused in ["Bearer K", "Basic k", "Bearerk", "k", "Bearer "] {
+            assert_eq!(
+                with(refused),
+                Err(tonic::Code::Unauthenticated),
+                "{refused}"
+            );
+        }
     }
 }
