@@ -605,3 +605,42 @@ async fn reflection_lists_this_ports_services_in_v1_and_v1alpha() {
     assert_eq!(services!(v1), want, "v1");
     assert_eq!(services!(v1alpha), want, "v1alpha");
 }
+
+/// `ptn experiment correlation` (Table 1) on a small PTN reports the three readings of the
+/// π–Q correlation (Pearson on π, on log π, Spearman), each a finite mean within [−1, 1].
+#[test]
+fn table1_reports_three_readings_of_the_correlation() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("ptn");
+    train(&run, "ptn");
+    let out = dir.path().join("tables");
+    common::succeed(
+        ptn()
+            .args(["experiment", "correlation", "--weights"])
+            .arg(&run)
+            .args(["--steps", "40", "--actions", "8", "--out"])
+            .arg(&out),
+    );
+    let csv = std::fs::read_to_string(out.join("table1.csv")).unwrap();
+    let rows: Vec<Vec<&str>> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect())
+        .collect();
+    let readings: Vec<&str> = rows.iter().map(|r| r[6]).collect();
+    assert_eq!(
+        readings,
+        ["pearson_pi", "pearson_log_pi", "spearman"],
+        "{csv}"
+    );
+    for row in &rows {
+        assert_eq!(row[4], "40", "states: {csv}");
+        let mean: f64 = row[7].parse().unwrap();
+        assert!((-1.0..=1.0).contains(&mean), "{csv}");
+    }
+    let md = std::fs::read_to_string(out.join("table1.md")).unwrap();
+    assert!(
+        md.contains("| Pearson, log π |") && md.contains("| Spearman |"),
+        "{md}"
+    );
+}

@@ -20,7 +20,8 @@ pub struct Args {
 
 #[derive(Subcommand)]
 enum Table {
-    /// Table 1: correlation between π(a|s) and Q⁰(s, a) (d = 1).
+    /// Table 1: correlation between π(a|s) and Q⁰(s, a) (d = 1), read three ways: Pearson's r
+    /// on π, Pearson's r on log π, and Spearman's ρ.
     Correlation {
         /// Checkpoint file or run folder (PTN or PPN).
         #[arg(long)]
@@ -66,30 +67,34 @@ pub fn run(args: Args) -> Result<()> {
             );
             let c = tables::correlation(&agent, steps, actions, seed)?;
             let (paper_mean, paper_var) = paper::correlation(agent.cfg.env);
-            let md = format!(
-                "| task | model | states × actions | correlation mean | correlation variance | paper mean | paper variance |\n\
-                 |---|---|---|---:|---:|---:|---:|\n\
-                 | {} | {} d={} (iteration {}) | {} × {} | {:.3} | {:.3} | {paper_mean:.3} | {paper_var:.3} |\n",
-                agent.cfg.env,
-                agent.cfg.algo,
-                agent.cfg.depth,
-                agent.version,
-                c.states,
-                c.actions_per_state,
-                c.mean,
-                c.variance
+            let mut md = String::from(
+                "| task | model | states × actions | reading | correlation mean | correlation variance | paper mean | paper variance |\n\
+                 |---|---|---|---|---:|---:|---:|---:|\n",
             );
-            let csv = format!(
-                "task,algo,depth,version,states,actions,mean,variance,paper_mean,paper_variance\n{},{},{},{},{},{},{},{},{paper_mean},{paper_var}\n",
-                agent.cfg.env,
-                agent.cfg.algo,
-                agent.cfg.depth,
-                agent.version,
-                c.states,
-                c.actions_per_state,
-                c.mean,
-                c.variance
+            let mut csv = String::from(
+                "task,algo,depth,version,states,actions,reading,mean,variance,paper_mean,paper_variance\n",
             );
+            for (name, key, r) in [
+                ("Pearson, π", "pearson_pi", c.density),
+                ("Pearson, log π", "pearson_log_pi", c.log_density),
+                ("Spearman", "spearman", c.ranks),
+            ] {
+                let (env, algo, depth, version) = (
+                    agent.cfg.env,
+                    agent.cfg.algo,
+                    agent.cfg.depth,
+                    agent.version,
+                );
+                let (states, per_state) = (c.states, c.actions_per_state);
+                md += &format!(
+                    "| {env} | {algo} d={depth} (iteration {version}) | {states} × {per_state} | {name} | {:.3} | {:.3} | {paper_mean:.3} | {paper_var:.3} |\n",
+                    r.mean, r.variance
+                );
+                csv += &format!(
+                    "{env},{algo},{depth},{version},{states},{per_state},{key},{},{},{paper_mean},{paper_var}\n",
+                    r.mean, r.variance
+                );
+            }
             write_outputs(&out, "table1", &md, &csv)
         }
         Table::Branching {

@@ -3,7 +3,8 @@
 //! * Table 1 (§4.2): the correlation between π(a|s) and Q⁰(s, a) with d = 1, i.e.
 //!   `Q⁰ = r̂(ŝ, a) + γ·v̂(f_tr(ŝ, a))`, over uniformly sampled actions at each state of a
 //!   trajectory collected with the model-free policy; reported as the mean and variance of the
-//!   per-state Pearson correlations.
+//!   per-state correlations. The paper does not say whether it correlates the density π, log π
+//!   or ranks, so all three readings are computed.
 //! * Table 2 (§4.3): returns of π-Q-backup and Q-backup for several b at d = 2, λ = 0.95.
 
 use std::sync::atomic::AtomicBool;
@@ -18,12 +19,23 @@ use crate::agent::{Agent, TestPolicy, mean_std};
 use crate::planner::{Backup, TreeParams};
 use ptn_model::networks::gaussian_log_prob;
 
-/// Table 1's numbers for one model.
+/// One reading of Table 1: the mean and variance over states of the per-state correlation.
+#[derive(Clone, Copy, Debug)]
+pub struct Reading {
+    pub mean: f64,
+    pub variance: f64,
+}
+
+/// Table 1's numbers for one model, in each reading of "the correlation of π and Q".
 pub struct Correlation {
     pub states: usize,
     pub actions_per_state: usize,
-    pub mean: f64,
-    pub variance: f64,
+    /// Pearson's r of the density π(a|s) with Q⁰: the paper's words taken literally.
+    pub density: Reading,
+    /// Pearson's r of log π(a|s) with Q⁰.
+    pub log_density: Reading,
+    /// Spearman's ρ of π with Q⁰ (log π ranks alike).
+    pub ranks: Reading,
 }
 
 /// Pearson correlation of two equally long samples (NaN when either is constant).
@@ -39,6 +51,40 @@ pub fn pearson(x: &[f64], y: &[f64]) -> f64 {
     sxy / (sxx * syy).sqrt()
 }
 
+/// Spearman's rank correlation: Pearson's r of the ranks, ties sharing their mean rank.
+pub fn spearman(x: &[f64], y: &[f64]) -> f64 {
+    pearson(&ranks(x), &ranks(y))
+}
+
+/// The rank of each value (0-based), ties given the mean of the ranks they span.
+fn ranks(x: &[f64]) -> Vec<f64> {
+    let mut order: Vec<usize> = (0..x.len()).collect();
+    order.sort_by(|&a, &b| x[a].total_cmp(&x[b]));
+    let mut ranks = vec![0.0; x.len()];
+    let mut start = 0;
+    while start < order.len() {
+        let mut end = start + 1;
+        while end < order.len() && x[order[end]] == x[order[start]] {
+            end += 1;
+        }
+        let shared = (start + end - 1) as f64 / 2.0;
+        for &i in &order[start..end] {
+            ranks[i] = shared;
+        }
+        start = end;
+    }
+    ranks
+}
+
+/// Each reading's mean and variance over the states' correlations.
+fn reading(correlations: &[f64]) -> Reading {
+    let (mean, std) = mean_std(correlations);
+    Reading {
+        mean,
+        variance: std * std,
+    }
+}
+
 /// Collects `steps` states with the model-free policy (sampling, as during training) and, at
 /// each, correlates π(a|s) with Q⁰(s, a) over `actions` actions drawn uniformly from the box.
 pub fn correlation(agent: &Agent, steps: usize, actions: usize, seed: u64) -> Result<Correlation> {
@@ -52,7 +98,8 @@ pub fn correlation(agent: &Agent, steps: usize, actions: usize, seed: u64) -> Re
     let (low, high) = (low.to_vec(), high.to_vec());
     let act_dim = low.len();
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xc0de);
-    let mut correlations = Vec::with_capacity(steps);
+    // Per state: Pearson on π, Pearson on log π, Spearman.
+    let mut correlations: Vec<[f64; 3]> = Vec::with_capacity(steps);
     let mut clipped = vec![0.0f64; envs.num_envs() * act_dim];
     while correlations.len() < steps {
         let obs = envs.obs().to_vec();
@@ -83,9 +130,10 @@ pub fn correlation(agent: &Agent, steps: usize, actions: usize, seed: u64) -> Re
         for r in 0..rows {
             let span = r * actions..(r + 1) * actions;
             let q: Vec<f64> = q[span.clone()].iter().map(|&v| v as f64).collect();
-            let pi: Vec<f64> = log_pi[span].iter().map(|&v| (v as f64).exp()).collect();
-            let c = pearson(&pi, &q);
-            if c.is_finite() && correlations.len() < steps {
+            let log_pi: Vec<f64> = log_pi[span].iter().map(|&v| v as f64).collect();
+            let pi: Vec<f64> = log_pi.iter().map(|v| v.exp()).collect();
+            let c = [pearson(&pi, &q), pearson(&log_pi, &q), spearman(&pi, &q)];
+            if c.iter().all(|c| c.is_finite()) && correlations.len() < steps {
                 correlations.push(c);
             }
         }
@@ -95,12 +143,13 @@ pub fn correlation(agent: &Agent, steps: usize, actions: usize, seed: u64) -> Re
         }
         envs.step(&clipped)?;
     }
-    let (mean, std) = mean_std(&correlations);
+    let of = |k: usize| reading(&correlations.iter().map(|c| c[k]).collect::<Vec<_>>());
     Ok(Correlation {
         states: correlations.len(),
         actions_per_state: actions,
-        mean,
-        variance: std * std,
+        density: of(0),
+        log_density: of(1),
+        ranks: of(2),
     })
 }
 
@@ -159,5 +208,21 @@ mod tests {
         // Deviations (−1.5, −.5, .5, 1.5) and (−1.5, .5, −.5, 1.5): Σxy = 4, Σx² = Σy² = 5.
         assert!((pearson(&[1.0, 2.0, 3.0, 4.0], &[1.0, 3.0, 2.0, 4.0]) - 0.8).abs() < 1e-12);
         assert!(pearson(&[1.0, 1.0], &[1.0, 2.0]).is_nan());
+    }
+
+    #[test]
+    fn spearman_is_pearson_of_ranks_with_shared_ranks_for_ties() {
+        assert_eq!(ranks(&[3.0, 1.0, 2.0, 1.0]), [3.0, 0.5, 2.0, 0.5]);
+        // Monotone but not linear: the ranks agree perfectly, the values do not.
+        let x = [1.0, 2.0, 3.0, 4.0, 5.0];
+        let y: Vec<f64> = x.iter().map(|v: &f64| v.powi(5)).collect();
+        assert!((spearman(&x, &y) - 1.0).abs() < 1e-12);
+        assert!(pearson(&x, &y) < 0.95);
+        let reversed: Vec<f64> = y.iter().rev().copied().collect();
+        assert!((spearman(&x, &reversed) + 1.0).abs() < 1e-12);
+        assert!(
+            spearman(&x, &[2.0; 5]).is_nan(),
+            "a constant sample has no correlation"
+        );
     }
 }
