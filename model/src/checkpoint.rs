@@ -133,6 +133,13 @@ impl Contents {
             .with_context(|| format!("checkpoint metadata lacks '{key}'"))
     }
 
+    /// The training iteration the weights come from, where the file says (a checkpoint's or
+    /// a zoo entry's `train_state`).
+    pub fn iteration(&self) -> Option<u64> {
+        let state = self.metadata.get("train_state")?;
+        serde_json::from_str::<serde_json::Value>(state).ok()?["iteration"].as_u64()
+    }
+
     /// The policy alone, to act with or to share: the network, the normalisers and the
     /// configuration, without the optimiser's state and training's counters. The training
     /// iteration stays, as the weights' version.
@@ -145,12 +152,7 @@ impl Contents {
             .cloned()
             .collect();
         let mut metadata = HashMap::from([("config".to_owned(), self.meta("config")?.to_owned())]);
-        if let Some(iteration) = self
-            .metadata
-            .get("train_state")
-            .and_then(|s| serde_json::from_str::<serde_json::Value>(s).ok())
-            .and_then(|v| v["iteration"].as_u64())
-        {
+        if let Some(iteration) = self.iteration() {
             metadata.insert(
                 "train_state".into(),
                 format!("{{\"iteration\":{iteration}}}"),

@@ -61,12 +61,7 @@ impl Agent {
             .with_context(|| format!("{}: unreadable configuration", file.display()))?;
         cfg.validate()
             .with_context(|| format!("{}: configuration", file.display()))?;
-        let version = contents
-            .meta("train_state")
-            .ok()
-            .and_then(|s| serde_json::from_str::<serde_json::Value>(s).ok())
-            .and_then(|v| v["iteration"].as_u64())
-            .unwrap_or(0);
+        let version = contents.iteration().unwrap_or(0);
         Agent::from_contents(cfg, version, file, &contents)
     }
 

@@ -447,15 +447,13 @@ fn read_truncations(
     rows: &[f32],
     obs_dim: usize,
 ) -> Result<Vec<(usize, Vec<f32>)>, String> {
-    let indices: Vec<u32> = samples
-        .chunks_exact(4)
-        .map(|k| Reader::u32_at(k, 0))
-        .collect();
-    let mut truncated_obs = Vec::with_capacity(indices.len());
-    for (i, &k) in indices.iter().enumerate() {
-        let k = k as usize;
-        check_truncated_sample(i, k, &indices, truncated)?;
-        truncated_obs.push((k, rows[i * obs_dim..(i + 1) * obs_dim].to_vec()));
+    let mut truncated_obs = Vec::with_capacity(samples.len() / 4);
+    let mut previous = None;
+    for (i, k) in samples.chunks_exact(4).enumerate() {
+        let k = Reader::u32_at(k, 0);
+        check_truncated_sample(i, k as usize, previous, truncated)?;
+        previous = Some(k);
+        truncated_obs.push((k as usize, rows[i * obs_dim..(i + 1) * obs_dim].to_vec()));
     }
     Ok(truncated_obs)
 }

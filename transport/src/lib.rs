@@ -97,13 +97,17 @@ fn values_f64(
         .map_err(|e| e.to_string())
 }
 
-/// Like [`values_f64`], for the sample arrays (sent as f32).
+/// Like [`values_f64`], for the sample arrays (sent as f32). An array of no rows may be left
+/// out, as proto3 senders leave empty messages out.
 fn values(
     m: &Option<pb::Matrix>,
     field: &'static str,
     rows: usize,
     cols: usize,
 ) -> Result<Vec<f32>, String> {
+    if rows == 0 && m.is_none() {
+        return Ok(Vec::new());
+    }
     let m = matrix(m, field)?;
     if m.rows as usize != rows {
         return Err(format!("{field}: expected {rows} rows, got {}", m.rows));
@@ -193,12 +197,12 @@ fn check_header(
     Ok(())
 }
 
-/// The `i`-th truncated sample `k` must name a sample flagged truncated, and the list must
-/// rise strictly (each truncation is listed once, in sample order).
+/// The `i`-th truncated sample `k` must name a sample flagged truncated and come after the
+/// one before it, `previous` (each truncation is listed once, in sample order).
 fn check_truncated_sample(
     i: usize,
     k: usize,
-    samples: &[u32],
+    previous: Option<u32>,
     truncated: &[bool],
 ) -> Result<(), String> {
     if k >= truncated.len() || !truncated[k] {
@@ -206,13 +210,12 @@ fn check_truncated_sample(
             "truncated_samples[{i}] = {k} is not a truncated sample"
         ));
     }
-    if i > 0 && samples[i - 1] as usize >= k {
-        return Err(format!(
-            "truncated_samples[{i}] = {k} does not follow {}: the list must rise strictly",
-            samples[i - 1]
-        ));
+    match previous {
+        Some(p) if p as usize >= k => Err(format!(
+            "truncated_samples[{i}] = {k} does not follow {p}: the list must rise strictly"
+        )),
+        _ => Ok(()),
     }
-    Ok(())
 }
 
 /// A finished episode must end inside the segment with a finite return; gives its step.
@@ -247,15 +250,17 @@ pub fn decode_segment(m: &pb::Segment, expect: &Expect) -> Result<Segment, Strin
     let (obs_dim, act_dim) = (expect.obs_dim, expect.act_dim);
     let terminated = flags(&m.terminated, "terminated", n)?;
     let truncated = flags(&m.truncated, "truncated", n)?;
-    // A segment without truncated samples may leave their (empty) matrix out.
-    let truncated_rows = match &m.truncated_obs {
-        None if m.truncated_samples.is_empty() => Vec::new(),
-        rows => values(rows, "truncated_obs", m.truncated_samples.len(), obs_dim)?,
-    };
+    let truncated_rows = values(
+        &m.truncated_obs,
+        "truncated_obs",
+        m.truncated_samples.len(),
+        obs_dim,
+    )?;
     let mut truncated_obs = Vec::with_capacity(m.truncated_samples.len());
     for (i, &k) in m.truncated_samples.iter().enumerate() {
+        let previous = i.checked_sub(1).map(|j| m.truncated_samples[j]);
         let k = k as usize;
-        check_truncated_sample(i, k, &m.truncated_samples, &truncated)?;
+        check_truncated_sample(i, k, previous, &truncated)?;
         truncated_obs.push((k, truncated_rows[i * obs_dim..(i + 1) * obs_dim].to_vec()));
     }
     let episodes = m
