@@ -16,8 +16,8 @@ services:
 
   actor:
     command: >-
-      actor --learner http://learner:50051 --num-envs ${PTN_ACTOR_ENVS:-1} --transport shm
-      --token-file /run/secrets/ptn_token
+      actor --learner https://learner:50051 --tls-ca /run/secrets/ptn_ca
+      --num-envs ${PTN_ACTOR_ENVS:-1} --transport shm --token-file /run/secrets/ptn_token
     ipc: "service:learner"
     volumes:
       - iceoryx2:/tmp/iceoryx2

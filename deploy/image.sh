@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Builds the services' image from the release binary: stages the binary, the native libraries
 # it loads (found with ldd in the set-up's .deps), the task models and the font, then
-# `docker build`s deploy/Dockerfile over that folder. Also makes the shared-secret file the
-# compose files mount (deploy/secrets/ptn_token) if there is none.
+# `docker build`s deploy/Dockerfile over that folder. Also makes the shared-secret file and the
+# TLS certificates the compose files mount (deploy/secrets/) where there are none.
 #
 #   deploy/image.sh [--base IMAGE] [--tag TAG] [--binary PATH]
 #     --base    base image (default debian:bookworm-slim if present locally, else the local
@@ -69,3 +69,5 @@ if ! [ -s "$secret" ]; then
     chmod 644 "$secret"
     echo "made the shared secret $secret"
 fi
+# A first CA and certificates for TLS (kept if there are some already).
+deploy/certs.sh --out deploy/secrets

@@ -11,7 +11,9 @@ version: "3.8"
 
 x-ptn: &ptn
   image: ${PTN_IMAGE:-ptn:latest}
-  secrets: [ptn_token]
+  # The shared token, and TLS on every link: the CA that signed the servers' certificate
+  # (deploy/certs.sh makes a first set; replace them with your own).
+  secrets: [ptn_token, ptn_ca, ptn_server_cert, ptn_server_key]
   environment:
     RUST_LOG: ${RUST_LOG:-info}
     PTN_LOG_FORMAT: ${PTN_LOG_FORMAT:-text}
@@ -25,6 +27,7 @@ services:
       --env ${PTN_ENV:-Hopper-v4} --algo ${PTN_ALGO:-ptn} --steps ${PTN_STEPS:-1000000}
       --mode ${PTN_MODE:-async} --max-staleness ${PTN_MAX_STALENESS:-1}
       --set num_envs=1 --token-file /run/secrets/ptn_token
+      --tls-cert /run/secrets/ptn_server_cert --tls-key /run/secrets/ptn_server_key
     volumes:
       - runs:/var/lib/ptn/runs
     ports:
@@ -32,7 +35,7 @@ services:
         published: ${PTN_LEARNER_METRICS_PORT:-9100}
         mode: host
     healthcheck:
-      test: ["CMD", "/opt/ptn/bin/ptn", "health", "--addr", "http://127.0.0.1:50051"]
+      test: ["CMD", "/opt/ptn/bin/ptn", "health", "--addr", "https://127.0.0.1:50051", "--tls-ca", "/run/secrets/ptn_ca"]
       interval: 5s
       timeout: 4s
       retries: 3
@@ -51,28 +54,30 @@ services:
   actor:
     <<: *ptn
     command: >-
-      actor --learner http://learner:50051 --num-envs ${PTN_ACTOR_ENVS:-1}
-      --token-file /run/secrets/ptn_token
+      actor --learner https://learner:50051 --tls-ca /run/secrets/ptn_ca
+      --num-envs ${PTN_ACTOR_ENVS:-1} --token-file /run/secrets/ptn_token
     deploy:
       replicas: ${PTN_ACTORS:-4}
       placement:
         preferences:
           - spread: node.id
+      # Told by the learner when the run is finished, an actor exits 0 and stays down.
       restart_policy:
-        condition: any
+        condition: on-failure
         delay: 2s
 
   evaluator:
     <<: *ptn
     command: >-
-      evaluator --learner http://learner:50051 --listen 0.0.0.0:50052
-      --metrics-listen 0.0.0.0:9101 --token-file /run/secrets/ptn_token
+      evaluator --learner https://learner:50051 --tls-ca /run/secrets/ptn_ca
+      --listen 0.0.0.0:50052 --metrics-listen 0.0.0.0:9101 --token-file /run/secrets/ptn_token
+      --tls-cert /run/secrets/ptn_server_cert --tls-key /run/secrets/ptn_server_key
     ports:
       - target: 50052
         published: ${PTN_EVALUATOR_PORT:-50052}
         mode: host
     healthcheck:
-      test: ["CMD", "/opt/ptn/bin/ptn", "health", "--addr", "http://127.0.0.1:50052"]
+      test: ["CMD", "/opt/ptn/bin/ptn", "health", "--addr", "https://127.0.0.1:50052", "--tls-ca", "/run/secrets/ptn_ca"]
       interval: 5s
       timeout: 4s
       retries: 3
@@ -88,3 +93,9 @@ volumes:
 secrets:
   ptn_token:
     file: ./secrets/ptn_token
+  ptn_ca:
+    file: ./secrets/ca.pem
+  ptn_server_cert:
+    file: ./secrets/server.pem
+  ptn_server_key:
+    file: ./secrets/server.key

@@ -186,8 +186,17 @@ impl Drop for Compose {
     }
 }
 
+/// `ptn eval` against the deployment's evaluator, over TLS with the deployment's token.
 fn ptn_eval(addr: &str, args: &[&str]) -> String {
-    let mut all = vec!["eval", "--addr", addr];
+    let mut all = vec![
+        "eval",
+        "--addr",
+        addr,
+        "--tls-ca",
+        "deploy/secrets/ca.pem",
+        "--token-file",
+        "deploy/secrets/ptn_token",
+    ];
     all.extend(args);
     ok(env!("CARGO_BIN_EXE_ptn"), &all, &repo(), &[])
 }
@@ -231,11 +240,17 @@ fn compose_trains_serves_queries_survives_an_actor_loss_and_scales() {
     );
 
     // Queries from outside the containers, through the published port.
-    let addr = format!("http://127.0.0.1:{evaluator_port}");
+    let addr = format!("https://127.0.0.1:{evaluator_port}");
     wait_for("the evaluator's health", Duration::from_secs(120), || {
         run(
             env!("CARGO_BIN_EXE_ptn"),
-            &["health", "--addr", &addr],
+            &[
+                "health",
+                "--addr",
+                &addr,
+                "--tls-ca",
+                "deploy/secrets/ca.pem",
+            ],
             &repo(),
             &[],
         )
@@ -243,6 +258,24 @@ fn compose_trains_serves_queries_survives_an_actor_loss_and_scales() {
         .success()
     });
     let status = ptn_eval(&addr, &["status"]);
+    let anonymous = run(
+        env!("CARGO_BIN_EXE_ptn"),
+        &[
+            "eval",
+            "--addr",
+            &addr,
+            "--tls-ca",
+            "deploy/secrets/ca.pem",
+            "status",
+        ],
+        &repo(),
+        &[],
+    );
+    let stderr = String::from_utf8_lossy(&anonymous.stderr);
+    assert!(
+        !anonymous.status.success() && stderr.contains("--token-file"),
+        "a query without the token is refused: {stderr}"
+    );
     assert!(status.contains("Hopper-v4"), "{status}");
     let obs = ["0.1"; 11].join(",");
     let acted = ptn_eval(&addr, &["act", "--obs", &obs, "--policy", "tree"]);

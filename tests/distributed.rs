@@ -12,7 +12,8 @@ use std::time::{Duration, Instant};
 
 use ptn_proto::learner_client::LearnerClient;
 use ptn_proto::{
-    LearnerStatusRequest, LearnerStatusResponse, Matrix, Protocol, RegisterRequest, Segment, Stats,
+    HeartbeatRequest, LearnerStatusRequest, LearnerStatusResponse, Matrix, Protocol,
+    RegisterRequest, Segment, Stats,
 };
 use tonic::Code;
 use tonic::transport::Channel;
@@ -382,8 +383,8 @@ async fn an_async_actor_alone_supplies_every_share_of_the_iteration() {
 }
 
 /// Addresses and sizes that no retry could fix end the actor at once with a message naming
-/// the flag, instead of a retry loop (an https:// address in particular: the learner speaks
-/// plain HTTP/2, and sending in the clear what was written as TLS would mislead).
+/// the flag, instead of a retry loop: an https:// address without the CA to check it, and a
+/// token that would cross a network in clear text.
 #[test]
 fn an_actor_refuses_addresses_and_sizes_that_cannot_work() {
     for (args, needle) in [
@@ -391,7 +392,7 @@ fn an_actor_refuses_addresses_and_sizes_that_cannot_work() {
             ["--learner", "127.0.0.1:50051"],
             "has no scheme; write http://127.0.0.1:50051",
         ),
-        (["--learner", "https://127.0.0.1:50051"], "without TLS"),
+        (["--learner", "https://127.0.0.1:50051"], "give --tls-ca"),
         (
             ["--learner", "ftp://127.0.0.1:50051"],
             "scheme 'ftp' is not http",
@@ -407,6 +408,16 @@ fn an_actor_refuses_addresses_and_sizes_that_cannot_work() {
             "{args:?}: {stderr}"
         );
     }
+    let output = ptn()
+        .args(["actor", "--learner", "http://10.255.0.1:50051"])
+        .env("PTN_TOKEN", "secret")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        !output.status.success() && stderr.contains("refusing to send the token in clear text"),
+        "{stderr}"
+    );
 }
 
 /// `train --actors 2` starts its actors again: one killed with SIGKILL is reported and
@@ -571,6 +582,8 @@ fn segment(version: u64) -> Segment {
         obs_stats: stats(4),
         return_stats: stats(1),
         episodes: vec![],
+        registration_id: 0,
+        sequence: 0,
     }
 }
 
@@ -641,17 +654,285 @@ async fn bad_segments_are_refused_counted_and_change_nothing() {
         (expected_rejections, 0, 0)
     );
 
-    // A good segment still goes in, and learning proceeds from it.
+    // A good segment of a registered actor still goes in, and learning proceeds from it.
+    let id = register(&mut c, 1).await;
     let summary = c
-        .upload_segments(tokio_stream::iter(vec![segment(0)]))
+        .upload_segments(tokio_stream::iter(vec![tagged(segment(0), id, 0)]))
         .await
         .unwrap()
         .into_inner();
-    assert_eq!(summary.accepted, 1);
+    assert_eq!(summary.queued, 1);
     wait_for(&mut c, 30, "an update from the good segment", |s| {
         s.weights_version == 1
     })
     .await;
+}
+
+/// Registers an actor of `num_envs` environments by hand; returns its registration id.
+async fn register(c: &mut LearnerClient<Channel>, num_envs: u32) -> u64 {
+    c.register(RegisterRequest {
+        protocol: V1,
+        actor_id: "by-hand".into(),
+        num_envs,
+    })
+    .await
+    .unwrap()
+    .into_inner()
+    .registration_id
+}
+
+fn tagged(mut s: Segment, registration_id: u64, sequence: u64) -> Segment {
+    s.registration_id = registration_id;
+    s.sequence = sequence;
+    s
+}
+
+/// Uploads one segment; the call's status.
+async fn upload(c: &mut LearnerClient<Channel>, s: Segment) -> Result<u64, tonic::Status> {
+    c.upload_segments(tokio_stream::iter(vec![s]))
+        .await
+        .map(|r| r.into_inner().queued)
+}
+
+/// Segments are learned from once: one without a registration, of a registration the learner
+/// never gave, with more environments than its actor registered, or repeating a sequence
+/// number is refused and counted; a gap in the numbers is counted as lost.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn replays_strangers_and_lies_about_the_registration_are_refused_and_counted() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_learner, url) = learner(
+        &[
+            "--steps",
+            "204800",
+            "--run-dir",
+            dir.path().join("run").to_str().unwrap(),
+        ],
+        &[],
+    );
+    let mut c = client(&url).await;
+    let id = register(&mut c, 1).await;
+    let refused = |result: Result<u64, tonic::Status>, code: Code, needle: &str| {
+        let status = result.expect_err(needle);
+        assert_eq!(status.code(), code, "{}", status.message());
+        assert!(
+            status.message().contains(needle),
+            "wanted '{needle}' in: {}",
+            status.message()
+        );
+    };
+    refused(
+        upload(&mut c, segment(0)).await,
+        Code::FailedPrecondition,
+        "register first",
+    );
+    refused(
+        upload(&mut c, tagged(segment(0), id ^ 1, 0)).await,
+        Code::FailedPrecondition,
+        "unknown",
+    );
+    let two_envs = register(&mut c, 2).await;
+    refused(
+        upload(&mut c, tagged(segment(0), two_envs, 0)).await,
+        Code::InvalidArgument,
+        "registered 2 environments, the segment has 1",
+    );
+    assert_eq!(upload(&mut c, tagged(segment(0), id, 0)).await.unwrap(), 1);
+    refused(
+        upload(&mut c, tagged(segment(0), id, 0)).await,
+        Code::AlreadyExists,
+        "already received",
+    );
+    wait_for(&mut c, 30, "the first iteration", |s| {
+        s.weights_version == 1
+    })
+    .await;
+    // Sequence numbers 1 and 2 never arrive.
+    assert_eq!(upload(&mut c, tagged(segment(1), id, 3)).await.unwrap(), 1);
+    let s = wait_for(&mut c, 30, "the second iteration", |s| {
+        s.weights_version == 2
+    })
+    .await;
+    assert_eq!(
+        (
+            s.segments_accepted,
+            s.segments_rejected,
+            s.segments_replayed,
+            s.segments_lost
+        ),
+        (2, 4, 1, 2),
+        "{s:?}"
+    );
+    assert_eq!(s.segments_dropped_stale, 0, "{s:?}");
+}
+
+/// `actors_connected` counts registered actors with a live lease, not streams: idle upload
+/// streams add nothing, a registration that never sends lapses within the 10 s lease, and an
+/// actor that stops answering (SIGSTOP) is dropped within 15 s, then registers again once it
+/// runs on.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_silent_actor_is_dropped_within_its_lease_and_streams_are_not_actors() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_learner, url) = async_learner("ppo", 1, &dir.path().join("run"));
+    let mut c = client(&url).await;
+    let actor = actor(&url, 1, &[]);
+    wait_for(&mut c, 30, "the actor", |s| {
+        s.actors_connected == 1 && s.weights_version >= 1
+    })
+    .await;
+    let mut idle = Vec::new();
+    for _ in 0..50 {
+        let mut stream_client = c.clone();
+        idle.push(tokio::spawn(async move {
+            stream_client
+                .upload_segments(tokio_stream::pending::<Segment>())
+                .await
+        }));
+    }
+    let silent = register(&mut c, 1).await;
+    let started = Instant::now();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    assert_eq!(
+        status(&mut c).await.actors_connected,
+        2,
+        "streams are not actors"
+    );
+    wait_for(&mut c, 15, "the silent registration to lapse", |s| {
+        s.actors_connected == 1
+    })
+    .await;
+    assert!(
+        started.elapsed() >= Duration::from_secs(9),
+        "lapsed early: {:?}",
+        started.elapsed()
+    );
+    let lapsed = c
+        .heartbeat(HeartbeatRequest {
+            protocol: V1,
+            registration_id: silent,
+        })
+        .await
+        .expect_err("a lapsed registration is gone");
+    assert_eq!(lapsed.code(), Code::FailedPrecondition);
+
+    let pid = actor.0.id() as i32;
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(pid, libc::SIGSTOP) };
+    let stopped = Instant::now();
+    wait_for(&mut c, 15, "the stopped actor to be dropped", |s| {
+        s.actors_connected == 0
+    })
+    .await;
+    println!("a stopped actor was dropped after {:?}", stopped.elapsed());
+    // SAFETY: as above.
+    unsafe { libc::kill(pid, libc::SIGCONT) };
+    let before = status(&mut c).await.weights_version;
+    wait_for(&mut c, 30, "the actor to register again and train", |s| {
+        s.actors_connected == 1 && s.weights_version >= before + 2
+    })
+    .await;
+    for stream in idle {
+        stream.abort();
+    }
+}
+
+/// When the run is finished the learner tells its actors, which exit 0 (instead of retrying a
+/// learner that is gone), and every segment learned from is counted once: accepted × segment
+/// size is the run's steps, on both transports.
+#[test]
+fn actors_exit_0_when_the_run_is_finished_and_accepted_segments_are_the_steps_learned() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut learner, url, log) = learner_with_log(&[
+        "--algo",
+        "ppo",
+        "--steps",
+        "20480",
+        "--set",
+        "num_envs=2",
+        "--set",
+        "steps_per_iteration=512",
+        "--set",
+        "eval_every=0",
+        "--mode",
+        "async",
+        "--run-dir",
+        dir.path().join("run").to_str().unwrap(),
+    ]);
+    let mut actors = [
+        actor_on(&url, 1, &[], "grpc"),
+        actor_on(&url, 1, &[], "shm"),
+    ];
+    assert!(
+        wait_exit(&mut learner, 120).success(),
+        "the learner finishes"
+    );
+    for actor in &mut actors {
+        let status = wait_exit(actor, 15);
+        assert!(
+            status.success(),
+            "an actor told the run is finished exits 0: {status}"
+        );
+    }
+    let closing = log
+        .lock()
+        .unwrap()
+        .iter()
+        .rfind(|l| l.contains("segments received over the run"))
+        .cloned()
+        .expect("the closing line");
+    let field = |name: &str| -> u64 {
+        let at = closing.find(&format!("{name}=")).unwrap() + name.len() + 1;
+        closing[at..]
+            .chars()
+            .take_while(char::is_ascii_digit)
+            .collect::<String>()
+            .parse()
+            .unwrap()
+    };
+    // 40 iterations of two 256-step segments.
+    assert_eq!(field("accepted"), 80, "{closing}");
+    assert_eq!(
+        (field("rejected"), field("replayed"), field("lost")),
+        (0, 0, 0),
+        "{closing}"
+    );
+}
+
+/// [`learner`], keeping every line it logs.
+#[allow(clippy::zombie_processes)] // killed and waited for when its Proc drops
+fn learner_with_log(
+    args: &[&str],
+) -> (Proc, String, std::sync::Arc<std::sync::Mutex<Vec<String>>>) {
+    let mut child = ptn()
+        .args([
+            "train",
+            "--listen",
+            "127.0.0.1:0",
+            "--env",
+            "InvertedPendulum-v4",
+        ])
+        .args(args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let log = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let (url_tx, url_rx) = std::sync::mpsc::channel();
+    let reader = BufReader::new(child.stderr.take().unwrap());
+    std::thread::spawn({
+        let log = log.clone();
+        move || {
+            for line in reader.lines().map_while(Result::ok) {
+                if let Some(addr) = line.trim().strip_prefix("learner listening on ") {
+                    let _ = url_tx.send(format!("http://{addr}"));
+                }
+                log.lock().unwrap().push(line);
+            }
+        }
+    });
+    let url = url_rx
+        .recv_timeout(Duration::from_secs(60))
+        .expect("the learner listens");
+    (Proc(child), url, log)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -780,8 +1061,15 @@ async fn the_evaluator_follows_the_learners_published_weights() {
         "http://{}",
         line.trim().strip_prefix("evaluator listening on ").unwrap()
     );
-    let mut client =
-        EvaluatorClient::new(Channel::from_shared(addr).unwrap().connect().await.unwrap());
+    // The evaluator asks its own callers for the token it follows the learner with.
+    let mut client = EvaluatorClient::with_interceptor(
+        Channel::from_shared(addr).unwrap().connect().await.unwrap(),
+        |mut r: tonic::Request<()>| {
+            r.metadata_mut()
+                .insert("authorization", "Bearer t0k".parse().unwrap());
+            Ok(r)
+        },
+    );
     let deadline = Instant::now() + Duration::from_secs(60);
     let mut versions = Vec::new();
     loop {

@@ -51,9 +51,21 @@ struct Server {
 
 impl Server {
     fn start(args: &[&str]) -> Server {
-        let mut child = ptn()
-            .args(["evaluator", "--listen", "127.0.0.1:0"])
-            .args(args)
+        Server::run(ptn().args(args))
+    }
+
+    /// Runs `ptn evaluator --listen 127.0.0.1:0` with what `command` adds (after `ptn`).
+    fn run(command: &mut Command) -> Server {
+        let mut evaluator = ptn();
+        evaluator.args(["evaluator", "--listen", "127.0.0.1:0"]);
+        evaluator.args(command.get_args());
+        for (key, value) in command.get_envs() {
+            match value {
+                Some(value) => evaluator.env(key, value),
+                None => evaluator.env_remove(key),
+            };
+        }
+        let mut child = evaluator
             .stdout(Stdio::piped())
             .stderr(Stdio::null())
             .spawn()
@@ -642,5 +654,253 @@ fn table1_reports_three_readings_of_the_correlation() {
     assert!(
         md.contains("| Pearson, log π |") && md.contains("| Spearman |"),
         "{md}"
+    );
+}
+
+/// The counter `name` of a Prometheus text page served at `addr`.
+fn scrape(addr: std::net::SocketAddr, name: &str) -> Option<f64> {
+    use std::io::{Read, Write};
+    let mut stream = std::net::TcpStream::connect(addr).ok()?;
+    stream.write_all(b"GET /metrics HTTP/1.0\r\n\r\n").ok()?;
+    let mut page = String::new();
+    stream.read_to_string(&mut page).ok()?;
+    page.lines()
+        .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.trim().parse().ok())
+}
+
+/// Adds `authorization: Bearer <token>` to a request.
+fn with_token<T>(message: T, token: &str) -> tonic::Request<T> {
+    let mut request = tonic::Request::new(message);
+    request
+        .metadata_mut()
+        .insert("authorization", format!("Bearer {token}").parse().unwrap());
+    request
+}
+
+/// A free loopback address (for the metrics endpoint).
+fn free_addr() -> std::net::SocketAddr {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+}
+
+/// With a token set, Act, Evaluate and Status need it (health and reflection stay open).
+/// Planning is bounded across calls: while one call at the per-call limit plans, a second is
+/// refused with RESOURCE_EXHAUSTED, a small Act and the health check still answer at once,
+/// and dropping the large call, or its deadline passing, stops its work.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_evaluator_requires_its_token_and_bounds_the_work_in_flight() {
+    use tonic_health::pb::health_client::HealthClient;
+    let weights = common::repo_root().join("results/reproduce/zoo/Walker2d-v4-ptn-s0.safetensors");
+    let metrics = free_addr();
+    let server = Server::run(
+        Command::new("ptn")
+            .arg("--weights")
+            .arg(&weights)
+            .args(["--metrics-listen", &metrics.to_string()])
+            .env("PTN_TOKEN", "evaluator-secret"),
+    );
+    let mut client = server.client().await;
+    let obs_dim = 17;
+
+    // No token, a wrong one, a garbage header: refused on every call.
+    assert_refused(
+        client.status(StatusRequest { protocol: V1 }).await,
+        Code::Unauthenticated,
+        "authorization",
+    );
+    assert_refused(
+        client.act(act(1, obs_dim, mean())).await,
+        Code::Unauthenticated,
+        "authorization",
+    );
+    let evaluate = EvaluateRequest {
+        protocol: V1,
+        task: "Walker2d-v4".into(),
+        episodes: 1,
+        seed: 0,
+        policy: mean(),
+    };
+    assert_refused(
+        client.evaluate(evaluate.clone()).await,
+        Code::Unauthenticated,
+        "authorization",
+    );
+    assert_refused(
+        client
+            .act(with_token(act(1, obs_dim, mean()), "wrong"))
+            .await,
+        Code::Unauthenticated,
+        "wrong token",
+    );
+    let mut garbage = tonic::Request::new(act(1, obs_dim, mean()));
+    garbage
+        .metadata_mut()
+        .insert("authorization", "Basic x".parse().unwrap());
+    assert_refused(
+        client.act(garbage).await,
+        Code::Unauthenticated,
+        "authorization",
+    );
+    let health = HealthClient::new(server.channel().await)
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: String::new(),
+        })
+        .await
+        .expect("health needs no token")
+        .into_inner();
+    assert_eq!(
+        health.status(),
+        tonic_health::pb::health_check_response::ServingStatus::Serving
+    );
+    client
+        .status(with_token(
+            StatusRequest { protocol: V1 },
+            "evaluator-secret",
+        ))
+        .await
+        .expect("the right token passes");
+
+    // 256 observations × 64² leaves: the per-call limit, tens of seconds of planning here.
+    let large = move || with_token(act(256, obs_dim, tree(2, 64, 0.95)), "evaluator-secret");
+    let in_flight = || scrape(metrics, "ptn_evaluator_leaves_in_flight").unwrap_or(-1.0);
+    let mut first = server.client().await;
+    let running = tokio::spawn(async move { first.act(large()).await });
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while in_flight() < 1_048_576.0 {
+        assert!(
+            Instant::now() < deadline,
+            "the large call never started: {}",
+            in_flight()
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert_refused(client.act(large()).await, Code::ResourceExhausted, "bound");
+    let mut small = Vec::new();
+    for _ in 0..5 {
+        let started = Instant::now();
+        client
+            .act(with_token(
+                act(1, obs_dim, tree(2, 5, 0.95)),
+                "evaluator-secret",
+            ))
+            .await
+            .expect("a small call goes through beside the large one");
+        small.push(started.elapsed());
+    }
+    small.sort();
+    println!("small Act beside a large one: median {:?}", small[2]);
+    assert!(
+        small[2] < Duration::from_millis(50),
+        "small Act latencies {small:?}"
+    );
+    let started = Instant::now();
+    HealthClient::new(server.channel().await)
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: String::new(),
+        })
+        .await
+        .expect("health answers while planning runs");
+    assert!(
+        started.elapsed() < Duration::from_millis(200),
+        "{:?}",
+        started.elapsed()
+    );
+
+    // The client goes away: the work stops (within a piece of planning).
+    running.abort();
+    let stopped_by = Instant::now() + Duration::from_secs(10);
+    while in_flight() != 0.0 {
+        assert!(
+            Instant::now() < stopped_by,
+            "the abandoned call kept planning"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    // A deadline ends the call and its work alike.
+    let mut request = large();
+    request.set_timeout(Duration::from_millis(500));
+    let err = client.act(request).await.expect_err("past its deadline");
+    assert!(
+        matches!(err.code(), Code::DeadlineExceeded | Code::Cancelled),
+        "{err:?}"
+    );
+    let stopped_by = Instant::now() + Duration::from_secs(10);
+    while in_flight() != 0.0 {
+        assert!(
+            Instant::now() < stopped_by,
+            "the call past its deadline kept planning"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+/// A Python client built from proto/ptn.proto with stock grpcio-tools (tests/python) discovers
+/// the evaluator by reflection and calls Act over TLS with the token; without the token it is
+/// refused, and a plain-text client cannot talk to the TLS port at all.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_python_grpc_client_finds_and_calls_the_evaluator_over_tls_with_the_token() {
+    let dir = tempfile::tempdir().unwrap();
+    let certs = dir.path().join("certs");
+    common::succeed(
+        Command::new("bash")
+            .arg(common::repo_root().join("deploy/certs.sh"))
+            .args(["--out", certs.to_str().unwrap()]),
+    );
+    let token = dir.path().join("token");
+    std::fs::write(&token, "python-secret\n").unwrap();
+    let weights = common::repo_root().join("results/reproduce/zoo/Walker2d-v4-ptn-s0.safetensors");
+    let server = Server::run(
+        Command::new("ptn")
+            .arg("--weights")
+            .arg(&weights)
+            .arg("--token-file")
+            .arg(&token)
+            .arg("--tls-cert")
+            .arg(certs.join("server.pem"))
+            .arg("--tls-key")
+            .arg(certs.join("server.key")),
+    );
+    let plain = Channel::from_shared(server.addr.clone())
+        .unwrap()
+        .connect()
+        .await;
+    let refused = match plain {
+        Err(_) => true,
+        Ok(channel) => EvaluatorClient::new(channel)
+            .status(StatusRequest { protocol: V1 })
+            .await
+            .is_err(),
+    };
+    assert!(refused, "a plain-text client got through to the TLS port");
+
+    let output = common::succeed(
+        Command::new(common::python())
+            .arg(common::repo_root().join("tests/python/evaluator_client.py"))
+            .args(["--addr", server.addr.trim_start_matches("http://")])
+            .arg("--ca")
+            .arg(certs.join("ca.pem"))
+            .arg("--token-file")
+            .arg(&token)
+            .args(["--obs-dim", "17"]),
+    );
+    let reply: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    let services: Vec<&str> = reply["services"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s.as_str().unwrap())
+        .collect();
+    assert!(services.contains(&"ptn.v1.Evaluator"), "{services:?}");
+    assert!(!services.contains(&"ptn.v1.Learner"), "{services:?}");
+    assert_eq!(
+        (reply["rows"].as_u64(), reply["cols"].as_u64()),
+        (Some(1), Some(6))
+    );
+    let actions = reply["actions"].as_array().unwrap();
+    assert!(
+        actions.iter().all(|a| a.as_f64().unwrap().is_finite()),
+        "{reply}"
     );
 }

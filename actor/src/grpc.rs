@@ -1,7 +1,8 @@
 //! The gRPC plane: weights arrive on a `WatchWeights` stream and segments leave on an
 //! `UploadSegments` stream, both driven by tasks on the runtime; the loop's thread meets them
 //! through a slot for the newest weights and a short channel of encoded segments. A lost
-//! learner shows as the end of either stream.
+//! learner shows as the end of either stream, or as the heartbeat's verdict, which also says
+//! when the run is finished.
 
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
 use std::time::Instant;
@@ -11,15 +12,16 @@ use ptn_model::checkpoint::{self, Contents};
 use ptn_proto::{WatchWeightsRequest, Weights};
 use ptn_segment::Segment;
 use ptn_tasks::TaskId;
-use ptn_transport::encode_segment;
+use ptn_transport::{Tag, encode_segment};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 
 use crate::Client;
-use crate::session::{self, Learner, PROTOCOL, Transport, Woke};
+use crate::session::{self, Ended, Learner, PROTOCOL, Transport, Woke};
 
-/// Runs the loop over gRPC until it fails or either stream ends.
-pub(crate) async fn serve(mut client: Client, learner: &Learner, actor_id: &str) -> Result<()> {
+/// Runs the loop over gRPC until it fails, either stream ends or the heartbeat ends the
+/// session.
+pub(crate) async fn serve(mut client: Client, learner: &Learner, actor_id: &str) -> Result<Ended> {
     let latest = Arc::new(Latest::default());
     let mut weights = client
         .watch_weights(WatchWeightsRequest { protocol: PROTOCOL })
@@ -50,10 +52,26 @@ pub(crate) async fn serve(mut client: Client, learner: &Learner, actor_id: &str)
         task: learner.cfg.env,
     };
     // The loop's end of the upload goes with it: its end closes the stream.
-    let result = session::spawn(learner, move || Ok(grpc)).await?;
+    let stop = grpc.latest.clone();
+    let mut work = session::spawn(learner, move || Ok(grpc));
+    let heartbeat = session::heartbeat(client, learner);
+    let verdict = tokio::select! {
+        result = &mut work => {
+            result??;
+            None
+        }
+        ended = heartbeat => Some(ended),
+    };
     watcher.abort();
+    if let Some(ended) = verdict {
+        // Wake the loop, which then ends at its next wait for weights.
+        stop.update(|slot| slot.ended = true);
+        upload.abort();
+        let _ = work.await;
+        return Ok(ended);
+    }
     match upload.await? {
-        Ok(_) => result,
+        Ok(_) => Ok(Ended::Lost),
         Err(status) => Err(status.into()),
     }
 }
@@ -127,8 +145,8 @@ impl Transport for Grpc {
         }
     }
 
-    fn send(&mut self, segment: Segment) -> Result<bool> {
-        let message = encode_segment(&segment, &self.actor_id, self.task);
+    fn send(&mut self, segment: Segment, tag: Tag) -> Result<bool> {
+        let message = encode_segment(&segment, &self.actor_id, self.task, tag);
         Ok(self.segments.blocking_send(message).is_ok())
     }
 }

@@ -20,12 +20,12 @@ use ptn_transport::BearerToken;
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Channel;
 
-use crate::session::Refused;
+use crate::session::{Ended, Refused};
 
 #[derive(Parser, Clone, Debug)]
 pub struct Args {
-    /// The learner's address.
-    #[arg(long, default_value = "http://127.0.0.1:50051", value_parser = ptn_transport::parse_http_url)]
+    /// The learner's address: http://host:port, or https://host:port with --tls-ca.
+    #[arg(long, default_value = "http://127.0.0.1:50051", value_parser = ptn_transport::parse_url)]
     pub learner: String,
     /// Environments this actor steps together.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=ptn_transport::MAX_ACTOR_ENVS as i64))]
@@ -42,19 +42,31 @@ pub struct Args {
     /// Data plane: grpc (any host) or shm (iceoryx2 shared memory, on the learner's host).
     #[arg(long, default_value = "grpc", value_parser = ["grpc", "shm"])]
     pub transport: String,
+    #[command(flatten)]
+    pub tls: ptn_transport::tls::ClientTls,
 }
 
 type Client = LearnerClient<InterceptedService<Channel, BearerToken>>;
 
-/// Runs until the process is stopped: connects, works, and reconnects with back-off.
+/// Runs until the learner's run is finished or the process is stopped: connects, works, and
+/// reconnects with back-off.
 pub async fn run(args: Args) -> Result<()> {
     let token = ptn_transport::load_token(args.token_file.as_deref()).map_err(|e| anyhow!(e))?;
     let auth = BearerToken::new(token).map_err(|e| anyhow!(e))?;
+    // What no retry can fix (an https:// address without a CA, a token bound for a plain
+    // link off this machine) ends the actor at once.
+    args.tls
+        .endpoint(&args.learner, auth.is_set())
+        .map_err(|e| anyhow!(e))?;
     let actor_id = args.actor_id.clone().unwrap_or_else(default_actor_id);
     let mut backoff = Duration::from_millis(200);
     loop {
         match session::session(&args, &actor_id, auth.clone()).await {
-            Ok(()) => backoff = Duration::from_millis(200),
+            Ok(Ended::Finished) => {
+                tracing::info!(%actor_id, "the learner's run is finished; stopping");
+                return Ok(());
+            }
+            Ok(Ended::Lost) => backoff = Duration::from_millis(200),
             Err(err) => {
                 if let Some(refused) = err.downcast_ref::<Refused>() {
                     return Err(anyhow!("{refused}"));

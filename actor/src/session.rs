@@ -8,12 +8,11 @@ use anyhow::{Context, Result};
 use ptn_model::Config;
 use ptn_model::checkpoint::Contents;
 use ptn_proto::learner_client::LearnerClient;
-use ptn_proto::{Protocol, RegisterRequest};
+use ptn_proto::{HeartbeatRequest, Protocol, RegisterRequest};
 use ptn_sample::Collector;
 use ptn_segment::Segment;
-use ptn_transport::BearerToken;
+use ptn_transport::{BearerToken, Tag};
 use tokio::task::JoinHandle;
-use tonic::transport::Channel;
 
 use crate::pace::Pacer;
 use crate::{Args, Client, grpc, shm};
@@ -29,8 +28,9 @@ pub(crate) trait Transport {
     fn newer(&mut self, current: Option<u64>) -> Result<Option<(u64, Contents)>>;
     /// Blocks until newer weights may be waiting, or until `deadline`.
     fn wait(&mut self, deadline: Option<Instant>) -> Result<Woke>;
-    /// Hands a segment to the learner; `false` once the learner is gone.
-    fn send(&mut self, segment: Segment) -> Result<bool>;
+    /// Hands a segment, tagged with its registration and sequence number, to the learner;
+    /// `false` once the learner is gone.
+    fn send(&mut self, segment: Segment, tag: Tag) -> Result<bool>;
 }
 
 /// Why a [`Transport::wait`] ended.
@@ -50,6 +50,19 @@ pub(crate) struct Learner {
     pub sync_wait: Duration,
     /// The learner's shared-memory services (empty: it serves none).
     pub shm_key: String,
+    /// This registration, which names the actor's segments and heartbeats.
+    pub registration: u64,
+    /// How often to renew the registration's lease.
+    pub heartbeat: Duration,
+}
+
+/// How a session ended without an error.
+#[derive(Debug, PartialEq)]
+pub(crate) enum Ended {
+    /// The learner went away (or forgot this registration): connect and register again.
+    Lost,
+    /// The learner's run is finished: the actor is done.
+    Finished,
 }
 
 /// A registration the learner refused for a reason that retrying cannot change.
@@ -70,7 +83,7 @@ impl std::fmt::Display for Refused {
 impl std::error::Error for Refused {}
 
 /// One connection's worth of work.
-pub(crate) async fn session(args: &Args, actor_id: &str, auth: BearerToken) -> Result<()> {
+pub(crate) async fn session(args: &Args, actor_id: &str, auth: BearerToken) -> Result<Ended> {
     let mut client = connect(args, auth).await?;
     let learner = register(&mut client, args, actor_id).await?;
     tracing::info!(%actor_id, task = %learner.cfg.env, envs = args.num_envs, steps = learner.steps, transport = %args.transport, "registered");
@@ -81,9 +94,40 @@ pub(crate) async fn session(args: &Args, actor_id: &str, auth: BearerToken) -> R
     }
 }
 
+/// Renews the lease every heartbeat interval. Resolves with [`Ended::Finished`] once the
+/// learner says the run is finished, and with [`Ended::Lost`] when it has forgotten this
+/// registration or has not answered three heartbeats in a row.
+pub(crate) async fn heartbeat(mut client: Client, learner: &Learner) -> Ended {
+    let request = HeartbeatRequest {
+        protocol: PROTOCOL,
+        registration_id: learner.registration,
+    };
+    let mut misses = 0;
+    while misses < 3 {
+        tokio::time::sleep(learner.heartbeat).await;
+        let reply = tokio::time::timeout(learner.heartbeat.max(Duration::from_millis(500)), {
+            client.heartbeat(request)
+        })
+        .await;
+        misses = match reply {
+            Ok(Ok(reply)) if reply.get_ref().run_finished => return Ended::Finished,
+            Ok(Ok(_)) => 0,
+            Ok(Err(status)) if status.code() == tonic::Code::FailedPrecondition => {
+                tracing::warn!("the learner dropped this actor: {}", status.message());
+                return Ended::Lost;
+            }
+            Ok(Err(_)) | Err(_) => misses + 1,
+        };
+    }
+    tracing::warn!("the learner did not answer three heartbeats");
+    Ended::Lost
+}
+
 async fn connect(args: &Args, auth: BearerToken) -> Result<Client> {
-    let channel = Channel::from_shared(args.learner.clone())?
-        .tcp_nodelay(true)
+    let channel = args
+        .tls
+        .endpoint(&args.learner, auth.is_set())
+        .map_err(anyhow::Error::msg)?
         .connect()
         .await?;
     let limit = args.max_message_mib << 20;
@@ -108,11 +152,16 @@ async fn register(client: &mut Client, args: &Args, actor_id: &str) -> Result<Le
             _ => status.into(),
         })?
         .into_inner();
+    if reply.registration_id == 0 {
+        anyhow::bail!("the learner sent no registration id (an older learner?)");
+    }
     Ok(Learner {
         cfg: toml::from_str(&reply.config_toml).context("the learner's configuration")?,
         steps: reply.segment_steps as usize,
         sync_wait: Duration::from_millis(reply.sync_wait_ms as u64),
         shm_key: reply.shm_key,
+        registration: reply.registration_id,
+        heartbeat: Duration::from_millis(reply.heartbeat_ms.max(100) as u64),
     })
 }
 
@@ -122,6 +171,7 @@ pub(crate) fn spawn<T: Transport>(
     open: impl FnOnce() -> Result<T> + Send + 'static,
 ) -> JoinHandle<Result<()>> {
     let (cfg, steps, sync_wait) = (learner.cfg.clone(), learner.steps, learner.sync_wait);
+    let registration = learner.registration;
     tokio::task::spawn_blocking(move || {
         let transport = open()?;
         let seed = cfg.seed;
@@ -131,6 +181,10 @@ pub(crate) fn spawn<T: Transport>(
             collector,
             current: None,
             pacer: Pacer::new(sync_wait),
+            tag: Tag {
+                registration,
+                sequence: 0,
+            },
         }
         .work(steps)
     })
@@ -143,6 +197,8 @@ struct Actor<T> {
     /// The weights version it acts with, once it has one.
     current: Option<u64>,
     pacer: Pacer,
+    /// The next segment's registration and sequence number.
+    tag: Tag,
 }
 
 impl<T: Transport> Actor<T> {
@@ -164,9 +220,10 @@ impl<T: Transport> Actor<T> {
                 continue;
             }
             let segment = self.collector.collect(steps)?;
-            if !self.transport.send(segment)? {
+            if !self.transport.send(segment, self.tag)? {
                 return Ok(());
             }
+            self.tag.sequence += 1;
             self.pacer.sent();
         }
     }

@@ -9,16 +9,16 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow};
 use ptn_model::checkpoint::{self, Contents};
-use ptn_proto::LearnerStatusRequest;
 use ptn_segment::Segment;
 use ptn_tasks::TaskId;
+use ptn_transport::Tag;
 use ptn_transport::shm::ActorPorts;
 
 use crate::Client;
-use crate::session::{self, Learner, PROTOCOL, Transport, Woke};
+use crate::session::{self, Ended, Learner, Transport, Woke};
 
-/// Runs the loop over shared memory until it fails or the learner stops answering.
-pub(crate) async fn serve(client: Client, learner: &Learner) -> Result<()> {
+/// Runs the loop over shared memory until it fails or the heartbeat ends the session.
+pub(crate) async fn serve(client: Client, learner: &Learner) -> Result<Ended> {
     if learner.shm_key.is_empty() {
         return Err(anyhow!(
             "the learner serves no shared-memory data plane; use --transport grpc"
@@ -30,26 +30,12 @@ pub(crate) async fn serve(client: Client, learner: &Learner) -> Result<()> {
         move || Shm::open(&key, task, stop)
     });
     tokio::select! {
-        done = &mut work => done?,
-        () = learner_lost(client) => {
+        done = &mut work => done?.map(|()| Ended::Lost),
+        ended = session::heartbeat(client, learner) => {
             stop.store(true, Ordering::Relaxed);
             work.await??;
-            Err(anyhow!("the learner stopped answering"))
+            Ok(ended)
         }
-    }
-}
-
-/// Resolves once the learner stops answering `Status` (two misses in a row, half a second
-/// apart).
-async fn learner_lost(mut client: Client) {
-    let mut misses = 0;
-    while misses < 2 {
-        tokio::time::sleep(Duration::from_millis(500)).await;
-        let request = LearnerStatusRequest { protocol: PROTOCOL };
-        misses = match client.status(request).await {
-            Ok(_) => 0,
-            Err(_) => misses + 1,
-        };
     }
 }
 
@@ -93,9 +79,9 @@ impl Transport for Shm {
         Ok(Woke::Weights)
     }
 
-    fn send(&mut self, segment: Segment) -> Result<bool> {
+    fn send(&mut self, segment: Segment, tag: Tag) -> Result<bool> {
         self.ports
-            .send_segment(&segment, self.task)
+            .send_segment(&segment, self.task, tag)
             .map_err(|e| anyhow!(e))?;
         Ok(!self.stopped())
     }

@@ -26,7 +26,15 @@ pub struct Limits {
     pub max_episodes: u32,
     /// Evaluations running at once.
     pub max_jobs: u32,
+    /// Leaves being planned across all `Act` calls at once (rows count one leaf each under
+    /// the model-free policies): above one call's largest, so that a small call still goes
+    /// through beside a large one, but below two large ones.
+    pub max_leaves_in_flight: u128,
 }
+
+/// Rows × leaves planned in one piece of an `Act`: between pieces the call checks whether it
+/// was cancelled (its client went away or its deadline passed).
+const PIECE_LEAVES: usize = 1 << 16;
 
 impl Default for Limits {
     fn default() -> Self {
@@ -38,6 +46,7 @@ impl Default for Limits {
             max_batch_leaves: 1 << 20,
             max_episodes: 1000,
             max_jobs: 2,
+            max_leaves_in_flight: 3 << 19,
         }
     }
 }
@@ -70,6 +79,20 @@ pub struct Engine {
     started: Instant,
     queries: AtomicU64,
     running: AtomicU32,
+    /// Leaves of the `Act` calls being planned now.
+    leaves_in_flight: AtomicU64,
+}
+
+/// A share of the bound on leaves in flight, given back when the call ends, however it ends.
+struct Reserved<'a> {
+    in_flight: &'a AtomicU64,
+    leaves: u64,
+}
+
+impl Drop for Reserved<'_> {
+    fn drop(&mut self) {
+        self.in_flight.fetch_sub(self.leaves, Ordering::SeqCst);
+    }
 }
 
 /// Frees an evaluation slot when the job ends, however it ends.
@@ -97,7 +120,27 @@ impl Engine {
             started: Instant::now(),
             queries: AtomicU64::new(0),
             running: AtomicU32::new(0),
+            leaves_in_flight: AtomicU64::new(0),
         }
+    }
+
+    /// Takes `leaves` of the bound on leaves in flight, or refuses the call.
+    fn reserve(&self, leaves: u64) -> Result<Reserved<'_>, EngineError> {
+        let bound = self.limits.max_leaves_in_flight.min(u64::MAX as u128) as u64;
+        self.leaves_in_flight
+            .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |now| {
+                now.checked_add(leaves).filter(|total| *total <= bound)
+            })
+            .map_err(|now| {
+                EngineError::Exhausted(format!(
+                    "{now} tree leaves are being planned; this call's {leaves} would pass the \
+                     bound of {bound}; try again later"
+                ))
+            })?;
+        Ok(Reserved {
+            in_flight: &self.leaves_in_flight,
+            leaves,
+        })
     }
 
     /// Makes `agent` the one later queries use; queries already running keep theirs.
@@ -161,13 +204,17 @@ impl Engine {
     }
 
     /// Actions for `rows` raw observations (already checked to be finite and `obs_dim` wide
-    /// against `expected_dim`, which must match the loaded weights).
+    /// against `expected_dim`, which must match the loaded weights). Planned in pieces of
+    /// about [`PIECE_LEAVES`] leaves, stopping between them once `cancel` is set; a call of
+    /// more than one piece draws its noise piece by piece (deterministic for a seed, as
+    /// every call is).
     pub fn act(
         &self,
         obs: &[f64],
         cols: usize,
         policy: TestPolicy,
         seed: u64,
+        cancel: &AtomicBool,
     ) -> Result<(Acted, u64), EngineError> {
         let agent = self.current()?;
         let agent = &agent.0;
@@ -186,12 +233,39 @@ impl Engine {
             )));
         }
         let policy = self.resolve(agent, policy, rows)?;
+        let leaves = match &policy {
+            TestPolicy::Tree(params) => params.leaves() as usize,
+            TestPolicy::Mean | TestPolicy::Sample => 1,
+        };
+        let _reserved = self.reserve((rows * leaves) as u64)?;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let acted = agent
-            .act(obs, &policy, &mut rng)
-            .map_err(|e| EngineError::Internal(format!("{e:#}")))?;
+        let piece_rows = (PIECE_LEAVES / leaves).max(1);
+        let mut acted = Acted {
+            actions: Vec::new(),
+            root_actions: Vec::new(),
+            root_values: Vec::new(),
+        };
+        for (i, piece) in obs.chunks(piece_rows * cols).enumerate() {
+            if cancel.load(Ordering::Relaxed) {
+                return Err(EngineError::Cancelled(format!(
+                    "cancelled after {} of {rows} observations",
+                    i * piece_rows
+                )));
+            }
+            let part = agent
+                .act(piece, &policy, &mut rng)
+                .map_err(|e| EngineError::Internal(format!("{e:#}")))?;
+            acted.actions.extend(part.actions);
+            acted.root_actions.extend(part.root_actions);
+            acted.root_values.extend(part.root_values);
+        }
         self.queries.fetch_add(1, Ordering::Relaxed);
         Ok((acted, agent.version))
+    }
+
+    /// Leaves being planned now.
+    pub fn leaves_in_flight(&self) -> u64 {
+        self.leaves_in_flight.load(Ordering::SeqCst)
     }
 
     /// Checks an evaluation request and takes a job slot for it.
@@ -252,6 +326,11 @@ impl Engine {
                 self.running.load(Ordering::SeqCst) as f64,
             )
             .gauge(
+                "ptn_evaluator_leaves_in_flight",
+                "Tree leaves of the Act calls being planned now.",
+                self.leaves_in_flight() as f64,
+            )
+            .gauge(
                 "ptn_evaluator_uptime_seconds",
                 "Seconds since the service started.",
                 self.started.elapsed().as_secs_f64(),
@@ -307,15 +386,18 @@ pub fn load(engine: &Engine, source: &Path) -> anyhow::Result<()> {
 
 /// Follows a learner's weights stream: each published version is loaded as it arrives; the
 /// connection is retried with back-off while the learner is away.
-pub async fn follow_learner(engine: Arc<Engine>, url: String, auth: ptn_transport::BearerToken) {
+pub async fn follow_learner(
+    engine: Arc<Engine>,
+    endpoint: tonic::transport::Endpoint,
+    auth: ptn_transport::BearerToken,
+) {
     use ptn_proto::learner_client::LearnerClient;
+    let url = endpoint.uri().to_string();
     let mut backoff = Duration::from_millis(200);
     let mut reported: Option<String> = None;
     loop {
         let session = async {
-            let channel = tonic::transport::Channel::from_shared(url.clone())?
-                .connect()
-                .await?;
+            let channel = endpoint.connect().await?;
             let mut client = LearnerClient::with_interceptor(channel, auth.clone())
                 .max_decoding_message_size(256 << 20);
             let request = ptn_proto::WatchWeightsRequest {

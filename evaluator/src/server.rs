@@ -22,10 +22,12 @@ pub struct Args {
     /// A checkpoint file, or a run folder whose latest checkpoint is used.
     #[arg(long, required_unless_present = "learner", conflicts_with = "learner")]
     pub weights: Option<PathBuf>,
-    /// Follow a learner's published weights over gRPC instead (e.g. http://127.0.0.1:50051).
-    #[arg(long, value_parser = ptn_transport::parse_http_url)]
+    /// Follow a learner's published weights over gRPC instead (e.g. http://127.0.0.1:50051,
+    /// or https://learner:50051 with --tls-ca).
+    #[arg(long, value_parser = ptn_transport::parse_url)]
     pub learner: Option<String>,
-    /// File holding the learner's shared secret (else PTN_TOKEN, else none).
+    /// File holding the shared secret (else PTN_TOKEN, else none): required of every Act,
+    /// Evaluate and Status call, and sent to the learner it follows.
     #[arg(long)]
     pub token_file: Option<PathBuf>,
     /// Keep following the run folder (or file) and load each new checkpoint it publishes.
@@ -46,12 +48,21 @@ pub struct Args {
     /// Evaluations running at once.
     #[arg(long, default_value_t = Limits::default().max_jobs)]
     pub max_jobs: u32,
+    /// Tree leaves (rows × branches^depth; rows for the model-free policies) being planned
+    /// across all Act calls at once; a call that would go past it is refused with
+    /// RESOURCE_EXHAUSTED.
+    #[arg(long, default_value_t = Limits::default().max_leaves_in_flight as u64)]
+    pub max_leaves_in_flight: u64,
     /// Largest request accepted, in MiB.
     #[arg(long, default_value_t = 64)]
     pub max_message_mib: usize,
     /// Serve the counters in the Prometheus text format on this address (`GET /metrics`).
     #[arg(long)]
     pub metrics_listen: Option<SocketAddr>,
+    #[command(flatten)]
+    pub tls: ptn_transport::tls::ServerTls,
+    #[command(flatten)]
+    pub learner_tls: ptn_transport::tls::ClientTls,
 }
 
 /// Binds `args.listen`, prints the address once the weights source is set up, and serves
@@ -83,8 +94,12 @@ pub async fn serve_on(
         max_leaves: args.max_leaves as u128,
         max_episodes: args.max_episodes,
         max_jobs: args.max_jobs,
+        max_leaves_in_flight: args.max_leaves_in_flight as u128,
         ..Limits::default()
     };
+    let token =
+        ptn_transport::load_token(args.token_file.as_deref()).map_err(anyhow::Error::msg)?;
+    let builder = args.tls.server().map_err(anyhow::Error::msg)?;
     let engine = Arc::new(Engine::new(limits));
     let (health, health_service) = tonic_health::server::health_reporter();
     health
@@ -93,10 +108,13 @@ pub async fn serve_on(
 
     let source = match (&args.learner, &args.weights) {
         (Some(url), _) => {
-            let token = ptn_transport::load_token(args.token_file.as_deref())
+            let auth =
+                ptn_transport::BearerToken::new(token.clone()).map_err(anyhow::Error::msg)?;
+            let endpoint = args
+                .learner_tls
+                .endpoint(url, auth.is_set())
                 .map_err(anyhow::Error::msg)?;
-            let auth = ptn_transport::BearerToken::new(token).map_err(anyhow::Error::msg)?;
-            tokio::spawn(engine::follow_learner(engine.clone(), url.clone(), auth));
+            tokio::spawn(engine::follow_learner(engine.clone(), endpoint, auth));
             url.clone()
         }
         (None, Some(path)) if args.follow => {
@@ -145,11 +163,16 @@ pub async fn serve_on(
     let evaluator = EvaluatorServer::new(EvaluatorService::new(engine))
         .max_decoding_message_size(limit)
         .max_encoding_message_size(limit);
+    // Health and reflection stay open, as on the learner.
+    let check = ptn_transport::TokenCheck::new(token);
+    let evaluator =
+        tonic::service::interceptor::InterceptedService::new(evaluator, move |r| check.check(r));
 
     let local = listener.local_addr()?;
     tracing::info!(%local, weights = %source, follow = args.follow, "evaluator serving");
     ready(local);
-    tonic::transport::Server::builder()
+    let mut builder = builder;
+    builder
         .add_routes(reflection)
         .add_service(health_service)
         .add_service(evaluator)

@@ -81,6 +81,15 @@ fn parse_policy(policy: Option<&ptn_proto::Policy>) -> Result<TestPolicy, Status
     })
 }
 
+/// Sets its flag when dropped.
+struct CancelOnDrop(Arc<AtomicBool>);
+
+impl Drop for CancelOnDrop {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Relaxed);
+    }
+}
+
 type ProgressStream = Pin<Box<dyn Stream<Item = Result<EvaluateProgress, Status>> + Send>>;
 
 #[tonic::async_trait]
@@ -97,11 +106,17 @@ impl Evaluator for EvaluatorService {
             .to_f64_checked("observations", cols, self.engine.limits.max_rows)
             .map_err(|e| Status::invalid_argument(e.to_string()))?;
         let engine = self.engine.clone();
-        let (acted, version) =
-            tokio::task::spawn_blocking(move || engine.act(&obs, cols, policy, req.seed))
-                .await
-                .map_err(|e| Status::internal(e.to_string()))?
-                .map_err(to_status)?;
+        // Dropped with this call when its client goes away or its deadline passes (tonic
+        // drops the handler), which stops the planning at its next piece.
+        let cancel = CancelOnDrop(Arc::new(AtomicBool::new(false)));
+        let cancelled = cancel.0.clone();
+        let (acted, version) = tokio::task::spawn_blocking(move || {
+            engine.act(&obs, cols, policy, req.seed, &cancelled)
+        })
+        .await
+        .map_err(|e| Status::internal(e.to_string()))?
+        .map_err(to_status)?;
+        drop(cancel);
         let rows = matrix.rows as usize;
         let act_dim = acted.actions.len() / rows;
         let branches = acted.root_values.len() / rows;

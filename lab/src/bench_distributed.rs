@@ -23,6 +23,7 @@ use ptn_sample::Collector;
 use ptn_tasks::TaskId;
 use ptn_train::trainer::SegmentSource;
 use ptn_train::update::Updater;
+use ptn_transport::Tag;
 
 #[derive(Parser)]
 pub struct Args {
@@ -64,8 +65,12 @@ fn transfer(args: &Args) -> Result<()> {
     let mut collector = Collector::new(&cfg, 0, 0)?;
     collector.set_weights(0, &updater.weights())?;
     let segment = collector.collect(cfg.horizon())?;
-    let grpc_bytes =
-        prost::Message::encoded_len(&ptn_transport::encode_segment(&segment, "bench", args.env));
+    let grpc_bytes = prost::Message::encoded_len(&ptn_transport::encode_segment(
+        &segment,
+        "bench",
+        args.env,
+        Tag::default(),
+    ));
     let shm_bytes = ptn_transport::layout::encoded_len(&segment);
     let expect = ptn_transport::Expect {
         task: args.env,
@@ -83,7 +88,7 @@ fn transfer(args: &Args) -> Result<()> {
         grpc_bytes as f64 / 1e3,
         shm_bytes as f64 / 1e3
     )?;
-    let encoded = ptn_transport::layout::encode(&segment, args.env);
+    let encoded = ptn_transport::layout::encode(&segment, args.env, Tag::default());
     let (mut grpc, mut shm, mut plain) = (Vec::new(), Vec::new(), Vec::new());
     for round in 1..=args.rounds {
         let g = grpc_round(&cfg, &segment, &updater.weights(), args.segments)?;
@@ -154,7 +159,11 @@ fn grpc_round(
         .worker_threads(1)
         .enable_all()
         .build()?;
-    let shared = Shared::new(Mode::Sync, usize::MAX);
+    let shared = Shared::new(Mode::Sync, usize::MAX, ptn_learner::registry::DEFAULT_LEASE);
+    let registration = shared
+        .registry
+        .register("bench", segment.num_envs as u32)
+        .expect("room for one registration");
     RemoteSource {
         shared: shared.clone(),
         shm: None,
@@ -176,15 +185,23 @@ fn grpc_round(
             .await?;
         let mut client = LearnerClient::new(channel).max_encoding_message_size(64 << 20);
         let segment = std::sync::Arc::new(segment.clone());
-        let messages = |count| {
+        // Numbered as an actor numbers them: the learner refuses a repeated number.
+        let messages = |first: usize, count: usize| {
             let segment = segment.clone();
-            tokio_stream::iter(
-                (0..count).map(move |_| ptn_transport::encode_segment(&segment, "bench", task)),
-            )
+            tokio_stream::iter((first..first + count).map(move |i| {
+                let tag = Tag {
+                    registration,
+                    sequence: i as u64,
+                };
+                ptn_transport::encode_segment(&segment, "bench", task, tag)
+            }))
         };
-        client.upload_segments(messages(WARM)).await?;
+        client.upload_segments(messages(0, WARM)).await?;
         let started = Instant::now();
-        let summary = client.upload_segments(messages(count)).await?.into_inner();
+        let summary = client
+            .upload_segments(messages(WARM, count))
+            .await?
+            .into_inner();
         let seconds = started.elapsed().as_secs_f64();
         if summary.dropped_stale as usize != count {
             bail!(
@@ -222,7 +239,7 @@ fn shm_round(
             let ports = ptn_transport::shm::ActorPorts::open(&key).map_err(anyhow::Error::msg)?;
             for _ in 0..WARM + count {
                 ports
-                    .send_segment(&segment, task)
+                    .send_segment(&segment, task, Tag::default())
                     .map_err(anyhow::Error::msg)?;
             }
             Ok(())
@@ -333,6 +350,7 @@ fn in_cache(
         ptn_transport::layout::encode_into(
             segment,
             task,
+            Tag::default(),
             &mut slots.spare_capacity_mut()[..encoded.len()],
         );
         std::hint::black_box(&mut slots);

@@ -33,20 +33,14 @@ pub fn run(args: Args) -> Result<()> {
     runtime.block_on(async move {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
         let addr = listener.local_addr()?;
-        let server_args = ptn_evaluator::Args {
-            listen: addr,
-            weights: Some(args.weights.clone()),
-            learner: None,
-            token_file: None,
-            follow: false,
-            poll_ms: 1000,
-            max_rows: 4096,
-            max_leaves: 4096,
-            max_episodes: 1000,
-            max_jobs: 2,
-            max_message_mib: 64,
-            metrics_listen: None,
-        };
+        // The evaluator's own defaults, as `ptn evaluator --weights` serves.
+        let server_args = <ptn_evaluator::Args as clap::Parser>::try_parse_from([
+            "evaluator".as_ref(),
+            "--listen".as_ref(),
+            addr.to_string().as_ref(),
+            "--weights".as_ref(),
+            args.weights.as_os_str(),
+        ])?;
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
         let server = tokio::spawn(ptn_evaluator::serve_on(
             listener,

@@ -2,6 +2,7 @@
 //! them (synchronously, the paper's algorithm, or with bounded staleness) and publishes each
 //! new weights version to every actor and evaluator that watches.
 
+pub mod registry;
 pub mod server;
 pub mod service;
 pub mod source;

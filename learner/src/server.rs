@@ -29,6 +29,9 @@ pub struct Options {
     pub shm: bool,
     /// Serve the counters in the Prometheus text format on this address (`GET /metrics`).
     pub metrics_listen: Option<SocketAddr>,
+    /// How long a registration lasts without a segment or heartbeat.
+    pub lease: std::time::Duration,
+    pub tls: ptn_transport::tls::ServerTls,
 }
 
 /// Empty polls of the shared-memory data plane answered with a yield before its receiver
@@ -52,9 +55,14 @@ fn spawn_shm_receiver(
                 Ok(Some(decoded)) => {
                     idle = 0;
                     match decoded {
-                        Ok(segment) => {
-                            shared.offer_blocking(segment);
-                        }
+                        Ok((tag, segment)) => match shared.admit(tag, segment.num_envs) {
+                            Ok(()) => {
+                                shared.offer_blocking(segment);
+                            }
+                            Err(refusal) => {
+                                tracing::warn!("shared-memory segment refused: {refusal}");
+                            }
+                        },
                         Err(reason) => {
                             shared.reject();
                             tracing::warn!("shared-memory segment rejected: {reason}");
@@ -81,6 +89,24 @@ fn spawn_shm_receiver(
     });
 }
 
+/// Keeps serving after the last iteration until every live actor has heard through its
+/// heartbeat that the run is finished (so it exits 0 instead of retrying a learner that is
+/// gone), for at most three heartbeat intervals.
+fn tell_actors_the_run_is_finished(shared: &Shared) {
+    let grace = 3 * crate::service::heartbeat_interval(shared.registry.lease());
+    let until = std::time::Instant::now() + grace;
+    while shared.registry.untold() > 0 && std::time::Instant::now() < until {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let untold = shared.registry.untold();
+    if untold > 0 {
+        tracing::warn!(
+            untold,
+            "actors not told that the run is finished within {grace:?}"
+        );
+    }
+}
+
 /// Serves actors on `opts.listen` while the trainer that `make` builds around the network
 /// source trains to its end; `listening` hears the bound address first (to start actors).
 pub fn train_distributed(
@@ -99,7 +125,7 @@ pub fn train_distributed(
     let local = listener.local_addr()?;
     // Back-pressure: uploads wait while two iterations' worth of samples are queued, so actors
     // never run far ahead of the learner (their data would only go stale).
-    let shared = Shared::new(opts.mode, usize::MAX);
+    let shared = Shared::new(opts.mode, usize::MAX, opts.lease);
     let shm_key = format!("{}-{}", std::process::id(), local.port());
     let shm = if opts.shm {
         Some(Arc::new(
@@ -144,9 +170,11 @@ pub fn train_distributed(
         tonic::service::interceptor::InterceptedService::new(learner, move |r| check.check(r));
     let (health, health_service) = tonic_health::server::health_reporter();
     let reflection = ptn_proto::reflection("ptn.v1.Learner")?;
+    let builder = opts.tls.server().map_err(anyhow::Error::msg)?;
     let server = runtime.spawn(async move {
         health.set_serving::<LearnerServer<LearnerService>>().await;
-        tonic::transport::Server::builder()
+        let mut builder = builder;
+        builder
             .add_routes(reflection)
             .add_service(health_service)
             .add_service(learner)
@@ -160,12 +188,20 @@ pub fn train_distributed(
             report(r)
         })
     });
+    if trained.is_ok() {
+        shared.finish();
+    }
     shared.close();
+    if trained.is_ok() {
+        tell_actors_the_run_is_finished(&shared);
+    }
     let c = &shared.counters;
     tracing::info!(
         accepted = c.accepted.load(Ordering::Relaxed),
         dropped_stale = c.dropped_stale.load(Ordering::Relaxed),
         rejected = c.rejected.load(Ordering::Relaxed),
+        replayed = c.replayed.load(Ordering::Relaxed),
+        lost = c.lost.load(Ordering::Relaxed),
         "segments received over the run"
     );
     // Actors hold their weights and upload streams open for good, so the server is not

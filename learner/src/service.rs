@@ -2,18 +2,20 @@
 
 use std::pin::Pin;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use ptn_model::Config;
 use ptn_proto::learner_server::Learner;
 use ptn_proto::{
-    LearnerStatusRequest, LearnerStatusResponse, RegisterRequest, RegisterResponse, Segment,
-    UploadSummary, WatchWeightsRequest, Weights, check_protocol,
+    HeartbeatRequest, HeartbeatResponse, LearnerStatusRequest, LearnerStatusResponse,
+    RegisterRequest, RegisterResponse, Segment, UploadSummary, WatchWeightsRequest, Weights,
+    check_protocol,
 };
-use ptn_transport::{Expect, decode_segment};
+use ptn_transport::{Expect, decode_segment, segment_tag};
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
+use crate::registry::Refusal;
 use crate::source::{Mode, Offer, Shared};
 
 pub struct LearnerService {
@@ -25,9 +27,8 @@ pub struct LearnerService {
     pub sync_wait_ms: u32,
     /// Key of the shared-memory data plane ("" when not served).
     pub shm_key: String,
-    /// Actors registered so far (each gets the next index) and uploads open now.
+    /// Actors registered so far (each gets the next index).
     registered: AtomicU64,
-    connected: Arc<AtomicU32>,
 }
 
 impl LearnerService {
@@ -40,7 +41,6 @@ impl LearnerService {
             act_dim,
             sync_wait_ms,
             registered: AtomicU64::new(0),
-            connected: Arc::new(AtomicU32::new(0)),
         }
     }
 }
@@ -59,19 +59,24 @@ impl LearnerService {
     }
 }
 
-/// An open upload stream, counted while it lasts; its end (the actor stopped, went away or
-/// sent a bad segment) is logged with the actor's name once a segment has given it.
-struct Connected {
-    count: Arc<AtomicU32>,
-    actor: Option<String>,
-}
+/// Logs the end of an upload stream (the actor stopped, went away or sent a bad segment)
+/// with the actor's name once a segment has given it.
+struct StreamEnd(Option<String>);
 
-impl Drop for Connected {
+impl Drop for StreamEnd {
     fn drop(&mut self) {
-        self.count.fetch_sub(1, Ordering::Relaxed);
-        if let Some(actor) = &self.actor {
+        if let Some(actor) = &self.0 {
             tracing::info!(%actor, "actor's upload stream ended");
         }
+    }
+}
+
+/// How a registry refusal reaches the actor.
+fn refusal_status(refusal: Refusal) -> Status {
+    match refusal {
+        Refusal::Unregistered(m) => Status::failed_precondition(m),
+        Refusal::Replay(m) => Status::already_exists(m),
+        Refusal::Mismatch(m) => Status::invalid_argument(m),
     }
 }
 
@@ -91,12 +96,25 @@ impl Learner for LearnerService {
                 self.max_envs, req.num_envs
             )));
         }
+        if self.shared.is_finished() {
+            return Err(Status::failed_precondition("the learner's run is finished"));
+        }
+        let registry = &self.shared.registry;
+        let registration_id = registry
+            .register(&req.actor_id, req.num_envs)
+            .ok_or_else(|| {
+                Status::resource_exhausted(format!(
+                    "{} actors are registered, the most one learner keeps",
+                    crate::registry::MAX_REGISTRATIONS
+                ))
+            })?;
         let index = self.registered.fetch_add(1, Ordering::Relaxed);
         // The actor learns the run's settings, with its own index as the seed offset.
         let mut cfg = self.cfg.clone();
         cfg.num_envs = req.num_envs as usize;
         cfg.seed = cfg.seed.wrapping_add(index.wrapping_mul(10_007));
-        tracing::info!(actor = %req.actor_id, index, envs = req.num_envs, "actor registered");
+        tracing::info!(actor = %req.actor_id, index, envs = req.num_envs, registration = registration_id, "actor registered");
+        let lease = registry.lease();
         Ok(Response::new(RegisterResponse {
             config_toml: cfg.to_toml(),
             segment_steps: self.cfg.horizon() as u32,
@@ -107,6 +125,29 @@ impl Learner for LearnerService {
                 0
             },
             shm_key: self.shm_key.clone(),
+            registration_id,
+            lease_ms: lease.as_millis() as u32,
+            heartbeat_ms: heartbeat_interval(lease).as_millis() as u32,
+        }))
+    }
+
+    async fn heartbeat(
+        &self,
+        request: Request<HeartbeatRequest>,
+    ) -> Result<Response<HeartbeatResponse>, Status> {
+        let req = request.into_inner();
+        check_protocol(req.protocol)?;
+        self.shared
+            .registry
+            .renew(req.registration_id)
+            .map_err(refusal_status)?;
+        let run_finished = self.shared.is_finished();
+        if run_finished {
+            self.shared.registry.told(req.registration_id);
+        }
+        Ok(Response::new(HeartbeatResponse {
+            run_finished,
+            weights_version: self.shared.version(),
         }))
     }
 
@@ -115,16 +156,12 @@ impl Learner for LearnerService {
         request: Request<Streaming<Segment>>,
     ) -> Result<Response<UploadSummary>, Status> {
         let mut stream = request.into_inner();
-        self.connected.fetch_add(1, Ordering::Relaxed);
-        let mut connected = Connected {
-            count: self.connected.clone(),
-            actor: None,
-        };
-        let (mut accepted, mut stale) = (0u64, 0u64);
+        let mut end = StreamEnd(None);
+        let (mut queued, mut stale) = (0u64, 0u64);
         while let Some(message) = stream.next().await {
             let message = message?;
-            if connected.actor.is_none() {
-                connected.actor = Some(message.actor_id.clone());
+            if end.0.is_none() {
+                end.0 = Some(message.actor_id.clone());
             }
             let segment = match decode_segment(&message, &self.expect()) {
                 Ok(segment) => segment,
@@ -134,11 +171,15 @@ impl Learner for LearnerService {
                     return Err(Status::invalid_argument(reason));
                 }
             };
+            if let Err(refusal) = self.shared.admit(segment_tag(&message), segment.num_envs) {
+                tracing::warn!(actor = %message.actor_id, "segment refused: {refusal}");
+                return Err(refusal_status(refusal));
+            }
             // A full queue holds the upload (and so the actor) until the trainer catches up.
             let mut offered = segment;
             loop {
                 match self.shared.offer(offered) {
-                    Offer::Accepted => accepted += 1,
+                    Offer::Queued => queued += 1,
                     Offer::Stale => stale += 1,
                     Offer::Full(back) => {
                         offered = *back;
@@ -153,7 +194,7 @@ impl Learner for LearnerService {
             }
         }
         Ok(Response::new(UploadSummary {
-            accepted,
+            queued,
             dropped_stale: stale,
         }))
     }
@@ -186,11 +227,16 @@ impl Learner for LearnerService {
     }
 }
 
+/// How often actors renew their lease: ten times per lease, so that a few lost heartbeats
+/// on a bad link do not cost an actor its registration.
+pub fn heartbeat_interval(lease: std::time::Duration) -> std::time::Duration {
+    lease / 10
+}
+
 /// What `Status` and the metrics endpoint report, readable apart from the service.
 #[derive(Clone)]
 pub struct StatusBoard {
     shared: Arc<Shared>,
-    connected: Arc<AtomicU32>,
     steps_per_iteration: u64,
     task: &'static str,
 }
@@ -199,7 +245,6 @@ impl LearnerService {
     pub fn board(&self) -> StatusBoard {
         StatusBoard {
             shared: self.shared.clone(),
-            connected: self.connected.clone(),
             steps_per_iteration: self.cfg.steps_per_iteration as u64,
             task: self.cfg.env.name(),
         }
@@ -215,7 +260,11 @@ impl StatusBoard {
             segments_accepted: c.accepted.load(Ordering::Relaxed),
             segments_rejected: c.rejected.load(Ordering::Relaxed),
             segments_dropped_stale: c.dropped_stale.load(Ordering::Relaxed),
-            actors_connected: self.connected.load(Ordering::Relaxed),
+            segments_lost: c.lost.load(Ordering::Relaxed),
+            segments_replayed: c.replayed.load(Ordering::Relaxed),
+            segments_queued: self.shared.queued() as u64,
+            run_finished: self.shared.is_finished(),
+            actors_connected: self.shared.registry.live_count() as u32,
             mode: match self.shared.mode {
                 Mode::Sync => "sync".into(),
                 Mode::Async { max_staleness } => format!("async (max staleness {max_staleness})"),
@@ -245,22 +294,37 @@ impl StatusBoard {
             )
             .counter(
                 "ptn_learner_segments_accepted_total",
-                "Segments accepted into the queue.",
+                "Segments learned from.",
                 s.segments_accepted as f64,
             )
             .counter(
                 "ptn_learner_segments_rejected_total",
-                "Segments refused as malformed.",
+                "Segments refused: malformed, unregistered or replayed.",
                 s.segments_rejected as f64,
             )
             .counter(
+                "ptn_learner_segments_replayed_total",
+                "Of the refused segments, replays of a sequence number already seen.",
+                s.segments_replayed as f64,
+            )
+            .counter(
                 "ptn_learner_segments_dropped_stale_total",
-                "Segments dropped as too old for the mode.",
+                "Segments dropped unused: too old for the mode, or queued when the run ended.",
                 s.segments_dropped_stale as f64,
+            )
+            .counter(
+                "ptn_learner_segments_lost_total",
+                "Segments that gaps in the actors' sequence numbers show never arrived.",
+                s.segments_lost as f64,
+            )
+            .gauge(
+                "ptn_learner_segments_queued",
+                "Segments waiting to be learned from.",
+                s.segments_queued as f64,
             )
             .gauge(
                 "ptn_learner_actors_connected",
-                "Actors with an upload stream open (gRPC).",
+                "Registered actors whose lease is live.",
                 s.actors_connected as f64,
             )
             .finish()

@@ -4,12 +4,16 @@
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
+use std::time::Duration;
 
 use anyhow::Result;
 use ptn_model::checkpoint::{self, Contents};
 use ptn_segment::Segment;
 use ptn_train::trainer::SegmentSource;
+use ptn_transport::Tag;
 use tokio::sync::watch;
+
+use crate::registry::{Refusal, Registry};
 
 /// Which segments an iteration may learn from.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -31,12 +35,18 @@ struct Queue {
     version: u64,
 }
 
-/// Counters the service reports.
+/// Counters the service reports. A segment that arrives ends as exactly one of accepted
+/// (taken into an iteration's batch), rejected (malformed, unregistered or a replay: the
+/// replays are also counted apart) or dropped as stale (too old when its turn came, or still
+/// queued when the run ended); `lost` counts segments that a gap in a registration's
+/// sequence numbers shows never arrived.
 #[derive(Default)]
 pub struct Counters {
     pub accepted: AtomicU64,
     pub rejected: AtomicU64,
+    pub replayed: AtomicU64,
     pub dropped_stale: AtomicU64,
+    pub lost: AtomicU64,
     /// Steps per second of the last iteration, as f64 bits.
     sps_bits: AtomicU64,
 }
@@ -61,11 +71,15 @@ pub struct Shared {
     max_pending: std::sync::atomic::AtomicUsize,
     /// Set when the trainer is done: offers are refused and waits end.
     closed: AtomicBool,
+    /// Set when the run reached its last step (not when it was stopped): actors are told.
+    finished: AtomicBool,
+    pub registry: Registry,
 }
 
 /// Whether the queue took a segment.
 pub enum Offer {
-    Accepted,
+    /// Queued, to be learned from or dropped as stale later.
+    Queued,
     /// Too old for the learner's mode; counted and dropped.
     Stale,
     /// The queue is full: the segment comes back, for the sender to offer again later.
@@ -75,7 +89,7 @@ pub enum Offer {
 }
 
 impl Shared {
-    pub fn new(mode: Mode, max_pending: usize) -> Arc<Shared> {
+    pub fn new(mode: Mode, max_pending: usize, lease: Duration) -> Arc<Shared> {
         Arc::new(Shared {
             mode,
             queue: Mutex::new(Queue::default()),
@@ -84,7 +98,45 @@ impl Shared {
             counters: Counters::default(),
             max_pending: max_pending.into(),
             closed: AtomicBool::new(false),
+            finished: AtomicBool::new(false),
+            registry: Registry::new(lease),
         })
+    }
+
+    /// Marks the run as finished: from now on heartbeats tell actors to stop.
+    pub fn finish(&self) {
+        self.finished.store(true, Ordering::Release);
+    }
+
+    pub fn is_finished(&self) -> bool {
+        self.finished.load(Ordering::Acquire)
+    }
+
+    /// Admits a checked segment of `tag`'s registration with `num_envs` environments, or
+    /// counts and returns the refusal; gaps in the sequence are counted as lost.
+    pub fn admit(&self, tag: Tag, num_envs: usize) -> Result<(), Refusal> {
+        let c = &self.counters;
+        match self
+            .registry
+            .admit(tag.registration, tag.sequence, num_envs as u32)
+        {
+            Ok(lost) => {
+                c.lost.fetch_add(lost, Ordering::Relaxed);
+                Ok(())
+            }
+            Err(refusal) => {
+                c.rejected.fetch_add(1, Ordering::Relaxed);
+                if matches!(refusal, Refusal::Replay(_)) {
+                    c.replayed.fetch_add(1, Ordering::Relaxed);
+                }
+                Err(refusal)
+            }
+        }
+    }
+
+    /// Segments queued now (not yet accepted or dropped).
+    pub fn queued(&self) -> usize {
+        self.queue.lock().expect("queue lock").segments.len()
     }
 
     /// Ends the queue: what it holds is dropped (releasing shared-memory samples to the
@@ -93,6 +145,10 @@ impl Shared {
     pub fn close(&self) {
         let mut q = self.queue.lock().expect("queue lock");
         self.closed.store(true, Ordering::Release);
+        // Never learned from: they count as dropped.
+        self.counters
+            .dropped_stale
+            .fetch_add(q.segments.len() as u64, Ordering::Relaxed);
         q.segments.clear();
         q.samples = 0;
         self.arrived.notify_all();
@@ -143,9 +199,8 @@ impl Shared {
         }
         q.samples += segment.samples();
         q.segments.push_back(segment);
-        self.counters.accepted.fetch_add(1, Ordering::Relaxed);
         self.arrived.notify_all();
-        Offer::Accepted
+        Offer::Queued
     }
 
     pub fn set_max_pending(&self, samples: usize) {
@@ -188,6 +243,10 @@ impl SegmentSource for RemoteSource {
                     batch.push(s);
                 }
                 q.samples -= taken;
+                shared
+                    .counters
+                    .accepted
+                    .fetch_add(batch.len() as u64, Ordering::Relaxed);
                 if shared.mode == Mode::Sync {
                     // Exactly n steps of weights v: the surplus of this version is stale now.
                     let surplus = q.segments.len() as u64;
@@ -261,14 +320,24 @@ mod tests {
 
     #[test]
     fn closing_drops_the_queue_refuses_offers_and_ends_waits() {
-        let shared = Shared::new(Mode::Sync, usize::MAX);
+        let shared = Shared::new(Mode::Sync, usize::MAX, crate::registry::DEFAULT_LEASE);
         let mut source = RemoteSource {
             shared: shared.clone(),
             shm: None,
         };
-        assert!(matches!(shared.offer(segment(0)), Offer::Accepted));
+        assert!(matches!(shared.offer(segment(0)), Offer::Queued));
+        assert_eq!(
+            shared.counters.accepted.load(Ordering::Relaxed),
+            0,
+            "queued, not learned from"
+        );
         assert_eq!(source.next_batch(0, 4).unwrap().len(), 1);
-        assert!(matches!(shared.offer(segment(0)), Offer::Accepted));
+        assert_eq!(
+            shared.counters.accepted.load(Ordering::Relaxed),
+            1,
+            "taken into a batch"
+        );
+        assert!(matches!(shared.offer(segment(0)), Offer::Queued));
         let waiting = std::thread::spawn(move || source.next_batch(0, 1000));
         std::thread::sleep(std::time::Duration::from_millis(50));
         shared.close();
@@ -281,5 +350,41 @@ mod tests {
         );
         assert!(matches!(shared.offer(segment(0)), Offer::Closed));
         assert!(matches!(shared.offer_blocking(segment(0)), Offer::Closed));
+        let c = &shared.counters;
+        assert_eq!(
+            (
+                c.accepted.load(Ordering::Relaxed),
+                c.dropped_stale.load(Ordering::Relaxed)
+            ),
+            (1, 1),
+            "the segment left in the queue at the end counts as dropped, once"
+        );
+    }
+
+    #[test]
+    fn a_queued_segment_that_goes_stale_is_counted_once_and_never_as_accepted() {
+        let shared = Shared::new(
+            Mode::Async { max_staleness: 1 },
+            usize::MAX,
+            crate::registry::DEFAULT_LEASE,
+        );
+        let mut source = RemoteSource {
+            shared: shared.clone(),
+            shm: None,
+        };
+        shared.queue.lock().unwrap().version = 3;
+        assert!(matches!(shared.offer(segment(2)), Offer::Queued));
+        assert!(matches!(shared.offer(segment(3)), Offer::Queued));
+        assert!(matches!(shared.offer(segment(1)), Offer::Stale));
+        // Version 4 learns: the version-2 segment is too old by then.
+        assert_eq!(source.next_batch(4, 4).unwrap()[0].weights_version, 3);
+        let c = &shared.counters;
+        assert_eq!(
+            (
+                c.accepted.load(Ordering::Relaxed),
+                c.dropped_stale.load(Ordering::Relaxed)
+            ),
+            (1, 2)
+        );
     }
 }

@@ -10,9 +10,14 @@ use tonic::transport::Channel;
 
 #[derive(Parser)]
 pub struct Args {
-    /// The evaluator's address.
-    #[arg(long, default_value = "http://127.0.0.1:50052", value_parser = ptn_transport::parse_http_url)]
+    /// The evaluator's address: http://host:port, or https://host:port with --tls-ca.
+    #[arg(long, default_value = "http://127.0.0.1:50052", value_parser = ptn_transport::parse_url)]
     addr: String,
+    /// File holding the shared secret the evaluator requires (else PTN_TOKEN, else none).
+    #[arg(long)]
+    token_file: Option<std::path::PathBuf>,
+    #[command(flatten)]
+    tls: ptn_transport::tls::ClientTls,
     #[command(subcommand)]
     query: Query,
 }
@@ -88,6 +93,12 @@ impl PolicyArgs {
 }
 
 fn status_error(status: tonic::Status) -> anyhow::Error {
+    if status.code() == tonic::Code::Unauthenticated {
+        return anyhow::anyhow!(
+            "the evaluator refused the call ({}): give its token with --token-file or PTN_TOKEN",
+            status.message()
+        );
+    }
     if status.code() == tonic::Code::Unimplemented {
         return anyhow::anyhow!(
             "the server serves no evaluator (it answered Unimplemented); is --addr a learner's?"
@@ -105,10 +116,18 @@ pub fn run(args: Args) -> Result<()> {
         .enable_all()
         .build()?;
     runtime.block_on(async move {
-        let mut client = EvaluatorClient::connect(args.addr.clone())
+        let token =
+            ptn_transport::load_token(args.token_file.as_deref()).map_err(anyhow::Error::msg)?;
+        let auth = ptn_transport::BearerToken::new(token).map_err(anyhow::Error::msg)?;
+        let channel = args
+            .tls
+            .endpoint(&args.addr, auth.is_set())
+            .map_err(anyhow::Error::msg)?
+            .connect()
             .await
-            .with_context(|| format!("cannot reach the evaluator at {}", args.addr))?
-            .max_decoding_message_size(64 << 20);
+            .with_context(|| format!("cannot reach the evaluator at {}", args.addr))?;
+        let mut client =
+            EvaluatorClient::with_interceptor(channel, auth).max_decoding_message_size(64 << 20);
         let mut out = std::io::stdout().lock();
         match args.query {
             Query::Status => status(&mut client, &mut out).await,
@@ -136,7 +155,9 @@ pub fn run(args: Args) -> Result<()> {
     })
 }
 
-type Client = EvaluatorClient<Channel>;
+type Client = EvaluatorClient<
+    tonic::service::interceptor::InterceptedService<Channel, ptn_transport::BearerToken>,
+>;
 
 const PROTOCOL: i32 = Protocol::V1 as i32;
 

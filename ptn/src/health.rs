@@ -13,7 +13,7 @@ use tonic_health::pb::health_client::HealthClient;
 #[derive(Parser)]
 pub struct Args {
     /// The server, e.g. http://127.0.0.1:50051.
-    #[arg(long, default_value = "http://127.0.0.1:50051", value_parser = ptn_transport::parse_http_url)]
+    #[arg(long, default_value = "http://127.0.0.1:50051", value_parser = ptn_transport::parse_url)]
     addr: String,
     /// A service name (e.g. ptn.v1.Evaluator); the server as a whole when left out.
     #[arg(long, default_value = "")]
@@ -21,6 +21,8 @@ pub struct Args {
     /// Give up after this many milliseconds.
     #[arg(long, default_value_t = 3000)]
     timeout_ms: u64,
+    #[command(flatten)]
+    tls: ptn_transport::tls::ClientTls,
 }
 
 pub fn run(args: Args) -> Result<()> {
@@ -29,8 +31,10 @@ pub fn run(args: Args) -> Result<()> {
         .build()?;
     let status = runtime.block_on(async {
         tokio::time::timeout(Duration::from_millis(args.timeout_ms), async {
-            let channel = tonic::transport::Endpoint::from_shared(args.addr.clone())
-                .with_context(|| format!("not a server address: {}", args.addr))?
+            let channel = args
+                .tls
+                .endpoint(&args.addr, false)
+                .map_err(anyhow::Error::msg)?
                 .connect()
                 .await
                 .with_context(|| format!("connecting to {}", args.addr))?;

@@ -81,6 +81,12 @@ pub struct Args {
     /// (`GET /metrics`; with --actors or --listen).
     #[arg(long)]
     metrics_listen: Option<std::net::SocketAddr>,
+    /// Seconds an actor's registration lasts without a segment or heartbeat (default 10):
+    /// an actor silent that long is dropped and must register again.
+    #[arg(long)]
+    lease_seconds: Option<f64>,
+    #[command(flatten)]
+    tls: ptn_transport::tls::ServerTls,
 }
 
 impl Args {
@@ -93,6 +99,8 @@ impl Args {
             ("--token-file", self.token_file.is_some()),
             ("--transport", self.transport.is_some()),
             ("--metrics-listen", self.metrics_listen.is_some()),
+            ("--lease-seconds", self.lease_seconds.is_some()),
+            ("--tls-cert", self.tls.tls_cert.is_some()),
         ]
         .into_iter()
         .find_map(|(flag, given)| given.then_some(flag))
@@ -225,6 +233,17 @@ fn run_distributed(args: Args) -> Result<()> {
         ptn_learner::Mode::Sync
     };
     let transport = args.transport.clone().unwrap_or_else(|| "shm".into());
+    if args.actors > 0 && args.tls.tls_cert.is_some() {
+        anyhow::bail!(
+            "--actors starts local actors on loopback, which TLS does not protect; serve TLS \
+             (--tls-cert) to actors on other hosts, started there with `ptn actor`"
+        );
+    }
+    let lease = match args.lease_seconds {
+        None => ptn_learner::registry::DEFAULT_LEASE,
+        Some(s) if s.is_finite() && (0.5..=3600.0).contains(&s) => Duration::from_secs_f64(s),
+        Some(s) => anyhow::bail!("--lease-seconds must lie in 0.5..=3600, got {s}"),
+    };
     let token =
         ptn_transport::load_token(args.token_file.as_deref()).map_err(anyhow::Error::msg)?;
     let opts = ptn_learner::Options {
@@ -237,6 +256,8 @@ fn run_distributed(args: Args) -> Result<()> {
         max_message_mib: 64,
         shm: transport == "shm",
         metrics_listen: args.metrics_listen,
+        lease,
+        tls: args.tls.clone(),
     };
     let overrides = args.overrides();
     let cfg = args.config()?;
@@ -385,8 +406,9 @@ fn watch_actors(
                 && let Ok(Some(status)) = child.try_wait()
             {
                 slot.child = None;
-                if ptn_model::stop::requested() {
-                    // Training is ending (Ctrl-C reaches the actors too).
+                if ptn_model::stop::requested() || status.success() {
+                    // Training is ending (Ctrl-C reaches the actors too), or the learner told
+                    // the actor that the run is finished.
                     continue;
                 }
                 if slot.started.elapsed() >= Duration::from_secs(60) {

@@ -328,7 +328,7 @@ impl RunDir {
             .with_context(|| format!("{} has no wall_seconds column", path.display()))?;
         lines
             .filter_map(|line| line.split(',').nth(column)?.parse::<f64>().ok())
-            .last()
+            .next_back()
             .with_context(|| format!("{} logs no iteration", path.display()))
     }
 

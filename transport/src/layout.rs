@@ -1,16 +1,17 @@
-//! A fixed little-endian layout of a segment for the shared-memory data plane: a 64-byte
-//! header of counts, then each array back to back. The learner checks it where it lies in
+//! A fixed little-endian layout of a segment for the shared-memory data plane: an 80-byte
+//! header of counts and the sender's tag, then each array back to back. The learner checks it where it lies in
 //! shared memory and keeps its f32 arrays there (no protobuf parse, no copy until the
 //! batch); every length is computed from the header and must match the payload exactly, and
-//! every value gets the same checks as a gRPC upload. The header is 64 bytes and the f32
+//! every value gets the same checks as a gRPC upload. The header is 80 bytes and the f32
 //! arrays come first, so they are 4-byte aligned wherever the payload is.
 //!
 //! ```text
-//! 0   magic "PTNSEG01"          8   weights_version u64     16  task u32 (TaskId::ALL index)
+//! 0   magic "PTNSEG02"          8   weights_version u64     16  task u32 (TaskId::ALL index)
 //! 20  num_envs u32              24  steps u32               28  obs_dim u32
 //! 32  act_dim u32               36  truncations u32         40  episodes u32
 //! 44  (zero) u32                48  obs_stats.count f64     56  return_stats.count f64
-//! 64  obs f32[n·obs_dim] · actions f32[n·act_dim] · log_probs f32[n] · rewards f32[n]
+//! 64  registration u64          72  sequence u64
+//! 80  obs f32[n·obs_dim] · actions f32[n·act_dim] · log_probs f32[n] · rewards f32[n]
 //!     last_obs f32[envs·obs_dim] · truncated_obs f32[truncations·obs_dim]
 //!     obs_stats mean, var f64[obs_dim] · return_stats mean, var f64[1]
 //!     truncated_samples u32[truncations] · terminated u8[n] · truncated u8[n]
@@ -25,10 +26,12 @@ use ptn_segment::normalize::RunningMeanStd;
 use ptn_segment::{Backing, Floats, Segment};
 use ptn_tasks::{Episode, TaskId};
 
-use crate::{Expect, check_episode, check_header, check_truncated_sample, flags};
+use crate::{Expect, Tag, check_episode, check_header, check_truncated_sample, flags};
 
-const MAGIC: &[u8; 8] = b"PTNSEG01";
-const HEADER: usize = 64;
+const MAGIC: &[u8; 8] = b"PTNSEG02";
+const HEADER: usize = 80;
+/// Where the two statistics counts start (then the tag, then the arrays).
+const COUNTS: usize = 48;
 const EPISODE: usize = 24;
 
 /// Sizes of every part, from the header's counts.
@@ -79,7 +82,7 @@ pub fn encoded_len(s: &Segment) -> usize {
 
 /// Writes every byte of `out` (exactly [`encoded_len`] bytes long), e.g. a loaned
 /// shared-memory sample, with `s`.
-pub fn encode_into(s: &Segment, task: TaskId, out: &mut [MaybeUninit<u8>]) {
+pub fn encode_into(s: &Segment, task: TaskId, tag: Tag, out: &mut [MaybeUninit<u8>]) {
     assert_eq!(out.len(), encoded_len(s), "output buffer size");
     let task_index = TaskId::ALL
         .iter()
@@ -102,6 +105,8 @@ pub fn encode_into(s: &Segment, task: TaskId, out: &mut [MaybeUninit<u8>]) {
     }
     w.f64(s.obs_stats.count);
     w.f64(s.return_stats.count);
+    w.u64(tag.registration);
+    w.u64(tag.sequence);
     for part in [&s.obs, &s.actions, &s.log_probs, &s.rewards, &s.last_obs] {
         w.f32s(part);
     }
@@ -129,10 +134,10 @@ pub fn encode_into(s: &Segment, task: TaskId, out: &mut [MaybeUninit<u8>]) {
 }
 
 /// [`encode_into`] a new buffer.
-pub fn encode(s: &Segment, task: TaskId) -> Vec<u8> {
+pub fn encode(s: &Segment, task: TaskId, tag: Tag) -> Vec<u8> {
     let len = encoded_len(s);
     let mut out = Vec::with_capacity(len);
-    encode_into(s, task, &mut out.spare_capacity_mut()[..len]);
+    encode_into(s, task, tag, &mut out.spare_capacity_mut()[..len]);
     // SAFETY: encode_into wrote all `len` bytes.
     unsafe { out.set_len(len) };
     out
@@ -251,6 +256,9 @@ impl<'a> Reader<'a> {
     fn f64(&mut self) -> f64 {
         f64::from_le_bytes(self.take(8).try_into().expect("8 bytes"))
     }
+    fn u64(&mut self) -> u64 {
+        u64::from_le_bytes(self.take(8).try_into().expect("8 bytes"))
+    }
 
     /// `len` f32 values, refused (naming `field` and the first bad index) unless all finite:
     /// viewed in the backing where one is given and the values can be read in place, else
@@ -315,7 +323,7 @@ fn first_bad(field: &str, values: &[f32]) -> String {
 
 /// Checks a segment in the fixed layout against `expect` and copies it out, or says what is
 /// wrong (the same refusals as [`crate::decode_segment`] where the fields are the same).
-pub fn decode(bytes: &[u8], expect: &Expect) -> Result<Segment, String> {
+pub fn decode(bytes: &[u8], expect: &Expect) -> Result<(Tag, Segment), String> {
     read(bytes, None, expect)
 }
 
@@ -328,7 +336,10 @@ pub fn decode(bytes: &[u8], expect: &Expect) -> Result<Segment, String> {
 /// it has sent could change values after their check: the shared-memory plane trusts the
 /// processes that can open the learner's services on its host, as it must, since any of
 /// them can publish segments there.
-pub fn decode_in_place(backing: Arc<dyn Backing>, expect: &Expect) -> Result<Segment, String> {
+pub fn decode_in_place(
+    backing: Arc<dyn Backing>,
+    expect: &Expect,
+) -> Result<(Tag, Segment), String> {
     read(backing.bytes(), Some(&backing), expect)
 }
 
@@ -336,7 +347,7 @@ fn read(
     bytes: &[u8],
     backing: Option<&Arc<dyn Backing>>,
     expect: &Expect,
-) -> Result<Segment, String> {
+) -> Result<(Tag, Segment), String> {
     let (version, steps, sizes) = read_header(bytes, expect)?;
     let Sizes {
         n,
@@ -347,11 +358,15 @@ fn read(
     } = sizes;
     let mut r = Reader {
         bytes,
-        at: HEADER - 16,
+        at: COUNTS,
         backing,
     };
     let obs_count = r.f64();
     let return_count = r.f64();
+    let tag = Tag {
+        registration: r.u64(),
+        sequence: r.u64(),
+    };
     let obs = r.f32s("obs", n * obs_dim)?;
     let actions = r.f32s("actions", n * act_dim)?;
     let log_probs = r.f32s("log_probs", n)?;
@@ -366,7 +381,7 @@ fn read(
     let truncated_obs = read_truncations(truncated_samples, &truncated, &truncated_rows, obs_dim)?;
     let episodes = read_episodes(r.take(EPISODE * sizes.episodes), steps, envs)?;
     debug_assert_eq!(r.at, bytes.len());
-    Ok(Segment {
+    let segment = Segment {
         weights_version: version,
         num_envs: envs,
         steps,
@@ -383,7 +398,8 @@ fn read(
         obs_stats,
         return_stats,
         episodes,
-    })
+    };
+    Ok((tag, segment))
 }
 
 /// The header's weights version, steps and part sizes, checked against `expect` and
@@ -396,7 +412,7 @@ fn read_header(bytes: &[u8], expect: &Expect) -> Result<(u64, usize, Sizes), Str
         ));
     }
     if &bytes[..8] != MAGIC {
-        return Err("segment: not a PTNSEG01 segment (wrong magic bytes)".into());
+        return Err("segment: not a PTNSEG02 segment (wrong magic bytes)".into());
     }
     let header = |i: usize| Reader::u32_at(bytes, 16 + 4 * i) as usize;
     let version = u64::from_le_bytes(bytes[8..16].try_into().expect("8 bytes"));
@@ -550,12 +566,18 @@ mod tests {
         }
     }
 
+    const TAG: Tag = Tag {
+        registration: 0x0123_4567_89ab_cdef,
+        sequence: 41,
+    };
+
     #[test]
     fn round_trips_every_field() {
         let s = segment();
-        let bytes = encode(&s, TaskId::Hopper);
+        let bytes = encode(&s, TaskId::Hopper, TAG);
         assert_eq!(bytes.len(), encoded_len(&s));
-        let back = decode(&bytes, &expect()).unwrap();
+        let (tag, back) = decode(&bytes, &expect()).unwrap();
+        assert_eq!(tag, TAG);
         assert_eq!(format!("{back:?}"), format!("{s:?}"));
     }
 
@@ -590,8 +612,9 @@ mod tests {
     /// must give back every field.
     fn decoded_in_place(misalign: usize) -> (Arc<dyn Backing>, Segment) {
         let s = segment();
-        let held = backing(&encode(&s, TaskId::Hopper), misalign);
-        let back = decode_in_place(held.clone(), &expect()).unwrap();
+        let held = backing(&encode(&s, TaskId::Hopper, TAG), misalign);
+        let (tag, back) = decode_in_place(held.clone(), &expect()).unwrap();
+        assert_eq!(tag, TAG);
         assert_eq!(format!("{back:?}"), format!("{s:?}"));
         (held, back)
     }
@@ -636,7 +659,7 @@ mod tests {
     /// Flips one thing in a good segment's bytes and returns the refusal, which copying and
     /// reading in place must agree on.
     fn refusal(edit: impl FnOnce(&mut Vec<u8>)) -> String {
-        let mut bytes = encode(&segment(), TaskId::Hopper);
+        let mut bytes = encode(&segment(), TaskId::Hopper, TAG);
         edit(&mut bytes);
         let copied = decode(&bytes, &expect()).unwrap_err();
         let in_place = decode_in_place(backing(&bytes, 0), &expect()).unwrap_err();
@@ -651,7 +674,7 @@ mod tests {
         let cases: Vec<(Edit, &str)> = vec![
             (
                 Box::new(|b| b.truncate(10)),
-                "shorter than the 64-byte header",
+                "shorter than the 80-byte header",
             ),
             (Box::new(|b| b[0] = b'X'), "wrong magic"),
             (Box::new(|b| b[16] = 200), "task: index 200"),
@@ -714,19 +737,19 @@ mod tests {
     fn refuses_negative_variances_and_truncations_of_untruncated_samples() {
         let mut s = segment();
         s.obs_stats.var[3] = -1.0;
-        let err = decode(&encode(&s, TaskId::Hopper), &expect()).unwrap_err();
+        let err = decode(&encode(&s, TaskId::Hopper, TAG), &expect()).unwrap_err();
         assert!(
             err.contains("obs_stats: variances must not be negative"),
             "{err}"
         );
         let mut s = segment();
         s.truncated_obs[0].0 = 2;
-        let err = decode(&encode(&s, TaskId::Hopper), &expect()).unwrap_err();
+        let err = decode(&encode(&s, TaskId::Hopper, TAG), &expect()).unwrap_err();
         assert!(err.contains("truncated_samples[0] = 2"), "{err}");
         // The same truncation listed twice would be bootstrapped twice.
         let mut s = segment();
         s.truncated_obs.push(s.truncated_obs[0].clone());
-        let err = decode(&encode(&s, TaskId::Hopper), &expect()).unwrap_err();
+        let err = decode(&encode(&s, TaskId::Hopper, TAG), &expect()).unwrap_err();
         assert!(
             err.contains("truncated_samples[1] = 4 does not follow 4"),
             "{err}"

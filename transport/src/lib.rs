@@ -10,6 +10,15 @@ use subtle::ConstantTimeEq;
 
 pub mod layout;
 pub mod shm;
+pub mod tls;
+
+/// Which registration sent a segment, and the segment's place in that registration's
+/// sequence (0, 1, 2, ...): what lets the learner refuse replays and count gaps.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Tag {
+    pub registration: u64,
+    pub sequence: u64,
+}
 
 /// What a receiving learner expects of every segment.
 #[derive(Clone, Debug)]
@@ -23,7 +32,7 @@ pub struct Expect {
     pub newest_version: u64,
 }
 
-pub fn encode_segment(s: &Segment, actor_id: &str, task: TaskId) -> pb::Segment {
+pub fn encode_segment(s: &Segment, actor_id: &str, task: TaskId, tag: Tag) -> pb::Segment {
     let n = s.samples();
     let flags = |v: &[bool]| v.iter().map(|&b| b as u8).collect::<Vec<u8>>().into();
     let truncated_rows: Vec<f32> = s
@@ -64,6 +73,16 @@ pub fn encode_segment(s: &Segment, actor_id: &str, task: TaskId) -> pb::Segment 
                 truncated: e.truncated,
             })
             .collect(),
+        registration_id: tag.registration,
+        sequence: tag.sequence,
+    }
+}
+
+/// The tag a segment message carries (checked by the learner's registry, not here).
+pub fn segment_tag(m: &pb::Segment) -> Tag {
+    Tag {
+        registration: m.registration_id,
+        sequence: m.sequence,
     }
 }
 
@@ -360,6 +379,13 @@ impl BearerToken {
     }
 }
 
+impl BearerToken {
+    /// Whether a token is sent (and must then not cross a network in clear text).
+    pub fn is_set(&self) -> bool {
+        self.0.is_some()
+    }
+}
+
 impl tonic::service::Interceptor for BearerToken {
     fn call(
         &mut self,
@@ -377,24 +403,22 @@ impl tonic::service::Interceptor for BearerToken {
 /// Environments one actor may step: the learner refuses registrations beyond this.
 pub const MAX_ACTOR_ENVS: usize = 4096;
 
-/// A server address for a client flag (`--learner`): `http://host:port`. Servers speak plain
-/// HTTP/2, so `https://` is refused rather than silently sent in the clear.
-pub fn parse_http_url(text: &str) -> Result<String, String> {
+/// A server address for a client flag (`--learner`, `--addr`): `http://host:port`, or
+/// `https://host:port` for a server that serves TLS (with the client's `--tls-ca`).
+pub fn parse_url(text: &str) -> Result<String, String> {
     let uri: tonic::transport::Uri = text
         .parse()
         .map_err(|e| format!("'{text}' is not a URL ({e}); write http://host:port"))?;
     match uri.scheme_str() {
-        Some("http") if uri.host().is_some_and(|h| !h.is_empty()) && uri.port().is_some() => {
+        Some("http" | "https")
+            if uri.host().is_some_and(|h| !h.is_empty()) && uri.port().is_some() =>
+        {
             Ok(text.to_owned())
         }
-        Some("http") => Err(format!(
-            "'{text}' needs a host and a port: http://host:port"
+        Some(scheme @ ("http" | "https")) => Err(format!(
+            "'{text}' needs a host and a port: {scheme}://host:port"
         )),
-        Some("https") => Err(format!(
-            "'{text}': the servers speak plain HTTP/2 without TLS; write http:// (across \
-             untrusted networks, put a TLS-terminating proxy or a VPN in between)"
-        )),
-        Some(other) => Err(format!("'{text}': scheme '{other}' is not http")),
+        Some(other) => Err(format!("'{text}': scheme '{other}' is not http or https")),
         None => Err(format!("'{text}' has no scheme; write http://{text}")),
     }
 }
@@ -464,7 +488,7 @@ mod tests {
             newest_version: 3,
         };
         let back = decode_segment(
-            &encode_segment(&segment, "a", TaskId::InvertedPendulum),
+            &encode_segment(&segment, "a", TaskId::InvertedPendulum, Tag::default()),
             &expect,
         )
         .unwrap();
@@ -484,13 +508,14 @@ mod tests {
         let mut untruncated = segment.clone();
         untruncated.truncated = vec![false; 4];
         untruncated.truncated_obs.clear();
-        let mut message = encode_segment(&untruncated, "a", TaskId::InvertedPendulum);
+        let mut message =
+            encode_segment(&untruncated, "a", TaskId::InvertedPendulum, Tag::default());
         message.truncated_obs = None;
         let back = decode_segment(&message, &expect).unwrap();
         assert!(back.truncated_obs.is_empty());
 
         // A truncation listed twice is refused.
-        let mut message = encode_segment(&segment, "a", TaskId::InvertedPendulum);
+        let mut message = encode_segment(&segment, "a", TaskId::InvertedPendulum, Tag::default());
         message.truncated_samples = vec![3, 3];
         message.truncated_obs = Some(pb::Matrix::from_f32(2, 1, &[9.0, 9.0]));
         let err = decode_segment(&message, &expect).unwrap_err();

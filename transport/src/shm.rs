@@ -19,7 +19,10 @@ use iceoryx2::sample::Sample;
 use ptn_segment::{Backing, Segment};
 use ptn_tasks::TaskId;
 
-use crate::{Expect, layout};
+use crate::{Expect, Tag, layout};
+
+/// A segment taken off the plane: its tag and the checked segment, or why it was refused.
+pub type Received = Result<(Tag, Segment), String>;
 
 type Svc = ipc_threadsafe::Service;
 
@@ -209,10 +212,7 @@ impl LearnerPorts {
     /// than `HELD_SEGMENTS - 1` samples are borrowed (the sample cools once the segment
     /// drops), copied out and handed back at once otherwise, so receiving never stalls on
     /// the trainer.
-    pub fn receive_segment(
-        &self,
-        expect: &Expect,
-    ) -> Result<Option<Result<Segment, String>>, String> {
+    pub fn receive_segment(&self, expect: &Expect) -> Result<Option<Received>, String> {
         let sample = match self.inbox.subscriber.receive() {
             Ok(Some(sample)) => sample,
             Ok(None) => return Ok(None),
@@ -282,12 +282,12 @@ impl ActorPorts {
     }
 
     /// Publishes a segment written straight into shared memory in the fixed layout.
-    pub fn send_segment(&self, segment: &Segment, task: TaskId) -> Result<(), String> {
+    pub fn send_segment(&self, segment: &Segment, task: TaskId, tag: Tag) -> Result<(), String> {
         let mut sample = self
             .segments
             .loan_slice_uninit(layout::encoded_len(segment))
             .map_err(|e| format!("iceoryx2 loan: {e:?}"))?;
-        layout::encode_into(segment, task, sample.payload_mut());
+        layout::encode_into(segment, task, tag, sample.payload_mut());
         // SAFETY: encode_into wrote every byte of the payload.
         let sample = unsafe { sample.assume_init() };
         sample.send().map_err(|e| format!("iceoryx2 send: {e:?}"))?;
@@ -348,13 +348,21 @@ mod tests {
     }
 
     /// Sends one segment and receives it.
-    fn pass(actor: &ActorPorts, learner: &LearnerPorts, tag: f32) -> Segment {
-        actor.send_segment(&segment(tag), TaskId::Hopper).unwrap();
-        learner
+    fn pass(actor: &ActorPorts, learner: &LearnerPorts, value: f32) -> Segment {
+        let tag = Tag {
+            registration: 7,
+            sequence: value as u64,
+        };
+        actor
+            .send_segment(&segment(value), TaskId::Hopper, tag)
+            .unwrap();
+        let (received, segment) = learner
             .receive_segment(&expect())
             .unwrap()
             .expect("one waiting")
-            .unwrap()
+            .unwrap();
+        assert_eq!(received, tag, "the tag crosses with the segment");
+        segment
     }
 
     #[test]

@@ -1,0 +1,244 @@
+//! Who is sending: every registered actor holds a lease, kept by its segments and heartbeats,
+//! and numbers its segments 0, 1, 2, ... The registry refuses segments of unknown or lapsed
+//! registrations, replays and segments whose shape differs from the registration, and counts
+//! the segments a gap in the numbers shows were lost.
+
+use std::collections::HashMap;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use rand::Rng;
+
+/// How long a registration lasts without a segment or heartbeat, unless configured.
+pub const DEFAULT_LEASE: Duration = Duration::from_secs(10);
+
+/// Registrations held at most at once (a bound on what `Register` calls can make us keep).
+pub const MAX_REGISTRATIONS: usize = 4096;
+
+struct Entry {
+    actor_id: String,
+    num_envs: u32,
+    /// The sequence number the next segment should carry.
+    next: u64,
+    renewed: Instant,
+    /// It has heard that the run is finished.
+    told: bool,
+}
+
+pub struct Registry {
+    lease: Duration,
+    entries: Mutex<HashMap<u64, Entry>>,
+}
+
+/// Why a segment or heartbeat was refused.
+#[derive(Debug, PartialEq)]
+pub enum Refusal {
+    /// Unknown, or its lease lapsed: the actor must register again.
+    Unregistered(String),
+    /// A sequence number already seen.
+    Replay(String),
+    /// The segment does not match what the actor registered.
+    Mismatch(String),
+}
+
+impl std::fmt::Display for Refusal {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Refusal::Unregistered(m) | Refusal::Replay(m) | Refusal::Mismatch(m) => f.write_str(m),
+        }
+    }
+}
+
+impl Registry {
+    pub fn new(lease: Duration) -> Registry {
+        Registry {
+            lease,
+            entries: Mutex::new(HashMap::new()),
+        }
+    }
+
+    pub fn lease(&self) -> Duration {
+        self.lease
+    }
+
+    fn entries(&self) -> std::sync::MutexGuard<'_, HashMap<u64, Entry>> {
+        self.entries
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// Drops lapsed registrations, logging each.
+    fn purge(&self, entries: &mut HashMap<u64, Entry>, now: Instant) {
+        entries.retain(|id, e| {
+            let live = now.duration_since(e.renewed) < self.lease;
+            if !live {
+                tracing::warn!(actor = %e.actor_id, registration = id, lease = ?self.lease, "actor's lease lapsed; dropped");
+            }
+            live
+        });
+    }
+
+    /// A new registration's id (random, never 0), or `None` when too many are live.
+    pub fn register(&self, actor_id: &str, num_envs: u32) -> Option<u64> {
+        let now = Instant::now();
+        let mut entries = self.entries();
+        self.purge(&mut entries, now);
+        if entries.len() >= MAX_REGISTRATIONS {
+            return None;
+        }
+        let mut rng = rand::rng();
+        let id = loop {
+            let id: u64 = rng.random();
+            if id != 0 && !entries.contains_key(&id) {
+                break id;
+            }
+        };
+        entries.insert(
+            id,
+            Entry {
+                actor_id: actor_id.to_owned(),
+                num_envs,
+                next: 0,
+                renewed: now,
+                told: false,
+            },
+        );
+        Some(id)
+    }
+
+    fn live<'a>(
+        &self,
+        entries: &'a mut HashMap<u64, Entry>,
+        id: u64,
+        now: Instant,
+    ) -> Result<&'a mut Entry, Refusal> {
+        self.purge(entries, now);
+        if id == 0 {
+            return Err(Refusal::Unregistered(
+                "registration_id is missing; register first".into(),
+            ));
+        }
+        entries.get_mut(&id).ok_or_else(|| {
+            Refusal::Unregistered(format!(
+                "registration {id} is unknown or its lease ({:?}) lapsed; register again",
+                self.lease
+            ))
+        })
+    }
+
+    /// Renews a registration's lease.
+    pub fn renew(&self, id: u64) -> Result<(), Refusal> {
+        let now = Instant::now();
+        let mut entries = self.entries();
+        self.live(&mut entries, id, now)?.renewed = now;
+        Ok(())
+    }
+
+    /// Admits segment `sequence` of registration `id` with `num_envs` environments, renewing
+    /// the lease; returns how many segments before it never arrived.
+    pub fn admit(&self, id: u64, sequence: u64, num_envs: u32) -> Result<u64, Refusal> {
+        let now = Instant::now();
+        let mut entries = self.entries();
+        let entry = self.live(&mut entries, id, now)?;
+        if num_envs != entry.num_envs {
+            return Err(Refusal::Mismatch(format!(
+                "num_envs: actor {} registered {} environments, the segment has {num_envs}",
+                entry.actor_id, entry.num_envs
+            )));
+        }
+        if sequence < entry.next {
+            return Err(Refusal::Replay(format!(
+                "sequence {sequence} of registration {id} was already received (next is {}); a replay",
+                entry.next
+            )));
+        }
+        let lost = sequence - entry.next;
+        if lost > 0 {
+            tracing::warn!(actor = %entry.actor_id, registration = id, lost, "segments lost: a gap in the sequence numbers");
+        }
+        entry.next = sequence + 1;
+        entry.renewed = now;
+        Ok(lost)
+    }
+
+    /// Registrations whose lease is live.
+    pub fn live_count(&self) -> usize {
+        let mut entries = self.entries();
+        self.purge(&mut entries, Instant::now());
+        entries.len()
+    }
+
+    /// Notes that registration `id` has heard that the run is finished.
+    pub fn told(&self, id: u64) {
+        if let Some(entry) = self.entries().get_mut(&id) {
+            entry.told = true;
+        }
+    }
+
+    /// Live registrations that have not heard yet that the run is finished.
+    pub fn untold(&self) -> usize {
+        let mut entries = self.entries();
+        self.purge(&mut entries, Instant::now());
+        entries.values().filter(|e| !e.told).count()
+    }
+
+    /// Whether `id` is live now (without renewing it).
+    pub fn is_live(&self, id: u64) -> bool {
+        let mut entries = self.entries();
+        self.live(&mut entries, id, Instant::now()).is_ok()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sequences_are_admitted_once_and_gaps_are_counted() {
+        let r = Registry::new(DEFAULT_LEASE);
+        let id = r.register("a", 2).unwrap();
+        assert_ne!(id, 0);
+        assert_eq!(r.admit(id, 0, 2), Ok(0));
+        assert_eq!(r.admit(id, 1, 2), Ok(0));
+        assert!(matches!(r.admit(id, 1, 2), Err(Refusal::Replay(_))));
+        assert!(matches!(r.admit(id, 0, 2), Err(Refusal::Replay(_))));
+        assert_eq!(r.admit(id, 5, 2), Ok(3), "2, 3 and 4 lost");
+        assert!(
+            matches!(r.admit(id, 6, 4), Err(Refusal::Mismatch(m)) if m.contains("registered 2"))
+        );
+        assert_eq!(
+            r.admit(id, 6, 2),
+            Ok(0),
+            "a refusal does not move the sequence"
+        );
+        assert!(matches!(r.admit(0, 0, 2), Err(Refusal::Unregistered(_))));
+        assert!(matches!(
+            r.admit(id ^ 1, 0, 2),
+            Err(Refusal::Unregistered(_))
+        ));
+        assert_eq!(r.live_count(), 1);
+        let other = r.register("b", 1).unwrap();
+        assert_eq!(r.untold(), 2);
+        r.told(id);
+        assert_eq!(r.untold(), 1);
+        r.told(other);
+        assert_eq!(r.untold(), 0);
+    }
+
+    #[test]
+    fn a_silent_registration_lapses_and_a_renewed_one_does_not() {
+        let r = Registry::new(Duration::from_millis(150));
+        let (kept, silent) = (
+            r.register("kept", 1).unwrap(),
+            r.register("silent", 1).unwrap(),
+        );
+        assert_eq!(r.live_count(), 2);
+        for _ in 0..4 {
+            std::thread::sleep(Duration::from_millis(50));
+            r.renew(kept).unwrap();
+        }
+        assert_eq!(r.live_count(), 1);
+        assert!(r.is_live(kept) && !r.is_live(silent));
+        assert!(matches!(r.renew(silent), Err(Refusal::Unregistered(m)) if m.contains("lapsed")));
+    }
+}

@@ -1,0 +1,197 @@
+//! TLS on every link (rustls through tonic): the flags servers and clients share, the
+//! configurations made from them, and the rule that a token never crosses a network in clear
+//! text unless the user says `--insecure`.
+
+use std::net::IpAddr;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use tonic::transport::{Certificate, ClientTlsConfig, Endpoint, Identity, ServerTlsConfig};
+
+/// How often either end of a connection pings the other, and how long it waits for the
+/// answer before it calls the connection dead (HTTP/2 keepalive).
+pub const KEEPALIVE_INTERVAL: Duration = Duration::from_secs(5);
+pub const KEEPALIVE_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// A server's TLS flags.
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct ServerTls {
+    /// PEM certificate (chain) this server presents; with --tls-key, it serves TLS only.
+    #[arg(long, requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of --tls-cert.
+    #[arg(long, requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// PEM CA certificate: clients must present a certificate it signed (mutual TLS).
+    #[arg(long, requires = "tls_cert")]
+    pub tls_client_ca: Option<PathBuf>,
+}
+
+/// A client's TLS flags, for `https://` addresses.
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct ClientTls {
+    /// PEM CA certificate that signed the server's certificate (else the server must be
+    /// reached over http://).
+    #[arg(long)]
+    pub tls_ca: Option<PathBuf>,
+    /// PEM certificate this client presents to servers that require mutual TLS.
+    #[arg(long, requires = "tls_client_key")]
+    pub tls_client_cert: Option<PathBuf>,
+    /// PEM private key of --tls-client-cert.
+    #[arg(long, requires = "tls_client_cert")]
+    pub tls_client_key: Option<PathBuf>,
+    /// The name the server's certificate must carry (default: the address's host).
+    #[arg(long)]
+    pub tls_domain: Option<String>,
+    /// Send the token over plain http:// to an address that is not loopback.
+    #[arg(long)]
+    pub insecure: bool,
+}
+
+fn read(path: &Path, what: &str) -> Result<Vec<u8>, String> {
+    let bytes = std::fs::read(path).map_err(|e| format!("{what} {}: {e}", path.display()))?;
+    if !String::from_utf8_lossy(&bytes).contains("-----BEGIN ") {
+        return Err(format!("{what} {} is not a PEM file", path.display()));
+    }
+    Ok(bytes)
+}
+
+impl ServerTls {
+    /// The server's TLS configuration, or `None` to serve plain HTTP/2.
+    pub fn config(&self) -> Result<Option<ServerTlsConfig>, String> {
+        let (Some(cert), Some(key)) = (&self.tls_cert, &self.tls_key) else {
+            return Ok(None);
+        };
+        let identity = Identity::from_pem(read(cert, "--tls-cert")?, read(key, "--tls-key")?);
+        let mut config = ServerTlsConfig::new().identity(identity);
+        if let Some(ca) = &self.tls_client_ca {
+            config = config.client_ca_root(Certificate::from_pem(read(ca, "--tls-client-ca")?));
+        }
+        Ok(Some(config))
+    }
+
+    /// A server builder with keepalive, serving TLS when configured.
+    pub fn server(&self) -> Result<tonic::transport::Server, String> {
+        let builder = tonic::transport::Server::builder()
+            .http2_keepalive_interval(Some(KEEPALIVE_INTERVAL))
+            .http2_keepalive_timeout(Some(KEEPALIVE_TIMEOUT));
+        match self.config()? {
+            Some(config) => builder
+                .tls_config(config)
+                .map_err(|e| format!("TLS configuration: {e}")),
+            None => Ok(builder),
+        }
+    }
+}
+
+/// Whether `host` (of a URL) names this machine.
+fn is_loopback(host: &str) -> bool {
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    host.eq_ignore_ascii_case("localhost")
+        || host.parse::<IpAddr>().is_ok_and(|ip| ip.is_loopback())
+}
+
+impl ClientTls {
+    /// An endpoint for `url` (already checked by [`crate::parse_url`]) with keepalive and,
+    /// for `https://`, TLS. Refuses to send `with_token` in clear text off this machine
+    /// unless `--insecure`, and an `https://` address without `--tls-ca`.
+    pub fn endpoint(&self, url: &str, with_token: bool) -> Result<Endpoint, String> {
+        let uri: tonic::transport::Uri = url.parse().map_err(|e| format!("'{url}': {e}"))?;
+        let host = uri.host().unwrap_or_default().to_owned();
+        let endpoint = Endpoint::from_shared(url.to_owned())
+            .map_err(|e| format!("'{url}': {e}"))?
+            .tcp_nodelay(true)
+            .http2_keep_alive_interval(KEEPALIVE_INTERVAL)
+            .keep_alive_timeout(KEEPALIVE_TIMEOUT)
+            .keep_alive_while_idle(true)
+            .connect_timeout(Duration::from_secs(10));
+        if uri.scheme_str() != Some("https") {
+            if with_token && !self.insecure && !is_loopback(&host) {
+                return Err(format!(
+                    "refusing to send the token in clear text to {host}: use https:// with \
+                     --tls-ca, or say --insecure on a network you trust"
+                ));
+            }
+            if self.tls_ca.is_some() || self.tls_client_cert.is_some() {
+                return Err(format!(
+                    "'{url}' is plain http:// but TLS flags were given; write https://"
+                ));
+            }
+            return Ok(endpoint);
+        }
+        let ca = self.tls_ca.as_ref().ok_or_else(|| {
+            format!(
+                "'{url}' is https://: give --tls-ca, the CA certificate that signed the server's"
+            )
+        })?;
+        let mut config = ClientTlsConfig::new()
+            .ca_certificate(Certificate::from_pem(read(ca, "--tls-ca")?))
+            .domain_name(self.tls_domain.clone().unwrap_or(host));
+        if let (Some(cert), Some(key)) = (&self.tls_client_cert, &self.tls_client_key) {
+            config = config.identity(Identity::from_pem(
+                read(cert, "--tls-client-cert")?,
+                read(key, "--tls-client-key")?,
+            ));
+        }
+        endpoint
+            .tls_config(config)
+            .map_err(|e| format!("TLS configuration: {e}"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_token_stays_off_plain_links_that_leave_the_machine() {
+        let plain = ClientTls::default();
+        for url in ["http://127.0.0.1:1", "http://localhost:1", "http://[::1]:1"] {
+            assert!(plain.endpoint(url, true).is_ok(), "{url}");
+        }
+        let err = plain.endpoint("http://10.1.2.3:50051", true).unwrap_err();
+        assert!(
+            err.contains("clear text to 10.1.2.3") && err.contains("--insecure"),
+            "{err}"
+        );
+        assert!(
+            plain.endpoint("http://10.1.2.3:50051", false).is_ok(),
+            "no token, no secret"
+        );
+        let insecure = ClientTls {
+            insecure: true,
+            ..ClientTls::default()
+        };
+        assert!(insecure.endpoint("http://10.1.2.3:50051", true).is_ok());
+        let err = plain.endpoint("https://10.1.2.3:50051", true).unwrap_err();
+        assert!(err.contains("--tls-ca"), "{err}");
+    }
+
+    #[test]
+    fn certificate_flags_that_are_not_pem_files_are_named() {
+        let dir = std::env::temp_dir().join(format!("ptn-tls-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let junk = dir.join("junk.pem");
+        std::fs::write(&junk, "not a certificate").unwrap();
+        let server = ServerTls {
+            tls_cert: Some(junk.clone()),
+            tls_key: Some(dir.join("missing.pem")),
+            tls_client_ca: None,
+        };
+        let err = server.config().unwrap_err();
+        assert!(
+            err.contains("--tls-cert") && err.contains("not a PEM file"),
+            "{err}"
+        );
+        let client = ClientTls {
+            tls_ca: Some(dir.join("missing.pem")),
+            ..ClientTls::default()
+        };
+        let err = client.endpoint("https://h:1", false).unwrap_err();
+        assert!(
+            err.contains("--tls-ca") && err.contains("missing.pem"),
+            "{err}"
+        );
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+}
