@@ -1153,3 +1153,75 @@ fn the_transfer_benchmark_measures_every_transport() {
         "{cache}"
     );
 }
+
+/// Mutual TLS: a learner given `--tls-client-ca` answers only clients that present a
+/// certificate its CA signed (here through `ptn health`), and no plain-text client at all.
+#[test]
+fn a_learner_with_a_client_ca_answers_only_clients_with_a_certificate() {
+    let dir = tempfile::tempdir().unwrap();
+    let certs = dir.path().join("certs");
+    common::succeed(
+        Command::new("bash")
+            .arg(common::repo_root().join("deploy/certs.sh"))
+            .args(["--out", certs.to_str().unwrap()]),
+    );
+    let file = |name: &str| certs.join(name).to_str().unwrap().to_owned();
+    let (_learner, url) = learner(
+        &[
+            "--steps",
+            "204800",
+            "--run-dir",
+            dir.path().join("run").to_str().unwrap(),
+            "--tls-cert",
+            &file("server.pem"),
+            "--tls-key",
+            &file("server.key"),
+            "--tls-client-ca",
+            &file("ca.pem"),
+        ],
+        &[],
+    );
+    let https = url.replacen("http://", "https://", 1);
+    let health = |extra: &[&str], addr: &str| {
+        ptn()
+            .args(["health", "--addr", addr, "--tls-ca", &file("ca.pem")])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let anonymous = health(&[], &https);
+    assert!(
+        !anonymous.status.success(),
+        "no client certificate, no answer"
+    );
+    let with_cert = health(
+        &[
+            "--tls-client-cert",
+            &file("client.pem"),
+            "--tls-client-key",
+            &file("client.key"),
+        ],
+        &https,
+    );
+    assert!(
+        with_cert.status.success(),
+        "{}",
+        String::from_utf8_lossy(&with_cert.stderr)
+    );
+    let plain = ptn().args(["health", "--addr", &url]).output().unwrap();
+    assert!(!plain.status.success(), "plain text reaches no TLS server");
+    // A server certificate is no client certificate: the wrong key usage is refused too.
+    let server_as_client = health(
+        &[
+            "--tls-client-cert",
+            &file("server.pem"),
+            "--tls-client-key",
+            &file("server.key"),
+        ],
+        &https,
+    );
+    assert!(
+        !server_as_client.status.success(),
+        "a server certificate passed as a client's"
+    );
+}
