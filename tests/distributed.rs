@@ -872,28 +872,14 @@ fn actors_exit_0_when_the_run_is_finished_and_accepted_segments_are_the_steps_le
             "an actor told the run is finished exits 0: {status}"
         );
     }
-    let closing = log
-        .lock()
-        .unwrap()
-        .iter()
-        .rfind(|l| l.contains("segments received over the run"))
-        .cloned()
-        .expect("the closing line");
-    let field = |name: &str| -> u64 {
-        let at = closing.find(&format!("{name}=")).unwrap() + name.len() + 1;
-        closing[at..]
-            .chars()
-            .take_while(char::is_ascii_digit)
-            .collect::<String>()
-            .parse()
-            .unwrap()
-    };
+    let log = log.lock().unwrap().join("\n");
+    let field = |name| common::closing_count(&log, name);
     // 40 iterations of two 256-step segments.
-    assert_eq!(field("accepted"), 80, "{closing}");
+    assert_eq!(field("accepted"), 80, "{log}");
     assert_eq!(
         (field("rejected"), field("replayed"), field("lost")),
         (0, 0, 0),
-        "{closing}"
+        "{log}"
     );
 }
 

@@ -422,23 +422,16 @@ fn training_across_hosts_survives_a_lossy_link_and_a_cut_one_over_tls() {
     };
     let log = std::fs::read_to_string(dir.path().join("learner.log")).unwrap();
     assert!(status.success(), "the learner failed:\n{log}");
-    let closing = log
-        .lines()
-        .rfind(|l| l.contains("segments received over the run"))
-        .expect("the closing line");
-    let field = |name: &str| -> u64 {
-        let at = closing.find(&format!("{name}=")).unwrap() + name.len() + 1;
-        closing[at..]
-            .chars()
-            .take_while(char::is_ascii_digit)
-            .collect::<String>()
-            .parse()
-            .unwrap()
-    };
+    let field = |name| common::closing_count(&log, name);
     // 80 iterations of two 1024-step segments: each learned from once.
-    assert_eq!(field("accepted"), 160, "{closing}");
-    assert_eq!((field("rejected"), field("replayed")), (0, 0), "{closing}");
-    println!("{closing}");
+    assert_eq!(field("accepted"), 160);
+    assert_eq!((field("rejected"), field("replayed")), (0, 0));
+    println!(
+        "accepted {}, dropped as stale {}, lost {}",
+        field("accepted"),
+        field("dropped_stale"),
+        field("lost")
+    );
     for (name, actor) in [("actor1", &mut actor1), ("actor2", &mut actor2)] {
         let deadline = Instant::now() + Duration::from_secs(20);
         let exited = loop {

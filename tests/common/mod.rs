@@ -51,3 +51,23 @@ pub fn succeed(command: &mut Command) -> Output {
     );
     output
 }
+
+/// A count of a distributed learner's closing log line ("segments received over the run
+/// accepted=… dropped_stale=… rejected=… replayed=… lost=…") in `log`.
+pub fn closing_count(log: &str, name: &str) -> u64 {
+    let line = log
+        .lines()
+        .rfind(|l| l.contains("segments received over the run"))
+        .unwrap_or_else(|| panic!("the learner logged no closing line:\n{log}"));
+    let at = line
+        .find(&format!("{name}="))
+        .unwrap_or_else(|| panic!("no {name} in: {line}"))
+        + name.len()
+        + 1;
+    line[at..]
+        .chars()
+        .take_while(char::is_ascii_digit)
+        .collect::<String>()
+        .parse()
+        .unwrap_or_else(|_| panic!("{name} is no count in: {line}"))
+}
