@@ -313,6 +313,8 @@ fn compose_trains_serves_queries_survives_an_actor_loss_and_scales() {
     wait_for("3 actors connected", Duration::from_secs(120), || {
         metric(learner_metrics, "ptn_learner_actors_connected") == Some(3.0)
     });
+    // The count can reach 3 before the new actor registers (the killed actor's lease outlives
+    // it by up to 10 s while its restart registers again): wait for the new actor's own log.
     let joined = ok(
         "docker",
         &[
@@ -326,18 +328,12 @@ fn compose_trains_serves_queries_survives_an_actor_loss_and_scales() {
         &repo(),
         &[],
     );
-    let newest = joined
-        .lines()
-        .next()
-        .expect("a third actor container")
-        .to_owned();
-    let logs = run("docker", &["logs", &newest], &repo(), &[]);
-    let logs =
-        String::from_utf8_lossy(&logs.stderr).into_owned() + &String::from_utf8_lossy(&logs.stdout);
-    assert!(
-        logs.contains("registered"),
-        "the new actor registered:\n{logs}"
-    );
+    let third = joined.lines().next().expect("a third actor container");
+    wait_for("the third actor registered", Duration::from_secs(120), || {
+        let logs = run("docker", &["logs", third], &repo(), &[]);
+        String::from_utf8_lossy(&logs.stderr).contains("registered")
+            || String::from_utf8_lossy(&logs.stdout).contains("registered")
+    });
     let before = version(learner_metrics);
     wait_for(
         "training going on with 3 actors",
