@@ -189,6 +189,41 @@ fn killed_run_resumes_from_its_checkpoint_with_a_continuing_curve() {
         "episode log runs forward"
     );
     assert!(*steps.last().unwrap() <= 20480);
+
+    // TensorBoard's reader sees the same curves: every progress column once per iteration,
+    // nothing after the checkpoint twice, and the evaluations at their steps.
+    let output = common::succeed(
+        common::python_script("tests/python/tensorboard_events.py")
+            .arg(dir.path()),
+    );
+    let events: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    let raw = events["raw_steps"].as_object().unwrap();
+    let steps_of = |tag: &str| -> Vec<u64> {
+        raw.get(tag)
+            .unwrap_or_else(|| panic!("no tag {tag} in {:?}", raw.keys()))
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|s| s.as_u64().unwrap())
+            .collect()
+    };
+    let per_iteration: Vec<u64> = expected.iter().map(|(_, step)| *step).collect();
+    for tag in ["train/sps", "train/recent_return", "loss/loss", "loss/policy_loss_1"] {
+        assert_eq!(steps_of(tag), per_iteration, "{tag}");
+    }
+    let evaluated: Vec<(u64, String)> = columns(dir.path(), "evaluations.csv", 1, 2);
+    assert!(!evaluated.is_empty(), "an evaluation at iteration 25");
+    for (_, policy) in &evaluated {
+        let at: Vec<u64> = evaluated
+            .iter()
+            .filter(|(_, p)| p == policy)
+            .map(|(step, _)| *step)
+            .collect();
+        assert_eq!(steps_of(&format!("eval/{policy}/mean_return")), at);
+        assert_eq!(steps_of(&format!("eval/{policy}/std_return")), at);
+    }
+    let served = events["scalars"]["train/sps"].as_array().unwrap();
+    assert_eq!(served.len(), 40, "TensorBoard serves 40 points of train/sps");
 }
 
 /// SIGTERM to a learner with a local actor: the iteration in progress ends, a checkpoint of

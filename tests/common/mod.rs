@@ -37,6 +37,16 @@ pub fn python() -> &'static Path {
     })
 }
 
+/// `python <script>` in the tests' environment with the project's package (`python/`)
+/// importable, as `pip install -e python` would make it.
+pub fn python_script(script: &str) -> Command {
+    let mut command = Command::new(python());
+    command
+        .arg(repo_root().join(script))
+        .env("PYTHONPATH", repo_root().join("python"));
+    command
+}
+
 /// Runs `command` to its end and returns its output; fails the test, with the command and its
 /// stderr, unless it succeeded.
 pub fn succeed(command: &mut Command) -> Output {

@@ -1,7 +1,7 @@
 //! Training PTN and its baselines (Algorithm 2): PPN targets (GAE, returns, d-step
 //! look-ahead masks), the PTN/PPN/PPO objectives with grounded clipping (§3.1, A.3), their
 //! hand-written backward pass, Adam, the update step over a batch of segments, and the
-//! one-process trainer with its run folder, checkpoints and plots.
+//! one-process trainer with its run folder, checkpoints, plots and TensorBoard events.
 
 pub mod adam;
 pub mod backprop;
@@ -10,6 +10,7 @@ pub mod plot;
 pub mod report;
 pub mod run;
 pub mod targets;
+pub mod tensorboard;
 pub mod trainer;
 pub mod update;
 

@@ -16,7 +16,8 @@ pub struct Series {
     pub faint: bool,
 }
 
-fn register_font() -> Result<()> {
+/// Makes the DejaVu Sans font plotters' "sans-serif" (once per process), for every text drawn.
+pub fn register_font() -> Result<()> {
     static REGISTERED: OnceLock<Result<(), String>> = OnceLock::new();
     REGISTERED
         .get_or_init(|| {

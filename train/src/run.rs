@@ -1,20 +1,22 @@
 //! A run's folder: the resolved config, scalar logs as CSV (one row per iteration, one per
-//! episode), the learning-curve PNG, and checkpoints.
+//! episode) and as TensorBoard events, the learning-curve PNG, and checkpoints.
 //!
 //! ```text
 //! runs/Hopper-v4-ptn-d2-s0-2026-12-12T05-30-00Z/
 //!   config.toml      progress.csv     episodes.csv     evaluations.csv     curve.png
+//!   events.out.tfevents.1781241000.ptn
 //!   checkpoints/checkpoint-000010.safetensors  checkpoints/latest
 //! ```
 
 use std::fs::{self, OpenOptions};
-use std::io::Write;
+use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 
 use crate::plot::{self, Series};
 use crate::report::{Evaluation, IterationReport};
+use crate::tensorboard;
 use ptn_model::checkpoint::{self, Contents};
 use ptn_model::config::{Algo, Config};
 
@@ -184,6 +186,7 @@ impl RunDir {
             "global_step,env,return,length,truncated\n",
         )?;
         fs::write(self.evaluations_path(), EVALUATIONS_HEADER)?;
+        tensorboard::create(&self.path)?;
         Ok(())
     }
 
@@ -198,7 +201,15 @@ impl RunDir {
                 )
             })
             .collect();
-        append(&self.evaluations_path(), &rows)
+        append(&self.evaluations_path(), &rows)?;
+        for e in evaluations {
+            let scalars = [
+                (format!("eval/{}/mean_return", e.policy), e.mean),
+                (format!("eval/{}/std_return", e.policy), e.std),
+            ];
+            tensorboard::append_scalars(&self.path, e.global_step, &scalars)?;
+        }
+        Ok(())
     }
 
     /// (policy, points of (global step, mean return)) from `evaluations.csv`, in first-seen order.
@@ -257,6 +268,17 @@ impl RunDir {
             .map(|x| x.to_string()),
         );
         append(&self.progress_path(), &(row.join(",") + "\n"))?;
+        // TensorBoard's scalars carry the CSV's own column names, so the two cannot drift.
+        let mut header = String::new();
+        BufReader::new(fs::File::open(self.progress_path())?).read_line(&mut header)?;
+        let scalars: Vec<(String, f64)> = header
+            .trim_end()
+            .split(',')
+            .zip(&row)
+            .filter(|(name, _)| !matches!(*name, "iteration" | "global_step"))
+            .filter_map(|(name, value)| Some((tensorboard::progress_tag(name), value.parse().ok()?)))
+            .collect();
+        tensorboard::append_scalars(&self.path, r.global_step, &scalars)?;
         let episodes: String = r
             .episodes
             .iter()
@@ -283,7 +305,8 @@ impl RunDir {
         })?;
         keep_rows(&self.episodes_path(), |first| {
             first.parse::<u64>().is_ok_and(|s| s <= global_step)
-        })
+        })?;
+        tensorboard::purge_after(&self.path, global_step)
     }
 
     /// Writes `checkpoints/checkpoint-NNNNNN.safetensors`, then points `checkpoints/latest`
