@@ -1086,6 +1086,7 @@ async fn the_evaluator_follows_the_learners_published_weights() {
             kind: Some(ptn_proto::policy::Kind::Mean(Default::default())),
         }),
         seed: 0,
+        plain_values: false,
     };
     let reply = client.act(request).await.unwrap().into_inner();
     assert!(reply.weights_version >= 3, "acts with the followed weights");

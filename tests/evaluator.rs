@@ -131,6 +131,7 @@ fn act(rows: usize, cols: usize, policy: Option<ptn_proto::Policy>) -> ActReques
         observations: Some(Matrix::from_f64(rows, cols, &obs)),
         policy,
         seed: 7,
+        plain_values: false,
     }
 }
 
@@ -837,8 +838,9 @@ async fn the_evaluator_requires_its_token_and_bounds_the_work_in_flight() {
 }
 
 /// A Python client built from proto/ptn.proto with stock grpcio-tools (tests/python) discovers
-/// the evaluator by reflection and calls Act over TLS with the token; without the token it is
-/// refused, and a plain-text client cannot talk to the TLS port at all.
+/// the evaluator by reflection and calls Act over TLS with the token, in the byte form and as
+/// a JSON request with plain numbers; without the token it is refused, and a plain-text client
+/// cannot talk to the TLS port at all.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_python_grpc_client_finds_and_calls_the_evaluator_over_tls_with_the_token() {
     let dir = tempfile::tempdir().unwrap();
@@ -876,8 +878,7 @@ async fn a_python_grpc_client_finds_and_calls_the_evaluator_over_tls_with_the_to
     assert!(refused, "a plain-text client got through to the TLS port");
 
     let output = common::succeed(
-        Command::new(common::python())
-            .arg(common::repo_root().join("tests/python/evaluator_client.py"))
+        common::python_script("tests/python/evaluator_client.py")
             .args(["--addr", server.addr.trim_start_matches("http://")])
             .arg("--ca")
             .arg(certs.join("ca.pem"))
@@ -902,5 +903,115 @@ async fn a_python_grpc_client_finds_and_calls_the_evaluator_over_tls_with_the_to
     assert!(
         actions.iter().all(|a| a.as_f64().unwrap().is_finite()),
         "{reply}"
+    );
+    // The JSON request carried the same observation and seed as plain numbers: same actions,
+    // answered as plain numbers (the client refuses a reply in bytes).
+    let plain = reply["json_actions"].as_array().unwrap();
+    assert_eq!(plain.len(), actions.len(), "{reply}");
+    for (p, a) in plain.iter().zip(actions) {
+        assert!(
+            (p.as_f64().unwrap() - a.as_f64().unwrap()).abs() < 1e-6,
+            "plain {plain:?} against bytes {actions:?}"
+        );
+    }
+}
+
+/// The Python package (`python/`) computes a zoo policy's mean action with numpy as the
+/// evaluator serves it (to 1e-5, on observations far enough out that the normaliser clips), for
+/// PPO's, PPN's and PTN's architectures, and its gRPC client gets the evaluator's own answer;
+/// its Gymnasium example balances InvertedPendulum with a zoo policy, without our binary, and
+/// its query example evaluates a served policy.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_python_package_acts_as_the_evaluator_does() {
+    let zoo = common::repo_root().join("results/reproduce/zoo");
+    let dir = tempfile::tempdir().unwrap();
+    for entry in [
+        "Walker2d-v4-ppo-s0",
+        "Walker2d-v4-ptn-s0",
+        "Swimmer-v4-ppn-s0",
+    ] {
+        let weights = zoo.join(format!("{entry}.safetensors"));
+        let server = Server::start(&["--weights", weights.to_str().unwrap()]);
+        let mut client = server.client().await;
+        let obs_dim = client
+            .status(StatusRequest { protocol: V1 })
+            .await
+            .unwrap()
+            .into_inner()
+            .obs_dim as usize;
+        let rows = 16;
+        let obs: Vec<f64> = (0..rows * obs_dim)
+            .map(|i| (i as f64 * 1.37).sin() * if i % 5 == 0 { 40.0 } else { 2.0 })
+            .collect();
+        let served = client
+            .act(ActRequest {
+                observations: Some(Matrix::from_f64(rows, obs_dim, &obs)),
+                ..act(rows, obs_dim, mean())
+            })
+            .await
+            .unwrap()
+            .into_inner()
+            .actions
+            .unwrap()
+            .to_f32();
+        let rows_json: Vec<&[f64]> = obs.chunks(obs_dim).collect();
+        let path = dir.path().join(format!("{entry}.json"));
+        std::fs::write(&path, serde_json::to_string(&rows_json).unwrap()).unwrap();
+        let output = common::succeed(
+            common::python_script("tests/python/package_check.py")
+                .arg("--weights")
+                .arg(&weights)
+                .arg("--observations")
+                .arg(&path)
+                .args(["--addr", server.addr.trim_start_matches("http://")]),
+        );
+        let reply: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+        let flat = |key: &str| -> Vec<f64> {
+            reply[key]
+                .as_array()
+                .unwrap()
+                .iter()
+                .flat_map(|row| row.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()))
+                .collect()
+        };
+        let (numpy, through_client) = (flat("numpy"), flat("client"));
+        assert_eq!(numpy.len(), served.len(), "{entry}");
+        for (n, s) in numpy.iter().zip(&served) {
+            let s = f64::from(*s);
+            assert!(
+                (n - s).abs() <= 1e-5 * (1.0 + s.abs()),
+                "{entry}: numpy {n} against the evaluator's {s}"
+            );
+        }
+        let served: Vec<f64> = served.iter().map(|s| f64::from(*s)).collect();
+        assert_eq!(through_client, served, "{entry}: the Python client's answer");
+    }
+
+    let output = common::succeed(
+        common::python_script("python/examples/run_in_gymnasium.py")
+            .arg(zoo.join("InvertedPendulum-v4-ptn-s0.safetensors"))
+            .args(["--episodes", "2"]),
+    );
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    let returns: Vec<f64> = stdout
+        .lines()
+        .filter(|l| l.starts_with("episode "))
+        .filter_map(|l| l.split("return ").nth(1)?.split(' ').next()?.parse().ok())
+        .collect();
+    assert_eq!(returns.len(), 2, "{stdout}");
+    assert!(returns.iter().all(|r| *r >= 900.0), "balanced in Gymnasium: {stdout}");
+
+    let weights = zoo.join("InvertedPendulum-v4-ppo-s0.safetensors");
+    let server = Server::start(&["--weights", weights.to_str().unwrap()]);
+    let output = common::succeed(
+        common::python_script("python/examples/query_evaluator.py")
+            .arg(server.addr.trim_start_matches("http://")),
+    );
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(
+        stdout.contains("serving InvertedPendulum-v4 (ppo)")
+            && stdout.contains("episode 2/2")
+            && stdout.contains("mean policy: mean return"),
+        "{stdout}"
     );
 }

@@ -120,12 +120,18 @@ impl Evaluator for EvaluatorService {
         let rows = matrix.rows as usize;
         let act_dim = acted.actions.len() / rows;
         let branches = acted.root_values.len() / rows;
+        let form = |m: Matrix| if req.plain_values { m.into_plain() } else { m };
         Ok(Response::new(ActResponse {
-            actions: Some(Matrix::from_f32(rows, act_dim, &acted.actions)),
-            root_actions: (branches > 0)
-                .then(|| Matrix::from_f32(rows, branches * act_dim, &acted.root_actions)),
+            actions: Some(form(Matrix::from_f32(rows, act_dim, &acted.actions))),
+            root_actions: (branches > 0).then(|| {
+                form(Matrix::from_f32(
+                    rows,
+                    branches * act_dim,
+                    &acted.root_actions,
+                ))
+            }),
             root_values: (branches > 0)
-                .then(|| Matrix::from_f32(rows, branches, &acted.root_values)),
+                .then(|| form(Matrix::from_f32(rows, branches, &acted.root_values))),
             weights_version: version,
         }))
     }

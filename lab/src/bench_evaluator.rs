@@ -102,6 +102,7 @@ pub fn run(args: Args) -> Result<()> {
                     observations: Some(observations.clone()),
                     policy: Some(ptn_proto::Policy { kind: Some(kind) }),
                     seed: 0,
+                    plain_values: false,
                 };
                 for _ in 0..50 {
                     client.act(request.clone()).await?; // warm-up

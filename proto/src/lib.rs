@@ -74,6 +74,15 @@ pub enum MatrixError {
     },
     #[error("{field}: dtype must be DTYPE_F32 or DTYPE_F64")]
     DType { field: &'static str },
+    #[error("{field}: {rows}×{cols} needs {} plain values, got {got}", rows * cols)]
+    Count {
+        field: &'static str,
+        rows: usize,
+        cols: usize,
+        got: usize,
+    },
+    #[error("{field}: give the values either as data bytes or as plain values, not both")]
+    BothForms { field: &'static str },
     #[error("{field}: value at row {row}, column {col} is {value}, not a finite number")]
     NonFinite {
         field: &'static str,
@@ -110,11 +119,23 @@ impl Matrix {
             cols: cols as u32,
             dtype: dtype as i32,
             data: data.into(),
+            values: Vec::new(),
         }
     }
 
-    /// Checks the shape against `cols` and `max_rows` and the byte length against the shape;
-    /// returns (rows, bytes per value).
+    /// The same matrix with its values as plain numbers (`values`) instead of bytes.
+    pub fn into_plain(self) -> Matrix {
+        let values = self.to_f32().into_iter().map(f64::from).collect();
+        Matrix {
+            dtype: Dtype::F64 as i32,
+            data: Default::default(),
+            values,
+            ..self
+        }
+    }
+
+    /// Checks the shape against `cols` and `max_rows` and the values against the shape;
+    /// returns (rows, bytes per value), 0 bytes for plain values.
     fn check_shape(
         &self,
         field: &'static str,
@@ -135,6 +156,20 @@ impl Matrix {
                 max: max_rows,
                 got: rows,
             });
+        }
+        if !self.values.is_empty() {
+            if !self.data.is_empty() {
+                return Err(MatrixError::BothForms { field });
+            }
+            if self.values.len() != rows * cols {
+                return Err(MatrixError::Count {
+                    field,
+                    rows,
+                    cols,
+                    got: self.values.len(),
+                });
+            }
+            return Ok((rows, 0));
         }
         let (width, dtype) = match Dtype::try_from(self.dtype) {
             Ok(Dtype::F32) => (4, "f32"),
@@ -165,6 +200,7 @@ impl Matrix {
     ) -> Result<Vec<f64>, MatrixError> {
         let (_, width) = self.check_shape(field, cols, max_rows)?;
         let values: Vec<f64> = match width {
+            0 => self.values.clone(),
             4 => self
                 .data
                 .chunks_exact(4)
@@ -189,7 +225,7 @@ impl Matrix {
         max_rows: usize,
     ) -> Result<Vec<f32>, MatrixError> {
         let (_, width) = self.check_shape(field, cols, max_rows)?;
-        if width == 8 {
+        if width != 4 {
             return Ok(self
                 .to_f64_checked(field, cols, max_rows)?
                 .into_iter()
@@ -207,6 +243,9 @@ impl Matrix {
 
     /// The values as f32 (for matrices this side produced or already checked).
     pub fn to_f32(&self) -> Vec<f32> {
+        if !self.values.is_empty() {
+            return self.values.iter().map(|v| *v as f32).collect();
+        }
         match Dtype::try_from(self.dtype) {
             Ok(Dtype::F64) => self
                 .data
@@ -243,6 +282,55 @@ fn finite<T>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn plain_values_are_read_and_checked_as_the_bytes_are() {
+        let bytes = Matrix::from_f32(2, 2, &[1.0, -2.0, 3.5, 0.25]);
+        let plain = bytes.clone().into_plain();
+        assert!(plain.data.is_empty() && plain.values.len() == 4);
+        assert_eq!(
+            plain.to_f64_checked("obs", 2, 10),
+            bytes.to_f64_checked("obs", 2, 10)
+        );
+        assert_eq!(
+            plain.to_f32_checked("obs", 2, 10),
+            bytes.to_f32_checked("obs", 2, 10)
+        );
+        assert_eq!(plain.to_f32(), bytes.to_f32());
+        let mut short = plain.clone();
+        short.values.pop();
+        assert_eq!(
+            short.to_f64_checked("obs", 2, 10),
+            Err(MatrixError::Count {
+                field: "obs",
+                rows: 2,
+                cols: 2,
+                got: 3
+            })
+        );
+        let mut both = plain.clone();
+        both.data = bytes.data.clone();
+        assert_eq!(
+            both.to_f64_checked("obs", 2, 10),
+            Err(MatrixError::BothForms { field: "obs" })
+        );
+        let mut nan = plain.clone();
+        nan.values[3] = f64::NAN;
+        assert!(matches!(
+            nan.to_f64_checked("obs", 2, 10),
+            Err(MatrixError::NonFinite { row: 1, col: 1, .. })
+        ));
+        assert!(matches!(
+            plain.to_f64_checked("obs", 3, 10),
+            Err(MatrixError::Columns { .. })
+        ));
+        let mut no_dtype = plain;
+        no_dtype.dtype = 0;
+        assert!(
+            no_dtype.to_f64_checked("obs", 2, 10).is_ok(),
+            "dtype may be left out"
+        );
+    }
 
     #[test]
     fn round_trips_and_checks() {

@@ -199,6 +199,7 @@ async fn act(
             observations: Some(Matrix::from_f64(rows.len(), cols, &rows.concat())),
             policy: Some(policy.to_wire()?),
             seed,
+            plain_values: false,
         })
         .await
         .map_err(status_error)?

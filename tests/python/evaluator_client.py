@@ -1,11 +1,14 @@
 """A client of the evaluator written the way a Python user would: stubs generated from
-proto/ptn.proto with stock grpcio-tools, the service discovered by reflection (grpcio-reflection
-speaks v1alpha), then Act called over TLS with the shared token.
+proto/ptn.proto with stock grpcio-tools (by the package in python/, on PYTHONPATH), the service discovered by reflection (grpcio-reflection
+speaks v1alpha), then Act called over TLS with the shared token: once with the byte form of the
+arrays, once from a JSON request with plain numbers (as grpcurl sends), answered in plain
+numbers too.
 
     python evaluator_client.py --addr 127.0.0.1:50052 --ca ca.pem --token-file token \
         --obs-dim 17
 
-Prints one JSON line: the services reflection listed, the action shape and values.
+Prints one JSON line: the services reflection listed, the action shape and values, and the
+actions of the JSON request.
 """
 
 import argparse
@@ -13,33 +16,14 @@ import json
 import pathlib
 import struct
 import sys
-import tempfile
 
 import grpc
+from google.protobuf import json_format
 from grpc_reflection.v1alpha.proto_reflection_descriptor_database import (
     ProtoReflectionDescriptorDatabase,
 )
-from grpc_tools import protoc
 
-
-def stubs(proto: pathlib.Path, out: pathlib.Path):
-    """Generates ptn_pb2 and ptn_pb2_grpc from the .proto and imports them."""
-    code = protoc.main(
-        [
-            "grpc_tools.protoc",
-            f"-I{proto.parent}",
-            f"--python_out={out}",
-            f"--grpc_python_out={out}",
-            str(proto),
-        ]
-    )
-    if code != 0:
-        sys.exit(f"protoc failed on {proto} ({code})")
-    sys.path.insert(0, str(out))
-    import ptn_pb2
-    import ptn_pb2_grpc
-
-    return ptn_pb2, ptn_pb2_grpc
+from ptn.client import stubs
 
 
 def main():
@@ -48,7 +32,6 @@ def main():
     parser.add_argument("--ca", required=True, help="PEM CA that signed the server's certificate")
     parser.add_argument("--token-file", required=True)
     parser.add_argument("--obs-dim", type=int, required=True)
-    parser.add_argument("--proto", default=str(pathlib.Path(__file__).parents[2] / "proto" / "ptn.proto"))
     args = parser.parse_args()
 
     token = pathlib.Path(args.token_file).read_text().strip()
@@ -60,8 +43,7 @@ def main():
     if "ptn.v1.Evaluator" not in services:
         sys.exit(f"reflection lists no ptn.v1.Evaluator: {services}")
 
-    with tempfile.TemporaryDirectory() as out:
-        pb, pb_grpc = stubs(pathlib.Path(args.proto), pathlib.Path(out))
+    pb, pb_grpc = stubs()
     evaluator = pb_grpc.EvaluatorStub(channel)
     observation = [0.01 * i for i in range(args.obs_dim)]
     request = pb.ActRequest(
@@ -88,6 +70,21 @@ def main():
     reply = evaluator.Act(request, metadata=metadata, timeout=10)
     actions = reply.actions
     values = struct.unpack(f"<{actions.rows * actions.cols}f", actions.data)
+
+    # The same request as JSON with plain numbers, the reply asked for in plain numbers.
+    text = json.dumps(
+        {
+            "protocol": "PROTOCOL_V1",
+            "observations": {"rows": 1, "cols": args.obs_dim, "values": observation},
+            "policy": {"tree": {"depth": 2, "branches": 5, "lambda": 0.95, "backup": "BACKUP_PI_Q"}},
+            "seed": "3",
+            "plainValues": True,
+        }
+    )
+    plain = evaluator.Act(json_format.Parse(text, pb.ActRequest()), metadata=metadata, timeout=10)
+    answer = json.loads(json_format.MessageToJson(plain))
+    if answer["actions"].get("data"):
+        sys.exit(f"asked for plain values, got bytes: {answer}")
     print(
         json.dumps(
             {
@@ -96,6 +93,7 @@ def main():
                 "cols": actions.cols,
                 "actions": values,
                 "weights_version": reply.weights_version,
+                "json_actions": answer["actions"]["values"],
             }
         )
     )
