@@ -329,11 +329,15 @@ fn compose_trains_serves_queries_survives_an_actor_loss_and_scales() {
         &[],
     );
     let third = joined.lines().next().expect("a third actor container");
-    wait_for("the third actor registered", Duration::from_secs(120), || {
-        let logs = run("docker", &["logs", third], &repo(), &[]);
-        String::from_utf8_lossy(&logs.stderr).contains("registered")
-            || String::from_utf8_lossy(&logs.stdout).contains("registered")
-    });
+    wait_for(
+        "the third actor registered",
+        Duration::from_secs(120),
+        || {
+            let logs = run("docker", &["logs", third], &repo(), &[]);
+            String::from_utf8_lossy(&logs.stderr).contains("registered")
+                || String::from_utf8_lossy(&logs.stdout).contains("registered")
+        },
+    );
     let before = version(learner_metrics);
     wait_for(
         "training going on with 3 actors",

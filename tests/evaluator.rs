@@ -984,7 +984,10 @@ async fn the_python_package_acts_as_the_evaluator_does() {
             );
         }
         let served: Vec<f64> = served.iter().map(|s| f64::from(*s)).collect();
-        assert_eq!(through_client, served, "{entry}: the Python client's answer");
+        assert_eq!(
+            through_client, served,
+            "{entry}: the Python client's answer"
+        );
     }
 
     let output = common::succeed(
@@ -999,7 +1002,10 @@ async fn the_python_package_acts_as_the_evaluator_does() {
         .filter_map(|l| l.split("return ").nth(1)?.split(' ').next()?.parse().ok())
         .collect();
     assert_eq!(returns.len(), 2, "{stdout}");
-    assert!(returns.iter().all(|r| *r >= 900.0), "balanced in Gymnasium: {stdout}");
+    assert!(
+        returns.iter().all(|r| *r >= 900.0),
+        "balanced in Gymnasium: {stdout}"
+    );
 
     let weights = zoo.join("InvertedPendulum-v4-ppo-s0.safetensors");
     let server = Server::start(&["--weights", weights.to_str().unwrap()]);

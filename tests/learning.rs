@@ -193,8 +193,7 @@ fn killed_run_resumes_from_its_checkpoint_with_a_continuing_curve() {
     // TensorBoard's reader sees the same curves: every progress column once per iteration,
     // nothing after the checkpoint twice, and the evaluations at their steps.
     let output = common::succeed(
-        common::python_script("tests/python/tensorboard_events.py")
-            .arg(dir.path()),
+        common::python_script("tests/python/tensorboard_events.py").arg(dir.path()),
     );
     let events: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
     let raw = events["raw_steps"].as_object().unwrap();
@@ -208,7 +207,12 @@ fn killed_run_resumes_from_its_checkpoint_with_a_continuing_curve() {
             .collect()
     };
     let per_iteration: Vec<u64> = expected.iter().map(|(_, step)| *step).collect();
-    for tag in ["train/sps", "train/recent_return", "loss/loss", "loss/policy_loss_1"] {
+    for tag in [
+        "train/sps",
+        "train/recent_return",
+        "loss/loss",
+        "loss/policy_loss_1",
+    ] {
         assert_eq!(steps_of(tag), per_iteration, "{tag}");
     }
     let evaluated: Vec<(u64, String)> = columns(dir.path(), "evaluations.csv", 1, 2);
@@ -223,7 +227,11 @@ fn killed_run_resumes_from_its_checkpoint_with_a_continuing_curve() {
         assert_eq!(steps_of(&format!("eval/{policy}/std_return")), at);
     }
     let served = events["scalars"]["train/sps"].as_array().unwrap();
-    assert_eq!(served.len(), 40, "TensorBoard serves 40 points of train/sps");
+    assert_eq!(
+        served.len(),
+        40,
+        "TensorBoard serves 40 points of train/sps"
+    );
 }
 
 /// SIGTERM to a learner with a local actor: the iteration in progress ends, a checkpoint of

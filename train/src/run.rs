@@ -276,7 +276,9 @@ impl RunDir {
             .split(',')
             .zip(&row)
             .filter(|(name, _)| !matches!(*name, "iteration" | "global_step"))
-            .filter_map(|(name, value)| Some((tensorboard::progress_tag(name), value.parse().ok()?)))
+            .filter_map(|(name, value)| {
+                Some((tensorboard::progress_tag(name), value.parse().ok()?))
+            })
             .collect();
         tensorboard::append_scalars(&self.path, r.global_step, &scalars)?;
         let episodes: String = r

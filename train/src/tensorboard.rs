@@ -187,12 +187,7 @@ pub fn progress_tag(column: &str) -> String {
         .any(|p| column.starts_with(p))
         || matches!(
             column,
-            "loss"
-                | "entropy"
-                | "approx_kl"
-                | "clip_fraction"
-                | "explained_variance"
-                | "grad_norm"
+            "loss" | "entropy" | "approx_kl" | "clip_fraction" | "explained_variance" | "grad_norm"
         );
     if is_loss {
         format!("loss/{column}")
@@ -247,7 +242,10 @@ mod tests {
         );
         assert_eq!(
             scalars(&events),
-            vec![(10, "train/sps".into(), 123.5), (20, "train/sps".into(), 7.25)]
+            vec![
+                (10, "train/sps".into(), 123.5),
+                (20, "train/sps".into(), 7.25)
+            ]
         );
         // A crash mid-record, and a flipped bit: both end the readable records there.
         let (torn, _) = read_records(&bytes[..bytes.len() - 3]);
