@@ -68,6 +68,53 @@ pub struct PolicyArgs {
 }
 
 impl PolicyArgs {
+    /// The policy for planning in this process (`ptn render`), with the task's γ.
+    pub(crate) fn to_local(&self, gamma: f64) -> Result<ptn_plan::agent::TestPolicy> {
+        use ptn_plan::agent::TestPolicy;
+        use ptn_plan::planner::{Backup, TreeParams};
+        Ok(match self.policy.as_str() {
+            "mean" => TestPolicy::Mean,
+            "sample" => TestPolicy::Sample,
+            "tree" => {
+                let backup = match self.backup.as_str() {
+                    "pi-q" => Backup::PiQ,
+                    "q" => Backup::Q,
+                    other => bail!("unknown backup '{other}'; use pi-q or q"),
+                };
+                anyhow::ensure!(
+                    self.depth >= 1 && self.branches >= 1,
+                    "--depth and --branches must be at least 1"
+                );
+                anyhow::ensure!(
+                    (0.0..=1.0).contains(&self.lambda),
+                    "--lambda must lie in [0, 1], got {}",
+                    self.lambda
+                );
+                TestPolicy::Tree(TreeParams {
+                    depth: self.depth as usize,
+                    branches: self.branches as usize,
+                    lambda: self.lambda,
+                    backup,
+                    ..TreeParams::paper(gamma)
+                })
+            }
+            other => bail!("unknown policy '{other}'; use mean, sample or tree"),
+        })
+    }
+
+    /// How a caption names the policy: "mean", or "π-Q d2 b5".
+    pub(crate) fn label(&self) -> String {
+        match self.policy.as_str() {
+            "tree" => format!(
+                "{} d{} b{}",
+                if self.backup == "q" { "Q" } else { "π-Q" },
+                self.depth,
+                self.branches
+            ),
+            other => other.to_owned(),
+        }
+    }
+
     fn to_wire(&self) -> Result<ptn_proto::Policy> {
         let kind = match self.policy.as_str() {
             "mean" => policy::Kind::Mean(Default::default()),

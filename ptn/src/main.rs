@@ -5,6 +5,7 @@
 
 mod eval;
 mod health;
+mod render;
 mod rollout;
 mod trace;
 mod train;
@@ -41,6 +42,8 @@ enum Command {
     Eval(eval::Args),
     /// Exit 0 when a server's gRPC health service reports SERVING (container health checks).
     Health(health::Args),
+    /// Render fresh episodes of a trained policy offscreen into a GIF, an MP4 or PNG frames.
+    Render(render::Args),
     /// Run a uniformly random policy and print episode returns and steps/s.
     Rollout(rollout::Args),
     /// Step a task through a CSV of actions and write one CSV row per step.
@@ -123,6 +126,7 @@ fn main() -> ExitCode {
         Command::Evaluator(args) => serve_evaluator(args),
         Command::Eval(args) => eval::run(args),
         Command::Health(args) => health::run(args),
+        Command::Render(args) => render::run(args),
         Command::Rollout(args) => rollout::run(args),
         Command::Trace(args) => trace::run(args),
         #[cfg(feature = "lab")]

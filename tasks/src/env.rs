@@ -209,6 +209,21 @@ impl Env {
         self.data.qvel()
     }
 
+    /// Seconds of simulated time per environment step (timestep × frame skip).
+    pub fn dt(&self) -> f64 {
+        self.dt
+    }
+
+    pub fn model(&self) -> &MjModel {
+        self.data.model()
+    }
+
+    /// The simulation's state, for a renderer to read (MuJoCo's scene update takes it
+    /// mutably); stepping it directly would bypass the task.
+    pub fn data_mut(&mut self) -> &mut MjData<Arc<MjModel>> {
+        &mut self.data
+    }
+
     /// Steps taken since the last reset.
     pub fn elapsed_steps(&self) -> usize {
         self.elapsed_steps

@@ -1,0 +1,170 @@
+//! Where rendered frames go, by the output path: `.gif` (always), `.mp4` (through `ffmpeg` on
+//! the PATH), or a folder of `frame-000000.png` files.
+
+use std::fs::{self, File};
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+
+use anyhow::{Context, Result, bail};
+
+pub trait FrameSink {
+    /// One width × height RGB frame, row-major, top row first.
+    fn frame(&mut self, rgb: &[u8]) -> Result<()>;
+    /// Completes the file(s).
+    fn finish(self: Box<Self>) -> Result<()>;
+}
+
+/// The sink for `path`, for frames `seconds` apart.
+pub fn open_sink(path: &Path, width: u32, height: u32, seconds: f64) -> Result<Box<dyn FrameSink>> {
+    match path.extension().and_then(|e| e.to_str()) {
+        Some("gif") => Ok(Box::new(Gif::create(path, width, height, seconds)?)),
+        Some("mp4") => Ok(Box::new(Mp4::spawn(path, width, height, seconds)?)),
+        Some(other) => bail!(
+            "--out {}: .{other} is not an output this writes; give a .gif, a .mp4 or a folder",
+            path.display()
+        ),
+        None => Ok(Box::new(Frames::create(path, width, height)?)),
+    }
+}
+
+struct Gif {
+    encoder: gif::Encoder<BufWriter<File>>,
+    width: u16,
+    height: u16,
+    /// Centiseconds per frame (GIF's unit).
+    delay: u16,
+}
+
+impl Gif {
+    fn create(path: &Path, width: u32, height: u32, seconds: f64) -> Result<Gif> {
+        let (w, h) = (u16::try_from(width)?, u16::try_from(height)?);
+        let file = File::create(path).with_context(|| format!("creating {}", path.display()))?;
+        let mut encoder = gif::Encoder::new(BufWriter::new(file), w, h, &[])?;
+        encoder.set_repeat(gif::Repeat::Infinite)?;
+        Ok(Gif {
+            encoder,
+            width: w,
+            height: h,
+            delay: (seconds * 100.0).round().max(2.0) as u16,
+        })
+    }
+}
+
+impl FrameSink for Gif {
+    fn frame(&mut self, rgb: &[u8]) -> Result<()> {
+        // A palette of its own per frame (NeuQuant at speed 10: good colours, quick).
+        let mut frame = gif::Frame::from_rgb_speed(self.width, self.height, rgb, 10);
+        frame.delay = self.delay;
+        self.encoder.write_frame(&frame)?;
+        Ok(())
+    }
+
+    fn finish(self: Box<Self>) -> Result<()> {
+        self.encoder.into_inner()?.flush()?;
+        Ok(())
+    }
+}
+
+/// Raw RGB frames piped into `ffmpeg`, encoded as H.264 in yuv420p (what players take).
+struct Mp4 {
+    child: Child,
+    path: PathBuf,
+}
+
+impl Mp4 {
+    fn spawn(path: &Path, width: u32, height: u32, seconds: f64) -> Result<Mp4> {
+        if width % 2 == 1 || height % 2 == 1 {
+            bail!("an MP4 (yuv420p) needs an even width and height, got {width}×{height}");
+        }
+        let child = Command::new("ffmpeg")
+            .args([
+                "-y",
+                "-loglevel",
+                "error",
+                "-f",
+                "rawvideo",
+                "-pix_fmt",
+                "rgb24",
+            ])
+            .args(["-s", &format!("{width}x{height}")])
+            .args(["-r", &format!("{:.4}", 1.0 / seconds), "-i", "-"])
+            .args(["-pix_fmt", "yuv420p", "-c:v", "libx264"])
+            .arg(path)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .map_err(|e| {
+                anyhow::anyhow!(
+                    "an MP4 needs ffmpeg on the PATH ({e}; Debian: apt-get install ffmpeg); \
+                     a .gif or a folder of PNG frames needs nothing"
+                )
+            })?;
+        Ok(Mp4 {
+            child,
+            path: path.to_owned(),
+        })
+    }
+}
+
+impl FrameSink for Mp4 {
+    fn frame(&mut self, rgb: &[u8]) -> Result<()> {
+        let stdin = self
+            .child
+            .stdin
+            .as_mut()
+            .context("ffmpeg's input is closed")?;
+        stdin.write_all(rgb).context("ffmpeg stopped taking frames")
+    }
+
+    fn finish(mut self: Box<Self>) -> Result<()> {
+        drop(self.child.stdin.take());
+        let output = self.child.wait_with_output()?;
+        if !output.status.success() {
+            bail!(
+                "ffmpeg could not write {} ({}): {}",
+                self.path.display(),
+                output.status,
+                String::from_utf8_lossy(&output.stderr).trim()
+            );
+        }
+        Ok(())
+    }
+}
+
+struct Frames {
+    dir: PathBuf,
+    width: u32,
+    height: u32,
+    next: usize,
+}
+
+impl Frames {
+    fn create(dir: &Path, width: u32, height: u32) -> Result<Frames> {
+        fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        Ok(Frames {
+            dir: dir.to_owned(),
+            width,
+            height,
+            next: 0,
+        })
+    }
+}
+
+impl FrameSink for Frames {
+    fn frame(&mut self, rgb: &[u8]) -> Result<()> {
+        let path = self.dir.join(format!("frame-{:06}.png", self.next));
+        let file = File::create(&path).with_context(|| format!("creating {}", path.display()))?;
+        let mut encoder = png::Encoder::new(BufWriter::new(file), self.width, self.height);
+        encoder.set_color(png::ColorType::Rgb);
+        encoder.set_depth(png::BitDepth::Eight);
+        encoder.write_header()?.write_image_data(rgb)?;
+        self.next += 1;
+        Ok(())
+    }
+
+    fn finish(self: Box<Self>) -> Result<()> {
+        Ok(())
+    }
+}

@@ -1,0 +1,232 @@
+//! `ptn render` for real: MuJoCo's renderer through EGL (Mesa's software rasteriser here),
+//! trained policies from the model zoo, every output form decoded back, and every refusal.
+
+mod common;
+
+use std::fs::File;
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn ptn() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_ptn"))
+}
+
+fn zoo(entry: &str) -> String {
+    common::repo_root()
+        .join("results/reproduce/zoo")
+        .join(format!("{entry}.safetensors"))
+        .to_string_lossy()
+        .into_owned()
+}
+
+fn render(weights: &str, out: &Path, extra: &[&str]) -> Output {
+    ptn()
+        .args(["render", "--weights", weights, "--out"])
+        .arg(out)
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
+/// (return, steps, frames) of each "episode i: return R in L steps, F frames" line.
+fn frames_reported(output: &Output) -> Vec<(f64, usize, usize)> {
+    String::from_utf8_lossy(&output.stdout)
+        .lines()
+        .filter_map(|l| {
+            let rest = l.strip_prefix("episode ")?.split_once(": return ")?.1;
+            let (ret, rest) = rest.split_once(" in ")?;
+            let (steps, rest) = rest.split_once(" steps, ")?;
+            let frames = rest.strip_suffix(" frames")?;
+            Some((ret.parse().ok()?, steps.parse().ok()?, frames.parse().ok()?))
+        })
+        .collect()
+}
+
+fn succeeded(output: &Output) {
+    assert!(
+        output.status.success(),
+        "ptn render failed ({}):\n{}\n{}",
+        output.status,
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+}
+
+/// A trained Walker2d planned with the tree policy, as a GIF: it decodes to 320×240 frames, as
+/// many as the command says, that change as the walker moves (not one blank picture).
+#[test]
+fn a_trained_walker_renders_as_a_gif_of_moving_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("walker.gif");
+    let output = render(
+        &zoo("Walker2d-v4-ptn-s0"),
+        &out,
+        &["--policy", "tree", "--max-steps", "60"],
+    );
+    succeeded(&output);
+    let reported = frames_reported(&output);
+    assert_eq!(reported.len(), 1, "{output:?}");
+    let (_, steps, frames) = reported[0];
+    assert_eq!(steps, 60);
+    // Walker2d steps 0.008 s: 30 fps draws every 4th step, 0, 4, …, 60.
+    assert_eq!(frames, 16);
+
+    let mut options = gif::DecodeOptions::new();
+    options.set_color_output(gif::ColorOutput::RGBA);
+    let mut decoder = options.read_info(File::open(&out).unwrap()).unwrap();
+    assert_eq!((decoder.width(), decoder.height()), (320, 240));
+    let mut decoded = Vec::new();
+    while let Some(frame) = decoder.read_next_frame().unwrap() {
+        assert_eq!(
+            frame.delay, 3,
+            "centiseconds per frame (4 steps of 0.008 s)"
+        );
+        decoded.push(frame.buffer.to_vec());
+    }
+    assert_eq!(decoded.len(), frames);
+    let distinct_colours = |f: &[u8]| {
+        let mut c: Vec<&[u8]> = f.chunks(4).collect();
+        c.sort();
+        c.dedup();
+        c.len()
+    };
+    assert!(
+        distinct_colours(&decoded[0]) > 16,
+        "a scene, not a blank frame"
+    );
+    let changed = decoded[0]
+        .iter()
+        .zip(decoded.last().unwrap())
+        .filter(|(a, b)| a != b)
+        .count();
+    assert!(changed > 1000, "the walker moved: {changed} bytes changed");
+}
+
+/// PNG frames into a folder and an MP4 through ffmpeg, from PPO's and PPN's zoo policies with
+/// the mean and sample policies; two episodes give two sets of frames.
+#[test]
+fn frames_and_mp4_are_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let frames_dir = dir.path().join("frames");
+    let output = render(
+        &zoo("InvertedPendulum-v4-ppo-s0"),
+        &frames_dir,
+        &["--policy", "mean", "--episodes", "2", "--max-steps", "30"],
+    );
+    succeeded(&output);
+    let reported = frames_reported(&output);
+    assert_eq!(reported.len(), 2);
+    let total: usize = reported.iter().map(|r| r.2).sum();
+    let mut pngs: Vec<_> = std::fs::read_dir(&frames_dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    pngs.sort();
+    assert_eq!(pngs.len(), total);
+    let decoder = png::Decoder::new(std::io::BufReader::new(File::open(&pngs[0]).unwrap()));
+    let reader = decoder.read_info().unwrap();
+    assert_eq!((reader.info().width, reader.info().height), (320, 240));
+
+    let mp4 = dir.path().join("swimmer.mp4");
+    let output = render(
+        &zoo("Swimmer-v4-ppn-s0"),
+        &mp4,
+        &[
+            "--policy",
+            "sample",
+            "--max-steps",
+            "40",
+            "--width",
+            "160",
+            "--height",
+            "120",
+        ],
+    );
+    succeeded(&output);
+    let probe = common::succeed(
+        Command::new("ffprobe")
+            .args(["-v", "error", "-count_frames", "-select_streams", "v:0"])
+            .args([
+                "-show_entries",
+                "stream=width,height,nb_read_frames",
+                "-of",
+                "csv=p=0",
+            ])
+            .arg(&mp4),
+    );
+    let frames = frames_reported(&output)[0].2;
+    assert_eq!(
+        String::from_utf8_lossy(&probe.stdout).trim(),
+        format!("160,120,{frames}")
+    );
+}
+
+/// Each bad request ends with an error naming what is wrong and leaves no output behind.
+#[test]
+fn bad_requests_are_refused_with_the_reason() {
+    let dir = tempfile::tempdir().unwrap();
+    let cases: [(&str, &str, Vec<&str>, &str); 5] = [
+        (
+            "InvertedPendulum-v4-ppo-s0",
+            "a.avi",
+            vec!["--policy", "mean"],
+            ".avi is not an output",
+        ),
+        (
+            "InvertedPendulum-v4-ppo-s0",
+            "b.gif",
+            vec!["--policy", "tree"],
+            "no transition model",
+        ),
+        (
+            "Walker2d-v4-ppn-s0",
+            "c.gif",
+            vec!["--width", "5000"],
+            "offscreen buffer",
+        ),
+        (
+            "Walker2d-v4-ppn-s0",
+            "d.mp4",
+            vec!["--width", "161", "--height", "120"],
+            "even width",
+        ),
+        (
+            "Walker2d-v4-ppn-s0",
+            "e.gif",
+            vec!["--policy", "greedy"],
+            "unknown policy 'greedy'",
+        ),
+    ];
+    for (entry, name, extra, needle) in cases {
+        let out = dir.path().join(name);
+        let output = render(&zoo(entry), &out, &extra);
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(!output.status.success(), "{name}: accepted");
+        assert!(stderr.contains(needle), "{name}: {stderr}");
+        assert!(!out.exists(), "{name}: left {}", out.display());
+    }
+    let output = render("/nonexistent/run", &dir.path().join("f.gif"), &[]);
+    assert!(!output.status.success());
+    assert!(String::from_utf8_lossy(&output.stderr).contains("/nonexistent/run"));
+}
+
+/// Without a usable EGL (here: glvnd given no vendor library), the command says what rendering
+/// needs instead of crashing.
+#[test]
+fn without_egl_the_command_says_what_it_needs() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("x.gif");
+    let output = ptn()
+        .args(["render", "--weights", &zoo("Walker2d-v4-ppn-s0"), "--out"])
+        .arg(&out)
+        .env("__EGL_VENDOR_LIBRARY_FILENAMES", "/nonexistent.json")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("no OpenGL context") && stderr.contains("libegl"),
+        "{stderr}"
+    );
+    assert!(!out.exists());
+}
