@@ -165,7 +165,7 @@ fn frames_and_mp4_are_written() {
 #[test]
 fn bad_requests_are_refused_with_the_reason() {
     let dir = tempfile::tempdir().unwrap();
-    let cases: [(&str, &str, Vec<&str>, &str); 5] = [
+    let cases: [(&str, &str, Vec<&str>, &str); 7] = [
         (
             "InvertedPendulum-v4-ppo-s0",
             "a.avi",
@@ -195,6 +195,18 @@ fn bad_requests_are_refused_with_the_reason() {
             "e.gif",
             vec!["--policy", "greedy"],
             "unknown policy 'greedy'",
+        ),
+        (
+            "Walker2d-v4-ppn-s0",
+            "g.gif",
+            vec!["--depth", "0"],
+            "at least 1",
+        ),
+        (
+            "Walker2d-v4-ppn-s0",
+            "h.gif",
+            vec!["--lambda", "2"],
+            "lambda must lie in [0, 1]",
         ),
     ];
     for (entry, name, extra, needle) in cases {

@@ -39,8 +39,9 @@ fn to_status(err: EngineError) -> Status {
     }
 }
 
-/// The wire policy as a test policy (γ is filled in by the engine from the weights).
-fn parse_policy(policy: Option<&ptn_proto::Policy>) -> Result<TestPolicy, Status> {
+/// The wire policy as a test policy (γ is filled in by the engine from the weights), its
+/// values checked.
+pub fn parse_policy(policy: Option<&ptn_proto::Policy>) -> Result<TestPolicy, Status> {
     let kind = policy
         .and_then(|p| p.kind.as_ref())
         .ok_or_else(|| Status::invalid_argument("policy is missing"))?;

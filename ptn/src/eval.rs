@@ -68,38 +68,15 @@ pub struct PolicyArgs {
 }
 
 impl PolicyArgs {
-    /// The policy for planning in this process (`ptn render`), with the task's γ.
+    /// The policy for planning in this process (`ptn render`), checked as the evaluator
+    /// checks it, with the weights' γ.
     pub(crate) fn to_local(&self, gamma: f64) -> Result<ptn_plan::agent::TestPolicy> {
-        use ptn_plan::agent::TestPolicy;
-        use ptn_plan::planner::{Backup, TreeParams};
-        Ok(match self.policy.as_str() {
-            "mean" => TestPolicy::Mean,
-            "sample" => TestPolicy::Sample,
-            "tree" => {
-                let backup = match self.backup.as_str() {
-                    "pi-q" => Backup::PiQ,
-                    "q" => Backup::Q,
-                    other => bail!("unknown backup '{other}'; use pi-q or q"),
-                };
-                anyhow::ensure!(
-                    self.depth >= 1 && self.branches >= 1,
-                    "--depth and --branches must be at least 1"
-                );
-                anyhow::ensure!(
-                    (0.0..=1.0).contains(&self.lambda),
-                    "--lambda must lie in [0, 1], got {}",
-                    self.lambda
-                );
-                TestPolicy::Tree(TreeParams {
-                    depth: self.depth as usize,
-                    branches: self.branches as usize,
-                    lambda: self.lambda,
-                    backup,
-                    ..TreeParams::paper(gamma)
-                })
-            }
-            other => bail!("unknown policy '{other}'; use mean, sample or tree"),
-        })
+        let mut policy = ptn_evaluator::service::parse_policy(Some(&self.to_wire()?))
+            .map_err(|status| anyhow::anyhow!("{}", status.message()))?;
+        if let ptn_plan::agent::TestPolicy::Tree(params) = &mut policy {
+            params.gamma = gamma;
+        }
+        Ok(policy)
     }
 
     /// How a caption names the policy: "mean", or "π-Q d2 b5".

@@ -9,6 +9,9 @@ use ptn_process::out;
 
 use crate::eval::PolicyArgs;
 
+/// Leaves of one step's tree at most (b^d).
+const MAX_LEAVES: u128 = 1 << 16;
+
 #[derive(Parser)]
 pub struct Args {
     /// A run folder (its latest checkpoint), a checkpoint or a model-zoo entry.
@@ -39,11 +42,21 @@ pub struct Args {
 pub fn run(args: Args) -> Result<()> {
     let agent = ptn_plan::agent::Agent::load(&args.weights)?;
     let policy = args.policy.to_local(agent.cfg.gamma)?;
-    if matches!(policy, ptn_plan::agent::TestPolicy::Tree(_)) && !agent.can_plan() {
-        bail!(
-            "--policy tree: {} weights have no transition model to plan with; use --policy mean or sample",
-            agent.cfg.algo
-        );
+    if let ptn_plan::agent::TestPolicy::Tree(params) = &policy {
+        if !agent.can_plan() {
+            bail!(
+                "--policy tree: {} weights have no transition model to plan with; use --policy mean or sample",
+                agent.cfg.algo
+            );
+        }
+        // One observation a step: the evaluator's per-call bound on leaves is ample.
+        if params.depth == 0 || params.branches == 0 || params.leaves() > MAX_LEAVES {
+            bail!(
+                "--depth {} --branches {}: both must be at least 1 and branches^depth at most {MAX_LEAVES}",
+                params.depth,
+                params.branches
+            );
+        }
     }
     let label = format!(
         "{} {} {}",
