@@ -121,7 +121,11 @@ fn a_tiny_grid_trains_reports_and_resumes() {
         "{report}"
     );
     assert!(report.contains("paper 1000.0 ± 0.0"), "{report}");
-    for figure in ["figure5-InvertedPendulum-v4.png", "final-returns.png"] {
+    for figure in [
+        "figure5-InvertedPendulum-v4.png",
+        "figure5-all-tasks.png",
+        "final-returns.png",
+    ] {
         let bytes = fs::read(out.join(figure)).unwrap();
         assert_eq!(&bytes[1..4], b"PNG", "{figure}");
     }

@@ -431,7 +431,10 @@ fn pm((mean, std): (f64, f64)) -> String {
     format!("{mean:.1} ± {std:.1}")
 }
 
-/// results.csv, report.md, figure5-<task>.png and final-returns.png.
+/// All tasks' Figure 5 panels in one figure.
+const FIGURE5_ALL: &str = "figure5-all-tasks.png";
+
+/// results.csv, report.md, figure5-<task>.png, figure5-all-tasks.png and final-returns.png.
 fn write_results(out: &Path, outcomes: &[(RunSpec, Outcome)]) -> Result<()> {
     fs::write(out.join("results.csv"), results_csv(outcomes)?)?;
     write_zoo_manifest(out, outcomes)?;
@@ -451,6 +454,7 @@ fn write_results(out: &Path, outcomes: &[(RunSpec, Outcome)]) -> Result<()> {
     );
     let mut claims = String::new();
     let mut bar_groups = Vec::new();
+    let mut panels = Vec::new();
     for &task in &tasks {
         let mut bars = Vec::new();
         for algo in [Algo::Ppo, Algo::Ppn, Algo::Ptn] {
@@ -461,11 +465,27 @@ fn write_results(out: &Path, outcomes: &[(RunSpec, Outcome)]) -> Result<()> {
         }
         bar_groups.push((task.to_string(), bars));
         claims.push_str(&claim(task, outcomes));
-        figure5(out, task, outcomes)?;
+        let bands = figure5_bands(out, task, outcomes)?;
+        plot::band_figure(
+            &out.join(format!("figure5-{task}.png")),
+            &format!("{task}: training return, mean ± std over seeds"),
+            "episode return",
+            &bands,
+        )?;
+        panels.push((task.to_string(), bands));
+    }
+    if !panels.is_empty() {
+        plot::band_panels(
+            &out.join(FIGURE5_ALL),
+            "Figure 5: training return of PPO, PPN and PTN (d = 2), mean ± std over seeds",
+            "episode return",
+            &panels,
+        )?;
     }
     md.push_str("\n## The paper's claims on this grid\n\n");
     md.push_str(&claims);
     md.push_str("\n## Figures\n\n");
+    writeln!(md, "![every task]({FIGURE5_ALL})\n")?;
     for task in &tasks {
         writeln!(md, "![{task}](figure5-{task}.png)")?;
     }
@@ -626,7 +646,8 @@ fn claim(task: TaskId, outcomes: &[(RunSpec, Outcome)]) -> String {
     line
 }
 
-fn figure5(out: &Path, task: TaskId, outcomes: &[(RunSpec, Outcome)]) -> Result<()> {
+/// Figure 5's lines for one task: each algorithm's training return, mean ± std over seeds.
+fn figure5_bands(out: &Path, task: TaskId, outcomes: &[(RunSpec, Outcome)]) -> Result<Vec<Band>> {
     let mut bands = Vec::new();
     for algo in [Algo::Ppo, Algo::Ppn, Algo::Ptn] {
         let runs: Vec<&(RunSpec, Outcome)> = outcomes
@@ -646,12 +667,7 @@ fn figure5(out: &Path, task: TaskId, outcomes: &[(RunSpec, Outcome)]) -> Result<
             points: seed_band(&per_seed, steps, 50),
         });
     }
-    plot::band_figure(
-        &out.join(format!("figure5-{task}.png")),
-        &format!("{task}: training return, mean ± std over seeds"),
-        "episode return",
-        &bands,
-    )
+    Ok(bands)
 }
 
 #[cfg(test)]

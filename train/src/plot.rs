@@ -58,17 +58,20 @@ type StepsChart<'a, 'b> =
     ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
 type DrawResult = Result<(), Box<dyn std::error::Error>>;
 
-/// A 960×600 figure against environment steps, its axes fitted to `extent` ((x, low, high)
-/// triples); `draw_series` draws into it, then the legend goes at `legend`.
-fn steps_figure(
-    path: &Path,
+type Area<'b> = DrawingArea<BitMapBackend<'b>, plotters::coord::Shift>;
+
+/// A chart against environment steps on `area`, its axes fitted to `extent` ((x, low, high)
+/// triples; an error where there are none); `draw_series` draws into it, then the legend goes
+/// at `legend`. `text` is the size of the title; labels are scaled from it.
+fn steps_chart(
+    area: &Area<'_>,
     title: &str,
+    text: u32,
     y_label: &str,
     extent: impl Iterator<Item = (f64, f64, f64)>,
     legend: SeriesLabelPosition,
     draw_series: impl FnOnce(&mut StepsChart<'_, '_>) -> DrawResult,
-) -> Result<()> {
-    register_font()?;
+) -> DrawResult {
     let (mut x_max, mut y_min, mut y_max) = (1.0f64, f64::INFINITY, f64::NEG_INFINITY);
     for (x, low, high) in extent {
         x_max = x_max.max(x);
@@ -76,38 +79,50 @@ fn steps_figure(
         y_max = y_max.max(high);
     }
     if !y_min.is_finite() {
-        bail!("no data to plot for {}", path.display());
+        return Err(format!("no data to plot for {title}").into());
     }
     let pad = ((y_max - y_min) * 0.05).max(1e-3);
-    let root = BitMapBackend::new(path, (960, 600)).into_drawing_area();
-    let draw = || -> DrawResult {
+    let label = text * 16 / 26;
+    let mut chart = ChartBuilder::on(area)
+        .caption(title, ("sans-serif", text))
+        .margin(16)
+        .x_label_area_size(label * 3)
+        .y_label_area_size(label * 9 / 2)
+        .build_cartesian_2d(0.0..x_max, (y_min - pad)..(y_max + pad))?;
+    chart
+        .configure_mesh()
+        .x_desc("environment steps")
+        .y_desc(y_label)
+        .label_style(("sans-serif", label))
+        .x_label_formatter(&|x| format!("{:.0}k", x / 1000.0))
+        .y_label_formatter(&|y| format!("{y:.0}"))
+        .draw()?;
+    draw_series(&mut chart)?;
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", label))
+        .position(legend)
+        .draw()?;
+    Ok(())
+}
+
+/// A `width`×`height` PNG at `path` that `draw` fills.
+fn figure(
+    path: &Path,
+    (width, height): (u32, u32),
+    draw: impl FnOnce(&Area<'_>) -> DrawResult,
+) -> Result<()> {
+    register_font()?;
+    let root = BitMapBackend::new(path, (width, height)).into_drawing_area();
+    let result = (|| -> DrawResult {
         root.fill(&WHITE)?;
-        let mut chart = ChartBuilder::on(&root)
-            .caption(title, ("sans-serif", 26))
-            .margin(16)
-            .x_label_area_size(48)
-            .y_label_area_size(72)
-            .build_cartesian_2d(0.0..x_max, (y_min - pad)..(y_max + pad))?;
-        chart
-            .configure_mesh()
-            .x_desc("environment steps")
-            .y_desc(y_label)
-            .label_style(("sans-serif", 16))
-            .x_label_formatter(&|x| format!("{:.0}k", x / 1000.0))
-            .y_label_formatter(&|y| format!("{y:.0}"))
-            .draw()?;
-        draw_series(&mut chart)?;
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 16))
-            .position(legend)
-            .draw()?;
+        draw(&root)?;
         root.present()?;
         Ok(())
-    };
-    draw()
+    })();
+    result
         .map_err(|e| anyhow::anyhow!("drawing {}: {e}", path.display()))
         .context("plotting")
 }
@@ -117,31 +132,35 @@ pub fn learning_curve(path: &Path, title: &str, y_label: &str, series: &[Series]
     let extent = series
         .iter()
         .flat_map(|s| s.points.iter().map(|&(x, y)| (x, y, y)));
-    steps_figure(
-        path,
-        title,
-        y_label,
-        extent,
-        SeriesLabelPosition::LowerRight,
-        |chart| {
-            // Consecutive pairs (faint raw data, its smoothed line) share a colour.
-            for (i, s) in series.iter().enumerate() {
-                let color = Palette99::pick(i / 2).to_rgba();
-                let style = if s.faint {
-                    color.mix(0.3).stroke_width(1)
-                } else {
-                    color.stroke_width(3)
-                };
-                let line = chart.draw_series(LineSeries::new(s.points.iter().copied(), style))?;
-                if !s.faint {
-                    line.label(&s.label).legend(move |(x, y)| {
-                        PathElement::new([(x, y), (x + 24, y)], color.stroke_width(3))
-                    });
+    figure(path, (960, 600), |root| {
+        steps_chart(
+            root,
+            title,
+            26,
+            y_label,
+            extent,
+            SeriesLabelPosition::LowerRight,
+            |chart| {
+                // Consecutive pairs (faint raw data, its smoothed line) share a colour.
+                for (i, s) in series.iter().enumerate() {
+                    let color = Palette99::pick(i / 2).to_rgba();
+                    let style = if s.faint {
+                        color.mix(0.3).stroke_width(1)
+                    } else {
+                        color.stroke_width(3)
+                    };
+                    let line =
+                        chart.draw_series(LineSeries::new(s.points.iter().copied(), style))?;
+                    if !s.faint {
+                        line.label(&s.label).legend(move |(x, y)| {
+                            PathElement::new([(x, y), (x + 24, y)], color.stroke_width(3))
+                        });
+                    }
                 }
-            }
-            Ok(())
-        },
-    )
+                Ok(())
+            },
+        )
+    })
 }
 
 /// One line of a Figure 5-style plot: the mean over seeds with a ± std band around it.
@@ -152,13 +171,20 @@ pub struct Band {
 }
 
 /// Draws each band as a dark mean line over a shaded region one std above and below it.
-pub fn band_figure(path: &Path, title: &str, y_label: &str, bands: &[Band]) -> Result<()> {
+fn draw_bands(
+    area: &Area<'_>,
+    title: &str,
+    text: u32,
+    y_label: &str,
+    bands: &[Band],
+) -> DrawResult {
     let extent = bands
         .iter()
         .flat_map(|b| b.points.iter().map(|&(x, m, s)| (x, m - s, m + s)));
-    steps_figure(
-        path,
+    steps_chart(
+        area,
         title,
+        text,
         y_label,
         extent,
         SeriesLabelPosition::UpperLeft,
@@ -184,6 +210,36 @@ pub fn band_figure(path: &Path, title: &str, y_label: &str, bands: &[Band]) -> R
             Ok(())
         },
     )
+}
+
+/// One band figure (mean ± std lines against steps) as a PNG at `path`.
+pub fn band_figure(path: &Path, title: &str, y_label: &str, bands: &[Band]) -> Result<()> {
+    figure(path, (960, 600), |root| {
+        draw_bands(root, title, 26, y_label, bands)
+    })
+}
+
+/// Band figures side by side, four to a row (Figure 5's eight tasks as two rows), each
+/// panel with its own axes, under one `title`.
+pub fn band_panels(
+    path: &Path,
+    title: &str,
+    y_label: &str,
+    panels: &[(String, Vec<Band>)],
+) -> Result<()> {
+    if panels.is_empty() {
+        bail!("no data to plot for {}", path.display());
+    }
+    let columns = panels.len().min(4);
+    let rows = panels.len().div_ceil(4);
+    let size = (480 * columns as u32, 360 * rows as u32 + 48);
+    figure(path, size, |root| {
+        let root = root.titled(title, ("sans-serif", 26))?;
+        for (area, (name, bands)) in root.split_evenly((rows, columns)).iter().zip(panels) {
+            draw_bands(area, name, 20, y_label, bands)?;
+        }
+        Ok(())
+    })
 }
 
 /// One bar of a grouped bar chart: mean ± std, drawn hatched-light when it is a reference
@@ -316,6 +372,23 @@ mod tests {
         }];
         let band_path = dir.path().join("band.png");
         band_figure(&band_path, "bands", "return", &bands).unwrap();
+        let panels: Vec<(String, Vec<Band>)> = (0..8)
+            .map(|i| {
+                let points = bands[0]
+                    .points
+                    .iter()
+                    .map(|&(x, m, s)| (x, m * i as f64, s));
+                (
+                    format!("task {i}"),
+                    vec![Band {
+                        label: "ptn".into(),
+                        points: points.collect(),
+                    }],
+                )
+            })
+            .collect();
+        let panels_path = dir.path().join("panels.png");
+        band_panels(&panels_path, "eight", "return", &panels).unwrap();
         let bars = vec![
             Bar {
                 label: "ppo".into(),
@@ -332,7 +405,7 @@ mod tests {
         ];
         let bar_path = dir.path().join("bars.png");
         bar_panels(&bar_path, "bars", &[("Hopper-v4".into(), bars)]).unwrap();
-        for path in [band_path, bar_path] {
+        for path in [band_path, bar_path, panels_path.clone()] {
             let bytes = std::fs::read(&path).unwrap();
             assert_eq!(&bytes[1..4], b"PNG");
             assert!(
@@ -344,5 +417,14 @@ mod tests {
         }
         assert!(band_figure(&dir.path().join("e.png"), "empty", "return", &[]).is_err());
         assert!(bar_panels(&dir.path().join("e.png"), "empty", &[]).is_err());
+        assert!(band_panels(&dir.path().join("e.png"), "empty", "return", &[]).is_err());
+        let mut header = [0u8; 24];
+        std::io::Read::read_exact(&mut std::fs::File::open(&panels_path).unwrap(), &mut header)
+            .unwrap();
+        let (w, h) = (
+            u32::from_be_bytes(header[16..20].try_into().unwrap()),
+            u32::from_be_bytes(header[20..24].try_into().unwrap()),
+        );
+        assert_eq!((w, h), (1920, 768), "four panels to a row, two rows");
     }
 }
