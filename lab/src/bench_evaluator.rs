@@ -50,12 +50,20 @@ pub fn run(args: Args) -> Result<()> {
             },
             |_| (),
         ));
-        let mut client = loop {
-            match EvaluatorClient::connect(format!("http://{addr}")).await {
+        // The served evaluator takes PTN_TOKEN from the environment, as `ptn evaluator`
+        // does; the client sends the same one.
+        let token = ptn_transport::load_token(None).map_err(anyhow::Error::msg)?;
+        let auth = ptn_transport::BearerToken::new(token).map_err(anyhow::Error::msg)?;
+        let channel = loop {
+            match tonic::transport::Endpoint::from_shared(format!("http://{addr}"))?
+                .connect()
+                .await
+            {
                 Ok(c) => break c,
                 Err(_) => tokio::time::sleep(Duration::from_millis(20)).await,
             }
         };
+        let mut client = EvaluatorClient::with_interceptor(channel, auth);
         let status = client
             .status(ptn_proto::StatusRequest {
                 protocol: Protocol::V1 as i32,
