@@ -85,7 +85,9 @@ impl std::error::Error for Refused {}
 /// One connection's worth of work.
 pub(crate) async fn session(args: &Args, actor_id: &str, auth: BearerToken) -> Result<Ended> {
     let mut client = connect(args, auth).await?;
-    let learner = register(&mut client, args, actor_id).await?;
+    let Some(learner) = register(&mut client, args, actor_id).await? else {
+        return Ok(Ended::Finished);
+    };
     tracing::info!(%actor_id, task = %learner.cfg.env, envs = args.num_envs, steps = learner.steps, transport = %args.transport, "registered");
     if args.transport == "shm" {
         shm::serve(client, &learner).await
@@ -136,8 +138,9 @@ async fn connect(args: &Args, auth: BearerToken) -> Result<Client> {
         .max_encoding_message_size(limit))
 }
 
-/// Registers; a refusal that retrying cannot change comes back as [`Refused`].
-async fn register(client: &mut Client, args: &Args, actor_id: &str) -> Result<Learner> {
+/// Registers; `None` when the learner's run is finished. A refusal that retrying cannot
+/// change comes back as [`Refused`].
+async fn register(client: &mut Client, args: &Args, actor_id: &str) -> Result<Option<Learner>> {
     let reply = client
         .register(RegisterRequest {
             protocol: PROTOCOL,
@@ -152,17 +155,20 @@ async fn register(client: &mut Client, args: &Args, actor_id: &str) -> Result<Le
             _ => status.into(),
         })?
         .into_inner();
+    if reply.run_finished {
+        return Ok(None);
+    }
     if reply.registration_id == 0 {
         anyhow::bail!("the learner sent no registration id (an older learner?)");
     }
-    Ok(Learner {
+    Ok(Some(Learner {
         cfg: toml::from_str(&reply.config_toml).context("the learner's configuration")?,
         steps: reply.segment_steps as usize,
         sync_wait: Duration::from_millis(reply.sync_wait_ms as u64),
         shm_key: reply.shm_key,
         registration: reply.registration_id,
         heartbeat: Duration::from_millis(reply.heartbeat_ms.max(100) as u64),
-    })
+    }))
 }
 
 /// Starts the loop on a blocking thread with the transport `open` makes there.

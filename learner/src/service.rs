@@ -97,7 +97,12 @@ impl Learner for LearnerService {
             )));
         }
         if self.shared.is_finished() {
-            return Err(Status::failed_precondition("the learner's run is finished"));
+            // An actor that lost its registration near the end (a missed heartbeat) comes
+            // back to hear this and stops, as a heartbeat would have told it.
+            return Ok(Response::new(RegisterResponse {
+                run_finished: true,
+                ..Default::default()
+            }));
         }
         let registry = &self.shared.registry;
         let registration_id = registry
@@ -128,6 +133,7 @@ impl Learner for LearnerService {
             registration_id,
             lease_ms: lease.as_millis() as u32,
             heartbeat_ms: heartbeat_interval(lease).as_millis() as u32,
+            run_finished: false,
         }))
     }
 
