@@ -164,6 +164,7 @@ pub fn render(
     let (low, high) = (env.action_low().to_vec(), env.action_high().to_vec());
     let mut obs = vec![0.0; env.obs_dim()];
     let mut action = vec![0.0; env.act_dim()];
+    let mut rgb = Vec::with_capacity((opts.width * opts.height * 3) as usize);
     let mut episodes = Vec::with_capacity(opts.episodes);
     for e in 0..opts.episodes {
         env.reset(&mut obs);
@@ -178,10 +179,14 @@ pub fn render(
             if last || episode.length % every == 0 {
                 renderer.sync_data(env.data_mut())?;
                 renderer.render()?;
-                let mut rgb = renderer
-                    .rgb_flat()
-                    .context("the renderer gave no RGB frame")?
-                    .to_vec();
+                // One frame buffer for the whole video: the caption is drawn on a copy of
+                // the renderer's pixels.
+                rgb.clear();
+                rgb.extend_from_slice(
+                    renderer
+                        .rgb_flat()
+                        .context("the renderer gave no RGB frame")?,
+                );
                 let episode_no = if opts.episodes > 1 {
                     format!("  ep {}", e + 1)
                 } else {
