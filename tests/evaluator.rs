@@ -241,6 +241,33 @@ async fn every_rpc_answers_and_every_bad_request_is_refused() {
         chosen,
         "same seed, same plan"
     );
+    // 64 rows × 25 leaves: planned in blocks of rows on several threads, each still acting
+    // with its best root branch, and the same seed still giving the same plan.
+    let large = || act(64, 4, tree(2, 5, 0.95));
+    let first = client.act(large()).await.unwrap().into_inner();
+    let second = client.act(large()).await.unwrap().into_inner();
+    let chosen = first.actions.unwrap().to_f32();
+    assert_eq!(chosen.len(), 64);
+    assert_eq!(
+        second.actions.unwrap().to_f32(),
+        chosen,
+        "same seed, same plan across threads"
+    );
+    let (values, branches) = (
+        first.root_values.unwrap().to_f32(),
+        first.root_actions.unwrap().to_f32(),
+    );
+    for (row, action) in chosen.iter().enumerate() {
+        let row_values = &values[row * 5..row * 5 + 5];
+        let best = (0..5)
+            .max_by(|&a, &b| row_values[a].total_cmp(&row_values[b]).then(b.cmp(&a)))
+            .unwrap();
+        assert_eq!(
+            *action,
+            branches[row * 5 + best],
+            "row {row}: the best root branch"
+        );
+    }
 
     // Evaluate streams one message per episode, then the summary.
     let mut stream = client

@@ -39,6 +39,13 @@ fn to_status(err: EngineError) -> Status {
     }
 }
 
+/// `Act` calls of at most this many leaves (rows under the model-free policies; the paper's
+/// d = 2, b = 5 tree is 25 a row) are answered on the async worker itself: a tenth of a
+/// millisecond of arithmetic or less, cheaper than the hand-off to the blocking pool (two
+/// thread wake-ups), and within tokio's guidance of 10–100 µs between awaits. Larger calls
+/// run on the blocking pool, where they can be cancelled between pieces.
+const INLINE_LEAVES: u128 = 32;
+
 /// The wire policy as a test policy (γ is filled in by the engine from the weights), its
 /// values checked.
 pub fn parse_policy(policy: Option<&ptn_proto::Policy>) -> Result<TestPolicy, Status> {
@@ -106,18 +113,26 @@ impl Evaluator for EvaluatorService {
         let obs = matrix
             .to_f64_checked("observations", cols, self.engine.limits.max_rows)
             .map_err(|e| Status::invalid_argument(e.to_string()))?;
-        let engine = self.engine.clone();
-        // Dropped with this call when its client goes away or its deadline passes (tonic
-        // drops the handler), which stops the planning at its next piece.
-        let cancel = CancelOnDrop(Arc::new(AtomicBool::new(false)));
-        let cancelled = cancel.0.clone();
-        let (acted, version) = tokio::task::spawn_blocking(move || {
-            engine.act(&obs, cols, policy, req.seed, &cancelled)
-        })
-        .await
-        .map_err(|e| Status::internal(e.to_string()))?
+        let leaves = match &policy {
+            TestPolicy::Tree(params) => params.leaves(),
+            TestPolicy::Mean | TestPolicy::Sample => 1,
+        };
+        let (acted, version) = if (obs.len() / cols.max(1)) as u128 * leaves <= INLINE_LEAVES {
+            let never = AtomicBool::new(false);
+            self.engine.act(&obs, cols, policy, req.seed, &never)
+        } else {
+            let engine = self.engine.clone();
+            // Dropped with this call when its client goes away or its deadline passes (tonic
+            // drops the handler), which stops the planning at its next piece.
+            let cancel = CancelOnDrop(Arc::new(AtomicBool::new(false)));
+            let cancelled = cancel.0.clone();
+            tokio::task::spawn_blocking(move || {
+                engine.act(&obs, cols, policy, req.seed, &cancelled)
+            })
+            .await
+            .map_err(|e| Status::internal(e.to_string()))?
+        }
         .map_err(to_status)?;
-        drop(cancel);
         let rows = matrix.rows as usize;
         let act_dim = acted.actions.len() / rows;
         let branches = acted.root_values.len() / rows;

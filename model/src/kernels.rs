@@ -1,6 +1,13 @@
-//! Plain-Rust kernels shared by inference (the policy mean, [`crate::policy_mean`]) and the
-//! learner's hand-written backward pass: elementwise work at these layer sizes costs more
-//! through libtorch's per-call overhead than the arithmetic itself.
+//! Plain-Rust kernels shared by inference (the policy mean, [`crate::policy_mean`], and the
+//! implicit model the planner runs, [`crate::implicit`]) and the learner's hand-written
+//! backward pass: at these layer sizes, work through libtorch's per-call overhead costs more
+//! than the arithmetic itself.
+
+use std::collections::HashMap;
+use std::ops::Range;
+
+use anyhow::{Context, Result, ensure};
+use tch::Tensor;
 
 /// `tanh`, vectorised: `tanh(x) = (1 − e)/(1 + e)` with `e = exp(−2|x|)` from a degree-7
 /// polynomial after range reduction, and its odd Taylor series near zero where that form
@@ -41,6 +48,12 @@ fn tanh_each(xs: &mut [f32]) {
 }
 
 #[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+fn tanh_each_avx512(xs: &mut [f32]) {
+    tanh_each(xs)
+}
+
+#[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 fn tanh_each_avx2(xs: &mut [f32]) {
     tanh_each(xs)
@@ -49,9 +62,15 @@ fn tanh_each_avx2(xs: &mut [f32]) {
 /// `tanh` of every element, in place.
 pub fn tanh_in_place(xs: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-        // SAFETY: the CPU has the features the function is compiled for.
-        return unsafe { tanh_each_avx2(xs) };
+    {
+        if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU has the features the function is compiled for.
+            return unsafe { tanh_each_avx512(xs) };
+        }
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: as above.
+            return unsafe { tanh_each_avx2(xs) };
+        }
     }
     tanh_each(xs)
 }
@@ -62,6 +81,247 @@ pub fn unit_row(row: &mut [f32]) -> f32 {
     let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-6);
     row.iter_mut().for_each(|v| *v /= norm);
     norm
+}
+
+/// `c += a·b` for row-major `a` (`m × k`), `b` (`k × n`) and `c` (`m × n`), `m` taken from
+/// `c`. Tiles of `c` up to six rows by two vector registers wide stay in registers through
+/// the whole `k` loop, each step two loads of `b`, six broadcasts of `a` and twelve fused
+/// multiply-adds; written for AVX-512 and for AVX2 (the widest the CPU has runs), and as a
+/// plain loop elsewhere. At the layer sizes here (k, n ≤ a few hundred) `b` stays in cache,
+/// so nothing is packed and a call costs little more than its arithmetic (a general GEMM's
+/// packing and set-up cost tens of microseconds at one row).
+pub fn gemm_accumulate(a: &[f32], b: &[f32], c: &mut [f32], k: usize, n: usize) {
+    let m = c.len() / n.max(1);
+    assert!(
+        c.len() == m * n && a.len() == m * k && b.len() == k * n,
+        "gemm: a {} values, b {}, c {} do not make {m} × {k} by {k} × {n}",
+        a.len(),
+        b.len(),
+        c.len()
+    );
+    if m == 0 || n == 0 {
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU has the features the function is compiled for, and the shapes
+            // were checked above.
+            return unsafe { avx512::gemm(a, b, c, k, n) };
+        }
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: as above.
+            return unsafe { avx2::gemm(a, b, c, k, n) };
+        }
+    }
+    gemm_plain(a, b, c, k, n)
+}
+
+/// The same product as plain loops: CPUs without AVX2, and the tests' second opinion.
+fn gemm_plain(a: &[f32], b: &[f32], c: &mut [f32], k: usize, n: usize) {
+    for (a_row, c_row) in a.chunks_exact(k).zip(c.chunks_exact_mut(n)) {
+        for (x, b_row) in a_row.iter().zip(b.chunks_exact(n)) {
+            for (y, w) in c_row.iter_mut().zip(b_row) {
+                *y += x * w;
+            }
+        }
+    }
+}
+
+/// One SIMD kernel per instruction set: the vector type, its width, and its load, store,
+/// broadcast and fused multiply-add.
+#[cfg(target_arch = "x86_64")]
+macro_rules! simd_gemm {
+    ($isa:ident, $features:literal, $vector:ty, $lanes:literal,
+     $load:ident, $store:ident, $splat:ident, $fma:ident) => {
+        mod $isa {
+            use std::arch::x86_64::*;
+
+            const LANES: usize = $lanes;
+
+            /// See [`super::gemm_accumulate`]; the caller checked the shapes.
+            #[target_feature(enable = $features)]
+            pub unsafe fn gemm(a: &[f32], b: &[f32], c: &mut [f32], k: usize, n: usize) {
+                let m = c.len() / n;
+                let (a, b, c) = (a.as_ptr(), b.as_ptr(), c.as_mut_ptr());
+                let mut j = 0;
+                while j + LANES <= n {
+                    // Six rows by two vectors: twelve independent multiply-add chains; one
+                    // or two rows take up to four vectors, for the same reason.
+                    let vectors = ((n - j) / LANES).min(if m > 2 { 2 } else { 4 });
+                    let mut i = 0;
+                    while i < m {
+                        let rows = (m - i).min(6);
+                        // SAFETY: rows i..i + rows and columns j..j + vectors·LANES lie inside
+                        // the matrices.
+                        unsafe {
+                            let (a, c) = (a.add(i * k), c.add(i * n + j));
+                            let b = b.add(j);
+                            match (rows, vectors) {
+                                (6, 2) => tile::<6, 2>(a, b, c, k, n),
+                                (5, 2) => tile::<5, 2>(a, b, c, k, n),
+                                (4, 2) => tile::<4, 2>(a, b, c, k, n),
+                                (3, 2) => tile::<3, 2>(a, b, c, k, n),
+                                (2, 4) => tile::<2, 4>(a, b, c, k, n),
+                                (2, 3) => tile::<2, 3>(a, b, c, k, n),
+                                (2, 2) => tile::<2, 2>(a, b, c, k, n),
+                                (1, 4) => tile::<1, 4>(a, b, c, k, n),
+                                (1, 3) => tile::<1, 3>(a, b, c, k, n),
+                                (1, 2) => tile::<1, 2>(a, b, c, k, n),
+                                (6, _) => tile::<6, 1>(a, b, c, k, n),
+                                (5, _) => tile::<5, 1>(a, b, c, k, n),
+                                (4, _) => tile::<4, 1>(a, b, c, k, n),
+                                (3, _) => tile::<3, 1>(a, b, c, k, n),
+                                (2, _) => tile::<2, 1>(a, b, c, k, n),
+                                _ => tile::<1, 1>(a, b, c, k, n),
+                            }
+                        }
+                        i += rows;
+                    }
+                    j += vectors * LANES;
+                }
+                // The last columns, fewer than a vector.
+                for col in j..n {
+                    for row in 0..m {
+                        // SAFETY: row < m, col < n, kk < k.
+                        unsafe {
+                            let mut sum = *c.add(row * n + col);
+                            for kk in 0..k {
+                                sum += *a.add(row * k + kk) * *b.add(kk * n + col);
+                            }
+                            *c.add(row * n + col) = sum;
+                        }
+                    }
+                }
+            }
+
+            /// `c[..R, ..V·LANES] += a[..R, ..k]·b[..k, ..V·LANES]` (leading dimensions `k`,
+            /// `n`, `n`), the tile held in registers.
+            #[target_feature(enable = $features)]
+            #[inline]
+            unsafe fn tile<const R: usize, const V: usize>(
+                a: *const f32,
+                b: *const f32,
+                c: *mut f32,
+                k: usize,
+                n: usize,
+            ) {
+                // SAFETY: the caller keeps the tile inside the matrices.
+                unsafe {
+                    let mut acc: [[$vector; V]; R] = [[$splat(0.0); V]; R];
+                    for r in 0..R {
+                        for v in 0..V {
+                            acc[r][v] = $load(c.add(r * n + v * LANES));
+                        }
+                    }
+                    for kk in 0..k {
+                        let mut w: [$vector; V] = [$splat(0.0); V];
+                        for v in 0..V {
+                            w[v] = $load(b.add(kk * n + v * LANES));
+                        }
+                        for r in 0..R {
+                            let x = $splat(*a.add(r * k + kk));
+                            for v in 0..V {
+                                acc[r][v] = $fma(x, w[v], acc[r][v]);
+                            }
+                        }
+                    }
+                    for r in 0..R {
+                        for v in 0..V {
+                            $store(c.add(r * n + v * LANES), acc[r][v]);
+                        }
+                    }
+                }
+            }
+        }
+    };
+}
+
+#[cfg(target_arch = "x86_64")]
+simd_gemm!(
+    avx512,
+    "avx512f,fma",
+    __m512,
+    16,
+    _mm512_loadu_ps,
+    _mm512_storeu_ps,
+    _mm512_set1_ps,
+    _mm512_fmadd_ps
+);
+#[cfg(target_arch = "x86_64")]
+simd_gemm!(
+    avx2,
+    "avx2,fma",
+    __m256,
+    8,
+    _mm256_loadu_ps,
+    _mm256_storeu_ps,
+    _mm256_set1_ps,
+    _mm256_fmadd_ps
+);
+
+/// A linear layer `y = x·Wᵀ + b` over row-major activations, the weight kept input-major
+/// (`[inputs][outputs]`, libtorch's transposed) for [`gemm_accumulate`]; any range of its
+/// inputs can be multiplied alone, so that a layer fed `[s | a]` multiplies `s` and `a`
+/// separately.
+pub struct Dense {
+    /// `[inputs][outputs]`.
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+    inputs: usize,
+}
+
+impl Dense {
+    /// The layer `name` (`name.weight`, `name.bias`) of a network's variables.
+    pub fn from_vars(vars: &HashMap<String, Tensor>, name: &str) -> Result<Dense> {
+        let get = |part: &str| {
+            vars.get(&format!("{name}.{part}"))
+                .with_context(|| format!("no {name}.{part} in the network"))
+        };
+        let (weight, bias) = (get("weight")?, get("bias")?);
+        let size = weight.size();
+        ensure!(
+            size.len() == 2 && bias.size() == [size[0]],
+            "{name}: weight {size:?} and bias {:?} do not make a linear layer",
+            bias.size()
+        );
+        Ok(Dense {
+            weight: Vec::try_from(weight.detach().transpose(0, 1).contiguous().view([-1]))?,
+            bias: Vec::try_from(bias.detach().contiguous().view([-1]))?,
+            inputs: size[1] as usize,
+        })
+    }
+
+    pub fn inputs(&self) -> usize {
+        self.inputs
+    }
+
+    pub fn outputs(&self) -> usize {
+        self.bias.len()
+    }
+
+    /// `y = x·Wᵀ + b` for `rows` rows of `x`; `y` is resized to `rows × outputs`.
+    pub fn forward(&self, x: &[f32], rows: usize, y: &mut Vec<f32>) {
+        self.bias_rows(rows, y);
+        self.accumulate(x, 0..self.inputs, y);
+    }
+
+    /// Sets `y` to `rows` copies of the bias.
+    pub fn bias_rows(&self, rows: usize, y: &mut Vec<f32>) {
+        y.clear();
+        for _ in 0..rows {
+            y.extend_from_slice(&self.bias);
+        }
+    }
+
+    /// `y += x·W[:, inputs]ᵀ`: `x` holds `inputs.len()` values a row, `y` as many rows of
+    /// `outputs`.
+    pub fn accumulate(&self, x: &[f32], inputs: Range<usize>, y: &mut [f32]) {
+        assert!(inputs.end <= self.inputs, "inputs out of the layer");
+        let n = self.outputs();
+        let k = inputs.len();
+        gemm_accumulate(x, &self.weight[inputs.start * n..inputs.end * n], y, k, n);
+    }
 }
 
 #[cfg(test)]
@@ -86,5 +346,61 @@ mod tests {
         let mut nan = [f32::NAN];
         tanh_in_place(&mut nan);
         assert!(nan[0].is_nan());
+    }
+
+    /// `c + a·b` in f64, the plain triple loop.
+    fn reference(a: &[f32], b: &[f32], c: &[f32], k: usize, n: usize) -> Vec<f64> {
+        let m = c.len() / n;
+        let mut out: Vec<f64> = c.iter().map(|&v| v as f64).collect();
+        for i in 0..m {
+            for kk in 0..k {
+                for j in 0..n {
+                    out[i * n + j] += a[i * k + kk] as f64 * b[kk * n + j] as f64;
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn gemm_matches_the_triple_loop_at_every_tile_edge() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        // Rows and columns around each tile size, the layer shapes, and k = 1.
+        for (m, k, n) in [
+            (1, 128, 128),
+            (25, 131, 128),
+            (64, 11, 128),
+            (9, 128, 3),
+            (17, 64, 1),
+            (3, 1, 25),
+            (8, 7, 16),
+            (13, 33, 40),
+        ] {
+            let mut values = |len: usize| -> Vec<f32> {
+                (0..len).map(|_| rng.random_range(-1.0..1.0)).collect()
+            };
+            let (a, b, c0) = (values(m * k), values(k * n), values(m * n));
+            let mut c = c0.clone();
+            gemm_accumulate(&a, &b, &mut c, k, n);
+            let mut plain = c0.clone();
+            gemm_plain(&a, &b, &mut plain, k, n);
+            for (got, want) in [&c, &plain].into_iter().flat_map(|got| {
+                got.iter()
+                    .zip(reference(&a, &b, &c0, k, n))
+                    .collect::<Vec<_>>()
+            }) {
+                assert!(
+                    (*got as f64 - want).abs() < 1e-5 * (1.0 + k as f64).sqrt(),
+                    "{m}×{k}·{k}×{n}: {got} vs {want}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    #[should_panic(expected = "do not make")]
+    fn gemm_refuses_mismatched_shapes() {
+        gemm_accumulate(&[1.0; 6], &[1.0; 6], &mut [0.0; 5], 3, 2);
     }
 }

@@ -1,9 +1,10 @@
 //! What a trained policy is: every hyper-parameter of a run ([`Config`]), the networks of
 //! §4.1, their checkpoints and exported weights, and the plain-Rust kernels that run the
-//! policy's mean without libtorch's per-call overhead.
+//! policy's mean and the implicit model without libtorch's per-call overhead.
 
 pub mod checkpoint;
 pub mod config;
+pub mod implicit;
 pub mod kernels;
 pub mod networks;
 pub mod policy_mean;

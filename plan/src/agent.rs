@@ -3,6 +3,7 @@
 //! and the evaluation of a test policy over episodes of its task.
 
 use std::path::{Path, PathBuf};
+use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, Result, bail, ensure};
@@ -12,10 +13,12 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use tch::{Device, Tensor, nn};
 
-use crate::planner::{self, TreeParams};
+use crate::planner::{Plan, Search, TreeParams};
 use ptn_model::checkpoint::{self, Contents};
 use ptn_model::config::Config;
+use ptn_model::implicit::ImplicitModel;
 use ptn_model::networks::Model;
+use ptn_model::policy_mean::{Activations, PolicyMean};
 use ptn_model::weights;
 use ptn_segment::normalize::ObsNormalizer;
 
@@ -46,10 +49,31 @@ pub struct Agent {
     /// Where they were loaded from.
     pub source: PathBuf,
     _vs: nn::VarStore,
+    /// The network in libtorch, for the planning tables' batched experiments.
     model: Model,
+    /// What acting runs: the policy's mean and, for PTN/PPN weights, the implicit model, in
+    /// plain Rust.
+    policy: PolicyMean,
+    implicit: Option<ImplicitModel>,
+    std: Vec<f32>,
+    /// Buffers of finished calls, for the next ones (each call takes one set, so calls run
+    /// at once).
+    buffers: Mutex<Vec<Buffers>>,
     obs_norm: ObsNormalizer,
     obs_dim: usize,
     act_dim: usize,
+}
+
+/// Planning calls of at least this many leaves (rows × b^d) split their rows over the
+/// CPU's cores: a thread costs tens of microseconds to start, such a call milliseconds.
+const PARALLEL_LEAVES: u128 = 512;
+
+/// One call's working memory.
+#[derive(Default)]
+struct Buffers {
+    obs: Vec<f32>,
+    activations: Activations,
+    search: Search,
 }
 
 impl Agent {
@@ -90,12 +114,22 @@ impl Agent {
         let mut obs_norm = ObsNormalizer::new(obs_dim, cfg.obs_clip, cfg.normalize_observations);
         weights::import(&vs, &mut obs_norm, contents)
             .with_context(|| format!("loading {}", source.display()))?;
+        let policy = PolicyMean::from_vars(&vs, cfg.algo)?;
+        let implicit = match model {
+            Model::Tree(_) => Some(ImplicitModel::from_vars(&vs)?),
+            Model::Ppo(_) => None,
+        };
+        let std = Vec::<f32>::try_from(model.log_std().detach().exp())?;
         Ok(Agent {
             cfg,
             version,
             source,
             _vs: vs,
             model,
+            policy,
+            implicit,
+            std,
+            buffers: Mutex::new(Vec::new()),
             obs_norm,
             obs_dim,
             act_dim,
@@ -138,41 +172,127 @@ impl Agent {
             "observations must be rows of {}",
             self.obs_dim
         );
-        let rows = (raw_obs.len() / self.obs_dim) as i64;
-        let obs = self.normalize(raw_obs);
-        let to_vec =
-            |t: Tensor| Vec::<f32>::try_from(t.contiguous().view([-1])).expect("float tensor");
-        tch::no_grad(|| match policy {
-            TestPolicy::Mean => Ok(Acted {
-                actions: to_vec(self.model.policy_mean(&obs)),
+        let rows = raw_obs.len() / self.obs_dim;
+        let mut buffers = self
+            .buffers
+            .lock()
+            .expect("buffers")
+            .pop()
+            .unwrap_or_default();
+        buffers.obs.resize(raw_obs.len(), 0.0);
+        self.obs_norm.normalize(raw_obs, &mut buffers.obs);
+        let acted = match policy {
+            TestPolicy::Mean => Acted {
+                actions: self
+                    .policy
+                    .forward(&buffers.obs, rows, &mut buffers.activations)
+                    .to_vec(),
                 root_actions: vec![],
                 root_values: vec![],
-            }),
+            },
             TestPolicy::Sample => {
-                let noise = normal(rng, rows as usize * self.act_dim);
-                let z = Tensor::from_slice(&noise).view([rows, self.act_dim as i64]);
-                let actions = self.model.policy_mean(&obs) + z * self.model.log_std().exp();
-                Ok(Acted {
-                    actions: to_vec(actions),
+                let mean = self
+                    .policy
+                    .forward(&buffers.obs, rows, &mut buffers.activations);
+                let mut actions = vec![0.0; mean.len()];
+                fill_normal(rng, &mut actions);
+                for ((a, m), s) in actions.iter_mut().zip(mean).zip(self.std.iter().cycle()) {
+                    *a = m + *a * s;
+                }
+                Acted {
+                    actions,
                     root_actions: vec![],
                     root_values: vec![],
-                })
+                }
             }
             TestPolicy::Tree(params) => {
-                let Model::Tree(net) = &self.model else {
+                let Some(model) = &self.implicit else {
                     bail!(
                         "a {} model has no transition model to plan with",
                         self.cfg.algo
                     );
                 };
-                let plan = planner::plan(net, &obs, params, &mut |n| normal(rng, n));
-                Ok(Acted {
-                    actions: to_vec(plan.actions),
-                    root_actions: to_vec(plan.root_actions),
-                    root_values: to_vec(plan.root_values),
-                })
+                let threads = if rows as u128 * params.leaves() >= PARALLEL_LEAVES {
+                    std::thread::available_parallelism()
+                        .map_or(1, |n| n.get())
+                        .min(rows)
+                } else {
+                    1
+                };
+                if threads == 1 {
+                    let plan = buffers
+                        .search
+                        .plan(model, &buffers.obs, rows, params, &mut |z| {
+                            fill_normal(rng, z)
+                        });
+                    Acted {
+                        actions: plan.actions,
+                        root_actions: plan.root_actions,
+                        root_values: plan.root_values,
+                    }
+                } else {
+                    self.plan_in_parallel(model, &buffers.obs, rows, threads, params, rng)
+                }
             }
-        })
+        };
+        self.buffers.lock().expect("buffers").push(buffers);
+        Ok(acted)
+    }
+
+    /// Plans `rows` observations in `threads` blocks of rows at once, each on its own
+    /// thread with its own buffers and a noise stream seeded from `rng` in block order (so a
+    /// seed still decides every action).
+    fn plan_in_parallel(
+        &self,
+        model: &ImplicitModel,
+        obs: &[f32],
+        rows: usize,
+        threads: usize,
+        params: &TreeParams,
+        rng: &mut ChaCha8Rng,
+    ) -> Acted {
+        let block = rows.div_ceil(threads);
+        let blocks: Vec<(&[f32], u64)> = obs
+            .chunks(block * self.obs_dim)
+            .map(|piece| (piece, rand::Rng::random(rng)))
+            .collect();
+        // Only the plain-Rust parts cross threads (the agent's libtorch network is not Sync).
+        let (pool, obs_dim) = (&self.buffers, self.obs_dim);
+        let plans: Vec<Plan> = std::thread::scope(|scope| {
+            let running: Vec<_> = blocks
+                .into_iter()
+                .map(|(piece, seed)| {
+                    scope.spawn(move || {
+                        let mut buffers = pool.lock().expect("buffers").pop().unwrap_or_default();
+                        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                        let plan = buffers.search.plan(
+                            model,
+                            piece,
+                            piece.len() / obs_dim,
+                            params,
+                            &mut |z| fill_normal(&mut rng, z),
+                        );
+                        pool.lock().expect("buffers").push(buffers);
+                        plan
+                    })
+                })
+                .collect();
+            running
+                .into_iter()
+                .map(|thread| thread.join().expect("a planning thread panicked"))
+                .collect()
+        });
+        let mut acted = Acted {
+            actions: Vec::new(),
+            root_actions: Vec::new(),
+            root_values: Vec::new(),
+        };
+        for plan in plans {
+            acted.actions.extend(plan.actions);
+            acted.root_actions.extend(plan.root_actions);
+            acted.root_values.extend(plan.root_values);
+        }
+        acted
     }
 
     /// Runs `episodes` episodes of the agent's task with `policy` (environments seeded from
@@ -218,8 +338,8 @@ impl Agent {
     }
 }
 
-fn normal(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
-    (0..n).map(|_| StandardNormal.sample(rng)).collect()
+fn fill_normal(rng: &mut ChaCha8Rng, z: &mut [f32]) {
+    z.iter_mut().for_each(|z| *z = StandardNormal.sample(rng));
 }
 
 /// Mean and (population) standard deviation.

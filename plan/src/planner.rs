@@ -11,39 +11,66 @@
 //!
 //! with `V = v̂` at the leaves and `V = (1−λ)·v̂ + λ·max_j Q_j` above them. The action taken is
 //! the root branch with the largest backed-up value.
+//!
+//! The search runs on plain `f32` rows through [`ptn_model::implicit`]'s kernels; the tests
+//! hold it to the same search written with libtorch.
 
-use tch::{Kind, Tensor};
+use ptn_model::implicit::{ImplicitModel, Scratch};
 
-use ptn_model::networks::TreeNet;
-
-/// The pieces of the implicit model the planner calls.
-pub trait ImplicitModel {
-    fn encode(&self, obs: &Tensor) -> Tensor;
-    fn transition(&self, state: &Tensor, action: &Tensor) -> Tensor;
-    fn reward(&self, state: &Tensor, action: &Tensor) -> Tensor;
-    fn value(&self, state: &Tensor) -> Tensor;
-    fn policy_mean(&self, state: &Tensor) -> Tensor;
-    fn log_std(&self) -> Tensor;
+/// The passes of the implicit model the search calls, over row-major `f32` rows.
+pub trait Model {
+    fn latent(&self) -> usize;
+    fn log_std(&self) -> &[f32];
+    /// `ŝ⁰` of `rows` normalised observations.
+    fn encode(&self, obs: &[f32], rows: usize, states: &mut Vec<f32>, scratch: &mut Scratch);
+    /// π's mean at `rows` abstract states.
+    fn policy_mean(&self, states: &[f32], rows: usize, means: &mut Vec<f32>, scratch: &mut Scratch);
+    /// `v̂` of `rows` abstract states.
+    fn value(&self, states: &[f32], rows: usize, values: &mut Vec<f32>, scratch: &mut Scratch);
+    /// Rewards and abstract states of each parent's `b` children, reached by `actions`.
+    fn children(
+        &self,
+        parents: &[f32],
+        b: usize,
+        actions: &[f32],
+        rewards: &mut Vec<f32>,
+        states: &mut Vec<f32>,
+        scratch: &mut Scratch,
+    );
 }
 
-impl ImplicitModel for TreeNet {
-    fn encode(&self, obs: &Tensor) -> Tensor {
-        TreeNet::encode(self, obs)
+impl Model for ImplicitModel {
+    fn latent(&self) -> usize {
+        ImplicitModel::latent(self)
     }
-    fn transition(&self, state: &Tensor, action: &Tensor) -> Tensor {
-        TreeNet::transition(self, state, action)
+    fn log_std(&self) -> &[f32] {
+        ImplicitModel::log_std(self)
     }
-    fn reward(&self, state: &Tensor, action: &Tensor) -> Tensor {
-        TreeNet::reward(self, state, action)
+    fn encode(&self, obs: &[f32], rows: usize, states: &mut Vec<f32>, scratch: &mut Scratch) {
+        ImplicitModel::encode(self, obs, rows, states, scratch)
     }
-    fn value(&self, state: &Tensor) -> Tensor {
-        TreeNet::value(self, state)
+    fn policy_mean(
+        &self,
+        states: &[f32],
+        rows: usize,
+        means: &mut Vec<f32>,
+        scratch: &mut Scratch,
+    ) {
+        ImplicitModel::policy_mean(self, states, rows, means, scratch)
     }
-    fn policy_mean(&self, state: &Tensor) -> Tensor {
-        TreeNet::policy_mean(self, state)
+    fn value(&self, states: &[f32], rows: usize, values: &mut Vec<f32>, scratch: &mut Scratch) {
+        ImplicitModel::value(self, states, rows, values, scratch)
     }
-    fn log_std(&self) -> Tensor {
-        TreeNet::log_std(self).shallow_clone()
+    fn children(
+        &self,
+        parents: &[f32],
+        b: usize,
+        actions: &[f32],
+        rewards: &mut Vec<f32>,
+        states: &mut Vec<f32>,
+        scratch: &mut Scratch,
+    ) {
+        ImplicitModel::children(self, parents, b, actions, rewards, states, scratch)
     }
 }
 
@@ -88,160 +115,237 @@ impl TreeParams {
     }
 }
 
-/// The children of one level's nodes: `nodes` parents × `b` children each.
+/// The children of one level's nodes: `nodes` parents × `b` children each, row-major.
+#[derive(Default)]
 pub struct Level {
     /// `[nodes, b, act_dim]` sampled actions.
-    pub actions: Tensor,
+    pub actions: Vec<f32>,
     /// `[nodes, b]` log π(â_j | parent).
-    pub log_density: Tensor,
+    pub log_density: Vec<f32>,
     /// `[nodes, b]` r̂(parent, â_j).
-    pub rewards: Tensor,
+    pub rewards: Vec<f32>,
     /// `[nodes, b]` v̂ of each child's abstract state.
-    pub values: Tensor,
+    pub values: Vec<f32>,
 }
 
-/// The planner's answer for a batch of observations.
+/// The planner's answer for a batch of observations, row-major.
 pub struct Plan {
     /// `[B, act_dim]` the chosen root branch's action.
-    pub actions: Tensor,
+    pub actions: Vec<f32>,
     /// `[B, b, act_dim]` the root branches' actions.
-    pub root_actions: Tensor,
+    pub root_actions: Vec<f32>,
     /// `[B, b]` their backed-up values.
-    pub root_values: Tensor,
+    pub root_values: Vec<f32>,
 }
 
-/// Expands the tree for a batch of observations, drawing the standard-normal noise of every
-/// sampled action from `noise` (called once per level with the number of values wanted).
-pub fn expand(
-    model: &impl ImplicitModel,
-    obs: &Tensor,
-    params: &TreeParams,
-    noise: &mut impl FnMut(usize) -> Vec<f32>,
-) -> Vec<Level> {
-    let b = params.branches as i64;
-    let log_std = model.log_std();
-    let std = log_std.exp();
-    let act_dim = log_std.size()[0];
-    let log_norm =
-        log_std.sum(Kind::Float) + 0.5 * act_dim as f64 * (2.0 * std::f64::consts::PI).ln();
-    let mut states = model.encode(obs);
-    let mut levels = Vec::with_capacity(params.depth);
-    for _ in 0..params.depth {
-        let nodes = states.size()[0];
-        let latent = states.size()[1];
-        let z =
-            Tensor::from_slice(&noise((nodes * b * act_dim) as usize)).view([nodes, b, act_dim]);
-        let actions = model.policy_mean(&states).unsqueeze(1) + &z * &std;
-        let log_density = z
-            .square()
-            .sum_dim_intlist([-1].as_slice(), false, Kind::Float)
-            * -0.5
-            - &log_norm;
-        let parents = states
-            .unsqueeze(1)
-            .expand([nodes, b, latent], false)
-            .reshape([nodes * b, latent]);
-        let flat_actions = actions.reshape([nodes * b, act_dim]);
-        let rewards = model.reward(&parents, &flat_actions).view([nodes, b]);
-        states = model.transition(&parents, &flat_actions);
-        let values = model.value(&states).view([nodes, b]);
-        levels.push(Level {
-            actions,
-            log_density,
-            rewards,
-            values,
-        });
-    }
-    levels
+/// A search's buffers, kept from call to call (a planning call then allocates only its
+/// answer).
+#[derive(Default)]
+pub struct Search {
+    levels: Vec<Level>,
+    states: Vec<f32>,
+    next_states: Vec<f32>,
+    means: Vec<f32>,
+    noise: Vec<f32>,
+    q: Vec<f32>,
+    child_values: Vec<f32>,
+    scratch: Scratch,
 }
 
-/// Backs the tree up to the root branches' values `[B, b]` (see the module docs).
-pub fn backup(levels: &[Level], params: &TreeParams) -> Tensor {
-    let (gamma, lambda) = (params.gamma, params.lambda);
-    // V of the deepest level's children: their own value estimate.
-    let mut child_values = levels.last().expect("depth ≥ 1").values.shallow_clone();
-    for (i, level) in levels.iter().enumerate().rev() {
-        let q = &level.rewards + &child_values * gamma;
-        let q = match params.backup {
-            Backup::Q => q,
-            Backup::PiQ => {
-                let min = q.amin([-1].as_slice(), true);
-                let shift = (min.abs() + params.delta) * min.le(0.0).to_kind(Kind::Float);
-                // √(q·π) as exp(½(ln q + ln π)), which stays finite for tiny densities.
-                (((q + shift).log() + &level.log_density) * 0.5).exp()
+impl Search {
+    /// Expands the tree for `rows` normalised observations, filling the standard-normal noise
+    /// of every sampled action from `noise` (called once per level, with every node's draws).
+    pub fn expand(
+        &mut self,
+        model: &impl Model,
+        obs: &[f32],
+        rows: usize,
+        params: &TreeParams,
+        noise: &mut impl FnMut(&mut [f32]),
+    ) -> &[Level] {
+        let b = params.branches;
+        let log_std = model.log_std();
+        let act_dim = log_std.len();
+        let std: Vec<f32> = log_std.iter().map(|l| l.exp()).collect();
+        let log_norm =
+            log_std.iter().sum::<f32>() + 0.5 * act_dim as f32 * (2.0 * std::f32::consts::PI).ln();
+        model.encode(obs, rows, &mut self.states, &mut self.scratch);
+        self.levels.resize_with(params.depth, Level::default);
+        let mut nodes = rows;
+        for level in &mut self.levels {
+            self.noise.resize(nodes * b * act_dim, 0.0);
+            noise(&mut self.noise);
+            model.policy_mean(&self.states, nodes, &mut self.means, &mut self.scratch);
+            level.actions.clear();
+            level.log_density.clear();
+            for (mean, z_node) in self
+                .means
+                .chunks_exact(act_dim)
+                .zip(self.noise.chunks_exact(b * act_dim))
+            {
+                for z in z_node.chunks_exact(act_dim) {
+                    level
+                        .actions
+                        .extend(mean.iter().zip(z).zip(&std).map(|((m, z), s)| m + z * s));
+                    level
+                        .log_density
+                        .push(-0.5 * z.iter().map(|z| z * z).sum::<f32>() - log_norm);
+                }
             }
-        };
-        if i == 0 {
-            return q;
+            model.children(
+                &self.states,
+                b,
+                &level.actions,
+                &mut level.rewards,
+                &mut self.next_states,
+                &mut self.scratch,
+            );
+            nodes *= b;
+            model.value(
+                &self.next_states,
+                nodes,
+                &mut level.values,
+                &mut self.scratch,
+            );
+            std::mem::swap(&mut self.states, &mut self.next_states);
         }
-        // These nodes are the children of the level above: V = (1−λ)·v̂ + λ·max_j Q_j.
-        let nodes = q.size()[0];
-        let best = q.amax([-1].as_slice(), false);
-        let parent_level = &levels[i - 1];
-        let own_values = parent_level.values.reshape([nodes]);
-        let v = own_values * (1.0 - lambda) + best * lambda;
-        child_values = v.view(parent_level.values.size().as_slice());
+        &self.levels
     }
-    unreachable!("the loop returns at the root")
-}
 
-/// Plans for a batch of observations: expand, back up, take each root's best branch.
-pub fn plan(
-    model: &impl ImplicitModel,
-    obs: &Tensor,
-    params: &TreeParams,
-    noise: &mut impl FnMut(usize) -> Vec<f32>,
-) -> Plan {
-    tch::no_grad(|| {
-        let levels = expand(model, obs, params, noise);
-        let root_values = backup(&levels, params);
-        let best = root_values.argmax(-1, false);
-        let root_actions = levels[0].actions.shallow_clone();
-        let act_dim = root_actions.size()[2];
-        let index = best.view([-1, 1, 1]).expand([-1, 1, act_dim], false);
-        let actions = root_actions.gather(1, &index, false).squeeze_dim(1);
+    /// Plans for `rows` normalised observations: expand, back up, take each root's best
+    /// branch.
+    pub fn plan(
+        &mut self,
+        model: &impl Model,
+        obs: &[f32],
+        rows: usize,
+        params: &TreeParams,
+        noise: &mut impl FnMut(&mut [f32]),
+    ) -> Plan {
+        let act_dim = model.log_std().len();
+        self.expand(model, obs, rows, params, noise);
+        backup(&self.levels, params, &mut self.q, &mut self.child_values);
+        let root_actions = self.levels[0].actions.clone();
+        let mut actions = Vec::with_capacity(rows * act_dim);
+        for (values, branches) in self
+            .q
+            .chunks_exact(params.branches)
+            .zip(root_actions.chunks_exact(params.branches * act_dim))
+        {
+            let best = argmax(values);
+            actions.extend_from_slice(&branches[best * act_dim..(best + 1) * act_dim]);
+        }
         Plan {
             actions,
             root_actions,
-            root_values,
+            root_values: self.q.clone(),
         }
-    })
+    }
+}
+
+/// The index of the largest value, the first of equals (NaN counts as largest, as
+/// libtorch's argmax has it).
+fn argmax(values: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, v) in values.iter().enumerate().skip(1) {
+        if values[best].is_nan() {
+            break;
+        }
+        if *v > values[best] || v.is_nan() {
+            best = i;
+        }
+    }
+    best
+}
+
+/// Backs the tree up to the root branches' values `[B, b]`, left in `q` (see the module
+/// docs); `child_values` is scratch.
+pub fn backup(
+    levels: &[Level],
+    params: &TreeParams,
+    q: &mut Vec<f32>,
+    child_values: &mut Vec<f32>,
+) {
+    let (gamma, lambda, delta) = (
+        params.gamma as f32,
+        params.lambda as f32,
+        params.delta as f32,
+    );
+    let b = params.branches;
+    // V of the deepest level's children: their own value estimate.
+    child_values.clear();
+    child_values.extend_from_slice(&levels.last().expect("depth ≥ 1").values);
+    for (i, level) in levels.iter().enumerate().rev() {
+        q.clear();
+        q.extend(
+            level
+                .rewards
+                .iter()
+                .zip(child_values.iter())
+                .map(|(r, v)| r + gamma * v),
+        );
+        if params.backup == Backup::PiQ {
+            for (node, log_density) in q.chunks_exact_mut(b).zip(level.log_density.chunks_exact(b))
+            {
+                let min = node.iter().copied().fold(f32::INFINITY, f32::min);
+                let shift = if min <= 0.0 { min.abs() + delta } else { 0.0 };
+                // √(q·π) as exp(½(ln q + ln π)), which stays finite for tiny densities.
+                for (q, ld) in node.iter_mut().zip(log_density) {
+                    *q = (((*q + shift).ln() + ld) * 0.5).exp();
+                }
+            }
+        }
+        if i == 0 {
+            return;
+        }
+        // These nodes are the children of the level above: V = (1−λ)·v̂ + λ·max_j Q_j.
+        child_values.clear();
+        child_values.extend(
+            levels[i - 1]
+                .values
+                .iter()
+                .zip(q.chunks_exact(b))
+                .map(|(v, node)| {
+                    (1.0 - lambda) * v
+                        + lambda * node.iter().copied().fold(f32::NEG_INFINITY, f32::max)
+                }),
+        );
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, StandardNormal};
 
-    fn t(values: &[f32], shape: &[i64]) -> Tensor {
-        Tensor::from_slice(values).view(shape)
-    }
-
-    fn values(x: &Tensor) -> Vec<f32> {
-        Vec::<f32>::try_from(x.contiguous().view([-1])).unwrap()
-    }
-
-    fn close(a: &[f32], b: &[f32]) -> bool {
+    fn close(a: &[f32], b: &[f32], tolerance: f32) -> bool {
         a.len() == b.len()
             && a.iter()
                 .zip(b)
-                .all(|(x, y)| (x - y).abs() < 1e-4 * (1.0 + y.abs()))
+                .all(|(x, y)| (x - y).abs() <= tolerance * (1.0 + y.abs()))
+    }
+
+    fn backed_up(levels: &[Level], params: &TreeParams) -> Vec<f32> {
+        let (mut q, mut scratch) = (vec![], vec![]);
+        backup(levels, params, &mut q, &mut scratch);
+        q
     }
 
     /// One observation, b = 2, d = 2: root children A, B; A's children A1, A2; B's B1, B2.
-    fn tree(log_density: [f32; 2]) -> Vec<Level> {
-        let ld = log_density;
+    fn tree(ld: [f32; 2]) -> Vec<Level> {
         vec![
             Level {
-                actions: Tensor::zeros([1, 2, 1], (Kind::Float, tch::Device::Cpu)),
-                log_density: t(&ld, &[1, 2]),
-                rewards: t(&[1.0, 2.0], &[1, 2]), // r̂(root, A), r̂(root, B)
-                values: t(&[10.0, 4.0], &[1, 2]), // v̂(A), v̂(B)
+                actions: vec![0.0; 2],
+                log_density: ld.to_vec(),
+                rewards: vec![1.0, 2.0], // r̂(root, A), r̂(root, B)
+                values: vec![10.0, 4.0], // v̂(A), v̂(B)
             },
             Level {
-                actions: Tensor::zeros([2, 2, 1], (Kind::Float, tch::Device::Cpu)),
-                log_density: t(&[ld[0], ld[1], ld[0], ld[1]], &[2, 2]),
-                rewards: t(&[0.0, 1.0, 3.0, -1.0], &[2, 2]), // A1, A2, B1, B2
-                values: t(&[2.0, 1.0, 6.0, 0.0], &[2, 2]),
+                actions: vec![0.0; 4],
+                log_density: vec![ld[0], ld[1], ld[0], ld[1]],
+                rewards: vec![0.0, 1.0, 3.0, -1.0], // A1, A2, B1, B2
+                values: vec![2.0, 1.0, 6.0, 0.0],
             },
         ]
     }
@@ -262,14 +366,14 @@ mod tests {
         // Leaves: q(A1) = 0 + .5·2 = 1, q(A2) = 1 + .5·1 = 1.5, q(B1) = 3 + 3 = 6, q(B2) = −1.
         // λ = 0.5: V(A) = .5·10 + .5·1.5 = 5.75, V(B) = .5·4 + .5·6 = 5.
         // Root: Q(A) = 1 + .5·5.75 = 3.875, Q(B) = 2 + .5·5 = 4.5.
-        let q = backup(&tree([0.0, 0.0]), &params(Backup::Q, 0.5));
-        assert!(close(&values(&q), &[3.875, 4.5]), "{:?}", values(&q));
+        let q = backed_up(&tree([0.0, 0.0]), &params(Backup::Q, 0.5));
+        assert!(close(&q, &[3.875, 4.5], 1e-6), "{q:?}");
         // λ = 0: the leaves do not matter, V = v̂: Q(A) = 1 + 5 = 6, Q(B) = 2 + 2 = 4.
-        let q = backup(&tree([0.0, 0.0]), &params(Backup::Q, 0.0));
-        assert!(close(&values(&q), &[6.0, 4.0]), "{:?}", values(&q));
+        let q = backed_up(&tree([0.0, 0.0]), &params(Backup::Q, 0.0));
+        assert!(close(&q, &[6.0, 4.0], 1e-6), "{q:?}");
         // λ = 1: V = max Q below: V(A) = 1.5, V(B) = 6 → Q(A) = 1.75, Q(B) = 5.
-        let q = backup(&tree([0.0, 0.0]), &params(Backup::Q, 1.0));
-        assert!(close(&values(&q), &[1.75, 5.0]), "{:?}", values(&q));
+        let q = backed_up(&tree([0.0, 0.0]), &params(Backup::Q, 1.0));
+        assert!(close(&q, &[1.75, 5.0], 1e-6), "{q:?}");
     }
 
     #[test]
@@ -282,45 +386,71 @@ mod tests {
         // V(A) = .5·10 + .5·.70711 = 5.35355; V(B) = .5·4 + .5·1.88414 = 2.94207.
         // Root: q = (1 + .5·5.35355, 2 + .5·2.94207) = (3.67678, 3.47104), positive:
         // Q = (√(3.67678·.5), √(3.47104·.25)) = (1.35587, .93154).
-        let q = backup(&tree(ld), &params(Backup::PiQ, 0.5));
-        assert!(close(&values(&q), &[1.35587, 0.93154]), "{:?}", values(&q));
+        let q = backed_up(&tree(ld), &params(Backup::PiQ, 0.5));
+        assert!(close(&q, &[1.35587, 0.93154], 1e-5), "{q:?}");
+    }
+
+    #[test]
+    fn argmax_takes_the_first_largest_and_nan_as_libtorch_does() {
+        assert_eq!(argmax(&[1.0, 3.0, 3.0, 2.0]), 1);
+        assert_eq!(argmax(&[5.0]), 0);
+        assert_eq!(argmax(&[1.0, f32::NAN, 9.0]), 1);
     }
 
     /// A model whose reward is −(a − 0.7)², value 0, transition the identity, π = N(0, 1):
     /// the best action is 0.7, whatever the state.
     struct Bowl;
 
-    impl ImplicitModel for Bowl {
-        fn encode(&self, obs: &Tensor) -> Tensor {
-            obs.shallow_clone()
+    impl Model for Bowl {
+        fn latent(&self) -> usize {
+            2
         }
-        fn transition(&self, state: &Tensor, _: &Tensor) -> Tensor {
-            state.shallow_clone()
+        fn log_std(&self) -> &[f32] {
+            &[0.0]
         }
-        fn reward(&self, _: &Tensor, action: &Tensor) -> Tensor {
-            -(action - 0.7).square().squeeze_dim(-1)
+        fn encode(&self, obs: &[f32], _: usize, states: &mut Vec<f32>, _: &mut Scratch) {
+            states.clear();
+            states.extend_from_slice(obs);
         }
-        fn value(&self, state: &Tensor) -> Tensor {
-            state.select(1, 0).zeros_like()
+        fn policy_mean(&self, _: &[f32], rows: usize, means: &mut Vec<f32>, _: &mut Scratch) {
+            means.clear();
+            means.resize(rows, 0.0);
         }
-        fn policy_mean(&self, state: &Tensor) -> Tensor {
-            state.narrow(1, 0, 1).zeros_like()
+        fn value(&self, _: &[f32], rows: usize, values: &mut Vec<f32>, _: &mut Scratch) {
+            values.clear();
+            values.resize(rows, 0.0);
         }
-        fn log_std(&self) -> Tensor {
-            Tensor::zeros([1], (Kind::Float, tch::Device::Cpu))
+        fn children(
+            &self,
+            parents: &[f32],
+            b: usize,
+            actions: &[f32],
+            rewards: &mut Vec<f32>,
+            states: &mut Vec<f32>,
+            _: &mut Scratch,
+        ) {
+            rewards.clear();
+            rewards.extend(actions.iter().map(|a| -(a - 0.7) * (a - 0.7)));
+            states.clear();
+            for parent in parents.chunks_exact(2) {
+                for _ in 0..b {
+                    states.extend_from_slice(parent);
+                }
+            }
         }
     }
 
-    fn normal_noise(seed: u64) -> impl FnMut(usize) -> Vec<f32> {
-        use rand::SeedableRng;
-        use rand_distr::{Distribution, StandardNormal};
+    fn normal_noise(seed: u64) -> impl FnMut(&mut [f32]) {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        move |n| (0..n).map(|_| StandardNormal.sample(&mut rng)).collect()
+        move |z| {
+            z.iter_mut()
+                .for_each(|z| *z = StandardNormal.sample(&mut rng))
+        }
     }
 
     #[test]
     fn q_backup_finds_the_known_argmax_better_as_b_grows() {
-        let obs = Tensor::ones([256, 2], (Kind::Float, tch::Device::Cpu));
+        let obs = vec![1.0; 256 * 2];
         let mut errors = vec![];
         for b in [1, 2, 5, 20] {
             let params = TreeParams {
@@ -331,9 +461,9 @@ mod tests {
                 gamma: 0.99,
                 backup: Backup::Q,
             };
-            let plan = plan(&Bowl, &obs, &params, &mut normal_noise(b as u64));
-            let error = f64::try_from((plan.actions - 0.7).abs().mean(Kind::Float)).unwrap();
-            errors.push(error);
+            let plan =
+                Search::default().plan(&Bowl, &obs, 256, &params, &mut normal_noise(b as u64));
+            errors.push(plan.actions.iter().map(|a| (a - 0.7).abs()).sum::<f32>() / 256.0);
         }
         assert!(
             errors.windows(2).all(|w| w[1] < w[0]),
@@ -344,7 +474,7 @@ mod tests {
 
     #[test]
     fn one_branch_is_a_plain_sample_from_pi() {
-        let obs = Tensor::ones([4, 2], (Kind::Float, tch::Device::Cpu));
+        let obs = vec![1.0; 4 * 2];
         for backup in [Backup::Q, Backup::PiQ] {
             let params = TreeParams {
                 depth: 3,
@@ -354,16 +484,17 @@ mod tests {
                 gamma: 0.99,
                 backup,
             };
-            let planned = plan(&Bowl, &obs, &params, &mut normal_noise(9));
+            let planned = Search::default().plan(&Bowl, &obs, 4, &params, &mut normal_noise(9));
             // π = N(0, 1): a plain sample is the first normal draws themselves.
-            let sample = normal_noise(9)(4);
-            assert_eq!(values(&planned.actions), sample, "{backup:?}");
+            let mut sample = vec![0.0; 4];
+            normal_noise(9)(&mut sample);
+            assert_eq!(planned.actions, sample, "{backup:?}");
         }
     }
 
     #[test]
     fn expansion_is_batched_level_by_level() {
-        let obs = Tensor::ones([3, 2], (Kind::Float, tch::Device::Cpu));
+        let obs = vec![1.0; 3 * 2];
         let params = TreeParams {
             depth: 2,
             branches: 5,
@@ -373,16 +504,143 @@ mod tests {
             backup: Backup::PiQ,
         };
         let mut calls = vec![];
-        let mut noise = |n: usize| {
-            calls.push(n);
-            vec![0.0; n]
+        let mut noise = |z: &mut [f32]| {
+            calls.push(z.len());
+            z.fill(0.0);
         };
-        let levels = expand(&Bowl, &obs, &params, &mut noise);
+        let mut search = Search::default();
+        let levels = search.expand(&Bowl, &obs, 3, &params, &mut noise);
+        assert_eq!(levels[1].rewards.len(), 15 * 5);
         assert_eq!(
             calls,
             vec![3 * 5, 3 * 25],
             "one draw per level, for every node of the level"
         );
-        assert_eq!(levels[1].rewards.size(), vec![15, 5]);
+    }
+
+    /// The search as libtorch states it, level by level over `TreeNet`'s autograd-free
+    /// forward passes: the reference the plain-Rust search is held to.
+    mod libtorch {
+        use super::super::{Backup, TreeParams};
+        use ptn_model::networks::TreeNet;
+        use tch::{Kind, Tensor};
+
+        pub fn plan(
+            net: &TreeNet,
+            obs: &Tensor,
+            params: &TreeParams,
+            noise: &mut impl FnMut(&mut [f32]),
+        ) -> (Tensor, Tensor) {
+            tch::no_grad(|| {
+                let b = params.branches as i64;
+                let log_std = net.log_std();
+                let act_dim = log_std.size()[0];
+                let log_norm = log_std.sum(Kind::Float)
+                    + 0.5 * act_dim as f64 * (2.0 * std::f64::consts::PI).ln();
+                let mut states = net.encode(obs);
+                let mut levels = vec![];
+                for _ in 0..params.depth {
+                    let (nodes, latent) = (states.size()[0], states.size()[1]);
+                    let mut z = vec![0.0f32; (nodes * b * act_dim) as usize];
+                    noise(&mut z);
+                    let z = Tensor::from_slice(&z).view([nodes, b, act_dim]);
+                    let actions = net.policy_mean(&states).unsqueeze(1) + &z * log_std.exp();
+                    let log_density =
+                        z.square()
+                            .sum_dim_intlist([-1].as_slice(), false, Kind::Float)
+                            * -0.5
+                            - &log_norm;
+                    let parents = states
+                        .unsqueeze(1)
+                        .expand([nodes, b, latent], false)
+                        .reshape([nodes * b, latent]);
+                    let flat = actions.reshape([nodes * b, act_dim]);
+                    let rewards = net.reward(&parents, &flat).view([nodes, b]);
+                    states = net.transition(&parents, &flat);
+                    let values = net.value(&states).view([nodes, b]);
+                    levels.push((actions, log_density, rewards, values));
+                }
+                let mut child_values = levels.last().unwrap().3.shallow_clone();
+                for i in (0..levels.len()).rev() {
+                    let (_, log_density, rewards, _) = &levels[i];
+                    let mut q = rewards + &child_values * params.gamma;
+                    if params.backup == Backup::PiQ {
+                        let min = q.amin([-1].as_slice(), true);
+                        let shift = (min.abs() + params.delta) * min.le(0.0).to_kind(Kind::Float);
+                        q = (((q + shift).log() + log_density) * 0.5).exp();
+                    }
+                    if i == 0 {
+                        return (levels[0].0.shallow_clone(), q);
+                    }
+                    let own = &levels[i - 1].3;
+                    let best = q.amax([-1].as_slice(), false).view(own.size().as_slice());
+                    child_values = own * (1.0 - params.lambda) + best * params.lambda;
+                }
+                unreachable!("the loop returns at the root")
+            })
+        }
+    }
+
+    fn values(t: &tch::Tensor) -> Vec<f32> {
+        Vec::<f32>::try_from(t.contiguous().view([-1])).unwrap()
+    }
+
+    #[test]
+    fn the_plain_search_equals_libtorchs_on_random_trees() {
+        use ptn_model::implicit::ImplicitModel;
+        use ptn_model::networks::TreeNet;
+        use tch::{Device, Kind, Tensor, nn};
+        tch::manual_seed(11);
+        for (obs_dim, act_dim, rows, depth, branches, backup) in [
+            (11, 3, 1, 2, 5, Backup::PiQ),
+            (11, 3, 1, 2, 5, Backup::Q),
+            (17, 6, 4, 3, 3, Backup::PiQ),
+            (8, 2, 2, 1, 7, Backup::Q),
+            (27, 8, 3, 2, 1, Backup::PiQ),
+        ] {
+            let vs = nn::VarStore::new(Device::Cpu);
+            let net = TreeNet::new(&vs.root(), obs_dim, act_dim, 64, 32);
+            // A log-std away from zero, so that σ and the densities take part.
+            tch::no_grad(|| {
+                let _ = net.log_std().shallow_clone().uniform_(-1.0, 0.5);
+            });
+            let model = ImplicitModel::from_vars(&vs).unwrap();
+            let obs =
+                Tensor::randn([rows as i64, obs_dim as i64], (Kind::Float, Device::Cpu)) * 2.0;
+            let params = TreeParams {
+                depth,
+                branches,
+                lambda: 0.95,
+                delta: 1e-3,
+                gamma: 0.99,
+                backup,
+            };
+            let (want_actions, want_values) =
+                libtorch::plan(&net, &obs, &params, &mut normal_noise(5));
+            let plan =
+                Search::default().plan(&model, &values(&obs), rows, &params, &mut normal_noise(5));
+            let case = format!("{obs_dim}/{act_dim} rows {rows} d {depth} b {branches} {backup:?}");
+            assert!(
+                close(&plan.root_actions, &values(&want_actions), 1e-5),
+                "{case}: root actions"
+            );
+            assert!(
+                close(&plan.root_values, &values(&want_values), 1e-5),
+                "{case}: {:?} vs {:?}",
+                plan.root_values,
+                values(&want_values)
+            );
+            // Each row acts with the branch libtorch's values rank first.
+            let want_values = values(&want_values);
+            for (row, action) in plan.actions.chunks_exact(act_dim).enumerate() {
+                let best = argmax(&want_values[row * branches..(row + 1) * branches]);
+                let start = (row * branches + best) * act_dim;
+                assert_eq!(
+                    action,
+                    &plan.root_actions[start..start + act_dim],
+                    "{case}: row {row}"
+                );
+            }
+        }
     }
 }

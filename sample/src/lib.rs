@@ -16,7 +16,7 @@ use tch::{Device, nn};
 use ptn_model::checkpoint::Contents;
 use ptn_model::config::Config;
 use ptn_model::networks::Model;
-use ptn_model::policy_mean::PolicyMean;
+use ptn_model::policy_mean::{Activations, PolicyMean};
 use ptn_model::weights;
 use ptn_segment::Segment;
 use ptn_segment::normalize::{ObsNormalizer, RewardScaler, RunningMeanStd};
@@ -28,6 +28,7 @@ pub struct Collector {
     algo: ptn_model::config::Algo,
     /// The policy's mean of the weights adopted last, computed without libtorch.
     policy: PolicyMean,
+    activations: Activations,
     obs_norm: ObsNormalizer,
     reward_scaler: RewardScaler,
     pub rng: ChaCha8Rng,
@@ -75,6 +76,7 @@ impl Collector {
             model,
             algo: cfg.algo,
             policy,
+            activations: Activations::default(),
             rng: ChaCha8Rng::seed_from_u64(rng_seed),
             version: 0,
             action_low,
@@ -121,7 +123,7 @@ impl Collector {
             raw_seen.extend_from_slice(self.envs.obs());
             let obs_t = &mut obs[rows.start * obs_dim..rows.end * obs_dim];
             self.obs_norm.normalize(self.envs.obs(), obs_t);
-            let mean = self.policy.forward(obs_t, n_envs);
+            let mean = self.policy.forward(obs_t, n_envs, &mut self.activations);
             for e in 0..n_envs {
                 let mut log_prob = 0.0f32;
                 for j in 0..act_dim {
