@@ -1048,3 +1048,44 @@ async fn the_python_package_acts_as_the_evaluator_does() {
         "{stdout}"
     );
 }
+
+/// `ptn bench limits` prints this machine's limits and every figure beside its own, as a
+/// positive ratio (a short run: its numbers mean nothing here).
+#[test]
+fn the_limits_benchmark_sets_every_figure_beside_its_limit() {
+    let output = common::succeed(
+        ptn()
+            .args(["bench", "limits", "--calls", "20"])
+            .current_dir(common::repo_root()),
+    );
+    let text = String::from_utf8(output.stdout).unwrap();
+    for needle in [
+        "1600 × 128 × 128",
+        "raw mj_step/s",
+        "a Status round trip",
+        "the limit used below",
+    ] {
+        assert!(text.contains(needle), "no {needle:?} in:\n{text}");
+    }
+    let figures: Vec<&str> = text.lines().filter(|l| l.starts_with("Act ")).collect();
+    assert_eq!(figures.len(), 5, "five Act figures in:\n{text}");
+    for line in figures {
+        let ratio: f64 = line
+            .trim_end_matches('×')
+            .split_whitespace()
+            .last()
+            .unwrap()
+            .trim_end_matches('×')
+            .parse()
+            .unwrap_or_else(|e| panic!("{line}: {e}"));
+        assert!(ratio > 0.0 && ratio.is_finite(), "{line}");
+    }
+    let refused = ptn()
+        .args(["bench", "limits", "--weights"])
+        .arg(common::repo_root().join("results/reproduce/zoo/Ant-v4-ppo-s0.safetensors"))
+        .output()
+        .unwrap();
+    assert!(!refused.status.success());
+    let error = String::from_utf8_lossy(&refused.stderr);
+    assert!(error.contains("no tree policy to measure"), "{error}");
+}

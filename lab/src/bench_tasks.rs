@@ -26,7 +26,7 @@ pub struct Args {
 }
 
 /// A run of random actions with the episode ends the task produced on them.
-struct Schedule {
+pub(crate) struct Schedule {
     actions: Vec<Vec<f64>>,
     /// (step index after which the episode ended, the state the next episode started in)
     resets: Vec<(usize, Vec<f64>, Vec<f64>)>,
@@ -78,7 +78,7 @@ pub fn run(args: Args) -> Result<()> {
     Ok(())
 }
 
-fn record(env: &mut Env, steps: usize) -> Result<Schedule> {
+pub(crate) fn record(env: &mut Env, steps: usize) -> Result<Schedule> {
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let actions: Vec<Vec<f64>> = (0..steps)
         .map(|_| {
@@ -122,7 +122,7 @@ fn time_env(env: &mut Env, schedule: &Schedule) -> Result<f64> {
     Ok(started.elapsed().as_secs_f64())
 }
 
-fn time_raw(assets: &Assets, task: TaskId, schedule: &Schedule) -> Result<f64> {
+pub(crate) fn time_raw(assets: &Assets, task: TaskId, schedule: &Schedule) -> Result<f64> {
     let model = assets.load(task)?;
     let mut data = MjData::new(&*model);
     let set = |data: &mut MjData<&MjModel>, qpos: &[f64], qvel: &[f64]| {

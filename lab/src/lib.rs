@@ -6,6 +6,7 @@
 mod bench_distributed;
 mod bench_evaluator;
 mod bench_learner;
+mod bench_limits;
 mod bench_peer;
 mod bench_tasks;
 mod experiment;
@@ -40,6 +41,9 @@ pub enum BenchCommand {
     Distributed(bench_distributed::Args),
     /// Stable-Baselines3 PPO against our PPO and PTN on Hopper-v4: SPS and ratios.
     Peer(bench_peer::Args),
+    /// This machine's limits (GEMM at the layer shapes, raw mj_step, loopback gRPC) and the
+    /// figures beside them.
+    Limits(bench_limits::Args),
 }
 
 /// Runs one of the harness's subcommands.
@@ -52,5 +56,6 @@ pub fn run(command: Command) -> anyhow::Result<()> {
         Command::Bench(BenchCommand::Evaluator(args)) => bench_evaluator::run(args),
         Command::Bench(BenchCommand::Distributed(args)) => bench_distributed::run(args),
         Command::Bench(BenchCommand::Peer(args)) => bench_peer::run(args),
+        Command::Bench(BenchCommand::Limits(args)) => bench_limits::run(args),
     }
 }

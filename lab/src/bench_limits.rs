@@ -1,0 +1,223 @@
+//! Figures beside the limits this machine sets: the GEMM rate at the networks' layer shapes
+//! (our kernel and libtorch's, one thread), raw `mj_step`/s, and the loopback gRPC round
+//! trip; from them, the fastest the evaluator's `Act` could answer and the most samples a
+//! second physics allows, each set beside what the system measures, as a ratio.
+
+use ptn_process::out;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Result, ensure};
+use clap::Parser;
+use ptn_model::kernels::gemm_accumulate;
+use ptn_plan::agent::Agent;
+use ptn_tasks::{Assets, Env};
+use tch::{Device, Kind, Tensor};
+
+use crate::bench_evaluator::{self, TREE};
+use crate::bench_tasks;
+
+#[derive(Parser)]
+pub struct Args {
+    /// PTN or PPN weights to serve for the `Act` figures (their task is the one simulated).
+    #[arg(long, default_value = "results/Hopper-v4-ptn-d2-s0-1M")]
+    weights: PathBuf,
+    /// `Act` calls per measurement.
+    #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(10..))]
+    calls: u64,
+}
+
+/// FLOPs of `rows` rows through a `k → n` layer.
+fn dense(rows: f64, k: usize, n: usize) -> f64 {
+    2.0 * rows * (k * n) as f64
+}
+
+/// FLOPs of one observation's tree (as `ptn_model::implicit` computes it: the parts of the
+/// `[ŝ | â]` layers that only see ŝ once per parent).
+fn tree_flops(obs: usize, act: usize, hidden: usize, latent: usize, depth: u32, b: usize) -> f64 {
+    let (h, l) = (hidden, latent);
+    let mut flops = dense(1.0, obs, h) + dense(1.0, h, l);
+    let mut nodes = 1.0;
+    for _ in 0..depth {
+        let children = nodes * b as f64;
+        flops += dense(nodes, l, h) + dense(nodes, h, act) // π's mean
+            + dense(nodes, l, h) + dense(children, act, h) + dense(children, h, 1) // r̂
+            + dense(nodes, l, l) + dense(children, act, l) + dense(children, l + act, l) // f_tr
+            + dense(children, l, h) + dense(children, h, 1); // v̂
+        nodes = children;
+    }
+    flops
+}
+
+/// GFLOP/s of `c += a·b` at `m × k × n` by `f`, over about 0.2 s.
+fn rate(m: usize, k: usize, n: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    let flops = dense(m as f64, k, n);
+    let reps = ((2e8 / flops) as usize).max(3);
+    let started = Instant::now();
+    for _ in 0..reps {
+        f();
+    }
+    flops * reps as f64 / started.elapsed().as_secs_f64() / 1e9
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let agent = Agent::load(&args.weights)?;
+    ensure!(
+        agent.can_plan(),
+        "{}: a {} model has no tree policy to measure; give PTN or PPN weights",
+        args.weights.display(),
+        agent.cfg.algo
+    );
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let (obs, act) = (agent.obs_dim(), agent.act_dim());
+    let (hidden, latent) = (agent.cfg.hidden_dim, agent.cfg.latent_dim);
+
+    out!("GEMM c += a·b at the layer shapes, one thread, GFLOP/s")?;
+    out!(
+        "{:<20} {:>12} {:>12} {:>10}",
+        "m × k × n",
+        "ours",
+        "libtorch",
+        "ours/lt"
+    )?;
+    tch::set_num_threads(1);
+    let mut peak: f64 = 0.0;
+    for m in [1usize, 5, 25, 64, 1600] {
+        let (k, n) = (latent, hidden);
+        let (a, b) = (vec![0.5f32; m * k], vec![0.25f32; k * n]);
+        let mut c = vec![0.0f32; m * n];
+        let ours = rate(m, k, n, || gemm_accumulate(&a, &b, &mut c, k, n));
+        let (ta, tb) = (
+            Tensor::ones([m as i64, k as i64], (Kind::Float, Device::Cpu)),
+            Tensor::ones([k as i64, n as i64], (Kind::Float, Device::Cpu)),
+        );
+        let mut tc = Tensor::zeros([m as i64, n as i64], (Kind::Float, Device::Cpu));
+        let libtorch = rate(m, k, n, || {
+            let _ = tc.addmm_(&ta, &tb);
+        });
+        peak = peak.max(ours).max(libtorch);
+        out!(
+            "{:<20} {:>12.1} {:>12.1} {:>9.2}×",
+            format!("{m} × {k} × {n}"),
+            ours,
+            libtorch,
+            ours / libtorch
+        )?;
+    }
+    let big = 1024;
+    let (ta, tb) = (
+        Tensor::ones([big, big], (Kind::Float, Device::Cpu)),
+        Tensor::ones([big, big], (Kind::Float, Device::Cpu)),
+    );
+    let mut tc = Tensor::zeros([big, big], (Kind::Float, Device::Cpu));
+    let square = rate(big as usize, big as usize, big as usize, || {
+        let _ = tc.addmm_(&ta, &tb);
+    });
+    peak = peak.max(square);
+    out!(
+        "libtorch at 1024 × 1024 × 1024: {square:.1} GFLOP/s; the limit used below: {peak:.1} GFLOP/s a core"
+    )?;
+
+    let task = agent.cfg.env;
+    let assets = Assets::locate()?;
+    let mut env = Env::open(task, &assets, 0)?;
+    let schedule = bench_tasks::record(&mut env, 20_000)?;
+    let seconds = (0..3)
+        .map(|_| bench_tasks::time_raw(&assets, task, &schedule))
+        .collect::<Result<Vec<f64>>>()?
+        .into_iter()
+        .fold(f64::INFINITY, f64::min);
+    let mj_steps = 20_000.0 * task.frame_skip() as f64 / seconds;
+    let env_limit = mj_steps / task.frame_skip() as f64;
+    out!(
+        "physics, {task}: {mj_steps:.0} raw mj_step/s on one thread = {env_limit:.0} env steps/s \
+         (frame skip {}), {:.0} on {cores} cores",
+        task.frame_skip(),
+        env_limit * cores as f64
+    )?;
+
+    let measured = bench_evaluator::measure(&args.weights, args.calls as usize)?;
+    let rtt = measured.round_trip.0;
+    out!(
+        "loopback gRPC, a Status round trip: p50 {rtt:.3} ms, p99 {:.3} ms",
+        measured.round_trip.1
+    )?;
+
+    let tree = tree_flops(obs, act, hidden, latent, 2, 5);
+    let mean = dense(1.0, obs, hidden)
+        + dense(1.0, hidden, latent)
+        + dense(1.0, latent, hidden)
+        + dense(1.0, hidden, act);
+    let ms = |flops: f64| flops / (peak * 1e9) * 1e3;
+    out!(
+        "figures beside their limits ({task}, tree d = 2 b = 5: {:.2} MFLOP an observation, \
+         mean: {:.3} MFLOP)",
+        tree / 1e6,
+        mean / 1e6
+    )?;
+    out!(
+        "{:<44} {:>12} {:>12} {:>10}",
+        "figure",
+        "measured",
+        "limit",
+        "ratio"
+    )?;
+    let line = |name: &str, measured: f64, limit: f64, unit: &str| {
+        out!(
+            "{:<44} {:>9.3} {unit} {:>9.3} {unit} {:>9.2}×",
+            name,
+            measured,
+            limit,
+            measured / limit
+        )
+    };
+    for (policy, flops) in [(TREE, tree), ("mean", mean)] {
+        let row = measured.row(policy, 1);
+        line(
+            &format!("Act {policy}, batch 1, engine p50"),
+            row.engine_p50,
+            ms(flops),
+            "ms",
+        )?;
+        line(
+            &format!("Act {policy}, batch 1, gRPC p50"),
+            row.p50,
+            rtt + ms(flops),
+            "ms",
+        )?;
+    }
+    let row = measured.row(TREE, 64);
+    let obs_per_second = row.calls_per_second * 64.0;
+    let limit = cores as f64 * peak * 1e9 / tree;
+    out!(
+        "{:<44} {:>9.0} /s {:>9.0} /s {:>9.2}×",
+        format!("Act {TREE}, batch 64, obs/s ({cores} cores)"),
+        obs_per_second,
+        limit,
+        obs_per_second / limit
+    )?;
+    out!(
+        "samples/s of training are bounded by physics alone at {:.0} ({cores} cores); \
+         `ptn bench learner` and `ptn bench peer` print the SPS to set beside it",
+        env_limit * cores as f64
+    )?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tree_flops_count_every_layer_of_every_level() {
+        // One unit everywhere, d = 1, b = 1: the encoder 2 + 2; π's mean 2 + 2; r̂ 2 + 2 + 2;
+        // f_tr 2 + 2 + 4 (its second layer sees [ŝ | â]); v̂ 2 + 2.
+        assert_eq!(tree_flops(1, 1, 1, 1, 1, 1), 26.0);
+        // A second level with b = 2 multiplies the parents' layers by 2 and the children's by
+        // 4: the children's layers cost as the parents' of the level below them.
+        let one = tree_flops(3, 2, 8, 4, 1, 2);
+        let two = tree_flops(3, 2, 8, 4, 2, 2);
+        assert!(two > 2.0 * one, "{one} {two}");
+    }
+}
