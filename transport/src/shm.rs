@@ -45,7 +45,11 @@ fn service_name(name: &str) -> Result<ServiceName, String> {
 }
 
 /// Segment and weights services are created with these bounds by whichever side comes first.
-const MAX_ACTORS: usize = 64;
+pub const MAX_ACTORS: usize = 64;
+
+/// Processes that may hold either service open at once: every actor and the learner
+/// (iceoryx2's default, 20, would refuse the 20th actor).
+const MAX_NODES: usize = MAX_ACTORS + 1;
 
 /// Segment samples the learner may hold at once (queued segments, the batch being learned
 /// from, and released samples not yet handed back); iceoryx2 sizes every actor's pool of
@@ -74,6 +78,7 @@ fn segments_service(node: &Node<Svc>, key: &str) -> Result<Factory, String> {
     let name = names(key).0;
     node.service_builder(&service_name(&name)?)
         .publish_subscribe::<[u8]>()
+        .max_nodes(MAX_NODES)
         .max_publishers(MAX_ACTORS)
         .max_subscribers(4)
         .subscriber_max_buffer_size(QUEUED_SEGMENTS)
@@ -89,6 +94,7 @@ fn weights_service(node: &Node<Svc>, key: &str) -> Result<Factory, String> {
     let name = names(key).1;
     node.service_builder(&service_name(&name)?)
         .publish_subscribe::<[u8]>()
+        .max_nodes(MAX_NODES)
         .max_publishers(1)
         .max_subscribers(MAX_ACTORS)
         .history_size(1)
@@ -416,5 +422,19 @@ mod tests {
             "{} distinct samples: released ones are reused once cooled",
             last_seen.len()
         );
+    }
+
+    #[test]
+    fn as_many_actors_as_the_plane_takes_send_and_one_more_is_refused() {
+        let key = format!("test-many-{}", std::process::id());
+        let learner = LearnerPorts::create(&key).unwrap();
+        let actors: Vec<_> = (0..MAX_ACTORS)
+            .map(|i| ActorPorts::open(&key).unwrap_or_else(|e| panic!("actor {i}: {e}")))
+            .collect();
+        for (i, actor) in actors.iter().enumerate() {
+            pass(actor, &learner, i as f32);
+        }
+        let refused = ActorPorts::open(&key).err().expect("one actor too many");
+        assert!(refused.contains("iceoryx2"), "{refused}");
     }
 }
