@@ -47,6 +47,9 @@ fn service_name(name: &str) -> Result<ServiceName, String> {
 /// Segment and weights services are created with these bounds by whichever side comes first.
 pub const MAX_ACTORS: usize = 64;
 
+/// How long a segment is sent again while no learner's subscriber is connected to take it.
+const DELIVERY_WAIT: std::time::Duration = std::time::Duration::from_secs(2);
+
 /// Processes that may hold either service open at once: every actor and the learner
 /// (iceoryx2's default, 20, would refuse the 20th actor).
 const MAX_NODES: usize = MAX_ACTORS + 1;
@@ -287,17 +290,31 @@ impl ActorPorts {
         })
     }
 
-    /// Publishes a segment written straight into shared memory in the fixed layout.
+    /// Publishes a segment written straight into shared memory in the fixed layout, sent
+    /// again until the learner's subscriber takes it: a publisher the learner has not yet
+    /// connected to (just opened, among many joining at once) reaches no one, and its
+    /// segment would be lost. Fails when no learner takes it within `DELIVERY_WAIT`.
     pub fn send_segment(&self, segment: &Segment, task: TaskId, tag: Tag) -> Result<(), String> {
-        let mut sample = self
-            .segments
-            .loan_slice_uninit(layout::encoded_len(segment))
-            .map_err(|e| format!("iceoryx2 loan: {e:?}"))?;
-        layout::encode_into(segment, task, tag, sample.payload_mut());
-        // SAFETY: encode_into wrote every byte of the payload.
-        let sample = unsafe { sample.assume_init() };
-        sample.send().map_err(|e| format!("iceoryx2 send: {e:?}"))?;
-        Ok(())
+        let until = std::time::Instant::now() + DELIVERY_WAIT;
+        loop {
+            let mut sample = self
+                .segments
+                .loan_slice_uninit(layout::encoded_len(segment))
+                .map_err(|e| format!("iceoryx2 loan: {e:?}"))?;
+            layout::encode_into(segment, task, tag, sample.payload_mut());
+            // SAFETY: encode_into wrote every byte of the payload.
+            let sample = unsafe { sample.assume_init() };
+            let delivered = sample.send().map_err(|e| format!("iceoryx2 send: {e:?}"))?;
+            if delivered > 0 {
+                return Ok(());
+            }
+            if std::time::Instant::now() >= until {
+                return Err(format!(
+                    "no learner took the segment within {DELIVERY_WAIT:?} (is it still running?)"
+                ));
+            }
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
     }
 
     /// The newest weights waiting, if any (older ones are skipped).
@@ -436,5 +453,15 @@ mod tests {
         }
         let refused = ActorPorts::open(&key).err().expect("one actor too many");
         assert!(refused.contains("iceoryx2"), "{refused}");
+    }
+
+    #[test]
+    fn a_segment_no_learner_takes_is_an_error_not_a_silent_loss() {
+        let key = format!("test-nobody-{}", std::process::id());
+        let actor = ActorPorts::open(&key).unwrap();
+        let err = actor
+            .send_segment(&segment(1.0), TaskId::Hopper, Tag::default())
+            .unwrap_err();
+        assert!(err.contains("no learner took the segment"), "{err}");
     }
 }
