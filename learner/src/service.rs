@@ -184,12 +184,17 @@ impl Learner for LearnerService {
             // A full queue holds the upload (and so the actor) until the trainer catches up.
             let mut offered = segment;
             loop {
+                // Listening before the offer, so a batch taken right after it is not missed.
+                let room = self.shared.room.notified();
+                tokio::pin!(room);
+                room.as_mut().enable();
                 match self.shared.offer(offered) {
                     Offer::Queued => queued += 1,
                     Offer::Stale => stale += 1,
                     Offer::Full(back) => {
                         offered = *back;
-                        tokio::time::sleep(std::time::Duration::from_millis(2)).await;
+                        let _ = tokio::time::timeout(std::time::Duration::from_millis(100), room)
+                            .await;
                         continue;
                     }
                     Offer::Closed => {

@@ -65,6 +65,10 @@ pub struct Shared {
     pub mode: Mode,
     queue: Mutex<Queue>,
     arrived: Condvar,
+    /// Woken when the trainer takes a batch or the queue closes: room for held uploads.
+    taken: Condvar,
+    /// The same, for uploads waiting on the async runtime.
+    pub room: tokio::sync::Notify,
     pub weights: watch::Sender<Option<Published>>,
     pub counters: Counters,
     /// Samples held at most; beyond that uploads wait (back-pressure on the actors' streams).
@@ -94,6 +98,8 @@ impl Shared {
             mode,
             queue: Mutex::new(Queue::default()),
             arrived: Condvar::new(),
+            taken: Condvar::new(),
+            room: tokio::sync::Notify::new(),
             weights: watch::channel(None).0,
             counters: Counters::default(),
             max_pending: max_pending.into(),
@@ -152,6 +158,12 @@ impl Shared {
         q.segments.clear();
         q.samples = 0;
         self.arrived.notify_all();
+        self.made_room();
+    }
+
+    fn made_room(&self) {
+        self.taken.notify_all();
+        self.room.notify_waiters();
     }
 
     pub fn is_closed(&self) -> bool {
@@ -172,13 +184,19 @@ impl Shared {
         self.queue.lock().expect("queue lock").version
     }
 
-    /// Offers `segment`, waiting while the queue is full (back-pressure on the sender).
+    /// Offers `segment`, waiting while the queue is full (back-pressure on the sender)
+    /// until the trainer takes a batch.
     pub fn offer_blocking(&self, mut segment: Segment) -> Offer {
+        let mut q = self.queue.lock().expect("queue lock");
         loop {
-            match self.offer(segment) {
+            match self.offer_locked(&mut q, segment) {
                 Offer::Full(back) => {
                     segment = *back;
-                    std::thread::sleep(std::time::Duration::from_millis(2));
+                    q = self
+                        .taken
+                        .wait_timeout(q, std::time::Duration::from_millis(100))
+                        .expect("queue lock")
+                        .0;
                 }
                 done => return done,
             }
@@ -186,7 +204,10 @@ impl Shared {
     }
 
     pub fn offer(&self, segment: Segment) -> Offer {
-        let mut q = self.queue.lock().expect("queue lock");
+        self.offer_locked(&mut self.queue.lock().expect("queue lock"), segment)
+    }
+
+    fn offer_locked(&self, q: &mut Queue, segment: Segment) -> Offer {
         if self.is_closed() {
             return Offer::Closed;
         }
@@ -243,6 +264,7 @@ impl SegmentSource for RemoteSource {
                     batch.push(s);
                 }
                 q.samples -= taken;
+                shared.made_room();
                 shared
                     .counters
                     .accepted
@@ -386,5 +408,25 @@ mod tests {
             ),
             (1, 2)
         );
+    }
+
+    #[test]
+    fn a_held_offer_waits_for_room_and_is_queued_once_a_batch_is_taken() {
+        let shared = Shared::new(Mode::Sync, 4, crate::registry::DEFAULT_LEASE);
+        let mut source = RemoteSource {
+            shared: shared.clone(),
+            shm: None,
+        };
+        assert!(matches!(shared.offer(segment(0)), Offer::Queued));
+        assert!(matches!(shared.offer(segment(0)), Offer::Full(_)));
+        let held = std::thread::spawn({
+            let shared = shared.clone();
+            move || matches!(shared.offer_blocking(segment(0)), Offer::Queued)
+        });
+        std::thread::sleep(std::time::Duration::from_millis(150));
+        assert!(!held.is_finished(), "the offer waits while the queue is full");
+        assert_eq!(source.next_batch(0, 4).unwrap().len(), 1);
+        assert!(held.join().unwrap(), "queued once the batch was taken");
+        assert_eq!(shared.queued(), 1);
     }
 }
