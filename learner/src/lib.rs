@@ -7,5 +7,5 @@ pub mod server;
 pub mod service;
 pub mod source;
 
-pub use server::{Options, train_distributed};
+pub use server::{Bound, Options, Serving, train_distributed};
 pub use source::Mode;

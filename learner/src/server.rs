@@ -6,6 +6,7 @@ use std::sync::Arc;
 use std::sync::atomic::Ordering;
 
 use anyhow::{Context, Result};
+use ptn_model::Config;
 use ptn_proto::learner_server::LearnerServer;
 use ptn_train::trainer::SegmentSource;
 use ptn_train::{IterationReport, Trainer};
@@ -107,6 +108,161 @@ fn tell_actors_the_run_is_finished(shared: &Shared) {
     }
 }
 
+/// A learner bound to its addresses, with the queue its trainer will drain, before it serves:
+/// the trainer is built around [`Bound::source`] first, and its settings say what to accept.
+pub struct Bound {
+    runtime: tokio::runtime::Runtime,
+    listener: tokio::net::TcpListener,
+    shared: Arc<Shared>,
+    shm: Option<Arc<ptn_transport::shm::LearnerPorts>>,
+    shm_key: String,
+}
+
+/// A learner serving: the gRPC server (learner service with the token check, health,
+/// reflection), the shared-memory receiver and the metrics endpoint, all feeding one queue.
+pub struct Serving {
+    runtime: tokio::runtime::Runtime,
+    server: tokio::task::JoinHandle<Result<(), tonic::transport::Error>>,
+    pub shared: Arc<Shared>,
+    /// The address the server is bound to.
+    pub local: SocketAddr,
+    /// Key of the shared-memory data plane ("" when not served).
+    pub shm_key: String,
+}
+
+impl Bound {
+    pub fn new(opts: &Options) -> Result<Bound> {
+        let runtime = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .enable_all()
+            .build()?;
+        let listener = runtime
+            .block_on(tokio::net::TcpListener::bind(opts.listen))
+            .with_context(|| format!("binding {}", opts.listen))?;
+        let shared = Shared::new(opts.mode, usize::MAX, opts.lease);
+        let shm_key = format!("{}-{}", std::process::id(), listener.local_addr()?.port());
+        let shm = if opts.shm {
+            Some(Arc::new(
+                ptn_transport::shm::LearnerPorts::create(&shm_key).map_err(anyhow::Error::msg)?,
+            ))
+        } else {
+            None
+        };
+        Ok(Bound {
+            runtime,
+            listener,
+            shared,
+            shm,
+            shm_key,
+        })
+    }
+
+    /// The trainer's view of the queue.
+    pub fn source(&self) -> RemoteSource {
+        RemoteSource {
+            shared: self.shared.clone(),
+            shm: self.shm.clone(),
+        }
+    }
+
+    /// Starts serving actors the run `cfg` describes, with `act_dim` actions.
+    pub fn serve(self, opts: &Options, cfg: &Config, act_dim: usize) -> Result<Serving> {
+        let Bound {
+            runtime,
+            listener,
+            shared,
+            shm,
+            shm_key,
+        } = self;
+        let local = listener.local_addr()?;
+        // Back-pressure: uploads wait while two iterations' worth of samples are queued, so
+        // actors never run far ahead of the learner (their data would only go stale).
+        shared.set_max_pending(2 * cfg.steps_per_iteration);
+        let mut service =
+            LearnerService::new(cfg.clone(), shared.clone(), act_dim, opts.sync_wait_ms);
+        let shm_key = match shm {
+            Some(ports) => {
+                service.shm_key = shm_key.clone();
+                spawn_shm_receiver(ports, shared.clone(), service.expect());
+                shm_key
+            }
+            None => String::new(),
+        };
+        if let Some(addr) = opts.metrics_listen {
+            let metrics = runtime
+                .block_on(tokio::net::TcpListener::bind(addr))
+                .with_context(|| format!("binding the metrics address {addr}"))?;
+            tracing::info!(addr = %metrics.local_addr()?, "metrics on /metrics");
+            let board = service.board();
+            runtime.spawn(ptn_metrics::serve(
+                metrics,
+                Arc::new(move || board.metrics()),
+            ));
+        }
+        let check = TokenCheck::new(opts.token.clone());
+        let limit = opts.max_message_mib << 20;
+        let learner = LearnerServer::new(service)
+            .max_decoding_message_size(limit)
+            .max_encoding_message_size(limit);
+        let learner =
+            tonic::service::interceptor::InterceptedService::new(learner, move |r| check.check(r));
+        let (health, health_service) = tonic_health::server::health_reporter();
+        let reflection = ptn_proto::reflection("ptn.v1.Learner")?;
+        let mut builder = opts.tls.server().map_err(anyhow::Error::msg)?;
+        let server = runtime.spawn(async move {
+            health.set_serving::<LearnerServer<LearnerService>>().await;
+            builder
+                .add_routes(reflection)
+                .add_service(health_service)
+                .add_service(learner)
+                .serve_with_incoming(TcpIncoming::from(listener).with_nodelay(Some(true)))
+                .await
+        });
+        tracing::info!(%local, mode = ?opts.mode, "learner serving");
+        Ok(Serving {
+            runtime,
+            server,
+            shared,
+            local,
+            shm_key,
+        })
+    }
+}
+
+impl Serving {
+    /// Stops taking segments; a run that reached its end (`finished`) first tells its actors.
+    pub fn close(self, finished: bool) -> Result<()> {
+        let shared = &self.shared;
+        if finished {
+            shared.finish();
+        }
+        shared.close();
+        if finished {
+            tell_actors_the_run_is_finished(shared);
+        }
+        let c = &shared.counters;
+        tracing::info!(
+            accepted = c.accepted.load(Ordering::Relaxed),
+            dropped_stale = c.dropped_stale.load(Ordering::Relaxed),
+            rejected = c.rejected.load(Ordering::Relaxed),
+            replayed = c.replayed.load(Ordering::Relaxed),
+            lost = c.lost.load(Ordering::Relaxed),
+            "segments received over the run"
+        );
+        // Actors hold their weights and upload streams open for good, so the server is not
+        // drained gracefully: it stops with the runtime, and actors see the connection go.
+        if self.server.is_finished() {
+            self.runtime
+                .block_on(self.server)
+                .context("learner server task")?
+                .context("learner server")?;
+        }
+        self.runtime
+            .shutdown_timeout(std::time::Duration::from_millis(500));
+        Ok(())
+    }
+}
+
 /// Serves actors on `opts.listen` while the trainer that `make` builds around the network
 /// source trains to its end; `listening` hears the bound address first (to start actors).
 pub fn train_distributed(
@@ -115,104 +271,18 @@ pub fn train_distributed(
     listening: impl FnOnce(SocketAddr) -> Result<()>,
     mut report: impl FnMut(&IterationReport),
 ) -> Result<Trainer> {
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()?;
-    let listener = runtime
-        .block_on(tokio::net::TcpListener::bind(opts.listen))
-        .with_context(|| format!("binding {}", opts.listen))?;
-    let local = listener.local_addr()?;
-    // Back-pressure: uploads wait while two iterations' worth of samples are queued, so actors
-    // never run far ahead of the learner (their data would only go stale).
-    let shared = Shared::new(opts.mode, usize::MAX, opts.lease);
-    let shm_key = format!("{}-{}", std::process::id(), local.port());
-    let shm = if opts.shm {
-        Some(Arc::new(
-            ptn_transport::shm::LearnerPorts::create(&shm_key).map_err(anyhow::Error::msg)?,
-        ))
-    } else {
-        None
-    };
-    let mut trainer = make(Box::new(RemoteSource {
-        shared: shared.clone(),
-        shm: shm.clone(),
-    }))?;
-    shared.set_max_pending(2 * trainer.cfg.steps_per_iteration);
+    let bound = Bound::new(opts)?;
+    let mut trainer = make(Box::new(bound.source()))?;
     let act_dim = trainer.act_dim();
-    let mut service = LearnerService::new(
-        trainer.cfg.clone(),
-        shared.clone(),
-        act_dim,
-        opts.sync_wait_ms,
-    );
-    if let Some(ports) = shm {
-        service.shm_key = shm_key.clone();
-        spawn_shm_receiver(ports, shared.clone(), service.expect());
-    }
-    if let Some(addr) = opts.metrics_listen {
-        let metrics = runtime
-            .block_on(tokio::net::TcpListener::bind(addr))
-            .with_context(|| format!("binding the metrics address {addr}"))?;
-        tracing::info!(addr = %metrics.local_addr()?, "metrics on /metrics");
-        let board = service.board();
-        runtime.spawn(ptn_metrics::serve(
-            metrics,
-            Arc::new(move || board.metrics()),
-        ));
-    }
-    let check = TokenCheck::new(opts.token.clone());
-    let limit = opts.max_message_mib << 20;
-    let learner = LearnerServer::new(service)
-        .max_decoding_message_size(limit)
-        .max_encoding_message_size(limit);
-    let learner =
-        tonic::service::interceptor::InterceptedService::new(learner, move |r| check.check(r));
-    let (health, health_service) = tonic_health::server::health_reporter();
-    let reflection = ptn_proto::reflection("ptn.v1.Learner")?;
-    let builder = opts.tls.server().map_err(anyhow::Error::msg)?;
-    let server = runtime.spawn(async move {
-        health.set_serving::<LearnerServer<LearnerService>>().await;
-        let mut builder = builder;
-        builder
-            .add_routes(reflection)
-            .add_service(health_service)
-            .add_service(learner)
-            .serve_with_incoming(TcpIncoming::from(listener).with_nodelay(Some(true)))
-            .await
-    });
-    tracing::info!(%local, mode = ?opts.mode, "learner serving");
-    let trained = listening(local).and_then(|()| {
+    let serving = bound.serve(opts, &trainer.cfg, act_dim)?;
+    let shared = serving.shared.clone();
+    let trained = listening(serving.local).and_then(|()| {
         trainer.train(|r| {
             shared.counters.set_sps(r.sps);
             report(r)
         })
     });
-    if trained.is_ok() {
-        shared.finish();
-    }
-    shared.close();
-    if trained.is_ok() {
-        tell_actors_the_run_is_finished(&shared);
-    }
-    let c = &shared.counters;
-    tracing::info!(
-        accepted = c.accepted.load(Ordering::Relaxed),
-        dropped_stale = c.dropped_stale.load(Ordering::Relaxed),
-        rejected = c.rejected.load(Ordering::Relaxed),
-        replayed = c.replayed.load(Ordering::Relaxed),
-        lost = c.lost.load(Ordering::Relaxed),
-        "segments received over the run"
-    );
-    // Actors hold their weights and upload streams open for good, so the server is not
-    // drained gracefully: it stops with the runtime, and actors see the connection go.
-    if server.is_finished() {
-        runtime
-            .block_on(server)
-            .context("learner server task")?
-            .context("learner server")?;
-    }
-    runtime.shutdown_timeout(std::time::Duration::from_millis(500));
+    serving.close(trained.is_ok())?;
     trained?;
     Ok(trainer)
 }
