@@ -233,6 +233,13 @@ fn run_distributed(args: Args) -> Result<()> {
         ptn_learner::Mode::Sync
     };
     let transport = args.transport.clone().unwrap_or_else(|| "shm".into());
+    if transport == "shm" && args.actors > ptn_transport::shm::MAX_ACTORS {
+        anyhow::bail!(
+            "--actors {} over shared memory: it takes at most {} actors on one host; use --transport grpc",
+            args.actors,
+            ptn_transport::shm::MAX_ACTORS
+        );
+    }
     if args.actors > 0 && args.tls.tls_cert.is_some() {
         anyhow::bail!(
             "--actors starts local actors on loopback, which TLS does not protect; serve TLS \
