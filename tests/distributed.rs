@@ -386,9 +386,10 @@ async fn an_async_actor_alone_supplies_every_share_of_the_iteration() {
 
 /// Addresses and sizes that no retry could fix end the actor at once with a message naming
 /// the flag, instead of a retry loop: an https:// address without the CA to check it, and a
-/// token that would cross a network in clear text.
+/// token that would cross a network in clear text. A learner asked for more local actors than
+/// shared memory takes says so before it starts any.
 #[test]
-fn an_actor_refuses_addresses_and_sizes_that_cannot_work() {
+fn an_actor_and_a_learner_refuse_addresses_and_sizes_that_cannot_work() {
     for (args, needle) in [
         (
             ["--learner", "127.0.0.1:50051"],
@@ -418,6 +419,16 @@ fn an_actor_refuses_addresses_and_sizes_that_cannot_work() {
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(
         !output.status.success() && stderr.contains("refusing to send the token in clear text"),
+        "{stderr}"
+    );
+    // A learner refuses more local actors than shared memory takes, before it starts any.
+    let output = ptn()
+        .args(["train", "--actors", "65", "--set", "num_envs=65"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        !output.status.success() && stderr.contains("it takes at most 64 actors on one host"),
         "{stderr}"
     );
 }
@@ -1213,4 +1224,59 @@ fn a_learner_with_a_client_ca_answers_only_clients_with_a_certificate() {
         !server_as_client.status.success(),
         "a server certificate passed as a client's"
     );
+}
+
+/// `ptn bench ingest`, short: every stream count gets a gRPC row and a shared-memory row (or
+/// the reason it has none), with figures that could only come from segments taken in, and
+/// stream counts it cannot run are refused before anything starts.
+#[test]
+fn the_ingest_benchmark_measures_every_stream_count() {
+    let output = common::succeed(ptn().args([
+        "bench",
+        "ingest",
+        "--env",
+        "InvertedPendulum-v4",
+        "--streams",
+        "1,3,70",
+        "--seconds",
+        "0.5",
+    ]));
+    let text = String::from_utf8(output.stdout).unwrap();
+    let row = |transport: &str, streams: &str| {
+        text.lines()
+            .find(|l| {
+                let mut words = l.split_whitespace();
+                words.next() == Some(transport) && words.next() == Some(streams)
+            })
+            .unwrap_or_else(|| panic!("no {transport} row for {streams} streams in:\n{text}"))
+    };
+    for (transport, streams) in [("gRPC", "1"), ("gRPC", "3"), ("gRPC", "70"), ("shm", "1"), ("shm", "3")] {
+        let line = row(transport, streams);
+        let figures: Vec<f64> = line
+            .split_whitespace()
+            .filter_map(|w| w.parse().ok())
+            .collect();
+        // streams, accepted/s, MB/s, p50, p99, learner cores, learner MB, generator cores
+        assert_eq!(figures.len(), 8, "{line}");
+        assert!(figures[1] > 0.0, "segments were accepted: {line}");
+        assert!(figures[3] > 0.0 && figures[4] >= figures[3], "latencies: {line}");
+        assert!(figures[5] > 0.0 && figures[6] > 0.0, "the learner's CPU and memory: {line}");
+    }
+    assert!(row("shm", "70").contains("skipped: the shared-memory plane takes at most 64 actors"));
+    let feeds = text
+        .lines()
+        .find(|l| l.starts_with("one learner's ingest feeds"))
+        .unwrap_or_else(|| panic!("no conclusion in:\n{text}"));
+    let actors: f64 = feeds.split_whitespace().nth(4).unwrap().parse().unwrap();
+    assert!(actors > 0.0, "{feeds}");
+    for (flag, value, complaint) in [
+        ("--streams", "0", "0 is not in 1..=4096"),
+        ("--streams", "4097", "4097 is not in 1..=4096"),
+        ("--seconds", "nan", "must be a number of seconds"),
+    ] {
+        let refused = ptn().args(["bench", "ingest", flag, value]).output().unwrap();
+        assert!(!refused.status.success(), "{flag} {value}");
+        let error = String::from_utf8_lossy(&refused.stderr);
+        assert!(error.contains(complaint), "{flag} {value}: {error}");
+    }
 }

@@ -5,6 +5,7 @@
 
 mod bench_distributed;
 mod bench_evaluator;
+mod bench_ingest;
 mod bench_learner;
 mod bench_limits;
 mod bench_peer;
@@ -44,6 +45,13 @@ pub enum BenchCommand {
     /// This machine's limits (GEMM at the layer shapes, raw mj_step, loopback gRPC) and the
     /// figures beside them.
     Limits(bench_limits::Args),
+    /// How far one learner scales out: segments from N concurrent actor streams (gRPC and
+    /// shared memory) into a learner process: accepted segments/s, upload latency, the
+    /// learner's CPU and memory, and how many actors that feeds.
+    Ingest(bench_ingest::Args),
+    /// The learner process `bench ingest` starts.
+    #[command(hide = true)]
+    IngestLearner(bench_ingest::LearnerArgs),
 }
 
 /// Runs one of the harness's subcommands.
@@ -57,5 +65,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
         Command::Bench(BenchCommand::Distributed(args)) => bench_distributed::run(args),
         Command::Bench(BenchCommand::Peer(args)) => bench_peer::run(args),
         Command::Bench(BenchCommand::Limits(args)) => bench_limits::run(args),
+        Command::Bench(BenchCommand::Ingest(args)) => bench_ingest::run(args),
+        Command::Bench(BenchCommand::IngestLearner(args)) => bench_ingest::serve_learner(args),
     }
 }
