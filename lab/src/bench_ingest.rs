@@ -319,8 +319,11 @@ pub fn run(args: Args) -> Result<()> {
     Ok(())
 }
 
-/// Four consecutive segments of the behaviour policy on the task, and the collector's
-/// segments/s over the last three (the first warms it).
+/// Segments timed for the actor's rate, after one that warms the collector.
+const TIMED_SEGMENTS: usize = 8;
+
+/// Consecutive segments of the behaviour policy on the task (replayed in turn), and the
+/// collector's segments/s over all but the first.
 fn record(cfg: &Config) -> Result<(Vec<Segment>, f64)> {
     let env = cfg.env;
     let updater = ptn_train::update::Updater::new(cfg, env.obs_dim(), env.act_dim());
@@ -328,10 +331,10 @@ fn record(cfg: &Config) -> Result<(Vec<Segment>, f64)> {
     collector.set_weights(0, &updater.weights())?;
     let mut segments = vec![collector.collect(cfg.horizon())?];
     let started = Instant::now();
-    for _ in 0..3 {
+    for _ in 0..TIMED_SEGMENTS {
         segments.push(collector.collect(cfg.horizon())?);
     }
-    Ok((segments, 3.0 / started.elapsed().as_secs_f64()))
+    Ok((segments, TIMED_SEGMENTS as f64 / started.elapsed().as_secs_f64()))
 }
 
 /// Samples/s the trainer's update learns from: the median of three iterations' update times
