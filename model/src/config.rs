@@ -99,6 +99,10 @@ pub struct Config {
     pub eval_episodes: usize,
     /// libtorch intra-op threads; 1 is fastest for these small networks.
     pub torch_threads: usize,
+    /// Factor on the model-free policy's output layer (weights and bias) at initialisation:
+    /// 1 keeps libtorch's default init, as the paper; CleanRL's PPO starts its action means
+    /// near zero (orthogonal init with gain 0.01), which 0.01 approximates.
+    pub policy_init_scale: f64,
 }
 
 impl Default for Config {
@@ -134,6 +138,7 @@ impl Default for Config {
             eval_every: 25,
             eval_episodes: 5,
             torch_threads: 1,
+            policy_init_scale: 1.0,
         }
     }
 }
@@ -201,6 +206,7 @@ impl Config {
             ("checkpoint_every", self.checkpoint_every as f64),
             ("eval_episodes", self.eval_episodes as f64),
             ("torch_threads", self.torch_threads as f64),
+            ("policy_init_scale", self.policy_init_scale),
         ];
         for (name, value) in positive {
             if value.is_nan() || value <= 0.0 || value.is_infinite() {

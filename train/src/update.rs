@@ -53,6 +53,7 @@ impl Updater {
             cfg.hidden_dim,
             cfg.latent_dim,
         );
+        scale_policy_output(&vs, cfg.policy_init_scale);
         let adam = Adam::new(&vs, cfg.adam_epsilon);
         let objective = Objective::new(&vs, &adam, LossConfig::of(cfg))
             .expect("the network has the layers its objective reads");
@@ -253,6 +254,24 @@ impl Updater {
     }
 }
 
+/// Multiplies the model-free policy's output layer (PPO's `actor.out`, PTN/PPN's
+/// `policy.out`) by `scale`, for `policy_init_scale`.
+fn scale_policy_output(vs: &nn::VarStore, scale: f64) {
+    if scale == 1.0 {
+        return;
+    }
+    let variables = vs.variables();
+    tch::no_grad(|| {
+        for prefix in ["actor.out", "policy.out"] {
+            for part in ["weight", "bias"] {
+                if let Some(v) = variables.get(&format!("{prefix}.{part}")) {
+                    let _ = v.shallow_clone().g_mul_scalar_(scale);
+                }
+            }
+        }
+    });
+}
+
 /// What the network being updated (θ') says of an iteration's steps, before the update.
 struct Estimates {
     values: Vec<f32>,
@@ -347,5 +366,32 @@ impl StatsMean {
             },
             self.grad_norm / c,
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn policy_init_scale_scales_only_the_policy_output_layer() {
+        for (algo, out) in [(Algo::Ppo, "actor.out"), (Algo::Ptn, "policy.out")] {
+            let cfg = |scale| Config {
+                algo,
+                policy_init_scale: scale,
+                ..Config::default()
+            };
+            let (plain, scaled) = (Updater::new(&cfg(1.0), 11, 3), Updater::new(&cfg(0.01), 11, 3));
+            let (plain, scaled) = (plain.vs.variables(), scaled.vs.variables());
+            for (name, v) in &plain {
+                let factor = if name.starts_with(out) { 0.01 } else { 1.0 };
+                let expected = v * factor;
+                assert!(
+                    scaled[name].allclose(&expected, 1e-6, 1e-9, false),
+                    "{algo} {name}"
+                );
+            }
+            assert!(plain.contains_key(&format!("{out}.weight")), "{algo}");
+        }
     }
 }
