@@ -41,6 +41,19 @@ impl std::fmt::Display for Algo {
     }
 }
 
+/// How a run's linear layers' weights start (biases start alike in both: uniform within
+/// ±1/√fan_in).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum WeightInit {
+    /// tch's default, Kaiming uniform with ReLU's gain: within ±√(6/fan_in). Every run before
+    /// this setting existed started so.
+    KaimingRelu,
+    /// PyTorch's `nn.Linear` default, within ±1/√fan_in (√6 ≈ 2.45× narrower): what the
+    /// paper's PyTorch implementation starts from.
+    Pytorch,
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
@@ -103,6 +116,9 @@ pub struct Config {
     /// 1 keeps libtorch's default init, as the paper; CleanRL's PPO starts its action means
     /// near zero (orthogonal init with gain 0.01), which 0.01 approximates.
     pub policy_init_scale: f64,
+    /// How the linear layers' weights start: `kaiming-relu` (tch's default, every earlier
+    /// run's) or `pytorch` (PyTorch's default, the paper's).
+    pub weight_init: WeightInit,
 }
 
 impl Default for Config {
@@ -139,6 +155,7 @@ impl Default for Config {
             eval_episodes: 5,
             torch_threads: 1,
             policy_init_scale: 1.0,
+            weight_init: WeightInit::KaimingRelu,
         }
     }
 }
@@ -313,13 +330,28 @@ mod tests {
         std::fs::write(&path, "env = \"InvertedPendulum-v4\"\nepochs = 4\n").unwrap();
         let c = Config::load(
             Some(&path),
-            &["algo=ppo".into(), "learning_rate = 1e-3".into()],
+            &[
+                "algo=ppo".into(),
+                "learning_rate = 1e-3".into(),
+                "weight_init=pytorch".into(),
+            ],
         )
         .unwrap();
         assert_eq!(c.env, TaskId::InvertedPendulum);
         assert_eq!(c.epochs, 4);
         assert_eq!(c.algo, Algo::Ppo);
         assert_eq!(c.learning_rate, 1e-3);
+        assert_eq!(c.weight_init, WeightInit::Pytorch);
+        let old = toml::to_string(&Config::default())
+            .unwrap()
+            .replace("weight_init = \"kaiming-relu\"\n", "");
+        assert!(!old.contains("weight_init"));
+        let old: Config = toml::from_str(&old).unwrap();
+        assert_eq!(
+            old.weight_init,
+            WeightInit::KaimingRelu,
+            "a config written before the setting starts as it did"
+        );
         let again: Config = toml::from_str(&c.to_toml()).unwrap();
         assert_eq!(again, c);
     }
@@ -330,6 +362,8 @@ mod tests {
             ("epoch=3", "unknown field `epoch`"),
             ("env=Pendulum-v1", "unknown task 'Pendulum-v1'"),
             ("algo=a2c", "unknown variant `a2c`"),
+            ("weight_init=xavier", "invalid config: weight_init: unknown variant `xavier`"),
+            ("policy_init_scale=0", "policy_init_scale must be a positive number"),
             ("gamma=1.5", "gamma must lie in [0, 1]"),
             ("learning_rate=0", "learning_rate must be a positive number"),
             ("depth=0", "depth must lie in 1..=16"),

@@ -16,7 +16,7 @@ use crate::loss::{Batch, LossConfig, Samples};
 use crate::report::{LossStats, UpdateReport};
 use crate::targets::{Steps, gae, lookahead_masks};
 use ptn_model::checkpoint::{Array, Contents};
-use ptn_model::config::{Algo, Config};
+use ptn_model::config::{Algo, Config, WeightInit};
 use ptn_model::networks::Model;
 use ptn_model::weights;
 use ptn_segment::normalize::{RewardScaler, RunningMeanStd};
@@ -53,6 +53,9 @@ impl Updater {
             cfg.hidden_dim,
             cfg.latent_dim,
         );
+        if cfg.weight_init == WeightInit::Pytorch {
+            pytorch_weights(&vs);
+        }
         scale_policy_output(&vs, cfg.policy_init_scale);
         let adam = Adam::new(&vs, cfg.adam_epsilon);
         let objective = Objective::new(&vs, &adam, LossConfig::of(cfg))
@@ -254,6 +257,19 @@ impl Updater {
     }
 }
 
+/// Draws every linear layer's weight `[out, in]` again as PyTorch's `nn.Linear` does:
+/// uniform within ±1/√in (libtorch's generator, seeded, so a seed still decides them).
+fn pytorch_weights(vs: &nn::VarStore) {
+    tch::no_grad(|| {
+        for (name, v) in vs.variables() {
+            if name.ends_with(".weight") && v.dim() == 2 {
+                let bound = 1.0 / (v.size()[1] as f64).sqrt();
+                let _ = v.shallow_clone().uniform_(-bound, bound);
+            }
+        }
+    });
+}
+
 /// Multiplies the model-free policy's output layer (PPO's `actor.out`, PTN/PPN's
 /// `policy.out`) by `scale`, for `policy_init_scale`.
 fn scale_policy_output(vs: &nn::VarStore, scale: f64) {
@@ -373,25 +389,56 @@ impl StatsMean {
 mod tests {
     use super::*;
 
+    /// A fresh network of `algo` and a copy of its variables as they started.
+    fn network(algo: Algo) -> (nn::VarStore, Vec<(String, Tensor)>) {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let _model = Model::new(&vs.root(), algo, 11, 3, 128, 128);
+        let before = vs
+            .variables()
+            .into_iter()
+            .map(|(name, v)| (name, v.copy()))
+            .collect();
+        (vs, before)
+    }
+
     #[test]
     fn policy_init_scale_scales_only_the_policy_output_layer() {
         for (algo, out) in [(Algo::Ppo, "actor.out"), (Algo::Ptn, "policy.out")] {
-            let cfg = |scale| Config {
-                algo,
-                policy_init_scale: scale,
-                ..Config::default()
-            };
-            let (plain, scaled) = (Updater::new(&cfg(1.0), 11, 3), Updater::new(&cfg(0.01), 11, 3));
-            let (plain, scaled) = (plain.vs.variables(), scaled.vs.variables());
-            for (name, v) in &plain {
+            let (vs, before) = network(algo);
+            scale_policy_output(&vs, 0.01);
+            let after = vs.variables();
+            for (name, v) in &before {
                 let factor = if name.starts_with(out) { 0.01 } else { 1.0 };
-                let expected = v * factor;
                 assert!(
-                    scaled[name].allclose(&expected, 1e-6, 1e-9, false),
+                    after[name].allclose(&(v * factor), 1e-6, 1e-9, false),
                     "{algo} {name}"
                 );
             }
-            assert!(plain.contains_key(&format!("{out}.weight")), "{algo}");
+            assert!(after.contains_key(&format!("{out}.weight")), "{algo}");
+        }
+    }
+
+    #[test]
+    fn pytorch_init_draws_weights_within_pytorchs_bound_and_keeps_biases() {
+        for algo in [Algo::Ppo, Algo::Ptn] {
+            let (vs, before) = network(algo);
+            pytorch_weights(&vs);
+            let after = vs.variables();
+            let mut weights = 0;
+            for (name, v) in &before {
+                let max = |t: &Tensor| f64::try_from(t.abs().max()).unwrap();
+                if name.ends_with(".weight") {
+                    weights += 1;
+                    let fan_in = v.size()[1] as f64;
+                    let drawn = max(&after[name]);
+                    assert!(drawn <= 1.0 / fan_in.sqrt() + 1e-7, "{algo} {name}: {drawn}");
+                    // tch's bound is √6 times wider, and its draws reach past PyTorch's.
+                    assert!(max(v) > 1.5 / fan_in.sqrt(), "{algo} {name}: {}", max(v));
+                } else {
+                    assert!(after[name].equal(v), "{algo} {name} is kept");
+                }
+            }
+            assert!(weights >= 4, "{algo}: {weights} weights");
         }
     }
 }
