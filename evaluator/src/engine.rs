@@ -240,11 +240,7 @@ impl Engine {
         let _reserved = self.reserve((rows * leaves) as u64)?;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let piece_rows = (PIECE_LEAVES / leaves).max(1);
-        let mut acted = Acted {
-            actions: Vec::new(),
-            root_actions: Vec::new(),
-            root_values: Vec::new(),
-        };
+        let mut acted = Acted::default();
         for (i, piece) in obs.chunks(piece_rows * cols).enumerate() {
             if cancel.load(Ordering::Relaxed) {
                 return Err(EngineError::Cancelled(format!(
@@ -255,9 +251,7 @@ impl Engine {
             let part = agent
                 .act(piece, &policy, &mut rng)
                 .map_err(|e| EngineError::Internal(format!("{e:#}")))?;
-            acted.actions.extend(part.actions);
-            acted.root_actions.extend(part.root_actions);
-            acted.root_values.extend(part.root_values);
+            acted.append(part);
         }
         self.queries.fetch_add(1, Ordering::Relaxed);
         Ok((acted, agent.version))

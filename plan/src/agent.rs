@@ -34,12 +34,40 @@ pub enum TestPolicy {
 }
 
 /// What one call of [`Agent::act`] returns, row-major.
+#[derive(Default)]
 pub struct Acted {
     /// `[B, act_dim]` actions, unclipped.
     pub actions: Vec<f32>,
     /// Tree policy only: `[B, b, act_dim]` root branches' actions and `[B, b]` their values.
     pub root_actions: Vec<f32>,
     pub root_values: Vec<f32>,
+}
+
+impl Acted {
+    /// A model-free answer: actions alone.
+    fn actions(actions: Vec<f32>) -> Acted {
+        Acted {
+            actions,
+            ..Acted::default()
+        }
+    }
+
+    /// Appends the rows of `later` (an answer for the observations after these).
+    pub fn append(&mut self, later: Acted) {
+        self.actions.extend(later.actions);
+        self.root_actions.extend(later.root_actions);
+        self.root_values.extend(later.root_values);
+    }
+}
+
+impl From<Plan> for Acted {
+    fn from(plan: Plan) -> Acted {
+        Acted {
+            actions: plan.actions,
+            root_actions: plan.root_actions,
+            root_values: plan.root_values,
+        }
+    }
 }
 
 pub struct Agent {
@@ -182,14 +210,11 @@ impl Agent {
         buffers.obs.resize(raw_obs.len(), 0.0);
         self.obs_norm.normalize(raw_obs, &mut buffers.obs);
         let acted = match policy {
-            TestPolicy::Mean => Acted {
-                actions: self
-                    .policy
+            TestPolicy::Mean => Acted::actions(
+                self.policy
                     .forward(&buffers.obs, rows, &mut buffers.activations)
                     .to_vec(),
-                root_actions: vec![],
-                root_values: vec![],
-            },
+            ),
             TestPolicy::Sample => {
                 let mean = self
                     .policy
@@ -199,11 +224,7 @@ impl Agent {
                 for ((a, m), s) in actions.iter_mut().zip(mean).zip(self.std.iter().cycle()) {
                     *a = m + *a * s;
                 }
-                Acted {
-                    actions,
-                    root_actions: vec![],
-                    root_values: vec![],
-                }
+                Acted::actions(actions)
             }
             TestPolicy::Tree(params) => {
                 let Some(model) = &self.implicit else {
@@ -225,11 +246,7 @@ impl Agent {
                         .plan(model, &buffers.obs, rows, params, &mut |z| {
                             fill_normal(rng, z)
                         });
-                    Acted {
-                        actions: plan.actions,
-                        root_actions: plan.root_actions,
-                        root_values: plan.root_values,
-                    }
+                    plan.into()
                 } else {
                     self.plan_in_parallel(model, &buffers.obs, rows, threads, params, rng)
                 }
@@ -282,15 +299,9 @@ impl Agent {
                 .map(|thread| thread.join().expect("a planning thread panicked"))
                 .collect()
         });
-        let mut acted = Acted {
-            actions: Vec::new(),
-            root_actions: Vec::new(),
-            root_values: Vec::new(),
-        };
+        let mut acted = Acted::default();
         for plan in plans {
-            acted.actions.extend(plan.actions);
-            acted.root_actions.extend(plan.root_actions);
-            acted.root_values.extend(plan.root_values);
+            acted.append(plan.into());
         }
         acted
     }
