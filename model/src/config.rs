@@ -47,7 +47,7 @@ impl std::fmt::Display for Algo {
 #[serde(rename_all = "kebab-case")]
 pub enum WeightInit {
     /// tch's default, Kaiming uniform with ReLU's gain: within ±√(6/fan_in). Every run before
-    /// this setting existed started so.
+    /// this setting existed started so, the committed reproduction grid among them.
     KaimingRelu,
     /// PyTorch's `nn.Linear` default, within ±1/√fan_in (√6 ≈ 2.45× narrower): what the
     /// paper's PyTorch implementation starts from.
@@ -116,8 +116,10 @@ pub struct Config {
     /// 1 keeps libtorch's default init, as the paper; CleanRL's PPO starts its action means
     /// near zero (orthogonal init with gain 0.01), which 0.01 approximates.
     pub policy_init_scale: f64,
-    /// How the linear layers' weights start: `kaiming-relu` (tch's default, every earlier
-    /// run's) or `pytorch` (PyTorch's default, the paper's).
+    /// How the linear layers' weights start: `pytorch` (PyTorch's default, the paper's) or
+    /// `kaiming-relu` (tch's default). Runs whose saved configuration has no `weight_init`
+    /// were trained before the setting existed and started from `kaiming-relu`; it matters
+    /// only when a network is created, never on resuming one.
     pub weight_init: WeightInit,
 }
 
@@ -155,7 +157,7 @@ impl Default for Config {
             eval_episodes: 5,
             torch_threads: 1,
             policy_init_scale: 1.0,
-            weight_init: WeightInit::KaimingRelu,
+            weight_init: WeightInit::Pytorch,
         }
     }
 }
@@ -333,7 +335,7 @@ mod tests {
             &[
                 "algo=ppo".into(),
                 "learning_rate = 1e-3".into(),
-                "weight_init=pytorch".into(),
+                "weight_init=kaiming-relu".into(),
             ],
         )
         .unwrap();
@@ -341,17 +343,9 @@ mod tests {
         assert_eq!(c.epochs, 4);
         assert_eq!(c.algo, Algo::Ppo);
         assert_eq!(c.learning_rate, 1e-3);
-        assert_eq!(c.weight_init, WeightInit::Pytorch);
-        let old = toml::to_string(&Config::default())
-            .unwrap()
-            .replace("weight_init = \"kaiming-relu\"\n", "");
-        assert!(!old.contains("weight_init"));
-        let old: Config = toml::from_str(&old).unwrap();
-        assert_eq!(
-            old.weight_init,
-            WeightInit::KaimingRelu,
-            "a config written before the setting starts as it did"
-        );
+        assert_eq!(c.weight_init, WeightInit::KaimingRelu);
+        let fresh = Config::load(None, &["algo=ppo".into()]).unwrap();
+        assert_eq!(fresh.weight_init, WeightInit::Pytorch, "a new run's default");
         let again: Config = toml::from_str(&c.to_toml()).unwrap();
         assert_eq!(again, c);
     }
