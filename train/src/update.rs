@@ -258,10 +258,14 @@ impl Updater {
 }
 
 /// Draws every linear layer's weight `[out, in]` again as PyTorch's `nn.Linear` does:
-/// uniform within ±1/√in (libtorch's generator, seeded, so a seed still decides them).
+/// uniform within ±1/√in, from libtorch's seeded generator in the order of the layers' names
+/// (the variables come in a map's order, which differs from process to process), so a seed
+/// still decides every weight.
 fn pytorch_weights(vs: &nn::VarStore) {
+    let mut variables: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+    variables.sort_by(|a, b| a.0.cmp(&b.0));
     tch::no_grad(|| {
-        for (name, v) in vs.variables() {
+        for (name, v) in variables {
             if name.ends_with(".weight") && v.dim() == 2 {
                 let bound = 1.0 / (v.size()[1] as f64).sqrt();
                 let _ = v.shallow_clone().uniform_(-bound, bound);
