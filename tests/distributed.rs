@@ -1250,7 +1250,13 @@ fn the_ingest_benchmark_measures_every_stream_count() {
             })
             .unwrap_or_else(|| panic!("no {transport} row for {streams} streams in:\n{text}"))
     };
-    for (transport, streams) in [("gRPC", "1"), ("gRPC", "3"), ("gRPC", "70"), ("shm", "1"), ("shm", "3")] {
+    for (transport, streams) in [
+        ("gRPC", "1"),
+        ("gRPC", "3"),
+        ("gRPC", "70"),
+        ("shm", "1"),
+        ("shm", "3"),
+    ] {
         let line = row(transport, streams);
         let figures: Vec<f64> = line
             .split_whitespace()
@@ -1259,8 +1265,14 @@ fn the_ingest_benchmark_measures_every_stream_count() {
         // streams, accepted/s, MB/s, p50, p99, learner cores, learner MB, generator cores
         assert_eq!(figures.len(), 8, "{line}");
         assert!(figures[1] > 0.0, "segments were accepted: {line}");
-        assert!(figures[3] > 0.0 && figures[4] >= figures[3], "latencies: {line}");
-        assert!(figures[5] > 0.0 && figures[6] > 0.0, "the learner's CPU and memory: {line}");
+        assert!(
+            figures[3] > 0.0 && figures[4] >= figures[3],
+            "latencies: {line}"
+        );
+        assert!(
+            figures[5] > 0.0 && figures[6] > 0.0,
+            "the learner's CPU and memory: {line}"
+        );
     }
     assert!(row("shm", "70").contains("skipped: the shared-memory plane takes at most 64 actors"));
     let feeds = text
@@ -1274,7 +1286,10 @@ fn the_ingest_benchmark_measures_every_stream_count() {
         ("--streams", "4097", "4097 is not in 1..=4096"),
         ("--seconds", "nan", "must be a number of seconds"),
     ] {
-        let refused = ptn().args(["bench", "ingest", flag, value]).output().unwrap();
+        let refused = ptn()
+            .args(["bench", "ingest", flag, value])
+            .output()
+            .unwrap();
         assert!(!refused.status.success(), "{flag} {value}");
         let error = String::from_utf8_lossy(&refused.stderr);
         assert!(error.contains(complaint), "{flag} {value}: {error}");

@@ -138,7 +138,10 @@ impl LearnerProcess {
 
     fn log_text(&self) -> String {
         let mut text = String::new();
-        let _ = self.log.reopen().and_then(|mut f| f.read_to_string(&mut text));
+        let _ = self
+            .log
+            .reopen()
+            .and_then(|mut f| f.read_to_string(&mut text));
         text
     }
 
@@ -334,7 +337,10 @@ fn record(cfg: &Config) -> Result<(Vec<Segment>, f64)> {
     for _ in 0..TIMED_SEGMENTS {
         segments.push(collector.collect(cfg.horizon())?);
     }
-    Ok((segments, TIMED_SEGMENTS as f64 / started.elapsed().as_secs_f64()))
+    Ok((
+        segments,
+        TIMED_SEGMENTS as f64 / started.elapsed().as_secs_f64(),
+    ))
 }
 
 /// Samples/s the trainer's update learns from: the median of three iterations' update times
@@ -394,7 +400,9 @@ fn measure(
                     until,
                 };
                 match transport {
-                    Transport::Grpc => tokio::spawn(async move { stream.grpc(&addr, &segments).await }),
+                    Transport::Grpc => {
+                        tokio::spawn(async move { stream.grpc(&addr, &segments).await })
+                    }
                     Transport::Shm => {
                         tokio::task::spawn_blocking(move || stream.shm(&key, &segments))
                     }

@@ -193,8 +193,8 @@ impl Learner for LearnerService {
                     Offer::Stale => stale += 1,
                     Offer::Full(back) => {
                         offered = *back;
-                        let _ = tokio::time::timeout(std::time::Duration::from_millis(100), room)
-                            .await;
+                        let _ =
+                            tokio::time::timeout(std::time::Duration::from_millis(100), room).await;
                         continue;
                     }
                     Offer::Closed => {

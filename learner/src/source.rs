@@ -424,7 +424,10 @@ mod tests {
             move || matches!(shared.offer_blocking(segment(0)), Offer::Queued)
         });
         std::thread::sleep(std::time::Duration::from_millis(150));
-        assert!(!held.is_finished(), "the offer waits while the queue is full");
+        assert!(
+            !held.is_finished(),
+            "the offer waits while the queue is full"
+        );
         assert_eq!(source.next_batch(0, 4).unwrap().len(), 1);
         assert!(held.join().unwrap(), "queued once the batch was taken");
         assert_eq!(shared.queued(), 1);

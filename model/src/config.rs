@@ -345,7 +345,11 @@ mod tests {
         assert_eq!(c.learning_rate, 1e-3);
         assert_eq!(c.weight_init, WeightInit::KaimingRelu);
         let fresh = Config::load(None, &["algo=ppo".into()]).unwrap();
-        assert_eq!(fresh.weight_init, WeightInit::Pytorch, "a new run's default");
+        assert_eq!(
+            fresh.weight_init,
+            WeightInit::Pytorch,
+            "a new run's default"
+        );
         let again: Config = toml::from_str(&c.to_toml()).unwrap();
         assert_eq!(again, c);
     }
@@ -356,8 +360,14 @@ mod tests {
             ("epoch=3", "unknown field `epoch`"),
             ("env=Pendulum-v1", "unknown task 'Pendulum-v1'"),
             ("algo=a2c", "unknown variant `a2c`"),
-            ("weight_init=xavier", "invalid config: weight_init: unknown variant `xavier`"),
-            ("policy_init_scale=0", "policy_init_scale must be a positive number"),
+            (
+                "weight_init=xavier",
+                "invalid config: weight_init: unknown variant `xavier`",
+            ),
+            (
+                "policy_init_scale=0",
+                "policy_init_scale must be a positive number",
+            ),
             ("gamma=1.5", "gamma must lie in [0, 1]"),
             ("learning_rate=0", "learning_rate must be a positive number"),
             ("depth=0", "depth must lie in 1..=16"),

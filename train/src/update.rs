@@ -435,7 +435,10 @@ mod tests {
                     weights += 1;
                     let fan_in = v.size()[1] as f64;
                     let drawn = max(&after[name]);
-                    assert!(drawn <= 1.0 / fan_in.sqrt() + 1e-7, "{algo} {name}: {drawn}");
+                    assert!(
+                        drawn <= 1.0 / fan_in.sqrt() + 1e-7,
+                        "{algo} {name}: {drawn}"
+                    );
                     // tch's bound is √6 times wider, and its draws reach past PyTorch's.
                     assert!(max(v) > 1.5 / fan_in.sqrt(), "{algo} {name}: {}", max(v));
                 } else {
