@@ -388,12 +388,21 @@ fn report(name: &str, segments: usize, bytes: usize, seconds: f64) -> std::io::R
     )
 }
 
-/// Peak resident memory (VmHWM, MB) of a process, if it still exists.
-fn peak_rss_mb(pid: u32) -> Option<f64> {
+/// A memory field of a process's `/proc/PID/status` (`VmRSS`, `VmHWM`, ...) in MB, if the
+/// process still exists.
+pub(crate) fn status_mb(pid: u32, field: &str) -> Option<f64> {
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let line = status.lines().find(|l| {
+        l.strip_prefix(field)
+            .is_some_and(|rest| rest.starts_with(':'))
+    })?;
     let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kb / 1024.0)
+}
+
+/// Peak resident memory (VmHWM, MB) of a process, if it still exists.
+fn peak_rss_mb(pid: u32) -> Option<f64> {
+    status_mb(pid, "VmHWM")
 }
 
 fn children(pid: u32) -> Vec<u32> {

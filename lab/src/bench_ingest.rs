@@ -27,6 +27,8 @@ use ptn_train::{RunDir, Trainer};
 use ptn_transport::Tag;
 use ptn_transport::shm::{ActorPorts, MAX_ACTORS};
 
+use crate::bench_distributed::status_mb;
+
 #[derive(Parser)]
 pub struct Args {
     #[arg(long, default_value = "Hopper-v4", value_parser = TaskId::parse)]
@@ -159,44 +161,25 @@ impl LearnerProcess {
 
     /// (resident, peak resident) memory in MB.
     fn memory_mb(&self) -> Result<(f64, f64)> {
-        let status = std::fs::read_to_string(format!("/proc/{}/status", self.child.id()))?;
-        let field = |name: &str| -> Result<f64> {
-            let line = status
-                .lines()
-                .find(|l| l.starts_with(name))
-                .with_context(|| format!("{name} in /proc status"))?;
-            let kb: f64 = line.split_whitespace().nth(1).context("a size")?.parse()?;
-            Ok(kb / 1024.0)
-        };
-        Ok((field("VmRSS:")?, field("VmHWM:")?))
+        let pid = self.child.id();
+        let field = |name| status_mb(pid, name).with_context(|| format!("{name} of the learner"));
+        Ok((field("VmRSS")?, field("VmHWM")?))
     }
 }
 
 impl Drop for LearnerProcess {
+    /// Closes its standard input, which ends it; kills it if it has not ended within 5 s.
     fn drop(&mut self) {
         drop(self.child.stdin.take());
-        if self.child.wait_timeout(Duration::from_secs(5)).is_none() {
-            let _ = self.child.kill();
-            let _ = self.child.wait();
-        }
-    }
-}
-
-/// Waits for a child a while; `None` if it is still running.
-trait WaitTimeout {
-    fn wait_timeout(&mut self, limit: Duration) -> Option<std::process::ExitStatus>;
-}
-
-impl WaitTimeout for Child {
-    fn wait_timeout(&mut self, limit: Duration) -> Option<std::process::ExitStatus> {
-        let until = Instant::now() + limit;
-        while Instant::now() < until {
-            if let Ok(Some(status)) = self.try_wait() {
-                return Some(status);
+        let until = Instant::now() + Duration::from_secs(5);
+        while matches!(self.child.try_wait(), Ok(None)) {
+            if Instant::now() >= until {
+                let _ = self.child.kill();
+                let _ = self.child.wait();
+                return;
             }
             std::thread::sleep(Duration::from_millis(20));
         }
-        None
     }
 }
 
