@@ -16,6 +16,11 @@ pub struct Args {
     /// Task to learn on.
     #[arg(long, default_value = "Hopper-v4", value_parser = ptn_tasks::TaskId::parse)]
     env: TaskId,
+    /// Threads of the minibatch step to measure each algorithm with (`update_threads`),
+    /// comma-separated; the update's speed-up over the first is printed per algorithm.
+    #[arg(long, value_delimiter = ',', default_value = "1,2",
+          value_parser = clap::value_parser!(u64).range(1..=64))]
+    update_threads: Vec<u64>,
     /// Iterations measured per algorithm (after one warm-up iteration).
     #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u64).range(1..=1000))]
     iterations: u64,
@@ -41,8 +46,9 @@ pub fn run(args: Args) -> Result<()> {
         args.iterations
     )?;
     out!(
-        "{:<8} {:>11} {:>10} {:>14} {:>13} {:>13} {:>15}",
+        "{:<8} {:>7} {:>11} {:>10} {:>14} {:>13} {:>13} {:>15}",
         "algo",
+        "threads",
         "collect s",
         "update s",
         "grad step ms",
@@ -57,46 +63,48 @@ pub fn run(args: Args) -> Result<()> {
         (Algo::Ptn, 2),
         (Algo::Ptn, 3),
     ] {
-        let cfg = Config {
-            env: args.env,
-            algo,
-            depth,
-            total_steps: 2048 * (args.iterations + 1),
-            checkpoint_every: 1_000_000,
-            eval_every: 0,
-            ..Config::default()
-        };
-        let run = RunDir::create(&scratch.path().join(format!("{algo}-{depth}")))?;
-        let mut trainer = Trainer::new(cfg, run)?;
-        trainer.iteration_step()?; // warm-up
-        let reports: Vec<IterationReport> = (0..args.iterations)
-            .map(|_| trainer.iteration_step())
-            .collect::<Result<_>>()?;
-        let collect = median(reports.iter().map(|r| r.collect_seconds).collect());
-        let update = median(reports.iter().map(|r| r.update_seconds).collect());
-        let step_ms = median(
-            reports
-                .iter()
-                .map(|r| 1e3 * r.update_seconds / r.gradient_steps as f64)
-                .collect(),
-        );
-        let iteration = median(reports.iter().map(|r| 2048.0 / r.sps).collect());
         let name = if algo == Algo::Ppo {
             "ppo".to_owned()
         } else {
             format!("{algo} d={depth}")
         };
-        out!(
-            "{:<8} {:>11.3} {:>10.3} {:>14.3} {:>13.0} {:>13.0} {:>15.1}",
-            name,
-            collect,
-            update,
-            step_ms,
-            1e3 / step_ms,
-            2048.0 / iteration,
-            1e6 / 2048.0 * iteration / 60.0
-        )?;
+        // The thread counts' iterations take turns, so that a drift in the machine's speed
+        // (a shared host's neighbours) falls on all of them alike.
+        let mut trainers = Vec::new();
+        for &threads in &args.update_threads {
+            let cfg = Config {
+                env: args.env,
+                algo,
+                depth,
+                total_steps: 2048 * (args.iterations + 1),
+                checkpoint_every: 1_000_000,
+                eval_every: 0,
+                update_threads: threads as usize,
+                ..Config::default()
+            };
+            let run = RunDir::create(&scratch.path().join(format!("{algo}-{depth}-{threads}")))?;
+            let mut trainer = Trainer::new(cfg, run)?;
+            trainer.iteration_step()?; // warm-up
+            trainers.push((threads, trainer, Vec::new()));
+        }
+        for _ in 0..args.iterations {
+            for (_, trainer, reports) in &mut trainers {
+                reports.push(trainer.iteration_step()?);
+            }
+        }
+        let mut first_update = None;
+        for (threads, _, reports) in &trainers {
+            let update = print_row(&name, *threads, reports)?;
+            match first_update {
+                None => first_update = Some((threads, update)),
+                Some((first, base)) => out!(
+                    "{name}: update on {threads} threads {:.2}× as fast as on {first}",
+                    base / update
+                )?,
+            }
+        }
     }
+
     if let Some(steps) = args.full_run {
         // Training alone is timed: periodic evaluation of the test policies is off.
         let cfg = Config {
@@ -137,4 +145,30 @@ pub fn run(args: Args) -> Result<()> {
         )?;
     }
     Ok(())
+}
+
+/// The medians of one algorithm's measured iterations on `threads` update threads, as one
+/// row; returns the median update seconds.
+fn print_row(name: &str, threads: u64, reports: &[IterationReport]) -> Result<f64> {
+    let collect = median(reports.iter().map(|r| r.collect_seconds).collect());
+    let update = median(reports.iter().map(|r| r.update_seconds).collect());
+    let step_ms = median(
+        reports
+            .iter()
+            .map(|r| 1e3 * r.update_seconds / r.gradient_steps as f64)
+            .collect(),
+    );
+    let iteration = median(reports.iter().map(|r| 2048.0 / r.sps).collect());
+    out!(
+        "{:<8} {:>7} {:>11.3} {:>10.3} {:>14.3} {:>13.0} {:>13.0} {:>15.1}",
+        name,
+        threads,
+        collect,
+        update,
+        step_ms,
+        1e3 / step_ms,
+        2048.0 / iteration,
+        1e6 / 2048.0 * iteration / 60.0
+    )?;
+    Ok(update)
 }

@@ -112,6 +112,12 @@ pub struct Config {
     pub eval_episodes: usize,
     /// libtorch intra-op threads; 1 is fastest for these small networks.
     pub torch_threads: usize,
+    /// Threads of one minibatch step: each takes an equal share of the minibatch's rows, and
+    /// their gradients are summed into one Adam step (the same update up to float rounding).
+    /// 0 picks the machine's cores, at most 2: `ptn bench learner` measures 2 threads 1.2–1.4×
+    /// as fast as 1 on a 2-core machine, and at M = 64 more shares would be too small to pay
+    /// for their threads.
+    pub update_threads: usize,
     /// Factor on the model-free policy's output layer (weights and bias) at initialisation:
     /// 1 keeps libtorch's default init, as the paper; CleanRL's PPO starts its action means
     /// near zero (orthogonal init with gain 0.01), which 0.01 approximates.
@@ -156,6 +162,7 @@ impl Default for Config {
             eval_every: 25,
             eval_episodes: 5,
             torch_threads: 1,
+            update_threads: 0,
             policy_init_scale: 1.0,
             weight_init: WeightInit::Pytorch,
         }
@@ -267,6 +274,13 @@ impl Config {
                 self.steps_per_iteration
             );
         }
+        if self.update_threads > self.minibatch_size {
+            bail!(
+                "update_threads ({}) must not exceed minibatch_size ({}): each thread takes a share of a minibatch's rows",
+                self.update_threads,
+                self.minibatch_size
+            );
+        }
         if self.minibatch_size > self.steps_per_iteration {
             bail!(
                 "minibatch_size ({}) must not exceed steps_per_iteration ({})",
@@ -275,6 +289,14 @@ impl Config {
             );
         }
         Ok(())
+    }
+
+    /// The threads of a minibatch step, `update_threads` with 0 resolved on this machine.
+    pub fn minibatch_threads(&self) -> usize {
+        match self.update_threads {
+            0 => std::thread::available_parallelism().map_or(1, |n| n.get().min(2)),
+            n => n,
+        }
     }
 
     /// Steps each environment takes per iteration (T).
@@ -355,6 +377,15 @@ mod tests {
     }
 
     #[test]
+    fn update_threads_zero_picks_at_most_two() {
+        let auto = Config::default();
+        assert_eq!(auto.update_threads, 0);
+        assert!((1..=2).contains(&auto.minibatch_threads()));
+        let three = Config::load(None, &["update_threads=3".to_owned()]).unwrap();
+        assert_eq!(three.minibatch_threads(), 3);
+    }
+
+    #[test]
     fn bad_settings_name_the_field() {
         let cases = [
             ("epoch=3", "unknown field `epoch`"),
@@ -386,6 +417,11 @@ mod tests {
                 "invalid config: epochs: invalid type: string \"abc\"",
             ),
             ("no_equals_sign", "is not key=value"),
+            (
+                "update_threads=65",
+                "update_threads (65) must not exceed minibatch_size (64)",
+            ),
+            ("update_threads=-2", "invalid config: update_threads: "),
         ];
         for (item, expected) in cases {
             let err = format!("{:#}", Config::load(None, &[item.to_owned()]).unwrap_err());

@@ -64,15 +64,28 @@ impl Adam {
     /// The slot of variable `name` in the gradient buffer (a view with its shape): what is
     /// added there is what the next [`Adam::step`] follows.
     pub fn gradient(&self, name: &str) -> anyhow::Result<Tensor> {
+        self.gradient_in(&self.grads, name)
+    }
+
+    /// The slot of variable `name` in `buffer`, a buffer of this optimiser's layout.
+    pub fn gradient_in(&self, buffer: &Tensor, name: &str) -> anyhow::Result<Tensor> {
         let (_, var, offset, len) = self
             .vars
             .iter()
             .find(|(n, ..)| n == name)
             .ok_or_else(|| anyhow::anyhow!("the optimiser has no variable {name}"))?;
-        Ok(self
-            .grads
-            .narrow(0, *offset, *len)
-            .view(var.size().as_slice()))
+        Ok(buffer.narrow(0, *offset, *len).view(var.size().as_slice()))
+    }
+
+    /// The whole gradient buffer the next [`Adam::step`] follows, flat.
+    pub fn gradients(&self) -> Tensor {
+        self.grads.shallow_clone()
+    }
+
+    /// A zeroed buffer of the gradient buffer's layout, for a thread that computes its share
+    /// of a gradient apart and adds it in afterwards.
+    pub fn spare_gradients(&self) -> Tensor {
+        self.grads.zeros_like()
     }
 
     pub fn zero_grad(&mut self) {

@@ -5,7 +5,10 @@
 //! bookkeeping: here the matrix products still go through libtorch's GEMM, one call each,
 //! and everything elementwise runs in plain Rust over whole activations.
 
-use anyhow::{Context, Result};
+use std::collections::HashMap;
+use std::sync::mpsc;
+
+use anyhow::{Context, Result, ensure};
 use tch::{Kind, Tensor, nn};
 
 use ptn_model::kernels::{tanh_in_place, unit_row};
@@ -95,16 +98,31 @@ struct Dense {
     bias_grad: Tensor,
 }
 
+/// Where a replica's layers come from: the network's variables, with their gradient slots in
+/// `buffer`, a buffer of `adam`'s layout.
+struct Slots<'a> {
+    vars: HashMap<String, Tensor>,
+    adam: &'a Adam,
+    buffer: &'a Tensor,
+}
+
+impl Slots<'_> {
+    /// Variable `key` and its gradient slot.
+    fn get(&self, key: &str) -> Result<(Tensor, Tensor)> {
+        let var = self
+            .vars
+            .get(key)
+            .with_context(|| format!("no {key} in the network"))?;
+        Ok((
+            var.shallow_clone(),
+            self.adam.gradient_in(self.buffer, key)?,
+        ))
+    }
+}
+
 impl Dense {
-    fn new(vs: &nn::VarStore, adam: &Adam, name: &str) -> Result<Dense> {
-        let vars = vs.variables();
-        let var = |part: &str| {
-            let key = format!("{name}.{part}");
-            let var = vars
-                .get(&key)
-                .with_context(|| format!("no {key} in the network"))?;
-            Ok::<_, anyhow::Error>((var.shallow_clone(), adam.gradient(&key)?))
-        };
+    fn new(slots: &Slots, name: &str) -> Result<Dense> {
+        let var = |part: &str| slots.get(&format!("{name}.{part}"));
         let (weight, weight_grad) = var("weight")?;
         let (bias, bias_grad) = var("bias")?;
         Ok(Dense {
@@ -151,11 +169,11 @@ struct MlpPass {
 }
 
 impl Mlp {
-    fn new(vs: &nn::VarStore, adam: &Adam, names: &[String], tanh_out: bool) -> Result<Mlp> {
+    fn new(slots: &Slots, names: &[String], tanh_out: bool) -> Result<Mlp> {
         Ok(Mlp {
             layers: names
                 .iter()
-                .map(|n| Dense::new(vs, adam, n))
+                .map(|n| Dense::new(slots, n))
                 .collect::<Result<_>>()?,
             tanh_out,
         })
@@ -403,12 +421,26 @@ enum Layers {
     Ppo(PpoLayers),
 }
 
-/// The objective of a run with its gradient, by hand.
-pub struct Objective {
+/// The network's layers as one thread of a minibatch step sees them: the same weights as
+/// every other thread's, their gradients landing in this replica's own slots.
+struct Replica {
     layers: Layers,
     log_std: Tensor,
     log_std_grad: Tensor,
+}
+
+/// The objective of a run with its gradient, by hand, over one or more threads: each thread
+/// takes an equal share of a minibatch's rows, and since the loss is a sum over rows (each
+/// weighed by what the whole minibatch decides, see [`Whole`]), the shares' gradients add up
+/// to the one-thread gradient, up to the order of float additions.
+pub struct Objective {
     cfg: LossConfig,
+    /// The first share's layers, writing into the optimiser's gradient buffer.
+    main: Replica,
+    /// The other shares' threads.
+    helpers: Vec<Helper>,
+    /// The optimiser's whole gradient buffer, flat.
+    gradients: Tensor,
 }
 
 /// One transition's forward pass, kept for its backward pass.
@@ -462,67 +494,208 @@ impl TreeLayers {
     }
 }
 
-impl Objective {
-    /// The layers of `vs`'s network (as [`ptn_model::networks::Model`] names them), their gradients
-    /// landing in `adam`'s buffer.
-    pub fn new(vs: &nn::VarStore, adam: &Adam, cfg: LossConfig) -> Result<Objective> {
+impl Replica {
+    /// The layers of `vs`'s network (as [`ptn_model::networks::Model`] names them), their
+    /// gradients landing in `buffer`.
+    fn new(vs: &nn::VarStore, adam: &Adam, buffer: &Tensor, algo: Algo) -> Result<Replica> {
+        let slots = Slots {
+            vars: vs.variables(),
+            adam,
+            buffer,
+        };
         let names = |prefix: &str, parts: &[&str]| -> Vec<String> {
             parts.iter().map(|p| format!("{prefix}.{p}")).collect()
         };
-        let head = |name: &str| Mlp::new(vs, adam, &names(name, &["hidden", "out"]), false);
-        let layers = match cfg.algo {
+        let head = |name: &str| Mlp::new(&slots, &names(name, &["hidden", "out"]), false);
+        let layers = match algo {
             Algo::Ppo => {
                 let parts = ["0", "1", "2", "out"];
                 Layers::Ppo(PpoLayers {
-                    actor: Mlp::new(vs, adam, &names("actor", &parts), false)?,
-                    critic: Mlp::new(vs, adam, &names("critic", &parts), false)?,
+                    actor: Mlp::new(&slots, &names("actor", &parts), false)?,
+                    critic: Mlp::new(&slots, &names("critic", &parts), false)?,
                 })
             }
             Algo::Ppn | Algo::Ptn => Layers::Tree(TreeLayers {
-                encoder: Mlp::new(vs, adam, &names("encoder", &["0", "1"]), true)?,
+                encoder: Mlp::new(&slots, &names("encoder", &["0", "1"]), true)?,
                 transition: [
-                    Dense::new(vs, adam, "transition.0")?,
-                    Dense::new(vs, adam, "transition.1")?,
+                    Dense::new(&slots, "transition.0")?,
+                    Dense::new(&slots, "transition.1")?,
                 ],
                 policy: head("policy")?,
                 value: head("value")?,
                 reward: head("reward")?,
             }),
         };
-        let log_std = vs
-            .variables()
-            .get("log_std")
-            .context("no log_std in the network")?
-            .shallow_clone();
-        Ok(Objective {
+        let (log_std, log_std_grad) = slots.get("log_std")?;
+        Ok(Replica {
             layers,
             log_std,
-            log_std_grad: adam.gradient("log_std")?,
+            log_std_grad,
+        })
+    }
+
+    /// Adds the gradient of this share's terms to the replica's buffer; returns their part
+    /// of the loss and its statistics. The `first` share carries the once-per-minibatch
+    /// terms: PPO's entropy bonus and the logged entropy.
+    fn step(&mut self, cfg: &LossConfig, part: &Rows, whole: &Whole, first: bool) -> LossStats {
+        let (log_std, log_std_grad) = (&self.log_std, &mut self.log_std_grad);
+        tch::no_grad(|| match &mut self.layers {
+            Layers::Tree(net) => tree_step(net, log_std, log_std_grad, cfg, part, whole, first),
+            Layers::Ppo(net) => ppo_step(net, log_std, log_std_grad, cfg, part, whole, first),
+        })
+    }
+}
+
+/// A thread that keeps its replica for the run, each of its layers' gradients landing in its
+/// own buffer of the optimiser's layout, added into the optimiser's after every step. It
+/// lives as long as the objective: a thread started per step would pay libtorch's and its
+/// BLAS's per-thread set-up on every minibatch.
+struct Helper {
+    jobs: Option<mpsc::Sender<(Rows, Whole)>>,
+    done: mpsc::Receiver<LossStats>,
+    /// The same storage as the replica's gradient slots; read only between a finished job
+    /// and the next.
+    buffer: Tensor,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Helper {
+    fn start(replica: Replica, buffer: Tensor, cfg: LossConfig) -> Result<Helper> {
+        let (jobs, inbox) = mpsc::channel::<(Rows, Whole)>();
+        let (outbox, done) = mpsc::channel();
+        let torch_threads = tch::get_num_threads();
+        let mut replica = replica;
+        let thread = std::thread::Builder::new()
+            .name("update-share".into())
+            .spawn(move || {
+                // A thread's libtorch settings are its own.
+                tch::set_num_threads(torch_threads);
+                for (part, whole) in inbox {
+                    let stats = replica.step(&cfg, &part, &whole, false);
+                    if outbox.send(stats).is_err() {
+                        break;
+                    }
+                }
+            })
+            .context("starting a thread of the minibatch step")?;
+        Ok(Helper {
+            jobs: Some(jobs),
+            done,
+            buffer,
+            thread: Some(thread),
+        })
+    }
+
+    fn send(&self, part: Rows, whole: Whole) {
+        self.jobs
+            .as_ref()
+            .expect("open until dropped")
+            .send((part, whole))
+            .expect("a thread of the minibatch step stopped");
+    }
+
+    /// Waits for the job sent last; returns its statistics.
+    fn finish(&self) -> LossStats {
+        self.done
+            .recv()
+            .expect("a thread of the minibatch step stopped")
+    }
+}
+
+impl Drop for Helper {
+    fn drop(&mut self) {
+        self.jobs = None;
+        if let Some(thread) = self.thread.take() {
+            let _ = thread.join();
+        }
+    }
+}
+
+/// What every share of a minibatch is weighed by, decided by the whole minibatch: per depth,
+/// the rows with a term there (at least 1; PPO: every row).
+#[derive(Clone)]
+struct Whole {
+    present: Vec<f32>,
+}
+
+impl Whole {
+    fn of(cfg: &LossConfig, parts: &[Rows]) -> Whole {
+        let present = if cfg.algo == Algo::Ppo {
+            vec![parts.iter().map(|part| part.len as f32).sum()]
+        } else {
+            (0..unrolled_states(cfg))
+                .map(|i| {
+                    let masks = parts.iter().flat_map(|part| {
+                        (0..part.len).map(move |j| part.target(i, j, columns::MASK))
+                    });
+                    masks.sum::<f32>().max(1.0)
+                })
+                .collect()
+        };
+        Whole { present }
+    }
+}
+
+impl Objective {
+    /// The objective over `threads` threads (at least 1) of `vs`'s network, its gradients
+    /// landing in `adam`'s buffer.
+    pub fn new(
+        vs: &nn::VarStore,
+        adam: &Adam,
+        cfg: LossConfig,
+        threads: usize,
+    ) -> Result<Objective> {
+        ensure!(threads >= 1, "a minibatch step needs at least one thread");
+        let gradients = adam.gradients();
+        let main = Replica::new(vs, adam, &gradients, cfg.algo)?;
+        let helpers = (1..threads)
+            .map(|_| {
+                let buffer = adam.spare_gradients();
+                let replica = Replica::new(vs, adam, &buffer, cfg.algo)?;
+                Helper::start(replica, buffer, cfg)
+            })
+            .collect::<Result<_>>()?;
+        Ok(Objective {
             cfg,
+            main,
+            helpers,
+            gradients,
         })
     }
 
     /// Adds the gradient of the loss on the minibatch `rows` to the optimiser's buffer;
     /// returns the loss and its statistics.
     pub fn minibatch(&mut self, batch: &Batch, rows: &[i64]) -> LossStats {
-        tch::no_grad(|| match &mut self.layers {
-            Layers::Tree(net) => tree_step(
-                net,
-                &self.log_std,
-                &mut self.log_std_grad,
-                &self.cfg,
-                batch,
-                rows,
-            ),
-            Layers::Ppo(net) => ppo_step(
-                net,
-                &self.log_std,
-                &mut self.log_std_grad,
-                &self.cfg,
-                batch,
-                rows,
-            ),
-        })
+        let depths = if self.cfg.algo == Algo::Ppo {
+            1
+        } else {
+            self.cfg.depth + 1
+        };
+        let share = rows.len().div_ceil(self.helpers.len() + 1).max(1);
+        let parts: Vec<Rows> = rows
+            .chunks(share)
+            .map(|r| Rows::gather(batch, r, depths))
+            .collect();
+        let whole = Whole::of(&self.cfg, &parts);
+        let mut parts = parts.into_iter();
+        let first = parts.next().expect("a minibatch has rows");
+        if self.helpers.is_empty() {
+            return self.main.step(&self.cfg, &first, &whole, true);
+        }
+        let used = parts.len();
+        for (helper, part) in self.helpers.iter().zip(parts) {
+            helper.send(part, whole.clone());
+        }
+        let mut stats = self.main.step(&self.cfg, &first, &whole, true);
+        let total = values_mut(&mut self.gradients);
+        for helper in &mut self.helpers[..used] {
+            stats.add(&helper.finish());
+            for (t, g) in total.iter_mut().zip(values_mut(&mut helper.buffer)) {
+                *t += *g;
+                *g = 0.0;
+            }
+        }
+        stats
     }
 }
 
@@ -704,6 +877,8 @@ fn tree_terms(
     input: &Rows,
     heads: &HeadOutputs,
     log_std: &[f32],
+    whole: &Whole,
+    first: bool,
 ) -> (LossStats, HeadGrads) {
     let (d, m, states_count) = (cfg.depth, input.len, unrolled_states(cfg));
     let gaussian = Gaussian::new(log_std);
@@ -711,7 +886,7 @@ fn tree_terms(
         policy: vec![0.0; d],
         value: vec![0.0; states_count],
         reward: vec![0.0; d],
-        entropy: gaussian.entropy as f64,
+        entropy: if first { gaussian.entropy as f64 } else { 0.0 },
         ..LossStats::default()
     };
     let grads = HeadGrads {
@@ -728,9 +903,7 @@ fn tree_terms(
         grads,
         stats,
     };
-    for i in 0..states_count {
-        let present: f32 = (0..m).map(|j| input.target(i, j, columns::MASK)).sum();
-        let present = present.max(1.0);
+    for (i, present) in whole.present.iter().enumerate() {
         let beta = if cfg.algo == Algo::Ptn && i == 0 {
             d as f32
         } else {
@@ -806,20 +979,21 @@ impl TreeTerms<'_> {
     }
 }
 
-/// [`crate::loss::tree_loss`] and its gradient: the forward pass, the per-row terms with
-/// their gradients on the heads' outputs, then the backward pass from those.
+/// [`crate::loss::tree_loss`]'s terms of the rows `input` and their gradient: the forward
+/// pass, the per-row terms with their gradients on the heads' outputs, then the backward pass
+/// from those.
 fn tree_step(
     net: &mut TreeLayers,
     log_std: &Tensor,
     log_std_grad: &mut Tensor,
     cfg: &LossConfig,
-    batch: &Batch,
-    rows: &[i64],
+    input: &Rows,
+    whole: &Whole,
+    first: bool,
 ) -> LossStats {
-    let input = Rows::gather(batch, rows, cfg.depth + 1);
-    let pass = net.forward(&input, cfg);
+    let pass = net.forward(input, cfg);
     let log_std_values = values(log_std).to_vec();
-    let (stats, grads) = tree_terms(cfg, &input, &pass.heads(), &log_std_values);
+    let (stats, grads) = tree_terms(cfg, input, &pass.heads(), &log_std_values, whole, first);
     for (g, d) in values_mut(log_std_grad).iter_mut().zip(&grads.log_std) {
         *g += d;
     }
@@ -827,19 +1001,18 @@ fn tree_step(
     stats
 }
 
-/// [`crate::loss::ppo_loss`] and its gradient.
+/// [`crate::loss::ppo_loss`]'s terms of the rows `input` and their gradient.
 fn ppo_step(
     net: &mut PpoLayers,
     log_std: &Tensor,
     log_std_grad: &mut Tensor,
     cfg: &LossConfig,
-    batch: &Batch,
-    rows: &[i64],
+    input: &Rows,
+    whole: &Whole,
+    first: bool,
 ) -> LossStats {
-    let act_dim = batch.act_dim as usize;
-    let m = rows.len();
+    let (m, act_dim) = (input.len, input.act_dim);
     let eps = cfg.clip_epsilon as f32;
-    let input = Rows::gather(batch, rows, 1);
     let actor = net.actor.forward(input.obs.shallow_clone());
     let critic = net.critic.forward(input.obs.shallow_clone());
     let log_std_values = values(log_std).to_vec();
@@ -847,9 +1020,10 @@ fn ppo_step(
     let (means, value_out) = (values(&actor.out), values(&critic.out));
     let mut d_mean = vec![0f32; m * act_dim];
     let mut d_value = vec![0f32; m];
-    let mut d_log_std = vec![-(cfg.entropy_coef as f32); act_dim];
+    let entropy_coef = if first { cfg.entropy_coef } else { 0.0 };
+    let mut d_log_std = vec![-(entropy_coef as f32); act_dim];
     let (mut policy, mut value, mut kl, mut clipped) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
-    let share = 1.0 / m as f32;
+    let share = 1.0 / whole.present[0];
     for k in 0..m {
         let t = |c| input.target(0, k, c);
         let rows = k * act_dim..(k + 1) * act_dim;
@@ -876,12 +1050,13 @@ fn ppo_step(
     }
     net.actor.backward(&actor, matrix(&d_mean, act_dim), false);
     net.critic.backward(&critic, matrix(&d_value, 1), false);
+    let entropy = if first { gaussian.entropy as f64 } else { 0.0 };
     LossStats {
-        total: policy + cfg.value_coef * value - cfg.entropy_coef * gaussian.entropy as f64,
+        total: policy + cfg.value_coef * value - cfg.entropy_coef * entropy,
         policy: vec![policy],
         value: vec![value],
         reward: vec![],
-        entropy: gaussian.entropy as f64,
+        entropy,
         approx_kl: kl,
         clip_fraction: clipped,
     }
@@ -965,6 +1140,8 @@ mod tests {
         (vs, model, batch, cfg)
     }
 
+    /// On one, two and three threads (the last with unequal shares of the 40 rows), and on
+    /// the second minibatch too (the helpers' buffers start it at zero again).
     #[test]
     fn gradients_match_libtorch_autograd() {
         for (algo, depth, entropy_coef) in [
@@ -974,46 +1151,102 @@ mod tests {
             (Algo::Ppn, 2, 0.01),
             (Algo::Ppo, 0, 0.01),
         ] {
-            let (vs, model, batch, cfg) = fixture(algo, depth, entropy_coef);
-            let mut adam = Adam::new(&vs, 1e-5);
-            let mut objective = Objective::new(&vs, &adam, cfg).unwrap();
-            let rows = minibatch_rows();
-            let rows_t = Tensor::from_slice(&rows);
-            let reference = match &model {
-                Model::Tree(net) => tree_loss(net, &batch, &rows_t, &cfg),
-                Model::Ppo(net) => ppo_loss(net, &batch, &rows_t, &cfg),
-            };
-            reference.total.backward();
-            let want = reference.stats();
-            adam.zero_grad();
-            let got = objective.minibatch(&batch, &rows);
-            let case = format!("{algo} d={depth}");
-            let close = |a: f64, b: f64, what: &str| {
-                assert!(
-                    (a - b).abs() <= 1e-5 * (1.0 + b.abs()),
-                    "{case} {what}: {a} vs {b}"
+            for (threads, minibatch) in [(1, 0), (2, 0), (2, 1), (3, 0)] {
+                let case = format!("{algo} d={depth}, {threads} threads, minibatch {minibatch}");
+                assert_objective_matches_autograd(
+                    algo,
+                    depth,
+                    entropy_coef,
+                    threads,
+                    minibatch,
+                    &case,
                 );
-            };
-            assert!(
-                want.clip_fraction > 0.2 && want.clip_fraction < 0.8,
-                "{case}: both sides of the clip range are exercised ({})",
-                want.clip_fraction
-            );
-            close(got.total, want.total, "total");
-            close(got.entropy, want.entropy, "entropy");
-            close(got.approx_kl, want.approx_kl, "approx KL");
-            close(got.clip_fraction, want.clip_fraction, "clip fraction");
-            for (what, g, w) in [
-                ("policy", &got.policy, &want.policy),
-                ("value", &got.value, &want.value),
-                ("reward", &got.reward, &want.reward),
-            ] {
-                assert_eq!(g.len(), w.len(), "{case} {what}");
-                for (a, b) in g.iter().zip(w) {
-                    close(*a, *b, what);
-                }
             }
-            assert_gradients_match(&vs, &adam, &case);
+        }
+    }
+
+    fn assert_objective_matches_autograd(
+        algo: Algo,
+        depth: usize,
+        entropy_coef: f64,
+        threads: usize,
+        minibatch: usize,
+        case: &str,
+    ) {
+        let (vs, model, batch, cfg) = fixture(algo, depth, entropy_coef);
+        let mut adam = Adam::new(&vs, 1e-5);
+        let mut objective = Objective::new(&vs, &adam, cfg, threads).unwrap();
+        let rows = minibatch_rows();
+        let rows_t = Tensor::from_slice(&rows);
+        let reference = match &model {
+            Model::Tree(net) => tree_loss(net, &batch, &rows_t, &cfg),
+            Model::Ppo(net) => ppo_loss(net, &batch, &rows_t, &cfg),
+        };
+        reference.total.backward();
+        let want = reference.stats();
+        for _ in 0..minibatch {
+            adam.zero_grad();
+            objective.minibatch(&batch, &rows);
+        }
+        adam.zero_grad();
+        let got = objective.minibatch(&batch, &rows);
+        let close = |a: f64, b: f64, what: &str| {
+            assert!(
+                (a - b).abs() <= 1e-5 * (1.0 + b.abs()),
+                "{case} {what}: {a} vs {b}"
+            );
+        };
+        assert!(
+            want.clip_fraction > 0.2 && want.clip_fraction < 0.8,
+            "{case}: both sides of the clip range are exercised ({})",
+            want.clip_fraction
+        );
+        close(got.total, want.total, "total");
+        close(got.entropy, want.entropy, "entropy");
+        close(got.approx_kl, want.approx_kl, "approx KL");
+        close(got.clip_fraction, want.clip_fraction, "clip fraction");
+        for (what, g, w) in [
+            ("policy", &got.policy, &want.policy),
+            ("value", &got.value, &want.value),
+            ("reward", &got.reward, &want.reward),
+        ] {
+            assert_eq!(g.len(), w.len(), "{case} {what}");
+            for (a, b) in g.iter().zip(w) {
+                close(*a, *b, what);
+            }
+        }
+        assert_gradients_match(&vs, &adam, case);
+    }
+
+    /// The update's threads share a minibatch's rows, not its arithmetic: the summed gradient
+    /// and the loss are the one-thread ones up to the order of float additions.
+    #[test]
+    fn two_threads_give_the_one_thread_step() {
+        for (algo, depth, entropy_coef) in TREE_CASES.into_iter().chain([(Algo::Ppo, 0, 0.01)]) {
+            // One network for both: the fixture's draws come from libtorch's global generator,
+            // which tests running beside this one draw from too.
+            let (vs, _model, batch, cfg) = fixture(algo, depth, entropy_coef);
+            let mut adam = Adam::new(&vs, 1e-5);
+            let mut step = |threads: usize| {
+                adam.zero_grad();
+                let mut objective = Objective::new(&vs, &adam, cfg, threads).unwrap();
+                let stats = objective.minibatch(&batch, &minibatch_rows());
+                (stats, floats(&adam.gradients()))
+            };
+            let ((one, one_grads), (two, two_grads)) = (step(1), step(2));
+            let case = format!("{algo} d={depth}");
+            assert_close(&two_grads, &one_grads, 1e-6, &case);
+            assert!(one_grads.iter().any(|g| *g != 0.0), "{case}: a gradient");
+            for (got, want, what) in [
+                (two.total, one.total, "total"),
+                (two.entropy, one.entropy, "entropy"),
+                (two.approx_kl, one.approx_kl, "approx KL"),
+            ] {
+                assert!(
+                    (got - want).abs() <= 1e-6 * (1.0 + want.abs()),
+                    "{case} {what}: {got} vs {want}"
+                );
+            }
         }
     }
 
@@ -1076,7 +1309,8 @@ mod tests {
         fn new(algo: Algo, depth: usize, entropy_coef: f64) -> TreeCase {
             let (vs, model, batch, cfg) = fixture(algo, depth, entropy_coef);
             let adam = Adam::new(&vs, 1e-5);
-            let Layers::Tree(layers) = Objective::new(&vs, &adam, cfg).unwrap().layers else {
+            let Layers::Tree(layers) = Objective::new(&vs, &adam, cfg, 1).unwrap().main.layers
+            else {
                 unreachable!("a tree algorithm")
             };
             let input = Rows::gather(&batch, &minibatch_rows(), depth + 1);
@@ -1212,7 +1446,15 @@ mod tests {
                 value: &head_values[1],
                 reward: &head_values[2],
             };
-            let (stats, grads) = tree_terms(&case.cfg, &case.input, &outputs, &floats(&log_std));
+            let whole = Whole::of(&case.cfg, std::slice::from_ref(&case.input));
+            let (stats, grads) = tree_terms(
+                &case.cfg,
+                &case.input,
+                &outputs,
+                &floats(&log_std),
+                &whole,
+                true,
+            );
             let want_total = f64::try_from(want.detach()).unwrap();
             assert!(
                 (stats.total - want_total).abs() <= 1e-5 * (1.0 + want_total.abs()),

@@ -17,6 +17,25 @@ pub struct LossStats {
     pub clip_fraction: f64,
 }
 
+impl LossStats {
+    /// Adds `other` field by field (per-depth lists entry by entry, the longer list's length).
+    pub fn add(&mut self, other: &LossStats) {
+        let add_all = |acc: &mut Vec<f64>, xs: &[f64]| {
+            acc.resize(xs.len().max(acc.len()), 0.0);
+            for (a, x) in acc.iter_mut().zip(xs) {
+                *a += x;
+            }
+        };
+        self.total += other.total;
+        add_all(&mut self.policy, &other.policy);
+        add_all(&mut self.value, &other.value);
+        add_all(&mut self.reward, &other.reward);
+        self.entropy += other.entropy;
+        self.approx_kl += other.approx_kl;
+        self.clip_fraction += other.clip_fraction;
+    }
+}
+
 /// What one update did.
 #[derive(Clone, Debug, Default)]
 pub struct UpdateReport {

@@ -58,7 +58,7 @@ impl Updater {
         }
         scale_policy_output(&vs, cfg.policy_init_scale);
         let adam = Adam::new(&vs, cfg.adam_epsilon);
-        let objective = Objective::new(&vs, &adam, LossConfig::of(cfg))
+        let objective = Objective::new(&vs, &adam, LossConfig::of(cfg), cfg.minibatch_threads())
             .expect("the network has the layers its objective reads");
         Updater {
             adam,
@@ -354,19 +354,7 @@ struct StatsMean {
 
 impl StatsMean {
     fn add(&mut self, s: &LossStats, grad_norm: f64) {
-        let add_all = |acc: &mut Vec<f64>, xs: &[f64]| {
-            acc.resize(xs.len().max(acc.len()), 0.0);
-            for (a, x) in acc.iter_mut().zip(xs) {
-                *a += x;
-            }
-        };
-        self.sum.total += s.total;
-        add_all(&mut self.sum.policy, &s.policy);
-        add_all(&mut self.sum.value, &s.value);
-        add_all(&mut self.sum.reward, &s.reward);
-        self.sum.entropy += s.entropy;
-        self.sum.approx_kl += s.approx_kl;
-        self.sum.clip_fraction += s.clip_fraction;
+        self.sum.add(s);
         self.grad_norm += grad_norm;
         self.count += 1;
     }
