@@ -10,6 +10,7 @@ use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+use crate::bench_learner::median;
 use anyhow::{Context, Result, bail};
 use clap::Parser;
 use clap::builder::TypedValueParser;
@@ -136,11 +137,6 @@ fn transfer(args: &Args) -> Result<()> {
 /// Segments sent before each round's clock starts (a connection's first messages; the first
 /// touch of every sample a fresh shared-memory service keeps in rotation, queued or cooling).
 const WARM: usize = 2 * ptn_transport::shm::SEGMENTS_IN_ROTATION;
-
-fn median(mut xs: Vec<f64>) -> f64 {
-    xs.sort_by(f64::total_cmp);
-    xs[xs.len() / 2]
-}
 
 /// Seconds to upload `count` copies of `segment` in one client stream into the real learner
 /// service: each converted to its message as an actor does (the shared-memory round writes

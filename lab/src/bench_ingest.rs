@@ -23,11 +23,11 @@ use ptn_proto::{LearnerStatusRequest, LearnerStatusResponse, Protocol, RegisterR
 use ptn_segment::Segment;
 use ptn_tasks::TaskId;
 use ptn_train::trainer::SegmentSource;
-use ptn_train::{RunDir, Trainer};
 use ptn_transport::Tag;
 use ptn_transport::shm::{ActorPorts, MAX_ACTORS};
 
 use crate::bench_distributed::status_mb;
+use crate::bench_learner::{median, warm_trainer};
 
 #[derive(Parser)]
 pub struct Args {
@@ -336,13 +336,11 @@ fn trainer_rate(cfg: &Config) -> Result<f64> {
         ..cfg.clone()
     };
     let samples = cfg.steps_per_iteration as f64;
-    let mut trainer = Trainer::new(cfg, RunDir::create(&scratch.path().join("run"))?)?;
-    trainer.iteration_step()?;
-    let mut updates = (0..3)
+    let mut trainer = warm_trainer(cfg, &scratch.path().join("run"))?;
+    let updates = (0..3)
         .map(|_| Ok(trainer.iteration_step()?.update_seconds))
         .collect::<Result<Vec<f64>>>()?;
-    updates.sort_by(f64::total_cmp);
-    Ok(samples / updates[1])
+    Ok(samples / median(updates))
 }
 
 /// Runs `n` streams for a warm-up second and the window, and reads the learner's counters,

@@ -33,9 +33,17 @@ pub struct Args {
     runs: std::path::PathBuf,
 }
 
-fn median(mut xs: Vec<f64>) -> f64 {
+/// The middle of `xs` (the upper one of an even count).
+pub fn median(mut xs: Vec<f64>) -> f64 {
     xs.sort_by(f64::total_cmp);
     xs[xs.len() / 2]
+}
+
+/// A one-process trainer of `cfg` in `dir`, its first (warm-up) iteration done.
+pub fn warm_trainer(cfg: Config, dir: &std::path::Path) -> Result<Trainer> {
+    let mut trainer = Trainer::new(cfg, RunDir::create(dir)?)?;
+    trainer.iteration_step()?;
+    Ok(trainer)
 }
 
 pub fn run(args: Args) -> Result<()> {
@@ -82,9 +90,8 @@ pub fn run(args: Args) -> Result<()> {
                 update_threads: threads as usize,
                 ..Config::default()
             };
-            let run = RunDir::create(&scratch.path().join(format!("{algo}-{depth}-{threads}")))?;
-            let mut trainer = Trainer::new(cfg, run)?;
-            trainer.iteration_step()?; // warm-up
+            let dir = scratch.path().join(format!("{algo}-{depth}-{threads}"));
+            let trainer = warm_trainer(cfg, &dir)?;
             trainers.push((threads, trainer, Vec::new()));
         }
         for _ in 0..args.iterations {
