@@ -685,6 +685,70 @@ fn table1_reports_three_readings_of_the_correlation() {
     );
 }
 
+/// `ptn experiment branching` (Table 2) over two models of one task: every cell of both
+/// backups and the four b is the mean ± std of the models' own mean returns, each listed; a
+/// model that cannot be loaded is named and nothing is written.
+#[test]
+fn table2_averages_several_models_of_one_task() {
+    let dir = tempfile::tempdir().unwrap();
+    let (first, second) = (dir.path().join("ptn-a"), dir.path().join("ptn-b"));
+    train(&first, "ptn");
+    train(&second, "ptn");
+    let out = dir.path().join("tables");
+    common::succeed(
+        ptn()
+            .args(["experiment", "branching", "--episodes", "2", "--weights"])
+            .arg(&first)
+            .arg("--weights")
+            .arg(&second)
+            .arg("--out")
+            .arg(&out),
+    );
+    let csv = std::fs::read_to_string(out.join("table2.csv")).unwrap();
+    let rows: Vec<Vec<&str>> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect())
+        .collect();
+    let cells: Vec<(&str, &str)> = rows.iter().map(|r| (r[1], r[2])).collect();
+    let want: Vec<(&str, &str)> = ["PiQ", "Q"]
+        .iter()
+        .flat_map(|b| ["1", "2", "3", "5"].map(|n| (*b, n)))
+        .collect();
+    assert_eq!(cells, want, "{csv}");
+    for row in &rows {
+        assert_eq!((row[3], row[4]), ("2", "2"), "models, episodes: {csv}");
+        let means: Vec<f64> = row[9].split(';').map(|x| x.parse().unwrap()).collect();
+        assert_eq!(means.len(), 2, "{csv}");
+        let (mean, std): (f64, f64) = (row[5].parse().unwrap(), row[6].parse().unwrap());
+        let want_mean = (means[0] + means[1]) / 2.0;
+        assert!((mean - want_mean).abs() < 1e-2, "{csv}");
+        assert!(
+            (std - (means[0] - means[1]).abs() / 2.0).abs() < 1e-2,
+            "{csv}"
+        );
+    }
+    let md = std::fs::read_to_string(out.join("table2.md")).unwrap();
+    assert!(md.contains("over the models' mean returns"), "{md}");
+
+    let missing = dir.path().join("no-such-run");
+    let refused = ptn()
+        .args(["experiment", "branching", "--episodes", "1", "--weights"])
+        .arg(&first)
+        .arg("--weights")
+        .arg(&missing)
+        .arg("--out")
+        .arg(dir.path().join("untouched"))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        !refused.status.success() && stderr.contains("no-such-run"),
+        "{stderr}"
+    );
+    assert!(!dir.path().join("untouched").exists());
+}
+
 /// The counter `name` of a Prometheus text page served at `addr`.
 fn scrape(addr: std::net::SocketAddr, name: &str) -> Option<f64> {
     use std::io::{Read, Write};

@@ -4,7 +4,7 @@
 use std::fs;
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use ptn_plan::agent::{Agent, mean_std};
 use ptn_plan::planner::Backup;
@@ -40,10 +40,14 @@ enum Table {
     },
     /// Table 2: returns of π-Q-backup and Q-backup for b ∈ {1, 2, 3, 5}, d = 2, λ = 0.95.
     Branching {
-        #[arg(long)]
-        weights: PathBuf,
-        #[arg(long, default_value_t = 10)]
-        episodes: usize,
+        /// A model of the task (checkpoint file, run folder or zoo entry); repeat it for
+        /// several seeds of one task, and each cell is the mean ± std over the models of their
+        /// mean returns, as the paper's over seeds (one model: over its episodes).
+        #[arg(long, required = true)]
+        weights: Vec<PathBuf>,
+        /// Episodes per cell and model.
+        #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..=100_000))]
+        episodes: u64,
         #[arg(long, default_value_t = 0)]
         seed: u64,
         #[arg(long, default_value = "results")]
@@ -103,51 +107,96 @@ pub fn run(args: Args) -> Result<()> {
             seed,
             out,
         } => {
-            let agent = Agent::load(&weights)?;
-            eprintln!(
-                "Table 2 on {} (version {}): {episodes} episodes per cell",
-                agent.cfg.env, agent.version
+            let episodes = episodes as usize;
+            let agents = weights
+                .iter()
+                .map(|w| Agent::load(w).with_context(|| format!("loading {}", w.display())))
+                .collect::<Result<Vec<_>>>()?;
+            let task = agents[0].cfg.env;
+            if let Some((w, other)) = weights.iter().zip(&agents).find(|(_, a)| a.cfg.env != task) {
+                bail!(
+                    "{} is a {} model, {} one of {task}: Table 2 averages models of one task",
+                    w.display(),
+                    other.cfg.env,
+                    weights[0].display()
+                );
+            }
+            // Per model, per cell (backup × b): the episodes' returns.
+            let mut cells: Vec<Vec<BranchingResult>> = Vec::new();
+            for (w, agent) in weights.iter().zip(&agents) {
+                eprintln!(
+                    "Table 2 on {task}, {} (version {}): {episodes} episodes per cell",
+                    w.display(),
+                    agent.version
+                );
+                cells.push(tables::branching(
+                    agent,
+                    &[1, 2, 3, 5],
+                    2,
+                    0.95,
+                    episodes,
+                    seed,
+                    |r: &BranchingResult| {
+                        let (m, s) = mean_std(&r.returns);
+                        eprintln!("  {:?} b={}: {m:.1} ± {s:.1}", r.backup, r.branches);
+                    },
+                )?);
+            }
+            let paper = paper::branching(task);
+            let spread = if agents.len() == 1 {
+                "over its episodes"
+            } else {
+                "over the models' mean returns"
+            };
+            let mut md = format!(
+                "| backup | b | ours (mean ± std {spread}) | paper (mean ± std over seeds) |\n|---|---:|---:|---:|\n"
             );
-            let results = tables::branching(
-                &agent,
-                &[1, 2, 3, 5],
-                2,
-                0.95,
-                episodes,
-                seed,
-                |r: &BranchingResult| {
-                    let (m, s) = mean_std(&r.returns);
-                    eprintln!("  {:?} b={}: {m:.1} ± {s:.1}", r.backup, r.branches);
-                },
-            )?;
-            let paper = paper::branching(agent.cfg.env);
-            let mut md = String::from(
-                "| backup | b | ours (mean ± std) | paper (mean ± std) |\n|---|---:|---:|---:|\n",
+            let mut csv = String::from(
+                "task,backup,branches,models,episodes,mean,std,paper_mean,paper_std,model_means\n",
             );
-            let mut csv =
-                String::from("task,backup,branches,episodes,mean,std,paper_mean,paper_std\n");
-            for (i, r) in results.iter().enumerate() {
-                let (m, s) = mean_std(&r.returns);
+            for (i, first) in cells[0].iter().enumerate() {
+                let model_means: Vec<f64> =
+                    cells.iter().map(|c| mean_std(&c[i].returns).0).collect();
+                let (m, s) = if agents.len() == 1 {
+                    mean_std(&first.returns)
+                } else {
+                    mean_std(&model_means)
+                };
                 let (pm, ps) = paper[i];
-                let name = match r.backup {
+                let name = match first.backup {
                     Backup::PiQ => "π-Q",
                     Backup::Q => "Q",
                 };
                 md.push_str(&format!(
                     "| {name} | {} | {m:.1} ± {s:.1} | {pm:.1} ± {ps:.1} |\n",
-                    r.branches
+                    first.branches
                 ));
+                let joined: Vec<String> = model_means.iter().map(|x| format!("{x:.3}")).collect();
                 csv.push_str(&format!(
-                    "{},{:?},{},{},{m},{s},{pm},{ps}\n",
-                    agent.cfg.env,
-                    r.backup,
-                    r.branches,
-                    r.returns.len()
+                    "{task},{:?},{},{},{},{m},{s},{pm},{ps},{}\n",
+                    first.backup,
+                    first.branches,
+                    agents.len(),
+                    first.returns.len(),
+                    joined.join(";")
                 ));
             }
+            let models: Vec<String> = weights
+                .iter()
+                .zip(&agents)
+                .map(|(w, a)| {
+                    format!(
+                        "{} ({} d={}, iteration {})",
+                        w.display(),
+                        a.cfg.algo,
+                        a.cfg.depth,
+                        a.version
+                    )
+                })
+                .collect();
             let header = format!(
-                "{} {} d={} (iteration {}), tree d = 2, λ = 0.95, {episodes} episodes per cell, seed {seed}\n\n",
-                agent.cfg.env, agent.cfg.algo, agent.cfg.depth, agent.version
+                "{task}: tree d = 2, λ = 0.95, {episodes} episodes per cell and model, seed {seed}; models: {}\n\n",
+                models.join(", ")
             );
             write_outputs(&out, "table2", &(header + &md), &csv)
         }
