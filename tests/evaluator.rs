@@ -747,6 +747,21 @@ fn table2_averages_several_models_of_one_task() {
         "{stderr}"
     );
     assert!(!dir.path().join("untouched").exists());
+    let twice = ptn()
+        .args(["experiment", "branching", "--episodes", "1", "--weights"])
+        .arg(&first)
+        .arg("--weights")
+        .arg(&first)
+        .arg("--out")
+        .arg(dir.path().join("untouched"))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&twice.stderr);
+    assert!(
+        !twice.status.success() && stderr.contains("is given twice"),
+        "{stderr}"
+    );
+    assert!(!dir.path().join("untouched").exists());
 }
 
 /// The counter `name` of a Prometheus text page served at `addr`.

@@ -1,6 +1,7 @@
-//! What learning costs: per algorithm, the time of an iteration's collection and update on a
-//! task, gradient steps/s at the configured minibatch size, samples/s of a full iteration, and
-//! the wall time that projects to for a run; optionally a whole run, timed.
+//! What learning costs: per algorithm and number of update threads, the time of an
+//! iteration's collection and update on a task, gradient steps/s at the configured minibatch
+//! size, samples/s of a full iteration, the wall time that projects to for a run, and the
+//! update's speed-up over the first thread count; optionally a whole run, timed.
 
 use ptn_process::out;
 use std::time::Instant;
@@ -79,7 +80,7 @@ pub fn run(args: Args) -> Result<()> {
         // The thread counts' iterations take turns, so that a drift in the machine's speed
         // (a shared host's neighbours) falls on all of them alike.
         let mut trainers = Vec::new();
-        for &threads in &args.update_threads {
+        for (i, &threads) in args.update_threads.iter().enumerate() {
             let cfg = Config {
                 env: args.env,
                 algo,
@@ -90,7 +91,7 @@ pub fn run(args: Args) -> Result<()> {
                 update_threads: threads as usize,
                 ..Config::default()
             };
-            let dir = scratch.path().join(format!("{algo}-{depth}-{threads}"));
+            let dir = scratch.path().join(format!("{algo}-{depth}-{i}"));
             let trainer = warm_trainer(cfg, &dir)?;
             trainers.push((threads, trainer, Vec::new()));
         }

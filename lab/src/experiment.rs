@@ -112,14 +112,26 @@ pub fn run(args: Args) -> Result<()> {
                 .iter()
                 .map(|w| Agent::load(w).with_context(|| format!("loading {}", w.display())))
                 .collect::<Result<Vec<_>>>()?;
-            let task = agents[0].cfg.env;
-            if let Some((w, other)) = weights.iter().zip(&agents).find(|(_, a)| a.cfg.env != task) {
+            let first = &agents[0].cfg;
+            let task = first.env;
+            let kind = |c: &ptn_model::Config| format!("{} {} d={}", c.env, c.algo, c.depth);
+            if let Some((w, other)) = weights
+                .iter()
+                .zip(&agents)
+                .find(|(_, a)| kind(&a.cfg) != kind(first))
+            {
                 bail!(
-                    "{} is a {} model, {} one of {task}: Table 2 averages models of one task",
+                    "{} is a {} model, {} a {} one: Table 2 averages models of one task, algorithm and depth",
                     w.display(),
-                    other.cfg.env,
-                    weights[0].display()
+                    kind(&other.cfg),
+                    weights[0].display(),
+                    kind(first)
                 );
+            }
+            for (i, w) in weights.iter().enumerate() {
+                if weights[..i].contains(w) {
+                    bail!("{} is given twice: each model counts once", w.display());
+                }
             }
             // Per model, per cell (backup × b): the episodes' returns.
             let mut cells: Vec<Vec<BranchingResult>> = Vec::new();
@@ -146,7 +158,7 @@ pub fn run(args: Args) -> Result<()> {
             let spread = if agents.len() == 1 {
                 "over its episodes"
             } else {
-                "over the models' mean returns"
+                "over the models' mean returns, divided by their count"
             };
             let mut md = format!(
                 "| backup | b | ours (mean ± std {spread}) | paper (mean ± std over seeds) |\n|---|---:|---:|---:|\n"

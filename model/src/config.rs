@@ -112,7 +112,7 @@ pub struct Config {
     pub eval_episodes: usize,
     /// libtorch intra-op threads; 1 is fastest for these small networks.
     pub torch_threads: usize,
-    /// Threads of one minibatch step: each takes an equal share of the minibatch's rows, and
+    /// Threads of one minibatch step: each takes a share of the minibatch's rows, and
     /// their gradients are summed into one Adam step (the same update up to float rounding).
     /// 0 picks the machine's cores, at most 2: `ptn bench learner` measures 2 threads 1.2–1.4×
     /// as fast as 1 on a 2-core machine, and at M = 64 more shares would be too small to pay

@@ -430,7 +430,8 @@ struct Replica {
 }
 
 /// The objective of a run with its gradient, by hand, over one or more threads: each thread
-/// takes an equal share of a minibatch's rows, and since the loss is a sum over rows (each
+/// takes a share of a minibatch's rows (the last share the smaller), and since the loss is a
+/// sum over rows (each
 /// weighed by what the whole minibatch decides, see [`Whole`]), the shares' gradients add up
 /// to the one-thread gradient, up to the order of float additions.
 pub struct Objective {
@@ -553,8 +554,8 @@ impl Replica {
 struct Helper {
     jobs: Option<mpsc::Sender<(Rows, Whole)>>,
     done: mpsc::Receiver<LossStats>,
-    /// The same storage as the replica's gradient slots; read only between a finished job
-    /// and the next.
+    /// The same storage as the replica's gradient slots: the main thread adds it up and zeroes
+    /// it only between a finished job and the next.
     buffer: Tensor,
     thread: Option<std::thread::JoinHandle<()>>,
 }
@@ -586,19 +587,27 @@ impl Helper {
         })
     }
 
-    fn send(&self, part: Rows, whole: Whole) {
-        self.jobs
-            .as_ref()
-            .expect("open until dropped")
-            .send((part, whole))
-            .expect("a thread of the minibatch step stopped");
+    fn send(&mut self, part: Rows, whole: Whole) {
+        let sent = self.jobs.as_ref().map(|jobs| jobs.send((part, whole)));
+        if !matches!(sent, Some(Ok(()))) {
+            self.stopped();
+        }
     }
 
     /// Waits for the job sent last; returns its statistics.
-    fn finish(&self) -> LossStats {
-        self.done
-            .recv()
-            .expect("a thread of the minibatch step stopped")
+    fn finish(&mut self) -> LossStats {
+        match self.done.recv() {
+            Ok(stats) => stats,
+            Err(_) => self.stopped(),
+        }
+    }
+
+    /// The thread ended, which it does only by panicking: raises its panic here.
+    fn stopped(&mut self) -> ! {
+        match self.thread.take().map(|thread| thread.join()) {
+            Some(Err(panic)) => std::panic::resume_unwind(panic),
+            _ => panic!("a thread of the minibatch step stopped"),
+        }
     }
 }
 
@@ -671,19 +680,20 @@ impl Objective {
         } else {
             self.cfg.depth + 1
         };
-        let share = rows.len().div_ceil(self.helpers.len() + 1).max(1);
+        assert!(!rows.is_empty(), "a minibatch needs rows");
+        let share = rows.len().div_ceil(self.helpers.len() + 1);
         let parts: Vec<Rows> = rows
             .chunks(share)
             .map(|r| Rows::gather(batch, r, depths))
             .collect();
         let whole = Whole::of(&self.cfg, &parts);
         let mut parts = parts.into_iter();
-        let first = parts.next().expect("a minibatch has rows");
+        let first = parts.next().expect("one share at least");
         if self.helpers.is_empty() {
             return self.main.step(&self.cfg, &first, &whole, true);
         }
         let used = parts.len();
-        for (helper, part) in self.helpers.iter().zip(parts) {
+        for (helper, part) in self.helpers.iter_mut().zip(parts) {
             helper.send(part, whole.clone());
         }
         let mut stats = self.main.step(&self.cfg, &first, &whole, true);
@@ -1076,6 +1086,10 @@ mod tests {
         depth: usize,
         entropy_coef: f64,
     ) -> (nn::VarStore, Model, Batch, LossConfig) {
+        // libtorch's generator is global: tests building fixtures beside each other take
+        // turns, so that each fixture is the seed's.
+        static DRAWING: std::sync::Mutex<()> = std::sync::Mutex::new(());
+        let _turn = DRAWING.lock().unwrap_or_else(|e| e.into_inner());
         tch::manual_seed(11);
         let (n, obs_dim, act_dim, envs) = (48usize, 5usize, 2usize, 2usize);
         let vs = nn::VarStore::new(Device::Cpu);
@@ -1227,25 +1241,40 @@ mod tests {
             // which tests running beside this one draw from too.
             let (vs, _model, batch, cfg) = fixture(algo, depth, entropy_coef);
             let mut adam = Adam::new(&vs, 1e-5);
-            let mut step = |threads: usize| {
+            let mut step = |threads: usize, rows: &[i64]| {
                 adam.zero_grad();
                 let mut objective = Objective::new(&vs, &adam, cfg, threads).unwrap();
-                let stats = objective.minibatch(&batch, &minibatch_rows());
+                let stats = objective.minibatch(&batch, rows);
                 (stats, floats(&adam.gradients()))
             };
-            let ((one, one_grads), (two, two_grads)) = (step(1), step(2));
-            let case = format!("{algo} d={depth}");
-            assert_close(&two_grads, &one_grads, 1e-6, &case);
-            assert!(one_grads.iter().any(|g| *g != 0.0), "{case}: a gradient");
-            for (got, want, what) in [
-                (two.total, one.total, "total"),
-                (two.entropy, one.entropy, "entropy"),
-                (two.approx_kl, one.approx_kl, "approx KL"),
-            ] {
-                assert!(
-                    (got - want).abs() <= 1e-6 * (1.0 + want.abs()),
-                    "{case} {what}: {got} vs {want}"
+            // A whole minibatch, and a single row: fewer rows than threads.
+            for rows in [minibatch_rows(), vec![7]] {
+                let ((one, one_grads), (two, two_grads)) = (step(1, &rows), step(2, &rows));
+                let case = format!("{algo} d={depth}, {} rows", rows.len());
+                assert_close(&two_grads, &one_grads, 1e-6, &case);
+                assert!(one_grads.iter().any(|g| *g != 0.0), "{case}: a gradient");
+                let lists =
+                    |s: &LossStats| [s.policy.clone(), s.value.clone(), s.reward.clone()].concat();
+                let pairs = [
+                    (two.total, one.total, "total"),
+                    (two.entropy, one.entropy, "entropy"),
+                    (two.approx_kl, one.approx_kl, "approx KL"),
+                    (two.clip_fraction, one.clip_fraction, "clip fraction"),
+                ]
+                .into_iter()
+                .chain(
+                    lists(&two)
+                        .into_iter()
+                        .zip(lists(&one))
+                        .map(|(a, b)| (a, b, "per depth")),
                 );
+                assert_eq!(lists(&two).len(), lists(&one).len(), "{case}");
+                for (got, want, what) in pairs {
+                    assert!(
+                        (got - want).abs() <= 1e-6 * (1.0 + want.abs()),
+                        "{case} {what}: {got} vs {want}"
+                    );
+                }
             }
         }
     }
