@@ -731,37 +731,27 @@ fn table2_averages_several_models_of_one_task() {
     let md = std::fs::read_to_string(out.join("table2.md")).unwrap();
     assert!(md.contains("over the models' mean returns"), "{md}");
 
-    let missing = dir.path().join("no-such-run");
-    let refused = ptn()
-        .args(["experiment", "branching", "--episodes", "1", "--weights"])
-        .arg(&first)
-        .arg("--weights")
-        .arg(&missing)
-        .arg("--out")
-        .arg(dir.path().join("untouched"))
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&refused.stderr);
-    assert!(
-        !refused.status.success() && stderr.contains("no-such-run"),
-        "{stderr}"
-    );
-    assert!(!dir.path().join("untouched").exists());
-    let twice = ptn()
-        .args(["experiment", "branching", "--episodes", "1", "--weights"])
-        .arg(&first)
-        .arg("--weights")
-        .arg(&first)
-        .arg("--out")
-        .arg(dir.path().join("untouched"))
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&twice.stderr);
-    assert!(
-        !twice.status.success() && stderr.contains("is given twice"),
-        "{stderr}"
-    );
-    assert!(!dir.path().join("untouched").exists());
+    // Refused, by name, before anything is written.
+    let refused = |second: &Path, needle: &str| {
+        let untouched = dir.path().join("untouched");
+        let output = ptn()
+            .args(["experiment", "branching", "--episodes", "1", "--weights"])
+            .arg(&first)
+            .arg("--weights")
+            .arg(second)
+            .arg("--out")
+            .arg(&untouched)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(
+            !output.status.success() && stderr.contains(needle),
+            "{stderr}"
+        );
+        assert!(!untouched.exists());
+    };
+    refused(&dir.path().join("no-such-run"), "no-such-run");
+    refused(&first, "is given twice");
 }
 
 /// The counter `name` of a Prometheus text page served at `addr`.
