@@ -66,6 +66,14 @@ fn a_tiny_grid_trains_reports_and_resumes() {
     {
         let run = out.join("runs").join(name);
         assert!(run.join("final.json").is_file());
+        // Two runs side by side: each update gets its share of the cores.
+        let cores = std::thread::available_parallelism().unwrap().get();
+        let config = fs::read_to_string(run.join("config.toml")).unwrap();
+        let threads = (cores / 2).clamp(1, 2);
+        assert!(
+            config.contains(&format!("update_threads = {threads}\n")),
+            "{config}"
+        );
         // Trained by a learner with a local actor: the learner logs every iteration.
         let progress = fs::read_to_string(run.join("progress.csv")).unwrap();
         assert_eq!(

@@ -46,7 +46,8 @@ pub struct Args {
     /// Results folder: runs/, logs/, results.csv, report.md and the figures.
     #[arg(long, default_value = "results/reproduce")]
     out: PathBuf,
-    /// Runs trained at the same time.
+    /// Runs trained at the same time; each run's update then takes cores / jobs threads (1
+    /// or 2) unless `--set update_threads=N` says otherwise.
     #[arg(long, default_value_t = 1)]
     jobs: usize,
     /// Local actor processes of each run's learner.
@@ -283,6 +284,17 @@ fn train_and_evaluate(args: &Args, spec: &RunSpec, runs: &Path, logs: &Path) -> 
         // Training is timed and compared on the behaviour policy; the final evaluation
         // below measures the test policies.
         command.args(["--set", "eval_every=0"]);
+        // Runs side by side share the cores: each run's update gets its share (at most the 2
+        // threads `update_threads` picks by itself), unless `--set` says otherwise.
+        if !args
+            .overrides
+            .iter()
+            .any(|o| o.trim_start().starts_with("update_threads"))
+        {
+            let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+            let threads = (cores / args.jobs).clamp(1, 2);
+            command.args(["--set", &format!("update_threads={threads}")]);
+        }
         for o in &args.overrides {
             command.args(["--set", o]);
         }
