@@ -285,16 +285,11 @@ fn train_and_evaluate(args: &Args, spec: &RunSpec, runs: &Path, logs: &Path) -> 
         // below measures the test policies.
         command.args(["--set", "eval_every=0"]);
         // Runs side by side share the cores: each run's update gets its share (at most the 2
-        // threads `update_threads` picks by itself), unless `--set` says otherwise.
-        if !args
-            .overrides
-            .iter()
-            .any(|o| o.trim_start().starts_with("update_threads"))
-        {
-            let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-            let threads = (cores / args.jobs).clamp(1, 2);
-            command.args(["--set", &format!("update_threads={threads}")]);
-        }
+        // threads `update_threads` picks by itself). A later `--set` wins, so the user's own
+        // `update_threads`, passed after it, decides.
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let threads = (cores / args.jobs).clamp(1, 2);
+        command.args(["--set", &format!("update_threads={threads}")]);
         for o in &args.overrides {
             command.args(["--set", o]);
         }

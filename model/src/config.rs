@@ -114,7 +114,7 @@ pub struct Config {
     pub torch_threads: usize,
     /// Threads of one minibatch step: each takes a share of the minibatch's rows, and
     /// their gradients are summed into one Adam step (the same update up to float rounding).
-    /// 0 picks the machine's cores, at most 2: `ptn bench learner` measures 2 threads 1.2–1.4×
+    /// 0 picks the machine's cores, at most 2: `ptn bench learner` measured 2 threads 1.16–1.42×
     /// as fast as 1 on a 2-core machine, and at M = 64 more shares would be too small to pay
     /// for their threads.
     pub update_threads: usize,
@@ -383,6 +383,9 @@ mod tests {
         assert!((1..=2).contains(&auto.minibatch_threads()));
         let three = Config::load(None, &["update_threads=3".to_owned()]).unwrap();
         assert_eq!(three.minibatch_threads(), 3);
+        // A later override wins: `reproduce` puts its share of the cores before the user's.
+        let later = ["update_threads=2", "update_threads=1"].map(str::to_owned);
+        assert_eq!(Config::load(None, &later).unwrap().update_threads, 1);
     }
 
     #[test]

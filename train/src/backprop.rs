@@ -431,9 +431,8 @@ struct Replica {
 
 /// The objective of a run with its gradient, by hand, over one or more threads: each thread
 /// takes a share of a minibatch's rows (the last share the smaller), and since the loss is a
-/// sum over rows (each
-/// weighed by what the whole minibatch decides, see [`Whole`]), the shares' gradients add up
-/// to the one-thread gradient, up to the order of float additions.
+/// sum over rows (each weighed by what the whole minibatch decides, see [`Whole`]), the
+/// shares' gradients add up to the one-thread gradient, up to the order of float additions.
 pub struct Objective {
     cfg: LossConfig,
     /// The first share's layers, writing into the optimiser's gradient buffer.
