@@ -896,6 +896,50 @@ fn actors_exit_0_when_the_run_is_finished_and_accepted_segments_are_the_steps_le
     );
 }
 
+/// A segment arriving after the last iteration ends its upload as a success that says the
+/// run is finished (an actor then stops at once, even one whose heartbeat has not yet heard),
+/// and the learner still waits for the registration's heartbeat before it exits.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_upload_after_the_run_is_finished_says_so() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut learner, url) = learner(
+        &[
+            "--steps",
+            "2048",
+            "--set",
+            "eval_every=0",
+            "--run-dir",
+            dir.path().join("run").to_str().unwrap(),
+        ],
+        &[],
+    );
+    let mut c = client(&url).await;
+    let id = register(&mut c, 1).await;
+    assert_eq!(upload(&mut c, tagged(segment(0), id, 0)).await.unwrap(), 1);
+    wait_for(&mut c, 60, "the run's one iteration", |s| s.run_finished).await;
+    let late = c
+        .upload_segments(tokio_stream::iter(vec![tagged(segment(1), id, 1)]))
+        .await
+        .expect("a late segment ends its upload cleanly")
+        .into_inner();
+    assert!(late.run_finished, "{late:?}");
+    assert_eq!(late.queued, 0, "{late:?}");
+    assert!(
+        learner.0.try_wait().unwrap().is_none(),
+        "the learner waits for its actor to hear"
+    );
+    let beat = c
+        .heartbeat(HeartbeatRequest {
+            protocol: V1,
+            registration_id: id,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(beat.run_finished);
+    assert!(wait_exit(&mut learner, 15).success(), "the learner exits 0");
+}
+
 /// [`learner`], keeping every line it logs.
 #[allow(clippy::zombie_processes)] // killed and waited for when its Proc drops
 fn learner_with_log(

@@ -433,6 +433,7 @@ fn training_across_hosts_survives_a_lossy_link_and_a_cut_one_over_tls() {
         field("lost")
     );
     for (name, actor) in [("actor1", &mut actor1), ("actor2", &mut actor2)] {
+        let actor_log = || std::fs::read_to_string(dir.path().join(format!("{name}.log"))).unwrap();
         let deadline = Instant::now() + Duration::from_secs(20);
         let exited = loop {
             if let Some(status) = actor.0.try_wait().unwrap() {
@@ -440,11 +441,11 @@ fn training_across_hosts_survives_a_lossy_link_and_a_cut_one_over_tls() {
             }
             assert!(
                 Instant::now() < deadline,
-                "{name} did not stop after the run finished"
+                "{name} did not stop after the run finished:\n{}\nlearner:\n{log}",
+                actor_log()
             );
             std::thread::sleep(Duration::from_millis(100));
         };
-        let log = std::fs::read_to_string(dir.path().join(format!("{name}.log"))).unwrap();
-        assert!(exited.success(), "{name} exited {exited}:\n{log}");
+        assert!(exited.success(), "{name} exited {exited}:\n{}", actor_log());
     }
 }

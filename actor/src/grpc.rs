@@ -1,8 +1,8 @@
 //! The gRPC plane: weights arrive on a `WatchWeights` stream and segments leave on an
 //! `UploadSegments` stream, both driven by tasks on the runtime; the loop's thread meets them
 //! through a slot for the newest weights and a short channel of encoded segments. A lost
-//! learner shows as the end of either stream, or as the heartbeat's verdict, which also says
-//! when the run is finished.
+//! learner shows as the end of either stream, or as the heartbeat's verdict; the run's end
+//! shows as that verdict or as an upload the learner ended saying so.
 
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
 use std::time::Instant;
@@ -71,6 +71,7 @@ pub(crate) async fn serve(mut client: Client, learner: &Learner, actor_id: &str)
         return Ok(ended);
     }
     match upload.await? {
+        Ok(summary) if summary.get_ref().run_finished => Ok(Ended::Finished),
         Ok(_) => Ok(Ended::Lost),
         Err(status) => Err(status.into()),
     }

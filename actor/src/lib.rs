@@ -71,9 +71,7 @@ pub async fn run(args: Args) -> Result<()> {
                 if let Some(refused) = err.downcast_ref::<Refused>() {
                     return Err(anyhow!("{refused}"));
                 }
-                if let Some(status) = err.downcast_ref::<tonic::Status>()
-                    && status.code() == tonic::Code::Unauthenticated
-                {
+                if let Some(status) = session::unauthenticated(&err) {
                     return Err(anyhow!(
                         "the learner refused this actor: {}",
                         status.message()

@@ -67,7 +67,7 @@ pub(crate) enum Ended {
 
 /// A registration the learner refused for a reason that retrying cannot change.
 #[derive(Debug)]
-pub(crate) struct Refused(tonic::Status);
+pub(crate) struct Refused(pub tonic::Status);
 
 impl std::fmt::Display for Refused {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -89,11 +89,27 @@ pub(crate) async fn session(args: &Args, actor_id: &str, auth: BearerToken) -> R
         return Ok(Ended::Finished);
     };
     tracing::info!(%actor_id, task = %learner.cfg.env, envs = args.num_envs, steps = learner.steps, transport = %args.transport, "registered");
-    if args.transport == "shm" {
+    let served = if args.transport == "shm" {
         shm::serve(client, &learner).await
     } else {
         grpc::serve(client, &learner, actor_id).await
-    }
+    };
+    // Once registered, a failure is a lost learner like any other: the back-off starts
+    // afresh, so a learner that finishes just after an outage still finds the actor in time
+    // to tell it.
+    served.or_else(|err| {
+        if err.is::<Refused>() || unauthenticated(&err).is_some() {
+            return Err(err);
+        }
+        tracing::warn!(%actor_id, "learner connection lost ({err:#}); reconnecting");
+        Ok(Ended::Lost)
+    })
+}
+
+/// The learner's refusal of this actor's token, if that is what `err` is.
+pub(crate) fn unauthenticated(err: &anyhow::Error) -> Option<&tonic::Status> {
+    err.downcast_ref::<tonic::Status>()
+        .filter(|status| status.code() == tonic::Code::Unauthenticated)
 }
 
 /// Renews the lease every heartbeat interval. Resolves with [`Ended::Finished`] once the

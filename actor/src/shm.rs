@@ -15,14 +15,15 @@ use ptn_transport::Tag;
 use ptn_transport::shm::ActorPorts;
 
 use crate::Client;
-use crate::session::{self, Ended, Learner, Transport, Woke};
+use crate::session::{self, Ended, Learner, Refused, Transport, Woke};
 
 /// Runs the loop over shared memory until it fails or the heartbeat ends the session.
 pub(crate) async fn serve(client: Client, learner: &Learner) -> Result<Ended> {
     if learner.shm_key.is_empty() {
-        return Err(anyhow!(
-            "the learner serves no shared-memory data plane; use --transport grpc"
-        ));
+        return Err(Refused(tonic::Status::failed_precondition(
+            "the learner serves no shared-memory data plane; use --transport grpc",
+        ))
+        .into());
     }
     let stop = Arc::new(AtomicBool::new(false));
     let mut work = session::spawn(learner, {

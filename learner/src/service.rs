@@ -197,6 +197,15 @@ impl Learner for LearnerService {
                             tokio::time::timeout(std::time::Duration::from_millis(100), room).await;
                         continue;
                     }
+                    // A finished run ends the stream as a success that says so: the actor
+                    // stops instead of retrying a learner about to go.
+                    Offer::Closed if self.shared.is_finished() => {
+                        return Ok(Response::new(UploadSummary {
+                            queued,
+                            dropped_stale: stale,
+                            run_finished: true,
+                        }));
+                    }
                     Offer::Closed => {
                         return Err(Status::unavailable("the learner has stopped training"));
                     }
@@ -207,6 +216,7 @@ impl Learner for LearnerService {
         Ok(Response::new(UploadSummary {
             queued,
             dropped_stale: stale,
+            run_finished: false,
         }))
     }
 
