@@ -42,7 +42,21 @@ fn ok(output: Output) -> String {
 fn a_tiny_grid_trains_reports_and_resumes() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("grid");
-    let log = ok(reproduce(&out, &["--jobs", "2"]));
+    // A planning table for the report's verdicts to read.
+    let tables = dir.path().join("tables");
+    let table2 = tables.join("table2").join("InvertedPendulum-v4");
+    fs::create_dir_all(&table2).unwrap();
+    fs::write(
+        table2.join("table2.csv"),
+        "task,backup,branches,model_means\n\
+         InvertedPendulum-v4,PiQ,1,900;910;920\nInvertedPendulum-v4,PiQ,5,990;1000;1000\n\
+         InvertedPendulum-v4,Q,1,900;910;920\nInvertedPendulum-v4,Q,5,800;810;820\n",
+    )
+    .unwrap();
+    let log = ok(reproduce(
+        &out,
+        &["--jobs", "2", "--tables", tables.to_str().unwrap()],
+    ));
     assert!(log.contains("2 runs, 2 to train"), "{log}");
 
     let csv = fs::read_to_string(out.join("results.csv")).unwrap();
@@ -129,6 +143,18 @@ fn a_tiny_grid_trains_reports_and_resumes() {
         "{report}"
     );
     assert!(report.contains("paper 1000.0 ± 0.0"), "{report}");
+    // The claims' verdicts: from the grid, and from the planning table given.
+    assert!(
+        report.contains(
+            "(Figure 5)\n\nReproduces on 0, within noise on 0, does not on 0; not measured on \
+             InvertedPendulum-v4."
+        ),
+        "no PPN run, no Figure 5 verdict: {report}"
+    );
+    assert!(
+        report.contains("| InvertedPendulum-v4 | reproduces | b5 − b1 +86.7 ± 3.3 over 3 models |"),
+        "{report}"
+    );
     for figure in [
         "figure5-InvertedPendulum-v4.png",
         "figure5-all-tasks.png",

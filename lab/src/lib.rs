@@ -10,6 +10,7 @@ mod bench_learner;
 mod bench_limits;
 mod bench_peer;
 mod bench_tasks;
+mod claims;
 mod experiment;
 mod paper;
 mod reproduce;

@@ -23,7 +23,7 @@ use ptn_train::RunDir;
 use ptn_train::plot::{self, Band, Bar};
 use serde::{Deserialize, Serialize};
 
-use crate::paper;
+use crate::{claims, paper};
 
 #[derive(Parser)]
 pub struct Args {
@@ -62,6 +62,10 @@ pub struct Args {
     /// Only rebuild results.csv, report.md and the figures from the finished runs.
     #[arg(long)]
     report_only: bool,
+    /// The folder holding `ptn experiment`'s `table1/<task>/` and `table2/<task>/`, whose
+    /// numbers the report's verdicts on the paper's claims read.
+    #[arg(long, default_value = "results")]
+    tables: PathBuf,
 }
 
 /// One cell of the grid for one seed.
@@ -191,7 +195,7 @@ pub fn run(args: Args) -> Result<()> {
             outcomes.push((spec.clone(), o));
         }
     }
-    write_results(&args.out, &outcomes)?;
+    write_results(&args.out, &args.tables, &outcomes)?;
     eprintln!(
         "reproduce: {} of {} runs finished; report {}",
         outcomes.len(),
@@ -442,7 +446,7 @@ fn pm((mean, std): (f64, f64)) -> String {
 const FIGURE5_ALL: &str = "figure5-all-tasks.png";
 
 /// results.csv, report.md, figure5-<task>.png, figure5-all-tasks.png and final-returns.png.
-fn write_results(out: &Path, outcomes: &[(RunSpec, Outcome)]) -> Result<()> {
+fn write_results(out: &Path, tables: &Path, outcomes: &[(RunSpec, Outcome)]) -> Result<()> {
     fs::write(out.join("results.csv"), results_csv(outcomes)?)?;
     write_zoo_manifest(out, outcomes)?;
     let mut tasks: Vec<TaskId> = outcomes.iter().map(|(s, _)| s.task).collect();
@@ -459,7 +463,6 @@ fn write_results(out: &Path, outcomes: &[(RunSpec, Outcome)]) -> Result<()> {
          | task | algo | seeds | steps | training | model-free | π-Q d2 b5 | paper π-Q b5 | paper model-free (Table 3) |\n\
          |---|---|---:|---:|---:|---:|---:|---:|---:|\n",
     );
-    let mut claims = String::new();
     let mut bar_groups = Vec::new();
     let mut panels = Vec::new();
     for &task in &tasks {
@@ -471,7 +474,6 @@ fn write_results(out: &Path, outcomes: &[(RunSpec, Outcome)]) -> Result<()> {
             }
         }
         bar_groups.push((task.to_string(), bars));
-        claims.push_str(&claim(task, outcomes));
         let bands = figure5_bands(out, task, outcomes)?;
         plot::band_figure(
             &out.join(format!("figure5-{task}.png")),
@@ -489,8 +491,17 @@ fn write_results(out: &Path, outcomes: &[(RunSpec, Outcome)]) -> Result<()> {
             &panels,
         )?;
     }
-    md.push_str("\n## The paper's claims on this grid\n\n");
-    md.push_str(&claims);
+    md.push_str("\n## The paper's claims, checked\n\n");
+    md.push_str(&claims::report(tables, &tasks, |task, algo| {
+        cell(outcomes, task, algo)
+            .iter()
+            .map(|o| claims::SeedReturns {
+                train: o.train_return,
+                model_free: o.model_free_return,
+                tree: o.tree_return,
+            })
+            .collect()
+    }));
     md.push_str("\n## Figures\n\n");
     writeln!(md, "![every task]({FIGURE5_ALL})\n")?;
     for task in &tasks {
@@ -613,46 +624,6 @@ fn summary_row(md: &mut String, task: TaskId, algo: Algo, runs: &[&Outcome]) -> 
     Ok(bars)
 }
 
-/// Checks, from the numbers, the paper's claim on one task: PTN's tree policy beats PPO and
-/// PPN, and lands within one paper std of the paper's Table 2 figure.
-fn claim(task: TaskId, outcomes: &[(RunSpec, Outcome)]) -> String {
-    let mean_of = |algo: Algo, f: fn(&Outcome) -> Option<f64>| {
-        let xs: Vec<f64> = cell(outcomes, task, algo)
-            .iter()
-            .filter_map(|o| f(o))
-            .collect();
-        (!xs.is_empty()).then(|| mean_std(&xs).0)
-    };
-    let Some(tree) = mean_of(Algo::Ptn, |o| o.tree_return) else {
-        return format!("* {task}: no PTN runs, nothing to check.\n");
-    };
-    let mut line = format!("* {task}: PTN π-Q d2 b5 {tree:.1}");
-    for (algo, name) in [(Algo::Ppo, "PPO"), (Algo::Ppn, "PPN")] {
-        if let Some(other) = mean_of(algo, |o| Some(o.model_free_return)) {
-            let verdict = if tree > other {
-                "beats"
-            } else {
-                "does not beat"
-            };
-            let _ = write!(line, "; {verdict} {name} ({other:.1})");
-        }
-    }
-    let (paper_mean, paper_std) = paper::branching(task)[3];
-    let within = (tree - paper_mean).abs() <= paper_std;
-    let _ = writeln!(
-        line,
-        "; paper {paper_mean:.1} ± {paper_std:.1}: {}.",
-        if within {
-            "within one paper std"
-        } else if tree < paper_mean {
-            "below it by more than one paper std"
-        } else {
-            "above it by more than one paper std"
-        }
-    );
-    line
-}
-
 /// Figure 5's lines for one task: each algorithm's training return, mean ± std over seeds.
 fn figure5_bands(out: &Path, task: TaskId, outcomes: &[(RunSpec, Outcome)]) -> Result<Vec<Band>> {
     let mut bands = Vec::new();
@@ -700,48 +671,6 @@ mod tests {
             [20.0, 30.0, 40.0]
         );
         assert_eq!(band[2], (40.0, 3.0, 1.0));
-    }
-
-    fn outcome(
-        task: TaskId,
-        algo: Algo,
-        seed: u64,
-        model_free: f64,
-        tree: Option<f64>,
-    ) -> (RunSpec, Outcome) {
-        (
-            RunSpec { task, algo, seed },
-            Outcome {
-                task: task.to_string(),
-                algo: algo.to_string(),
-                seed,
-                steps: 1000,
-                train_seconds: 1.0,
-                train_return: model_free,
-                model_free_return: model_free,
-                model_free_std: 0.0,
-                tree_return: tree,
-                tree_std: tree.map(|_| 0.0),
-                eval_episodes: 1,
-            },
-        )
-    }
-
-    #[test]
-    fn claims_compare_the_tree_policy_with_the_baselines_and_the_paper() {
-        let t = TaskId::Hopper;
-        let outcomes = [
-            outcome(t, Algo::Ppo, 0, 2000.0, None),
-            outcome(t, Algo::Ppn, 0, 3500.0, None),
-            outcome(t, Algo::Ptn, 0, 2000.0, Some(3000.0)),
-        ];
-        let line = claim(t, &outcomes);
-        assert!(line.contains("beats PPO (2000.0)"), "{line}");
-        assert!(line.contains("does not beat PPN (3500.0)"), "{line}");
-        assert!(line.contains("within one paper std"), "{line}"); // 3083.5 ± 244.1
-        let low = [outcome(t, Algo::Ptn, 0, 100.0, Some(100.0))];
-        assert!(claim(t, &low).contains("below it by more than one paper std"));
-        assert!(claim(t, &low[..0]).contains("no PTN runs"));
     }
 
     #[test]
