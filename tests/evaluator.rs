@@ -1136,9 +1136,20 @@ fn the_limits_benchmark_sets_every_figure_beside_its_limit() {
     ] {
         assert!(text.contains(needle), "no {needle:?} in:\n{text}");
     }
-    let figures: Vec<&str> = text.lines().filter(|l| l.starts_with("Act ")).collect();
-    assert_eq!(figures.len(), 5, "five Act figures in:\n{text}");
-    for line in figures {
+    let figures =
+        |start: &str| -> Vec<&str> { text.lines().filter(|l| l.starts_with(start)).collect() };
+    assert_eq!(figures("Act ").len(), 5, "five Act figures in:\n{text}");
+    // The learner on one thread and, on a machine of several cores, on two.
+    let threads = std::thread::available_parallelism().unwrap().get().min(2);
+    assert_eq!(figures("grad step PTN").len(), threads, "{text}");
+    assert_eq!(figures("training SPS PTN").len(), threads, "{text}");
+    for line in [
+        figures("Act "),
+        figures("grad step PTN"),
+        figures("training SPS PTN"),
+    ]
+    .concat()
+    {
         let ratio: f64 = line
             .trim_end_matches('×')
             .split_whitespace()

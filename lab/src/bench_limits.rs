@@ -1,7 +1,9 @@
 //! Figures beside the limits this machine sets: the GEMM rate at the networks' layer shapes
 //! (our kernel and libtorch's, one thread), raw `mj_step`/s, and the loopback gRPC round
-//! trip; from them, the fastest the evaluator's `Act` could answer and the most samples a
-//! second physics allows, each set beside what the system measures, as a ratio.
+//! trip; from them, the fastest the evaluator's `Act` could answer, the learner's gradient
+//! step and one process's training SPS could run, each set beside what the system measures,
+//! as a ratio. (Segment transfer is set beside its limit, a plain memory hand-off of the same
+//! bytes, by `ptn bench distributed`.)
 
 use ptn_process::out;
 use std::path::PathBuf;
@@ -10,11 +12,14 @@ use std::time::Instant;
 use anyhow::{Result, ensure};
 use clap::Parser;
 use ptn_model::kernels::gemm_accumulate;
+use ptn_model::{Algo, Config};
 use ptn_plan::agent::Agent;
 use ptn_tasks::{Assets, Env};
+use ptn_train::IterationReport;
 use tch::{Device, Kind, Tensor};
 
 use crate::bench_evaluator::{self, TREE};
+use crate::bench_learner::{median, warm_trainer};
 use crate::bench_tasks;
 
 #[derive(Parser)]
@@ -47,6 +52,16 @@ fn tree_flops(obs: usize, act: usize, hidden: usize, latent: usize, depth: u32, 
         nodes = children;
     }
     flops
+}
+
+/// FLOPs of one minibatch row's gradient step for PTN or PPN at training depth `depth`: the
+/// forward pass (the encoder, then at every depth the heads and, below the last, the reward
+/// and transition with the row's action: a tree with one branch) and a backward pass of twice
+/// its products (the inputs' and the weights' gradients), the usual 3× the forward.
+fn train_flops(obs: usize, act: usize, hidden: usize, latent: usize, depth: u32) -> f64 {
+    let (h, l) = (hidden, latent);
+    let last_heads = dense(1.0, l, h) + dense(1.0, h, act) + dense(1.0, l, h) + dense(1.0, h, 1);
+    3.0 * (tree_flops(obs, act, h, l, depth, 1) + last_heads)
 }
 
 /// GFLOP/s of `c += a·b` at `m × k × n` by `f`, over about 0.2 s.
@@ -197,13 +212,77 @@ pub fn run(args: Args) -> Result<()> {
         limit,
         obs_per_second / limit
     )?;
+
+    // The learner: PTN d = 2 in one process on one update thread and on every core, its
+    // iterations taking turns (the machine's speed drifts).
+    let scratch = tempfile::tempdir()?;
+    let mut trainers = Vec::new();
+    let mut thread_counts = vec![1, cores.min(2)];
+    thread_counts.dedup();
+    for threads in thread_counts {
+        let cfg = Config {
+            env: task,
+            algo: Algo::Ptn,
+            depth: 2,
+            total_steps: 2048 * (LEARNER_ITERATIONS + 1),
+            checkpoint_every: 1_000_000,
+            eval_every: 0,
+            update_threads: threads,
+            ..Config::default()
+        };
+        let dir = scratch.path().join(format!("ptn-{threads}"));
+        trainers.push((threads, warm_trainer(cfg, &dir)?, Vec::new()));
+    }
+    for _ in 0..LEARNER_ITERATIONS {
+        for (_, trainer, reports) in &mut trainers {
+            reports.push(trainer.iteration_step()?);
+        }
+    }
+    let cfg = &trainers[0].1.cfg;
+    let rows = cfg.minibatch_size as f64;
+    let step_flops = rows * train_flops(obs, act, hidden, latent, 2);
+    let steps_per_iteration = (cfg.epochs * cfg.steps_per_iteration / cfg.minibatch_size) as f64;
+    let samples = cfg.steps_per_iteration as f64;
+    for (threads, _, reports) in &trainers {
+        let step_ms = median(
+            reports
+                .iter()
+                .map(|r: &IterationReport| 1e3 * r.update_seconds / r.gradient_steps as f64)
+                .collect(),
+        );
+        let step_limit = ms(step_flops) / *threads as f64;
+        let on = if *threads == 1 {
+            "1 thread".to_owned()
+        } else {
+            format!("{threads} threads")
+        };
+        line(
+            &format!("grad step PTN d=2, M = {rows}, {on}"),
+            step_ms,
+            step_limit,
+            "ms",
+        )?;
+        // Collection on one core at physics' rate, then the update at the arithmetic limit.
+        let sps_limit = samples / (samples / env_limit + steps_per_iteration * step_limit / 1e3);
+        let sps = median(reports.iter().map(|r| r.sps).collect());
+        out!(
+            "{:<44} {:>9.0} /s {:>9.0} /s {:>9.2}×",
+            format!("training SPS PTN d=2, one process, {on}"),
+            sps,
+            sps_limit,
+            sps / sps_limit
+        )?;
+    }
     out!(
         "samples/s of training are bounded by physics alone at {:.0} ({cores} cores); \
-         `ptn bench learner` and `ptn bench peer` print the SPS to set beside it",
+         `ptn bench peer` sets the SPS beside Stable-Baselines3's",
         env_limit * cores as f64
     )?;
     Ok(())
 }
+
+/// Training iterations measured per update thread count (after a warm-up iteration).
+const LEARNER_ITERATIONS: u64 = 3;
 
 #[cfg(test)]
 mod tests {
@@ -219,5 +298,15 @@ mod tests {
         let one = tree_flops(3, 2, 8, 4, 1, 2);
         let two = tree_flops(3, 2, 8, 4, 2, 2);
         assert!(two > 2.0 * one, "{one} {two}");
+    }
+
+    #[test]
+    fn a_gradient_step_counts_the_unrolled_heads_three_times() {
+        // d = 1, one unit: the one-branch tree (26) and the heads it leaves out, π's mean at
+        // depth 1 (2 + 2) and v̂ at the root (2 + 2); three times for the backward pass.
+        assert_eq!(train_flops(1, 1, 1, 1, 1), 3.0 * (26.0 + 8.0));
+        // A level deeper adds a level of the one-branch tree and nothing else.
+        let deeper = train_flops(1, 1, 1, 1, 2) - train_flops(1, 1, 1, 1, 1);
+        assert_eq!(deeper, 3.0 * (tree_flops(1, 1, 1, 1, 2, 1) - 26.0));
     }
 }
