@@ -54,14 +54,19 @@ fn tree_flops(obs: usize, act: usize, hidden: usize, latent: usize, depth: u32, 
     flops
 }
 
-/// FLOPs of one minibatch row's gradient step for PTN or PPN at training depth `depth`: the
-/// forward pass (the encoder, then at every depth the heads and, below the last, the reward
-/// and transition with the row's action: a tree with one branch) and a backward pass of twice
-/// its products (the inputs' and the weights' gradients), the usual 3× the forward.
+/// FLOPs of one minibatch row's gradient step for PTN at training depth `depth`, as
+/// `ptn_train::backprop` computes it: the forward pass (the encoder; d − 1 transitions along
+/// the actions taken, two `[ŝ | a] → ŝ` layers each; the policy and reward heads on ŝ⁰ … ŝ^{d−1},
+/// the reward reading `[ŝ | a]`; the value head on the same d states) and a backward pass of
+/// twice its products (the inputs' and the weights' gradients), the usual 3× the forward.
 fn train_flops(obs: usize, act: usize, hidden: usize, latent: usize, depth: u32) -> f64 {
-    let (h, l) = (hidden, latent);
-    let last_heads = dense(1.0, l, h) + dense(1.0, h, act) + dense(1.0, l, h) + dense(1.0, h, 1);
-    3.0 * (tree_flops(obs, act, h, l, depth, 1) + last_heads)
+    let (h, l, d) = (hidden, latent, depth as f64);
+    let encoder = dense(1.0, obs, h) + dense(1.0, h, l);
+    let transitions = (d - 1.0) * 2.0 * dense(1.0, l + act, l);
+    let policy = d * (dense(1.0, l, h) + dense(1.0, h, act));
+    let reward = d * (dense(1.0, l + act, h) + dense(1.0, h, 1));
+    let value = d * (dense(1.0, l, h) + dense(1.0, h, 1));
+    3.0 * (encoder + transitions + policy + reward + value)
 }
 
 /// GFLOP/s of `c += a·b` at `m × k × n` by `f`, over about 0.2 s.
@@ -301,12 +306,12 @@ mod tests {
     }
 
     #[test]
-    fn a_gradient_step_counts_the_unrolled_heads_three_times() {
-        // d = 1, one unit: the one-branch tree (26) and the heads it leaves out, π's mean at
-        // depth 1 (2 + 2) and v̂ at the root (2 + 2); three times for the backward pass.
-        assert_eq!(train_flops(1, 1, 1, 1, 1), 3.0 * (26.0 + 8.0));
-        // A level deeper adds a level of the one-branch tree and nothing else.
+    fn a_gradient_step_counts_the_unrolled_pass_three_times() {
+        // d = 1, one unit everywhere: the encoder 2 + 2, no transition, π's mean 2 + 2, r̂ on
+        // [ŝ | a] 4 + 2, v̂ 2 + 2; three times for the backward pass.
+        assert_eq!(train_flops(1, 1, 1, 1, 1), 3.0 * 18.0);
+        // A level deeper adds a transition (two [ŝ | a] layers, 4 each) and the three heads.
         let deeper = train_flops(1, 1, 1, 1, 2) - train_flops(1, 1, 1, 1, 1);
-        assert_eq!(deeper, 3.0 * (tree_flops(1, 1, 1, 1, 2, 1) - 26.0));
+        assert_eq!(deeper, 3.0 * (8.0 + 4.0 + 6.0 + 4.0));
     }
 }
