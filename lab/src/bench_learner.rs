@@ -47,8 +47,67 @@ pub fn warm_trainer(cfg: Config, dir: &std::path::Path) -> Result<Trainer> {
     Ok(trainer)
 }
 
-pub fn run(args: Args) -> Result<()> {
+/// One algorithm's measured iterations on one update thread count.
+pub struct Measured {
+    pub threads: usize,
+    pub cfg: Config,
+    pub reports: Vec<IterationReport>,
+}
+
+impl Measured {
+    /// The median milliseconds of one gradient step.
+    pub fn step_ms(&self) -> f64 {
+        median(
+            self.reports
+                .iter()
+                .map(|r| 1e3 * r.update_seconds / r.gradient_steps as f64)
+                .collect(),
+        )
+    }
+}
+
+/// `iterations` iterations after a warm-up of one-process trainers of `algo` at `depth` on
+/// `env`, one per update thread count, the trainers taking turns so that a drift in the
+/// machine's speed (a shared host's neighbours) falls on all of them alike.
+pub fn measure_threads(
+    env: TaskId,
+    algo: Algo,
+    depth: usize,
+    threads: &[usize],
+    iterations: u64,
+) -> Result<Vec<Measured>> {
     let scratch = tempfile::tempdir()?;
+    let mut trainers = Vec::new();
+    for (i, &threads) in threads.iter().enumerate() {
+        let cfg = Config {
+            env,
+            algo,
+            depth,
+            total_steps: 2048 * (iterations + 1),
+            checkpoint_every: 1_000_000,
+            eval_every: 0,
+            update_threads: threads,
+            ..Config::default()
+        };
+        let dir = scratch.path().join(format!("{algo}-{depth}-{i}"));
+        trainers.push((
+            warm_trainer(cfg.clone(), &dir)?,
+            Measured {
+                threads,
+                cfg,
+                reports: Vec::new(),
+            },
+        ));
+    }
+    for _ in 0..iterations {
+        for (trainer, measured) in &mut trainers {
+            measured.reports.push(trainer.iteration_step()?);
+        }
+    }
+    Ok(trainers.into_iter().map(|(_, m)| m).collect())
+}
+
+pub fn run(args: Args) -> Result<()> {
     out!(
         "{}: n = 2048, K = 10, M = 64, one process, torch threads 1; median of {} iterations after a warm-up",
         args.env,
@@ -77,32 +136,10 @@ pub fn run(args: Args) -> Result<()> {
         } else {
             format!("{algo} d={depth}")
         };
-        // The thread counts' iterations take turns, so that a drift in the machine's speed
-        // (a shared host's neighbours) falls on all of them alike.
-        let mut trainers = Vec::new();
-        for (i, &threads) in args.update_threads.iter().enumerate() {
-            let cfg = Config {
-                env: args.env,
-                algo,
-                depth,
-                total_steps: 2048 * (args.iterations + 1),
-                checkpoint_every: 1_000_000,
-                eval_every: 0,
-                update_threads: threads as usize,
-                ..Config::default()
-            };
-            let dir = scratch.path().join(format!("{algo}-{depth}-{i}"));
-            let trainer = warm_trainer(cfg, &dir)?;
-            trainers.push((threads, trainer, Vec::new()));
-        }
-        for _ in 0..args.iterations {
-            for (_, trainer, reports) in &mut trainers {
-                reports.push(trainer.iteration_step()?);
-            }
-        }
+        let threads: Vec<usize> = args.update_threads.iter().map(|&t| t as usize).collect();
         let mut first_update = None;
-        for (threads, _, reports) in &trainers {
-            let update = print_row(&name, *threads, reports)?;
+        for m in &measure_threads(args.env, algo, depth, &threads, args.iterations)? {
+            let (threads, update) = (m.threads, print_row(&name, m)?);
             match first_update {
                 None => first_update = Some((threads, update)),
                 Some((first, base)) => out!(
@@ -155,17 +192,13 @@ pub fn run(args: Args) -> Result<()> {
     Ok(())
 }
 
-/// The medians of one algorithm's measured iterations on `threads` update threads, as one
-/// row; returns the median update seconds.
-fn print_row(name: &str, threads: u64, reports: &[IterationReport]) -> Result<f64> {
+/// The medians of one algorithm's measured iterations, as one row; returns the median update
+/// seconds.
+fn print_row(name: &str, m: &Measured) -> Result<f64> {
+    let (threads, reports) = (m.threads, &m.reports);
     let collect = median(reports.iter().map(|r| r.collect_seconds).collect());
     let update = median(reports.iter().map(|r| r.update_seconds).collect());
-    let step_ms = median(
-        reports
-            .iter()
-            .map(|r| 1e3 * r.update_seconds / r.gradient_steps as f64)
-            .collect(),
-    );
+    let step_ms = m.step_ms();
     let iteration = median(reports.iter().map(|r| 2048.0 / r.sps).collect());
     out!(
         "{:<8} {:>7} {:>11.3} {:>10.3} {:>14.3} {:>13.0} {:>13.0} {:>15.1}",

@@ -11,15 +11,14 @@ use std::time::Instant;
 
 use anyhow::{Result, ensure};
 use clap::Parser;
+use ptn_model::Algo;
 use ptn_model::kernels::gemm_accumulate;
-use ptn_model::{Algo, Config};
 use ptn_plan::agent::Agent;
 use ptn_tasks::{Assets, Env};
-use ptn_train::IterationReport;
 use tch::{Device, Kind, Tensor};
 
 use crate::bench_evaluator::{self, TREE};
-use crate::bench_learner::{median, warm_trainer};
+use crate::bench_learner;
 use crate::bench_tasks;
 
 #[derive(Parser)]
@@ -218,58 +217,32 @@ pub fn run(args: Args) -> Result<()> {
         obs_per_second / limit
     )?;
 
-    // The learner: PTN d = 2 in one process on one update thread and on every core, its
-    // iterations taking turns (the machine's speed drifts).
-    let scratch = tempfile::tempdir()?;
-    let mut trainers = Vec::new();
+    // The learner: PTN d = 2 in one process on one update thread and on every core.
     let mut thread_counts = vec![1, cores.min(2)];
     thread_counts.dedup();
-    for threads in thread_counts {
-        let cfg = Config {
-            env: task,
-            algo: Algo::Ptn,
-            depth: 2,
-            total_steps: 2048 * (LEARNER_ITERATIONS + 1),
-            checkpoint_every: 1_000_000,
-            eval_every: 0,
-            update_threads: threads,
-            ..Config::default()
-        };
-        let dir = scratch.path().join(format!("ptn-{threads}"));
-        trainers.push((threads, warm_trainer(cfg, &dir)?, Vec::new()));
-    }
-    for _ in 0..LEARNER_ITERATIONS {
-        for (_, trainer, reports) in &mut trainers {
-            reports.push(trainer.iteration_step()?);
-        }
-    }
-    let cfg = &trainers[0].1.cfg;
+    let measured =
+        bench_learner::measure_threads(task, Algo::Ptn, 2, &thread_counts, LEARNER_ITERATIONS)?;
+    let cfg = &measured[0].cfg;
     let rows = cfg.minibatch_size as f64;
     let step_flops = rows * train_flops(obs, act, hidden, latent, 2);
     let steps_per_iteration = (cfg.epochs * cfg.steps_per_iteration / cfg.minibatch_size) as f64;
     let samples = cfg.steps_per_iteration as f64;
-    for (threads, _, reports) in &trainers {
-        let step_ms = median(
-            reports
-                .iter()
-                .map(|r: &IterationReport| 1e3 * r.update_seconds / r.gradient_steps as f64)
-                .collect(),
-        );
-        let step_limit = ms(step_flops) / *threads as f64;
-        let on = if *threads == 1 {
+    for m in &measured {
+        let step_limit = ms(step_flops) / m.threads as f64;
+        let on = if m.threads == 1 {
             "1 thread".to_owned()
         } else {
-            format!("{threads} threads")
+            format!("{} threads", m.threads)
         };
         line(
             &format!("grad step PTN d=2, M = {rows}, {on}"),
-            step_ms,
+            m.step_ms(),
             step_limit,
             "ms",
         )?;
         // Collection on one core at physics' rate, then the update at the arithmetic limit.
         let sps_limit = samples / (samples / env_limit + steps_per_iteration * step_limit / 1e3);
-        let sps = median(reports.iter().map(|r| r.sps).collect());
+        let sps = bench_learner::median(m.reports.iter().map(|r| r.sps).collect());
         out!(
             "{:<44} {:>9.0} /s {:>9.0} /s {:>9.2}×",
             format!("training SPS PTN d=2, one process, {on}"),

@@ -400,21 +400,14 @@ pub fn report(
                 .join(task.to_string())
                 .join(format!("{table}.csv"))
         };
-        match read_csv(&file("table2")).and_then(|rows| rows.map(|r| table2(&r)).transpose()) {
-            Ok(Some((b, q))) => {
-                more_branches.add(task, Ok(Some(b)));
-                q_falls.add(task, Ok(Some(q)));
-            }
-            Ok(None) => {
-                more_branches.add(task, Ok(None));
-                q_falls.add(task, Ok(None));
-            }
-            Err(err) => {
-                let message = format!("{err:#}");
-                more_branches.add(task, Err(anyhow::anyhow!("{message}")));
-                q_falls.add(task, Err(anyhow::anyhow!("{message}")));
-            }
-        }
+        let (b, q) =
+            match read_csv(&file("table2")).and_then(|rows| rows.map(|r| table2(&r)).transpose()) {
+                Ok(Some((b, q))) => (Ok(Some(b)), Ok(Some(q))),
+                Ok(None) => (Ok(None), Ok(None)),
+                Err(err) => (Err(anyhow::anyhow!("{err:#}")), Err(err)),
+            };
+        more_branches.add(task, b);
+        q_falls.add(task, q);
         correlation.add(
             task,
             read_csv(&file("table1")).and_then(|rows| rows.map(|r| table1(task, &r)).transpose()),
