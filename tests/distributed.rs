@@ -1015,8 +1015,23 @@ async fn the_shared_token_is_required_on_every_call() {
     c.status(request).await.expect("the right token passes");
 
     // An actor with the wrong token gives up with a clear error; with the right one it trains.
-    let mut wrong = actor(&url, 1, &[("PTN_TOKEN", "nope")]);
+    let mut wrong = Proc(
+        ptn()
+            .args(["actor", "--learner", &url, "--num-envs", "1"])
+            .env("PTN_TOKEN", "nope")
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
     assert!(!wait_exit(&mut wrong, 30).success());
+    let mut refusal = String::new();
+    let mut stderr = wrong.0.stderr.take().unwrap();
+    std::io::Read::read_to_string(&mut stderr, &mut refusal).unwrap();
+    assert!(
+        refusal.contains("the learner refused this actor"),
+        "{refusal}"
+    );
 
     // An evaluator following with the wrong token says so (once), naming where tokens come from.
     let mut evaluator = evaluator_following(&url, "nope")

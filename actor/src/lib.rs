@@ -20,7 +20,7 @@ use ptn_transport::BearerToken;
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::Channel;
 
-use crate::session::{Ended, Refused};
+use crate::session::Ended;
 
 #[derive(Parser, Clone, Debug)]
 pub struct Args {
@@ -68,14 +68,8 @@ pub async fn run(args: Args) -> Result<()> {
             }
             Ok(Ended::Lost) => backoff = Duration::from_millis(200),
             Err(err) => {
-                if let Some(refused) = err.downcast_ref::<Refused>() {
-                    return Err(anyhow!("{refused}"));
-                }
-                if let Some(status) = session::unauthenticated(&err) {
-                    return Err(anyhow!(
-                        "the learner refused this actor: {}",
-                        status.message()
-                    ));
+                if let Some(reason) = session::beyond_retry(&err) {
+                    return Err(anyhow!(reason));
                 }
                 tracing::warn!(%actor_id, "learner connection lost ({err:#}); retrying in {backoff:?}");
             }

@@ -98,7 +98,7 @@ pub(crate) async fn session(args: &Args, actor_id: &str, auth: BearerToken) -> R
     // afresh, so a learner that finishes just after an outage still finds the actor in time
     // to tell it.
     served.or_else(|err| {
-        if err.is::<Refused>() || unauthenticated(&err).is_some() {
+        if beyond_retry(&err).is_some() {
             return Err(err);
         }
         tracing::warn!(%actor_id, "learner connection lost ({err:#}); reconnecting");
@@ -106,10 +106,15 @@ pub(crate) async fn session(args: &Args, actor_id: &str, auth: BearerToken) -> R
     })
 }
 
-/// The learner's refusal of this actor's token, if that is what `err` is.
-pub(crate) fn unauthenticated(err: &anyhow::Error) -> Option<&tonic::Status> {
+/// Why the actor must stop, for an error that no reconnection can change (a refused
+/// registration, a refused token); `None` for a lost learner, which reconnecting may bring back.
+pub(crate) fn beyond_retry(err: &anyhow::Error) -> Option<String> {
+    if let Some(refused) = err.downcast_ref::<Refused>() {
+        return Some(refused.to_string());
+    }
     err.downcast_ref::<tonic::Status>()
         .filter(|status| status.code() == tonic::Code::Unauthenticated)
+        .map(|status| format!("the learner refused this actor: {}", status.message()))
 }
 
 /// Renews the lease every heartbeat interval. Resolves with [`Ended::Finished`] once the
