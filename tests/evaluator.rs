@@ -1133,6 +1133,7 @@ fn the_limits_benchmark_sets_every_figure_beside_its_limit() {
         "raw mj_step/s",
         "a Status round trip",
         "the limit used below",
+        "threads at once",
     ] {
         assert!(text.contains(needle), "no {needle:?} in:\n{text}");
     }

@@ -1,12 +1,13 @@
 //! Figures beside the limits this machine sets: the GEMM rate at the networks' layer shapes
-//! (our kernel and libtorch's, one thread), raw `mj_step`/s, and the loopback gRPC round
-//! trip; from them, the fastest the evaluator's `Act` could answer, the learner's gradient
+//! (our kernel and libtorch's, one thread, and how much of it several threads keep at once),
+//! raw `mj_step`/s, and the loopback gRPC round trip; from them, the fastest the evaluator's `Act` could answer, the learner's gradient
 //! step and one process's training SPS could run, each set beside what the system measures,
 //! as a ratio. (Segment transfer is set beside its limit, a plain memory hand-off of the same
 //! bytes, by `ptn bench distributed`.)
 
 use ptn_process::out;
 use std::path::PathBuf;
+use std::sync::Barrier;
 use std::time::Instant;
 
 use anyhow::{Result, ensure};
@@ -80,6 +81,39 @@ fn rate(m: usize, k: usize, n: usize, mut f: impl FnMut()) -> f64 {
     flops * reps as f64 / started.elapsed().as_secs_f64() / 1e9
 }
 
+/// How much of `threads` times one thread's GEMM rate our kernel keeps when `threads` threads
+/// multiply at once (at the planner's widest shape, `m × k × n`): cores of a virtual machine
+/// may share a physical core's arithmetic units, and every core shares the caches and memory,
+/// so the limit of several cores is one core's times this, not times the cores.
+fn scaling(threads: usize, m: usize, k: usize, n: usize) -> f64 {
+    if threads == 1 {
+        return 1.0;
+    }
+    let alone = {
+        let (a, b) = (vec![0.5f32; m * k], vec![0.25f32; k * n]);
+        let mut c = vec![0.0f32; m * n];
+        rate(m, k, n, || gemm_accumulate(&a, &b, &mut c, k, n))
+    };
+    let start = Barrier::new(threads);
+    let together: f64 = std::thread::scope(|scope| {
+        let running: Vec<_> = (0..threads)
+            .map(|_| {
+                scope.spawn(|| {
+                    let (a, b) = (vec![0.5f32; m * k], vec![0.25f32; k * n]);
+                    let mut c = vec![0.0f32; m * n];
+                    start.wait();
+                    rate(m, k, n, || gemm_accumulate(&a, &b, &mut c, k, n))
+                })
+            })
+            .collect();
+        running
+            .into_iter()
+            .map(|thread| thread.join().expect("a GEMM thread panicked"))
+            .sum()
+    });
+    together / (threads as f64 * alone)
+}
+
 pub fn run(args: Args) -> Result<()> {
     let agent = Agent::load(&args.weights)?;
     ensure!(
@@ -136,6 +170,23 @@ pub fn run(args: Args) -> Result<()> {
     peak = peak.max(square);
     out!(
         "libtorch at 1024 × 1024 × 1024: {square:.1} GFLOP/s; the limit used below: {peak:.1} GFLOP/s a core"
+    )?;
+    let mut thread_counts = vec![1, cores.min(2)];
+    thread_counts.dedup();
+    // The widest layer the planner multiplies at batch 64: 64 × 25 leaves.
+    let widest = 1600;
+    let scale = |threads: usize| scaling(threads, widest, latent, hidden);
+    let all_cores = scale(cores);
+    let learner_threads = *thread_counts.last().unwrap();
+    let learner_scale = if learner_threads == cores {
+        all_cores
+    } else {
+        scale(learner_threads)
+    };
+    out!(
+        "our kernel at {widest} × {latent} × {hidden} on {cores} threads at once: {:.2}× one \
+         thread's rate each (limits on several threads below count one core's times this)",
+        all_cores
     )?;
 
     let task = agent.cfg.env;
@@ -208,7 +259,7 @@ pub fn run(args: Args) -> Result<()> {
     }
     let row = measured.row(TREE, 64);
     let obs_per_second = row.calls_per_second * 64.0;
-    let limit = cores as f64 * peak * 1e9 / tree;
+    let limit = cores as f64 * all_cores * peak * 1e9 / tree;
     out!(
         "{:<44} {:>9.0} /s {:>9.0} /s {:>9.2}×",
         format!("Act {TREE}, batch 64, obs/s ({cores} cores)"),
@@ -217,9 +268,7 @@ pub fn run(args: Args) -> Result<()> {
         obs_per_second / limit
     )?;
 
-    // The learner: PTN d = 2 in one process on one update thread and on every core.
-    let mut thread_counts = vec![1, cores.min(2)];
-    thread_counts.dedup();
+    // The learner: PTN d = 2 in one process on one update thread and on two.
     let measured =
         bench_learner::measure_threads(task, Algo::Ptn, 2, &thread_counts, LEARNER_ITERATIONS)?;
     let cfg = &measured[0].cfg;
@@ -228,7 +277,8 @@ pub fn run(args: Args) -> Result<()> {
     let steps_per_iteration = (cfg.epochs * cfg.steps_per_iteration / cfg.minibatch_size) as f64;
     let samples = cfg.steps_per_iteration as f64;
     for m in &measured {
-        let step_limit = ms(step_flops) / m.threads as f64;
+        let together = if m.threads == 1 { 1.0 } else { learner_scale };
+        let step_limit = ms(step_flops) / (m.threads as f64 * together);
         let on = if m.threads == 1 {
             "1 thread".to_owned()
         } else {
