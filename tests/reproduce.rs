@@ -194,6 +194,55 @@ fn a_tiny_grid_trains_reports_and_resumes() {
         err.contains("was trained for 4096 steps, not 8192"),
         "{err}"
     );
+
+    // A call for part of the folder's grid still reports its other finished runs (results.csv
+    // and the zoo's manifest keep their rows); a run of another budget is left out, and said so.
+    let other = out.join("runs/InvertedPendulum-v4-ptn-s4");
+    copy_dir(&out.join("runs/InvertedPendulum-v4-ptn-s3"), &other);
+    let outcome = other.join("final.json");
+    let mut json: serde_json::Value =
+        serde_json::from_str(&fs::read_to_string(&outcome).unwrap()).unwrap();
+    json["seed"] = 4.into();
+    json["steps"] = 8192.into();
+    fs::write(&outcome, json.to_string()).unwrap();
+    let log = ok(Command::new(env!("CARGO_BIN_EXE_ptn"))
+        .args([
+            "reproduce",
+            "--report-only",
+            "--tasks",
+            "InvertedPendulum-v4",
+        ])
+        .args(["--algos", "ppo", "--seeds", "3", "--steps", "4096", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap());
+    assert!(
+        log.contains("1 of 1 runs finished, reported with 1 more finished runs"),
+        "{log}"
+    );
+    assert!(
+        log.contains("InvertedPendulum-v4-ptn-s4: trained for 8192 steps, not 4096"),
+        "{log}"
+    );
+    let csv = fs::read_to_string(out.join("results.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 1 + 2, "{csv}");
+    assert!(csv.contains("InvertedPendulum-v4,ptn,3,"), "{csv}");
+    let manifest: Vec<serde_json::Value> =
+        serde_json::from_str(&fs::read_to_string(out.join("zoo/manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest.len(), 2, "{manifest:?}");
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    fs::create_dir_all(to).unwrap();
+    for entry in fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        let target = to.join(entry.file_name());
+        if entry.file_type().unwrap().is_dir() {
+            copy_dir(&entry.path(), &target);
+        } else {
+            fs::copy(entry.path(), target).unwrap();
+        }
+    }
 }
 
 #[test]

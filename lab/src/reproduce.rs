@@ -43,7 +43,8 @@ pub struct Args {
     /// Environment steps of every run.
     #[arg(long, default_value_t = 1_000_000)]
     steps: u64,
-    /// Results folder: runs/, logs/, results.csv, report.md and the figures.
+    /// Results folder: runs/, logs/, results.csv, report.md and the figures. The report
+    /// covers every finished run of the folder at `--steps`, not only this call's grid.
     #[arg(long, default_value = "results/reproduce")]
     out: PathBuf,
     /// Runs trained at the same time; each run's update then takes cores / jobs threads (1
@@ -59,7 +60,7 @@ pub struct Args {
     /// A setting for every run, `key=value` (repeatable), as for `ptn train --set`.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     overrides: Vec<String>,
-    /// Only rebuild results.csv, report.md and the figures from the finished runs.
+    /// Only rebuild results.csv, report.md, the figures and the zoo from the finished runs.
     #[arg(long)]
     report_only: bool,
     /// The folder holding `ptn experiment`'s `table1/<task>/` and `table2/<task>/`, whose
@@ -185,21 +186,32 @@ pub fn run(args: Args) -> Result<()> {
     fs::create_dir_all(&zoo).with_context(|| format!("creating {}", zoo.display()))?;
     let mut outcomes = Vec::new();
     for spec in &specs {
-        let dir = runs.join(spec.name());
-        if let Some(mut o) = read_outcome(&dir)? {
-            o.train_seconds = RunDir::open(&dir)?.training_seconds()?;
-            let entry = zoo.join(spec.zoo_file());
-            if export_policy(&dir, &entry)? {
-                eprintln!("{}: final policy → {}", spec.name(), entry.display());
-            }
+        if let Some(o) = read_outcome(&runs.join(spec.name()))? {
             outcomes.push((spec.clone(), o));
         }
     }
+    let of_this_call = outcomes.len();
+    // The folder's other finished runs stay in its report and zoo manifest: a call for one
+    // task or algorithm must not drop the rest of the grid's rows.
+    outcomes.extend(finished_elsewhere(&runs, &specs, args.steps)?);
+    for (spec, o) in &mut outcomes {
+        let dir = runs.join(spec.name());
+        o.train_seconds = RunDir::open(&dir)?.training_seconds()?;
+        let entry = zoo.join(spec.zoo_file());
+        if export_policy(&dir, &entry)? {
+            eprintln!("{}: final policy → {}", spec.name(), entry.display());
+        }
+    }
     write_results(&args.out, &args.tables, &outcomes)?;
+    let others = outcomes.len() - of_this_call;
     eprintln!(
-        "reproduce: {} of {} runs finished; report {}",
-        outcomes.len(),
+        "reproduce: {of_this_call} of {} runs finished{}; report {}",
         specs.len(),
+        if others > 0 {
+            format!(", reported with {others} more finished runs of this folder")
+        } else {
+            String::new()
+        },
         args.out.join("report.md").display()
     );
     if !failures.is_empty() {
@@ -241,6 +253,60 @@ fn grid(args: &Args) -> Result<Vec<RunSpec>> {
         }
     }
     Ok(specs)
+}
+
+/// The finished runs in `runs` that `specs` does not name, in folder-name order; a run of
+/// another step budget is left out (its returns are not comparable), and said so.
+fn finished_elsewhere(
+    runs: &Path,
+    specs: &[RunSpec],
+    steps: u64,
+) -> Result<Vec<(RunSpec, Outcome)>> {
+    let named: Vec<String> = specs.iter().map(RunSpec::name).collect();
+    let mut dirs: Vec<PathBuf> = fs::read_dir(runs)
+        .with_context(|| format!("listing {}", runs.display()))?
+        .map(|entry| entry.map(|e| e.path()))
+        .collect::<std::io::Result<_>>()
+        .with_context(|| format!("listing {}", runs.display()))?;
+    dirs.sort();
+    let mut found = Vec::new();
+    for dir in dirs {
+        let name = dir
+            .file_name()
+            .unwrap_or_default()
+            .to_string_lossy()
+            .into_owned();
+        if named.contains(&name) {
+            continue;
+        }
+        let Some(outcome) = read_outcome(&dir)? else {
+            continue;
+        };
+        let spec = RunSpec {
+            task: TaskId::parse(&outcome.task)
+                .with_context(|| format!("{}/final.json", dir.display()))?,
+            algo: outcome
+                .algo
+                .parse()
+                .map_err(|e| anyhow::anyhow!("{}/final.json: {e}", dir.display()))?,
+            seed: outcome.seed,
+        };
+        ensure!(
+            spec.name() == name,
+            "{}/final.json is the outcome of {}, not of its folder",
+            dir.display(),
+            spec.name()
+        );
+        if outcome.steps != steps {
+            eprintln!(
+                "{name}: trained for {} steps, not {steps}; left out of this report",
+                outcome.steps
+            );
+            continue;
+        }
+        found.push((spec, outcome));
+    }
+    Ok(found)
 }
 
 fn read_outcome(run: &Path) -> Result<Option<Outcome>> {
