@@ -84,18 +84,24 @@ fn rate(m: usize, k: usize, n: usize, mut f: impl FnMut()) -> f64 {
 /// How much of `threads` times one thread's GEMM rate our kernel keeps when `threads` threads
 /// multiply at once (at the planner's widest shape, `m × k × n`): cores of a virtual machine
 /// may share a physical core's arithmetic units, and every core shares the caches and memory,
-/// so the limit of several cores is one core's times this, not times the cores.
+/// so the limit of several cores is one core's times this, not times the cores. The best of
+/// three rounds each way, taking turns (a host's speed drifts); at most 1.
 fn scaling(threads: usize, m: usize, k: usize, n: usize) -> f64 {
     if threads == 1 {
         return 1.0;
     }
-    let alone = {
-        let (a, b) = (vec![0.5f32; m * k], vec![0.25f32; k * n]);
-        let mut c = vec![0.0f32; m * n];
-        rate(m, k, n, || gemm_accumulate(&a, &b, &mut c, k, n))
-    };
+    let (mut alone, mut together) = (0f64, 0f64);
+    for _ in 0..3 {
+        alone = alone.max(rate_each(1, m, k, n));
+        together = together.max(rate_each(threads, m, k, n));
+    }
+    (together / alone).min(1.0)
+}
+
+/// GFLOP/s of our kernel at `m × k × n` per thread, with `threads` threads multiplying at once.
+fn rate_each(threads: usize, m: usize, k: usize, n: usize) -> f64 {
     let start = Barrier::new(threads);
-    let together: f64 = std::thread::scope(|scope| {
+    let total: f64 = std::thread::scope(|scope| {
         let running: Vec<_> = (0..threads)
             .map(|_| {
                 scope.spawn(|| {
@@ -111,7 +117,7 @@ fn scaling(threads: usize, m: usize, k: usize, n: usize) -> f64 {
             .map(|thread| thread.join().expect("a GEMM thread panicked"))
             .sum()
     });
-    together / (threads as f64 * alone)
+    total / threads as f64
 }
 
 pub fn run(args: Args) -> Result<()> {
