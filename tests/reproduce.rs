@@ -196,7 +196,8 @@ fn a_tiny_grid_trains_reports_and_resumes() {
     );
 
     // A call for part of the folder's grid still reports its other finished runs (results.csv
-    // and the zoo's manifest keep their rows); a run of another budget is left out, and said so.
+    // and the zoo's manifest keep their rows); a run of another budget, or in a folder not
+    // named after it, is left out, and said so.
     let other = out.join("runs/InvertedPendulum-v4-ptn-s4");
     copy_dir(&out.join("runs/InvertedPendulum-v4-ptn-s3"), &other);
     let outcome = other.join("final.json");
@@ -205,6 +206,11 @@ fn a_tiny_grid_trains_reports_and_resumes() {
     json["seed"] = 4.into();
     json["steps"] = 8192.into();
     fs::write(&outcome, json.to_string()).unwrap();
+    // A folder renamed by hand: its outcome is another run's.
+    copy_dir(
+        &out.join("runs/InvertedPendulum-v4-ppo-s3"),
+        &out.join("runs/InvertedPendulum-v4-ppo-s9"),
+    );
     let log = ok(Command::new(env!("CARGO_BIN_EXE_ptn"))
         .args([
             "reproduce",
@@ -222,6 +228,13 @@ fn a_tiny_grid_trains_reports_and_resumes() {
     );
     assert!(
         log.contains("InvertedPendulum-v4-ptn-s4: trained for 8192 steps, not 4096"),
+        "{log}"
+    );
+    assert!(
+        log.contains(
+            "InvertedPendulum-v4-ppo-s9: its final.json is the outcome of \
+             InvertedPendulum-v4-ppo-s3; left out"
+        ),
         "{log}"
     );
     let csv = fs::read_to_string(out.join("results.csv")).unwrap();

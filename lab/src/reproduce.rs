@@ -256,7 +256,8 @@ fn grid(args: &Args) -> Result<Vec<RunSpec>> {
 }
 
 /// The finished runs in `runs` that `specs` does not name, in folder-name order; a run of
-/// another step budget is left out (its returns are not comparable), and said so.
+/// another step budget (its returns are not comparable) or in a folder not named after the
+/// run its `final.json` describes is left out, and said so.
 fn finished_elsewhere(
     runs: &Path,
     specs: &[RunSpec],
@@ -291,12 +292,13 @@ fn finished_elsewhere(
                 .map_err(|e| anyhow::anyhow!("{}/final.json: {e}", dir.display()))?,
             seed: outcome.seed,
         };
-        ensure!(
-            spec.name() == name,
-            "{}/final.json is the outcome of {}, not of its folder",
-            dir.display(),
-            spec.name()
-        );
+        if spec.name() != name {
+            eprintln!(
+                "{name}: its final.json is the outcome of {}; left out of this report",
+                spec.name()
+            );
+            continue;
+        }
         if outcome.steps != steps {
             eprintln!(
                 "{name}: trained for {} steps, not {steps}; left out of this report",
