@@ -77,6 +77,17 @@ fn actor(url: &str, envs: u32, env: &[(&str, &str)]) -> Proc {
 }
 
 fn actor_on(url: &str, envs: u32, env: &[(&str, &str)], transport: &str) -> Proc {
+    actor_logging(url, envs, env, transport, Stdio::null())
+}
+
+/// An actor whose log (stderr) goes to `log`.
+fn actor_logging(
+    url: &str,
+    envs: u32,
+    env: &[(&str, &str)],
+    transport: &str,
+    log: impl Into<Stdio>,
+) -> Proc {
     let mut command = ptn();
     command.args([
         "actor",
@@ -90,13 +101,7 @@ fn actor_on(url: &str, envs: u32, env: &[(&str, &str)], transport: &str) -> Proc
     for (k, v) in env {
         command.env(k, v);
     }
-    Proc(
-        command
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap(),
-    )
+    Proc(command.stdout(Stdio::null()).stderr(log).spawn().unwrap())
 }
 
 /// `ptn evaluator` following the learner at `url` with `token`.
@@ -870,16 +875,30 @@ fn actors_exit_0_when_the_run_is_finished_and_accepted_segments_are_the_steps_le
         "--run-dir",
         dir.path().join("run").to_str().unwrap(),
     ]);
-    let mut actors = [
-        actor_on(&url, 1, &[], "grpc"),
-        actor_on(&url, 1, &[], "shm"),
-    ];
+    let logs = ["grpc", "shm"].map(|transport| dir.path().join(format!("actor-{transport}.log")));
+    let mut actors = [("grpc", &logs[0]), ("shm", &logs[1])].map(|(transport, file)| {
+        let file = std::fs::File::create(file).unwrap();
+        actor_logging(&url, 1, &[], transport, file)
+    });
     assert!(
         wait_exit(&mut learner, 120).success(),
         "the learner finishes"
     );
-    for actor in &mut actors {
-        let status = wait_exit(actor, 15);
+    for (actor, file) in actors.iter_mut().zip(&logs) {
+        let deadline = Instant::now() + Duration::from_secs(15);
+        let status = loop {
+            if let Some(status) = actor.0.try_wait().unwrap() {
+                break status;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "{} did not exit 15 s after the learner; its log:\n{}\nthe learner's:\n{}",
+                file.display(),
+                std::fs::read_to_string(file).unwrap_or_default(),
+                log.lock().unwrap().join("\n")
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        };
         assert!(
             status.success(),
             "an actor told the run is finished exits 0: {status}"
@@ -942,6 +961,86 @@ async fn an_upload_after_the_run_is_finished_says_so() {
 
 /// [`learner`], keeping every line it logs.
 #[allow(clippy::zombie_processes)] // killed and waited for when its Proc drops
+/// Shared-memory segments sent after the run is finished are still taken (and dropped) until
+/// the learner exits: an actor's send waits while the learner's buffer of its segments is
+/// full, and a learner that stopped taking them at the end left such an actor waiting for
+/// good, never hearing that the run was over.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shared_memory_segments_after_the_run_are_taken_until_the_learner_exits() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut learner, url) = learner(
+        &[
+            "--steps",
+            "2048",
+            "--set",
+            "eval_every=0",
+            "--run-dir",
+            dir.path().join("run").to_str().unwrap(),
+        ],
+        &[],
+    );
+    let mut c = client(&url).await;
+    let reply = c
+        .register(RegisterRequest {
+            protocol: V1,
+            actor_id: "late-shm".into(),
+            num_envs: 1,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(
+        !reply.shm_key.is_empty(),
+        "the learner serves shared memory"
+    );
+    let id = reply.registration_id;
+    assert_eq!(upload(&mut c, tagged(segment(0), id, 0)).await.unwrap(), 1);
+    wait_for(&mut c, 60, "the run's one iteration", |s| s.run_finished).await;
+
+    // Twice as many segments as the learner's buffer holds, on a thread of their own.
+    let expect = ptn_transport::Expect {
+        task: ptn_tasks::TaskId::InvertedPendulum,
+        obs_dim: 4,
+        act_dim: 1,
+        steps: 2048,
+        max_envs: 1,
+        newest_version: 1,
+    };
+    let late = ptn_transport::decode_segment(&segment(1), &expect).unwrap();
+    let key = reply.shm_key.clone();
+    let (sent, sends) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let ports = ptn_transport::shm::ActorPorts::open(&key).unwrap();
+        for sequence in 1..=16 {
+            let tag = ptn_transport::Tag {
+                registration: id,
+                sequence,
+            };
+            let result = ports.send_segment(&late, ptn_tasks::TaskId::InvertedPendulum, tag);
+            if sent.send(result).is_err() {
+                return;
+            }
+        }
+    });
+    for k in 1..=16 {
+        let result = sends
+            .recv_timeout(Duration::from_secs(10))
+            .unwrap_or_else(|_| panic!("send {k} of 16 after the run still waits after 10 s"));
+        result.unwrap_or_else(|e| panic!("send {k}: {e}"));
+    }
+    // The registration hears the run is finished; the learner then exits 0.
+    let heard = c
+        .heartbeat(HeartbeatRequest {
+            protocol: V1,
+            registration_id: id,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(heard.run_finished);
+    assert!(wait_exit(&mut learner, 30).success());
+}
+
 fn learner_with_log(
     args: &[&str],
 ) -> (Proc, String, std::sync::Arc<std::sync::Mutex<Vec<String>>>) {

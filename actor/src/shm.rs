@@ -34,8 +34,13 @@ pub(crate) async fn serve(client: Client, learner: &Learner) -> Result<Ended> {
         done = &mut work => done?.map(|()| Ended::Lost),
         ended = session::heartbeat(client, learner) => {
             stop.store(true, Ordering::Relaxed);
-            work.await??;
-            Ok(ended)
+            let worked = work.await?;
+            // A finished run ends the actor whatever its last send met (a learner that
+            // stopped taking segments): reconnecting would only find the learner gone.
+            if ended == Ended::Finished {
+                return Ok(Ended::Finished);
+            }
+            worked.map(|()| ended)
         }
     }
 }

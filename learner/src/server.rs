@@ -3,7 +3,7 @@
 
 use std::net::SocketAddr;
 use std::sync::Arc;
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, Result};
 use ptn_model::Config;
@@ -41,15 +41,19 @@ pub struct Options {
 const EAGER_POLLS: u32 = 200;
 
 /// Receives segments from the shared-memory data plane on its own thread, checks them like
-/// gRPC uploads and queues them, until `shared` closes.
+/// gRPC uploads and queues them, until `stop` is set. Once `shared` closes they are dropped,
+/// but still taken: an actor's send waits while its segments fill the learner's buffer, and
+/// one left waiting when the learner exits would wait for good instead of hearing that the
+/// run is finished.
 fn spawn_shm_receiver(
     ports: Arc<ptn_transport::shm::LearnerPorts>,
     shared: Arc<Shared>,
     mut expect: ptn_transport::Expect,
+    stop: Arc<AtomicBool>,
 ) {
     std::thread::spawn(move || {
         let mut idle = 0;
-        while !shared.is_closed() {
+        while !stop.load(Ordering::Acquire) {
             expect.newest_version = shared.version();
             // Checked where it lies; the segment keeps reading the sample until it drops.
             match ports.receive_segment(&expect) {
@@ -128,6 +132,8 @@ pub struct Serving {
     pub local: SocketAddr,
     /// Key of the shared-memory data plane ("" when not served).
     pub shm_key: String,
+    /// Ends the shared-memory receiver, which drains until the learner stops serving.
+    shm_stop: Arc<AtomicBool>,
 }
 
 impl Bound {
@@ -180,10 +186,11 @@ impl Bound {
         shared.set_max_pending(2 * cfg.steps_per_iteration);
         let mut service =
             LearnerService::new(cfg.clone(), shared.clone(), act_dim, opts.sync_wait_ms);
+        let shm_stop = Arc::new(AtomicBool::new(false));
         let shm_key = match shm {
             Some(ports) => {
                 service.shm_key = shm_key.clone();
-                spawn_shm_receiver(ports, shared.clone(), service.expect());
+                spawn_shm_receiver(ports, shared.clone(), service.expect(), shm_stop.clone());
                 shm_key
             }
             None => String::new(),
@@ -225,6 +232,7 @@ impl Bound {
             shared,
             local,
             shm_key,
+            shm_stop,
         })
     }
 }
@@ -240,6 +248,7 @@ impl Serving {
         if finished {
             tell_actors_the_run_is_finished(shared);
         }
+        self.shm_stop.store(true, Ordering::Release);
         let c = &shared.counters;
         tracing::info!(
             accepted = c.accepted.load(Ordering::Relaxed),
