@@ -258,6 +258,33 @@ fn copy_dir(from: &Path, to: &Path) {
     }
 }
 
+/// A folder of deeper runs (a Table 3 grid) names its depth and leaves the claims' verdicts to
+/// the d = 2 grid's report, which would otherwise read its runs as d = 2's.
+#[test]
+fn a_grid_at_another_depth_leaves_the_verdicts_to_the_d2_grid() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("depth3");
+    ok(Command::new(env!("CARGO_BIN_EXE_ptn"))
+        .args([
+            "reproduce",
+            "--tasks",
+            "InvertedPendulum-v4",
+            "--algos",
+            "ptn",
+        ])
+        .args(["--seeds", "3", "--steps", "4096", "--eval-episodes", "2"])
+        .args(["--set", "depth=3", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap());
+    let report = fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(
+        report.contains("These PTN and PPN runs train at depth 3, not the grid's d = 2"),
+        "{report}"
+    );
+    assert!(!report.contains("(Figure 5)\n\nReproduces"), "{report}");
+}
+
 #[test]
 fn unknown_tasks_and_algorithms_are_refused_before_anything_runs() {
     let dir = tempfile::tempdir().unwrap();

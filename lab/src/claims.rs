@@ -350,7 +350,7 @@ impl Section {
 }
 
 /// The training depth of the grid's PTN and PPN runs.
-const GRID_DEPTH: usize = 2;
+pub const GRID_DEPTH: usize = 2;
 
 /// The deeper training depths of Table 3, each a grid of its own in `table3/depth<d>/`.
 const TABLE3_DEPTHS: [usize; 2] = [5, 10];

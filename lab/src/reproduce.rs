@@ -510,6 +510,22 @@ fn pm((mean, std): (f64, f64)) -> String {
     format!("{mean:.1} ± {std:.1}")
 }
 
+/// The training depths of the PTN and PPN runs among `outcomes`, from their saved
+/// configurations.
+fn tree_depths(out: &Path, outcomes: &[(RunSpec, Outcome)]) -> Result<Vec<usize>> {
+    let mut depths = outcomes
+        .iter()
+        .filter(|(spec, _)| spec.algo != Algo::Ppo)
+        .map(|(spec, _)| {
+            let config = out.join("runs").join(spec.name()).join("config.toml");
+            Ok(ptn_model::Config::load(Some(&config), &[])?.depth)
+        })
+        .collect::<Result<Vec<usize>>>()?;
+    depths.sort_unstable();
+    depths.dedup();
+    Ok(depths)
+}
+
 /// All tasks' Figure 5 panels in one figure.
 const FIGURE5_ALL: &str = "figure5-all-tasks.png";
 
@@ -517,6 +533,13 @@ const FIGURE5_ALL: &str = "figure5-all-tasks.png";
 fn write_results(out: &Path, tables: &Path, outcomes: &[(RunSpec, Outcome)]) -> Result<()> {
     fs::write(out.join("results.csv"), results_csv(outcomes)?)?;
     write_zoo_manifest(out, outcomes)?;
+    let depths = tree_depths(out, outcomes)?;
+    let listed: Vec<String> = depths.iter().map(usize::to_string).collect();
+    let listed = if listed.is_empty() {
+        claims::GRID_DEPTH.to_string()
+    } else {
+        listed.join(", ")
+    };
     let mut tasks: Vec<TaskId> = outcomes.iter().map(|(s, _)| s.task).collect();
     tasks.sort_by_key(|t| t.to_string());
     tasks.dedup();
@@ -554,22 +577,37 @@ fn write_results(out: &Path, tables: &Path, outcomes: &[(RunSpec, Outcome)]) -> 
     if !panels.is_empty() {
         plot::band_panels(
             &out.join(FIGURE5_ALL),
-            "Figure 5: training return of PPO, PPN and PTN (d = 2), mean ± std over seeds",
+            &format!(
+                "Figure 5: training return of PPO, PPN and PTN (d = {listed}), mean ± std over seeds"
+            ),
             "episode return",
             &panels,
         )?;
     }
     md.push_str("\n## The paper's claims, checked\n\n");
-    md.push_str(&claims::report(tables, &tasks, |task, algo| {
-        cell(outcomes, task, algo)
-            .iter()
-            .map(|o| claims::SeedReturns {
-                train: o.train_return,
-                model_free: o.model_free_return,
-                tree: o.tree_return,
-            })
-            .collect()
-    }));
+    if depths.iter().all(|&d| d == claims::GRID_DEPTH) {
+        md.push_str(&claims::report(tables, &tasks, |task, algo| {
+            cell(outcomes, task, algo)
+                .iter()
+                .map(|o| claims::SeedReturns {
+                    train: o.train_return,
+                    model_free: o.model_free_return,
+                    tree: o.tree_return,
+                })
+                .collect()
+        }));
+    } else {
+        // The verdicts read the runs as the d = 2 grid; a Table 3 folder is read by that
+        // grid's report instead.
+        writeln!(
+            md,
+            "These PTN and PPN runs train at depth {listed}, not the grid's d = {}: the verdicts \
+             are the d = {} grid's report's, which reads this folder's results.csv for Table 3 \
+             when it lies in `table3/depth<d>/` of its `--tables`.",
+            claims::GRID_DEPTH,
+            claims::GRID_DEPTH
+        )?;
+    }
     md.push_str("\n## Figures\n\n");
     writeln!(md, "![every task]({FIGURE5_ALL})\n")?;
     for task in &tasks {
