@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 use ptn_proto::learner_client::LearnerClient;
 use ptn_proto::{
     HeartbeatRequest, LearnerStatusRequest, LearnerStatusResponse, Matrix, Protocol,
-    RegisterRequest, Segment, Stats,
+    RegisterRequest, RegisterResponse, Segment, Stats,
 };
 use tonic::Code;
 use tonic::transport::Channel;
@@ -915,27 +915,44 @@ fn actors_exit_0_when_the_run_is_finished_and_accepted_segments_are_the_steps_le
     );
 }
 
-/// A segment arriving after the last iteration ends its upload as a success that says the
-/// run is finished (an actor then stops at once, even one whose heartbeat has not yet heard),
-/// and the learner still waits for the registration's heartbeat before it exits.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn an_upload_after_the_run_is_finished_says_so() {
-    let dir = tempfile::tempdir().unwrap();
-    let (mut learner, url) = learner(
+/// A learner of one 2048-step iteration, run in `dir`, finished by one segment uploaded by
+/// hand under the registration it returns, which has not yet heard that the run is finished.
+async fn a_finished_run(dir: &Path) -> (Proc, LearnerClient<Channel>, RegisterResponse) {
+    let (learner, url) = learner(
         &[
             "--steps",
             "2048",
             "--set",
             "eval_every=0",
             "--run-dir",
-            dir.path().join("run").to_str().unwrap(),
+            dir.join("run").to_str().unwrap(),
         ],
         &[],
     );
     let mut c = client(&url).await;
-    let id = register(&mut c, 1).await;
+    let registered = c
+        .register(RegisterRequest {
+            protocol: V1,
+            actor_id: "by-hand".into(),
+            num_envs: 1,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let id = registered.registration_id;
     assert_eq!(upload(&mut c, tagged(segment(0), id, 0)).await.unwrap(), 1);
     wait_for(&mut c, 60, "the run's one iteration", |s| s.run_finished).await;
+    (learner, c, registered)
+}
+
+/// A segment arriving after the last iteration ends its upload as a success that says the
+/// run is finished (an actor then stops at once, even one whose heartbeat has not yet heard),
+/// and the learner still waits for the registration's heartbeat before it exits.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_upload_after_the_run_is_finished_says_so() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut learner, mut c, registered) = a_finished_run(dir.path()).await;
+    let id = registered.registration_id;
     let late = c
         .upload_segments(tokio_stream::iter(vec![tagged(segment(1), id, 1)]))
         .await
@@ -959,8 +976,6 @@ async fn an_upload_after_the_run_is_finished_says_so() {
     assert!(wait_exit(&mut learner, 15).success(), "the learner exits 0");
 }
 
-/// [`learner`], keeping every line it logs.
-#[allow(clippy::zombie_processes)] // killed and waited for when its Proc drops
 /// Shared-memory segments sent after the run is finished are still taken (and dropped) until
 /// the learner exits: an actor's send waits while the learner's buffer of its segments is
 /// full, and a learner that stopped taking them at the end left such an actor waiting for
@@ -968,34 +983,12 @@ async fn an_upload_after_the_run_is_finished_says_so() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shared_memory_segments_after_the_run_are_taken_until_the_learner_exits() {
     let dir = tempfile::tempdir().unwrap();
-    let (mut learner, url) = learner(
-        &[
-            "--steps",
-            "2048",
-            "--set",
-            "eval_every=0",
-            "--run-dir",
-            dir.path().join("run").to_str().unwrap(),
-        ],
-        &[],
-    );
-    let mut c = client(&url).await;
-    let reply = c
-        .register(RegisterRequest {
-            protocol: V1,
-            actor_id: "late-shm".into(),
-            num_envs: 1,
-        })
-        .await
-        .unwrap()
-        .into_inner();
+    let (mut learner, mut c, reply) = a_finished_run(dir.path()).await;
     assert!(
         !reply.shm_key.is_empty(),
         "the learner serves shared memory"
     );
     let id = reply.registration_id;
-    assert_eq!(upload(&mut c, tagged(segment(0), id, 0)).await.unwrap(), 1);
-    wait_for(&mut c, 60, "the run's one iteration", |s| s.run_finished).await;
 
     // Twice as many segments as the learner's buffer holds, on a thread of their own.
     let expect = ptn_transport::Expect {
@@ -1041,6 +1034,8 @@ async fn shared_memory_segments_after_the_run_are_taken_until_the_learner_exits(
     assert!(wait_exit(&mut learner, 30).success());
 }
 
+/// [`learner`], keeping every line it logs.
+#[allow(clippy::zombie_processes)] // killed and waited for when its Proc drops
 fn learner_with_log(
     args: &[&str],
 ) -> (Proc, String, std::sync::Arc<std::sync::Mutex<Vec<String>>>) {
