@@ -176,7 +176,7 @@ pub fn render(
         let mut done = false;
         loop {
             let last = done || episode.length >= opts.max_steps;
-            if last || episode.length % every == 0 {
+            if last || episode.length.is_multiple_of(every) {
                 renderer.sync_data(env.data_mut())?;
                 renderer.render()?;
                 // One frame buffer for the whole video: the caption is drawn on a copy of
