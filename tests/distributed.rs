@@ -699,6 +699,17 @@ async fn register(c: &mut LearnerClient<Channel>, num_envs: u32) -> u64 {
     .registration_id
 }
 
+/// One heartbeat of registration `id`, answered.
+async fn heartbeat(c: &mut LearnerClient<Channel>, id: u64) -> ptn_proto::HeartbeatResponse {
+    c.heartbeat(HeartbeatRequest {
+        protocol: V1,
+        registration_id: id,
+    })
+    .await
+    .unwrap()
+    .into_inner()
+}
+
 fn tagged(mut s: Segment, registration_id: u64, sequence: u64) -> Segment {
     s.registration_id = registration_id;
     s.sequence = sequence;
@@ -964,15 +975,7 @@ async fn an_upload_after_the_run_is_finished_says_so() {
         learner.0.try_wait().unwrap().is_none(),
         "the learner waits for its actor to hear"
     );
-    let beat = c
-        .heartbeat(HeartbeatRequest {
-            protocol: V1,
-            registration_id: id,
-        })
-        .await
-        .unwrap()
-        .into_inner();
-    assert!(beat.run_finished);
+    assert!(heartbeat(&mut c, id).await.run_finished);
     assert!(wait_exit(&mut learner, 15).success(), "the learner exits 0");
 }
 
@@ -1022,15 +1025,7 @@ async fn shared_memory_segments_after_the_run_are_taken_until_the_learner_exits(
         result.unwrap_or_else(|e| panic!("send {k}: {e}"));
     }
     // The registration hears the run is finished; the learner then exits 0.
-    let heard = c
-        .heartbeat(HeartbeatRequest {
-            protocol: V1,
-            registration_id: id,
-        })
-        .await
-        .unwrap()
-        .into_inner();
-    assert!(heard.run_finished);
+    assert!(heartbeat(&mut c, id).await.run_finished);
     assert!(wait_exit(&mut learner, 30).success());
 }
 

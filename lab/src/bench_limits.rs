@@ -1,9 +1,9 @@
 //! Figures beside the limits this machine sets: the GEMM rate at the networks' layer shapes
 //! (our kernel and libtorch's, one thread, and how much of it several threads keep at once),
-//! raw `mj_step`/s, and the loopback gRPC round trip; from them, the fastest the evaluator's `Act` could answer, the learner's gradient
-//! step and one process's training SPS could run, each set beside what the system measures,
-//! as a ratio. (Segment transfer is set beside its limit, a plain memory hand-off of the same
-//! bytes, by `ptn bench distributed`.)
+//! raw `mj_step`/s, and the loopback gRPC round trip; from them, the fastest the evaluator's
+//! `Act` could answer, the learner's gradient step and one process's training SPS could run,
+//! each set beside what the system measures, as a ratio. (Segment transfer is set beside its
+//! limit, a plain memory hand-off of the same bytes, by `ptn bench distributed`.)
 
 use ptn_process::out;
 use std::path::PathBuf;
