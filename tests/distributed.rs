@@ -269,6 +269,8 @@ async fn async_actors_survive_a_kill_and_rejoin() {
     survive_a_kill_and_rejoin("shm", &["--mode", "async"]).await;
 }
 
+/// The run is far longer than the test: on a fast machine a short one could end before the
+/// restarted actor is seen, so the test stops the learner with SIGTERM once it has.
 async fn survive_a_kill_and_rejoin(transport: &str, mode: &[&str]) {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
@@ -276,7 +278,7 @@ async fn survive_a_kill_and_rejoin(transport: &str, mode: &[&str]) {
         "--algo",
         "ptn",
         "--steps",
-        "40960",
+        "10240000",
         "--set",
         "num_envs=2",
         "--set",
@@ -312,17 +314,35 @@ async fn survive_a_kill_and_rejoin(transport: &str, mode: &[&str]) {
     // A restarted actor joins again.
     let _restarted = actor_on(&url, 1, &[], transport);
     let before = status(&mut client).await.weights_version;
-    wait_for(&mut client, 60, "progress with the restarted actor", |s| {
+    let seen = wait_for(&mut client, 60, "progress with the restarted actor", |s| {
         s.weights_version >= before + 2 && (transport == "shm" || s.actors_connected == 2)
     })
-    .await;
+    .await
+    .weights_version;
 
     assert!(
-        wait_exit(&mut learner, 120).success(),
-        "the learner finishes its run"
+        Command::new("kill")
+            .args(["-TERM", &learner.0.id().to_string()])
+            .status()
+            .unwrap()
+            .success()
     );
-    let progress = rows(&run, "progress.csv");
-    assert_eq!(progress.len(), 80, "every iteration logged once");
+    assert!(
+        wait_exit(&mut learner, 60).success(),
+        "SIGTERM is a clean stop"
+    );
+    let iterations: Vec<u64> = rows(&run, "progress.csv")
+        .iter()
+        .map(|r| r.split(',').next().unwrap().parse().unwrap())
+        .collect();
+    assert!(
+        iterations.len() as u64 >= seen,
+        "{iterations:?}, {seen} seen"
+    );
+    assert!(
+        iterations.iter().copied().eq(1..=iterations.len() as u64),
+        "every iteration logged once: {iterations:?}"
+    );
 }
 
 /// An asynchronous learner of `algo` with the paper's n, far from its last step, for actors to
