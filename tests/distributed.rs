@@ -1200,12 +1200,14 @@ async fn the_shared_token_is_required_on_every_call() {
 async fn the_evaluator_follows_the_learners_published_weights() {
     use ptn_proto::evaluator_client::EvaluatorClient;
     let dir = tempfile::tempdir().unwrap();
+    // A run far longer than the test, which ends it: the learner must still be there when
+    // the evaluator starts following it, however fast the machine trains.
     let (_learner, url) = learner(
         &[
             "--algo",
             "ptn",
             "--steps",
-            "40960",
+            "10240000",
             "--set",
             "steps_per_iteration=512",
             "--run-dir",

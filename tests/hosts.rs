@@ -260,8 +260,10 @@ fn training_across_hosts_survives_a_lossy_link_and_a_cut_one_over_tls() {
                 "InvertedPendulum-v4",
                 "--algo",
                 "ppo",
+                // 160 iterations: long enough that the run outlasts the cut and the rejoin
+                // (about 25 s) by as much again on a fast machine.
                 "--steps",
-                "163840",
+                "327680",
                 "--set",
                 "num_envs=2",
                 "--set",
@@ -423,8 +425,8 @@ fn training_across_hosts_survives_a_lossy_link_and_a_cut_one_over_tls() {
     let log = std::fs::read_to_string(dir.path().join("learner.log")).unwrap();
     assert!(status.success(), "the learner failed:\n{log}");
     let field = |name| common::closing_count(&log, name);
-    // 80 iterations of two 1024-step segments: each learned from once.
-    assert_eq!(field("accepted"), 160);
+    // 160 iterations of two 1024-step segments: each learned from once.
+    assert_eq!(field("accepted"), 320);
     assert_eq!((field("rejected"), field("replayed")), (0, 0));
     println!(
         "accepted {}, dropped as stale {}, lost {}",
