@@ -1,6 +1,8 @@
 """Stable-Baselines3 PPO on Hopper-v4 with the paper's PPO2 settings, timed.
 
-Prints one JSON line: steps, seconds of model.learn(), torch threads, versions.
+Prints one JSON line: steps, seconds of model.learn(), torch threads, versions; writes every
+training episode (the step it ended at, its undiscounted return and length, from the Monitor
+wrapper under VecNormalize, so in the environment's own reward) to the CSV file given third.
 Same hyperparameters as `ptn train --algo ppo`: n = 2048, M = 64, K = 10, Adam 3e-4 annealed
 linearly to 0, gamma 0.99, GAE lambda 0.95, clip 0.2, gradient-norm clip 0.5, separate
 3x128 tanh actor and critic without orthogonal initialisation, observations and rewards
@@ -15,11 +17,27 @@ import gymnasium
 import stable_baselines3
 import torch
 from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecNormalize
 
 
-def main(steps: int, seed: int) -> None:
+class Episodes(BaseCallback):
+    """Collects each finished episode as (step, return, length)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.rows: list[tuple[int, float, int]] = []
+
+    def _on_step(self) -> bool:
+        for info in self.locals["infos"]:
+            episode = info.get("episode")
+            if episode is not None:
+                self.rows.append((self.num_timesteps, float(episode["r"]), int(episode["l"])))
+        return True
+
+
+def main(steps: int, seed: int, episodes_csv: str) -> None:
     env = VecNormalize(make_vec_env("Hopper-v4", n_envs=1, seed=seed), clip_obs=10.0, gamma=0.99)
     model = PPO(
         "MlpPolicy",
@@ -43,9 +61,14 @@ def main(steps: int, seed: int) -> None:
         seed=seed,
         verbose=0,
     )
+    episodes = Episodes()
     start = time.perf_counter()
-    model.learn(total_timesteps=steps)
+    model.learn(total_timesteps=steps, callback=episodes)
     seconds = time.perf_counter() - start
+    with open(episodes_csv, "w") as f:
+        f.write("step,return,length\n")
+        for step, ret, length in episodes.rows:
+            f.write(f"{step},{ret!r},{length}\n")
     print(
         json.dumps(
             {
@@ -61,4 +84,4 @@ def main(steps: int, seed: int) -> None:
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]), int(sys.argv[2]))
+    main(int(sys.argv[1]), int(sys.argv[2]), sys.argv[3])

@@ -1,6 +1,8 @@
 //! The peer benchmark: Stable-Baselines3's PPO against our PPO and PTN (d = 2) on Hopper-v4,
-//! same hyperparameters, same number of steps, one after another on this machine; prints
-//! the machine, SPS of each and the ratios.
+//! same hyperparameters, same number of steps, one after another on this machine, for each
+//! seed; prints the machine, SPS of each and the ratios, and how each learned: the mean return
+//! of its last 100 training episodes, and with `--out` every run's episodes and the learning
+//! curves on one figure.
 //!
 //! Stable-Baselines3 runs in a virtual environment of its own that this command makes on
 //! first use (`~/.cache/ptn/venv-peer`, from PyPI; the pins are in `bench/peer-requirements.txt`).
@@ -13,17 +15,30 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail, ensure};
 use clap::Parser;
+use ptn_plan::agent::mean_std;
+use ptn_train::RunDir;
+use ptn_train::plot::{self, Band};
+
+use crate::reproduce::seed_band;
 
 const REQUIREMENTS: &str = include_str!("../bench/peer-requirements.txt");
 const SB3_SCRIPT: &str = include_str!("../bench/sb3_ppo.py");
+
+/// Training episodes averaged for a run's return, as the grid's `train_return`.
+const LAST_EPISODES: usize = 100;
 
 #[derive(Parser)]
 pub struct Args {
     /// Environment steps of each run (rounded down to whole iterations of 2048).
     #[arg(long, default_value_t = 100_000)]
     steps: u64,
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
+    /// Seeds, comma-separated: each trains all three once.
+    #[arg(long, value_delimiter = ',', default_value = "0")]
+    seeds: Vec<u64>,
+    /// Folder for every run's training episodes (`<run>-s<seed>.csv`) and `returns.png`, the
+    /// three learning curves (mean ± std over the seeds) on one figure.
+    #[arg(long)]
+    out: Option<PathBuf>,
     /// Python 3 that makes the virtual environment.
     #[arg(long, default_value = "python3")]
     python: String,
@@ -32,23 +47,46 @@ pub struct Args {
     venv: Option<PathBuf>,
 }
 
-/// One timed run: steps done, seconds of the training loop, seconds of the whole process.
-struct Timed {
-    name: &'static str,
+/// The three contenders, in the order they run and print.
+const RUNS: [&str; 3] = ["Stable-Baselines3 PPO", "ptn PPO", "ptn PTN d = 2"];
+
+/// One run: steps done, seconds of the training loop and of the whole process, and its
+/// training episodes as (step, return).
+struct Run {
     steps: u64,
     train_seconds: f64,
     wall_seconds: f64,
+    episodes: Vec<(f64, f64)>,
 }
 
-impl Timed {
+impl Run {
     fn sps(&self) -> f64 {
         self.steps as f64 / self.train_seconds
+    }
+
+    /// The mean return of the last [`LAST_EPISODES`] training episodes (NaN without any).
+    fn final_return(&self) -> f64 {
+        let last: Vec<f64> = self
+            .episodes
+            .iter()
+            .rev()
+            .take(LAST_EPISODES)
+            .map(|e| e.1)
+            .collect();
+        if last.is_empty() {
+            return f64::NAN;
+        }
+        last.iter().sum::<f64>() / last.len() as f64
     }
 }
 
 pub fn run(args: Args) -> Result<()> {
     let steps = args.steps / 2048 * 2048;
     ensure!(steps > 0, "--steps must be at least 2048 (one iteration)");
+    ensure!(!args.seeds.is_empty(), "--seeds names no seed");
+    if let Some(out) = &args.out {
+        fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    }
     print_machine()?;
     let venv = match &args.venv {
         Some(v) => v.clone(),
@@ -57,13 +95,115 @@ pub fn run(args: Args) -> Result<()> {
     let python = peer_venv(&args.python, &venv)?;
     let scratch = tempfile::tempdir()?;
 
-    eprintln!("Stable-Baselines3 PPO, {steps} steps ...");
-    let script = scratch.path().join("sb3_ppo.py");
+    // runs[seed][contender]
+    let mut runs: Vec<[Run; 3]> = Vec::new();
+    let mut versions = String::new();
+    for &seed in &args.seeds {
+        eprintln!("seed {seed}: Stable-Baselines3 PPO, {steps} steps ...");
+        let (sb3, about) = stable_baselines3(&python, steps, seed, scratch.path())?;
+        versions = about;
+        eprintln!("seed {seed}: ours, PPO then PTN d = 2, {steps} steps each ...");
+        let ppo = ours("ppo", steps, seed, scratch.path())?;
+        let ptn = ours("ptn", steps, seed, scratch.path())?;
+        runs.push([sb3, ppo, ptn]);
+    }
+
+    out!("{versions}; Hopper-v4, n 2048, M 64, K 10, lr 3e-4, one env")?;
+    out!(
+        "{:<5} {:<22} {:>8} {:>11} {:>8} {:>9} {:>11} {:>13}",
+        "seed",
+        "",
+        "steps",
+        "training s",
+        "SPS",
+        "wall s",
+        "SPS vs SB3",
+        "final return"
+    )?;
+    for (seed, seed_runs) in args.seeds.iter().zip(&runs) {
+        for (name, r) in RUNS.iter().zip(seed_runs) {
+            out!(
+                "{seed:<5} {name:<22} {:>8} {:>11.1} {:>8.0} {:>9.1} {:>10.2}× {:>13.1}",
+                r.steps,
+                r.train_seconds,
+                r.sps(),
+                r.wall_seconds,
+                r.sps() / seed_runs[0].sps(),
+                r.final_return()
+            )?;
+        }
+    }
+    out!(
+        "training s: the training loop (SB3's model.learn, our iterations); wall s: the whole process, start-up included; final return: mean of the last {LAST_EPISODES} training episodes"
+    )?;
+    if args.seeds.len() > 1 {
+        out!("over the {} seeds, mean ± std:", args.seeds.len())?;
+        for (i, name) in RUNS.iter().enumerate() {
+            let (ret, ret_std) =
+                mean_std(&runs.iter().map(|r| r[i].final_return()).collect::<Vec<_>>());
+            let (sps, sps_std) = mean_std(&runs.iter().map(|r| r[i].sps()).collect::<Vec<_>>());
+            out!("  {name:<22} final return {ret:.1} ± {ret_std:.1}, SPS {sps:.0} ± {sps_std:.0}")?;
+        }
+    }
+    if let Some(out) = &args.out {
+        write_returns(out, &args.seeds, steps, &runs)?;
+    }
+    Ok(())
+}
+
+/// Each run's episodes as `<file name>-s<seed>.csv` in `out`, and `returns.png`.
+fn write_returns(out: &Path, seeds: &[u64], steps: u64, runs: &[[Run; 3]]) -> Result<()> {
+    let mut bands = Vec::new();
+    for (i, name) in RUNS.iter().enumerate() {
+        for (seed, seed_runs) in seeds.iter().zip(runs) {
+            let path = out.join(format!("{}-s{seed}.csv", file_name(name)));
+            let mut csv = String::from("step,return\n");
+            for (step, ret) in &seed_runs[i].episodes {
+                csv.push_str(&format!("{step},{ret}\n"));
+            }
+            fs::write(&path, csv).with_context(|| format!("writing {}", path.display()))?;
+        }
+        let per_seed: Vec<Vec<(f64, f64)>> = runs.iter().map(|r| r[i].episodes.clone()).collect();
+        bands.push(Band {
+            label: format!("{name} ({} seeds)", seeds.len()),
+            points: seed_band(&per_seed, steps as f64, 50),
+        });
+    }
+    let figure = out.join("returns.png");
+    plot::band_figure(
+        &figure,
+        "Hopper-v4: training return, Stable-Baselines3's PPO and ours",
+        "episode return",
+        &bands,
+    )?;
+    eprintln!("episodes and {} in {}", figure.display(), out.display());
+    Ok(())
+}
+
+/// A contender's name as a file name: `stable-baselines3-ppo`, `ptn-ppo`, `ptn-ptn-d-2`.
+fn file_name(name: &str) -> String {
+    name.to_lowercase()
+        .split(|c: char| !c.is_ascii_alphanumeric())
+        .filter(|w| !w.is_empty())
+        .collect::<Vec<_>>()
+        .join("-")
+}
+
+/// Stable-Baselines3's PPO for `steps`; returns the run and a line naming the versions.
+fn stable_baselines3(
+    python: &Path,
+    steps: u64,
+    seed: u64,
+    scratch: &Path,
+) -> Result<(Run, String)> {
+    let script = scratch.join("sb3_ppo.py");
     fs::write(&script, SB3_SCRIPT)?;
+    let episodes_csv = scratch.join(format!("sb3-episodes-s{seed}.csv"));
     let start = Instant::now();
-    let out = Command::new(&python)
+    let out = Command::new(python)
         .arg(&script)
-        .args([steps.to_string(), args.seed.to_string()])
+        .args([steps.to_string(), seed.to_string()])
+        .arg(&episodes_csv)
         .output()
         .context("running Stable-Baselines3")?;
     let wall = start.elapsed().as_secs_f64();
@@ -78,53 +218,55 @@ pub fn run(args: Args) -> Result<()> {
         .rev()
         .find_map(|l| serde_json::from_str(l).ok())
         .with_context(|| format!("no JSON report from Stable-Baselines3 in:\n{stdout}"))?;
-    let sb3 = Timed {
-        name: "Stable-Baselines3 PPO",
+    let text = fs::read_to_string(&episodes_csv).with_context(|| {
+        format!(
+            "reading Stable-Baselines3's episodes, {}",
+            episodes_csv.display()
+        )
+    })?;
+    let run = Run {
         steps: report["steps"].as_u64().context("steps")?,
         train_seconds: report["learn_seconds"].as_f64().context("learn_seconds")?,
         wall_seconds: wall,
+        episodes: parse_episodes(&text).with_context(|| episodes_csv.display().to_string())?,
     };
-    eprintln!("ours: PPO, then PTN d = 2, {steps} steps each ...");
-    let ppo = ours("ptn PPO", "ppo", steps, args.seed, scratch.path())?;
-    let ptn = ours("ptn PTN d = 2", "ptn", steps, args.seed, scratch.path())?;
-
-    out!(
-        "Stable-Baselines3 {} (torch {}, {} threads), Gymnasium {}; Hopper-v4, n 2048, M 64, K 10, lr 3e-4, one env",
+    let about = format!(
+        "Stable-Baselines3 {} (torch {}, {} threads), Gymnasium {}",
         report["stable_baselines3"].as_str().unwrap_or("?"),
         report["torch"].as_str().unwrap_or("?"),
         report["torch_threads"],
         report["gymnasium"].as_str().unwrap_or("?"),
-    )?;
-    out!(
-        "{:<22} {:>8} {:>11} {:>8} {:>9} {:>13}",
-        "",
-        "steps",
-        "training s",
-        "SPS",
-        "wall s",
-        "SPS vs SB3"
-    )?;
-    for t in [&sb3, &ppo, &ptn] {
-        out!(
-            "{:<22} {:>8} {:>11.1} {:>8.0} {:>9.1} {:>12.2}×",
-            t.name,
-            t.steps,
-            t.train_seconds,
-            t.sps(),
-            t.wall_seconds,
-            t.sps() / sb3.sps()
-        )?;
-    }
-    out!(
-        "training s: the training loop (SB3's model.learn, our iterations); wall s: the whole process, start-up included"
-    )?;
-    Ok(())
+    );
+    Ok((run, about))
+}
+
+/// `step,return,length` rows after a header, as (step, return).
+fn parse_episodes(text: &str) -> Result<Vec<(f64, f64)>> {
+    let mut lines = text.lines();
+    ensure!(
+        lines.next() == Some("step,return,length"),
+        "the episodes file does not start with the header step,return,length"
+    );
+    lines
+        .enumerate()
+        .map(|(i, line)| {
+            let fields: Vec<&str> = line.split(',').collect();
+            let parsed = match fields[..] {
+                [step, ret, _] => step.parse::<f64>().ok().zip(ret.parse::<f64>().ok()),
+                _ => None,
+            };
+            match parsed {
+                Some((step, ret)) if step.is_finite() && ret.is_finite() => Ok((step, ret)),
+                _ => bail!("episode row {}: '{line}' is not step,return,length", i + 1),
+            }
+        })
+        .collect()
 }
 
 /// `ptn train` of this binary, single process, periodic evaluation off; the training loop's
-/// seconds from the last row of progress.csv.
-fn ours(name: &'static str, algo: &str, steps: u64, seed: u64, scratch: &Path) -> Result<Timed> {
-    let dir = scratch.join(algo);
+/// seconds from the last row of progress.csv, the episodes from episodes.csv.
+fn ours(algo: &str, steps: u64, seed: u64, scratch: &Path) -> Result<Run> {
+    let dir = scratch.join(format!("{algo}-s{seed}"));
     let start = Instant::now();
     let out = Command::new(std::env::current_exe()?)
         .args([
@@ -154,11 +296,11 @@ fn ours(name: &'static str, algo: &str, steps: u64, seed: u64, scratch: &Path) -
         .context("empty progress.csv")?
         .split(',')
         .collect();
-    Ok(Timed {
-        name,
+    Ok(Run {
         steps: last[1].parse()?,
         train_seconds: last[2].parse()?,
         wall_seconds: wall,
+        episodes: RunDir::open(&dir)?.episode_returns()?,
     })
 }
 
@@ -244,4 +386,53 @@ fn print_machine() -> std::io::Result<()> {
         })
         .map_or(0.0, |kb| kb / 1024.0 / 1024.0);
     out!("machine: {model}, {cores} cores, {mem_gib:.0} GiB")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stable_baselines3_episodes_are_read_and_bad_rows_named() {
+        let text = "step,return,length\n17,12.5,17\n2048,-3.25,40\n";
+        assert_eq!(
+            parse_episodes(text).unwrap(),
+            [(17.0, 12.5), (2048.0, -3.25)]
+        );
+        assert_eq!(parse_episodes("step,return,length\n").unwrap(), []);
+        for (bad, needle) in [
+            ("step,ret\n1,2\n", "header"),
+            ("step,return,length\n1,2,3\n5,x,3\n", "row 2: '5,x,3'"),
+            ("step,return,length\n1,NaN,3\n", "row 1"),
+            ("step,return,length\n1,2\n", "row 1: '1,2'"),
+        ] {
+            let err = format!("{:#}", parse_episodes(bad).unwrap_err());
+            assert!(err.contains(needle), "{needle} in {err}");
+        }
+    }
+
+    #[test]
+    fn a_runs_return_is_the_mean_of_its_last_100_episodes() {
+        let run = |episodes: Vec<(f64, f64)>| Run {
+            steps: 1,
+            train_seconds: 1.0,
+            wall_seconds: 1.0,
+            episodes,
+        };
+        // 150 episodes: the first 50 (return 0) are left out.
+        let episodes = (0..150)
+            .map(|i| (i as f64, if i < 50 { 0.0 } else { i as f64 }))
+            .collect();
+        assert_eq!(
+            run(episodes).final_return(),
+            (50..150).sum::<i32>() as f64 / 100.0
+        );
+        assert!(run(vec![]).final_return().is_nan());
+    }
+
+    #[test]
+    fn contenders_get_distinct_file_names() {
+        let names = RUNS.map(file_name);
+        assert_eq!(names, ["stable-baselines3-ppo", "ptn-ppo", "ptn-ptn-d-2"]);
+    }
 }

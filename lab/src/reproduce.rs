@@ -464,7 +464,11 @@ fn evaluate(spec: &RunSpec, dir: &Path, episodes: usize) -> Result<Outcome> {
 
 /// Points of a Figure 5 curve: the mean training return of each seed in equal step bins
 /// (a bin with no finished episode repeats the last value), then mean ± std over seeds.
-fn seed_band(per_seed: &[Vec<(f64, f64)>], steps: f64, bins: usize) -> Vec<(f64, f64, f64)> {
+pub(crate) fn seed_band(
+    per_seed: &[Vec<(f64, f64)>],
+    steps: f64,
+    bins: usize,
+) -> Vec<(f64, f64, f64)> {
     let width = steps / bins as f64;
     let binned: Vec<Vec<Option<f64>>> = per_seed
         .iter()
