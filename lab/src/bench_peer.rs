@@ -84,6 +84,14 @@ pub fn run(args: Args) -> Result<()> {
     let steps = args.steps / 2048 * 2048;
     ensure!(steps > 0, "--steps must be at least 2048 (one iteration)");
     ensure!(!args.seeds.is_empty(), "--seeds names no seed");
+    let mut distinct = args.seeds.clone();
+    distinct.sort_unstable();
+    distinct.dedup();
+    ensure!(
+        distinct.len() == args.seeds.len(),
+        "--seeds names a seed twice: {:?}",
+        args.seeds
+    );
     if let Some(out) = &args.out {
         fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     }
@@ -105,7 +113,12 @@ pub fn run(args: Args) -> Result<()> {
         eprintln!("seed {seed}: ours, PPO then PTN d = 2, {steps} steps each ...");
         let ppo = ours("ppo", steps, seed, scratch.path())?;
         let ptn = ours("ptn", steps, seed, scratch.path())?;
-        runs.push([sb3, ppo, ptn]);
+        let seed_runs = [sb3, ppo, ptn];
+        // Written as each seed ends, so a later seed's failure loses none of them.
+        if let Some(out) = &args.out {
+            write_episodes(out, seed, &seed_runs)?;
+        }
+        runs.push(seed_runs);
     }
 
     out!("{versions}; Hopper-v4, n 2048, M 64, K 10, lr 3e-4, one env")?;
@@ -146,29 +159,41 @@ pub fn run(args: Args) -> Result<()> {
         }
     }
     if let Some(out) = &args.out {
-        write_returns(out, &args.seeds, steps, &runs)?;
+        draw_returns(out, args.seeds.len(), steps, &runs)?;
     }
     Ok(())
 }
 
-/// Each run's episodes as `<file name>-s<seed>.csv` in `out`, and `returns.png`.
-fn write_returns(out: &Path, seeds: &[u64], steps: u64, runs: &[[Run; 3]]) -> Result<()> {
-    let mut bands = Vec::new();
-    for (i, name) in RUNS.iter().enumerate() {
-        for (seed, seed_runs) in seeds.iter().zip(runs) {
-            let path = out.join(format!("{}-s{seed}.csv", file_name(name)));
-            let mut csv = String::from("step,return\n");
-            for (step, ret) in &seed_runs[i].episodes {
-                csv.push_str(&format!("{step},{ret}\n"));
-            }
-            fs::write(&path, csv).with_context(|| format!("writing {}", path.display()))?;
+/// Each of a seed's runs' episodes as `<file name>-s<seed>.csv` in `out`.
+fn write_episodes(out: &Path, seed: u64, seed_runs: &[Run; 3]) -> Result<()> {
+    for (name, run) in RUNS.iter().zip(seed_runs) {
+        let path = out.join(format!("{}-s{seed}.csv", file_name(name)));
+        let mut csv = String::from("step,return\n");
+        for (step, ret) in &run.episodes {
+            csv.push_str(&format!("{step},{ret}\n"));
         }
-        let per_seed: Vec<Vec<(f64, f64)>> = runs.iter().map(|r| r[i].episodes.clone()).collect();
-        bands.push(Band {
-            label: format!("{name} ({} seeds)", seeds.len()),
-            points: seed_band(&per_seed, steps as f64, 50),
-        });
+        fs::write(&path, csv).with_context(|| format!("writing {}", path.display()))?;
     }
+    Ok(())
+}
+
+/// `returns.png` in `out`: each contender's training return, mean ± std over the seeds.
+fn draw_returns(out: &Path, seeds: usize, steps: u64, runs: &[[Run; 3]]) -> Result<()> {
+    let bands: Vec<Band> = RUNS
+        .iter()
+        .enumerate()
+        .map(|(i, name)| Band {
+            label: format!("{name} ({seeds} seeds)"),
+            points: seed_band(
+                &runs
+                    .iter()
+                    .map(|r| r[i].episodes.clone())
+                    .collect::<Vec<_>>(),
+                steps as f64,
+                50,
+            ),
+        })
+        .collect();
     let figure = out.join("returns.png");
     plot::band_figure(
         &figure,
