@@ -110,7 +110,8 @@ pub struct Config {
     pub eval_every: usize,
     /// Episodes per test policy in each evaluation.
     pub eval_episodes: usize,
-    /// libtorch intra-op threads; 1 is fastest for these small networks.
+    /// libtorch intra-op threads; 1 is fastest for these small networks. Each of an update's
+    /// `update_threads` runs this many: a run warns when they outnumber the cores.
     pub torch_threads: usize,
     /// Threads of one minibatch step: each takes a share of the minibatch's rows, and
     /// their gradients are summed into one Adam step (the same update up to float rounding).
@@ -299,6 +300,21 @@ impl Config {
         }
     }
 
+    /// Why one update would oversubscribe `cores`, if it would: `minibatch_threads()` threads,
+    /// each running libtorch's `torch_threads`, contend for the cores and run the update
+    /// slower than fewer threads would.
+    pub fn thread_warning(&self, cores: usize) -> Option<String> {
+        let threads = self.minibatch_threads() * self.torch_threads;
+        (threads > cores).then(|| {
+            format!(
+                "update_threads = {} × torch_threads = {} makes {threads} threads for one update on {cores} cores; \
+                 they contend and the update runs slower (set torch_threads = 1)",
+                self.minibatch_threads(),
+                self.torch_threads
+            )
+        })
+    }
+
     /// Steps each environment takes per iteration (T).
     pub fn horizon(&self) -> usize {
         self.steps_per_iteration / self.num_envs
@@ -374,6 +390,30 @@ mod tests {
         );
         let again: Config = toml::from_str(&c.to_toml()).unwrap();
         assert_eq!(again, c);
+    }
+
+    #[test]
+    fn more_update_threads_than_cores_are_warned_of() {
+        let load = |items: &[&str]| {
+            Config::load(
+                None,
+                &items.iter().map(|i| i.to_string()).collect::<Vec<_>>(),
+            )
+            .unwrap()
+        };
+        let both = load(&["update_threads=2", "torch_threads=2"]);
+        let warning = both.thread_warning(2).expect("4 threads on 2 cores");
+        assert!(
+            warning.contains("makes 4 threads for one update on 2 cores"),
+            "{warning}"
+        );
+        assert_eq!(both.thread_warning(4), None);
+        assert_eq!(load(&["update_threads=2"]).thread_warning(2), None);
+        assert!(
+            load(&["update_threads=1", "torch_threads=3"])
+                .thread_warning(2)
+                .is_some()
+        );
     }
 
     #[test]

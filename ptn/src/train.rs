@@ -481,6 +481,10 @@ fn announce(trainer: &Trainer) {
         cfg.total_steps,
         trainer.run_dir().path().display()
     );
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    if let Some(warning) = cfg.thread_warning(cores) {
+        eprintln!("warning: {warning}");
+    }
 }
 
 /// Trains with a progress bar (or a line every 10 iterations without a terminal).
