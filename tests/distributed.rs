@@ -180,6 +180,14 @@ fn rows(dir: &Path, file: &str) -> Vec<String> {
         .collect()
 }
 
+/// The iteration column of a run's progress.csv.
+fn iterations(run: &Path) -> Vec<u64> {
+    rows(run, "progress.csv")
+        .iter()
+        .map(|r| r.split(',').next().unwrap().parse().unwrap())
+        .collect()
+}
+
 #[test]
 fn one_actor_in_sync_mode_reproduces_the_single_process_trainer_over_shm() {
     reproduces_the_single_process_trainer("shm");
@@ -331,10 +339,7 @@ async fn survive_a_kill_and_rejoin(transport: &str, mode: &[&str]) {
         wait_exit(&mut learner, 60).success(),
         "SIGTERM is a clean stop"
     );
-    let iterations: Vec<u64> = rows(&run, "progress.csv")
-        .iter()
-        .map(|r| r.split(',').next().unwrap().parse().unwrap())
-        .collect();
+    let iterations = iterations(&run);
     assert!(
         iterations.len() as u64 >= seen,
         "{iterations:?}, {seen} seen"
@@ -581,10 +586,7 @@ async fn killed_learner_resumes_and_actors_reconnect() {
         wait_exit(&mut resumed, 120).success(),
         "the resumed learner finishes the run with the reconnected actor"
     );
-    let iterations: Vec<u64> = rows(&run, "progress.csv")
-        .iter()
-        .map(|r| r.split(',').next().unwrap().parse().unwrap())
-        .collect();
+    let iterations = iterations(&run);
     assert_eq!(
         iterations,
         (1..=60).collect::<Vec<_>>(),
