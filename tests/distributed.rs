@@ -158,17 +158,9 @@ async fn wait_for(
 }
 
 fn wait_exit(proc: &mut Proc, seconds: u64) -> std::process::ExitStatus {
-    let deadline = Instant::now() + Duration::from_secs(seconds);
-    loop {
-        if let Some(status) = proc.0.try_wait().unwrap() {
-            return status;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "process did not finish in {seconds} s"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    common::exit_within(&mut proc.0, seconds, || {
+        "a process that should have finished".into()
+    })
 }
 
 fn rows(dir: &Path, file: &str) -> Vec<String> {
@@ -918,20 +910,14 @@ fn actors_exit_0_when_the_run_is_finished_and_accepted_segments_are_the_steps_le
         "the learner finishes"
     );
     for (actor, file) in actors.iter_mut().zip(&logs) {
-        let deadline = Instant::now() + Duration::from_secs(15);
-        let status = loop {
-            if let Some(status) = actor.0.try_wait().unwrap() {
-                break status;
-            }
-            assert!(
-                Instant::now() < deadline,
-                "{} did not exit 15 s after the learner; its log:\n{}\nthe learner's:\n{}",
+        let status = common::exit_within(&mut actor.0, 15, || {
+            format!(
+                "{} after the learner exited; its log:\n{}\nthe learner's:\n{}",
                 file.display(),
                 std::fs::read_to_string(file).unwrap_or_default(),
                 log.lock().unwrap().join("\n")
-            );
-            std::thread::sleep(Duration::from_millis(50));
-        };
+            )
+        });
         assert!(
             status.success(),
             "an actor told the run is finished exits 0: {status}"

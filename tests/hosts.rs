@@ -414,14 +414,7 @@ fn training_across_hosts_survives_a_lossy_link_and_a_cut_one_over_tls() {
         learner > 0.0 && version_of(&eval_status()) >= learner - 2.0
     });
 
-    let deadline = Instant::now() + Duration::from_secs(300);
-    let status = loop {
-        if let Some(status) = learner.0.try_wait().unwrap() {
-            break status;
-        }
-        assert!(Instant::now() < deadline, "the run did not finish in 300 s");
-        std::thread::sleep(Duration::from_millis(200));
-    };
+    let status = common::exit_within(&mut learner.0, 300, || "the learner's run".into());
     let log = std::fs::read_to_string(dir.path().join("learner.log")).unwrap();
     assert!(status.success(), "the learner failed:\n{log}");
     let field = |name| common::closing_count(&log, name);
@@ -436,18 +429,12 @@ fn training_across_hosts_survives_a_lossy_link_and_a_cut_one_over_tls() {
     );
     for (name, actor) in [("actor1", &mut actor1), ("actor2", &mut actor2)] {
         let actor_log = || std::fs::read_to_string(dir.path().join(format!("{name}.log"))).unwrap();
-        let deadline = Instant::now() + Duration::from_secs(20);
-        let exited = loop {
-            if let Some(status) = actor.0.try_wait().unwrap() {
-                break status;
-            }
-            assert!(
-                Instant::now() < deadline,
-                "{name} did not stop after the run finished:\n{}\nlearner:\n{log}",
+        let exited = common::exit_within(&mut actor.0, 20, || {
+            format!(
+                "{name} after the run finished:\n{}\nlearner:\n{log}",
                 actor_log()
-            );
-            std::thread::sleep(Duration::from_millis(100));
-        };
+            )
+        });
         assert!(exited.success(), "{name} exited {exited}:\n{}", actor_log());
     }
 }

@@ -2,7 +2,7 @@
 #![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::{Child, Command, ExitStatus, Output};
 use std::sync::OnceLock;
 
 pub fn repo_root() -> PathBuf {
@@ -60,6 +60,23 @@ pub fn succeed(command: &mut Command) -> Output {
         String::from_utf8_lossy(&output.stderr)
     );
     output
+}
+
+/// Waits up to `seconds` for `child` to exit and returns its status; fails, with `context()`
+/// (the logs that explain it), if it is still running then.
+pub fn exit_within(child: &mut Child, seconds: u64, context: impl Fn() -> String) -> ExitStatus {
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(seconds);
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            return status;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "still running {seconds} s on: {}",
+            context()
+        );
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
 }
 
 /// A count of a distributed learner's closing log line ("segments received over the run
