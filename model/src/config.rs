@@ -54,6 +54,21 @@ pub enum WeightInit {
     Pytorch,
 }
 
+/// When the statistics that normalise observations and scale rewards move.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum StatsUpdate {
+    /// A collector acts with the statistics published with its weights, fixed for the
+    /// version; the learner folds in what the segments saw for the next one. Every run before
+    /// this setting existed updated so.
+    Iteration,
+    /// A collector also folds each step's observations into its copy before normalising them,
+    /// and each step's discounted returns before scaling its rewards, as baselines'
+    /// `VecNormalize` does. With one collector the learner ends the iteration holding the
+    /// statistics the collector reached.
+    Step,
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
@@ -98,6 +113,8 @@ pub struct Config {
     /// Scale rewards by the running std of the discounted return, then clip to ±reward_clip.
     pub scale_rewards: bool,
     pub reward_clip: f64,
+    /// `iteration` or `step`: see [`StatsUpdate`].
+    pub stats_update: StatsUpdate,
     /// Width of the hidden layers.
     pub hidden_dim: usize,
     /// Width of PTN/PPN's abstract state.
@@ -157,6 +174,7 @@ impl Default for Config {
             obs_clip: 10.0,
             scale_rewards: true,
             reward_clip: 10.0,
+            stats_update: StatsUpdate::Iteration,
             hidden_dim: 128,
             latent_dim: 128,
             checkpoint_every: 10,
@@ -374,6 +392,7 @@ mod tests {
                 "algo=ppo".into(),
                 "learning_rate = 1e-3".into(),
                 "weight_init=kaiming-relu".into(),
+                "stats_update=step".into(),
             ],
         )
         .unwrap();
@@ -382,11 +401,12 @@ mod tests {
         assert_eq!(c.algo, Algo::Ppo);
         assert_eq!(c.learning_rate, 1e-3);
         assert_eq!(c.weight_init, WeightInit::KaimingRelu);
+        assert_eq!(c.stats_update, StatsUpdate::Step);
         let fresh = Config::load(None, &["algo=ppo".into()]).unwrap();
         assert_eq!(
-            fresh.weight_init,
-            WeightInit::Pytorch,
-            "a new run's default"
+            (fresh.weight_init, fresh.stats_update),
+            (WeightInit::Pytorch, StatsUpdate::Iteration),
+            "a new run's defaults"
         );
         let again: Config = toml::from_str(&c.to_toml()).unwrap();
         assert_eq!(again, c);
@@ -437,6 +457,10 @@ mod tests {
             (
                 "weight_init=xavier",
                 "invalid config: weight_init: unknown variant `xavier`",
+            ),
+            (
+                "stats_update=episode",
+                "invalid config: stats_update: unknown variant `episode`",
             ),
             (
                 "policy_init_scale=0",

@@ -101,26 +101,30 @@ impl ObsNormalizer {
 }
 
 /// Reward scaler of one collector: divides rewards by the std of the discounted return
-/// published with the weights (baselines' `VecNormalize` scale), clipped to ±clip, and records
-/// each environment's discounted return (restarted at episode ends) so that the learner can
-/// update that std.
+/// (baselines' `VecNormalize` scale), clipped to ±clip, and records each environment's
+/// discounted return (restarted at episode ends) so that the learner can update that std.
+/// The std is the published statistics', or, `per_step`, theirs with every return since
+/// folded in, each before its step's rewards are scaled.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RewardScaler {
     pub returns: Vec<f64>,
     /// The discounted returns seen since the last [`RewardScaler::take_returns`].
     pub seen: Vec<f64>,
-    pub std: f64,
+    /// The return statistics the scale is computed from.
+    pub stats: RunningMeanStd,
+    pub per_step: bool,
     pub gamma: f64,
     pub clip: f64,
     pub enabled: bool,
 }
 
 impl RewardScaler {
-    pub fn new(num_envs: usize, gamma: f64, clip: f64, enabled: bool) -> Self {
+    pub fn new(num_envs: usize, gamma: f64, clip: f64, enabled: bool, per_step: bool) -> Self {
         RewardScaler {
             returns: vec![0.0; num_envs],
             seen: Vec::new(),
-            std: 1.0,
+            stats: RunningMeanStd::new(1),
+            per_step,
             gamma,
             clip,
             enabled,
@@ -144,8 +148,12 @@ impl RewardScaler {
             *ret = *ret * self.gamma + r;
         }
         self.seen.extend_from_slice(&self.returns);
+        if self.per_step {
+            self.stats.update_batch(&self.returns, self.returns.len());
+        }
+        let std = Self::std_of(&self.stats);
         for (y, r) in out.iter_mut().zip(rewards) {
-            *y = (r / self.std).clamp(-self.clip, self.clip) as f32;
+            *y = (r / std).clamp(-self.clip, self.clip) as f32;
         }
         for (ret, d) in self.returns.iter_mut().zip(done) {
             if *d {
@@ -209,8 +217,8 @@ mod tests {
 
     #[test]
     fn reward_scale_uses_the_published_std_and_records_discounted_returns() {
-        let mut scaler = RewardScaler::new(1, 0.5, 10.0, true);
-        scaler.std = 2.0;
+        let mut scaler = RewardScaler::new(1, 0.5, 10.0, true, false);
+        scaler.stats.var = vec![4.0 - 1e-8];
         let mut out = [0.0f32];
         scaler.scale(&[1.0], &[false], &mut out);
         assert_eq!(out[0], 0.5);
@@ -223,6 +231,54 @@ mod tests {
             (2.0, 1.25, 0.0625)
         );
         assert_eq!(scaler.take_returns().count, 0.0, "handed out once");
+        assert_eq!(
+            scaler.stats.count, 1e-4,
+            "the published statistics stay as they were"
+        );
+    }
+
+    #[test]
+    fn per_step_scale_folds_each_return_in_before_scaling() {
+        let mut scaler = RewardScaler::new(2, 0.5, 100.0, true, true);
+        let published = RunningMeanStd {
+            mean: vec![0.0],
+            var: vec![1.0],
+            count: 2.0,
+        };
+        scaler.stats = published.clone();
+        let mut out = [0.0f32; 2];
+        scaler.scale(&[1.0, 3.0], &[false, true], &mut out);
+        // Returns 1 and 3 folded into (mean 0, var 1, 2 samples): mean 1, var 2, 4 samples.
+        assert_eq!(
+            (
+                scaler.stats.mean[0],
+                scaler.stats.var[0],
+                scaler.stats.count
+            ),
+            (1.0, 2.0, 4.0)
+        );
+        let std = (2.0f64 + 1e-8).sqrt();
+        assert_eq!(out, [(1.0 / std) as f32, (3.0 / std) as f32]);
+        scaler.scale(&[2.0, 4.0], &[false, false], &mut out);
+        // The second environment's episode ended, so its return restarted: 1·0.5 + 2 and 4.
+        let mut expected = published.clone();
+        expected.merge(&RunningMeanStd::of_batch(&[1.0, 3.0, 2.5, 4.0], 4));
+        let std = RewardScaler::std_of(&expected) as f32;
+        assert!(
+            (out[0] - 2.0 / std).abs() < 1e-6 && (out[1] - 4.0 / std).abs() < 1e-6,
+            "{out:?} against a std of {std}"
+        );
+        // The learner, folding the returns the segment carries into the published statistics,
+        // ends where the collector did.
+        let mut learner = published;
+        learner.merge(&scaler.take_returns());
+        for (a, b) in [
+            (learner.mean[0], scaler.stats.mean[0]),
+            (learner.var[0], scaler.stats.var[0]),
+            (learner.count, scaler.stats.count),
+        ] {
+            assert!((a - b).abs() < 1e-12, "{a} against {b}");
+        }
     }
 
     #[test]
