@@ -93,43 +93,34 @@ impl Adam {
     }
 
     /// One Adam step at learning rate `lr` after scaling the gradients to a global L2 norm of
-    /// at most `max_grad_norm`; returns the norm before scaling.
+    /// at most `max_grad_norm`; returns the norm before scaling. Leaves the gradient buffer
+    /// zeroed for the next minibatch: the update pass clears each gradient as it reads it,
+    /// which saves a pass over the buffer.
     pub fn step(&mut self, lr: f64, max_grad_norm: f64) -> f64 {
         self.steps += 1;
         let bias1 = 1.0 - self.beta1.powi(self.steps as i32);
         let bias2 = 1.0 - self.beta2.powi(self.steps as i32);
-        let grads = flat(&mut self.grads);
-        // Sixteen partial sums: lanes the compiler vectorises, and less rounding than one.
-        let mut partial = [0f32; 16];
-        let mut chunks = grads.chunks_exact(16);
-        for chunk in &mut chunks {
-            for (p, g) in partial.iter_mut().zip(chunk) {
-                *p += g * g;
-            }
-        }
-        let tail: f64 = chunks.remainder().iter().map(|&g| (g * g) as f64).sum();
-        let norm = (partial.iter().map(|&p| p as f64).sum::<f64>() + tail).sqrt();
+        let norm = squared_norm(flat(&mut self.grads)).sqrt();
         let scale = if norm > max_grad_norm {
             (max_grad_norm / (norm + 1e-6)) as f32
         } else {
             1.0
         };
-        // m ← β₁m + (1−β₁)g;  v ← β₂v + (1−β₂)g²;  θ ← θ − (lr/b₁)·m / (√v/√b₂ + ε).
-        let (b1, b2) = ((1.0 - self.beta1) as f32, (1.0 - self.beta2) as f32);
-        let step_size = (lr / bias1) as f32;
-        let root_bias2 = bias2.sqrt() as f32;
-        let epsilon = self.epsilon as f32;
-        for (((p, m), v), g) in flat(&mut self.params)
-            .iter_mut()
-            .zip(flat(&mut self.m).iter_mut())
-            .zip(flat(&mut self.v).iter_mut())
-            .zip(grads.iter())
-        {
-            let g = g * scale;
-            *m += b1 * (g - *m);
-            *v += b2 * (g * g - *v);
-            *p -= step_size * *m / (v.sqrt() / root_bias2 + epsilon);
-        }
+        let rule = Rule {
+            scale,
+            b1: (1.0 - self.beta1) as f32,
+            b2: (1.0 - self.beta2) as f32,
+            step_size: (lr / bias1) as f32,
+            root_bias2: bias2.sqrt() as f32,
+            epsilon: self.epsilon as f32,
+        };
+        let buffers = Buffers {
+            params: flat(&mut self.params),
+            m: flat(&mut self.m),
+            v: flat(&mut self.v),
+            grads: flat(&mut self.grads),
+        };
+        update(&rule, buffers);
         norm
     }
 
@@ -178,6 +169,91 @@ impl Adam {
     }
 }
 
+/// The constants of one Adam step: `m ← β₁m + (1−β₁)g`, `v ← β₂v + (1−β₂)g²`,
+/// `θ ← θ − (lr/b₁)·m / (√v/√b₂ + ε)` with `g` the gradient times `scale`.
+struct Rule {
+    scale: f32,
+    b1: f32,
+    b2: f32,
+    step_size: f32,
+    root_bias2: f32,
+    epsilon: f32,
+}
+
+struct Buffers<'a> {
+    params: &'a mut [f32],
+    m: &'a mut [f32],
+    v: &'a mut [f32],
+    grads: &'a mut [f32],
+}
+
+// Both passes are elementwise (the norm's sixteen partial sums are fixed by the code), so their
+// AVX2 builds compute the same floats as the baseline's four lanes, twice as wide: that matters
+// most for the update's square roots and divisions.
+
+#[inline(always)]
+fn squared_norm_each(grads: &[f32]) -> f64 {
+    // Sixteen partial sums: lanes the compiler vectorises, and less rounding than one.
+    let mut partial = [0f32; 16];
+    let mut chunks = grads.chunks_exact(16);
+    for chunk in &mut chunks {
+        for (p, g) in partial.iter_mut().zip(chunk) {
+            *p += g * g;
+        }
+    }
+    let tail: f64 = chunks.remainder().iter().map(|&g| (g * g) as f64).sum();
+    partial.iter().map(|&p| p as f64).sum::<f64>() + tail
+}
+
+#[inline(always)]
+fn update_each(rule: &Rule, b: Buffers) {
+    for (((p, m), v), g) in b
+        .params
+        .iter_mut()
+        .zip(b.m.iter_mut())
+        .zip(b.v.iter_mut())
+        .zip(b.grads.iter_mut())
+    {
+        let grad = *g * rule.scale;
+        *g = 0.0;
+        *m += rule.b1 * (grad - *m);
+        *v += rule.b2 * (grad * grad - *v);
+        *p -= rule.step_size * *m / (v.sqrt() / rule.root_bias2 + rule.epsilon);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn squared_norm_avx2(grads: &[f32]) -> f64 {
+    squared_norm_each(grads)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn update_avx2(rule: &Rule, b: Buffers) {
+    update_each(rule, b)
+}
+
+/// The gradient's squared L2 norm.
+fn squared_norm(grads: &[f32]) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2.
+        return unsafe { squared_norm_avx2(grads) };
+    }
+    squared_norm_each(grads)
+}
+
+/// The update of every variable, each gradient cleared once read.
+fn update(rule: &Rule, b: Buffers) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2.
+        return unsafe { update_avx2(rule, b) };
+    }
+    update_each(rule, b)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -200,6 +276,59 @@ mod tests {
         }
         let got = f64::try_from(x.squeeze()).unwrap();
         assert!((got - 0.1998972).abs() < 1e-6, "{got}");
+    }
+
+    #[test]
+    fn every_width_computes_the_same_step_and_clears_the_gradient() {
+        let n = 1000 + 7; // whole vectors and a tail
+        let draw = |seed: i64| {
+            tch::manual_seed(seed);
+            Vec::<f32>::try_from(Tensor::randn([n as i64], (Kind::Float, Device::Cpu))).unwrap()
+        };
+        let (params, m, v, grads) = (draw(1), draw(2), draw(3), draw(4));
+        let v: Vec<f32> = v.iter().map(|x| x * x).collect();
+        let rule = Rule {
+            scale: 0.7,
+            b1: 0.1,
+            b2: 0.001,
+            step_size: 3e-4,
+            root_bias2: 0.05,
+            epsilon: 1e-5,
+        };
+        let mut runs = Vec::new();
+        for dispatched in [false, true] {
+            let (mut p, mut m, mut v, mut g): (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) =
+                (params.clone(), m.clone(), v.clone(), grads.clone());
+            let norm = if dispatched {
+                squared_norm(&g)
+            } else {
+                squared_norm_each(&g)
+            };
+            let buffers = Buffers {
+                params: &mut p,
+                m: &mut m,
+                v: &mut v,
+                grads: &mut g,
+            };
+            if dispatched {
+                update(&rule, buffers)
+            } else {
+                update_each(&rule, buffers)
+            }
+            assert!(g.iter().all(|x| *x == 0.0), "the gradient is cleared");
+            runs.push((norm, p, m, v));
+        }
+        assert_eq!(
+            runs[0], runs[1],
+            "the baseline and the widest build agree to the bit"
+        );
+        let exact: f64 = grads.iter().map(|g| (*g as f64).powi(2)).sum();
+        assert!(
+            (runs[0].0 - exact).abs() < 1e-4 * exact,
+            "{} against {exact}",
+            runs[0].0
+        );
+        assert_ne!(runs[0].1, params, "the step moved the variables");
     }
 
     #[test]

@@ -239,10 +239,11 @@ impl Updater {
         let mut order: Vec<i64> = (0..n as i64).collect();
         let mut mean = StatsMean::default();
         let mut gradient_steps = 0;
+        // Each step leaves the gradient buffer zeroed for the next.
+        self.adam.zero_grad();
         for epoch in 0..self.cfg.epochs {
             order.shuffle(&mut self.rng);
             for rows in order.chunks(self.cfg.minibatch_size) {
-                self.adam.zero_grad();
                 let stats = self.objective.minibatch(batch, rows);
                 let norm = self.adam.step(learning_rate, self.cfg.max_grad_norm);
                 gradient_steps += 1;
