@@ -285,15 +285,118 @@ fn a_grid_at_another_depth_leaves_the_verdicts_to_the_d2_grid() {
     assert!(!report.contains("(Figure 5)\n\nReproduces"), "{report}");
 }
 
+/// Sets a copied run's seed and returns in its `final.json`.
+fn set_outcome(run: &Path, seed: u64, train: f64, model_free: f64) {
+    let path = run.join("final.json");
+    let mut json: serde_json::Value =
+        serde_json::from_str(&fs::read_to_string(&path).unwrap()).unwrap();
+    json["seed"] = seed.into();
+    json["train_return"] = train.into();
+    json["model_free_return"] = model_free.into();
+    fs::write(&path, json.to_string()).unwrap();
+}
+
+/// `--baseline`: another folder's runs of the same cells beside this folder's, the difference
+/// with its standard error and a verdict, and both folders' curves.
+#[test]
+fn a_baseline_folder_is_compared_cell_by_cell() {
+    let dir = tempfile::tempdir().unwrap();
+    let (out, base) = (dir.path().join("setting"), dir.path().join("baseline"));
+    let grid = |folder: &Path, seeds: &str| {
+        let mut args: Vec<String> = ["reproduce", "--tasks", "InvertedPendulum-v4"]
+            .into_iter()
+            .chain([
+                "--algos", "ppo", "--seeds", seeds, "--steps", "4096", "--out",
+            ])
+            .map(str::to_owned)
+            .collect();
+        args.push(folder.display().to_string());
+        args
+    };
+    let args = |folder: &Path| grid(folder, "3,4");
+    let first = ok(Command::new(env!("CARGO_BIN_EXE_ptn"))
+        .args(grid(&out, "3"))
+        .args(["--eval-episodes", "2"])
+        .output()
+        .unwrap());
+    assert!(first.contains("1 runs, 1 to train"), "{first}");
+    // Two seeds in each folder, their returns set so that training moved beyond the noise
+    // and the mean action did not.
+    let trained = out.join("runs/InvertedPendulum-v4-ppo-s3");
+    for (folder, returns) in [
+        (&out, [(100.0, 200.0), (110.0, 210.0)]),
+        (&base, [(300.0, 200.0), (310.0, 212.0)]),
+    ] {
+        for (seed, (train, model_free)) in [3, 4].into_iter().zip(returns) {
+            let run = folder.join(format!("runs/InvertedPendulum-v4-ppo-s{seed}"));
+            if run != trained {
+                copy_dir(&trained, &run);
+            }
+            set_outcome(&run, seed, train, model_free);
+        }
+    }
+    let mut report_args = args(&out);
+    report_args.extend(["--report-only".into(), "--baseline".into()]);
+    report_args.push(base.display().to_string());
+    ok(Command::new(env!("CARGO_BIN_EXE_ptn"))
+        .args(&report_args)
+        .output()
+        .unwrap());
+    let report = fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(report.contains("## Against the baseline"), "{report}");
+    // Training: 105 against 305, errors 5 and 5; the mean action: 205 against 206.
+    assert!(
+        report.contains(
+            "| InvertedPendulum-v4 | ppo | 2 / 2 | 105.0 ± 5.0 | 305.0 ± 5.0 | -200.0 ± 7.1 | lower \
+             | 205.0 ± 5.0 | 206.0 ± 6.0 | -1.0 ± 7.8 | within noise |"
+        ),
+        "{report}"
+    );
+    let figure = fs::read(out.join("against-baseline-InvertedPendulum-v4.png")).unwrap();
+    assert_eq!(&figure[1..4], b"PNG");
+    assert!(report.contains("![against the baseline](against-baseline-InvertedPendulum-v4.png)"));
+
+    // A folder that is not a results folder, or the --out folder itself, is refused, naming it.
+    for (baseline, says) in [
+        (dir.path().join("nowhere"), "no runs/ folder there"),
+        (out.clone(), "is the --out folder itself"),
+    ] {
+        let before = fs::read_to_string(out.join("report.md")).unwrap();
+        let mut bad = args(&out);
+        bad.extend(["--report-only".into(), "--baseline".into()]);
+        bad.push(baseline.display().to_string());
+        let refused = Command::new(env!("CARGO_BIN_EXE_ptn"))
+            .args(&bad)
+            .output()
+            .unwrap();
+        assert!(!refused.status.success());
+        let err = String::from_utf8_lossy(&refused.stderr);
+        assert!(err.contains(says) && err.contains("--baseline"), "{err}");
+        assert_eq!(before, fs::read_to_string(out.join("report.md")).unwrap());
+    }
+}
+
 #[test]
 fn unknown_tasks_and_algorithms_are_refused_before_anything_runs() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("grid");
-    for (flag, value) in [("--tasks", "Hoppr-v4"), ("--algos", "dqn")] {
+    // The helper already names InvertedPendulum-v4, ppo and ptn, and seed 3: naming one again
+    // would train the same run twice over.
+    for (flag, value, says) in [
+        ("--tasks", "Hoppr-v4", "Hoppr-v4"),
+        ("--algos", "dqn", "dqn"),
+        (
+            "--tasks",
+            "InvertedPendulum-v4",
+            "--tasks names InvertedPendulum-v4 twice",
+        ),
+        ("--algos", "ptn", "--algos names ptn twice"),
+        ("--seeds", "3", "--seeds names 3 twice"),
+    ] {
         let output = reproduce(&out, &[flag, value]);
         assert!(!output.status.success());
         let err = String::from_utf8_lossy(&output.stderr);
-        assert!(err.contains(value), "{flag} {value}: {err}");
+        assert!(err.contains(says), "{flag} {value}: {err}");
         assert!(
             !out.join("runs").exists(),
             "nothing was created for {flag} {value}"

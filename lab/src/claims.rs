@@ -76,6 +76,38 @@ fn signed((diff, se): (f64, f64)) -> String {
     format!("{diff:+.1} ± {se:.1}")
 }
 
+/// A setting's seeds against a baseline's in one cell: the difference of the means (this
+/// setting's less the baseline's) with its standard error, the two errors combined. Higher or
+/// lower counts only beyond twice that error, as every verdict here.
+pub fn against_baseline(setting: &[f64], baseline: &[f64]) -> (Shift, String) {
+    let (ours, theirs) = (mean_se(setting), mean_se(baseline));
+    let gap = (ours.0 - theirs.0, ours.1.hypot(theirs.1));
+    let shift = match ordered(gap.0, gap.1) {
+        Verdict::Reproduces => Shift::Higher,
+        Verdict::WithinNoise => Shift::WithinNoise,
+        Verdict::DoesNot => Shift::Lower,
+    };
+    (shift, signed(gap))
+}
+
+/// Where a setting's return lies against its baseline's.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Shift {
+    Lower,
+    WithinNoise,
+    Higher,
+}
+
+impl std::fmt::Display for Shift {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Shift::Higher => "higher",
+            Shift::WithinNoise => "within noise",
+            Shift::Lower => "lower",
+        })
+    }
+}
+
 /// Figure 5: PTN ≥ PPN ≥ PPO in training return (the last 100 training episodes of each seed,
 /// as the figure plots). The weaker of the two comparisons decides.
 pub fn figure5(ptn: &[f64], ppn: &[f64], ppo: &[f64]) -> Finding {
@@ -472,6 +504,25 @@ mod tests {
         let (mean, se) = mean_se(&[1.0, 2.0, 3.0]);
         assert_eq!(mean, 2.0);
         assert!((se - (1.0f64 / 3.0).sqrt()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_setting_moves_the_return_only_beyond_the_combined_noise() {
+        // Means 20 and 10, each with a standard error of 1/√3: 10 ± √(2/3).
+        let (shift, numbers) = against_baseline(&[19.0, 20.0, 21.0], &[9.0, 10.0, 11.0]);
+        assert_eq!((shift, numbers.as_str()), (Shift::Higher, "+10.0 ± 0.8"));
+        assert_eq!(
+            against_baseline(&[9.0, 10.0, 11.0], &[19.0, 20.0, 21.0]).0,
+            Shift::Lower
+        );
+        // The same gap with a spread ten times as wide is within noise.
+        let wide = against_baseline(&[10.0, 20.0, 30.0], &[0.0, 10.0, 20.0]);
+        assert_eq!(wide, (Shift::WithinNoise, "+10.0 ± 8.2".to_owned()));
+        // One seed on either side: no noise estimate, so nothing beyond it.
+        assert_eq!(
+            against_baseline(&[500.0], &[1.0, 2.0]).0,
+            Shift::WithinNoise
+        );
     }
 
     #[test]

@@ -67,6 +67,17 @@ pub struct Args {
     /// numbers the report's verdicts on the paper's claims read.
     #[arg(long, default_value = "results")]
     tables: PathBuf,
+    /// Another results folder of `ptn reproduce` (the same step budget, another setting): the
+    /// report adds each cell both hold, this folder's returns beside the baseline's with the
+    /// difference and its verdict, and both folders' training curves per task.
+    #[arg(long)]
+    baseline: Option<PathBuf>,
+}
+
+/// Another results folder's finished runs, for `--baseline`.
+struct Baseline {
+    dir: PathBuf,
+    outcomes: Vec<(RunSpec, Outcome)>,
 }
 
 /// One cell of the grid for one seed.
@@ -111,6 +122,18 @@ struct Outcome {
 
 pub fn run(args: Args) -> Result<()> {
     let specs = grid(&args)?;
+    if let Some(base) = &args.baseline {
+        ensure!(
+            base.join("runs").is_dir(),
+            "--baseline {}: no runs/ folder there, so not a results folder of `ptn reproduce`",
+            base.display()
+        );
+        ensure!(
+            fs::canonicalize(base).ok() != fs::canonicalize(&args.out).ok(),
+            "--baseline {} is the --out folder itself",
+            base.display()
+        );
+    }
     ensure!(args.jobs >= 1, "--jobs must be at least 1");
     ensure!(
         args.eval_episodes >= 1,
@@ -202,7 +225,14 @@ pub fn run(args: Args) -> Result<()> {
             eprintln!("{}: final policy → {}", spec.name(), entry.display());
         }
     }
-    write_results(&args.out, &args.tables, &outcomes)?;
+    let baseline = match &args.baseline {
+        Some(dir) => Some(Baseline {
+            dir: dir.clone(),
+            outcomes: finished_elsewhere(&dir.join("runs"), &[], args.steps)?,
+        }),
+        None => None,
+    };
+    write_results(&args.out, &args.tables, &outcomes, baseline.as_ref())?;
     let others = outcomes.len() - of_this_call;
     eprintln!(
         "reproduce: {of_this_call} of {} runs finished{}; report {}",
@@ -244,6 +274,9 @@ fn grid(args: &Args) -> Result<Vec<RunSpec>> {
         "the grid is empty: give --tasks, --algos and --seeds"
     );
     ensure!(args.steps > 0, "--steps must be positive");
+    repeated("--tasks", &tasks)?;
+    repeated("--algos", &algos)?;
+    repeated("--seeds", &args.seeds)?;
     let mut specs = Vec::new();
     for &task in &tasks {
         for &algo in &algos {
@@ -253,6 +286,14 @@ fn grid(args: &Args) -> Result<Vec<RunSpec>> {
         }
     }
     Ok(specs)
+}
+
+/// Refuses a list that names an item twice: its runs would be queued, and trained, twice.
+fn repeated<T: PartialEq + std::fmt::Display>(flag: &str, items: &[T]) -> Result<()> {
+    for (i, item) in items.iter().enumerate() {
+        ensure!(!items[..i].contains(item), "{flag} names {item} twice");
+    }
+    Ok(())
 }
 
 /// The finished runs in `runs` that `specs` does not name, in folder-name order; a run of
@@ -534,7 +575,12 @@ fn tree_depths(out: &Path, outcomes: &[(RunSpec, Outcome)]) -> Result<Vec<usize>
 const FIGURE5_ALL: &str = "figure5-all-tasks.png";
 
 /// results.csv, report.md, figure5-<task>.png, figure5-all-tasks.png and final-returns.png.
-fn write_results(out: &Path, tables: &Path, outcomes: &[(RunSpec, Outcome)]) -> Result<()> {
+fn write_results(
+    out: &Path,
+    tables: &Path,
+    outcomes: &[(RunSpec, Outcome)],
+    baseline: Option<&Baseline>,
+) -> Result<()> {
     fs::write(out.join("results.csv"), results_csv(outcomes)?)?;
     write_zoo_manifest(out, outcomes)?;
     let depths = tree_depths(out, outcomes)?;
@@ -612,10 +658,17 @@ fn write_results(out: &Path, tables: &Path, outcomes: &[(RunSpec, Outcome)]) -> 
             claims::GRID_DEPTH
         )?;
     }
+    let baseline_figures = match baseline {
+        Some(base) => baseline_section(&mut md, out, &tasks, outcomes, base)?,
+        None => Vec::new(),
+    };
     md.push_str("\n## Figures\n\n");
     writeln!(md, "![every task]({FIGURE5_ALL})\n")?;
     for task in &tasks {
         writeln!(md, "![{task}](figure5-{task}.png)")?;
+    }
+    for file in &baseline_figures {
+        writeln!(md, "![against the baseline]({file})")?;
     }
     md.push_str("\n![final returns](final-returns.png)\n");
     fs::write(out.join("report.md"), md)?;
@@ -627,6 +680,80 @@ fn write_results(out: &Path, tables: &Path, outcomes: &[(RunSpec, Outcome)]) -> 
         )?;
     }
     Ok(())
+}
+
+/// `--baseline`'s section of the report: each cell both folders hold, this folder's returns
+/// beside the baseline's with the difference and its verdict. Returns the figures it drew, one
+/// per task, with both folders' training curves.
+fn baseline_section(
+    md: &mut String,
+    out: &Path,
+    tasks: &[TaskId],
+    outcomes: &[(RunSpec, Outcome)],
+    base: &Baseline,
+) -> Result<Vec<String>> {
+    writeln!(
+        md,
+        "\n## Against the baseline\n\n\
+         This folder's runs beside those of `{}` (the same step budget), cell by cell: mean ± \
+         std over each folder's seeds, and the difference (this folder less the baseline) with \
+         its standard error, the two folders' errors combined; *higher* or *lower* only beyond \
+         twice that error.\n\n\
+         | task | algo | seeds (here / baseline) | training | baseline | difference | verdict | \
+         model-free | baseline | difference | verdict |\n\
+         |---|---|---|---:|---:|---:|---|---:|---:|---:|---|",
+        base.dir.display()
+    )?;
+    let returns: [fn(&Outcome) -> f64; 2] = [|o| o.train_return, |o| o.model_free_return];
+    let mut figures = Vec::new();
+    for &task in tasks {
+        let mut compared = false;
+        for algo in [Algo::Ppo, Algo::Ppn, Algo::Ptn] {
+            let (ours, theirs) = (cell(outcomes, task, algo), cell(&base.outcomes, task, algo));
+            if ours.is_empty() || theirs.is_empty() {
+                continue;
+            }
+            compared = true;
+            write!(
+                md,
+                "| {task} | {algo} | {} / {} |",
+                ours.len(),
+                theirs.len()
+            )?;
+            for of in returns {
+                let here: Vec<f64> = ours.iter().map(|o| of(o)).collect();
+                let there: Vec<f64> = theirs.iter().map(|o| of(o)).collect();
+                let (shift, gap) = claims::against_baseline(&here, &there);
+                write!(
+                    md,
+                    " {} | {} | {gap} | {shift} |",
+                    pm(mean_std(&here)),
+                    pm(mean_std(&there))
+                )?;
+            }
+            md.push('\n');
+        }
+        if !compared {
+            continue;
+        }
+        let mut bands = figure5_bands(out, task, outcomes)?;
+        for mut band in figure5_bands(&base.dir, task, &base.outcomes)? {
+            band.label = format!("{}, baseline", band.label);
+            bands.push(band);
+        }
+        let file = format!("against-baseline-{task}.png");
+        plot::band_figure(
+            &out.join(&file),
+            &format!("{task}: training return here and in the baseline, mean ± std over seeds"),
+            "episode return",
+            &bands,
+        )?;
+        figures.push(file);
+    }
+    if figures.is_empty() {
+        md.push_str("\nNo cell of this folder has runs in the baseline.\n");
+    }
+    Ok(figures)
 }
 
 /// The folder of a results folder that holds the finished runs' final policies.
