@@ -200,12 +200,7 @@ fn a_tiny_grid_trains_reports_and_resumes() {
     // named after it, is left out, and said so.
     let other = out.join("runs/InvertedPendulum-v4-ptn-s4");
     copy_dir(&out.join("runs/InvertedPendulum-v4-ptn-s3"), &other);
-    let outcome = other.join("final.json");
-    let mut json: serde_json::Value =
-        serde_json::from_str(&fs::read_to_string(&outcome).unwrap()).unwrap();
-    json["seed"] = 4.into();
-    json["steps"] = 8192.into();
-    fs::write(&outcome, json.to_string()).unwrap();
+    edit_outcome(&other, &[("seed", 4.into()), ("steps", 8192.into())]);
     // A folder renamed by hand: its outcome is another run's.
     copy_dir(
         &out.join("runs/InvertedPendulum-v4-ppo-s3"),
@@ -285,14 +280,14 @@ fn a_grid_at_another_depth_leaves_the_verdicts_to_the_d2_grid() {
     assert!(!report.contains("(Figure 5)\n\nReproduces"), "{report}");
 }
 
-/// Sets a copied run's seed and returns in its `final.json`.
-fn set_outcome(run: &Path, seed: u64, train: f64, model_free: f64) {
+/// Sets `fields` of a (copied) run's `final.json`.
+fn edit_outcome(run: &Path, fields: &[(&str, serde_json::Value)]) {
     let path = run.join("final.json");
     let mut json: serde_json::Value =
         serde_json::from_str(&fs::read_to_string(&path).unwrap()).unwrap();
-    json["seed"] = seed.into();
-    json["train_return"] = train.into();
-    json["model_free_return"] = model_free.into();
+    for (name, value) in fields {
+        json[*name] = value.clone();
+    }
     fs::write(&path, json.to_string()).unwrap();
 }
 
@@ -332,7 +327,14 @@ fn a_baseline_folder_is_compared_cell_by_cell() {
             if run != trained {
                 copy_dir(&trained, &run);
             }
-            set_outcome(&run, seed, train, model_free);
+            edit_outcome(
+                &run,
+                &[
+                    ("seed", seed.into()),
+                    ("train_return", train.into()),
+                    ("model_free_return", model_free.into()),
+                ],
+            );
         }
     }
     let mut report_args = args(&out);

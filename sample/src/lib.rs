@@ -269,9 +269,11 @@ mod tests {
     }
 
     fn collect(stats_update: &str) -> (Config, Segment, RunningMeanStd, RunningMeanStd, Collector) {
-        let settings = ["env=Hopper-v4", "num_envs=2"].map(str::to_owned);
-        let mut settings = settings.to_vec();
-        settings.push(format!("stats_update={stats_update}"));
+        let settings = [
+            "env=Hopper-v4".into(),
+            "num_envs=2".into(),
+            format!("stats_update={stats_update}"),
+        ];
         let cfg = Config::load(None, &settings).unwrap();
         let mut collector = Collector::new(&cfg, 3, 4).unwrap();
         let obs_stats = RunningMeanStd {
