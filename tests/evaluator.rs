@@ -534,24 +534,63 @@ fn weights_that_do_not_load_end_the_evaluator_before_it_says_it_listens() {
     assert!(!stdout.contains("listening"), "{stdout}");
 }
 
-/// Every policy of the committed model zoo (`results/reproduce/zoo/`) loads in the evaluator
-/// as it stands, says what it is, answers `Act` with actions of its task's width and runs an
-/// `Evaluate` episode.
+/// Every folder named `zoo` under `results/` (the grid's, its ablations', Table 3's), each
+/// holding a `manifest.json`.
+fn zoo_folders(dir: &std::path::Path, found: &mut Vec<std::path::PathBuf>) {
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let path = entry.unwrap().path();
+        if !path.is_dir() {
+            continue;
+        }
+        if path.file_name().is_some_and(|n| n == "zoo") {
+            found.push(path);
+        } else {
+            zoo_folders(&path, found);
+        }
+    }
+}
+
+/// Every policy of every committed model zoo (`results/reproduce/zoo/` and the other results
+/// folders' zoos) loads in the evaluator as it stands, says what it is, answers `Act` with
+/// actions of its task's width and runs an `Evaluate` episode.
 #[tokio::test]
 async fn every_zoo_policy_is_served() {
-    let zoo = common::repo_root().join("results/reproduce/zoo");
-    let manifest: Vec<serde_json::Value> =
-        serde_json::from_str(&std::fs::read_to_string(zoo.join("manifest.json")).unwrap()).unwrap();
-    assert!(!manifest.is_empty(), "the zoo's manifest lists no policy");
+    let mut zoos = Vec::new();
+    zoo_folders(&common::repo_root().join("results"), &mut zoos);
+    zoos.sort();
+    let grid = common::repo_root().join("results/reproduce/zoo");
+    assert!(zoos.contains(&grid), "no zoo at {}", grid.display());
+    let mut served = 0;
+    for zoo in &zoos {
+        served += serve_zoo(zoo).await;
+    }
+    eprintln!("served {served} zoo policies from {} zoos", zoos.len());
+}
+
+/// Serves every entry of one zoo (see [`every_zoo_policy_is_served`]); returns how many.
+async fn serve_zoo(zoo: &std::path::Path) -> usize {
+    let manifest_path = zoo.join("manifest.json");
+    let manifest: Vec<serde_json::Value> = serde_json::from_str(
+        &std::fs::read_to_string(&manifest_path)
+            .unwrap_or_else(|e| panic!("{}: {e}", manifest_path.display())),
+    )
+    .unwrap_or_else(|e| panic!("{}: {e}", manifest_path.display()));
+    if zoo.ends_with("results/reproduce/zoo") {
+        assert!(
+            !manifest.is_empty(),
+            "the grid's zoo manifest lists no policy"
+        );
+    }
     let listed: Vec<&str> = manifest
         .iter()
         .map(|e| e["file"].as_str().unwrap())
         .collect();
-    for file in std::fs::read_dir(&zoo).unwrap() {
+    for file in std::fs::read_dir(zoo).unwrap() {
         let name = file.unwrap().file_name().into_string().unwrap();
         assert!(
             !name.ends_with(".safetensors") || listed.contains(&name.as_str()),
-            "{name} is in the zoo but not in its manifest"
+            "{name} is in {} but not in its manifest",
+            zoo.display()
         );
     }
     for entry in &manifest {
@@ -599,6 +638,7 @@ async fn every_zoo_policy_is_served() {
         let summary = summary.expect("an evaluation ends with its summary");
         assert!(summary.returns.len() == 1 && summary.mean_return.is_finite());
     }
+    manifest.len()
 }
 
 /// Server reflection answers in both protocols (v1, and v1alpha that Python's
