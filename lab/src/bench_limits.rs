@@ -13,7 +13,7 @@ use std::time::Instant;
 use anyhow::{Result, ensure};
 use clap::Parser;
 use ptn_model::Algo;
-use ptn_model::kernels::gemm_accumulate;
+use ptn_model::kernels::{gemm_accumulate, tanh_in_place};
 use ptn_plan::agent::Agent;
 use ptn_tasks::{Assets, Env};
 use tch::{Device, Kind, Tensor};
@@ -79,6 +79,38 @@ fn rate(m: usize, k: usize, n: usize, mut f: impl FnMut()) -> f64 {
         f();
     }
     flops * reps as f64 / started.elapsed().as_secs_f64() / 1e9
+}
+
+/// Nanoseconds a value of `tanh` in place over `len` values spread over [−4, 4], ours and
+/// libtorch's, the best of three rounds of about 0.1 s each: every hidden layer's output
+/// goes through one, so beside a layer's GEMM it is the planner's and the learner's other cost.
+fn tanh_cost(len: usize) -> (f64, f64) {
+    let values: Vec<f32> = (0..len).map(|i| (i % 801) as f32 / 100.0 - 4.0).collect();
+    let reps = (1e8 / len as f64).max(3.0) as usize;
+    let best = |f: &mut dyn FnMut()| {
+        (0..3)
+            .map(|_| {
+                let started = Instant::now();
+                for _ in 0..reps {
+                    f();
+                }
+                started.elapsed().as_secs_f64() * 1e9 / (reps * len) as f64
+            })
+            .fold(f64::INFINITY, f64::min)
+    };
+    let mut xs = values.clone();
+    // Each round restarts from the same values, so both sides see the same inputs.
+    let ours = best(&mut || {
+        xs.copy_from_slice(&values);
+        tanh_in_place(&mut xs);
+    });
+    let source = Tensor::from_slice(&values);
+    let mut t = source.copy();
+    let libtorch = best(&mut || {
+        t.copy_(&source);
+        let _ = t.tanh_();
+    });
+    (ours, libtorch)
 }
 
 /// How much of `threads` times one thread's GEMM rate our kernel keeps when `threads` threads
@@ -176,6 +208,13 @@ pub fn run(args: Args) -> Result<()> {
     peak = peak.max(square);
     out!(
         "libtorch at 1024 × 1024 × 1024: {square:.1} GFLOP/s; the limit used below: {peak:.1} GFLOP/s a core"
+    )?;
+    let (ours, libtorch) = tanh_cost(1600 * hidden);
+    out!(
+        "tanh over {} values, one thread: ours {ours:.2} ns a value, libtorch's {libtorch:.2} \
+         (one GEMM row of {latent} × {hidden} at the limit: {:.2} ns a value)",
+        1600 * hidden,
+        dense(1.0, latent, hidden) / peak / hidden as f64
     )?;
     let mut thread_counts = vec![1, cores.min(2)];
     thread_counts.dedup();

@@ -9,54 +9,52 @@ use std::ops::Range;
 use anyhow::{Context, Result, ensure};
 use tch::Tensor;
 
-/// `tanh`, vectorised: `tanh(x) = (1 − e)/(1 + e)` with `e = exp(−2|x|)` from a degree-7
-/// polynomial after range reduction, and its odd Taylor series near zero where that form
-/// cancels. Absolute error below 2e-7; NaN stays NaN. (libtorch's own tanh, through MKL's
-/// accurate vector path, costs several times a whole layer's GEMM here.)
+/// `tanh`, vectorised: `x·P(x²)/Q(x²)` with `x` clamped to ±9 (where `tanh` rounds to ±1 in
+/// `f32`), `P` of degree 6 and `Q` of degree 3: a minimax fit on [0, 9] (`model/tanh_fit.py`;
+/// 6e-9 in exact arithmetic). Evaluated in `f32`, absolute error below 4e-7, never past ±1;
+/// NaN stays NaN.
+/// One division and ten multiply-adds a lane, no exponential: half the operations of
+/// `(1 − e)/(1 + e)` with `e = exp(−2|x|)`, which took a third of the planner's time at batch
+/// 64. (libtorch's own tanh, through MKL's accurate vector path, costs several times more.)
+/// `FMA` fuses the multiply-adds where the CPU has them (elsewhere `mul_add` is a slow call).
 #[inline(always)]
-fn tanh_scalar(x: f32) -> f32 {
-    let a = x.abs();
-    let a = if a > 9.0 { 9.0 } else { a };
-    // exp(−2a) = 2ⁿ·exp(r), n = round(−2a / ln 2), |r| ≤ ln 2 / 2.
-    // Adding 1.5·2²³ rounds to an integer and leaves it in the low mantissa bits, which
-    // give 2ⁿ's exponent without a float-to-int conversion (that one would not vectorise).
-    const ROUND: f32 = 12_582_912.0;
-    let t = -2.0 * a;
-    let shifted = t * std::f32::consts::LOG2_E + ROUND;
-    let n = shifted - ROUND;
-    let r = (t - n * 0.693_359_4) + n * 2.121_944_4e-4;
-    let p = 1.0
-        + r * (1.0
-            + r * (0.5
-                + r * (1.0 / 6.0
-                    + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r / 5040.0))))));
-    let exponent = (shifted.to_bits() as i32 - ROUND.to_bits() as i32 + 127) << 23;
-    let e = p * f32::from_bits(exponent as u32);
-    let far = ((1.0 - e) / (1.0 + e)).copysign(x);
-    let x2 = x * x;
-    let near = x
-        * (1.0
-            + x2 * (-1.0 / 3.0 + x2 * (2.0 / 15.0 + x2 * (-17.0 / 315.0 + x2 * (62.0 / 2835.0)))));
-    if a < 0.3 { near } else { far }
+fn tanh_scalar<const FMA: bool>(x: f32) -> f32 {
+    const P: [f32; 7] = [
+        -8.293_544e-14,
+        5.193_664e-11,
+        -2.003_177_9e-8,
+        1.110_241_2e-5,
+        3.098_713_2e-3,
+        1.307_921_7e-1,
+        9.999_999_4e-1,
+    ];
+    const Q: [f32; 4] = [2.538_685_2e-4, 2.447_399_9e-2, 4.641_253_7e-1, 1.0];
+    let step = |acc: f32, t: f32, c: f32| if FMA { acc.mul_add(t, c) } else { acc * t + c };
+    let x = x.clamp(-9.0, 9.0);
+    let t = x * x;
+    let p = P[1..].iter().fold(P[0], |acc, &c| step(acc, t, c));
+    let q = Q[1..].iter().fold(Q[0], |acc, &c| step(acc, t, c));
+    // Rounding near ±9 can land a step past ±1.
+    (x * p / q).clamp(-1.0, 1.0)
 }
 
 #[inline(always)]
-fn tanh_each(xs: &mut [f32]) {
+fn tanh_each<const FMA: bool>(xs: &mut [f32]) {
     for x in xs {
-        *x = tanh_scalar(*x);
+        *x = tanh_scalar::<FMA>(*x);
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
 fn tanh_each_avx512(xs: &mut [f32]) {
-    tanh_each(xs)
+    tanh_each::<true>(xs)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 fn tanh_each_avx2(xs: &mut [f32]) {
-    tanh_each(xs)
+    tanh_each::<true>(xs)
 }
 
 /// `tanh` of every element, in place.
@@ -72,7 +70,7 @@ pub fn tanh_in_place(xs: &mut [f32]) {
             return unsafe { tanh_each_avx2(xs) };
         }
     }
-    tanh_each(xs)
+    tanh_each::<false>(xs)
 }
 
 /// Scales a row to unit length, the norm clamped at 1e-6 (the abstract state's projection);
@@ -329,17 +327,18 @@ mod tests {
     use super::*;
 
     #[test]
-    fn tanh_is_within_2e7_of_the_exact_one() {
+    fn tanh_is_within_4e7_of_the_exact_one() {
         let xs: Vec<f32> = (-200_000..=200_000)
             .map(|i| i as f32 * 1e-4)
-            .chain([1e-30, -0.0, 50.0, -1e30])
+            .chain([1e-30, -0.0, 50.0, -1e30, f32::INFINITY, f32::NEG_INFINITY])
             .collect();
         let mut got = xs.clone();
         tanh_in_place(&mut got);
-        for (x, g) in xs.iter().zip(&got) {
+        let plain: Vec<f32> = xs.iter().map(|&x| tanh_scalar::<false>(x)).collect();
+        for (x, g) in [&got, &plain].into_iter().flat_map(|g| xs.iter().zip(g)) {
             let want = (*x as f64).tanh();
             assert!(
-                (*g as f64 - want).abs() < 2e-7,
+                (*g as f64 - want).abs() < 4e-7 && g.abs() <= 1.0,
                 "tanh({x}) = {g}, want {want}"
             );
         }
