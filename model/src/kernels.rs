@@ -178,16 +178,65 @@ macro_rules! simd_gemm {
                     }
                     j += vectors * LANES;
                 }
-                // The last columns, fewer than a vector.
+                // The last columns, fewer than a vector (a head's one value, an action).
+                if j < n {
+                    // SAFETY: the columns j..n lie inside the matrices.
+                    unsafe { narrow(a, b, c, m, k, n, j) };
+                }
+            }
+
+            /// `c[.., j..n] += a·b[.., j..n]` for fewer than `LANES` columns: each output is a
+            /// dot product along `k`, in four chains of vectors, against its column of `b`
+            /// copied out contiguous (a scalar sum along `k` waits on every multiply-add).
+            #[target_feature(enable = $features)]
+            unsafe fn narrow(
+                a: *const f32,
+                b: *const f32,
+                c: *mut f32,
+                m: usize,
+                k: usize,
+                n: usize,
+                j: usize,
+            ) {
+                // On the stack at the layer sizes here; a wider input takes the heap.
+                let (mut stack, mut heap) = ([0f32; 512], Vec::new());
+                let column: &mut [f32] = if k <= stack.len() {
+                    &mut stack[..k]
+                } else {
+                    heap.resize(k, 0.0);
+                    &mut heap
+                };
                 for col in j..n {
+                    for (kk, v) in column.iter_mut().enumerate() {
+                        // SAFETY: kk < k, col < n.
+                        *v = unsafe { *b.add(kk * n + col) };
+                    }
                     for row in 0..m {
-                        // SAFETY: row < m, col < n, kk < k.
+                        // SAFETY: row < m; the vector loads stay below k.
                         unsafe {
-                            let mut sum = *c.add(row * n + col);
-                            for kk in 0..k {
-                                sum += *a.add(row * k + kk) * *b.add(kk * n + col);
+                            let (x, w) = (a.add(row * k), column.as_ptr());
+                            let mut acc = [$splat(0.0); 4];
+                            let mut kk = 0;
+                            while kk + 4 * LANES <= k {
+                                for (chain, acc) in acc.iter_mut().enumerate() {
+                                    let at = kk + chain * LANES;
+                                    *acc = $fma($load(x.add(at)), $load(w.add(at)), *acc);
+                                }
+                                kk += 4 * LANES;
                             }
-                            *c.add(row * n + col) = sum;
+                            while kk + LANES <= k {
+                                acc[0] = $fma($load(x.add(kk)), $load(w.add(kk)), acc[0]);
+                                kk += LANES;
+                            }
+                            let mut lanes = [0f32; 4 * LANES];
+                            for (chain, acc) in acc.iter().enumerate() {
+                                $store(lanes.as_mut_ptr().add(chain * LANES), *acc);
+                            }
+                            let mut sum: f32 = lanes.iter().sum();
+                            for kk in kk..k {
+                                sum += *x.add(kk) * column[kk];
+                            }
+                            *c.add(row * n + col) += sum;
                         }
                     }
                 }
@@ -365,7 +414,8 @@ mod tests {
     fn gemm_matches_the_triple_loop_at_every_tile_edge() {
         use rand::{Rng, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-        // Rows and columns around each tile size, the layer shapes, and k = 1.
+        // Rows and columns around each tile size, the layer shapes, k = 1, and an input
+        // wider than the narrow columns' stack copy.
         for (m, k, n) in [
             (1, 128, 128),
             (25, 131, 128),
@@ -375,6 +425,7 @@ mod tests {
             (3, 1, 25),
             (8, 7, 16),
             (13, 33, 40),
+            (4, 600, 2),
         ] {
             let mut values = |len: usize| -> Vec<f32> {
                 (0..len).map(|_| rng.random_range(-1.0..1.0)).collect()
