@@ -174,8 +174,13 @@ pub fn run(args: Args) -> Result<()> {
     )?;
     tch::set_num_threads(1);
     let mut peak: f64 = 0.0;
-    for m in [1usize, 5, 25, 64, 1600] {
-        let (k, n) = (latent, hidden);
+    // The hidden layers at every batch the planner multiplies, then the heads narrower than
+    // a vector (a value, an action) at batch 64's 1 600 leaves, which count in no limit.
+    let layers = [1usize, 5, 25, 64, 1600].map(|m| (m, latent, hidden));
+    for (m, k, n) in layers
+        .into_iter()
+        .chain([(1600, hidden, 1), (1600, hidden, act)])
+    {
         let (a, b) = (vec![0.5f32; m * k], vec![0.25f32; k * n]);
         let mut c = vec![0.0f32; m * n];
         let ours = rate(m, k, n, || gemm_accumulate(&a, &b, &mut c, k, n));
@@ -187,7 +192,9 @@ pub fn run(args: Args) -> Result<()> {
         let libtorch = rate(m, k, n, || {
             let _ = tc.addmm_(&ta, &tb);
         });
-        peak = peak.max(ours).max(libtorch);
+        if n == hidden {
+            peak = peak.max(ours).max(libtorch);
+        }
         out!(
             "{:<20} {:>12.1} {:>12.1} {:>9.2}×",
             format!("{m} × {k} × {n}"),

@@ -228,11 +228,20 @@ macro_rules! simd_gemm {
                                 acc[0] = $fma($load(x.add(kk)), $load(w.add(kk)), acc[0]);
                                 kk += LANES;
                             }
-                            let mut lanes = [0f32; 4 * LANES];
-                            for (chain, acc) in acc.iter().enumerate() {
-                                $store(lanes.as_mut_ptr().add(chain * LANES), *acc);
+                            // The chains into one vector, its lanes summed pairwise: each
+                            // step waits on one addition, not on every lane before it.
+                            let one = $splat(1.0);
+                            let pairs = [$fma(acc[1], one, acc[0]), $fma(acc[3], one, acc[2])];
+                            let mut lanes = [0f32; LANES];
+                            $store(lanes.as_mut_ptr(), $fma(pairs[1], one, pairs[0]));
+                            let mut width = LANES;
+                            while width > 1 {
+                                width /= 2;
+                                for lane in 0..width {
+                                    lanes[lane] += lanes[lane + width];
+                                }
                             }
-                            let mut sum: f32 = lanes.iter().sum();
+                            let mut sum = lanes[0];
                             for kk in kk..k {
                                 sum += *x.add(kk) * column[kk];
                             }
