@@ -878,6 +878,47 @@ async fn a_silent_actor_is_dropped_within_its_lease_and_streams_are_not_actors()
     }
 }
 
+/// A learner stopped together with its actor, for longer than the 10 s lease (as a paused
+/// machine, a starved container or a suspended host would be), keeps the actor's registration
+/// once both run on: the learner's own stall is not charged to the lease, so nothing is
+/// dropped or refused and training goes on.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_learner_stopped_with_its_actor_keeps_the_actors_lease() {
+    let dir = tempfile::tempdir().unwrap();
+    let (learner, url) = async_learner("ppo", 1, &dir.path().join("run"));
+    let mut c = client(&url).await;
+    let actor = actor(&url, 1, &[]);
+    let before = wait_for(&mut c, 30, "the actor", |s| {
+        s.actors_connected == 1 && s.weights_version >= 1
+    })
+    .await;
+    let pids = [learner.0.id() as i32, actor.0.id() as i32];
+    for pid in pids {
+        // SAFETY: signalling our own children.
+        unsafe { libc::kill(pid, libc::SIGSTOP) };
+    }
+    tokio::time::sleep(Duration::from_secs(12)).await;
+    for pid in pids {
+        // SAFETY: as above.
+        unsafe { libc::kill(pid, libc::SIGCONT) };
+    }
+    let resumed = Instant::now();
+    while resumed.elapsed() < Duration::from_secs(3) {
+        let s = status(&mut c).await;
+        assert_eq!(
+            (s.actors_connected, s.segments_rejected),
+            (1, before.segments_rejected),
+            "{:?} after both resumed: {s:?}",
+            resumed.elapsed()
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    wait_for(&mut c, 30, "training to go on", |s| {
+        s.weights_version >= before.weights_version + 2
+    })
+    .await;
+}
+
 /// When the run is finished the learner tells its actors, which exit 0 (instead of retrying a
 /// learner that is gone), and every segment learned from is counted once: accepted × segment
 /// size is the run's steps, on both transports.

@@ -1,7 +1,9 @@
 //! Who is sending: every registered actor holds a lease, kept by its segments and heartbeats,
 //! and numbers its segments 0, 1, 2, ... The registry refuses segments of unknown or lapsed
 //! registrations, replays and segments whose shape differs from the registration, and counts
-//! the segments a gap in the numbers shows were lost.
+//! the segments a gap in the numbers shows were lost. Leases run on the learner's waking time:
+//! a stretch in which the learner itself did not run (stopped, starved of CPU, its host
+//! suspended) is not charged to actors, which could not have been heard in it.
 
 use std::collections::HashMap;
 use std::sync::Mutex;
@@ -11,6 +13,13 @@ use rand::Rng;
 
 /// How long a registration lasts without a segment or heartbeat, unless configured.
 pub const DEFAULT_LEASE: Duration = Duration::from_secs(10);
+
+/// How often the learner's clock thread calls [`Registry::tick`].
+pub const TICK: Duration = Duration::from_millis(250);
+
+/// A gap this long between the learner's own signs of life (ticks and calls) is a stall of the
+/// learner, not an actor's silence: eight ticks missed.
+const STALL: Duration = Duration::from_secs(2);
 
 /// Registrations held at most at once (a bound on what `Register` calls can make us keep).
 pub const MAX_REGISTRATIONS: usize = 4096;
@@ -28,6 +37,8 @@ struct Entry {
 pub struct Registry {
     lease: Duration,
     entries: Mutex<HashMap<u64, Entry>>,
+    /// When the learner last showed it was running; `None` until the clock first ticks.
+    awake: Mutex<Option<Instant>>,
 }
 
 /// Why a segment or heartbeat was refused.
@@ -54,6 +65,7 @@ impl Registry {
         Registry {
             lease,
             entries: Mutex::new(HashMap::new()),
+            awake: Mutex::new(None),
         }
     }
 
@@ -67,8 +79,49 @@ impl Registry {
             .unwrap_or_else(std::sync::PoisonError::into_inner)
     }
 
+    /// Notes that the learner runs (its clock thread calls this every [`TICK`]); the first tick
+    /// starts the watch for stalls.
+    pub fn tick(&self) {
+        self.tick_at(Instant::now());
+    }
+
+    fn tick_at(&self, now: Instant) {
+        let mut entries = self.entries();
+        let mut awake = self.awake();
+        if awake.is_none() {
+            *awake = Some(now);
+            return;
+        }
+        drop(awake);
+        self.forgive_stall(&mut entries, now);
+    }
+
+    fn awake(&self) -> std::sync::MutexGuard<'_, Option<Instant>> {
+        self.awake
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// Once the clock has ticked: notes the learner awake at `now`, and if it did not run for
+    /// longer than [`STALL`] before, extends every lease by that time (less a tick).
+    fn forgive_stall(&self, entries: &mut HashMap<u64, Entry>, now: Instant) {
+        let mut awake = self.awake();
+        let Some(last) = *awake else { return };
+        *awake = Some(last.max(now));
+        let gap = now.saturating_duration_since(last);
+        if gap <= STALL {
+            return;
+        }
+        let stalled = gap - TICK;
+        for e in entries.values_mut() {
+            e.renewed = (e.renewed + stalled).min(now);
+        }
+        tracing::warn!(stalled = ?gap, "the learner did not run for {gap:?} (stopped, starved of CPU or suspended); actors' leases are extended by as much");
+    }
+
     /// Drops lapsed registrations, logging each.
     fn purge(&self, entries: &mut HashMap<u64, Entry>, now: Instant) {
+        self.forgive_stall(entries, now);
         entries.retain(|id, e| {
             let live = now.duration_since(e.renewed) < self.lease;
             if !live {
@@ -240,5 +293,44 @@ mod tests {
         assert_eq!(r.live_count(), 1);
         assert!(r.is_live(kept) && !r.is_live(silent));
         assert!(matches!(r.renew(silent), Err(Refusal::Unregistered(m)) if m.contains("lapsed")));
+    }
+
+    /// Live registrations at `now`, purging as the calls do.
+    fn live_at(r: &Registry, now: Instant) -> usize {
+        let mut entries = r.entries();
+        r.purge(&mut entries, now);
+        entries.len()
+    }
+
+    #[test]
+    fn a_stall_of_the_learner_is_not_charged_to_leases_but_an_actors_silence_is() {
+        let r = Registry::new(Duration::from_secs(10));
+        let start = Instant::now();
+        let id = r.register("stopped with the learner", 1).unwrap();
+        // Before the clock ticks there is no watch: a 30 s gap is the actor's silence.
+        assert_eq!(live_at(&r, start + Duration::from_secs(30)), 0);
+
+        let r = Registry::new(Duration::from_secs(10));
+        let start = Instant::now();
+        let kept = r.register("stopped with the learner", 1).unwrap();
+        r.tick_at(start);
+        // The learner stopped for 30 s, ticking nothing: the lease is extended by that time.
+        let resumed = start + Duration::from_secs(30);
+        assert_eq!(live_at(&r, resumed), 1);
+        // Awake from then on, ticking, the same actor silent lapses after its 10 s.
+        let mut ticked = resumed;
+        for (at, live) in [(9, 1), (11, 0)] {
+            while ticked < resumed + Duration::from_secs(at) {
+                ticked += TICK;
+                r.tick_at(ticked);
+            }
+            assert_eq!(
+                live_at(&r, ticked),
+                live,
+                "{at} s after the learner resumed"
+            );
+        }
+        assert!(matches!(r.renew(kept), Err(Refusal::Unregistered(_))));
+        assert!(matches!(r.renew(id), Err(Refusal::Unregistered(_))));
     }
 }

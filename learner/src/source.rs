@@ -94,7 +94,7 @@ pub enum Offer {
 
 impl Shared {
     pub fn new(mode: Mode, max_pending: usize, lease: Duration) -> Arc<Shared> {
-        Arc::new(Shared {
+        let shared = Arc::new(Shared {
             mode,
             queue: Mutex::new(Queue::default()),
             arrived: Condvar::new(),
@@ -106,7 +106,21 @@ impl Shared {
             closed: AtomicBool::new(false),
             finished: AtomicBool::new(false),
             registry: Registry::new(lease),
-        })
+        });
+        // The learner's own clock, so that a stretch in which the whole process did not run
+        // is not charged to the actors' leases; it ends with the last reference.
+        let clock = Arc::downgrade(&shared);
+        std::thread::Builder::new()
+            .name("lease-clock".into())
+            .spawn(move || {
+                while let Some(shared) = clock.upgrade() {
+                    shared.registry.tick();
+                    drop(shared);
+                    std::thread::sleep(crate::registry::TICK);
+                }
+            })
+            .expect("spawning the lease clock thread");
+        shared
     }
 
     /// Marks the run as finished: from now on heartbeats tell actors to stop.
