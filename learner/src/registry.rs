@@ -87,12 +87,7 @@ impl Registry {
 
     fn tick_at(&self, now: Instant) {
         let mut entries = self.entries();
-        let mut awake = self.awake();
-        if awake.is_none() {
-            *awake = Some(now);
-            return;
-        }
-        drop(awake);
+        self.awake().get_or_insert(now);
         self.forgive_stall(&mut entries, now);
     }
 
@@ -304,11 +299,11 @@ mod tests {
 
     #[test]
     fn a_stall_of_the_learner_is_not_charged_to_leases_but_an_actors_silence_is() {
-        let r = Registry::new(Duration::from_secs(10));
+        // Before the clock first ticks there is no watch: a 30 s gap is the actor's silence.
+        let unwatched = Registry::new(Duration::from_secs(10));
         let start = Instant::now();
-        let id = r.register("stopped with the learner", 1).unwrap();
-        // Before the clock ticks there is no watch: a 30 s gap is the actor's silence.
-        assert_eq!(live_at(&r, start + Duration::from_secs(30)), 0);
+        unwatched.register("silent", 1).unwrap();
+        assert_eq!(live_at(&unwatched, start + Duration::from_secs(30)), 0);
 
         let r = Registry::new(Duration::from_secs(10));
         let start = Instant::now();
@@ -331,6 +326,5 @@ mod tests {
             );
         }
         assert!(matches!(r.renew(kept), Err(Refusal::Unregistered(_))));
-        assert!(matches!(r.renew(id), Err(Refusal::Unregistered(_))));
     }
 }
