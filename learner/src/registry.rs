@@ -36,9 +36,15 @@ struct Entry {
 
 pub struct Registry {
     lease: Duration,
-    entries: Mutex<HashMap<u64, Entry>>,
+    state: Mutex<Leases>,
+}
+
+/// What the registry's one lock guards.
+#[derive(Default)]
+struct Leases {
+    entries: HashMap<u64, Entry>,
     /// When the learner last showed it was running; `None` until the clock first ticks.
-    awake: Mutex<Option<Instant>>,
+    awake: Option<Instant>,
 }
 
 /// Why a segment or heartbeat was refused.
@@ -64,8 +70,7 @@ impl Registry {
     pub fn new(lease: Duration) -> Registry {
         Registry {
             lease,
-            entries: Mutex::new(HashMap::new()),
-            awake: Mutex::new(None),
+            state: Mutex::default(),
         }
     }
 
@@ -73,10 +78,17 @@ impl Registry {
         self.lease
     }
 
-    fn entries(&self) -> std::sync::MutexGuard<'_, HashMap<u64, Entry>> {
-        self.entries
+    fn state(&self) -> std::sync::MutexGuard<'_, Leases> {
+        self.state
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// The registry at `now`, locked, with lapsed registrations dropped.
+    fn purged(&self, now: Instant) -> std::sync::MutexGuard<'_, Leases> {
+        let mut state = self.state();
+        state.purge(now, self.lease);
+        state
     }
 
     /// Notes that the learner runs (its clock thread calls this every [`TICK`]); the first tick
@@ -86,51 +98,15 @@ impl Registry {
     }
 
     fn tick_at(&self, now: Instant) {
-        let mut entries = self.entries();
-        self.awake().get_or_insert(now);
-        self.forgive_stall(&mut entries, now);
-    }
-
-    fn awake(&self) -> std::sync::MutexGuard<'_, Option<Instant>> {
-        self.awake
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner)
-    }
-
-    /// Once the clock has ticked: notes the learner awake at `now`, and if it did not run for
-    /// longer than [`STALL`] before, extends every lease by that time (less a tick).
-    fn forgive_stall(&self, entries: &mut HashMap<u64, Entry>, now: Instant) {
-        let mut awake = self.awake();
-        let Some(last) = *awake else { return };
-        *awake = Some(last.max(now));
-        let gap = now.saturating_duration_since(last);
-        if gap <= STALL {
-            return;
-        }
-        let stalled = gap - TICK;
-        for e in entries.values_mut() {
-            e.renewed = (e.renewed + stalled).min(now);
-        }
-        tracing::warn!(stalled = ?gap, "the learner did not run for {gap:?} (stopped, starved of CPU or suspended); actors' leases are extended by as much");
-    }
-
-    /// Drops lapsed registrations, logging each.
-    fn purge(&self, entries: &mut HashMap<u64, Entry>, now: Instant) {
-        self.forgive_stall(entries, now);
-        entries.retain(|id, e| {
-            let live = now.duration_since(e.renewed) < self.lease;
-            if !live {
-                tracing::warn!(actor = %e.actor_id, registration = id, lease = ?self.lease, "actor's lease lapsed; dropped");
-            }
-            live
-        });
+        let mut state = self.state();
+        state.awake.get_or_insert(now);
+        state.forgive_stall(now);
     }
 
     /// A new registration's id (random, never 0), or `None` when too many are live.
     pub fn register(&self, actor_id: &str, num_envs: u32) -> Option<u64> {
         let now = Instant::now();
-        let mut entries = self.entries();
-        self.purge(&mut entries, now);
+        let entries = &mut self.purged(now).entries;
         if entries.len() >= MAX_REGISTRATIONS {
             return None;
         }
@@ -154,31 +130,11 @@ impl Registry {
         Some(id)
     }
 
-    fn live<'a>(
-        &self,
-        entries: &'a mut HashMap<u64, Entry>,
-        id: u64,
-        now: Instant,
-    ) -> Result<&'a mut Entry, Refusal> {
-        self.purge(entries, now);
-        if id == 0 {
-            return Err(Refusal::Unregistered(
-                "registration_id is missing; register first".into(),
-            ));
-        }
-        entries.get_mut(&id).ok_or_else(|| {
-            Refusal::Unregistered(format!(
-                "registration {id} is unknown or its lease ({:?}) lapsed; register again",
-                self.lease
-            ))
-        })
-    }
-
     /// Renews a registration's lease.
     pub fn renew(&self, id: u64) -> Result<(), Refusal> {
         let now = Instant::now();
-        let mut entries = self.entries();
-        self.live(&mut entries, id, now)?.renewed = now;
+        let mut state = self.purged(now);
+        state.live(id, self.lease)?.renewed = now;
         Ok(())
     }
 
@@ -186,8 +142,8 @@ impl Registry {
     /// the lease; returns how many segments before it never arrived.
     pub fn admit(&self, id: u64, sequence: u64, num_envs: u32) -> Result<u64, Refusal> {
         let now = Instant::now();
-        let mut entries = self.entries();
-        let entry = self.live(&mut entries, id, now)?;
+        let mut state = self.purged(now);
+        let entry = state.live(id, self.lease)?;
         if num_envs != entry.num_envs {
             return Err(Refusal::Mismatch(format!(
                 "num_envs: actor {} registered {} environments, the segment has {num_envs}",
@@ -211,29 +167,69 @@ impl Registry {
 
     /// Registrations whose lease is live.
     pub fn live_count(&self) -> usize {
-        let mut entries = self.entries();
-        self.purge(&mut entries, Instant::now());
-        entries.len()
+        self.purged(Instant::now()).entries.len()
     }
 
     /// Notes that registration `id` has heard that the run is finished.
     pub fn told(&self, id: u64) {
-        if let Some(entry) = self.entries().get_mut(&id) {
+        if let Some(entry) = self.state().entries.get_mut(&id) {
             entry.told = true;
         }
     }
 
     /// Live registrations that have not heard yet that the run is finished.
     pub fn untold(&self) -> usize {
-        let mut entries = self.entries();
-        self.purge(&mut entries, Instant::now());
-        entries.values().filter(|e| !e.told).count()
+        let state = self.purged(Instant::now());
+        state.entries.values().filter(|e| !e.told).count()
     }
 
     /// Whether `id` is live now (without renewing it).
     pub fn is_live(&self, id: u64) -> bool {
-        let mut entries = self.entries();
-        self.live(&mut entries, id, Instant::now()).is_ok()
+        self.purged(Instant::now()).live(id, self.lease).is_ok()
+    }
+}
+
+impl Leases {
+    /// Once the clock has ticked: notes the learner awake at `now`, and if it did not run for
+    /// longer than [`STALL`] before, extends every lease by that time (less a tick).
+    fn forgive_stall(&mut self, now: Instant) {
+        let Some(last) = self.awake else { return };
+        self.awake = Some(last.max(now));
+        let gap = now.saturating_duration_since(last);
+        if gap <= STALL {
+            return;
+        }
+        let stalled = gap - TICK;
+        for e in self.entries.values_mut() {
+            e.renewed = (e.renewed + stalled).min(now);
+        }
+        tracing::warn!(stalled = ?gap, "the learner did not run for {gap:?} (stopped, starved of CPU or suspended); actors' leases are extended by as much");
+    }
+
+    /// Drops the registrations whose `lease` lapsed by `now`, logging each.
+    fn purge(&mut self, now: Instant, lease: Duration) {
+        self.forgive_stall(now);
+        self.entries.retain(|id, e| {
+            let live = now.duration_since(e.renewed) < lease;
+            if !live {
+                tracing::warn!(actor = %e.actor_id, registration = id, ?lease, "actor's lease lapsed; dropped");
+            }
+            live
+        });
+    }
+
+    /// Registration `id`, if it is live (the caller purged first).
+    fn live(&mut self, id: u64, lease: Duration) -> Result<&mut Entry, Refusal> {
+        if id == 0 {
+            return Err(Refusal::Unregistered(
+                "registration_id is missing; register first".into(),
+            ));
+        }
+        self.entries.get_mut(&id).ok_or_else(|| {
+            Refusal::Unregistered(format!(
+                "registration {id} is unknown or its lease ({lease:?}) lapsed; register again"
+            ))
+        })
     }
 }
 
@@ -292,9 +288,7 @@ mod tests {
 
     /// Live registrations at `now`, purging as the calls do.
     fn live_at(r: &Registry, now: Instant) -> usize {
-        let mut entries = r.entries();
-        r.purge(&mut entries, now);
-        entries.len()
+        r.purged(now).entries.len()
     }
 
     #[test]
