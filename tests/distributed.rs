@@ -812,16 +812,41 @@ async fn replays_strangers_and_lies_about_the_registration_are_refused_and_count
 /// streams add nothing, a registration that never sends lapses within the 10 s lease, and an
 /// actor that stops answering (SIGSTOP) is dropped within 15 s, then registers again once it
 /// runs on.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_silent_actor_is_dropped_within_its_lease_and_streams_are_not_actors() {
-    let dir = tempfile::tempdir().unwrap();
-    let (_learner, url) = async_learner("ppo", 1, &dir.path().join("run"));
-    let mut c = client(&url).await;
+/// An asynchronous PPO learner with one single-environment actor, once it has learned from
+/// the actor.
+struct OneActor {
+    learner: Proc,
+    actor: Proc,
+    client: LearnerClient<Channel>,
+    /// The learner's status then.
+    before: LearnerStatusResponse,
+}
+
+async fn one_actor_training(run: &Path) -> OneActor {
+    let (learner, url) = async_learner("ppo", 1, run);
+    let mut client = client(&url).await;
     let actor = actor(&url, 1, &[]);
-    wait_for(&mut c, 30, "the actor", |s| {
+    let before = wait_for(&mut client, 30, "the actor", |s| {
         s.actors_connected == 1 && s.weights_version >= 1
     })
     .await;
+    OneActor {
+        learner,
+        actor,
+        client,
+        before,
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_silent_actor_is_dropped_within_its_lease_and_streams_are_not_actors() {
+    let dir = tempfile::tempdir().unwrap();
+    let OneActor {
+        learner: _learner,
+        actor,
+        client: mut c,
+        ..
+    } = one_actor_training(&dir.path().join("run")).await;
     let mut idle = Vec::new();
     for _ in 0..50 {
         let mut stream_client = c.clone();
@@ -885,13 +910,12 @@ async fn a_silent_actor_is_dropped_within_its_lease_and_streams_are_not_actors()
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_learner_stopped_with_its_actor_keeps_the_actors_lease() {
     let dir = tempfile::tempdir().unwrap();
-    let (learner, url) = async_learner("ppo", 1, &dir.path().join("run"));
-    let mut c = client(&url).await;
-    let actor = actor(&url, 1, &[]);
-    let before = wait_for(&mut c, 30, "the actor", |s| {
-        s.actors_connected == 1 && s.weights_version >= 1
-    })
-    .await;
+    let OneActor {
+        learner,
+        actor,
+        client: mut c,
+        before,
+    } = one_actor_training(&dir.path().join("run")).await;
     let pids = [learner.0.id() as i32, actor.0.id() as i32];
     for pid in pids {
         // SAFETY: signalling our own children.
