@@ -73,7 +73,11 @@ fn mean_se(xs: &[f64]) -> (f64, f64) {
 }
 
 fn signed((diff, se): (f64, f64)) -> String {
-    format!("{diff:+.1} ± {se:.1}")
+    if se.is_finite() {
+        format!("{diff:+.1} ± {se:.1}")
+    } else {
+        format!("{diff:+.1} (one seed: no error known)")
+    }
 }
 
 /// A setting's seeds against a baseline's in one cell: the difference of the means (this
@@ -520,8 +524,11 @@ mod tests {
         assert_eq!(wide, (Shift::WithinNoise, "+10.0 ± 8.2".to_owned()));
         // One seed on either side: no noise estimate, so nothing beyond it.
         assert_eq!(
-            against_baseline(&[500.0], &[1.0, 2.0]).0,
-            Shift::WithinNoise
+            against_baseline(&[500.0], &[1.0, 2.0]),
+            (
+                Shift::WithinNoise,
+                "+498.5 (one seed: no error known)".to_owned()
+            )
         );
     }
 

@@ -555,6 +555,14 @@ fn pm((mean, std): (f64, f64)) -> String {
     format!("{mean:.1} ± {std:.1}")
 }
 
+/// Mean ± std over seeds; one seed's value alone, as it has no spread to show.
+fn over_seeds(xs: &[f64]) -> String {
+    match xs {
+        [one] => format!("{one:.1} (one seed)"),
+        _ => pm(mean_std(xs)),
+    }
+}
+
 /// The training depths of the PTN and PPN runs among `outcomes`, from their saved
 /// configurations.
 fn tree_depths(out: &Path, outcomes: &[(RunSpec, Outcome)]) -> Result<Vec<usize>> {
@@ -727,8 +735,8 @@ fn baseline_section(
                 write!(
                     md,
                     " {} | {} | {gap} | {shift} |",
-                    pm(mean_std(&here)),
-                    pm(mean_std(&there))
+                    over_seeds(&here),
+                    over_seeds(&there)
                 )?;
             }
             md.push('\n');
@@ -908,6 +916,12 @@ mod tests {
             [20.0, 30.0, 40.0]
         );
         assert_eq!(band[2], (40.0, 3.0, 1.0));
+    }
+
+    #[test]
+    fn one_seed_shows_its_value_without_a_spread() {
+        assert_eq!(over_seeds(&[2828.826]), "2828.8 (one seed)");
+        assert_eq!(over_seeds(&[1.0, 3.0]), "2.0 ± 1.0");
     }
 
     #[test]
