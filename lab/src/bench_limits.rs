@@ -8,7 +8,7 @@
 use ptn_process::out;
 use std::path::PathBuf;
 use std::sync::Barrier;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use anyhow::{Result, ensure};
 use clap::Parser;
@@ -16,6 +16,7 @@ use ptn_model::Algo;
 use ptn_model::kernels::{gemm_accumulate, tanh_in_place};
 use ptn_plan::agent::Agent;
 use ptn_tasks::{Assets, Env};
+use ptn_train::handoff;
 use tch::{Device, Kind, Tensor};
 
 use crate::bench_evaluator::{self, TREE};
@@ -319,6 +320,25 @@ pub fn run(args: Args) -> Result<()> {
         limit,
         obs_per_second / limit
     )?;
+
+    if learner_threads > 1 {
+        let (work, gap) = (Duration::from_micros(300), Duration::from_micros(40));
+        let [sleeping, polling] = [Duration::ZERO, handoff::POLL].map(|poll| {
+            let overheads = handoff::step_overhead(poll, work, gap, 2000);
+            let mean = overheads.iter().sum::<f64>() / overheads.len() as f64;
+            (overheads[overheads.len() / 2], mean)
+        });
+        out!(
+            "the update's hand-off to its second thread (steps of {work:?} on both, {gap:?} \
+             apart), time a step beyond its work: sleeping p50 {:.1} µs, mean {:.1}; polling \
+             (up to {:?}, as the update does) p50 {:.1} µs, mean {:.1}",
+            sleeping.0,
+            sleeping.1,
+            handoff::POLL,
+            polling.0,
+            polling.1
+        )?;
+    }
 
     // The learner: PTN d = 2 in one process on one update thread and on two.
     let measured =

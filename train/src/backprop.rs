@@ -14,6 +14,7 @@ use tch::{Kind, Tensor, nn};
 use ptn_model::kernels::{tanh_in_place, unit_row};
 
 use crate::adam::Adam;
+use crate::handoff::receive;
 use crate::loss::{Batch, LossConfig, columns};
 use crate::report::LossStats;
 use ptn_model::config::Algo;
@@ -570,7 +571,7 @@ impl Helper {
             .spawn(move || {
                 // A thread's libtorch settings are its own.
                 tch::set_num_threads(torch_threads);
-                for (part, whole) in inbox {
+                while let Ok((part, whole)) = receive(&inbox) {
                     let stats = replica.step(&cfg, &part, &whole, false);
                     if outbox.send(stats).is_err() {
                         break;
@@ -595,7 +596,7 @@ impl Helper {
 
     /// Waits for the job sent last; returns its statistics.
     fn finish(&mut self) -> LossStats {
-        match self.done.recv() {
+        match receive(&self.done) {
             Ok(stats) => stats,
             Err(_) => self.stopped(),
         }

@@ -5,6 +5,7 @@
 
 pub mod adam;
 pub mod backprop;
+pub mod handoff;
 pub mod loss;
 pub mod plot;
 pub mod report;
