@@ -138,9 +138,16 @@ fn a_tiny_grid_trains_reports_and_resumes() {
         assert_eq!(entry["commits"].as_array().unwrap().len(), 1, "{entry}");
     }
     let report = fs::read_to_string(out.join("report.md")).unwrap();
+    let row = report
+        .lines()
+        .find(|l| l.starts_with("| InvertedPendulum-v4 | ptn | 1 | 4096 |"))
+        .unwrap_or_else(|| panic!("no row of the PTN cell: {report}"));
+    // Training, model-free and π-Q d2 b5: one seed's value alone, no "± 0.0".
+    let ours: Vec<&str> = row.split('|').map(str::trim).skip(5).take(3).collect();
     assert!(
-        report.contains("| InvertedPendulum-v4 | ptn | 1 | 4096 |"),
-        "{report}"
+        ours.iter()
+            .all(|c| c.ends_with(" (one seed)") && !c.contains('±')),
+        "one seed's cell shows its value alone: {row}"
     );
     assert!(report.contains("paper 1000.0 ± 0.0"), "{report}");
     // The claims' verdicts: from the grid, and from the planning table given.

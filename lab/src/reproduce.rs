@@ -828,13 +828,17 @@ fn results_csv(outcomes: &[(RunSpec, Outcome)]) -> Result<String> {
 /// The report's row of one (task, algorithm) cell over its seeds, beside the paper's
 /// numbers; returns the cell's bars for the final-returns figure.
 fn summary_row(md: &mut String, task: TaskId, algo: Algo, runs: &[&Outcome]) -> Result<Vec<Bar>> {
-    let stat = |f: &dyn Fn(&Outcome) -> Option<f64>| {
-        let xs: Vec<f64> = runs.iter().filter_map(|o| f(o)).collect();
-        (!xs.is_empty()).then(|| mean_std(&xs))
+    let seeds = |f: &dyn Fn(&Outcome) -> Option<f64>| -> Vec<f64> {
+        runs.iter().filter_map(|o| f(o)).collect()
     };
-    let train = stat(&|o| Some(o.train_return)).expect("runs");
-    let model_free = stat(&|o| Some(o.model_free_return)).expect("runs");
-    let tree = stat(&|o| o.tree_return);
+    let stat = |xs: &[f64]| (!xs.is_empty()).then(|| mean_std(xs));
+    let (train_seeds, model_free_seeds, tree_seeds) = (
+        seeds(&|o| Some(o.train_return)),
+        seeds(&|o| Some(o.model_free_return)),
+        seeds(&|o| o.tree_return),
+    );
+    let model_free = stat(&model_free_seeds).expect("runs");
+    let tree = stat(&tree_seeds);
     let paper_tree = (algo == Algo::Ptn).then(|| paper::branching(task)[3]);
     let paper_mf = paper::model_free(task).and_then(|t| match algo {
         Algo::Ptn => Some(format!("{} / {}", pm(t[0]), pm(t[2]))),
@@ -846,9 +850,13 @@ fn summary_row(md: &mut String, task: TaskId, algo: Algo, runs: &[&Outcome]) -> 
         "| {task} | {algo} | {} | {} | {} | {} | {} | {} | {} |",
         runs.len(),
         runs[0].steps,
-        pm(train),
-        pm(model_free),
-        tree.map_or("–".into(), pm),
+        over_seeds(&train_seeds),
+        over_seeds(&model_free_seeds),
+        if tree_seeds.is_empty() {
+            "–".into()
+        } else {
+            over_seeds(&tree_seeds)
+        },
         paper_tree.map_or("–".into(), pm),
         paper_mf.unwrap_or_else(|| "–".into())
     )?;
