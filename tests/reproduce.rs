@@ -150,6 +150,10 @@ fn a_tiny_grid_trains_reports_and_resumes() {
         "one seed's cell shows its value alone: {row}"
     );
     assert!(report.contains("paper 1000.0 ± 0.0"), "{report}");
+    assert!(
+        report.contains("`zoo/` holds the final policy of 2 of these 2 runs"),
+        "{report}"
+    );
     // The claims' verdicts: from the grid, and from the planning table given.
     assert!(
         report.contains(

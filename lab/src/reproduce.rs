@@ -555,9 +555,10 @@ fn pm((mean, std): (f64, f64)) -> String {
     format!("{mean:.1} ± {std:.1}")
 }
 
-/// Mean ± std over seeds; one seed's value alone, as it has no spread to show.
+/// Mean ± std over seeds; one seed's value alone, as it has no spread to show; "–" for none.
 fn over_seeds(xs: &[f64]) -> String {
     match xs {
+        [] => "–".into(),
         [one] => format!("{one:.1} (one seed)"),
         _ => pm(mean_std(xs)),
     }
@@ -670,6 +671,7 @@ fn write_results(
         Some(base) => baseline_section(&mut md, out, &tasks, outcomes, base)?,
         None => Vec::new(),
     };
+    md.push_str(&zoo_section(out, outcomes.iter().map(|(spec, _)| spec)));
     md.push_str("\n## Figures\n\n");
     writeln!(md, "![every task]({FIGURE5_ALL})\n")?;
     for task in &tasks {
@@ -798,6 +800,33 @@ fn write_zoo_manifest(out: &Path, outcomes: &[(RunSpec, Outcome)]) -> Result<()>
         .with_context(|| format!("writing {}", path.display()))
 }
 
+/// The report's account of the zoo: how many of the finished runs have their final policy in
+/// `zoo/`, and which have none (a run whose weights were not kept), so that a gap in the zoo
+/// is said where the results are, not only noticed by a missing file.
+fn zoo_section<'a>(out: &Path, runs: impl Iterator<Item = &'a RunSpec>) -> String {
+    let (mut kept, mut missing) = (0, Vec::new());
+    for spec in runs {
+        if out.join(ZOO).join(spec.zoo_file()).is_file() {
+            kept += 1;
+        } else {
+            missing.push(spec.name());
+        }
+    }
+    let mut md = format!(
+        "\n## Model zoo\n\n`{ZOO}/` holds the final policy of {kept} of these {} runs, listed \
+         in `{ZOO}/manifest.json`.",
+        kept + missing.len()
+    );
+    if !missing.is_empty() {
+        md.push_str(&format!(
+            " Without an entry, as their weights were not kept: {}.",
+            missing.join(", ")
+        ));
+    }
+    md.push('\n');
+    md
+}
+
 /// `results.csv`: one row per finished run.
 fn results_csv(outcomes: &[(RunSpec, Outcome)]) -> Result<String> {
     let mut csv = String::from(
@@ -852,11 +881,7 @@ fn summary_row(md: &mut String, task: TaskId, algo: Algo, runs: &[&Outcome]) -> 
         runs[0].steps,
         over_seeds(&train_seeds),
         over_seeds(&model_free_seeds),
-        if tree_seeds.is_empty() {
-            "–".into()
-        } else {
-            over_seeds(&tree_seeds)
-        },
+        over_seeds(&tree_seeds),
         paper_tree.map_or("–".into(), pm),
         paper_mf.unwrap_or_else(|| "–".into())
     )?;
@@ -927,9 +952,32 @@ mod tests {
     }
 
     #[test]
+    fn the_zoo_section_names_the_runs_without_an_entry() {
+        let out = tempfile::tempdir().unwrap();
+        fs::create_dir_all(out.path().join(ZOO)).unwrap();
+        let spec = |seed| RunSpec {
+            task: TaskId::Hopper,
+            algo: Algo::Ptn,
+            seed,
+        };
+        let runs = [spec(0), spec(1)];
+        fs::write(out.path().join(ZOO).join(runs[0].zoo_file()), b"weights").unwrap();
+        let md = zoo_section(out.path(), runs.iter());
+        assert!(md.contains("1 of these 2 runs"), "{md}");
+        assert!(md.contains("not kept: Hopper-v4-ptn-s1."), "{md}");
+        fs::write(out.path().join(ZOO).join(runs[1].zoo_file()), b"weights").unwrap();
+        let md = zoo_section(out.path(), runs.iter());
+        assert!(
+            md.contains("2 of these 2 runs") && !md.contains("not kept"),
+            "{md}"
+        );
+    }
+
+    #[test]
     fn one_seed_shows_its_value_without_a_spread() {
         assert_eq!(over_seeds(&[2828.826]), "2828.8 (one seed)");
         assert_eq!(over_seeds(&[1.0, 3.0]), "2.0 ± 1.0");
+        assert_eq!(over_seeds(&[]), "–");
     }
 
     #[test]
