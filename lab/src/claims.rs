@@ -365,6 +365,13 @@ impl Section {
         }
     }
 
+    /// A task whose numbers are there but cannot be set side by side, and why: it counts as
+    /// not measured.
+    fn refuse(&mut self, task: TaskId, why: &str) {
+        self.unmeasured.push(task.to_string());
+        let _ = writeln!(self.lines, "| {task} | not comparable | {why} |");
+    }
+
     fn markdown(&self) -> String {
         let [does_not, noise, reproduces] = self.counts;
         let mut md = format!(
@@ -391,13 +398,35 @@ pub const GRID_DEPTH: usize = 2;
 /// The deeper training depths of Table 3, each a grid of its own in `table3/depth<d>/`.
 const TABLE3_DEPTHS: [usize; 2] = [5, 10];
 
+/// Why a deeper grid's `rows` of one task cannot stand beside the d = 2 grid's in Table 3:
+/// they start from another weight init than `grid_init` (the d = 2 grid's one init, `None`
+/// when its runs differ), or do not say which.
+fn incomparable(rows: &[&Row], grid_init: Option<&str>) -> Option<String> {
+    let Some(grid) = grid_init else {
+        return Some("the d = 2 grid's runs start from different weight inits".into());
+    };
+    rows.iter().find_map(|row| match row.get("weight_init") {
+        None => Some(format!(
+            "{} says no weight_init (rebuild it with `ptn reproduce --report-only`)",
+            row.file
+        )),
+        Some(init) if init != grid => Some(format!(
+            "{} trained from weight_init {init}, the d = 2 grid from {grid}",
+            row.file
+        )),
+        Some(_) => None,
+    })
+}
+
 /// The report's claims section for `tasks`: Figure 5 and the Table 2 magnitude from the grid
 /// (`returns(task, algo)` gives each seed's returns), Tables 1 and 2 from
 /// `tables/table1/<task>/table1.csv` and `tables/table2/<task>/table2.csv`, Table 3 from the
-/// grid and the `results.csv` of `tables/table3/depth<d>/` for d = 5, 10.
+/// grid and the `results.csv` of `tables/table3/depth<d>/` for d = 5, 10, when those runs
+/// start from the grid's weight init, `grid_init`.
 pub fn report(
     tables: &Path,
     tasks: &[TaskId],
+    grid_init: Option<&str>,
     returns: impl Fn(TaskId, Algo) -> Vec<SeedReturns>,
 ) -> String {
     let deeper: Vec<(usize, Result<Option<Vec<Row>>>)> = TABLE3_DEPTHS
@@ -451,16 +480,22 @@ pub fn report(
         let model_free =
             |algo| -> Vec<f64> { returns(task, algo).iter().map(|r| r.model_free).collect() };
         let mut depths = vec![(GRID_DEPTH, model_free(Algo::Ptn), model_free(Algo::Ppn))];
-        let mut unreadable = None;
+        let (mut unreadable, mut refused) = (None, None);
         for (d, rows) in &deeper {
             match rows {
                 Ok(Some(rows)) => {
+                    let name = task.to_string();
+                    let here: Vec<&Row> = rows
+                        .iter()
+                        .filter(|r| r.get("task") == Some(&name))
+                        .collect();
+                    if let Some(why) = incomparable(&here, grid_init) {
+                        refused = Some(format!("depth {d}: {why}"));
+                        continue;
+                    }
                     let cell = |algo: &str| -> Result<Vec<f64>> {
-                        rows.iter()
-                            .filter(|r| {
-                                r.get("task") == Some(&task.to_string())
-                                    && r.get("algo") == Some(algo)
-                            })
+                        here.iter()
+                            .filter(|r| r.get("algo") == Some(algo))
                             .map(|r| r.number("model_free_return"))
                             .collect()
                     };
@@ -473,13 +508,11 @@ pub fn report(
                 Err(err) => unreadable = Some(anyhow::anyhow!("{err:#}")),
             }
         }
-        depth.add(
-            task,
-            match unreadable {
-                Some(err) => Err(err),
-                None => Ok(depth_stability(&depths)),
-            },
-        );
+        match (unreadable, refused) {
+            (Some(err), _) => depth.add(task, Err(err)),
+            (None, Some(why)) => depth.refuse(task, &why),
+            (None, None) => depth.add(task, Ok(depth_stability(&depths))),
+        }
     }
     let mut md = format!(
         "A claimed difference within twice its standard error (over seeds, models or states) is \
@@ -625,8 +658,8 @@ mod tests {
         fs::create_dir_all(&depth5).unwrap();
         fs::write(
             depth5.join("results.csv"),
-            "task,algo,seed,model_free_return\nAnt-v4,ptn,0,29\nAnt-v4,ptn,1,31\n\
-             Ant-v4,ppn,0,1000\nAnt-v4,ppn,1,1010\n",
+            "task,algo,seed,model_free_return,weight_init\nAnt-v4,ptn,0,29,pytorch\n\
+             Ant-v4,ptn,1,31,pytorch\nAnt-v4,ppn,0,1000,pytorch\nAnt-v4,ppn,1,1010,pytorch\n",
         )
         .unwrap();
         let seed = |train, tree| SeedReturns {
@@ -637,6 +670,7 @@ mod tests {
         let md = report(
             tables.path(),
             &[TaskId::Ant, TaskId::Hopper],
+            Some("pytorch"),
             |task, algo| match (task, algo) {
                 (TaskId::Ant, Algo::Ptn) => {
                     vec![seed(30.0, Some(2400.0)), seed(31.0, Some(2300.0))]
@@ -665,6 +699,63 @@ mod tests {
         assert!(
             md.contains("| Ant-v4 | reproduces | d = 2: PTN 30.5, PPN 10.5; d = 5: PTN 30.0, PPN 1005.0; spread PTN 0.5, PPN 994.5"),
             "Table 3: {md}"
+        );
+    }
+
+    #[test]
+    fn a_deeper_grid_from_another_init_is_not_set_beside_the_grid() {
+        let tables = tempfile::tempdir().unwrap();
+        let depth5 = tables.path().join("table3").join("depth5");
+        fs::create_dir_all(&depth5).unwrap();
+        let returns = |_, _| {
+            let seed = |x| SeedReturns {
+                train: x,
+                model_free: x,
+                tree: None,
+            };
+            vec![seed(30.0), seed(31.0)]
+        };
+        let table3 = |csv: &str, grid_init| {
+            fs::write(depth5.join("results.csv"), csv).unwrap();
+            let md = report(tables.path(), &[TaskId::Ant], grid_init, returns);
+            // Table 3's section comes last.
+            let line = md
+                .lines()
+                .filter(|l| l.starts_with("| Ant-v4 |"))
+                .last()
+                .map(str::to_owned);
+            (md, line)
+        };
+        let rows = "task,algo,seed,model_free_return,weight_init\n\
+                    Ant-v4,ptn,0,29,kaiming-relu\nAnt-v4,ppn,0,1000,kaiming-relu\n";
+        let (md, line) = table3(rows, Some("pytorch"));
+        let line = line.unwrap_or_else(|| panic!("no Table 3 line: {md}"));
+        assert!(
+            line.contains("| not comparable |")
+                && line
+                    .contains("trained from weight_init kaiming-relu, the d = 2 grid from pytorch"),
+            "{line}"
+        );
+        assert!(
+            md.contains("across training depths 2, 5 and 10 (Table 3)\n\nReproduces on 0, within noise on 0, does not on 0; not measured on Ant-v4."),
+            "{md}"
+        );
+        // The same init compares; an older results.csv without the column, or a grid of
+        // mixed inits, does not.
+        let (md, line) = table3(rows, Some("kaiming-relu"));
+        assert!(line.is_some_and(|l| l.contains("d = 5: PTN 29.0")), "{md}");
+        let (md, line) = table3(rows, None);
+        assert!(
+            line.is_some_and(|l| l.contains("the d = 2 grid's runs start from different")),
+            "{md}"
+        );
+        let (md, line) = table3(
+            "task,algo,seed,model_free_return\nAnt-v4,ptn,0,29\nAnt-v4,ppn,0,1000\n",
+            Some("pytorch"),
+        );
+        assert!(
+            line.is_some_and(|l| l.contains("says no weight_init")),
+            "{md}"
         );
     }
 

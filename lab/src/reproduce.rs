@@ -564,20 +564,23 @@ fn over_seeds(xs: &[f64]) -> String {
     }
 }
 
-/// The training depths of the PTN and PPN runs among `outcomes`, from their saved
-/// configurations.
-fn tree_depths(out: &Path, outcomes: &[(RunSpec, Outcome)]) -> Result<Vec<usize>> {
-    let mut depths = outcomes
+/// Each run's saved configuration, in the order of `outcomes`.
+fn run_configs(out: &Path, outcomes: &[(RunSpec, Outcome)]) -> Result<Vec<ptn_model::Config>> {
+    outcomes
         .iter()
-        .filter(|(spec, _)| spec.algo != Algo::Ppo)
         .map(|(spec, _)| {
             let config = out.join("runs").join(spec.name()).join("config.toml");
-            Ok(ptn_model::Config::load(Some(&config), &[])?.depth)
+            ptn_model::Config::load(Some(&config), &[])
         })
-        .collect::<Result<Vec<usize>>>()?;
-    depths.sort_unstable();
-    depths.dedup();
-    Ok(depths)
+        .collect()
+}
+
+/// The distinct values among `values`, sorted.
+fn distinct<T: Ord>(values: impl Iterator<Item = T>) -> Vec<T> {
+    let mut values: Vec<T> = values.collect();
+    values.sort_unstable();
+    values.dedup();
+    values
 }
 
 /// All tasks' Figure 5 panels in one figure.
@@ -590,9 +593,20 @@ fn write_results(
     outcomes: &[(RunSpec, Outcome)],
     baseline: Option<&Baseline>,
 ) -> Result<()> {
-    fs::write(out.join("results.csv"), results_csv(outcomes)?)?;
+    let configs = run_configs(out, outcomes)?;
+    fs::write(out.join("results.csv"), results_csv(outcomes, &configs)?)?;
     write_zoo_manifest(out, outcomes)?;
-    let depths = tree_depths(out, outcomes)?;
+    let depths = distinct(
+        configs
+            .iter()
+            .filter(|c| c.algo != Algo::Ppo)
+            .map(|c| c.depth),
+    );
+    let inits = distinct(configs.iter().map(|c| c.weight_init.to_string()));
+    let grid_init = match inits.as_slice() {
+        [one] => Some(one.as_str()),
+        _ => None,
+    };
     let listed: Vec<String> = depths.iter().map(usize::to_string).collect();
     let listed = if listed.is_empty() {
         claims::GRID_DEPTH.to_string()
@@ -645,7 +659,7 @@ fn write_results(
     }
     md.push_str("\n## The paper's claims, checked\n\n");
     if depths.iter().all(|&d| d == claims::GRID_DEPTH) {
-        md.push_str(&claims::report(tables, &tasks, |task, algo| {
+        md.push_str(&claims::report(tables, &tasks, grid_init, |task, algo| {
             cell(outcomes, task, algo)
                 .iter()
                 .map(|o| claims::SeedReturns {
@@ -828,16 +842,16 @@ fn zoo_section<'a>(out: &Path, runs: impl Iterator<Item = &'a RunSpec>) -> Strin
 }
 
 /// `results.csv`: one row per finished run.
-fn results_csv(outcomes: &[(RunSpec, Outcome)]) -> Result<String> {
+fn results_csv(outcomes: &[(RunSpec, Outcome)], configs: &[ptn_model::Config]) -> Result<String> {
     let mut csv = String::from(
         "task,algo,seed,steps,train_seconds,train_return,model_free_return,model_free_std,\
-         tree_return,tree_std,eval_episodes\n",
+         tree_return,tree_std,eval_episodes,weight_init\n",
     );
-    for (_, o) in outcomes {
+    for ((_, o), config) in outcomes.iter().zip(configs) {
         let opt = |x: Option<f64>| x.map_or(String::new(), |v| format!("{v:.3}"));
         writeln!(
             csv,
-            "{},{},{},{},{:.1},{:.3},{:.3},{:.3},{},{},{}",
+            "{},{},{},{},{:.1},{:.3},{:.3},{:.3},{},{},{},{}",
             o.task,
             o.algo,
             o.seed,
@@ -848,7 +862,8 @@ fn results_csv(outcomes: &[(RunSpec, Outcome)]) -> Result<String> {
             o.model_free_std,
             opt(o.tree_return),
             opt(o.tree_std),
-            o.eval_episodes
+            o.eval_episodes,
+            config.weight_init
         )?;
     }
     Ok(csv)

@@ -54,6 +54,16 @@ pub enum WeightInit {
     Pytorch,
 }
 
+/// The name a configuration file gives it.
+impl std::fmt::Display for WeightInit {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            WeightInit::KaimingRelu => "kaiming-relu",
+            WeightInit::Pytorch => "pytorch",
+        })
+    }
+}
+
 /// When the statistics that normalise observations and scale rewards move.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -365,6 +375,14 @@ mod task_name {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_weight_init_prints_as_its_configuration_name() {
+        for init in [WeightInit::KaimingRelu, WeightInit::Pytorch] {
+            let set = format!("weight_init={init}");
+            assert_eq!(Config::load(None, &[set]).unwrap().weight_init, init);
+        }
+    }
 
     #[test]
     fn defaults_are_ppo2_mujoco() {
