@@ -570,7 +570,7 @@ fn run_configs(out: &Path, outcomes: &[(RunSpec, Outcome)]) -> Result<Vec<ptn_mo
         .iter()
         .map(|(spec, _)| {
             let config = out.join("runs").join(spec.name()).join("config.toml");
-            ptn_model::Config::load(Some(&config), &[])
+            ptn_model::Config::load_saved(&config, &[])
         })
         .collect()
 }

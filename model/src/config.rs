@@ -199,6 +199,22 @@ impl Default for Config {
 }
 
 impl Config {
+    /// A run's saved `config.toml` with `overrides`, read as the run was: a saved
+    /// configuration holds every setting, so one without `weight_init` was written before that
+    /// setting existed, when every run started from [`WeightInit::KaimingRelu`] (today's
+    /// default is PyTorch's).
+    pub fn load_saved(path: &Path, overrides: &[String]) -> Result<Config> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading config {}", path.display()))?;
+        let table = text
+            .parse::<toml::Table>()
+            .with_context(|| format!("config {} is not valid TOML", path.display()))?;
+        let before = (!table.contains_key("weight_init"))
+            .then(|| format!("weight_init={}", WeightInit::KaimingRelu));
+        let settings: Vec<String> = before.into_iter().chain(overrides.to_vec()).collect();
+        Config::load(Some(path), &settings)
+    }
+
     /// Builds a config from an optional TOML file and `key=value` overrides (values in TOML
     /// syntax; bare words are taken as strings), then validates it.
     pub fn load(file: Option<&Path>, overrides: &[String]) -> Result<Config> {
@@ -375,6 +391,37 @@ mod task_name {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_saved_config_without_weight_init_started_from_kaiming_relu() {
+        let dir = tempfile::tempdir().unwrap();
+        let saved = dir.path().join("config.toml");
+        let mut table: toml::Table =
+            toml::from_str(&toml::to_string(&Config::default()).unwrap()).unwrap();
+        assert_eq!(Config::default().weight_init, WeightInit::Pytorch);
+        std::fs::write(&saved, toml::to_string(&table).unwrap()).unwrap();
+        assert_eq!(
+            Config::load_saved(&saved, &[]).unwrap().weight_init,
+            WeightInit::Pytorch
+        );
+        table.remove("weight_init");
+        std::fs::write(&saved, toml::to_string(&table).unwrap()).unwrap();
+        assert_eq!(
+            Config::load_saved(&saved, &[]).unwrap().weight_init,
+            WeightInit::KaimingRelu
+        );
+        let set = ["weight_init=pytorch".to_owned()];
+        assert_eq!(
+            Config::load_saved(&saved, &set).unwrap().weight_init,
+            WeightInit::Pytorch,
+            "an override still wins"
+        );
+        // A file the user writes still takes today's default.
+        assert_eq!(
+            Config::load(Some(&saved), &[]).unwrap().weight_init,
+            WeightInit::Pytorch
+        );
+    }
 
     #[test]
     fn a_weight_init_prints_as_its_configuration_name() {

@@ -147,8 +147,8 @@ impl Trainer {
         overrides: &[String],
         source: impl FnOnce(&Config, u64) -> Result<Box<dyn SegmentSource>>,
     ) -> Result<Trainer> {
-        let cfg = Config::load(Some(&run.config_path()), overrides)?;
-        let saved = Config::load(Some(&run.config_path()), &[])?;
+        let cfg = Config::load_saved(&run.config_path(), overrides)?;
+        let saved = Config::load_saved(&run.config_path(), &[])?;
         for (field, same) in [
             ("env", cfg.env == saved.env),
             ("algo", cfg.algo == saved.algo),
