@@ -527,6 +527,17 @@ fn finished_run_extends_with_more_steps() {
         .unwrap();
     assert!(!output.status.success());
     assert!(String::from_utf8_lossy(&output.stderr).contains("depth cannot change when resuming"));
+    // Nor the init it started from, which the weights on disk already decided.
+    let output = ptn()
+        .args(["train", "--resume"])
+        .arg(dir.path())
+        .args(["--set", "weight_init=kaiming-relu"])
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    assert!(
+        String::from_utf8_lossy(&output.stderr).contains("weight_init cannot change when resuming")
+    );
 }
 
 #[test]

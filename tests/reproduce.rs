@@ -73,6 +73,10 @@ fn a_tiny_grid_trains_reports_and_resumes() {
         assert!(model_free > 0.0, "a return is positive on this task: {csv}");
         // The tree policy is evaluated for PTN only.
         assert_eq!(row[8].is_empty(), row[1] == "ppo", "{csv}");
+        assert_eq!(
+            row[11], "pytorch",
+            "the init today's default starts from: {csv}"
+        );
     }
     for (name, row) in ["InvertedPendulum-v4-ppo-s3", "InvertedPendulum-v4-ptn-s3"]
         .iter()

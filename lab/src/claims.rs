@@ -398,46 +398,67 @@ pub const GRID_DEPTH: usize = 2;
 /// The deeper training depths of Table 3, each a grid of its own in `table3/depth<d>/`.
 const TABLE3_DEPTHS: [usize; 2] = [5, 10];
 
-/// Why a deeper grid's `rows` of one task cannot stand beside the d = 2 grid's in Table 3:
-/// they start from another weight init than `grid_init` (the d = 2 grid's one init, `None`
-/// when its runs differ), or do not say which.
-fn incomparable(rows: &[&Row], grid_init: Option<&str>) -> Option<String> {
-    let Some(grid) = grid_init else {
-        return Some("the d = 2 grid's runs start from different weight inits".into());
-    };
-    rows.iter().find_map(|row| match row.get("weight_init") {
-        None => Some(format!(
-            "{} says no weight_init (rebuild it with `ptn reproduce --report-only`)",
-            row.file
-        )),
-        Some(init) if init != grid => Some(format!(
-            "{} trained from weight_init {init}, the d = 2 grid from {grid}",
-            row.file
-        )),
-        Some(_) => None,
+/// Why one task's Table 3 grids cannot stand side by side: `inits` names each grid's weight
+/// inits (the d = 2 grid's PTN and PPN runs, then each deeper grid's rows of the task), and
+/// they differ, or a deeper grid's `rows` do not say theirs (`dir` is that grid's folder).
+/// The task is then refused as a whole, as its depths would compare inits, not depths; with
+/// no deeper grid there is nothing to refuse.
+fn incomparable(
+    grid: &[String],
+    deeper: &[(usize, std::path::PathBuf, Vec<&Row>)],
+) -> Option<String> {
+    if deeper.is_empty() {
+        return None;
+    }
+    let mut inits: Vec<(usize, &str)> = grid.iter().map(|i| (GRID_DEPTH, i.as_str())).collect();
+    for (d, dir, rows) in deeper {
+        for row in rows {
+            match row.get("weight_init").filter(|i| !i.is_empty()) {
+                Some(init) => inits.push((*d, init)),
+                None => {
+                    return Some(format!(
+                        "{} says no weight_init (rebuild it with `ptn reproduce --report-only \
+                         --out {}`)",
+                        row.file,
+                        dir.display()
+                    ));
+                }
+            }
+        }
+    }
+    inits.sort();
+    inits.dedup();
+    let mut distinct: Vec<&str> = inits.iter().map(|(_, i)| *i).collect();
+    distinct.sort_unstable();
+    distinct.dedup();
+    (distinct.len() > 1).then(|| {
+        let listed: Vec<String> = inits.iter().map(|(d, i)| format!("d = {d} {i}")).collect();
+        format!(
+            "its grids start from different weight inits: {}",
+            listed.join(", ")
+        )
     })
+}
+
+/// The folder of Table 3's grid at training depth `d`.
+fn depth_dir(tables: &Path, d: usize) -> std::path::PathBuf {
+    tables.join("table3").join(format!("depth{d}"))
 }
 
 /// The report's claims section for `tasks`: Figure 5 and the Table 2 magnitude from the grid
 /// (`returns(task, algo)` gives each seed's returns), Tables 1 and 2 from
 /// `tables/table1/<task>/table1.csv` and `tables/table2/<task>/table2.csv`, Table 3 from the
-/// grid and the `results.csv` of `tables/table3/depth<d>/` for d = 5, 10, when those runs
-/// start from the grid's weight init, `grid_init`.
+/// grid and the `results.csv` of `tables/table3/depth<d>/` for d = 5, 10, when all start from
+/// one weight init (`grid_inits(task)`: the inits of the grid's PTN and PPN runs of `task`).
 pub fn report(
     tables: &Path,
     tasks: &[TaskId],
-    grid_init: Option<&str>,
+    grid_inits: impl Fn(TaskId) -> Vec<String>,
     returns: impl Fn(TaskId, Algo) -> Vec<SeedReturns>,
 ) -> String {
     let deeper: Vec<(usize, Result<Option<Vec<Row>>>)> = TABLE3_DEPTHS
         .iter()
-        .map(|&d| {
-            let file = tables
-                .join("table3")
-                .join(format!("depth{d}"))
-                .join("results.csv");
-            (d, read_csv(&file))
-        })
+        .map(|&d| (d, read_csv(&depth_dir(tables, d).join("results.csv"))))
         .collect();
     let mut fig5 = Section::new("PTN ≥ PPN ≥ PPO in training return (Figure 5)");
     let mut magnitude = Section::new("PTN π-Q d2 b5 reaches the paper's Table 2 figure");
@@ -480,17 +501,17 @@ pub fn report(
         let model_free =
             |algo| -> Vec<f64> { returns(task, algo).iter().map(|r| r.model_free).collect() };
         let mut depths = vec![(GRID_DEPTH, model_free(Algo::Ptn), model_free(Algo::Ppn))];
-        let (mut unreadable, mut refused) = (None, None);
+        let mut unreadable = None;
+        let mut compared = Vec::new();
+        let name = task.to_string();
         for (d, rows) in &deeper {
             match rows {
                 Ok(Some(rows)) => {
-                    let name = task.to_string();
                     let here: Vec<&Row> = rows
                         .iter()
                         .filter(|r| r.get("task") == Some(&name))
                         .collect();
-                    if let Some(why) = incomparable(&here, grid_init) {
-                        refused = Some(format!("depth {d}: {why}"));
+                    if here.is_empty() {
                         continue;
                     }
                     let cell = |algo: &str| -> Result<Vec<f64>> {
@@ -503,12 +524,13 @@ pub fn report(
                         Ok((ptn, ppn)) => depths.push((*d, ptn, ppn)),
                         Err(err) => unreadable = Some(err),
                     }
+                    compared.push((*d, depth_dir(tables, *d), here));
                 }
                 Ok(None) => {}
                 Err(err) => unreadable = Some(anyhow::anyhow!("{err:#}")),
             }
         }
-        match (unreadable, refused) {
+        match (unreadable, incomparable(&grid_inits(task), &compared)) {
             (Some(err), _) => depth.add(task, Err(err)),
             (None, Some(why)) => depth.refuse(task, &why),
             (None, None) => depth.add(task, Ok(depth_stability(&depths))),
@@ -670,7 +692,7 @@ mod tests {
         let md = report(
             tables.path(),
             &[TaskId::Ant, TaskId::Hopper],
-            Some("pytorch"),
+            |_| vec!["pytorch".into()],
             |task, algo| match (task, algo) {
                 (TaskId::Ant, Algo::Ptn) => {
                     vec![seed(30.0, Some(2400.0)), seed(31.0, Some(2300.0))]
@@ -715,9 +737,10 @@ mod tests {
             };
             vec![seed(30.0), seed(31.0)]
         };
-        let table3 = |csv: &str, grid_init| {
+        let table3 = |csv: &str, grid: &[&str]| {
             fs::write(depth5.join("results.csv"), csv).unwrap();
-            let md = report(tables.path(), &[TaskId::Ant], grid_init, returns);
+            let grid: Vec<String> = grid.iter().map(|i| i.to_string()).collect();
+            let md = report(tables.path(), &[TaskId::Ant], |_| grid.clone(), returns);
             // Table 3's section comes last.
             let line = md
                 .lines()
@@ -728,33 +751,42 @@ mod tests {
         };
         let rows = "task,algo,seed,model_free_return,weight_init\n\
                     Ant-v4,ptn,0,29,kaiming-relu\nAnt-v4,ppn,0,1000,kaiming-relu\n";
-        let (md, line) = table3(rows, Some("pytorch"));
+        let (md, line) = table3(rows, &["pytorch"]);
         let line = line.unwrap_or_else(|| panic!("no Table 3 line: {md}"));
         assert!(
             line.contains("| not comparable |")
-                && line
-                    .contains("trained from weight_init kaiming-relu, the d = 2 grid from pytorch"),
+                && line.contains("different weight inits: d = 2 pytorch, d = 5 kaiming-relu"),
             "{line}"
         );
         assert!(
             md.contains("across training depths 2, 5 and 10 (Table 3)\n\nReproduces on 0, within noise on 0, does not on 0; not measured on Ant-v4."),
             "{md}"
         );
-        // The same init compares; an older results.csv without the column, or a grid of
-        // mixed inits, does not.
-        let (md, line) = table3(rows, Some("kaiming-relu"));
+        // The same init compares; a grid of mixed inits, or an older results.csv without the
+        // column, does not.
+        let (md, line) = table3(rows, &["kaiming-relu"]);
         assert!(line.is_some_and(|l| l.contains("d = 5: PTN 29.0")), "{md}");
-        let (md, line) = table3(rows, None);
+        let (md, line) = table3(rows, &["kaiming-relu", "pytorch"]);
         assert!(
-            line.is_some_and(|l| l.contains("the d = 2 grid's runs start from different")),
+            line.is_some_and(|l| l.contains("d = 2 kaiming-relu, d = 2 pytorch")),
             "{md}"
         );
         let (md, line) = table3(
             "task,algo,seed,model_free_return\nAnt-v4,ptn,0,29\nAnt-v4,ppn,0,1000\n",
-            Some("pytorch"),
+            &["pytorch"],
+        );
+        let hint = format!("--report-only --out {}", depth5.display());
+        assert!(
+            line.is_some_and(|l| l.contains("says no weight_init") && l.contains(&hint)),
+            "{md}"
+        );
+        // A deeper grid without rows of this task leaves it as the d = 2 grid has it.
+        let (md, _) = table3(
+            "task,algo,seed,model_free_return\nHopper-v4,ptn,0,29\n",
+            &["kaiming-relu", "pytorch"],
         );
         assert!(
-            line.is_some_and(|l| l.contains("says no weight_init")),
+            !md.contains("not comparable") && md.contains("(Table 3)\n\nReproduces on 0, within noise on 0, does not on 0; not measured on Ant-v4."),
             "{md}"
         );
     }

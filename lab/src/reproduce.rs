@@ -571,6 +571,7 @@ fn run_configs(out: &Path, outcomes: &[(RunSpec, Outcome)]) -> Result<Vec<ptn_mo
         .map(|(spec, _)| {
             let config = out.join("runs").join(spec.name()).join("config.toml");
             ptn_model::Config::load_saved(&config, &[])
+                .with_context(|| format!("{}", config.display()))
         })
         .collect()
 }
@@ -602,10 +603,16 @@ fn write_results(
             .filter(|c| c.algo != Algo::Ppo)
             .map(|c| c.depth),
     );
-    let inits = distinct(configs.iter().map(|c| c.weight_init.to_string()));
-    let grid_init = match inits.as_slice() {
-        [one] => Some(one.as_str()),
-        _ => None,
+    // Table 3 compares a task's PTN and PPN runs across depths, so their inits are the ones
+    // that must agree.
+    let grid_inits = |task: TaskId| {
+        distinct(
+            outcomes
+                .iter()
+                .zip(&configs)
+                .filter(|((spec, _), _)| spec.task == task && spec.algo != Algo::Ppo)
+                .map(|(_, c)| c.weight_init.to_string()),
+        )
     };
     let listed: Vec<String> = depths.iter().map(usize::to_string).collect();
     let listed = if listed.is_empty() {
@@ -657,9 +664,10 @@ fn write_results(
             &panels,
         )?;
     }
+    md.push_str(&mixed_inits(&configs));
     md.push_str("\n## The paper's claims, checked\n\n");
     if depths.iter().all(|&d| d == claims::GRID_DEPTH) {
-        md.push_str(&claims::report(tables, &tasks, grid_init, |task, algo| {
+        md.push_str(&claims::report(tables, &tasks, grid_inits, |task, algo| {
             cell(outcomes, task, algo)
                 .iter()
                 .map(|o| claims::SeedReturns {
@@ -814,6 +822,30 @@ fn write_zoo_manifest(out: &Path, outcomes: &[(RunSpec, Outcome)]) -> Result<()>
         .with_context(|| format!("writing {}", path.display()))
 }
 
+/// A note under the summary table when the runs start from different weight inits: each
+/// cell's mean is then over whichever inits its seeds used. Empty when they all agree.
+fn mixed_inits(configs: &[ptn_model::Config]) -> String {
+    let inits = distinct(configs.iter().map(|c| c.weight_init.to_string()));
+    if inits.len() < 2 {
+        return String::new();
+    }
+    let counts: Vec<String> = inits
+        .iter()
+        .map(|init| {
+            let runs = configs
+                .iter()
+                .filter(|c| c.weight_init.to_string() == *init)
+                .count();
+            format!("{runs} from {init}")
+        })
+        .collect();
+    format!(
+        "\nThese runs start from different weight inits ({}; `results.csv` says each run's): \
+         a cell's mean is over whichever its seeds used.\n",
+        counts.join(", ")
+    )
+}
+
 /// The report's account of the zoo: how many of the finished runs have their final policy in
 /// `zoo/`, and which have none (a run whose weights were not kept), so that a gap in the zoo
 /// is said where the results are, not only noticed by a missing file.
@@ -964,6 +996,18 @@ mod tests {
             [20.0, 30.0, 40.0]
         );
         assert_eq!(band[2], (40.0, 3.0, 1.0));
+    }
+
+    #[test]
+    fn the_report_notes_runs_of_different_inits() {
+        let init =
+            |name: &str| ptn_model::Config::load(None, &[format!("weight_init={name}")]).unwrap();
+        assert_eq!(mixed_inits(&[init("pytorch"), init("pytorch")]), "");
+        let note = mixed_inits(&[init("pytorch"), init("kaiming-relu"), init("pytorch")]);
+        assert!(
+            note.contains("(1 from kaiming-relu, 2 from pytorch;"),
+            "{note}"
+        );
     }
 
     #[test]

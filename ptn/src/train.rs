@@ -150,11 +150,10 @@ impl Args {
     /// The configuration this command runs with: the resumed run's, or a new one from
     /// `--config`, each with the overrides.
     fn config(&self) -> Result<Config> {
-        let file = match &self.resume {
-            Some(dir) => Some(RunDir::open(dir)?.config_path()),
-            None => self.config.clone(),
-        };
-        Config::load(file.as_deref(), &self.overrides())
+        match &self.resume {
+            Some(dir) => Config::load_saved(&RunDir::open(dir)?.config_path(), &self.overrides()),
+            None => Config::load(self.config.as_deref(), &self.overrides()),
+        }
     }
 
     /// `--set` overrides, then the dedicated flags.

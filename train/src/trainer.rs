@@ -156,6 +156,8 @@ impl Trainer {
             ("num_envs", cfg.num_envs == saved.num_envs),
             ("hidden_dim", cfg.hidden_dim == saved.hidden_dim),
             ("latent_dim", cfg.latent_dim == saved.latent_dim),
+            // The weights come from the checkpoint: a new init would only mislabel the run.
+            ("weight_init", cfg.weight_init == saved.weight_init),
         ] {
             anyhow::ensure!(same, "{field} cannot change when resuming a run");
         }
