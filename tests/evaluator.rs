@@ -715,6 +715,7 @@ fn table1_reports_three_readings_of_the_correlation() {
     );
     for row in &rows {
         assert_eq!(row[4], "40", "states: {csv}");
+        assert_eq!(row[11], "pytorch", "the model's init: {csv}");
         let mean: f64 = row[7].parse().unwrap();
         assert!((-1.0..=1.0).contains(&mean), "{csv}");
     }
@@ -758,6 +759,7 @@ fn table2_averages_several_models_of_one_task() {
     assert_eq!(cells, want, "{csv}");
     for row in &rows {
         assert_eq!((row[3], row[4]), ("2", "2"), "models, episodes: {csv}");
+        assert_eq!(row[10], "pytorch", "the models' init: {csv}");
         let means: Vec<f64> = row[9].split(';').map(|x| x.parse().unwrap()).collect();
         assert_eq!(means.len(), 2, "{csv}");
         let (mean, std): (f64, f64) = (row[5].parse().unwrap(), row[6].parse().unwrap());
@@ -792,6 +794,29 @@ fn table2_averages_several_models_of_one_task() {
     };
     refused(&dir.path().join("no-such-run"), "no-such-run");
     refused(&first, "is given twice");
+    // A model from another init is another experiment: its cell would average two.
+    let other_init = dir.path().join("ptn-kaiming");
+    common::succeed(
+        ptn()
+            .args([
+                "train",
+                "--env",
+                "InvertedPendulum-v4",
+                "--algo",
+                "ptn",
+                "--steps",
+                "1024",
+            ])
+            .arg("--run-dir")
+            .arg(&other_init)
+            .args([
+                "--set",
+                "steps_per_iteration=1024",
+                "--set",
+                "weight_init=kaiming-relu",
+            ]),
+    );
+    refused(&other_init, "ptn d=2 from kaiming-relu model");
 }
 
 /// The counter `name` of a Prometheus text page served at `addr`.

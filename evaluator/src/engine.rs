@@ -444,9 +444,7 @@ pub async fn follow_learner(
 }
 
 fn toml_config(contents: &checkpoint::Contents) -> anyhow::Result<ptn_model::Config> {
-    let cfg: ptn_model::Config = toml::from_str(contents.meta("config")?)?;
-    cfg.validate()?;
-    Ok(cfg)
+    ptn_model::Config::from_saved(contents.meta("config")?)
 }
 
 /// Follows the weights a run publishes: polls `source` and loads each new checkpoint.

@@ -440,6 +440,56 @@ fn incomparable(
     })
 }
 
+/// How a planning table's models stand to the grid's runs of their task.
+enum Provenance {
+    /// The same weight init, or nothing to compare.
+    Same,
+    /// The table does not say (written before its `weight_init` column existed).
+    Unrecorded,
+    /// Another init: why the table's numbers are not this grid's.
+    Other(String),
+}
+
+impl Provenance {
+    /// `finding`, its numbers marked when the table does not say its models' init.
+    fn note(&self, finding: Result<Option<Finding>>) -> Result<Option<Finding>> {
+        let mut finding = finding?;
+        if let (Provenance::Unrecorded, Some(f)) = (self, &mut finding) {
+            f.numbers
+                .push_str(" (the table does not say its models' init)");
+        }
+        Ok(finding)
+    }
+}
+
+/// The provenance of a planning table's `rows` against `grid`, the inits of the grid's PTN
+/// and PPN runs of the task (none: nothing to compare).
+fn init_of(rows: &Result<Option<Vec<Row>>>, grid: &[String]) -> Provenance {
+    let Ok(Some(rows)) = rows else {
+        return Provenance::Same;
+    };
+    let mut inits = Vec::new();
+    for row in rows {
+        match row.get("weight_init").filter(|i| !i.is_empty()) {
+            Some(init) => inits.push(init),
+            None => return Provenance::Unrecorded,
+        }
+    }
+    inits.sort_unstable();
+    inits.dedup();
+    match inits
+        .iter()
+        .find(|init| !grid.is_empty() && !grid.iter().any(|g| g == *init))
+    {
+        Some(other) => Provenance::Other(format!(
+            "{} is of models from weight_init {other}, the grid's runs start from {}",
+            rows[0].file,
+            grid.join(" and ")
+        )),
+        None => Provenance::Same,
+    }
+}
+
 /// The folder of Table 3's grid at training depth `d`.
 fn depth_dir(tables: &Path, d: usize) -> std::path::PathBuf {
     tables.join("table3").join(format!("depth{d}"))
@@ -486,18 +536,33 @@ pub fn report(
                 .join(task.to_string())
                 .join(format!("{table}.csv"))
         };
-        let (b, q) =
-            match read_csv(&file("table2")).and_then(|rows| rows.map(|r| table2(&r)).transpose()) {
-                Ok(Some((b, q))) => (Ok(Some(b)), Ok(Some(q))),
-                Ok(None) => (Ok(None), Ok(None)),
-                Err(err) => (Err(anyhow::anyhow!("{err:#}")), Err(err)),
-            };
-        more_branches.add(task, b);
-        q_falls.add(task, q);
-        correlation.add(
-            task,
-            read_csv(&file("table1")).and_then(|rows| rows.map(|r| table1(task, &r)).transpose()),
-        );
+        let inits = grid_inits(task);
+        let table2_rows = read_csv(&file("table2"));
+        match init_of(&table2_rows, &inits) {
+            Provenance::Other(why) => {
+                more_branches.refuse(task, &why);
+                q_falls.refuse(task, &why);
+            }
+            provenance => {
+                let (b, q) = match table2_rows.and_then(|rows| rows.map(|r| table2(&r)).transpose())
+                {
+                    Ok(Some((b, q))) => (Ok(Some(b)), Ok(Some(q))),
+                    Ok(None) => (Ok(None), Ok(None)),
+                    Err(err) => (Err(anyhow::anyhow!("{err:#}")), Err(err)),
+                };
+                more_branches.add(task, provenance.note(b));
+                q_falls.add(task, provenance.note(q));
+            }
+        }
+        let table1_rows = read_csv(&file("table1"));
+        match init_of(&table1_rows, &inits) {
+            Provenance::Other(why) => correlation.refuse(task, &why),
+            provenance => correlation.add(
+                task,
+                provenance
+                    .note(table1_rows.and_then(|rows| rows.map(|r| table1(task, &r)).transpose())),
+            ),
+        }
         let model_free =
             |algo| -> Vec<f64> { returns(task, algo).iter().map(|r| r.model_free).collect() };
         let mut depths = vec![(GRID_DEPTH, model_free(Algo::Ptn), model_free(Algo::Ppn))];
@@ -721,6 +786,61 @@ mod tests {
         assert!(
             md.contains("| Ant-v4 | reproduces | d = 2: PTN 30.5, PPN 10.5; d = 5: PTN 30.0, PPN 1005.0; spread PTN 0.5, PPN 994.5"),
             "Table 3: {md}"
+        );
+    }
+
+    #[test]
+    fn a_planning_table_of_another_init_is_not_this_grids() {
+        let tables = tempfile::tempdir().unwrap();
+        let dir = tables.path().join("table2").join("Ant-v4");
+        fs::create_dir_all(&dir).unwrap();
+        let table2 = |init: Option<&str>| {
+            let (head, cell) = match init {
+                Some(init) => (",weight_init", format!(",{init}")),
+                None => ("", String::new()),
+            };
+            let rows: String = [
+                ("PiQ", 1, "1;2;3"),
+                ("PiQ", 5, "11;12;13"),
+                ("Q", 1, "1;2;3"),
+            ]
+            .iter()
+            .chain(&[("Q", 5, "1;2;3")])
+            .map(|(b, n, means)| format!("Ant-v4,{b},{n},{means}{cell}\n"))
+            .collect();
+            fs::write(
+                dir.join("table2.csv"),
+                format!("task,backup,branches,model_means{head}\n{rows}"),
+            )
+            .unwrap();
+            report(
+                tables.path(),
+                &[TaskId::Ant],
+                |_| vec!["pytorch".into()],
+                |_, _| vec![],
+            )
+        };
+        let md = table2(Some("kaiming-relu"));
+        assert!(
+            md.contains("| Ant-v4 | not comparable | ")
+                && md.contains(
+                    "is of models from weight_init kaiming-relu, the grid's runs start from pytorch"
+                ),
+            "{md}"
+        );
+        assert!(
+            md.contains("beats b = 1 (Table 2)\n\nReproduces on 0, within noise on 0, does not on 0; not measured on Ant-v4."),
+            "{md}"
+        );
+        let md = table2(Some("pytorch"));
+        assert!(
+            md.contains("| Ant-v4 | reproduces | b5 − b1 +10.0") && !md.contains("not comparable"),
+            "{md}"
+        );
+        let md = table2(None);
+        assert!(
+            md.contains("over 3 models (the table does not say its models' init) |"),
+            "{md}"
         );
     }
 

@@ -76,7 +76,7 @@ pub fn run(args: Args) -> Result<()> {
                  |---|---|---|---|---:|---:|---:|---:|\n",
             );
             let mut csv = String::from(
-                "task,algo,depth,version,states,actions,reading,mean,variance,paper_mean,paper_variance\n",
+                "task,algo,depth,version,states,actions,reading,mean,variance,paper_mean,paper_variance,weight_init\n",
             );
             for (name, key, r) in [
                 ("Pearson, π", "pearson_pi", c.density),
@@ -95,8 +95,8 @@ pub fn run(args: Args) -> Result<()> {
                     r.mean, r.variance
                 );
                 csv += &format!(
-                    "{env},{algo},{depth},{version},{states},{per_state},{key},{},{},{paper_mean},{paper_var}\n",
-                    r.mean, r.variance
+                    "{env},{algo},{depth},{version},{states},{per_state},{key},{},{},{paper_mean},{paper_var},{}\n",
+                    r.mean, r.variance, agent.cfg.weight_init
                 );
             }
             write_outputs(&out, "table1", &md, &csv)
@@ -114,14 +114,16 @@ pub fn run(args: Args) -> Result<()> {
                 .collect::<Result<Vec<_>>>()?;
             let first = &agents[0].cfg;
             let task = first.env;
-            let kind = |c: &ptn_model::Config| format!("{} {} d={}", c.env, c.algo, c.depth);
+            let kind = |c: &ptn_model::Config| {
+                format!("{} {} d={} from {}", c.env, c.algo, c.depth, c.weight_init)
+            };
             if let Some((w, other)) = weights
                 .iter()
                 .zip(&agents)
                 .find(|(_, a)| kind(&a.cfg) != kind(first))
             {
                 bail!(
-                    "{} is a {} model, {} a {} one: Table 2 averages models of one task, algorithm and depth",
+                    "{} is a {} model, {} a {} one: Table 2 averages models of one task, algorithm, depth and weight init",
                     w.display(),
                     kind(&other.cfg),
                     weights[0].display(),
@@ -164,7 +166,7 @@ pub fn run(args: Args) -> Result<()> {
                 "| backup | b | ours (mean ± std {spread}) | paper (mean ± std over seeds) |\n|---|---:|---:|---:|\n"
             );
             let mut csv = String::from(
-                "task,backup,branches,models,episodes,mean,std,paper_mean,paper_std,model_means\n",
+                "task,backup,branches,models,episodes,mean,std,paper_mean,paper_std,model_means,weight_init\n",
             );
             for (i, first) in cells[0].iter().enumerate() {
                 let model_means: Vec<f64> =
@@ -185,12 +187,13 @@ pub fn run(args: Args) -> Result<()> {
                 ));
                 let joined: Vec<String> = model_means.iter().map(|x| format!("{x:.3}")).collect();
                 csv.push_str(&format!(
-                    "{task},{:?},{},{},{},{m},{s},{pm},{ps},{}\n",
+                    "{task},{:?},{},{},{},{m},{s},{pm},{ps},{},{}\n",
                     first.backup,
                     first.branches,
                     agents.len(),
                     first.returns.len(),
-                    joined.join(";")
+                    joined.join(";"),
+                    agents[0].cfg.weight_init
                 ));
             }
             let models: Vec<String> = weights

@@ -198,35 +198,54 @@ impl Default for Config {
     }
 }
 
+/// A configuration file's settings.
+fn read_table(path: &Path) -> Result<toml::Table> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("reading config {}", path.display()))?;
+    text.parse::<toml::Table>()
+        .with_context(|| format!("config {} is not valid TOML", path.display()))
+}
+
+/// Fills in what a saved configuration without a later setting ran with.
+fn as_saved(table: &mut toml::Table) {
+    table
+        .entry("weight_init")
+        .or_insert_with(|| WeightInit::KaimingRelu.to_string().into());
+}
+
 impl Config {
-    /// A run's saved `config.toml` with `overrides`, read as the run was: a saved
-    /// configuration holds every setting, so one without `weight_init` was written before that
-    /// setting existed, when every run started from [`WeightInit::KaimingRelu`] (today's
-    /// default is PyTorch's).
+    /// A run's saved `config.toml` with `overrides`, read as the run was (see
+    /// [`Config::from_saved`]).
     pub fn load_saved(path: &Path, overrides: &[String]) -> Result<Config> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("reading config {}", path.display()))?;
-        let table = text
+        let mut table = read_table(path)?;
+        as_saved(&mut table);
+        Config::from_table(table, overrides)
+    }
+
+    /// A configuration saved with a run or a checkpoint, read as the run was: a saved
+    /// configuration holds every setting, so one without `weight_init` was written before
+    /// that setting existed, when every run started from [`WeightInit::KaimingRelu`] (today's
+    /// default is PyTorch's).
+    pub fn from_saved(text: &str) -> Result<Config> {
+        let mut table = text
             .parse::<toml::Table>()
-            .with_context(|| format!("config {} is not valid TOML", path.display()))?;
-        let before = (!table.contains_key("weight_init"))
-            .then(|| format!("weight_init={}", WeightInit::KaimingRelu));
-        let settings: Vec<String> = before.into_iter().chain(overrides.to_vec()).collect();
-        Config::load(Some(path), &settings)
+            .context("a saved configuration is not valid TOML")?;
+        as_saved(&mut table);
+        Config::from_table(table, &[])
     }
 
     /// Builds a config from an optional TOML file and `key=value` overrides (values in TOML
     /// syntax; bare words are taken as strings), then validates it.
     pub fn load(file: Option<&Path>, overrides: &[String]) -> Result<Config> {
-        let mut table = match file {
-            Some(path) => {
-                let text = std::fs::read_to_string(path)
-                    .with_context(|| format!("reading config {}", path.display()))?;
-                text.parse::<toml::Table>()
-                    .with_context(|| format!("config {} is not valid TOML", path.display()))?
-            }
+        let table = match file {
+            Some(path) => read_table(path)?,
             None => toml::Table::new(),
         };
+        Config::from_table(table, overrides)
+    }
+
+    /// The settings of `table` with `overrides` over them, validated.
+    fn from_table(mut table: toml::Table, overrides: &[String]) -> Result<Config> {
         for item in overrides {
             let (key, value) = item
                 .split_once('=')
@@ -415,6 +434,13 @@ mod tests {
             Config::load_saved(&saved, &set).unwrap().weight_init,
             WeightInit::Pytorch,
             "an override still wins"
+        );
+        // A checkpoint's configuration reads alike.
+        assert_eq!(
+            Config::from_saved(&toml::to_string(&table).unwrap())
+                .unwrap()
+                .weight_init,
+            WeightInit::KaimingRelu
         );
         // A file the user writes still takes today's default.
         assert_eq!(

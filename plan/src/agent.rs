@@ -109,9 +109,7 @@ impl Agent {
     pub fn load(path: &Path) -> Result<Agent> {
         let file = checkpoint::resolve(path)?;
         let contents = checkpoint::read(&file)?;
-        let cfg: Config = toml::from_str(contents.meta("config")?)
-            .with_context(|| format!("{}: unreadable configuration", file.display()))?;
-        cfg.validate()
+        let cfg = Config::from_saved(contents.meta("config")?)
             .with_context(|| format!("{}: configuration", file.display()))?;
         let version = contents.iteration().unwrap_or(0);
         Agent::from_contents(cfg, version, file, &contents)
