@@ -21,26 +21,34 @@ fn ptn() -> Command {
 }
 
 fn train(dir: &Path, algo: &str) {
-    common::succeed(
-        ptn()
-            .args([
-                "train",
-                "--env",
-                "InvertedPendulum-v4",
-                "--algo",
-                algo,
-                "--steps",
-                "4096",
-                "--run-dir",
-            ])
-            .arg(dir)
-            .args([
-                "--set",
-                "steps_per_iteration=1024",
-                "--set",
-                "checkpoint_every=1",
-            ]),
-    );
+    train_with(dir, algo, &[]);
+}
+
+/// [`train`] with more `--set` settings.
+fn train_with(dir: &Path, algo: &str, settings: &[&str]) {
+    let mut command = ptn();
+    command
+        .args([
+            "train",
+            "--env",
+            "InvertedPendulum-v4",
+            "--algo",
+            algo,
+            "--steps",
+            "4096",
+            "--run-dir",
+        ])
+        .arg(dir)
+        .args([
+            "--set",
+            "steps_per_iteration=1024",
+            "--set",
+            "checkpoint_every=1",
+        ]);
+    for setting in settings {
+        command.args(["--set", setting]);
+    }
+    common::succeed(&mut command);
 }
 
 /// A running `ptn evaluator`, killed on drop.
@@ -796,26 +804,7 @@ fn table2_averages_several_models_of_one_task() {
     refused(&first, "is given twice");
     // A model from another init is another experiment: its cell would average two.
     let other_init = dir.path().join("ptn-kaiming");
-    common::succeed(
-        ptn()
-            .args([
-                "train",
-                "--env",
-                "InvertedPendulum-v4",
-                "--algo",
-                "ptn",
-                "--steps",
-                "1024",
-            ])
-            .arg("--run-dir")
-            .arg(&other_init)
-            .args([
-                "--set",
-                "steps_per_iteration=1024",
-                "--set",
-                "weight_init=kaiming-relu",
-            ]),
-    );
+    train_with(&other_init, "ptn", &["weight_init=kaiming-relu"]);
     refused(&other_init, "ptn d=2 from kaiming-relu model");
 }
 
