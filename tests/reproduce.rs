@@ -48,9 +48,10 @@ fn a_tiny_grid_trains_reports_and_resumes() {
     fs::create_dir_all(&table2).unwrap();
     fs::write(
         table2.join("table2.csv"),
-        "task,backup,branches,model_means\n\
-         InvertedPendulum-v4,PiQ,1,900;910;920\nInvertedPendulum-v4,PiQ,5,990;1000;1000\n\
-         InvertedPendulum-v4,Q,1,900;910;920\nInvertedPendulum-v4,Q,5,800;810;820\n",
+        "task,backup,branches,model_means,weight_init\n\
+         InvertedPendulum-v4,PiQ,1,900;910;920,pytorch\n\
+         InvertedPendulum-v4,PiQ,5,990;1000;1000,pytorch\n\
+         InvertedPendulum-v4,Q,1,900;910;920,pytorch\nInvertedPendulum-v4,Q,5,800;810;820,pytorch\n",
     )
     .unwrap();
     let log = ok(reproduce(

@@ -442,8 +442,10 @@ fn incomparable(
 
 /// How a planning table's models stand to the grid's runs of their task.
 enum Provenance {
-    /// The same weight init, or nothing to compare.
+    /// The same weight init.
     Same,
+    /// The grid has no PTN or PPN runs of the task, so no planning table is of its models.
+    NoModels,
     /// The table does not say (written before its `weight_init` column existed).
     Unrecorded,
     /// Another init: why the table's numbers are not this grid's.
@@ -463,8 +465,11 @@ impl Provenance {
 }
 
 /// The provenance of a planning table's `rows` against `grid`, the inits of the grid's PTN
-/// and PPN runs of the task (none: nothing to compare).
+/// and PPN runs of the task.
 fn init_of(rows: &Result<Option<Vec<Row>>>, grid: &[String]) -> Provenance {
+    if grid.is_empty() {
+        return Provenance::NoModels;
+    }
     let Ok(Some(rows)) = rows else {
         return Provenance::Same;
     };
@@ -477,10 +482,7 @@ fn init_of(rows: &Result<Option<Vec<Row>>>, grid: &[String]) -> Provenance {
     }
     inits.sort_unstable();
     inits.dedup();
-    match inits
-        .iter()
-        .find(|init| !grid.is_empty() && !grid.iter().any(|g| g == *init))
-    {
+    match inits.iter().find(|init| !grid.iter().any(|g| g == *init)) {
         Some(other) => Provenance::Other(format!(
             "{} is of models from weight_init {other}, the grid's runs start from {}",
             rows[0].file,
@@ -539,6 +541,10 @@ pub fn report(
         let inits = grid_inits(task);
         let table2_rows = read_csv(&file("table2"));
         match init_of(&table2_rows, &inits) {
+            Provenance::NoModels => {
+                more_branches.add(task, Ok(None));
+                q_falls.add(task, Ok(None));
+            }
             Provenance::Other(why) => {
                 more_branches.refuse(task, &why);
                 q_falls.refuse(task, &why);
@@ -556,6 +562,7 @@ pub fn report(
         }
         let table1_rows = read_csv(&file("table1"));
         match init_of(&table1_rows, &inits) {
+            Provenance::NoModels => correlation.add(task, Ok(None)),
             Provenance::Other(why) => correlation.refuse(task, &why),
             provenance => correlation.add(
                 task,
@@ -840,6 +847,12 @@ mod tests {
         let md = table2(None);
         assert!(
             md.contains("over 3 models (the table does not say its models' init) |"),
+            "{md}"
+        );
+        // A grid of PPO alone has no models a planning table could be of.
+        let md = report(tables.path(), &[TaskId::Ant], |_| vec![], |_, _| vec![]);
+        assert!(
+            md.contains("beats b = 1 (Table 2)\n\nReproduces on 0, within noise on 0, does not on 0; not measured on Ant-v4."),
             "{md}"
         );
     }
