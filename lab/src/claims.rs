@@ -602,7 +602,10 @@ pub fn report(
                 Err(err) => unreadable = Some(anyhow::anyhow!("{err:#}")),
             }
         }
-        match (unreadable, incomparable(&grid_inits(task), &compared)) {
+        match (unreadable, incomparable(&inits, &compared)) {
+            // Table 3 sets this grid's PTN and PPN beside the deeper grids: without them there
+            // is nothing of this grid's to check.
+            _ if inits.is_empty() => depth.add(task, Ok(None)),
             (Some(err), _) => depth.add(task, Err(err)),
             (None, Some(why)) => depth.refuse(task, &why),
             (None, None) => depth.add(task, Ok(depth_stability(&depths))),
@@ -849,12 +852,25 @@ mod tests {
             md.contains("over 3 models (the table does not say its models' init) |"),
             "{md}"
         );
-        // A grid of PPO alone has no models a planning table could be of.
+        // A grid of PPO alone has no models a planning table could be of, nor runs for
+        // Table 3 to set beside a deeper grid's.
+        for depth in ["depth5", "depth10"] {
+            let dir = tables.path().join("table3").join(depth);
+            fs::create_dir_all(&dir).unwrap();
+            fs::write(
+                dir.join("results.csv"),
+                "task,algo,seed,model_free_return,weight_init\nAnt-v4,ptn,0,29,pytorch\n\
+                 Ant-v4,ppn,0,1000,pytorch\n",
+            )
+            .unwrap();
+        }
         let md = report(tables.path(), &[TaskId::Ant], |_| vec![], |_, _| vec![]);
-        assert!(
-            md.contains("beats b = 1 (Table 2)\n\nReproduces on 0, within noise on 0, does not on 0; not measured on Ant-v4."),
-            "{md}"
-        );
+        for claim in ["beats b = 1 (Table 2)", "depths 2, 5 and 10 (Table 3)"] {
+            assert!(
+                md.contains(&format!("{claim}\n\nReproduces on 0, within noise on 0, does not on 0; not measured on Ant-v4.")),
+                "{claim}: {md}"
+            );
+        }
     }
 
     #[test]
