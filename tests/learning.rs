@@ -518,26 +518,22 @@ fn finished_run_extends_with_more_steps() {
     let printed = String::from_utf8_lossy(&output.stdout);
     assert!(printed.starts_with("(128, 11) float64"), "{printed}");
 
-    // Settings that would change the network cannot change on resume.
-    let output = ptn()
-        .args(["train", "--resume"])
-        .arg(dir.path())
-        .args(["--set", "depth=3"])
-        .output()
-        .unwrap();
-    assert!(!output.status.success());
-    assert!(String::from_utf8_lossy(&output.stderr).contains("depth cannot change when resuming"));
-    // Nor the init it started from, which the weights on disk already decided.
-    let output = ptn()
-        .args(["train", "--resume"])
-        .arg(dir.path())
-        .args(["--set", "weight_init=kaiming-relu"])
-        .output()
-        .unwrap();
-    assert!(!output.status.success());
-    assert!(
-        String::from_utf8_lossy(&output.stderr).contains("weight_init cannot change when resuming")
-    );
+    // Settings that would change the network cannot change on resume, nor the init it started
+    // from, which the weights on disk already decided.
+    for (key, value) in [("depth", "3"), ("weight_init", "kaiming-relu")] {
+        let output = ptn()
+            .args(["train", "--resume"])
+            .arg(dir.path())
+            .args(["--set", &format!("{key}={value}")])
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(!output.status.success(), "{key}: {stderr}");
+        assert!(
+            stderr.contains(&format!("{key} cannot change when resuming")),
+            "{stderr}"
+        );
+    }
 }
 
 #[test]

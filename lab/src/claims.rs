@@ -288,6 +288,12 @@ impl Row {
         self.fields.get(column).map(String::as_str)
     }
 
+    /// The weight init the row says its models started from; `None` for a table written
+    /// before its `weight_init` column existed.
+    fn weight_init(&self) -> Option<&str> {
+        self.get("weight_init").filter(|i| !i.is_empty())
+    }
+
     fn field(&self, column: &str) -> Result<&str> {
         self.get(column)
             .with_context(|| format!("{}: no column {column}", self.file))
@@ -413,7 +419,7 @@ fn incomparable(
     let mut inits: Vec<(usize, &str)> = grid.iter().map(|i| (GRID_DEPTH, i.as_str())).collect();
     for (d, dir, rows) in deeper {
         for row in rows {
-            match row.get("weight_init").filter(|i| !i.is_empty()) {
+            match row.weight_init() {
                 Some(init) => inits.push((*d, init)),
                 None => {
                     return Some(format!(
@@ -426,13 +432,11 @@ fn incomparable(
             }
         }
     }
-    inits.sort();
-    inits.dedup();
-    let mut distinct: Vec<&str> = inits.iter().map(|(_, i)| *i).collect();
-    distinct.sort_unstable();
-    distinct.dedup();
-    (distinct.len() > 1).then(|| {
-        let listed: Vec<String> = inits.iter().map(|(d, i)| format!("d = {d} {i}")).collect();
+    (crate::distinct(inits.iter().map(|(_, i)| *i)).len() > 1).then(|| {
+        let listed: Vec<String> = crate::distinct(inits.into_iter())
+            .iter()
+            .map(|(d, i)| format!("d = {d} {i}"))
+            .collect();
         format!(
             "its grids start from different weight inits: {}",
             listed.join(", ")
@@ -444,8 +448,6 @@ fn incomparable(
 enum Provenance {
     /// The same weight init.
     Same,
-    /// The grid has no PTN or PPN runs of the task, so no planning table is of its models.
-    NoModels,
     /// The table does not say (written before its `weight_init` column existed).
     Unrecorded,
     /// Another init: why the table's numbers are not this grid's.
@@ -467,21 +469,16 @@ impl Provenance {
 /// The provenance of a planning table's `rows` against `grid`, the inits of the grid's PTN
 /// and PPN runs of the task.
 fn init_of(rows: &Result<Option<Vec<Row>>>, grid: &[String]) -> Provenance {
-    if grid.is_empty() {
-        return Provenance::NoModels;
-    }
     let Ok(Some(rows)) = rows else {
         return Provenance::Same;
     };
-    let mut inits = Vec::new();
-    for row in rows {
-        match row.get("weight_init").filter(|i| !i.is_empty()) {
-            Some(init) => inits.push(init),
-            None => return Provenance::Unrecorded,
-        }
-    }
-    inits.sort_unstable();
-    inits.dedup();
+    let Some(inits) = rows
+        .iter()
+        .map(Row::weight_init)
+        .collect::<Option<Vec<_>>>()
+    else {
+        return Provenance::Unrecorded;
+    };
     match inits.iter().find(|init| !grid.iter().any(|g| g == *init)) {
         Some(other) => Provenance::Other(format!(
             "{} is of models from weight_init {other}, the grid's runs start from {}",
@@ -539,12 +536,21 @@ pub fn report(
                 .join(format!("{table}.csv"))
         };
         let inits = grid_inits(task);
+        if inits.is_empty() {
+            // No PTN or PPN runs of the task: no planning table is of this grid's models, and
+            // Table 3 has nothing of this grid's to set beside the deeper grids.
+            for section in [
+                &mut more_branches,
+                &mut q_falls,
+                &mut correlation,
+                &mut depth,
+            ] {
+                section.add(task, Ok(None));
+            }
+            continue;
+        }
         let table2_rows = read_csv(&file("table2"));
         match init_of(&table2_rows, &inits) {
-            Provenance::NoModels => {
-                more_branches.add(task, Ok(None));
-                q_falls.add(task, Ok(None));
-            }
             Provenance::Other(why) => {
                 more_branches.refuse(task, &why);
                 q_falls.refuse(task, &why);
@@ -562,7 +568,6 @@ pub fn report(
         }
         let table1_rows = read_csv(&file("table1"));
         match init_of(&table1_rows, &inits) {
-            Provenance::NoModels => correlation.add(task, Ok(None)),
             Provenance::Other(why) => correlation.refuse(task, &why),
             provenance => correlation.add(
                 task,
@@ -603,9 +608,6 @@ pub fn report(
             }
         }
         match (unreadable, incomparable(&inits, &compared)) {
-            // Table 3 sets this grid's PTN and PPN beside the deeper grids: without them there
-            // is nothing of this grid's to check.
-            _ if inits.is_empty() => depth.add(task, Ok(None)),
             (Some(err), _) => depth.add(task, Err(err)),
             (None, Some(why)) => depth.refuse(task, &why),
             (None, None) => depth.add(task, Ok(depth_stability(&depths))),

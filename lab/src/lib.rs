@@ -55,6 +55,14 @@ pub enum BenchCommand {
     IngestLearner(bench_ingest::LearnerArgs),
 }
 
+/// The distinct values among `values`, sorted.
+pub(crate) fn distinct<T: Ord>(values: impl Iterator<Item = T>) -> Vec<T> {
+    let mut values: Vec<T> = values.collect();
+    values.sort_unstable();
+    values.dedup();
+    values
+}
+
 /// Runs one of the harness's subcommands.
 pub fn run(command: Command) -> anyhow::Result<()> {
     match command {

@@ -576,14 +576,6 @@ fn run_configs(out: &Path, outcomes: &[(RunSpec, Outcome)]) -> Result<Vec<ptn_mo
         .collect()
 }
 
-/// The distinct values among `values`, sorted.
-fn distinct<T: Ord>(values: impl Iterator<Item = T>) -> Vec<T> {
-    let mut values: Vec<T> = values.collect();
-    values.sort_unstable();
-    values.dedup();
-    values
-}
-
 /// All tasks' Figure 5 panels in one figure.
 const FIGURE5_ALL: &str = "figure5-all-tasks.png";
 
@@ -597,7 +589,7 @@ fn write_results(
     let configs = run_configs(out, outcomes)?;
     fs::write(out.join("results.csv"), results_csv(outcomes, &configs)?)?;
     write_zoo_manifest(out, outcomes)?;
-    let depths = distinct(
+    let depths = crate::distinct(
         configs
             .iter()
             .filter(|c| c.algo != Algo::Ppo)
@@ -606,7 +598,7 @@ fn write_results(
     // Table 3 compares a task's PTN and PPN runs across depths, so their inits are the ones
     // that must agree.
     let grid_inits = |task: TaskId| {
-        distinct(
+        crate::distinct(
             outcomes
                 .iter()
                 .zip(&configs)
@@ -825,7 +817,7 @@ fn write_zoo_manifest(out: &Path, outcomes: &[(RunSpec, Outcome)]) -> Result<()>
 /// A note under the summary table when the runs start from different weight inits: each
 /// cell's mean is then over whichever inits its seeds used. Empty when they all agree.
 fn mixed_inits(configs: &[ptn_model::Config]) -> String {
-    let inits = distinct(configs.iter().map(|c| c.weight_init.to_string()));
+    let inits = crate::distinct(configs.iter().map(|c| c.weight_init.to_string()));
     if inits.len() < 2 {
         return String::new();
     }
