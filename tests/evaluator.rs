@@ -694,10 +694,11 @@ async fn reflection_lists_this_ports_services_in_v1_and_v1alpha() {
     assert_eq!(services!(v1alpha), want, "v1alpha");
 }
 
-/// `ptn experiment correlation` (Table 1) on a small PTN reports the three readings of the
-/// π–Q correlation (Pearson on π, on log π, Spearman), each a finite mean within [−1, 1].
+/// `ptn experiment correlation` (Table 1) on a small PTN reports the four readings of the
+/// π–Q correlation (Pearson on π, on log π, Spearman, Pearson on π against π-Q's Q⁰), each a
+/// finite mean within [−1, 1].
 #[test]
-fn table1_reports_three_readings_of_the_correlation() {
+fn table1_reports_four_readings_of_the_correlation() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("ptn");
     train(&run, "ptn");
@@ -718,7 +719,7 @@ fn table1_reports_three_readings_of_the_correlation() {
     let readings: Vec<&str> = rows.iter().map(|r| r[6]).collect();
     assert_eq!(
         readings,
-        ["pearson_pi", "pearson_log_pi", "spearman"],
+        ["pearson_pi", "pearson_log_pi", "spearman", "pearson_pi_piq"],
         "{csv}"
     );
     for row in &rows {
@@ -729,7 +730,9 @@ fn table1_reports_three_readings_of_the_correlation() {
     }
     let md = std::fs::read_to_string(out.join("table1.md")).unwrap();
     assert!(
-        md.contains("| Pearson, log π |") && md.contains("| Spearman |"),
+        md.contains("| Pearson, log π |")
+            && md.contains("| Spearman |")
+            && md.contains("| Pearson, π against π-Q's Q⁰ |"),
         "{md}"
     );
 }

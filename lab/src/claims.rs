@@ -228,10 +228,17 @@ pub fn table1(task: TaskId, rows: &[Row]) -> Result<Finding> {
     } else {
         Verdict::DoesNot
     };
+    // Tables written before the π-Q reading existed lack its row.
+    let piq = "pearson_pi_piq";
+    let backed_up = if rows.iter().any(|r| r.get("reading") == Some(piq)) {
+        format!(", π against π-Q's Q⁰ {:.3}", reading(piq)?.0)
+    } else {
+        String::new()
+    };
     Ok(Finding {
         verdict,
         numbers: format!(
-            "Pearson π {ours:.3} (log π {:.3}, Spearman {:.3}); paper {paper_mean:.3}",
+            "Pearson π {ours:.3} (log π {:.3}, Spearman {:.3}{backed_up}); paper {paper_mean:.3}",
             reading("pearson_log_pi")?.0,
             reading("spearman")?.0
         ),
@@ -740,6 +747,18 @@ mod tests {
         assert_eq!(near.verdict, Verdict::Reproduces);
         let bad = table1(TaskId::Hopper, &rows(&csv(0.3).replace(",0.3,", ",x,")));
         assert!(bad.unwrap_err().to_string().contains("mean \"x\""));
+        // The π-Q reading is listed where the table has it, and read like the others.
+        assert!(!far.numbers.contains("π-Q"), "{}", far.numbers);
+        let piq = csv(0.3) + "Hopper-v4,10000,pearson_pi_piq,0.936,0.0\n";
+        let listed = table1(TaskId::Hopper, &rows(&piq)).unwrap();
+        assert_eq!(listed.verdict, Verdict::DoesNot, "{}", listed.numbers);
+        assert!(
+            listed.numbers.contains("π against π-Q's Q⁰ 0.936"),
+            "{}",
+            listed.numbers
+        );
+        let bad = table1(TaskId::Hopper, &rows(&piq.replace(",0.936,", ",y,")));
+        assert!(bad.unwrap_err().to_string().contains("mean \"y\""));
     }
 
     #[test]

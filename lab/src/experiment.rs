@@ -20,8 +20,8 @@ pub struct Args {
 
 #[derive(Subcommand)]
 enum Table {
-    /// Table 1: correlation between π(a|s) and Q⁰(s, a) (d = 1), read three ways: Pearson's r
-    /// on π, Pearson's r on log π, and Spearman's ρ.
+    /// Table 1: correlation between π(a|s) and Q⁰(s, a) (d = 1), read four ways: Pearson's r
+    /// on π, Pearson's r on log π, Spearman's ρ, and Pearson's r on π against π-Q-backup's Q⁰.
     Correlation {
         /// Checkpoint file or run folder (PTN or PPN).
         #[arg(long)]
@@ -82,6 +82,7 @@ pub fn run(args: Args) -> Result<()> {
                 ("Pearson, π", "pearson_pi", c.density),
                 ("Pearson, log π", "pearson_log_pi", c.log_density),
                 ("Spearman", "spearman", c.ranks),
+                ("Pearson, π against π-Q's Q⁰", "pearson_pi_piq", c.backed_up),
             ] {
                 let (env, algo, depth, version) = (
                     agent.cfg.env,

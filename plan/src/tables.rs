@@ -4,7 +4,8 @@
 //!   `Q⁰ = r̂(ŝ, a) + γ·v̂(f_tr(ŝ, a))`, over uniformly sampled actions at each state of a
 //!   trajectory collected with the model-free policy; reported as the mean and variance of the
 //!   per-state correlations. The paper does not say whether it correlates the density π, log π
-//!   or ranks, so all three readings are computed.
+//!   or ranks, nor whether its Q⁰ is Eq. 5's or π-Q-backup's Eq. 7, so all four readings are
+//!   computed.
 //! * Table 2 (§4.3): returns of π-Q-backup and Q-backup for several b at d = 2, λ = 0.95.
 
 use std::sync::atomic::AtomicBool;
@@ -36,6 +37,10 @@ pub struct Correlation {
     pub log_density: Reading,
     /// Spearman's ρ of π with Q⁰ (log π ranks alike).
     pub ranks: Reading,
+    /// Pearson's r of π with π-Q-backup's Q⁰ = √((Q⁰ + shift)·π) (Eq. 7, the shift of its
+    /// footnote taken over the state's actions, as the planner takes it over a node's
+    /// branches), which holds π itself.
+    pub backed_up: Reading,
 }
 
 /// Pearson correlation of two equally long samples (NaN when either is constant).
@@ -98,8 +103,9 @@ pub fn correlation(agent: &Agent, steps: usize, actions: usize, seed: u64) -> Re
     let (low, high) = (low.to_vec(), high.to_vec());
     let act_dim = low.len();
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xc0de);
-    // Per state: Pearson on π, Pearson on log π, Spearman.
-    let mut correlations: Vec<[f64; 3]> = Vec::with_capacity(steps);
+    let delta = TreeParams::paper(gamma).delta;
+    // Per state: Pearson on π, Pearson on log π, Spearman, Pearson on π with π-Q's Q⁰.
+    let mut correlations: Vec<[f64; 4]> = Vec::with_capacity(steps);
     let mut clipped = vec![0.0f64; envs.num_envs() * act_dim];
     while correlations.len() < steps {
         let obs = envs.obs().to_vec();
@@ -132,7 +138,13 @@ pub fn correlation(agent: &Agent, steps: usize, actions: usize, seed: u64) -> Re
             let q: Vec<f64> = q[span.clone()].iter().map(|&v| v as f64).collect();
             let log_pi: Vec<f64> = log_pi[span].iter().map(|&v| v as f64).collect();
             let pi: Vec<f64> = log_pi.iter().map(|v| v.exp()).collect();
-            let c = [pearson(&pi, &q), pearson(&log_pi, &q), spearman(&pi, &q)];
+            let backed_up = pi_q(&q, &log_pi, delta);
+            let c = [
+                pearson(&pi, &q),
+                pearson(&log_pi, &q),
+                spearman(&pi, &q),
+                pearson(&pi, &backed_up),
+            ];
             if c.iter().all(|c| c.is_finite()) && correlations.len() < steps {
                 correlations.push(c);
             }
@@ -150,7 +162,20 @@ pub fn correlation(agent: &Agent, steps: usize, actions: usize, seed: u64) -> Re
         density: of(0),
         log_density: of(1),
         ranks: of(2),
+        backed_up: of(3),
     })
+}
+
+/// π-Q-backup's values of one state's actions, `√((q + shift)·π)`, the shift `|min q| + δ`
+/// when some `q` is not positive (Eq. 7 and its footnote), as [`crate::planner::backup`]
+/// computes them.
+fn pi_q(q: &[f64], log_pi: &[f64], delta: f64) -> Vec<f64> {
+    let min = q.iter().copied().fold(f64::INFINITY, f64::min);
+    let shift = if min <= 0.0 { min.abs() + delta } else { 0.0 };
+    q.iter()
+        .zip(log_pi)
+        .map(|(q, lp)| (((q + shift).ln() + lp) * 0.5).exp())
+        .collect()
 }
 
 /// One cell of Table 2.
@@ -200,6 +225,43 @@ pub fn branching(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn pi_q_values_are_the_planners_at_depth_one() {
+        // One node, four actions, one q not positive: the shift applies, as in the planner.
+        let (rewards, values) = ([0.5f32, -2.0, 1.0, 3.0], [1.0f32, 0.5, -1.0, 2.0]);
+        let log_density = [-0.3f32, -2.5, -1.0, -4.0];
+        let params = TreeParams {
+            depth: 1,
+            branches: 4,
+            lambda: 0.95,
+            delta: 1e-3,
+            gamma: 0.9,
+            backup: Backup::PiQ,
+        };
+        let level = crate::planner::Level {
+            actions: vec![0.0; 4],
+            log_density: log_density.to_vec(),
+            rewards: rewards.to_vec(),
+            values: values.to_vec(),
+        };
+        let (mut planned, mut scratch) = (Vec::new(), Vec::new());
+        crate::planner::backup(&[level], &params, &mut planned, &mut scratch);
+        let q: Vec<f64> = rewards
+            .iter()
+            .zip(values)
+            .map(|(r, v)| (r + 0.9 * v) as f64)
+            .collect();
+        assert!(q.iter().any(|&q| q <= 0.0), "{q:?}");
+        let log_pi: Vec<f64> = log_density.iter().map(|&l| l as f64).collect();
+        let ours = pi_q(&q, &log_pi, params.delta);
+        for (o, p) in ours.iter().zip(&planned) {
+            assert!((o - *p as f64).abs() < 1e-5, "{ours:?} against {planned:?}");
+        }
+        // All positive: no shift, √(q·π).
+        let plain = pi_q(&[2.0, 8.0], &[0.5f64.ln(), 0.5f64.ln()], 1e-3);
+        assert!((plain[0] - 1.0).abs() < 1e-12 && (plain[1] - 2.0).abs() < 1e-12);
+    }
 
     #[test]
     fn pearson_by_hand() {
