@@ -695,8 +695,8 @@ async fn reflection_lists_this_ports_services_in_v1_and_v1alpha() {
 }
 
 /// `ptn experiment correlation` (Table 1) on a small PTN reports the four readings of the
-/// π–Q correlation (Pearson on π, on log π, Spearman, Pearson on π against π-Q's Q⁰), each a
-/// finite mean within [−1, 1].
+/// π–Q correlation (Pearson on π, on log π, Spearman, Pearson on π against π-Q's Q⁰) and the
+/// last one's control (π against √π), each a finite mean within [−1, 1].
 #[test]
 fn table1_reports_four_readings_of_the_correlation() {
     let dir = tempfile::tempdir().unwrap();
@@ -719,7 +719,13 @@ fn table1_reports_four_readings_of_the_correlation() {
     let readings: Vec<&str> = rows.iter().map(|r| r[6]).collect();
     assert_eq!(
         readings,
-        ["pearson_pi", "pearson_log_pi", "spearman", "pearson_pi_piq"],
+        [
+            "pearson_pi",
+            "pearson_log_pi",
+            "spearman",
+            "pearson_pi_piq",
+            "pearson_pi_sqrt_pi"
+        ],
         "{csv}"
     );
     for row in &rows {

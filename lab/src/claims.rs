@@ -228,13 +228,16 @@ pub fn table1(task: TaskId, rows: &[Row]) -> Result<Finding> {
     } else {
         Verdict::DoesNot
     };
-    // Tables written before the π-Q reading existed lack its row.
-    let piq = "pearson_pi_piq";
-    let backed_up = if rows.iter().any(|r| r.get("reading") == Some(piq)) {
-        format!(", π against π-Q's Q⁰ {:.3}", reading(piq)?.0)
-    } else {
-        String::new()
-    };
+    // Tables written before the π-Q reading and its control existed lack their rows.
+    let mut backed_up = String::new();
+    for (key, label) in [
+        ("pearson_pi_piq", "π against π-Q's Q⁰"),
+        ("pearson_pi_sqrt_pi", "π against √π"),
+    ] {
+        if rows.iter().any(|r| r.get("reading") == Some(key)) {
+            let _ = write!(backed_up, ", {label} {:.3}", reading(key)?.0);
+        }
+    }
     Ok(Finding {
         verdict,
         numbers: format!(
@@ -759,6 +762,15 @@ mod tests {
         );
         let bad = table1(TaskId::Hopper, &rows(&piq.replace(",0.936,", ",y,")));
         assert!(bad.unwrap_err().to_string().contains("mean \"y\""));
+        let control = piq + "Hopper-v4,10000,pearson_pi_sqrt_pi,0.94,0.0\n";
+        let listed = table1(TaskId::Hopper, &rows(&control)).unwrap();
+        assert!(
+            listed
+                .numbers
+                .contains("π-Q's Q⁰ 0.936, π against √π 0.940"),
+            "{}",
+            listed.numbers
+        );
     }
 
     #[test]

@@ -21,7 +21,8 @@ pub struct Args {
 #[derive(Subcommand)]
 enum Table {
     /// Table 1: correlation between π(a|s) and Q⁰(s, a) (d = 1), read four ways: Pearson's r
-    /// on π, Pearson's r on log π, Spearman's ρ, and Pearson's r on π against π-Q-backup's Q⁰.
+    /// on π, Pearson's r on log π, Spearman's ρ, and Pearson's r on π against π-Q-backup's Q⁰;
+    /// with π against √π as the last one's control (Q⁰ held level).
     Correlation {
         /// Checkpoint file or run folder (PTN or PPN).
         #[arg(long)]
@@ -83,6 +84,11 @@ pub fn run(args: Args) -> Result<()> {
                 ("Pearson, log π", "pearson_log_pi", c.log_density),
                 ("Spearman", "spearman", c.ranks),
                 ("Pearson, π against π-Q's Q⁰", "pearson_pi_piq", c.backed_up),
+                (
+                    "Pearson, π against √π (control)",
+                    "pearson_pi_sqrt_pi",
+                    c.control,
+                ),
             ] {
                 let (env, algo, depth, version) = (
                     agent.cfg.env,

@@ -5,7 +5,7 @@
 //!   trajectory collected with the model-free policy; reported as the mean and variance of the
 //!   per-state correlations. The paper does not say whether it correlates the density π, log π
 //!   or ranks, nor whether its Q⁰ is Eq. 5's or π-Q-backup's Eq. 7, so all four readings are
-//!   computed.
+//!   computed, and a control: π against √π, what the π-Q reading gives with Q⁰ held level.
 //! * Table 2 (§4.3): returns of π-Q-backup and Q-backup for several b at d = 2, λ = 0.95.
 
 use std::sync::atomic::AtomicBool;
@@ -41,6 +41,9 @@ pub struct Correlation {
     /// footnote taken over the state's actions, as the planner takes it over a node's
     /// branches), which holds π itself.
     pub backed_up: Reading,
+    /// Pearson's r of π with √π: π-Q's reading where Q⁰ does not vary across the actions, so
+    /// what π alone brings to it.
+    pub control: Reading,
 }
 
 /// Pearson correlation of two equally long samples (NaN when either is constant).
@@ -104,8 +107,9 @@ pub fn correlation(agent: &Agent, steps: usize, actions: usize, seed: u64) -> Re
     let act_dim = low.len();
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xc0de);
     let delta = TreeParams::paper(gamma).delta;
-    // Per state: Pearson on π, Pearson on log π, Spearman, Pearson on π with π-Q's Q⁰.
-    let mut correlations: Vec<[f64; 4]> = Vec::with_capacity(steps);
+    // Per state: Pearson on π, Pearson on log π, Spearman, Pearson on π with π-Q's Q⁰, and
+    // with √π.
+    let mut correlations: Vec<[f64; 5]> = Vec::with_capacity(steps);
     let mut clipped = vec![0.0f64; envs.num_envs() * act_dim];
     while correlations.len() < steps {
         let obs = envs.obs().to_vec();
@@ -144,6 +148,7 @@ pub fn correlation(agent: &Agent, steps: usize, actions: usize, seed: u64) -> Re
                 pearson(&log_pi, &q),
                 spearman(&pi, &q),
                 pearson(&pi, &backed_up),
+                pearson(&pi, &pi.iter().map(|p| p.sqrt()).collect::<Vec<_>>()),
             ];
             if c.iter().all(|c| c.is_finite()) && correlations.len() < steps {
                 correlations.push(c);
@@ -163,6 +168,7 @@ pub fn correlation(agent: &Agent, steps: usize, actions: usize, seed: u64) -> Re
         log_density: of(1),
         ranks: of(2),
         backed_up: of(3),
+        control: of(4),
     })
 }
 
