@@ -287,12 +287,7 @@ pub fn backup(
         if params.backup == Backup::PiQ {
             for (node, log_density) in q.chunks_exact_mut(b).zip(level.log_density.chunks_exact(b))
             {
-                let min = node.iter().copied().fold(f32::INFINITY, f32::min);
-                let shift = if min <= 0.0 { min.abs() + delta } else { 0.0 };
-                // √(q·π) as exp(½(ln q + ln π)), which stays finite for tiny densities.
-                for (q, ld) in node.iter_mut().zip(log_density) {
-                    *q = (((*q + shift).ln() + ld) * 0.5).exp();
-                }
+                pi_q_values(node, log_density, delta);
             }
         }
         if i == 0 {
@@ -310,6 +305,18 @@ pub fn backup(
                         + lambda * node.iter().copied().fold(f32::NEG_INFINITY, f32::max)
                 }),
         );
+    }
+}
+
+/// π-Q-backup's values of one node's children, in place: `q` becomes `√((q + shift)·π)`, the
+/// shift `|min q| + δ` when some `q` is not positive (Eq. 7 and its footnote). Table 1's π-Q
+/// reading uses it too, so the table measures the planner's own rule.
+pub fn pi_q_values(q: &mut [f32], log_density: &[f32], delta: f32) {
+    let min = q.iter().copied().fold(f32::INFINITY, f32::min);
+    let shift = if min <= 0.0 { min.abs() + delta } else { 0.0 };
+    // √(q·π) as exp(½(ln q + ln π)), which stays finite for tiny densities.
+    for (q, ld) in q.iter_mut().zip(log_density) {
+        *q = (((*q + shift).ln() + ld) * 0.5).exp();
     }
 }
 
@@ -374,6 +381,13 @@ mod tests {
         // λ = 1: V = max Q below: V(A) = 1.5, V(B) = 6 → Q(A) = 1.75, Q(B) = 5.
         let q = backed_up(&tree([0.0, 0.0]), &params(Backup::Q, 1.0));
         assert!(close(&q, &[1.75, 5.0], 1e-6), "{q:?}");
+    }
+
+    #[test]
+    fn pi_q_values_without_a_shift_are_the_root_of_q_times_pi() {
+        let mut q = [2.0f32, 8.0];
+        pi_q_values(&mut q, &[0.5f32.ln(); 2], 1e-3);
+        assert!(close(&q, &[1.0, 2.0], 1e-6), "{q:?}");
     }
 
     #[test]

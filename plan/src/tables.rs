@@ -17,7 +17,7 @@ use rand_chacha::ChaCha8Rng;
 use tch::{Kind, Tensor};
 
 use crate::agent::{Agent, TestPolicy, mean_std};
-use crate::planner::{Backup, TreeParams};
+use crate::planner::{Backup, TreeParams, pi_q_values};
 use ptn_model::networks::gaussian_log_prob;
 
 /// One reading of Table 1: the mean and variance over states of the per-state correlation.
@@ -106,7 +106,7 @@ pub fn correlation(agent: &Agent, steps: usize, actions: usize, seed: u64) -> Re
     let (low, high) = (low.to_vec(), high.to_vec());
     let act_dim = low.len();
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xc0de);
-    let delta = TreeParams::paper(gamma).delta;
+    let delta = TreeParams::paper(gamma).delta as f32;
     // Per state: Pearson on π, Pearson on log π, Spearman, Pearson on π with π-Q's Q⁰, and
     // with √π.
     let mut correlations: Vec<[f64; 5]> = Vec::with_capacity(steps);
@@ -139,10 +139,15 @@ pub fn correlation(agent: &Agent, steps: usize, actions: usize, seed: u64) -> Re
         });
         for r in 0..rows {
             let span = r * actions..(r + 1) * actions;
-            let q: Vec<f64> = q[span.clone()].iter().map(|&v| v as f64).collect();
-            let log_pi: Vec<f64> = log_pi[span].iter().map(|&v| v as f64).collect();
+            let mut backed_up = q[span.clone()].to_vec();
+            pi_q_values(&mut backed_up, &log_pi[span.clone()], delta);
+            let widen = |v: &[f32]| v.iter().map(|&v| v as f64).collect::<Vec<_>>();
+            let (q, log_pi, backed_up) = (
+                widen(&q[span.clone()]),
+                widen(&log_pi[span]),
+                widen(&backed_up),
+            );
             let pi: Vec<f64> = log_pi.iter().map(|v| v.exp()).collect();
-            let backed_up = pi_q(&q, &log_pi, delta);
             let c = [
                 pearson(&pi, &q),
                 pearson(&log_pi, &q),
@@ -170,18 +175,6 @@ pub fn correlation(agent: &Agent, steps: usize, actions: usize, seed: u64) -> Re
         backed_up: of(3),
         control: of(4),
     })
-}
-
-/// π-Q-backup's values of one state's actions, `√((q + shift)·π)`, the shift `|min q| + δ`
-/// when some `q` is not positive (Eq. 7 and its footnote), as [`crate::planner::backup`]
-/// computes them.
-fn pi_q(q: &[f64], log_pi: &[f64], delta: f64) -> Vec<f64> {
-    let min = q.iter().copied().fold(f64::INFINITY, f64::min);
-    let shift = if min <= 0.0 { min.abs() + delta } else { 0.0 };
-    q.iter()
-        .zip(log_pi)
-        .map(|(q, lp)| (((q + shift).ln() + lp) * 0.5).exp())
-        .collect()
 }
 
 /// One cell of Table 2.
@@ -231,43 +224,6 @@ pub fn branching(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn pi_q_values_are_the_planners_at_depth_one() {
-        // One node, four actions, one q not positive: the shift applies, as in the planner.
-        let (rewards, values) = ([0.5f32, -2.0, 1.0, 3.0], [1.0f32, 0.5, -1.0, 2.0]);
-        let log_density = [-0.3f32, -2.5, -1.0, -4.0];
-        let params = TreeParams {
-            depth: 1,
-            branches: 4,
-            lambda: 0.95,
-            delta: 1e-3,
-            gamma: 0.9,
-            backup: Backup::PiQ,
-        };
-        let level = crate::planner::Level {
-            actions: vec![0.0; 4],
-            log_density: log_density.to_vec(),
-            rewards: rewards.to_vec(),
-            values: values.to_vec(),
-        };
-        let (mut planned, mut scratch) = (Vec::new(), Vec::new());
-        crate::planner::backup(&[level], &params, &mut planned, &mut scratch);
-        let q: Vec<f64> = rewards
-            .iter()
-            .zip(values)
-            .map(|(r, v)| (r + 0.9 * v) as f64)
-            .collect();
-        assert!(q.iter().any(|&q| q <= 0.0), "{q:?}");
-        let log_pi: Vec<f64> = log_density.iter().map(|&l| l as f64).collect();
-        let ours = pi_q(&q, &log_pi, params.delta);
-        for (o, p) in ours.iter().zip(&planned) {
-            assert!((o - *p as f64).abs() < 1e-5, "{ours:?} against {planned:?}");
-        }
-        // All positive: no shift, √(q·π).
-        let plain = pi_q(&[2.0, 8.0], &[0.5f64.ln(), 0.5f64.ln()], 1e-3);
-        assert!((plain[0] - 1.0).abs() < 1e-12 && (plain[1] - 2.0).abs() < 1e-12);
-    }
 
     #[test]
     fn pearson_by_hand() {
