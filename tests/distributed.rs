@@ -668,7 +668,34 @@ async fn bad_segments_are_refused_counted_and_change_nothing() {
     cases.push((s, "protocol"));
     let mut s = segment(0);
     s.obs_stats.as_mut().unwrap().count = f64::INFINITY;
-    cases.push((s, "obs_stats.count must be a finite count"));
+    cases.push((s, "obs_stats.count must lie in 0..=2048"));
+    // Finite but extreme statistics would make the learner's normaliser, and so every
+    // later weights version, non-finite.
+    let mut s = segment(0);
+    s.obs_stats.as_mut().unwrap().count = 4096.0;
+    cases.push((
+        s,
+        "obs_stats.count must lie in 0..=2048 (the segment's samples)",
+    ));
+    let mut s = segment(0);
+    s.obs_stats.as_mut().unwrap().mean = Some(Matrix::from_f64(1, 4, &[0.0, 1e200, 0.0, 0.0]));
+    cases.push((s, "obs_stats.mean[1] is"));
+    let mut s = segment(0);
+    s.return_stats.as_mut().unwrap().var = Some(Matrix::from_f64(1, 1, &[1e308]));
+    cases.push((s, "return_stats.var[0] is"));
+    let mut s = segment(0);
+    s.actor_id = "a".repeat(200);
+    cases.push((s, "actor_id is 200 bytes; at most 128"));
+    let mut s = segment(0);
+    let episode = ptn_proto::FinishedEpisode {
+        step: 0,
+        env: 0,
+        total_reward: 1.0,
+        length: 1,
+        truncated: false,
+    };
+    s.episodes = vec![episode; 2049];
+    cases.push((s, "episodes: 2049 finished episodes in 2048 samples"));
     let expected_rejections = cases.len() as u64;
     for (bad, needle) in cases {
         let result = c.upload_segments(tokio_stream::iter(vec![bad])).await;
@@ -753,6 +780,25 @@ async fn replays_strangers_and_lies_about_the_registration_are_refused_and_count
         &[],
     );
     let mut c = client(&url).await;
+    // An actor id names its actor in the learner's logs: it may neither flood nor forge them.
+    for (actor_id, needle) in [
+        ("x".repeat(100_000), "actor_id is 100000 bytes; at most 128"),
+        (
+            "a\nFAKE LOG LINE".to_owned(),
+            "actor_id holds the control character '\\n'",
+        ),
+    ] {
+        let status = c
+            .register(RegisterRequest {
+                protocol: V1,
+                actor_id,
+                num_envs: 1,
+            })
+            .await
+            .expect_err(needle);
+        assert_eq!(status.code(), Code::InvalidArgument, "{}", status.message());
+        assert!(status.message().contains(needle), "{}", status.message());
+    }
     let id = register(&mut c, 1).await;
     let refused = |result: Result<u64, tonic::Status>, code: Code, needle: &str| {
         let status = result.expect_err(needle);

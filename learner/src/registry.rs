@@ -150,6 +150,13 @@ impl Registry {
                 entry.actor_id, entry.num_envs
             )));
         }
+        // An honest actor counts up from 0 and never gets here; a lying one must not wrap the
+        // counter back to 0 and so replay everything it sent.
+        if sequence == u64::MAX {
+            return Err(Refusal::Mismatch(format!(
+                "sequence {sequence} of registration {id} is the last there is"
+            )));
+        }
         if sequence < entry.next {
             return Err(Refusal::Replay(format!(
                 "sequence {sequence} of registration {id} was already received (next is {}); a replay",
@@ -255,6 +262,12 @@ mod tests {
             Ok(0),
             "a refusal does not move the sequence"
         );
+        // The last sequence number would wrap the next one expected back to 0.
+        assert!(
+            matches!(r.admit(id, u64::MAX, 2), Err(Refusal::Mismatch(m)) if m.contains("the last there is"))
+        );
+        assert!(matches!(r.admit(id, 0, 2), Err(Refusal::Replay(_))));
+        assert_eq!(r.admit(id, 7, 2), Ok(0));
         assert!(matches!(r.admit(0, 0, 2), Err(Refusal::Unregistered(_))));
         assert!(matches!(
             r.admit(id ^ 1, 0, 2),

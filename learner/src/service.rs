@@ -11,7 +11,7 @@ use ptn_proto::{
     RegisterRequest, RegisterResponse, Segment, UploadSummary, WatchWeightsRequest, Weights,
     check_protocol,
 };
-use ptn_transport::{Expect, decode_segment, segment_tag};
+use ptn_transport::{Expect, check_actor_id, decode_segment, segment_tag};
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
@@ -90,6 +90,7 @@ impl Learner for LearnerService {
     ) -> Result<Response<RegisterResponse>, Status> {
         let req = request.into_inner();
         check_protocol(req.protocol)?;
+        check_actor_id(&req.actor_id).map_err(Status::invalid_argument)?;
         if req.num_envs == 0 || req.num_envs as usize > self.max_envs {
             return Err(Status::invalid_argument(format!(
                 "num_envs must lie in 1..={}, got {}",
@@ -166,6 +167,11 @@ impl Learner for LearnerService {
         let (mut queued, mut stale) = (0u64, 0u64);
         while let Some(message) = stream.next().await {
             let message = message?;
+            if let Err(reason) = check_actor_id(&message.actor_id) {
+                self.shared.reject();
+                tracing::warn!("segment rejected: {reason}");
+                return Err(Status::invalid_argument(reason));
+            }
             if end.0.is_none() {
                 end.0 = Some(message.actor_id.clone());
             }

@@ -287,28 +287,16 @@ impl<'a> Reader<'a> {
         };
         Ok(values)
     }
-    fn stats(&mut self, field: &str, dim: usize, count: f64) -> Result<RunningMeanStd, String> {
-        let mut read = |part: &str| -> Result<Vec<f64>, String> {
-            (0..dim)
-                .map(|i| {
-                    let v = self.f64();
-                    if v.is_finite() {
-                        Ok(v)
-                    } else {
-                        Err(format!("{field}.{part}[{i}] is {v}; values must be finite"))
-                    }
-                })
-                .collect()
-        };
-        let mean = read("mean")?;
-        let var = read("var")?;
-        if !(count.is_finite() && count >= 0.0) {
-            return Err(format!("{field}.count must be a finite count, got {count}"));
-        }
-        if var.iter().any(|v| *v < 0.0) {
-            return Err(format!("{field}: variances must not be negative"));
-        }
-        Ok(RunningMeanStd { mean, var, count })
+    fn stats(
+        &mut self,
+        field: &str,
+        dim: usize,
+        count: f64,
+        samples: usize,
+    ) -> Result<RunningMeanStd, String> {
+        let mean = (0..dim).map(|_| self.f64()).collect();
+        let var = (0..dim).map(|_| self.f64()).collect();
+        crate::checked_stats(field, mean, var, count, samples)
     }
 }
 
@@ -373,8 +361,8 @@ fn read(
     let rewards = r.f32s("rewards", n)?;
     let last_obs = r.f32s("last_obs", envs * obs_dim)?;
     let truncated_rows = r.f32s("truncated_obs", sizes.truncations * obs_dim)?;
-    let obs_stats = r.stats("obs_stats", obs_dim, obs_count)?;
-    let return_stats = r.stats("return_stats", 1, return_count)?;
+    let obs_stats = r.stats("obs_stats", obs_dim, obs_count, n)?;
+    let return_stats = r.stats("return_stats", 1, return_count, n)?;
     let truncated_samples = r.take(4 * sizes.truncations);
     let terminated = flags(r.take(n), "terminated", n)?;
     let truncated = flags(r.take(n), "truncated", n)?;
@@ -734,14 +722,23 @@ mod tests {
     }
 
     #[test]
-    fn refuses_negative_variances_and_truncations_of_untruncated_samples() {
+    fn refuses_bad_statistics_and_truncations_of_untruncated_samples() {
         let mut s = segment();
         s.obs_stats.var[3] = -1.0;
         let err = decode(&encode(&s, TaskId::Hopper, TAG), &expect()).unwrap_err();
         assert!(
-            err.contains("obs_stats: variances must not be negative"),
+            err.contains("obs_stats.var[3] is -1e0; variances must lie in"),
             "{err}"
         );
+        // Finite but beyond any task's statistics, which the learner would fold in for good.
+        let mut s = segment();
+        s.return_stats.mean[0] = 1e200;
+        let err = decode(&encode(&s, TaskId::Hopper, TAG), &expect()).unwrap_err();
+        assert!(err.contains("return_stats.mean[0] is 1e200"), "{err}");
+        let mut s = segment();
+        s.obs_stats.count = 7.0;
+        let err = decode(&encode(&s, TaskId::Hopper, TAG), &expect()).unwrap_err();
+        assert!(err.contains("obs_stats.count must lie in 0..=6"), "{err}");
         let mut s = segment();
         s.truncated_obs[0].0 = 2;
         let err = decode(&encode(&s, TaskId::Hopper, TAG), &expect()).unwrap_err();

@@ -161,24 +161,71 @@ fn decode_stats(
     s: &Option<pb::Stats>,
     field: &'static str,
     dim: usize,
+    samples: usize,
 ) -> Result<RunningMeanStd, String> {
     let s = s.as_ref().ok_or_else(|| format!("{field} is missing"))?;
-    if !(s.count.is_finite() && s.count >= 0.0) {
-        return Err(format!(
-            "{field}.count must be a finite count, got {}",
-            s.count
-        ));
-    }
     let mean = values_f64(&s.mean, field, 1, dim)?;
     let var = values_f64(&s.var, field, 1, dim)?;
-    if var.iter().any(|v| *v < 0.0) {
-        return Err(format!("{field}: variances must not be negative"));
+    checked_stats(field, mean, var, s.count, samples)
+}
+
+/// The largest magnitude a segment's statistics may hold: far beyond any task's raw
+/// observations or discounted returns, and small enough that the learner's running
+/// statistics stay finite however many segments it folds in.
+pub const STATS_LIMIT: f64 = 1e9;
+
+/// A segment's statistics of `samples` samples, or why they would poison the learner's: the
+/// learner folds them into the normaliser it publishes with every weights version, so one
+/// extreme value would make every later version's statistics non-finite, which actors and
+/// evaluators refuse. An honest collector counts each sample once (or none, for returns
+/// when rewards are not scaled).
+pub(crate) fn checked_stats(
+    field: &str,
+    mean: Vec<f64>,
+    var: Vec<f64>,
+    count: f64,
+    samples: usize,
+) -> Result<RunningMeanStd, String> {
+    if !(0.0..=samples as f64).contains(&count) {
+        return Err(format!(
+            "{field}.count must lie in 0..={samples} (the segment's samples), got {count}"
+        ));
     }
-    Ok(RunningMeanStd {
-        mean,
-        var,
-        count: s.count,
-    })
+    if let Some(i) = mean.iter().position(|m| !(m.abs() <= STATS_LIMIT)) {
+        return Err(format!(
+            "{field}.mean[{i}] is {:e}; means must lie within ±{STATS_LIMIT:e}",
+            mean[i]
+        ));
+    }
+    if let Some(i) = var
+        .iter()
+        .position(|v| !(0.0..=STATS_LIMIT * STATS_LIMIT).contains(v))
+    {
+        return Err(format!(
+            "{field}.var[{i}] is {:e}; variances must lie in 0..={:e}",
+            var[i],
+            STATS_LIMIT * STATS_LIMIT
+        ));
+    }
+    Ok(RunningMeanStd { mean, var, count })
+}
+
+/// The longest actor id a learner keeps: an id names its actor in logs, nothing more.
+pub const MAX_ACTOR_ID_BYTES: usize = 128;
+
+/// Refuses an actor id that would flood or forge the learner's logs: longer than
+/// [`MAX_ACTOR_ID_BYTES`], or holding a control character (a newline starts a fake log line).
+pub fn check_actor_id(id: &str) -> Result<(), String> {
+    if id.len() > MAX_ACTOR_ID_BYTES {
+        return Err(format!(
+            "actor_id is {} bytes; at most {MAX_ACTOR_ID_BYTES}",
+            id.len()
+        ));
+    }
+    if let Some(c) = id.chars().find(|c| c.is_control()) {
+        return Err(format!("actor_id holds the control character {c:?}"));
+    }
+    Ok(())
 }
 
 /// The checks of a segment's identity and size, shared by both encodings.
@@ -282,6 +329,13 @@ pub fn decode_segment(m: &pb::Segment, expect: &Expect) -> Result<Segment, Strin
         check_truncated_sample(i, k, previous, &truncated)?;
         truncated_obs.push((k, truncated_rows[i * obs_dim..(i + 1) * obs_dim].to_vec()));
     }
+    // As the fixed layout: no more episodes can finish than there are samples.
+    if m.episodes.len() > n {
+        return Err(format!(
+            "episodes: {} finished episodes in {n} samples",
+            m.episodes.len()
+        ));
+    }
     let episodes = m
         .episodes
         .iter()
@@ -312,8 +366,8 @@ pub fn decode_segment(m: &pb::Segment, expect: &Expect) -> Result<Segment, Strin
         truncated,
         truncated_obs,
         last_obs: values(&m.last_obs, "last_obs", envs, obs_dim)?.into(),
-        obs_stats: decode_stats(&m.obs_stats, "obs_stats", obs_dim)?,
-        return_stats: decode_stats(&m.return_stats, "return_stats", 1)?,
+        obs_stats: decode_stats(&m.obs_stats, "obs_stats", obs_dim, n)?,
+        return_stats: decode_stats(&m.return_stats, "return_stats", 1, n)?,
         episodes,
     })
 }
