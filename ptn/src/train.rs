@@ -311,6 +311,7 @@ fn run_distributed(args: Args) -> Result<()> {
             Ok(())
         },
         |r| {
+            warn_of_skipped_steps(r);
             if r.iteration % 10 == 0 || r.iteration == r.iterations {
                 let recent = r.recent_return.map_or("-".into(), |x| format!("{x:.1}"));
                 eprintln!(
@@ -324,6 +325,19 @@ fn run_distributed(args: Args) -> Result<()> {
         actors.stop();
     }
     finish(&result?)
+}
+
+/// Says when an iteration dropped minibatch steps whose gradients were not finite: a
+/// diverging loss, or segments whose values overflow it.
+fn warn_of_skipped_steps(r: &IterationReport) {
+    if r.skipped_steps > 0 {
+        tracing::warn!(
+            iteration = r.iteration,
+            skipped = r.skipped_steps,
+            of = r.gradient_steps,
+            "minibatch steps skipped: their gradients were not finite"
+        );
+    }
 }
 
 /// How `train --actors N` starts each of its actor processes.
@@ -512,6 +526,7 @@ fn with_progress(
         )
     };
     train(&mut trainer, &mut |r| {
+        warn_of_skipped_steps(r);
         bar.set_position(r.global_step);
         bar.set_message(line(r));
         // Without a terminal, a line every 10 iterations (and the last) shows progress in logs.

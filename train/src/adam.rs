@@ -96,11 +96,20 @@ impl Adam {
     /// at most `max_grad_norm`; returns the norm before scaling. Leaves the gradient buffer
     /// zeroed for the next minibatch: the update pass clears each gradient as it reads it,
     /// which saves a pass over the buffer.
+    ///
+    /// A non-finite gradient (a diverged loss, or samples that overflow the loss's f32
+    /// arithmetic) would turn every weight and moment into NaN for good, and actors refuse
+    /// such weights; that step is skipped, its gradient dropped, and the non-finite norm
+    /// returned for the caller to count.
     pub fn step(&mut self, lr: f64, max_grad_norm: f64) -> f64 {
+        let norm = squared_norm(flat(&mut self.grads)).sqrt();
+        if !norm.is_finite() {
+            self.zero_grad();
+            return norm;
+        }
         self.steps += 1;
         let bias1 = 1.0 - self.beta1.powi(self.steps as i32);
         let bias2 = 1.0 - self.beta2.powi(self.steps as i32);
-        let norm = squared_norm(flat(&mut self.grads)).sqrt();
         let scale = if norm > max_grad_norm {
             (max_grad_norm / (norm + 1e-6)) as f32
         } else {
@@ -329,6 +338,31 @@ mod tests {
             runs[0].0
         );
         assert_ne!(runs[0].1, params, "the step moved the variables");
+    }
+
+    #[test]
+    fn a_non_finite_gradient_is_skipped_and_the_next_step_is_the_first() {
+        // After a NaN step the variable, the moments and the step count are untouched, so
+        // the following finite step is exactly the first step of a fresh optimiser.
+        let vs = nn::VarStore::new(Device::Cpu);
+        let x = vs.root().zeros("x", &[2]);
+        let mut adam = Adam::new(&vs, 1e-8);
+        let _ = adam
+            .gradient("x")
+            .unwrap()
+            .copy_(&Tensor::from_slice(&[1.0f32, f32::NAN]));
+        assert!(adam.step(0.1, 0.5).is_nan());
+        assert_eq!(Vec::<f32>::try_from(&x).unwrap(), [0.0, 0.0]);
+        assert_eq!(
+            Vec::<f32>::try_from(adam.gradients()).unwrap(),
+            [0.0, 0.0],
+            "the bad gradient is dropped"
+        );
+        let _ = adam.gradient("x").unwrap().fill_(-6.0);
+        adam.step(0.1, f64::INFINITY);
+        // A first Adam step moves each variable by lr against its gradient's sign.
+        let got = Vec::<f32>::try_from(&x).unwrap();
+        assert!(got.iter().all(|v| (v - 0.1).abs() < 1e-6), "{got:?}");
     }
 
     #[test]

@@ -43,6 +43,8 @@ pub struct UpdateReport {
     pub grad_norm: f64,
     pub explained_variance: f64,
     pub gradient_steps: usize,
+    /// Of those, the steps skipped because their gradient was not finite.
+    pub skipped_steps: usize,
     pub targets_seconds: f64,
     pub update_seconds: f64,
     /// The std rewards of the next version are divided by.
@@ -83,4 +85,6 @@ pub struct IterationReport {
     pub update_seconds: f64,
     /// Gradient steps taken this iteration.
     pub gradient_steps: usize,
+    /// Of those, the steps skipped because their gradient was not finite.
+    pub skipped_steps: usize,
 }

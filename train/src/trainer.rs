@@ -332,6 +332,7 @@ impl Trainer {
             targets_seconds: update.targets_seconds,
             update_seconds: update.update_seconds,
             gradient_steps: update.gradient_steps,
+            skipped_steps: update.skipped_steps,
         })
     }
 

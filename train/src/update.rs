@@ -132,7 +132,7 @@ impl Updater {
         let joined = join(segments);
         let (batch, explained_variance) = self.targets(&joined);
         let targeted = Instant::now();
-        let (loss, grad_norm, gradient_steps) = self.optimise(&batch, learning_rate);
+        let (loss, grad_norm, gradient_steps, skipped_steps) = self.optimise(&batch, learning_rate);
         for s in segments {
             self.obs_stats.merge(&s.obs_stats);
             self.return_stats.merge(&s.return_stats);
@@ -143,6 +143,7 @@ impl Updater {
             grad_norm,
             explained_variance,
             gradient_steps,
+            skipped_steps,
             targets_seconds: (targeted - started).as_secs_f64(),
             update_seconds: targeted.elapsed().as_secs_f64(),
             reward_scale: if self.cfg.scale_rewards {
@@ -234,11 +235,11 @@ impl Updater {
 
     /// K epochs of shuffled minibatches of M samples; returns the loss statistics and gradient
     /// norm (before clipping) averaged over the last epoch, and the number of gradient steps.
-    fn optimise(&mut self, batch: &Batch, learning_rate: f64) -> (LossStats, f64, usize) {
+    fn optimise(&mut self, batch: &Batch, learning_rate: f64) -> (LossStats, f64, usize, usize) {
         let n = batch.obs.size()[0] as usize;
         let mut order: Vec<i64> = (0..n as i64).collect();
         let mut mean = StatsMean::default();
-        let mut gradient_steps = 0;
+        let (mut gradient_steps, mut skipped) = (0, 0);
         // Each step leaves the gradient buffer zeroed for the next.
         self.adam.zero_grad();
         for epoch in 0..self.cfg.epochs {
@@ -247,6 +248,10 @@ impl Updater {
                 let stats = self.objective.minibatch(batch, rows);
                 let norm = self.adam.step(learning_rate, self.cfg.max_grad_norm);
                 gradient_steps += 1;
+                if !norm.is_finite() {
+                    skipped += 1;
+                    continue;
+                }
                 // Statistics of the last epoch only, as a diagnostic of where the update ended.
                 if epoch + 1 == self.cfg.epochs {
                     mean.add(&stats, norm);
@@ -254,7 +259,7 @@ impl Updater {
             }
         }
         let (stats, grad_norm) = mean.finish();
-        (stats, grad_norm, gradient_steps)
+        (stats, grad_norm, gradient_steps, skipped)
     }
 }
 
@@ -392,6 +397,62 @@ mod tests {
             .map(|(name, v)| (name, v.copy()))
             .collect();
         (vs, before)
+    }
+
+    #[test]
+    fn samples_that_overflow_the_loss_leave_the_network_as_it_was() {
+        // Behaviour log-probabilities of −3e38 are finite, so the wire lets them through, but
+        // every probability ratio overflows: each step's gradient is not finite and is
+        // skipped, and the next version's network is the last one's.
+        for algo in ["ppo", "ptn"] {
+            let set = [
+                format!("algo={algo}"),
+                "steps_per_iteration=64".to_owned(),
+                "minibatch_size=32".to_owned(),
+                "epochs=2".to_owned(),
+            ];
+            let cfg = Config::load(None, &set).unwrap();
+            let (obs_dim, n) = (3, 64);
+            let segment = Segment {
+                weights_version: 0,
+                num_envs: 1,
+                steps: n,
+                obs_dim,
+                act_dim: 1,
+                obs: vec![0.5; n * obs_dim].into(),
+                actions: vec![0.0; n].into(),
+                log_probs: vec![-3e38; n].into(),
+                rewards: (0..n).map(|k| (k % 5) as f32).collect::<Vec<_>>().into(),
+                terminated: vec![false; n],
+                truncated: vec![false; n],
+                truncated_obs: vec![],
+                last_obs: vec![0.5; obs_dim].into(),
+                obs_stats: RunningMeanStd::new(obs_dim),
+                return_stats: RunningMeanStd::new(1),
+                episodes: vec![],
+            };
+            let mut updater = Updater::new(&cfg, obs_dim, 1);
+            let network = |u: &Updater| -> Vec<(String, Array)> {
+                let mut arrays: Vec<_> = u
+                    .weights()
+                    .arrays
+                    .into_iter()
+                    .filter(|(name, _)| name.starts_with("model."))
+                    .collect();
+                arrays.sort_by(|a, b| a.0.cmp(&b.0));
+                arrays
+            };
+            let before = network(&updater);
+            let report = updater.update(&[segment], 3e-4).unwrap();
+            assert_eq!(report.gradient_steps, 4, "{algo}");
+            assert_eq!(report.skipped_steps, 4, "{algo}");
+            assert_eq!(
+                network(&updater),
+                before,
+                "{algo}: the network did not move"
+            );
+            assert!(!before.is_empty());
+        }
     }
 
     #[test]
