@@ -348,6 +348,12 @@ async fn every_rpc_answers_and_every_bad_request_is_refused() {
         Code::InvalidArgument,
         "policy.tree.branches",
     );
+    // Rows × b^d must not overflow while the call is sized, before the limits are checked.
+    assert_refused(
+        client.act(act(2, 4, tree(8, u32::MAX, 0.95))).await,
+        Code::InvalidArgument,
+        "policy.tree.branches",
+    );
     assert_refused(
         client.act(act(1, 4, tree(0, 3, 0.95))).await,
         Code::InvalidArgument,
@@ -734,6 +740,27 @@ fn table1_reports_four_readings_of_the_correlation() {
         let mean: f64 = row[7].parse().unwrap();
         assert!((-1.0..=1.0).contains(&mean), "{csv}");
     }
+    // One action per state has nothing to correlate over, and no state gives no table:
+    // both are refused at once (one action used to loop for ever), and nothing is written.
+    let refused = dir.path().join("refused");
+    for (steps, actions, needle) in [
+        ("40", "1", "at least 2 actions per state"),
+        ("0", "8", "at least one state"),
+    ] {
+        let mut command = ptn();
+        command
+            .args(["experiment", "correlation", "--weights"])
+            .arg(&run)
+            .args(["--steps", steps, "--actions", actions, "--out"])
+            .arg(&refused);
+        let output = command.output().unwrap();
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(
+            !output.status.success() && stderr.contains(needle),
+            "{stderr}"
+        );
+    }
+    assert!(!refused.exists());
     let md = std::fs::read_to_string(out.join("table1.md")).unwrap();
     assert!(
         md.contains("| Pearson, log π |")

@@ -117,22 +117,23 @@ impl Evaluator for EvaluatorService {
             TestPolicy::Tree(params) => params.leaves(),
             TestPolicy::Mean | TestPolicy::Sample => 1,
         };
-        let (acted, version) = if (obs.len() / cols.max(1)) as u128 * leaves <= INLINE_LEAVES {
-            let never = AtomicBool::new(false);
-            self.engine.act(&obs, cols, policy, req.seed, &never)
-        } else {
-            let engine = self.engine.clone();
-            // Dropped with this call when its client goes away or its deadline passes (tonic
-            // drops the handler), which stops the planning at its next piece.
-            let cancel = CancelOnDrop(Arc::new(AtomicBool::new(false)));
-            let cancelled = cancel.0.clone();
-            tokio::task::spawn_blocking(move || {
-                engine.act(&obs, cols, policy, req.seed, &cancelled)
-            })
-            .await
-            .map_err(|e| Status::internal(e.to_string()))?
-        }
-        .map_err(to_status)?;
+        let (acted, version) =
+            if ((obs.len() / cols.max(1)) as u128).saturating_mul(leaves) <= INLINE_LEAVES {
+                let never = AtomicBool::new(false);
+                self.engine.act(&obs, cols, policy, req.seed, &never)
+            } else {
+                let engine = self.engine.clone();
+                // Dropped with this call when its client goes away or its deadline passes (tonic
+                // drops the handler), which stops the planning at its next piece.
+                let cancel = CancelOnDrop(Arc::new(AtomicBool::new(false)));
+                let cancelled = cancel.0.clone();
+                tokio::task::spawn_blocking(move || {
+                    engine.act(&obs, cols, policy, req.seed, &cancelled)
+                })
+                .await
+                .map_err(|e| Status::internal(e.to_string()))?
+            }
+            .map_err(to_status)?;
         let rows = matrix.rows as usize;
         let act_dim = acted.actions.len() / rows;
         let branches = acted.root_values.len() / rows;

@@ -8,7 +8,7 @@ use std::fmt::Write as _;
 use std::fs;
 use std::path::Path;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result, bail, ensure};
 use ptn_model::Algo;
 use ptn_tasks::TaskId;
 
@@ -217,6 +217,10 @@ pub fn table1(task: TaskId, rows: &[Row]) -> Result<Finding> {
         ))
     };
     let (ours, variance, states) = reading("pearson_pi")?;
+    ensure!(
+        states >= 1.0,
+        "the pearson_pi row averages over {states} states; a correlation needs at least one"
+    );
     let (paper_mean, paper_variance) = paper::correlation(task);
     // The paper also averaged over 10 000 states.
     let se = (variance / states + paper_variance / 10_000.0).sqrt();
@@ -750,6 +754,18 @@ mod tests {
         assert_eq!(near.verdict, Verdict::Reproduces);
         let bad = table1(TaskId::Hopper, &rows(&csv(0.3).replace(",0.3,", ",x,")));
         assert!(bad.unwrap_err().to_string().contains("mean \"x\""));
+        // A table over no states has no correlation to judge (its mean 0 is no reading).
+        let empty = table1(
+            TaskId::Hopper,
+            &rows(&csv(0.0).replace("10000,pearson_pi,", "0,pearson_pi,")),
+        );
+        assert!(
+            empty
+                .unwrap_err()
+                .to_string()
+                .contains("averages over 0 states"),
+            "a table of no states is refused"
+        );
         // The π-Q reading is listed where the table has it, and read like the others.
         assert!(!far.numbers.contains("π-Q"), "{}", far.numbers);
         let piq = csv(0.3) + "Hopper-v4,10000,pearson_pi_piq,0.936,0.0\n";

@@ -122,12 +122,19 @@ impl Agent {
         source: PathBuf,
         contents: &Contents,
     ) -> Result<Agent> {
-        let obs_dim = cfg.env.obs_dim();
-        let act_dim = *contents
-            .get("model.log_std")?
-            .shape()
-            .first()
-            .context("model.log_std is a scalar")?;
+        let (obs_dim, act_dim) = (cfg.env.obs_dim(), cfg.env.act_dim());
+        // Tasks of one observation width exist (Hopper-v4 and InvertedDoublePendulum-v4), so
+        // a file labelled with the wrong one would load and then act in the wrong width.
+        let saved_act_dim = contents.get("model.log_std")?.shape().first().copied();
+        ensure!(
+            saved_act_dim == Some(act_dim),
+            "{}: the weights act in {} dimensions, but {} acts in {act_dim}; the file is not \
+             a {} policy",
+            source.display(),
+            saved_act_dim.map_or("no".into(), |d| d.to_string()),
+            cfg.env,
+            cfg.env
+        );
         let vs = nn::VarStore::new(Device::Cpu);
         let model = Model::new(
             &vs.root(),
@@ -359,4 +366,32 @@ pub fn mean_std(xs: &[f64]) -> (f64, f64) {
         mean,
         (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n).sqrt(),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ptn_segment::normalize::RunningMeanStd;
+
+    #[test]
+    fn weights_labelled_with_another_task_of_the_same_observation_width_are_refused() {
+        // A Hopper-v4 network (11 observations, 3 actions) saved as InvertedDoublePendulum-v4
+        // (11 observations, 1 action).
+        let cfg = Config::load(None, &["env=InvertedDoublePendulum-v4".to_owned()]).unwrap();
+        let vs = nn::VarStore::new(Device::Cpu);
+        let _hopper = Model::new(&vs.root(), cfg.algo, 11, 3, cfg.hidden_dim, cfg.latent_dim);
+        let contents = Contents {
+            arrays: weights::export(&vs, &RunningMeanStd::new(11), &RunningMeanStd::new(1)),
+            metadata: Default::default(),
+        };
+        let err = Agent::from_contents(cfg, 0, "hopper.safetensors".into(), &contents)
+            .err()
+            .expect("refused");
+        assert!(
+            err.to_string().contains(
+                "the weights act in 3 dimensions, but InvertedDoublePendulum-v4 acts in 1"
+            ),
+            "{err:#}"
+        );
+    }
 }

@@ -10,7 +10,7 @@
 
 use std::sync::atomic::AtomicBool;
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, ensure};
 use ptn_tasks::{Assets, VecEnv};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -96,6 +96,11 @@ fn reading(correlations: &[f64]) -> Reading {
 /// Collects `steps` states with the model-free policy (sampling, as during training) and, at
 /// each, correlates π(a|s) with Q⁰(s, a) over `actions` actions drawn uniformly from the box.
 pub fn correlation(agent: &Agent, steps: usize, actions: usize, seed: u64) -> Result<Correlation> {
+    ensure!(steps >= 1, "Table 1 needs at least one state, got {steps}");
+    ensure!(
+        actions >= 2,
+        "Table 1 needs at least 2 actions per state to correlate over, got {actions}"
+    );
     let net = agent
         .tree_net()
         .context("Table 1 needs a PTN or PPN model (it uses the transition model)")?;
@@ -111,7 +116,18 @@ pub fn correlation(agent: &Agent, steps: usize, actions: usize, seed: u64) -> Re
     // with √π.
     let mut correlations: Vec<[f64; 5]> = Vec::with_capacity(steps);
     let mut clipped = vec![0.0f64; envs.num_envs() * act_dim];
+    // States where π or Q⁰ is level over the sampled actions have no correlation; a model
+    // that gives nothing else must end with an error, not loop for ever.
+    let most_visits = 10 * steps + 1_000;
+    let mut visited = 0;
     while correlations.len() < steps {
+        ensure!(
+            visited < most_visits,
+            "only {} of {visited} states gave a finite correlation (π or Q⁰ level over the \
+             sampled actions); the model may be degenerate",
+            correlations.len()
+        );
+        visited += envs.num_envs();
         let obs = envs.obs().to_vec();
         let rows = envs.num_envs();
         // The uniform actions of every state of this step, as one batch.
