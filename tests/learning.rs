@@ -519,8 +519,13 @@ fn finished_run_extends_with_more_steps() {
     assert!(printed.starts_with("(128, 11) float64"), "{printed}");
 
     // Settings that would change the network cannot change on resume, nor the init it started
-    // from, which the weights on disk already decided.
-    for (key, value) in [("depth", "3"), ("weight_init", "kaiming-relu")] {
+    // from, which the weights on disk already decided, nor the iteration's length, which the
+    // checkpoint's iteration count is in.
+    for (key, value) in [
+        ("depth", "3"),
+        ("weight_init", "kaiming-relu"),
+        ("steps_per_iteration", "4096"),
+    ] {
         let output = ptn()
             .args(["train", "--resume"])
             .arg(dir.path())

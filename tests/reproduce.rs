@@ -189,6 +189,31 @@ fn a_tiny_grid_trains_reports_and_resumes() {
         fs::read(out.join("runs/InvertedPendulum-v4-ptn-s3/final.json")).unwrap()
     );
 
+    // A zoo entry that is not its run's final policy (the run was trained again) is
+    // replaced from the run's checkpoint, so it agrees with the manifest again.
+    let zoo = out.join("zoo");
+    let (ppo_entry, ptn_entry) = (
+        zoo.join("InvertedPendulum-v4-ppo-s3.safetensors"),
+        zoo.join("InvertedPendulum-v4-ptn-s3.safetensors"),
+    );
+    let ptn_policy = fs::read(&ptn_entry).unwrap();
+    fs::copy(&ppo_entry, &ptn_entry).unwrap();
+    let log = ok(reproduce(&out, &[]));
+    assert!(
+        log.contains("InvertedPendulum-v4-ptn-s3: final policy →"),
+        "{log}"
+    );
+    assert!(
+        !log.contains("InvertedPendulum-v4-ppo-s3: final policy →"),
+        "{log}"
+    );
+    assert_ne!(fs::read(&ptn_entry).unwrap(), fs::read(&ppo_entry).unwrap());
+    assert_eq!(
+        fs::read(&ptn_entry).unwrap().len(),
+        ptn_policy.len(),
+        "the PTN policy is back"
+    );
+
     // A run interrupted after its checkpoint (no final.json yet) resumes from it and is
     // evaluated; its log rows are not duplicated.
     fs::remove_file(out.join("runs/InvertedPendulum-v4-ppo-s3/final.json")).unwrap();
@@ -201,6 +226,31 @@ fn a_tiny_grid_trains_reports_and_resumes() {
         out.join("runs/InvertedPendulum-v4-ppo-s3/final.json")
             .is_file()
     );
+
+    // A run whose checkpoint pointer is lost is refused, not cleared: its checkpoints stay.
+    let run = out.join("runs/InvertedPendulum-v4-ppo-s3");
+    let (outcome, latest) = (
+        fs::read(run.join("final.json")).unwrap(),
+        fs::read(run.join("checkpoints/latest")).unwrap(),
+    );
+    let kept: Vec<_> = fs::read_dir(run.join("checkpoints"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    fs::remove_file(run.join("final.json")).unwrap();
+    fs::write(run.join("checkpoints/latest"), "").unwrap();
+    let refused = reproduce(&out, &[]);
+    assert!(!refused.status.success());
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        err.contains("holds checkpoints but cannot be resumed"),
+        "{err}"
+    );
+    for name in &kept {
+        assert!(run.join("checkpoints").join(name).is_file(), "{name:?}");
+    }
+    fs::write(run.join("checkpoints/latest"), latest).unwrap();
+    fs::write(run.join("final.json"), outcome).unwrap();
 
     // Asking the same folder for another budget is refused, naming the run.
     let refused = reproduce_for(&out, "8192", &[]);

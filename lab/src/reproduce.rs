@@ -367,15 +367,33 @@ fn read_outcome(run: &Path) -> Result<Option<Outcome>> {
     Ok(Some(outcome))
 }
 
+/// Whether `run`'s `checkpoints/` holds a checkpoint file.
+fn holds_checkpoints(run: &Path) -> bool {
+    fs::read_dir(run.join("checkpoints")).is_ok_and(|entries| {
+        entries.filter_map(|e| e.ok()).any(|e| {
+            e.file_name()
+                .to_str()
+                .is_some_and(|n| n.starts_with("checkpoint-") && n.ends_with(".safetensors"))
+        })
+    })
+}
+
 /// Trains one run to its end (resuming it if an earlier attempt left a checkpoint), then
 /// evaluates it and writes `final.json`.
 fn train_and_evaluate(args: &Args, spec: &RunSpec, runs: &Path, logs: &Path) -> Result<Outcome> {
     let dir = runs.join(spec.name());
-    let resumable = dir.join("config.toml").is_file()
-        && RunDir::open(&dir)
-            .and_then(|r| r.latest_checkpoint())
-            .is_ok();
+    let latest = RunDir::open(&dir).and_then(|r| r.latest_checkpoint());
+    let resumable = dir.join("config.toml").is_file() && latest.is_ok();
     if !resumable && dir.exists() {
+        if let (Err(err), true) = (&latest, holds_checkpoints(&dir)) {
+            // Checkpoints that the pointer lost are still hours of training: say so rather
+            // than clear them.
+            bail!(
+                "{} holds checkpoints but cannot be resumed: {err:#}; point checkpoints/latest \
+                 at one of them, or delete the folder to train the run again",
+                dir.display()
+            );
+        }
         // Stopped before its first checkpoint: nothing worth keeping.
         fs::remove_dir_all(&dir).with_context(|| format!("clearing {}", dir.display()))?;
     }
@@ -450,17 +468,22 @@ fn record_commit(dir: &Path) -> Result<()> {
 }
 
 /// Writes the final policy of the finished run in `run` to the zoo as `entry` (network,
-/// normalisers and configuration, no optimiser state), unless it is there already or the
-/// run's checkpoints are gone; says whether it wrote one.
+/// normalisers and configuration, no optimiser state), unless the entry already holds it;
+/// says whether it wrote one. A run whose checkpoints are gone (a committed grid keeps only
+/// the zoo) leaves its entry as it is; a run trained again replaces an entry of the old one,
+/// so the zoo never disagrees with the manifest written beside it.
 fn export_policy(run: &Path, entry: &Path) -> Result<bool> {
-    if entry.is_file() {
-        return Ok(false);
-    }
     let Ok(checkpoint) = RunDir::open(run).and_then(|r| r.latest_checkpoint()) else {
         return Ok(false);
     };
     let policy = ptn_model::checkpoint::read(&checkpoint)?.policy_only()?;
-    ptn_model::checkpoint::write_atomic(entry, &policy)?;
+    let bytes = ptn_model::checkpoint::to_bytes(&policy)?;
+    // Compared as read back: the file's bytes order the metadata as a hash map does.
+    let fresh = ptn_model::checkpoint::from_bytes(&bytes, "the exported policy")?;
+    if ptn_model::checkpoint::read(entry).is_ok_and(|held| held == fresh) {
+        return Ok(false);
+    }
+    ptn_model::checkpoint::write_bytes_atomic(entry, &bytes)?;
     Ok(true)
 }
 

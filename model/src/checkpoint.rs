@@ -111,7 +111,7 @@ impl Array {
 }
 
 /// Arrays and metadata of one file.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct Contents {
     pub arrays: Vec<(String, Array)>,
     pub metadata: HashMap<String, String>,
@@ -234,9 +234,14 @@ pub fn from_bytes(buffer: &[u8], origin: &str) -> Result<Contents> {
     Ok(Contents { arrays, metadata })
 }
 
-/// Writes `contents` to `path` atomically (temporary file, fsync, rename, fsync of the folder).
+/// Writes `contents` to `path` atomically (see [`write_bytes_atomic`]).
 pub fn write_atomic(path: &Path, contents: &Contents) -> Result<()> {
-    let serialized = to_bytes(contents)?;
+    write_bytes_atomic(path, &to_bytes(contents)?)
+}
+
+/// Writes `bytes` to `path` atomically: a temporary file, fsync, rename, fsync of the folder,
+/// so a crash leaves the old file or the new one, never an empty or partial one.
+pub fn write_bytes_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let dir = path
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
@@ -244,15 +249,13 @@ pub fn write_atomic(path: &Path, contents: &Contents) -> Result<()> {
     fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let tmp = dir.join(format!(
         ".{}.tmp-{}",
-        path.file_name()
-            .and_then(|n| n.to_str())
-            .unwrap_or("checkpoint"),
+        path.file_name().and_then(|n| n.to_str()).unwrap_or("file"),
         std::process::id()
     ));
     {
         let mut file =
             fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-        file.write_all(&serialized)?;
+        file.write_all(bytes)?;
         file.sync_all()?;
     }
     fs::rename(&tmp, path)

@@ -11,6 +11,7 @@
 use std::fs::{self, OpenOptions};
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use anyhow::{Context, Result, bail};
 
@@ -31,6 +32,24 @@ const KEEP_CHECKPOINTS: usize = 3;
 #[derive(Clone, Debug)]
 pub struct RunDir {
     path: PathBuf,
+    /// The folder's lock, for a trainer that writes it (see [`RunDir::held`]).
+    held: Option<Arc<fs::File>>,
+}
+
+/// Takes the advisory lock on the run folder at `path`, or says that another process holds
+/// it. The system drops the lock with its process, so a crashed run never stays locked.
+fn hold(path: &Path) -> Result<Arc<fs::File>> {
+    let folder = fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    match folder.try_lock() {
+        Ok(()) => Ok(Arc::new(folder)),
+        Err(fs::TryLockError::WouldBlock) => bail!(
+            "{} is in use: another process is training this run",
+            path.display()
+        ),
+        Err(fs::TryLockError::Error(err)) => {
+            Err(err).with_context(|| format!("locking {}", path.display()))
+        }
+    }
 }
 
 /// How many per-depth loss columns each algorithm logs: (policy, value, reward).
@@ -53,10 +72,24 @@ impl RunDir {
         } else {
             format!("-d{}", cfg.depth)
         };
-        RunDir::create(&root.join(format!(
-            "{}-{}{depth}-s{}-{stamp}",
-            cfg.env, cfg.algo, cfg.seed
-        )))
+        let name = format!("{}-{}{depth}-s{}-{stamp}", cfg.env, cfg.algo, cfg.seed);
+        fs::create_dir_all(root).with_context(|| format!("creating {}", root.display()))?;
+        // Runs started in the same second (a sweep launched in a loop) each get a folder of
+        // their own: creating one is atomic, and a taken name gets a suffix.
+        for attempt in 1.. {
+            let path = match attempt {
+                1 => root.join(&name),
+                n => root.join(format!("{name}-{n}")),
+            };
+            match fs::create_dir(&path) {
+                Ok(()) => return RunDir::create(&path),
+                Err(err) if err.kind() == std::io::ErrorKind::AlreadyExists => continue,
+                Err(err) => {
+                    return Err(err).with_context(|| format!("creating {}", path.display()));
+                }
+            }
+        }
+        unreachable!("the attempts never end")
     }
 
     /// A new run folder at `path`; refuses one that already holds a run.
@@ -78,7 +111,17 @@ impl RunDir {
             .with_context(|| format!("creating {}", path.display()))?;
         Ok(RunDir {
             path: path.to_owned(),
+            held: None,
         })
+    }
+
+    /// This folder, locked for one trainer: a second process that would write the same run
+    /// (started into the same folder, or resuming a run still training) is refused.
+    pub fn held(mut self) -> Result<RunDir> {
+        if self.held.is_none() {
+            self.held = Some(hold(&self.path)?);
+        }
+        Ok(self)
     }
 
     /// Whether the run folder at `path` has a checkpoint to resume from.
@@ -95,6 +138,7 @@ impl RunDir {
         }
         let run = RunDir {
             path: path.to_owned(),
+            held: Some(hold(path)?),
         };
         for file in [
             run.config_path(),
@@ -120,6 +164,7 @@ impl RunDir {
         }
         Ok(RunDir {
             path: path.to_owned(),
+            held: None,
         })
     }
 
@@ -317,9 +362,7 @@ impl RunDir {
         let dir = self.path.join("checkpoints");
         let name = format!("checkpoint-{iteration:06}.safetensors");
         checkpoint::write_atomic(&dir.join(&name), contents)?;
-        let tmp = dir.join(format!(".latest.tmp-{}", std::process::id()));
-        fs::write(&tmp, format!("{name}\n"))?;
-        fs::rename(&tmp, dir.join("latest"))?;
+        checkpoint::write_bytes_atomic(&dir.join("latest"), format!("{name}\n").as_bytes())?;
         let mut old: Vec<PathBuf> = fs::read_dir(&dir)?
             .filter_map(|e| e.ok().map(|e| e.path()))
             .filter(|p| {
@@ -440,4 +483,47 @@ fn keep_rows(path: &Path, keep: impl Fn(&str) -> bool) -> Result<()> {
     fs::write(&tmp, out)?;
     fs::rename(&tmp, path)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_held_run_folder_is_refused_to_a_second_trainer_until_let_go() {
+        let dir = tempfile::tempdir().unwrap();
+        let first = RunDir::create(dir.path()).unwrap().held().unwrap();
+        let err = RunDir::create(dir.path()).unwrap().held().unwrap_err();
+        assert!(
+            err.to_string()
+                .contains("is in use: another process is training this run"),
+            "{err:#}"
+        );
+        // Nor may a second process clear it as a run that never started.
+        assert!(RunDir::clear_unstarted(dir.path()).is_err());
+        // A clone shares the first's lock; dropping every holder lets the folder go.
+        let clone = first.clone().held().unwrap();
+        drop(first);
+        assert!(RunDir::create(dir.path()).unwrap().held().is_err());
+        drop(clone);
+        RunDir::create(dir.path()).unwrap().held().unwrap();
+    }
+
+    #[test]
+    fn runs_started_in_the_same_second_get_folders_of_their_own() {
+        let root = tempfile::tempdir().unwrap();
+        let cfg = Config::default();
+        let paths: Vec<PathBuf> = (0..3)
+            .map(|_| {
+                RunDir::create_under(root.path(), &cfg)
+                    .unwrap()
+                    .path()
+                    .to_owned()
+            })
+            .collect();
+        let mut distinct = paths.clone();
+        distinct.dedup();
+        assert_eq!(distinct.len(), 3, "{paths:?}");
+        assert!(paths.iter().all(|p| p.join("checkpoints").is_dir()));
+    }
 }

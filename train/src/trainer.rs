@@ -121,7 +121,7 @@ impl Trainer {
         source: Box<dyn SegmentSource>,
     ) -> Result<Trainer> {
         cfg.validate()?;
-        let mut trainer = Trainer::assemble(cfg, run, source)?;
+        let mut trainer = Trainer::assemble(cfg, run.held()?, source)?;
         trainer.run.start(&trainer.cfg)?;
         let weights = trainer.updater.weights();
         trainer.source.publish(trainer.updater.version, &weights)?;
@@ -147,6 +147,7 @@ impl Trainer {
         overrides: &[String],
         source: impl FnOnce(&Config, u64) -> Result<Box<dyn SegmentSource>>,
     ) -> Result<Trainer> {
+        let run = run.held()?;
         let cfg = Config::load_saved(&run.config_path(), overrides)?;
         let saved = Config::load_saved(&run.config_path(), &[])?;
         for (field, same) in [
@@ -158,6 +159,12 @@ impl Trainer {
             ("latent_dim", cfg.latent_dim == saved.latent_dim),
             // The weights come from the checkpoint: a new init would only mislabel the run.
             ("weight_init", cfg.weight_init == saved.weight_init),
+            // The checkpoint counts iterations: another length would move the step count,
+            // the run's end and the learning-rate schedule.
+            (
+                "steps_per_iteration",
+                cfg.steps_per_iteration == saved.steps_per_iteration,
+            ),
         ] {
             anyhow::ensure!(same, "{field} cannot change when resuming a run");
         }
