@@ -300,6 +300,32 @@ fn a_tiny_grid_trains_reports_and_resumes() {
     );
     let csv = fs::read_to_string(out.join("results.csv")).unwrap();
     assert_eq!(csv.lines().count(), 1 + 2, "{csv}");
+
+    // A report of another budget leaves out the runs this call names too, and with nothing
+    // left to report it fails and leaves the folder's report as it was.
+    let report = fs::read(out.join("report.md")).unwrap();
+    let refused = Command::new(env!("CARGO_BIN_EXE_ptn"))
+        .args([
+            "reproduce",
+            "--report-only",
+            "--tasks",
+            "InvertedPendulum-v4",
+        ])
+        .args([
+            "--algos", "ppo", "--seeds", "3", "--steps", "1000000", "--out",
+        ])
+        .arg(&out)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success(), "{err}");
+    assert!(
+        err.contains("InvertedPendulum-v4-ppo-s3: trained for 4096 steps, not 1000000")
+            && err.contains("no run of 1000000 steps has finished"),
+        "{err}"
+    );
+    assert_eq!(fs::read(out.join("report.md")).unwrap(), report);
+    assert_eq!(fs::read_to_string(out.join("results.csv")).unwrap(), csv);
     assert!(csv.contains("InvertedPendulum-v4,ptn,3,"), "{csv}");
     let manifest: Vec<serde_json::Value> =
         serde_json::from_str(&fs::read_to_string(out.join("zoo/manifest.json")).unwrap()).unwrap();

@@ -209,7 +209,11 @@ pub fn run(args: Args) -> Result<()> {
     fs::create_dir_all(&zoo).with_context(|| format!("creating {}", zoo.display()))?;
     let mut outcomes = Vec::new();
     for spec in &specs {
-        if let Some(o) = read_outcome(&runs.join(spec.name()))? {
+        // A run resumed with its own budget, or any run under --report-only, may be of
+        // another budget than this call's.
+        if let Some(o) = read_outcome(&runs.join(spec.name()))?
+            && of_budget(&spec.name(), &o, args.steps)
+        {
             outcomes.push((spec.clone(), o));
         }
     }
@@ -232,7 +236,17 @@ pub fn run(args: Args) -> Result<()> {
         }),
         None => None,
     };
-    write_results(&args.out, &args.tables, &outcomes, baseline.as_ref())?;
+    if outcomes.is_empty() {
+        // A call with the wrong --steps must not empty the folder's report.
+        ensure!(
+            !failures.is_empty(),
+            "no run of {} steps has finished in {}; its report is left as it was",
+            args.steps,
+            args.out.display()
+        );
+    } else {
+        write_results(&args.out, &args.tables, &outcomes, baseline.as_ref())?;
+    }
     let others = outcomes.len() - of_this_call;
     eprintln!(
         "reproduce: {of_this_call} of {} runs finished{}; report {}",
@@ -340,16 +354,23 @@ fn finished_elsewhere(
             );
             continue;
         }
-        if outcome.steps != steps {
-            eprintln!(
-                "{name}: trained for {} steps, not {steps}; left out of this report",
-                outcome.steps
-            );
-            continue;
+        if of_budget(&name, &outcome, steps) {
+            found.push((spec, outcome));
         }
-        found.push((spec, outcome));
     }
     Ok(found)
+}
+
+/// Whether the run `name` was trained for `steps`; says so when not, as one report must
+/// not set runs of different budgets side by side.
+fn of_budget(name: &str, outcome: &Outcome, steps: u64) -> bool {
+    if outcome.steps != steps {
+        eprintln!(
+            "{name}: trained for {} steps, not {steps}; left out of this report",
+            outcome.steps
+        );
+    }
+    outcome.steps == steps
 }
 
 fn read_outcome(run: &Path) -> Result<Option<Outcome>> {
