@@ -407,8 +407,8 @@ async fn an_async_actor_alone_supplies_every_share_of_the_iteration() {
 }
 
 /// Addresses and sizes that no retry could fix end the actor at once with a message naming
-/// the flag, instead of a retry loop: an https:// address without the CA to check it, and a
-/// token that would cross a network in clear text. A learner asked for more local actors than
+/// the flag, instead of a retry loop: an https:// address without the CA to check it, an actor
+/// id the learner would refuse, and a token that would cross a network in clear text. A learner asked for more local actors than
 /// shared memory takes says so before it starts any.
 #[test]
 fn an_actor_and_a_learner_refuse_addresses_and_sizes_that_cannot_work() {
@@ -433,6 +433,23 @@ fn an_actor_and_a_learner_refuse_addresses_and_sizes_that_cannot_work() {
             "{args:?}: {stderr}"
         );
     }
+    // An id the learner refuses at every registration.
+    let long_id = "a".repeat(200);
+    let output = ptn()
+        .args([
+            "actor",
+            "--learner",
+            "http://127.0.0.1:9",
+            "--actor-id",
+            &long_id,
+        ])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        !output.status.success() && stderr.contains("--actor-id: actor_id is 200 bytes"),
+        "{stderr}"
+    );
     let output = ptn()
         .args(["actor", "--learner", "http://10.255.0.1:50051"])
         .env("PTN_TOKEN", "secret")

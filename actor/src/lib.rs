@@ -59,6 +59,8 @@ pub async fn run(args: Args) -> Result<()> {
         .endpoint(&args.learner, auth.is_set())
         .map_err(|e| anyhow!(e))?;
     let actor_id = args.actor_id.clone().unwrap_or_else(default_actor_id);
+    // The learner refuses such an id at every registration; no retry would get past that.
+    ptn_transport::check_actor_id(&actor_id).map_err(|e| anyhow!("--actor-id: {e}"))?;
     let mut backoff = Duration::from_millis(200);
     loop {
         match session::session(&args, &actor_id, auth.clone()).await {
