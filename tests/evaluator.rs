@@ -369,6 +369,16 @@ async fn every_rpc_answers_and_every_bad_request_is_refused() {
         Code::InvalidArgument,
         "policy.tree.lambda",
     );
+    // Finite as f64, infinite in the planner's f32.
+    let mut huge_delta = tree(2, 3, 0.95);
+    if let Some(policy::Kind::Tree(t)) = huge_delta.as_mut().and_then(|p| p.kind.as_mut()) {
+        t.delta = 1e39;
+    }
+    assert_refused(
+        client.act(act(1, 4, huge_delta)).await,
+        Code::InvalidArgument,
+        "policy.tree.delta must lie in [0, 1e3], got 1e39",
+    );
     let eval = |task: &str, episodes: u32| EvaluateRequest {
         protocol: V1,
         task: task.into(),
@@ -446,6 +456,47 @@ async fn every_rpc_answers_and_every_bad_request_is_refused() {
         "ppo model has no transition model",
     );
     client.act(act(1, 4, mean())).await.unwrap();
+}
+
+/// A client that leaves in the middle of an episode stops its evaluation there, not when the
+/// episode would end: one HalfCheetah-v4 episode is 1 000 steps, each planning a tree of
+/// 64² = 4 096 leaves (8 s on this project's two-core machine), and the slot is free at the
+/// next step.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_evaluation_stops_mid_episode_when_its_client_leaves() {
+    let weights =
+        common::repo_root().join("results/reproduce/zoo/HalfCheetah-v4-ptn-s0.safetensors");
+    let server = Server::start(&["--weights", weights.to_str().unwrap()]);
+    let mut client = server.client().await;
+    let running = |mut c: EvaluatorClient<Channel>| async move {
+        c.status(StatusRequest { protocol: V1 })
+            .await
+            .unwrap()
+            .into_inner()
+            .running_evaluations
+    };
+    let stream = client
+        .evaluate(EvaluateRequest {
+            protocol: V1,
+            task: "HalfCheetah-v4".into(),
+            episodes: 1,
+            seed: 0,
+            policy: tree(2, 64, 0.95),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(running(client.clone()).await, 1);
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    drop(stream);
+    let left = Instant::now();
+    while running(client.clone()).await != 0 {
+        assert!(
+            left.elapsed() < Duration::from_secs(2),
+            "the evaluation went on planning for its gone client"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

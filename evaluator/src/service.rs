@@ -71,9 +71,11 @@ pub fn parse_policy(policy: Option<&ptn_proto::Policy>) -> Result<TestPolicy, St
                     t.lambda
                 )));
             }
-            if !(t.delta >= 0.0 && t.delta.is_finite()) {
+            // The planner works in f32: a δ past this bound turns values infinite, and the
+            // tree's argmax then answers branch 0 as if it were a plan.
+            if !(0.0..=MAX_DELTA).contains(&t.delta) {
                 return Err(Status::invalid_argument(format!(
-                    "policy.tree.delta must be ≥ 0, got {}",
+                    "policy.tree.delta must lie in [0, {MAX_DELTA:e}], got {:e}",
                     t.delta
                 )));
             }
@@ -87,6 +89,31 @@ pub fn parse_policy(policy: Option<&ptn_proto::Policy>) -> Result<TestPolicy, St
             })
         }
     })
+}
+
+/// The largest π-Q shift a tree query may ask for (the paper's is 1e-3).
+const MAX_DELTA: f64 = 1e3;
+
+/// How long an `Evaluate` stream waits for its client to take the next message.
+const READER_PATIENCE: std::time::Duration = std::time::Duration::from_secs(60);
+
+/// Sets `cancel` as soon as the client of `stream` goes away, mid-episode too (an episode of a
+/// wide tree can plan for minutes before its result would find the stream closed). The watch
+/// ends when the returned sender is dropped, at the end of the job, so it never keeps the
+/// stream open after the last message.
+fn stop_when_the_client_leaves<T: Send + 'static>(
+    stream: &tokio::sync::mpsc::Sender<T>,
+    cancel: Arc<AtomicBool>,
+) -> tokio::sync::oneshot::Sender<()> {
+    let (finished, job_done) = tokio::sync::oneshot::channel();
+    let stream = stream.clone();
+    tokio::spawn(async move {
+        tokio::select! {
+            () = stream.closed() => cancel.store(true, Ordering::Relaxed),
+            _ = job_done => {}
+        }
+    });
+    finished
 }
 
 /// Sets its flag when dropped.
@@ -174,9 +201,17 @@ impl Evaluator for EvaluatorService {
             .map_err(to_status)?;
         let (tx, rx) = tokio::sync::mpsc::channel(16);
         let total = req.episodes;
+        let cancel = Arc::new(AtomicBool::new(false));
+        let finished = stop_when_the_client_leaves(&tx, cancel.clone());
+        let runtime = tokio::runtime::Handle::current();
+        // A client that reads nothing for this long is taken to be gone: its slot is freed.
+        let send = move |message| {
+            let sent = runtime.block_on(tx.send_timeout(message, READER_PATIENCE));
+            sent.is_ok()
+        };
         tokio::task::spawn_blocking(move || {
             let _slot = slot;
-            let cancel = AtomicBool::new(false);
+            let _finished = finished;
             let result = run_evaluation(
                 &agent.0,
                 total,
@@ -194,8 +229,8 @@ impl Evaluator for EvaluatorService {
                         }),
                         summary: None,
                     };
-                    // A closed stream means the client went away: stop the job.
-                    if tx.blocking_send(Ok(message)).is_err() {
+                    // A closed or stalled stream means the client went away: stop the job.
+                    if !send(Ok(message)) {
                         cancel.store(true, Ordering::Relaxed);
                     }
                 },
@@ -219,7 +254,7 @@ impl Evaluator for EvaluatorService {
                 }
                 Err(err) => Err(to_status(err)),
             };
-            let _ = tx.blocking_send(last);
+            send(last);
         });
         Ok(Response::new(
             Box::pin(ReceiverStream::new(rx)) as ProgressStream
