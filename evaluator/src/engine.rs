@@ -149,6 +149,25 @@ impl Engine {
         *self.agent.write().expect("agent lock") = Some(Arc::new(SharedAgent(agent)));
     }
 
+    /// Installs `agent` as the next weights of the run being followed, unless they are of
+    /// another task or algorithm than the weights in use: callers sized for one task's
+    /// observations would get another's actions (Hopper-v4 and InvertedDoublePendulum-v4
+    /// are both 11 wide) without a word. A new run needs a new evaluator.
+    pub fn install_next(&self, agent: Agent) -> Result<(), String> {
+        if let Ok(current) = self.current() {
+            let (now, next) = (&current.0.cfg, &agent.cfg);
+            if (now.env, now.algo) != (next.env, next.algo) {
+                return Err(format!(
+                    "the followed weights are now {} {} (version {}), this evaluator serves {} \
+                     {}; kept those; restart the evaluator to serve the new run",
+                    next.env, next.algo, agent.version, now.env, now.algo
+                ));
+            }
+        }
+        self.install(agent);
+        Ok(())
+    }
+
     pub fn current(&self) -> Result<Arc<SharedAgent>, EngineError> {
         self.agent
             .read()
@@ -406,12 +425,12 @@ pub async fn follow_learner(
                     Agent::from_contents(cfg, w.version, source, &contents)
                 })
                 .await?;
-                match loaded {
-                    Ok(agent) => {
-                        engine.install(agent);
+                match loaded.map(|agent| engine.install_next(agent)) {
+                    Ok(Ok(())) => {
                         // Following again: the next failure is news.
                         reported = None;
                     }
+                    Ok(Err(refused)) => tracing::error!(%url, "{refused}"),
                     Err(err) => tracing::warn!("cannot load published weights: {err:#}"),
                 }
             }
@@ -457,7 +476,11 @@ pub async fn follow(engine: Arc<Engine>, source: PathBuf, every: Duration) {
                 let file = current.0.clone();
                 let loaded = tokio::task::spawn_blocking(move || Agent::load(&file)).await;
                 match loaded {
-                    Ok(Ok(agent)) => engine.install(agent),
+                    Ok(Ok(agent)) => {
+                        if let Err(refused) = engine.install_next(agent) {
+                            tracing::error!(file = %current.0.display(), "{refused}");
+                        }
+                    }
                     Ok(Err(err)) => {
                         tracing::warn!(file = %current.0.display(), "cannot load weights: {err:#}")
                     }
@@ -469,5 +492,54 @@ pub async fn follow(engine: Arc<Engine>, source: PathBuf, every: Duration) {
             Err(err) => tracing::debug!(source = %source.display(), "no weights yet: {err:#}"),
         }
         tokio::time::sleep(every).await;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ptn_model::config::Algo;
+
+    fn zoo(file: &str) -> Agent {
+        let grid = Path::new(env!("CARGO_MANIFEST_DIR")).join("../results/reproduce/zoo");
+        Agent::load(&grid.join(file)).unwrap()
+    }
+
+    #[test]
+    fn a_followed_run_cannot_turn_into_another_task_or_algorithm() {
+        let engine = Engine::new(Limits::default());
+        engine
+            .install_next(zoo("Hopper-v4-ptn-s0.safetensors"))
+            .unwrap();
+        // The same observation width, another task's actions.
+        let err = engine
+            .install_next(zoo("InvertedDoublePendulum-v4-ptn-s0.safetensors"))
+            .unwrap_err();
+        assert!(
+            err.contains("now InvertedDoublePendulum-v4 ptn")
+                && err.contains("serves Hopper-v4 ptn"),
+            "{err}"
+        );
+        let err = engine
+            .install_next(zoo("Hopper-v4-ppn-s0.safetensors"))
+            .unwrap_err();
+        assert!(err.contains("now Hopper-v4 ppn"), "{err}");
+        let kept = engine.current().unwrap();
+        assert_eq!(
+            (kept.0.cfg.env, kept.0.cfg.algo),
+            (TaskId::Hopper, Algo::Ptn)
+        );
+        // Later weights of the same kind go in.
+        engine
+            .install_next(zoo("Hopper-v4-ptn-s1.safetensors"))
+            .unwrap();
+        assert!(
+            engine
+                .current()
+                .unwrap()
+                .0
+                .source
+                .ends_with("Hopper-v4-ptn-s1.safetensors")
+        );
     }
 }
