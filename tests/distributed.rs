@@ -425,6 +425,11 @@ fn an_actor_and_a_learner_refuse_addresses_and_sizes_that_cannot_work() {
         (["--learner", "http://127.0.0.1"], "needs a host and a port"),
         (["--num-envs", "0"], "0 is not in 1..=4096"),
         (["--num-envs", "5000"], "5000 is not in 1..=4096"),
+        // An id the learner would refuse at every registration.
+        (
+            ["--actor-id", &"a".repeat(200)],
+            "--actor-id: actor_id is 200 bytes",
+        ),
     ] {
         let output = ptn().arg("actor").args(args).output().unwrap();
         let stderr = String::from_utf8_lossy(&output.stderr);
@@ -433,23 +438,6 @@ fn an_actor_and_a_learner_refuse_addresses_and_sizes_that_cannot_work() {
             "{args:?}: {stderr}"
         );
     }
-    // An id the learner refuses at every registration.
-    let long_id = "a".repeat(200);
-    let output = ptn()
-        .args([
-            "actor",
-            "--learner",
-            "http://127.0.0.1:9",
-            "--actor-id",
-            &long_id,
-        ])
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(
-        !output.status.success() && stderr.contains("--actor-id: actor_id is 200 bytes"),
-        "{stderr}"
-    );
     let output = ptn()
         .args(["actor", "--learner", "http://10.255.0.1:50051"])
         .env("PTN_TOKEN", "secret")

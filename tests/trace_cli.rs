@@ -60,7 +60,7 @@ fn trace_writes_one_row_per_step_plus_the_start() {
 fn trace_rejects_bad_input_naming_the_problem() {
     let dir = tempfile::tempdir().unwrap();
     let good_actions = write(dir.path(), "good.csv", "0.1\n");
-    let cases: Vec<(Vec<String>, &str)> = vec![
+    let mut cases: Vec<(Vec<String>, &str)> = vec![
         (
             vec![
                 "--env".into(),
@@ -139,6 +139,18 @@ fn trace_rejects_bad_input_naming_the_problem() {
             "huge.json: expected",
         ),
     ];
+    // The trace may not overwrite its own input.
+    cases.push((
+        vec![
+            "--env".into(),
+            "InvertedPendulum-v4".into(),
+            "--actions".into(),
+            good_actions.clone(),
+            "--out".into(),
+            good_actions.clone(),
+        ],
+        "is the --actions file: the trace would overwrite its own input",
+    ));
     for (args, expected) in cases {
         let mut full = vec!["trace".to_owned()];
         full.extend(args);
@@ -152,6 +164,7 @@ fn trace_rejects_bad_input_naming_the_problem() {
         );
         assert!(!message.contains("panicked"), "{refs:?}: {message}");
     }
+    assert_eq!(std::fs::read_to_string(&good_actions).unwrap(), "0.1\n");
 }
 
 #[test]

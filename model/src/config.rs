@@ -198,6 +198,9 @@ impl Default for Config {
     }
 }
 
+/// The widest hidden or latent layer a configuration may ask for (the paper's is 128).
+const MAX_WIDTH: usize = 8192;
+
 /// A configuration file's settings.
 fn read_table(path: &Path) -> Result<toml::Table> {
     let text = std::fs::read_to_string(path)
@@ -315,6 +318,16 @@ impl Config {
         ] {
             if value.is_nan() || value < 0.0 || value.is_infinite() {
                 bail!("{name} must be a non-negative number, got {value}");
+            }
+        }
+        // A configuration also arrives with published weights and is sized from before any
+        // shape is compared: 131 072 wide would ask for 64 GiB a layer.
+        for (name, width) in [
+            ("hidden_dim", self.hidden_dim),
+            ("latent_dim", self.latent_dim),
+        ] {
+            if width > MAX_WIDTH {
+                bail!("{name} must be at most {MAX_WIDTH}, got {width}");
             }
         }
         if self.algo != Algo::Ppo && !(1..=16).contains(&self.depth) {
@@ -560,6 +573,14 @@ mod tests {
             ("gamma=1.5", "gamma must lie in [0, 1]"),
             ("learning_rate=0", "learning_rate must be a positive number"),
             ("depth=0", "depth must lie in 1..=16"),
+            (
+                "hidden_dim=131072",
+                "hidden_dim must be at most 8192, got 131072",
+            ),
+            (
+                "latent_dim=9000",
+                "latent_dim must be at most 8192, got 9000",
+            ),
             ("num_envs=3", "must be a multiple of num_envs (3)"),
             (
                 "minibatch_size=4096",

@@ -229,6 +229,7 @@ async fn act(
         .map_err(status_error)?
         .into_inner();
     let actions = reply.actions.context("reply without actions")?;
+    anyhow::ensure!(actions.cols > 0, "the reply's actions have no columns");
     writeln!(out, "weights version {}", reply.weights_version)?;
     for row in actions.to_f32().chunks(actions.cols as usize) {
         writeln!(out, "action {}", joined(row, 5))?;

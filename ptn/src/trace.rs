@@ -60,6 +60,14 @@ pub fn run(args: Args) -> Result<()> {
         env.observe(&mut obs);
     }
 
+    if let Some(out) = &args.out
+        && fs::canonicalize(out).ok() == fs::canonicalize(&args.actions).ok()
+    {
+        bail!(
+            "--out {} is the --actions file: the trace would overwrite its own input",
+            out.display()
+        );
+    }
     let sink: Box<dyn Write> = match &args.out {
         Some(path) => Box::new(
             fs::File::create(path).with_context(|| format!("creating {}", path.display()))?,
