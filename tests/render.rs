@@ -242,3 +242,43 @@ fn without_egl_the_command_says_what_it_needs() {
     );
     assert!(!out.exists());
 }
+
+/// A render that fails after its output is opened (here: at the first caption, for want of a
+/// font) leaves an earlier file of that name as it was and no partial file beside it; a
+/// folder that holds an earlier render's frames is refused, as new frames would mix with them.
+#[test]
+fn a_failed_render_leaves_an_earlier_output_as_it_was() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("old.gif");
+    std::fs::write(&out, b"an earlier render").unwrap();
+    let output = ptn()
+        .args(["render", "--weights", &zoo("Walker2d-v4-ppn-s0"), "--out"])
+        .arg(&out)
+        .env("PTN_FONT", "/nonexistent.ttf")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success(), "{stderr}");
+    assert!(stderr.contains("font /nonexistent.ttf"), "{stderr}");
+    assert_eq!(std::fs::read(&out).unwrap(), b"an earlier render");
+    let left: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(left, ["old.gif"], "a partial file was left");
+
+    let frames = dir.path().join("frames");
+    std::fs::create_dir(&frames).unwrap();
+    std::fs::write(frames.join("frame-000000.png"), b"earlier").unwrap();
+    let output = render(&zoo("Walker2d-v4-ppn-s0"), &frames, &[]);
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("already holds frames of an earlier render"),
+        "{stderr}"
+    );
+    assert_eq!(
+        std::fs::read(frames.join("frame-000000.png")).unwrap(),
+        b"earlier"
+    );
+}

@@ -15,16 +15,83 @@ pub trait FrameSink {
     fn finish(self: Box<Self>) -> Result<()>;
 }
 
-/// The sink for `path`, for frames `seconds` apart.
+/// The sink for `path`, for frames `seconds` apart. A file is written beside `path` and
+/// takes its name only once complete, so a render that fails leaves an earlier file there as
+/// it was.
 pub fn open_sink(path: &Path, width: u32, height: u32, seconds: f64) -> Result<Box<dyn FrameSink>> {
     match path.extension().and_then(|e| e.to_str()) {
-        Some("gif") => Ok(Box::new(Gif::create(path, width, height, seconds)?)),
-        Some("mp4") => Ok(Box::new(Mp4::spawn(path, width, height, seconds)?)),
+        Some(ext @ ("gif" | "mp4")) => {
+            let partial = Partial::beside(path, ext);
+            let inner: Box<dyn FrameSink> = if ext == "gif" {
+                Box::new(Gif::create(&partial.path, width, height, seconds)?)
+            } else {
+                Box::new(Mp4::spawn(&partial.path, width, height, seconds)?)
+            };
+            Ok(Box::new(Renamed {
+                inner,
+                partial,
+                target: path.to_owned(),
+            }))
+        }
         Some(other) => bail!(
             "--out {}: .{other} is not an output this writes; give a .gif, a .mp4 or a folder",
             path.display()
         ),
         None => Ok(Box::new(Frames::create(path, width, height)?)),
+    }
+}
+
+/// A file being written under a temporary name, removed unless it was completed.
+struct Partial {
+    path: PathBuf,
+    done: bool,
+}
+
+impl Partial {
+    fn beside(target: &Path, ext: &str) -> Partial {
+        let stem = target
+            .file_stem()
+            .and_then(|s| s.to_str())
+            .unwrap_or("render");
+        let name = format!(".{stem}.partial-{}.{ext}", std::process::id());
+        Partial {
+            path: target.with_file_name(name),
+            done: false,
+        }
+    }
+}
+
+impl Drop for Partial {
+    fn drop(&mut self) {
+        if !self.done {
+            let _ = fs::remove_file(&self.path);
+        }
+    }
+}
+
+/// A file sink that renames its finished file to the target.
+struct Renamed {
+    inner: Box<dyn FrameSink>,
+    partial: Partial,
+    target: PathBuf,
+}
+
+impl FrameSink for Renamed {
+    fn frame(&mut self, rgb: &[u8]) -> Result<()> {
+        self.inner.frame(rgb)
+    }
+
+    fn finish(mut self: Box<Self>) -> Result<()> {
+        self.inner.finish()?;
+        fs::rename(&self.partial.path, &self.target).with_context(|| {
+            format!(
+                "renaming {} to {}",
+                self.partial.path.display(),
+                self.target.display()
+            )
+        })?;
+        self.partial.done = true;
+        Ok(())
     }
 }
 
@@ -142,6 +209,18 @@ struct Frames {
 
 impl Frames {
     fn create(dir: &Path, width: u32, height: u32) -> Result<Frames> {
+        // Frames written over an earlier render's would leave its later ones behind, mixed in.
+        let held = fs::read_dir(dir).into_iter().flatten().flatten().any(|e| {
+            e.file_name()
+                .to_str()
+                .is_some_and(|n| n.starts_with("frame-") && n.ends_with(".png"))
+        });
+        if held {
+            bail!(
+                "--out {} already holds frames of an earlier render; give a new or empty folder",
+                dir.display()
+            );
+        }
         fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         Ok(Frames {
             dir: dir.to_owned(),
