@@ -499,6 +499,89 @@ async fn an_evaluation_stops_mid_episode_when_its_client_leaves() {
     }
 }
 
+/// A client that stays connected but stops reading an `Evaluate` stream (its HTTP/2 window
+/// full) is taken to be gone once it has read nothing for `--reader-patience-s`: its job slot
+/// is freed for others, and what it reads later is a stream cut short, with no summary.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_client_that_stops_reading_frees_its_evaluation_slot() {
+    let weights =
+        common::repo_root().join("results/reproduce/zoo/InvertedPendulum-v4-ptn-s0.safetensors");
+    let server = Server::start(&[
+        "--weights",
+        weights.to_str().unwrap(),
+        "--max-jobs",
+        "1",
+        "--reader-patience-s",
+        "1",
+    ]);
+    // A window of 64 bytes holds about three progress messages.
+    let stalled = Channel::from_shared(server.addr.clone())
+        .unwrap()
+        .initial_stream_window_size(64)
+        .initial_connection_window_size(64)
+        .connect()
+        .await
+        .unwrap();
+    let episodes = 500;
+    let request = EvaluateRequest {
+        protocol: V1,
+        task: "InvertedPendulum-v4".into(),
+        episodes,
+        seed: 0,
+        policy: mean(),
+    };
+    let mut stream = EvaluatorClient::new(stalled)
+        .evaluate(request.clone())
+        .await
+        .unwrap()
+        .into_inner();
+    let mut client = server.client().await;
+    assert_refused(
+        client.evaluate(request.clone()).await,
+        Code::ResourceExhausted,
+        "evaluations are running",
+    );
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let s = client
+            .status(StatusRequest { protocol: V1 })
+            .await
+            .unwrap()
+            .into_inner();
+        if s.running_evaluations == 0 {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the evaluation of a client that reads nothing kept its slot"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let mut read = 0;
+    while let Some(message) = stream.message().await.unwrap() {
+        assert!(
+            message.summary.is_none(),
+            "the stalled evaluation ran to its end"
+        );
+        read += 1;
+    }
+    assert!(read < episodes, "{read} messages");
+    // The slot is free: a reading client's evaluation runs to its summary.
+    let mut fresh = client
+        .evaluate(EvaluateRequest {
+            episodes: 2,
+            ..request
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut summary = None;
+    while let Some(message) = fresh.message().await.unwrap() {
+        summary = message.summary.or(summary);
+    }
+    assert_eq!(summary.expect("a summary").returns.len(), 2);
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn follows_the_weights_a_run_publishes() {
     let dir = tempfile::tempdir().unwrap();

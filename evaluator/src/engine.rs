@@ -30,6 +30,9 @@ pub struct Limits {
     /// the model-free policies): above one call's largest, so that a small call still goes
     /// through beside a large one, but below two large ones.
     pub max_leaves_in_flight: u128,
+    /// How long an `Evaluate` stream waits for its client to take the next message before
+    /// the client is taken to be gone (connected, reading nothing) and its job is stopped.
+    pub reader_patience: std::time::Duration,
 }
 
 /// Rows × leaves planned in one piece of an `Act`: between pieces the call checks whether it
@@ -47,6 +50,7 @@ impl Default for Limits {
             max_episodes: 1000,
             max_jobs: 2,
             max_leaves_in_flight: 3 << 19,
+            reader_patience: std::time::Duration::from_secs(60),
         }
     }
 }

@@ -53,6 +53,11 @@ pub struct Args {
     /// RESOURCE_EXHAUSTED.
     #[arg(long, default_value_t = Limits::default().max_leaves_in_flight as u64)]
     pub max_leaves_in_flight: u64,
+    /// Seconds an Evaluate stream waits for its client to read the next message; a client
+    /// that reads nothing for longer is taken to be gone and its evaluation is stopped.
+    #[arg(long, default_value_t = Limits::default().reader_patience.as_secs(),
+          value_parser = clap::value_parser!(u64).range(1..))]
+    pub reader_patience_s: u64,
     /// Largest request accepted, in MiB.
     #[arg(long, default_value_t = 64)]
     pub max_message_mib: usize,
@@ -95,6 +100,7 @@ pub async fn serve_on(
         max_episodes: args.max_episodes,
         max_jobs: args.max_jobs,
         max_leaves_in_flight: args.max_leaves_in_flight as u128,
+        reader_patience: Duration::from_secs(args.reader_patience_s),
         ..Limits::default()
     };
     let token =

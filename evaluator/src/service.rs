@@ -94,9 +94,6 @@ pub fn parse_policy(policy: Option<&ptn_proto::Policy>) -> Result<TestPolicy, St
 /// The largest π-Q shift a tree query may ask for (the paper's is 1e-3).
 const MAX_DELTA: f64 = 1e3;
 
-/// How long an `Evaluate` stream waits for its client to take the next message.
-const READER_PATIENCE: std::time::Duration = std::time::Duration::from_secs(60);
-
 /// Sets `cancel` as soon as the client of `stream` goes away, mid-episode too (an episode of a
 /// wide tree can plan for minutes before its result would find the stream closed). The watch
 /// ends when the returned sender is dropped, at the end of the job, so it never keeps the
@@ -205,9 +202,17 @@ impl Evaluator for EvaluatorService {
         let finished = stop_when_the_client_leaves(&tx, cancel.clone());
         let runtime = tokio::runtime::Handle::current();
         // A client that reads nothing for this long is taken to be gone: its slot is freed.
-        let send = move |message| {
-            let sent = runtime.block_on(tx.send_timeout(message, READER_PATIENCE));
-            sent.is_ok()
+        let patience = engine.limits.reader_patience;
+        let send = move |message| match runtime.block_on(tx.send_timeout(message, patience)) {
+            Ok(()) => true,
+            Err(tokio::sync::mpsc::error::SendTimeoutError::Timeout(_)) => {
+                tracing::warn!(
+                    "an Evaluate client read nothing for {} s: its evaluation is stopped",
+                    patience.as_secs()
+                );
+                false
+            }
+            Err(tokio::sync::mpsc::error::SendTimeoutError::Closed(_)) => false,
         };
         tokio::task::spawn_blocking(move || {
             let _slot = slot;
