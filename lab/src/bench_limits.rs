@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Result, ensure};
 use clap::Parser;
 use ptn_model::Algo;
-use ptn_model::kernels::{gemm_accumulate, tanh_in_place};
+use ptn_model::kernels::{Panels, gemm_accumulate, tanh_in_place};
 use ptn_plan::agent::Agent;
 use ptn_tasks::{Assets, Env};
 use ptn_train::handoff;
@@ -138,10 +138,13 @@ fn rate_each(threads: usize, m: usize, k: usize, n: usize) -> f64 {
         let running: Vec<_> = (0..threads)
             .map(|_| {
                 scope.spawn(|| {
-                    let (a, b) = (vec![0.5f32; m * k], vec![0.25f32; k * n]);
+                    let (a, b) = (
+                        vec![0.5f32; m * k],
+                        Panels::pack(&vec![0.25f32; k * n], k, n),
+                    );
                     let mut c = vec![0.0f32; m * n];
                     start.wait();
-                    rate(m, k, n, || gemm_accumulate(&a, &b, &mut c, k, n))
+                    rate(m, k, n, || gemm_accumulate(&a, b.all(), &mut c))
                 })
             })
             .collect();
@@ -182,9 +185,12 @@ pub fn run(args: Args) -> Result<()> {
         .into_iter()
         .chain([(1600, hidden, 1), (1600, hidden, act)])
     {
-        let (a, b) = (vec![0.5f32; m * k], vec![0.25f32; k * n]);
+        let (a, b) = (
+            vec![0.5f32; m * k],
+            Panels::pack(&vec![0.25f32; k * n], k, n),
+        );
         let mut c = vec![0.0f32; m * n];
-        let ours = rate(m, k, n, || gemm_accumulate(&a, &b, &mut c, k, n));
+        let ours = rate(m, k, n, || gemm_accumulate(&a, b.all(), &mut c));
         let (ta, tb) = (
             Tensor::ones([m as i64, k as i64], (Kind::Float, Device::Cpu)),
             Tensor::ones([k as i64, n as i64], (Kind::Float, Device::Cpu)),

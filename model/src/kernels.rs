@@ -81,20 +81,101 @@ pub fn unit_row(row: &mut [f32]) -> f32 {
     norm
 }
 
-/// `c += a·b` for row-major `a` (`m × k`), `b` (`k × n`) and `c` (`m × n`), `m` taken from
-/// `c`. Tiles of `c` up to six rows by two vector registers wide stay in registers through
-/// the whole `k` loop, each step two loads of `b`, six broadcasts of `a` and twelve fused
-/// multiply-adds; written for AVX-512 and for AVX2 (the widest the CPU has runs), and as a
-/// plain loop elsewhere. At the layer sizes here (k, n ≤ a few hundred) `b` stays in cache,
-/// so nothing is packed and a call costs little more than its arithmetic (a general GEMM's
-/// packing and set-up cost tens of microseconds at one row).
-pub fn gemm_accumulate(a: &[f32], b: &[f32], c: &mut [f32], k: usize, n: usize) {
+/// Columns in one panel of a packed matrix ([`Panels`]).
+pub const PANEL: usize = 32;
+
+/// A `k × n` matrix (a layer's inputs × outputs) packed for [`gemm_accumulate`]: its columns
+/// in panels of [`PANEL`] (the last one narrower), each panel's `k` rows of `width` values
+/// one after another. The columns a register tile multiplies then lie in one contiguous
+/// block (16 KiB at k = 128) that stays in L1 cache while every row of `a` passes over it;
+/// read out of a row-major matrix with a stride of `n`, the same columns kept missing the
+/// cache at the planner's 800–1 600 rows (an AVX-512 Xeon: 37–39 GFLOP/s there, 49–54
+/// packed, `ptn bench limits`).
+pub struct Panels {
+    data: Vec<f32>,
+    k: usize,
+    n: usize,
+}
+
+impl Panels {
+    /// Packs the row-major `k × n` matrix `b`.
+    pub fn pack(b: &[f32], k: usize, n: usize) -> Panels {
+        assert_eq!(
+            b.len(),
+            k * n,
+            "panels: {} values do not make {k} × {n}",
+            b.len()
+        );
+        let mut data = Vec::with_capacity(k * n);
+        for first in (0..n).step_by(PANEL) {
+            let columns = first..n.min(first + PANEL);
+            for row in b.chunks_exact(n.max(1)) {
+                data.extend_from_slice(&row[columns.clone()]);
+            }
+        }
+        Panels { data, k, n }
+    }
+
+    /// Every row.
+    pub fn all(&self) -> PanelRows<'_> {
+        self.rows(0..self.k)
+    }
+
+    /// Rows `range` (a layer's inputs `range`), as a `range.len() × n` matrix.
+    pub fn rows(&self, range: std::ops::Range<usize>) -> PanelRows<'_> {
+        assert!(
+            range.start <= range.end && range.end <= self.k,
+            "rows out of the matrix"
+        );
+        PanelRows {
+            data: &self.data,
+            rows: self.k,
+            first: range.start,
+            k: range.len(),
+            n: self.n,
+        }
+    }
+}
+
+/// Some consecutive rows of [`Panels`]: the `b` of a product.
+#[derive(Clone, Copy)]
+pub struct PanelRows<'a> {
+    data: &'a [f32],
+    /// Rows of the whole matrix.
+    rows: usize,
+    first: usize,
+    k: usize,
+    n: usize,
+}
+
+impl PanelRows<'_> {
+    /// Where column `col` of the first selected row lies in the data, and the distance from
+    /// one row to the next in that column's panel.
+    #[inline(always)]
+    fn column(&self, col: usize) -> (usize, usize) {
+        let panel = col / PANEL;
+        let width = PANEL.min(self.n - panel * PANEL);
+        (
+            panel * PANEL * self.rows + self.first * width + col % PANEL,
+            width,
+        )
+    }
+}
+
+/// `c += a·b` for row-major `a` (`m × k`) and `c` (`m × n`), `m` taken from `c`, and `b`
+/// packed ([`Panels`]). Tiles of `c` up to six rows by two vector registers wide stay in
+/// registers through the whole `k` loop, each step two loads of `b`, six broadcasts of `a`
+/// and twelve fused multiply-adds; written for AVX-512 and for AVX2 (the widest the CPU has
+/// runs), and as a plain loop elsewhere. At the layer sizes here (k, n ≤ a few hundred) `b`
+/// stays in cache, so `a` is not packed and a call costs little more than its arithmetic (a
+/// general GEMM's packing and set-up cost tens of microseconds at one row).
+pub fn gemm_accumulate(a: &[f32], b: PanelRows<'_>, c: &mut [f32]) {
+    let (k, n) = (b.k, b.n);
     let m = c.len() / n.max(1);
     assert!(
-        c.len() == m * n && a.len() == m * k && b.len() == k * n,
-        "gemm: a {} values, b {}, c {} do not make {m} × {k} by {k} × {n}",
+        c.len() == m * n && a.len() == m * k,
+        "gemm: a {} values, c {} do not make {m} × {k} by {k} × {n}",
         a.len(),
-        b.len(),
         c.len()
     );
     if m == 0 || n == 0 {
@@ -105,22 +186,24 @@ pub fn gemm_accumulate(a: &[f32], b: &[f32], c: &mut [f32], k: usize, n: usize) 
         if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("fma") {
             // SAFETY: the CPU has the features the function is compiled for, and the shapes
             // were checked above.
-            return unsafe { avx512::gemm(a, b, c, k, n) };
+            return unsafe { avx512::gemm(a, b, c) };
         }
         if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
             // SAFETY: as above.
-            return unsafe { avx2::gemm(a, b, c, k, n) };
+            return unsafe { avx2::gemm(a, b, c) };
         }
     }
-    gemm_plain(a, b, c, k, n)
+    gemm_plain(a, b, c)
 }
 
 /// The same product as plain loops: CPUs without AVX2, and the tests' second opinion.
-fn gemm_plain(a: &[f32], b: &[f32], c: &mut [f32], k: usize, n: usize) {
+fn gemm_plain(a: &[f32], b: PanelRows<'_>, c: &mut [f32]) {
+    let (k, n) = (b.k, b.n);
     for (a_row, c_row) in a.chunks_exact(k).zip(c.chunks_exact_mut(n)) {
-        for (x, b_row) in a_row.iter().zip(b.chunks_exact(n)) {
-            for (y, w) in c_row.iter_mut().zip(b_row) {
-                *y += x * w;
+        for (col, y) in c_row.iter_mut().enumerate() {
+            let (at, stride) = b.column(col);
+            for (kk, x) in a_row.iter().enumerate() {
+                *y += x * b.data[at + kk * stride];
             }
         }
     }
@@ -139,9 +222,10 @@ macro_rules! simd_gemm {
 
             /// See [`super::gemm_accumulate`]; the caller checked the shapes.
             #[target_feature(enable = $features)]
-            pub unsafe fn gemm(a: &[f32], b: &[f32], c: &mut [f32], k: usize, n: usize) {
+            pub unsafe fn gemm(a: &[f32], b: super::PanelRows<'_>, c: &mut [f32]) {
+                let (k, n) = (b.k, b.n);
                 let m = c.len() / n;
-                let (a, b, c) = (a.as_ptr(), b.as_ptr(), c.as_mut_ptr());
+                let (a, c) = (a.as_ptr(), c.as_mut_ptr());
                 let mut j = 0;
                 while j + LANES <= n {
                     // Six rows by two vectors: twelve independent multiply-add chains; one
@@ -154,24 +238,27 @@ macro_rules! simd_gemm {
                         // the matrices.
                         unsafe {
                             let (a, c) = (a.add(i * k), c.add(i * n + j));
-                            let b = b.add(j);
+                            let b = |v: usize| {
+                                let (at, stride) = b.column(j + v * LANES);
+                                (b.data.as_ptr().add(at), stride)
+                            };
                             match (rows, vectors) {
-                                (6, 2) => tile::<6, 2>(a, b, c, k, n),
-                                (5, 2) => tile::<5, 2>(a, b, c, k, n),
-                                (4, 2) => tile::<4, 2>(a, b, c, k, n),
-                                (3, 2) => tile::<3, 2>(a, b, c, k, n),
-                                (2, 4) => tile::<2, 4>(a, b, c, k, n),
-                                (2, 3) => tile::<2, 3>(a, b, c, k, n),
-                                (2, 2) => tile::<2, 2>(a, b, c, k, n),
-                                (1, 4) => tile::<1, 4>(a, b, c, k, n),
-                                (1, 3) => tile::<1, 3>(a, b, c, k, n),
-                                (1, 2) => tile::<1, 2>(a, b, c, k, n),
-                                (6, _) => tile::<6, 1>(a, b, c, k, n),
-                                (5, _) => tile::<5, 1>(a, b, c, k, n),
-                                (4, _) => tile::<4, 1>(a, b, c, k, n),
-                                (3, _) => tile::<3, 1>(a, b, c, k, n),
-                                (2, _) => tile::<2, 1>(a, b, c, k, n),
-                                _ => tile::<1, 1>(a, b, c, k, n),
+                                (6, 2) => tile::<6, 2>(a, std::array::from_fn(b), c, k, n),
+                                (5, 2) => tile::<5, 2>(a, std::array::from_fn(b), c, k, n),
+                                (4, 2) => tile::<4, 2>(a, std::array::from_fn(b), c, k, n),
+                                (3, 2) => tile::<3, 2>(a, std::array::from_fn(b), c, k, n),
+                                (2, 4) => tile::<2, 4>(a, std::array::from_fn(b), c, k, n),
+                                (2, 3) => tile::<2, 3>(a, std::array::from_fn(b), c, k, n),
+                                (2, 2) => tile::<2, 2>(a, std::array::from_fn(b), c, k, n),
+                                (1, 4) => tile::<1, 4>(a, std::array::from_fn(b), c, k, n),
+                                (1, 3) => tile::<1, 3>(a, std::array::from_fn(b), c, k, n),
+                                (1, 2) => tile::<1, 2>(a, std::array::from_fn(b), c, k, n),
+                                (6, _) => tile::<6, 1>(a, std::array::from_fn(b), c, k, n),
+                                (5, _) => tile::<5, 1>(a, std::array::from_fn(b), c, k, n),
+                                (4, _) => tile::<4, 1>(a, std::array::from_fn(b), c, k, n),
+                                (3, _) => tile::<3, 1>(a, std::array::from_fn(b), c, k, n),
+                                (2, _) => tile::<2, 1>(a, std::array::from_fn(b), c, k, n),
+                                _ => tile::<1, 1>(a, std::array::from_fn(b), c, k, n),
                             }
                         }
                         i += rows;
@@ -181,7 +268,7 @@ macro_rules! simd_gemm {
                 // The last columns, fewer than a vector (a head's one value, an action).
                 if j < n {
                     // SAFETY: the columns j..n lie inside the matrices.
-                    unsafe { narrow(a, b, c, m, k, n, j) };
+                    unsafe { narrow(a, b, c, m, j) };
                 }
             }
 
@@ -191,13 +278,12 @@ macro_rules! simd_gemm {
             #[target_feature(enable = $features)]
             unsafe fn narrow(
                 a: *const f32,
-                b: *const f32,
+                b: super::PanelRows<'_>,
                 c: *mut f32,
                 m: usize,
-                k: usize,
-                n: usize,
                 j: usize,
             ) {
+                let (k, n) = (b.k, b.n);
                 // On the stack at the layer sizes here; a wider input takes the heap.
                 let (mut stack, mut heap) = ([0f32; 512], Vec::new());
                 let column: &mut [f32] = if k <= stack.len() {
@@ -207,9 +293,9 @@ macro_rules! simd_gemm {
                     &mut heap
                 };
                 for col in j..n {
+                    let (at, stride) = b.column(col);
                     for (kk, v) in column.iter_mut().enumerate() {
-                        // SAFETY: kk < k, col < n.
-                        *v = unsafe { *b.add(kk * n + col) };
+                        *v = b.data[at + kk * stride];
                     }
                     for row in 0..m {
                         // SAFETY: row < m; the vector loads stay below k.
@@ -251,13 +337,14 @@ macro_rules! simd_gemm {
                 }
             }
 
-            /// `c[..R, ..V·LANES] += a[..R, ..k]·b[..k, ..V·LANES]` (leading dimensions `k`,
-            /// `n`, `n`), the tile held in registers.
+            /// `c[..R, ..V·LANES] += a[..R, ..k]·b[..k, ..V·LANES]` (leading dimensions `k`
+            /// and `n`), the tile held in registers; `b` gives each vector of columns its
+            /// first row and its stride.
             #[target_feature(enable = $features)]
             #[inline]
             unsafe fn tile<const R: usize, const V: usize>(
                 a: *const f32,
-                b: *const f32,
+                b: [(*const f32, usize); V],
                 c: *mut f32,
                 k: usize,
                 n: usize,
@@ -273,7 +360,7 @@ macro_rules! simd_gemm {
                     for kk in 0..k {
                         let mut w: [$vector; V] = [$splat(0.0); V];
                         for v in 0..V {
-                            w[v] = $load(b.add(kk * n + v * LANES));
+                            w[v] = $load(b[v].0.add(kk * b[v].1));
                         }
                         for r in 0..R {
                             let x = $splat(*a.add(r * k + kk));
@@ -317,12 +404,12 @@ simd_gemm!(
 );
 
 /// A linear layer `y = x·Wᵀ + b` over row-major activations, the weight kept input-major
-/// (`[inputs][outputs]`, libtorch's transposed) for [`gemm_accumulate`]; any range of its
-/// inputs can be multiplied alone, so that a layer fed `[s | a]` multiplies `s` and `a`
-/// separately.
+/// (`[inputs][outputs]`, libtorch's transposed) and packed for [`gemm_accumulate`]; any
+/// range of its inputs can be multiplied alone, so that a layer fed `[s | a]` multiplies `s`
+/// and `a` separately.
 pub struct Dense {
     /// `[inputs][outputs]`.
-    weight: Vec<f32>,
+    weight: Panels,
     bias: Vec<f32>,
     inputs: usize,
 }
@@ -341,10 +428,13 @@ impl Dense {
             "{name}: weight {size:?} and bias {:?} do not make a linear layer",
             bias.size()
         );
+        let (outputs, inputs) = (size[0] as usize, size[1] as usize);
+        let input_major: Vec<f32> =
+            Vec::try_from(weight.detach().transpose(0, 1).contiguous().view([-1]))?;
         Ok(Dense {
-            weight: Vec::try_from(weight.detach().transpose(0, 1).contiguous().view([-1]))?,
+            weight: Panels::pack(&input_major, inputs, outputs),
             bias: Vec::try_from(bias.detach().contiguous().view([-1]))?,
-            inputs: size[1] as usize,
+            inputs,
         })
     }
 
@@ -374,9 +464,7 @@ impl Dense {
     /// `outputs`.
     pub fn accumulate(&self, x: &[f32], inputs: Range<usize>, y: &mut [f32]) {
         assert!(inputs.end <= self.inputs, "inputs out of the layer");
-        let n = self.outputs();
-        let k = inputs.len();
-        gemm_accumulate(x, &self.weight[inputs.start * n..inputs.end * n], y, k, n);
+        gemm_accumulate(x, self.weight.rows(inputs), y);
     }
 }
 
@@ -440,10 +528,11 @@ mod tests {
                 (0..len).map(|_| rng.random_range(-1.0..1.0)).collect()
             };
             let (a, b, c0) = (values(m * k), values(k * n), values(m * n));
+            let packed = Panels::pack(&b, k, n);
             let mut c = c0.clone();
-            gemm_accumulate(&a, &b, &mut c, k, n);
+            gemm_accumulate(&a, packed.all(), &mut c);
             let mut plain = c0.clone();
-            gemm_plain(&a, &b, &mut plain, k, n);
+            gemm_plain(&a, packed.all(), &mut plain);
             for (got, want) in [&c, &plain].into_iter().flat_map(|got| {
                 got.iter()
                     .zip(reference(&a, &b, &c0, k, n))
@@ -457,9 +546,40 @@ mod tests {
         }
     }
 
+    /// A layer fed `[s | a]` multiplies each part by its own rows of the packed weight.
+    #[test]
+    fn gemm_over_some_rows_of_a_packed_matrix() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+        for (m, rows, range, n) in [
+            (7, 131, 128..131, 128),
+            (25, 131, 0..128, 70),
+            (2, 40, 5..37, 3),
+        ] {
+            let mut values = |len: usize| -> Vec<f32> {
+                (0..len).map(|_| rng.random_range(-1.0..1.0)).collect()
+            };
+            let k = range.len();
+            let (a, b, c0) = (values(m * k), values(rows * n), values(m * n));
+            let mut c = c0.clone();
+            gemm_accumulate(&a, Panels::pack(&b, rows, n).rows(range.clone()), &mut c);
+            let part = &b[range.start * n..range.end * n];
+            for (got, want) in c.iter().zip(reference(&a, part, &c0, k, n)) {
+                assert!(
+                    (*got as f64 - want).abs() < 1e-5 * (1.0 + k as f64).sqrt(),
+                    "{m}×{k}·{k}×{n} of rows {range:?}: {got} vs {want}"
+                );
+            }
+        }
+    }
+
     #[test]
     #[should_panic(expected = "do not make")]
     fn gemm_refuses_mismatched_shapes() {
-        gemm_accumulate(&[1.0; 6], &[1.0; 6], &mut [0.0; 5], 3, 2);
+        gemm_accumulate(
+            &[1.0; 6],
+            Panels::pack(&[1.0; 6], 3, 2).all(),
+            &mut [0.0; 5],
+        );
     }
 }
