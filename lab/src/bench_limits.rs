@@ -82,6 +82,24 @@ fn rate(m: usize, k: usize, n: usize, mut f: impl FnMut()) -> f64 {
     flops * reps as f64 / started.elapsed().as_secs_f64() / 1e9
 }
 
+/// The best rates of two ways to compute one `m × k × n` product over nine rounds, taking
+/// turns: these machines' speed drifts within seconds, and a drift then slows both alike
+/// instead of deciding their ratio.
+fn best_rates_taking_turns(
+    m: usize,
+    k: usize,
+    n: usize,
+    mut first: impl FnMut(),
+    mut second: impl FnMut(),
+) -> (f64, f64) {
+    (0..9).fold((0f64, 0f64), |(a, b), _| {
+        (
+            a.max(rate(m, k, n, &mut first)),
+            b.max(rate(m, k, n, &mut second)),
+        )
+    })
+}
+
 /// Nanoseconds a value of `tanh` in place over `len` values spread over [−4, 4], ours and
 /// libtorch's, the best of three rounds of about 0.1 s each: every hidden layer's output
 /// goes through one, so beside a layer's GEMM it is the planner's and the learner's other cost.
@@ -168,7 +186,9 @@ pub fn run(args: Args) -> Result<()> {
     let (obs, act) = (agent.obs_dim(), agent.act_dim());
     let (hidden, latent) = (agent.cfg.hidden_dim, agent.cfg.latent_dim);
 
-    out!("GEMM c += a·b at the layer shapes, one thread, GFLOP/s")?;
+    out!(
+        "GEMM c += a·b at the layer shapes, one thread, GFLOP/s (the best of nine rounds, taking turns)"
+    )?;
     out!(
         "{:<20} {:>12} {:>12} {:>10}",
         "m × k × n",
@@ -190,15 +210,20 @@ pub fn run(args: Args) -> Result<()> {
             Panels::pack(&vec![0.25f32; k * n], k, n),
         );
         let mut c = vec![0.0f32; m * n];
-        let ours = rate(m, k, n, || gemm_accumulate(&a, b.all(), &mut c));
         let (ta, tb) = (
             Tensor::ones([m as i64, k as i64], (Kind::Float, Device::Cpu)),
             Tensor::ones([k as i64, n as i64], (Kind::Float, Device::Cpu)),
         );
         let mut tc = Tensor::zeros([m as i64, n as i64], (Kind::Float, Device::Cpu));
-        let libtorch = rate(m, k, n, || {
-            let _ = tc.addmm_(&ta, &tb);
-        });
+        let (ours, libtorch) = best_rates_taking_turns(
+            m,
+            k,
+            n,
+            || gemm_accumulate(&a, b.all(), &mut c),
+            || {
+                let _ = tc.addmm_(&ta, &tb);
+            },
+        );
         if n == hidden {
             peak = peak.max(ours).max(libtorch);
         }

@@ -238,27 +238,23 @@ macro_rules! simd_gemm {
                         // the matrices.
                         unsafe {
                             let (a, c) = (a.add(i * k), c.add(i * n + j));
-                            let b = |v: usize| {
-                                let (at, stride) = b.column(j + v * LANES);
-                                (b.data.as_ptr().add(at), stride)
-                            };
                             match (rows, vectors) {
-                                (6, 2) => tile::<6, 2>(a, std::array::from_fn(b), c, k, n),
-                                (5, 2) => tile::<5, 2>(a, std::array::from_fn(b), c, k, n),
-                                (4, 2) => tile::<4, 2>(a, std::array::from_fn(b), c, k, n),
-                                (3, 2) => tile::<3, 2>(a, std::array::from_fn(b), c, k, n),
-                                (2, 4) => tile::<2, 4>(a, std::array::from_fn(b), c, k, n),
-                                (2, 3) => tile::<2, 3>(a, std::array::from_fn(b), c, k, n),
-                                (2, 2) => tile::<2, 2>(a, std::array::from_fn(b), c, k, n),
-                                (1, 4) => tile::<1, 4>(a, std::array::from_fn(b), c, k, n),
-                                (1, 3) => tile::<1, 3>(a, std::array::from_fn(b), c, k, n),
-                                (1, 2) => tile::<1, 2>(a, std::array::from_fn(b), c, k, n),
-                                (6, _) => tile::<6, 1>(a, std::array::from_fn(b), c, k, n),
-                                (5, _) => tile::<5, 1>(a, std::array::from_fn(b), c, k, n),
-                                (4, _) => tile::<4, 1>(a, std::array::from_fn(b), c, k, n),
-                                (3, _) => tile::<3, 1>(a, std::array::from_fn(b), c, k, n),
-                                (2, _) => tile::<2, 1>(a, std::array::from_fn(b), c, k, n),
-                                _ => tile::<1, 1>(a, std::array::from_fn(b), c, k, n),
+                                (6, 2) => tile::<6, 2>(a, columns(b, j), c, k, n),
+                                (5, 2) => tile::<5, 2>(a, columns(b, j), c, k, n),
+                                (4, 2) => tile::<4, 2>(a, columns(b, j), c, k, n),
+                                (3, 2) => tile::<3, 2>(a, columns(b, j), c, k, n),
+                                (2, 4) => tile::<2, 4>(a, columns(b, j), c, k, n),
+                                (2, 3) => tile::<2, 3>(a, columns(b, j), c, k, n),
+                                (2, 2) => tile::<2, 2>(a, columns(b, j), c, k, n),
+                                (1, 4) => tile::<1, 4>(a, columns(b, j), c, k, n),
+                                (1, 3) => tile::<1, 3>(a, columns(b, j), c, k, n),
+                                (1, 2) => tile::<1, 2>(a, columns(b, j), c, k, n),
+                                (6, _) => tile::<6, 1>(a, columns(b, j), c, k, n),
+                                (5, _) => tile::<5, 1>(a, columns(b, j), c, k, n),
+                                (4, _) => tile::<4, 1>(a, columns(b, j), c, k, n),
+                                (3, _) => tile::<3, 1>(a, columns(b, j), c, k, n),
+                                (2, _) => tile::<2, 1>(a, columns(b, j), c, k, n),
+                                _ => tile::<1, 1>(a, columns(b, j), c, k, n),
                             }
                         }
                         i += rows;
@@ -335,6 +331,20 @@ macro_rules! simd_gemm {
                         }
                     }
                 }
+            }
+
+            /// The first row and the stride of each of `V` vectors of columns from `j` on.
+            #[inline(always)]
+            fn columns<const V: usize>(
+                b: super::PanelRows<'_>,
+                j: usize,
+            ) -> [(*const f32, usize); V] {
+                let mut columns = [(std::ptr::null(), 0); V];
+                for (v, column) in columns.iter_mut().enumerate() {
+                    let (at, stride) = b.column(j + v * LANES);
+                    *column = (b.data[at..].as_ptr(), stride);
+                }
+                columns
             }
 
             /// `c[..R, ..V·LANES] += a[..R, ..k]·b[..k, ..V·LANES]` (leading dimensions `k`
