@@ -153,6 +153,23 @@ fn assert_refused<T: std::fmt::Debug>(result: Result<T, tonic::Status>, code: Co
     );
 }
 
+/// Waits until the evaluator runs no evaluation, failing with `why` after `within`.
+async fn no_evaluation_within(client: &mut EvaluatorClient<Channel>, within: Duration, why: &str) {
+    let deadline = Instant::now() + within;
+    loop {
+        let status = client
+            .status(StatusRequest { protocol: V1 })
+            .await
+            .unwrap()
+            .into_inner();
+        if status.running_evaluations == 0 {
+            return;
+        }
+        assert!(Instant::now() < deadline, "{why}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_rpc_answers_and_every_bad_request_is_refused() {
     let dir = tempfile::tempdir().unwrap();
@@ -421,22 +438,12 @@ async fn every_rpc_answers_and_every_bad_request_is_refused() {
         "evaluations are running",
     );
     drop(long);
-    let deadline = Instant::now() + Duration::from_secs(20);
-    loop {
-        let s = client
-            .status(StatusRequest { protocol: V1 })
-            .await
-            .unwrap()
-            .into_inner();
-        if s.running_evaluations == 0 {
-            break;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "the dropped evaluation was not cancelled"
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    no_evaluation_within(
+        &mut client,
+        Duration::from_secs(20),
+        "the dropped evaluation was not cancelled",
+    )
+    .await;
     let served = client
         .status(StatusRequest { protocol: V1 })
         .await
@@ -489,19 +496,18 @@ async fn an_evaluation_stops_mid_episode_when_its_client_leaves() {
     assert_eq!(running(client.clone()).await, 1);
     tokio::time::sleep(Duration::from_millis(500)).await;
     drop(stream);
-    let left = Instant::now();
-    while running(client.clone()).await != 0 {
-        assert!(
-            left.elapsed() < Duration::from_secs(2),
-            "the evaluation went on planning for its gone client"
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    no_evaluation_within(
+        &mut client,
+        Duration::from_secs(2),
+        "the evaluation went on planning for its gone client",
+    )
+    .await;
 }
 
 /// A client that stays connected but stops reading an `Evaluate` stream (its HTTP/2 window
 /// full) is taken to be gone once it has read nothing for `--reader-patience-s`: its job slot
-/// is freed for others, and what it reads later is a stream cut short, with no summary.
+/// is freed for others after that one wait, and what it reads later is a stream cut short,
+/// with no summary.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_client_that_stops_reading_frees_its_evaluation_slot() {
     let weights =
@@ -512,7 +518,7 @@ async fn a_client_that_stops_reading_frees_its_evaluation_slot() {
         "--max-jobs",
         "1",
         "--reader-patience-s",
-        "1",
+        "2",
     ]);
     // A window of 64 bytes holds about three progress messages.
     let stalled = Channel::from_shared(server.addr.clone())
@@ -530,6 +536,7 @@ async fn a_client_that_stops_reading_frees_its_evaluation_slot() {
         seed: 0,
         policy: mean(),
     };
+    let called = Instant::now();
     let mut stream = EvaluatorClient::new(stalled)
         .evaluate(request.clone())
         .await
@@ -541,22 +548,14 @@ async fn a_client_that_stops_reading_frees_its_evaluation_slot() {
         Code::ResourceExhausted,
         "evaluations are running",
     );
-    let deadline = Instant::now() + Duration::from_secs(30);
-    loop {
-        let s = client
-            .status(StatusRequest { protocol: V1 })
-            .await
-            .unwrap()
-            .into_inner();
-        if s.running_evaluations == 0 {
-            break;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "the evaluation of a client that reads nothing kept its slot"
-        );
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
+    // Eight episodes end on each step of 1 000 (the parallel environments): the slot must
+    // be freed after one wait of 2 s, not one a finished episode.
+    no_evaluation_within(
+        &mut client,
+        Duration::from_secs(8).saturating_sub(called.elapsed()),
+        "the evaluation of a client that reads nothing kept its slot past its patience",
+    )
+    .await;
     let mut read = 0;
     while let Some(message) = stream.message().await.unwrap() {
         assert!(

@@ -201,18 +201,31 @@ impl Evaluator for EvaluatorService {
         let cancel = Arc::new(AtomicBool::new(false));
         let finished = stop_when_the_client_leaves(&tx, cancel.clone());
         let runtime = tokio::runtime::Handle::current();
-        // A client that reads nothing for this long is taken to be gone: its slot is freed.
+        // A client that reads nothing for this long is taken to be gone: its job stops. Once
+        // the job is stopped (for that or because the client left) nothing waits on the
+        // stream any more: the episodes that finish with the last one, and the final status,
+        // go only where there is room, so the slot is freed after one wait, not one a message.
         let patience = engine.limits.reader_patience;
-        let send = move |message| match runtime.block_on(tx.send_timeout(message, patience)) {
-            Ok(()) => true,
-            Err(tokio::sync::mpsc::error::SendTimeoutError::Timeout(_)) => {
-                tracing::warn!(
-                    "an Evaluate client read nothing for {} s: its evaluation is stopped",
-                    patience.as_secs()
-                );
-                false
+        let stopped = cancel.clone();
+        let send = move |message| {
+            if stopped.load(Ordering::Relaxed) {
+                return tx.try_send(message).is_ok();
             }
-            Err(tokio::sync::mpsc::error::SendTimeoutError::Closed(_)) => false,
+            match runtime.block_on(tx.send_timeout(message, patience)) {
+                Ok(()) => true,
+                Err(tokio::sync::mpsc::error::SendTimeoutError::Timeout(_)) => {
+                    tracing::warn!(
+                        "an Evaluate client read nothing for {} s: its evaluation is stopped",
+                        patience.as_secs()
+                    );
+                    stopped.store(true, Ordering::Relaxed);
+                    false
+                }
+                Err(tokio::sync::mpsc::error::SendTimeoutError::Closed(_)) => {
+                    stopped.store(true, Ordering::Relaxed);
+                    false
+                }
+            }
         };
         tokio::task::spawn_blocking(move || {
             let _slot = slot;
@@ -234,10 +247,8 @@ impl Evaluator for EvaluatorService {
                         }),
                         summary: None,
                     };
-                    // A closed or stalled stream means the client went away: stop the job.
-                    if !send(Ok(message)) {
-                        cancel.store(true, Ordering::Relaxed);
-                    }
+                    // A closed or stalled stream stops the job (`send` sets `cancel`).
+                    send(Ok(message));
                 },
             );
             let last = match result {
