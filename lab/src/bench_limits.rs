@@ -241,8 +241,11 @@ pub fn run(args: Args) -> Result<()> {
         Tensor::ones([big, big], (Kind::Float, Device::Cpu)),
     );
     let mut tc = Tensor::zeros([big, big], (Kind::Float, Device::Cpu));
-    let square = rate(big as usize, big as usize, big as usize, || {
-        let _ = tc.addmm_(&ta, &tb);
+    // The best of nine rounds too, as the layer shapes' rates are.
+    let square = (0..9).fold(0f64, |best, _| {
+        best.max(rate(big as usize, big as usize, big as usize, || {
+            let _ = tc.addmm_(&ta, &tb);
+        }))
     });
     peak = peak.max(square);
     out!(

@@ -178,7 +178,8 @@ pub fn gemm_accumulate(a: &[f32], b: PanelRows<'_>, c: &mut [f32]) {
         a.len(),
         c.len()
     );
-    if m == 0 || n == 0 {
+    // Nothing to add (and with no rows of `b`, no column of it to point at).
+    if m == 0 || n == 0 || k == 0 {
         return;
     }
     #[cfg(target_arch = "x86_64")]
@@ -199,6 +200,9 @@ pub fn gemm_accumulate(a: &[f32], b: PanelRows<'_>, c: &mut [f32]) {
 /// The same product as plain loops: CPUs without AVX2, and the tests' second opinion.
 fn gemm_plain(a: &[f32], b: PanelRows<'_>, c: &mut [f32]) {
     let (k, n) = (b.k, b.n);
+    if k == 0 || n == 0 {
+        return;
+    }
     for (a_row, c_row) in a.chunks_exact(k).zip(c.chunks_exact_mut(n)) {
         for (col, y) in c_row.iter_mut().enumerate() {
             let (at, stride) = b.column(col);
@@ -219,6 +223,8 @@ macro_rules! simd_gemm {
             use std::arch::x86_64::*;
 
             const LANES: usize = $lanes;
+            // A vector of columns then never straddles two panels.
+            const _: () = assert!(super::PANEL % LANES == 0);
 
             /// See [`super::gemm_accumulate`]; the caller checked the shapes.
             #[target_feature(enable = $features)]
@@ -533,6 +539,14 @@ mod tests {
             (8, 7, 16),
             (13, 33, 40),
             (4, 600, 2),
+            // Three and four vectors of one or two rows across two panels, a last panel
+            // holding a whole vector, and no rows or no inner dimension.
+            (2, 16, 50),
+            (1, 9, 56),
+            (2, 5, 48),
+            (7, 20, 112),
+            (0, 8, 40),
+            (3, 0, 40),
         ] {
             let mut values = |len: usize| -> Vec<f32> {
                 (0..len).map(|_| rng.random_range(-1.0..1.0)).collect()
@@ -543,7 +557,23 @@ mod tests {
             gemm_accumulate(&a, packed.all(), &mut c);
             let mut plain = c0.clone();
             gemm_plain(&a, packed.all(), &mut plain);
-            for (got, want) in [&c, &plain].into_iter().flat_map(|got| {
+            // Every kernel this CPU can run, not only the widest that `gemm_accumulate` picks.
+            #[cfg(target_arch = "x86_64")]
+            let narrower = if k > 0
+                && std::is_x86_feature_detected!("avx2")
+                && std::is_x86_feature_detected!("fma")
+            {
+                let mut c = c0.clone();
+                // SAFETY: the CPU has the features; the shapes hold (k > 0, as the caller
+                // checks).
+                unsafe { avx2::gemm(&a, packed.all(), &mut c) };
+                c
+            } else {
+                plain.clone()
+            };
+            #[cfg(not(target_arch = "x86_64"))]
+            let narrower = plain.clone();
+            for (got, want) in [&c, &plain, &narrower].into_iter().flat_map(|got| {
                 got.iter()
                     .zip(reference(&a, &b, &c0, k, n))
                     .collect::<Vec<_>>()
@@ -565,6 +595,9 @@ mod tests {
             (7, 131, 128..131, 128),
             (25, 131, 0..128, 70),
             (2, 40, 5..37, 3),
+            (5, 40, 5..37, 40),
+            (1, 40, 3..29, 56),
+            (4, 40, 40..40, 40),
         ] {
             let mut values = |len: usize| -> Vec<f32> {
                 (0..len).map(|_| rng.random_range(-1.0..1.0)).collect()
