@@ -34,6 +34,11 @@ struct Entry {
     told: bool,
 }
 
+/// The most segments one gap in a registration's sequence may count as lost: days of an
+/// actor's segments. A larger jump is refused, so that one forged number cannot send the
+/// lost-segment counter (summed over every actor) past any meaning.
+pub const MAX_GAP: u64 = 1 << 20;
+
 pub struct Registry {
     lease: Duration,
     state: Mutex<Leases>,
@@ -164,6 +169,13 @@ impl Registry {
             )));
         }
         let lost = sequence - entry.next;
+        if lost > MAX_GAP {
+            return Err(Refusal::Mismatch(format!(
+                "sequence {sequence} of registration {id} is {lost} past the next expected ({}); \
+                 more than {MAX_GAP} segments lost in one gap is not a gap but a lie",
+                entry.next
+            )));
+        }
         if lost > 0 {
             tracing::warn!(actor = %entry.actor_id, registration = id, lost, "segments lost: a gap in the sequence numbers");
         }
@@ -267,7 +279,15 @@ mod tests {
             matches!(r.admit(id, u64::MAX, 2), Err(Refusal::Mismatch(m)) if m.contains("the last there is"))
         );
         assert!(matches!(r.admit(id, 0, 2), Err(Refusal::Replay(_))));
-        assert_eq!(r.admit(id, 7, 2), Ok(0));
+        assert!(
+            matches!(r.admit(id, u64::MAX - 1, 2), Err(Refusal::Mismatch(m)) if m.contains("not a gap but a lie"))
+        );
+        assert_eq!(
+            r.admit(id, 7 + MAX_GAP, 2),
+            Ok(MAX_GAP),
+            "the largest gap counts"
+        );
+        assert!(matches!(r.admit(id, 7, 2), Err(Refusal::Replay(_))));
         assert!(matches!(r.admit(0, 0, 2), Err(Refusal::Unregistered(_))));
         assert!(matches!(
             r.admit(id ^ 1, 0, 2),
