@@ -406,6 +406,41 @@ async fn an_async_actor_alone_supplies_every_share_of_the_iteration() {
     assert_eq!(s.segments_rejected, 0, "{s:?}");
 }
 
+/// Weights larger than the actor's `--max-message-mib` will be as large after any retry: the
+/// actor stops with an error naming the flag, after one registration, instead of registering
+/// again five times a second.
+#[test]
+fn an_actor_stops_when_the_weights_exceed_its_message_limit() {
+    // 1024 hidden units make InvertedPendulum-v4's PTN weights 2.2 MB.
+    let (_learner, url) = learner(
+        &[
+            "--algo",
+            "ptn",
+            "--steps",
+            "100000",
+            "--set",
+            "hidden_dim=1024",
+        ],
+        &[],
+    );
+    let mut small = Proc(
+        ptn()
+            .args(["actor", "--learner", &url, "--max-message-mib", "1"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    assert!(!wait_exit(&mut small, 30).success());
+    let mut log = String::new();
+    std::io::Read::read_to_string(&mut small.0.stderr.take().unwrap(), &mut log).unwrap();
+    assert!(
+        log.contains("raise --max-message-mib") && log.contains("the limit is: 1048576 bytes"),
+        "{log}"
+    );
+    assert_eq!(log.matches("registered").count(), 1, "{log}");
+}
+
 /// Addresses and sizes that no retry could fix end the actor at once with a message naming
 /// the flag, instead of a retry loop: an https:// address without the CA to check it, an actor
 /// id the learner would refuse, and a token that would cross a network in clear text. A learner asked for more local actors than
@@ -425,6 +460,10 @@ fn an_actor_and_a_learner_refuse_addresses_and_sizes_that_cannot_work() {
         (["--learner", "http://127.0.0.1"], "needs a host and a port"),
         (["--num-envs", "0"], "0 is not in 1..=4096"),
         (["--num-envs", "5000"], "5000 is not in 1..=4096"),
+        (
+            ["--max-message-mib", "0"],
+            "'0' is not a size in MiB from 1 to 4096",
+        ),
         // An id the learner would refuse at every registration.
         (
             ["--actor-id", &"a".repeat(200)],

@@ -30,10 +30,17 @@ pub(crate) async fn serve(mut client: Client, learner: &Learner, actor_id: &str)
     let watcher = tokio::spawn({
         let latest = latest.clone();
         async move {
-            while let Ok(Some(w)) = weights.message().await {
-                latest.update(|slot| slot.unseen = Some(w));
-            }
-            latest.update(|slot| slot.ended = true);
+            let failure = loop {
+                match weights.message().await {
+                    Ok(Some(w)) => latest.update(|slot| slot.unseen = Some(w)),
+                    Ok(None) => break None,
+                    Err(status) => break Some(status),
+                }
+            };
+            latest.update(|slot| {
+                slot.ended = true;
+                slot.failure = failure;
+            });
         }
     });
     let (segments, segments_rx) = mpsc::channel(2);
@@ -92,6 +99,8 @@ struct Slot {
     unseen: Option<Weights>,
     /// The stream has ended.
     ended: bool,
+    /// Why, when it failed (weights larger than `--max-message-mib`, for one).
+    failure: Option<tonic::Status>,
 }
 
 impl Latest {
@@ -140,7 +149,10 @@ impl Transport for Grpc {
         if slot.unseen.is_some() {
             Ok(Woke::Weights)
         } else if slot.ended {
-            Err(anyhow!("weights stream ended"))
+            Err(match &slot.failure {
+                Some(status) => status.clone().into(),
+                None => anyhow!("weights stream ended"),
+            })
         } else {
             Ok(Woke::Deadline)
         }

@@ -11,7 +11,7 @@ mod session;
 mod shm;
 
 use std::path::PathBuf;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::{Result, anyhow};
 use clap::Parser;
@@ -37,7 +37,7 @@ pub struct Args {
     #[arg(long)]
     pub token_file: Option<PathBuf>,
     /// Largest message accepted from the learner, in MiB.
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = 64, value_parser = ptn_transport::parse_message_mib)]
     pub max_message_mib: usize,
     /// Data plane: grpc (any host) or shm (iceoryx2 shared memory, on the learner's host).
     #[arg(long, default_value = "grpc", value_parser = ["grpc", "shm"])]
@@ -63,12 +63,20 @@ pub async fn run(args: Args) -> Result<()> {
     ptn_transport::check_actor_id(&actor_id).map_err(|e| anyhow!("--actor-id: {e}"))?;
     let mut backoff = Duration::from_millis(200);
     loop {
+        let started = Instant::now();
         match session::session(&args, &actor_id, auth.clone()).await {
             Ok(Ended::Finished) => {
                 tracing::info!(%actor_id, "the learner's run is finished; stopping");
                 return Ok(());
             }
-            Ok(Ended::Lost) => backoff = Duration::from_millis(200),
+            // A session that worked a while starts the back-off afresh; one lost at once (a
+            // full shared-memory plane, uploads refused) keeps it growing, so that an actor
+            // stuck so does not register five times a second, each registration live for a
+            // whole lease.
+            Ok(Ended::Lost) if started.elapsed() >= HEALTHY_SESSION => {
+                backoff = Duration::from_millis(200)
+            }
+            Ok(Ended::Lost) => {}
             Err(err) => {
                 if let Some(reason) = session::beyond_retry(&err) {
                     return Err(anyhow!(reason));
@@ -80,6 +88,9 @@ pub async fn run(args: Args) -> Result<()> {
         backoff = (backoff * 2).min(Duration::from_secs(5));
     }
 }
+
+/// How long a session must last for its loss to count as an outage rather than a failure.
+const HEALTHY_SESSION: Duration = Duration::from_secs(10);
 
 /// `<host>-<pid>`: unique across containers too, where every actor may be process 1.
 fn default_actor_id() -> String {

@@ -112,9 +112,20 @@ pub(crate) fn beyond_retry(err: &anyhow::Error) -> Option<String> {
     if let Some(refused) = err.downcast_ref::<Refused>() {
         return Some(refused.to_string());
     }
-    err.downcast_ref::<tonic::Status>()
-        .filter(|status| status.code() == tonic::Code::Unauthenticated)
-        .map(|status| format!("the learner refused this actor: {}", status.message()))
+    let status = err.downcast_ref::<tonic::Status>()?;
+    match status.code() {
+        tonic::Code::Unauthenticated => Some(format!(
+            "the learner refused this actor: {}",
+            status.message()
+        )),
+        // tonic's answer to a message past this end's limit: the next one will be as large.
+        tonic::Code::OutOfRange => Some(format!(
+            "a message from the learner is larger than this actor takes (raise \
+             --max-message-mib): {}",
+            status.message()
+        )),
+        _ => None,
+    }
 }
 
 /// Renews the lease every heartbeat interval. Resolves with [`Ended::Finished`] once the

@@ -59,7 +59,7 @@ pub struct Args {
           value_parser = clap::value_parser!(u64).range(1..))]
     pub reader_patience_s: u64,
     /// Largest request accepted, in MiB.
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = 64, value_parser = ptn_transport::parse_message_mib)]
     pub max_message_mib: usize,
     /// Serve the counters in the Prometheus text format on this address (`GET /metrics`).
     #[arg(long)]

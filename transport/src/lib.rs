@@ -457,6 +457,15 @@ impl tonic::service::Interceptor for BearerToken {
 /// Environments one actor may step: the learner refuses registrations beyond this.
 pub const MAX_ACTOR_ENVS: usize = 4096;
 
+/// A `--max-message-mib` value: at least 1 (0 refuses every message), at most 4096 (gRPC
+/// frames messages of under 4 GiB).
+pub fn parse_message_mib(text: &str) -> Result<usize, String> {
+    match text.parse::<usize>() {
+        Ok(mib @ 1..=4096) => Ok(mib),
+        _ => Err(format!("'{text}' is not a size in MiB from 1 to 4096")),
+    }
+}
+
 /// A server address for a client flag (`--learner`, `--addr`): `http://host:port`, or
 /// `https://host:port` for a server that serves TLS (with the client's `--tls-ca`).
 pub fn parse_url(text: &str) -> Result<String, String> {
