@@ -406,6 +406,48 @@ async fn an_async_actor_alone_supplies_every_share_of_the_iteration() {
     assert_eq!(s.segments_rejected, 0, "{s:?}");
 }
 
+/// One connection holds at most 256 calls open at once: the rest wait in the client's queue
+/// instead of each taking a task and a copy of the weights on the learner.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn one_connection_opens_at_most_256_streams() {
+    let (_learner, url) = learner(&["--algo", "ptn", "--steps", "100000"], &[]);
+    let c = client(&url).await;
+    let answered = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let mut streams = Vec::new();
+    for _ in 0..300 {
+        let (mut c, answered) = (c.clone(), answered.clone());
+        streams.push(tokio::spawn(async move {
+            let stream = c
+                .watch_weights(ptn_proto::WatchWeightsRequest { protocol: V1 })
+                .await
+                .unwrap();
+            answered.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            // Held open, never read.
+            tokio::time::sleep(Duration::from_secs(3600)).await;
+            drop(stream);
+        }));
+    }
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while answered.load(std::sync::atomic::Ordering::Relaxed) < 256 {
+        assert!(Instant::now() < deadline, "fewer than 256 streams opened");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    assert_eq!(answered.load(std::sync::atomic::Ordering::Relaxed), 256);
+    // Closing some lets as many queued calls through.
+    for stream in streams.drain(..10) {
+        stream.abort();
+    }
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while answered.load(std::sync::atomic::Ordering::Relaxed) < 266 {
+        assert!(Instant::now() < deadline, "closed streams freed no room");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    for stream in streams {
+        stream.abort();
+    }
+}
+
 /// Weights larger than the actor's `--max-message-mib` will be as large after any retry: the
 /// actor stops with an error naming the flag, after one registration, instead of registering
 /// again five times a second.

@@ -13,6 +13,11 @@ use tonic::transport::{Certificate, ClientTlsConfig, Endpoint, Identity, ServerT
 pub const KEEPALIVE_INTERVAL: Duration = Duration::from_secs(5);
 pub const KEEPALIVE_TIMEOUT: Duration = Duration::from_secs(5);
 
+/// Calls one connection may have open at once: an actor holds three, a client pipelining
+/// queries a few dozen. Past this the client's HTTP/2 queues its calls; without it tonic sets
+/// no bound, and one connection could open streams until the server runs out of memory.
+pub const MAX_STREAMS_PER_CONNECTION: u32 = 256;
+
 /// A server's TLS flags.
 #[derive(clap::Args, Clone, Debug, Default)]
 pub struct ServerTls {
@@ -74,7 +79,8 @@ impl ServerTls {
     pub fn server(&self) -> Result<tonic::transport::Server, String> {
         let builder = tonic::transport::Server::builder()
             .http2_keepalive_interval(Some(KEEPALIVE_INTERVAL))
-            .http2_keepalive_timeout(Some(KEEPALIVE_TIMEOUT));
+            .http2_keepalive_timeout(Some(KEEPALIVE_TIMEOUT))
+            .max_concurrent_streams(Some(MAX_STREAMS_PER_CONNECTION));
         match self.config()? {
             Some(config) => builder
                 .tls_config(config)
