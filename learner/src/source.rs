@@ -37,8 +37,8 @@ struct Queue {
 
 /// Counters the service reports. A segment that arrives ends as exactly one of accepted
 /// (taken into an iteration's batch), rejected (malformed, unregistered or a replay: the
-/// replays are also counted apart) or dropped as stale (too old when its turn came, or still
-/// queued when the run ended); `lost` counts segments that a gap in a registration's
+/// replays are also counted apart) or dropped as stale (too old when its turn came, still
+/// queued when the run ended, or offered after it ended); `lost` counts segments that a gap in a registration's
 /// sequence numbers shows never arrived.
 #[derive(Default)]
 pub struct Counters {
@@ -223,6 +223,9 @@ impl Shared {
 
     fn offer_locked(&self, q: &mut Queue, segment: Segment) -> Offer {
         if self.is_closed() {
+            // Admitted but too late for any batch: dropped, and counted, as the segments
+            // still queued at the end are.
+            self.counters.dropped_stale.fetch_add(1, Ordering::Relaxed);
             return Offer::Closed;
         }
         if !self.acceptable(segment.weights_version, q.version) {
@@ -392,8 +395,9 @@ mod tests {
                 c.accepted.load(Ordering::Relaxed),
                 c.dropped_stale.load(Ordering::Relaxed)
             ),
-            (1, 1),
-            "the segment left in the queue at the end counts as dropped, once"
+            (1, 3),
+            "the segment left in the queue at the end counts as dropped, once, and so does \
+             each offered after the end"
         );
     }
 
