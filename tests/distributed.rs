@@ -410,7 +410,19 @@ async fn an_async_actor_alone_supplies_every_share_of_the_iteration() {
 /// instead of each taking a task and a copy of the weights on the learner.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn one_connection_opens_at_most_256_streams() {
-    let (_learner, url) = learner(&["--algo", "ptn", "--steps", "100000"], &[]);
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let (_learner, url) = learner(
+        &[
+            "--algo",
+            "ptn",
+            "--steps",
+            "100000",
+            "--run-dir",
+            run.to_str().unwrap(),
+        ],
+        &[],
+    );
     let c = client(&url).await;
     let answered = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
     let mut streams = Vec::new();
@@ -454,6 +466,8 @@ async fn one_connection_opens_at_most_256_streams() {
 #[test]
 fn an_actor_stops_when_the_weights_exceed_its_message_limit() {
     // 1024 hidden units make InvertedPendulum-v4's PTN weights 2.2 MB.
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
     let (_learner, url) = learner(
         &[
             "--algo",
@@ -462,6 +476,8 @@ fn an_actor_stops_when_the_weights_exceed_its_message_limit() {
             "100000",
             "--set",
             "hidden_dim=1024",
+            "--run-dir",
+            run.to_str().unwrap(),
         ],
         &[],
     );
