@@ -38,8 +38,8 @@ struct Queue {
 /// Counters the service reports. A segment that arrives ends as exactly one of accepted
 /// (taken into an iteration's batch), rejected (malformed, unregistered or a replay: the
 /// replays are also counted apart) or dropped as stale (too old when its turn came, still
-/// queued when the run ended, or offered after it ended); `lost` counts segments that a gap in a registration's
-/// sequence numbers shows never arrived.
+/// queued when the run ended, or offered after it ended); `lost` counts segments that a gap
+/// in a registration's sequence numbers shows never arrived.
 #[derive(Default)]
 pub struct Counters {
     pub accepted: AtomicU64,

@@ -89,8 +89,7 @@ pub const PANEL: usize = 32;
 /// one after another. The columns a register tile multiplies then lie in one contiguous
 /// block (16 KiB at k = 128) that stays in L1 cache while every row of `a` passes over it;
 /// read out of a row-major matrix with a stride of `n`, the same columns kept missing the
-/// cache at the planner's 800–1 600 rows (an AVX-512 Xeon: 37–39 GFLOP/s there, 49–54
-/// packed, `ptn bench limits`).
+/// cache (docs/benchmarks.md, "Packed weights", has the measurements).
 pub struct Panels {
     data: Vec<f32>,
     k: usize,
