@@ -71,6 +71,54 @@ impl Drop for StreamEnd {
     }
 }
 
+/// An admitted segment on its way into the queue, held while the queue is full. An upload
+/// cut off while holding one (the actor went away) drops it here, counted as dropped, so that
+/// every admitted segment still ends in exactly one count.
+struct Held<'a> {
+    shared: &'a Shared,
+    segment: Option<ptn_segment::Segment>,
+    /// Counted among the uploads held now.
+    waiting: bool,
+}
+
+impl<'a> Held<'a> {
+    fn new(shared: &'a Shared, segment: ptn_segment::Segment) -> Held<'a> {
+        Held {
+            shared,
+            segment: Some(segment),
+            waiting: false,
+        }
+    }
+
+    fn offer(&mut self) -> Offer {
+        self.shared
+            .offer(self.segment.take().expect("a held segment to offer"))
+    }
+
+    /// Keeps the segment the full queue gave back, to offer again.
+    fn keep(&mut self, segment: ptn_segment::Segment) {
+        self.segment = Some(segment);
+        if !self.waiting {
+            self.waiting = true;
+            self.shared.counters.held.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+}
+
+impl Drop for Held<'_> {
+    fn drop(&mut self) {
+        if self.waiting {
+            self.shared.counters.held.fetch_sub(1, Ordering::Relaxed);
+        }
+        if self.segment.is_some() {
+            self.shared
+                .counters
+                .dropped_stale
+                .fetch_add(1, Ordering::Relaxed);
+        }
+    }
+}
+
 /// How a registry refusal reaches the actor.
 fn refusal_status(refusal: Refusal) -> Status {
     match refusal {
@@ -188,17 +236,17 @@ impl Learner for LearnerService {
                 return Err(refusal_status(refusal));
             }
             // A full queue holds the upload (and so the actor) until the trainer catches up.
-            let mut offered = segment;
+            let mut held = Held::new(&self.shared, segment);
             loop {
                 // Listening before the offer, so a batch taken right after it is not missed.
                 let room = self.shared.room.notified();
                 tokio::pin!(room);
                 room.as_mut().enable();
-                match self.shared.offer(offered) {
+                match held.offer() {
                     Offer::Queued => queued += 1,
                     Offer::Stale => stale += 1,
                     Offer::Full(back) => {
-                        offered = *back;
+                        held.keep(*back);
                         let _ =
                             tokio::time::timeout(std::time::Duration::from_millis(100), room).await;
                         continue;
@@ -336,7 +384,8 @@ impl StatusBoard {
             )
             .counter(
                 "ptn_learner_segments_dropped_stale_total",
-                "Segments dropped unused: too old for the mode, or queued when the run ended.",
+                "Segments dropped unused: too old for the mode, queued when the run ended, or held \
+                 for a full queue when their upload was cut off.",
                 s.segments_dropped_stale as f64,
             )
             .counter(
@@ -350,10 +399,118 @@ impl StatusBoard {
                 s.segments_queued as f64,
             )
             .gauge(
+                "ptn_learner_uploads_held",
+                "Uploads waiting for room in the full queue (back-pressure on their actors).",
+                self.shared.counters.held.load(Ordering::Relaxed) as f64,
+            )
+            .gauge(
                 "ptn_learner_actors_connected",
                 "Registered actors whose lease is live.",
                 s.actors_connected as f64,
             )
             .finish()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::time::{Duration, Instant};
+
+    use ptn_proto::Protocol;
+    use ptn_proto::learner_client::LearnerClient;
+    use ptn_proto::learner_server::LearnerServer;
+    use ptn_segment::normalize::RunningMeanStd;
+    use ptn_transport::{Tag, encode_segment};
+
+    use super::*;
+
+    /// A segment of the run's task, `steps` long, from one environment.
+    fn segment(cfg: &Config, act_dim: usize) -> ptn_segment::Segment {
+        let (steps, obs_dim) = (cfg.horizon(), cfg.env.obs_dim());
+        ptn_segment::Segment {
+            weights_version: 0,
+            num_envs: 1,
+            steps,
+            obs_dim,
+            act_dim,
+            obs: vec![0.0; steps * obs_dim].into(),
+            actions: vec![0.0; steps * act_dim].into(),
+            log_probs: vec![0.0; steps].into(),
+            rewards: vec![0.0; steps].into(),
+            terminated: vec![false; steps],
+            truncated: vec![false; steps],
+            truncated_obs: vec![],
+            last_obs: vec![0.0; obs_dim].into(),
+            obs_stats: RunningMeanStd::new(obs_dim),
+            return_stats: RunningMeanStd::new(1),
+            episodes: vec![],
+        }
+    }
+
+    /// Polls `done` until it holds, failing after 10 s with `what`.
+    async fn until(what: &str, done: impl Fn() -> bool) {
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while !done() {
+            assert!(Instant::now() < deadline, "timed out waiting for {what}");
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    }
+
+    /// With room for one segment and no trainer taking it, the second segment of an upload
+    /// is held; the upload is then cut off (the actor went away) and the held segment, which
+    /// was admitted, counts as dropped.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn an_upload_cut_off_while_held_counts_its_segment_as_dropped() {
+        let cfg = Config::load(None, &[]).unwrap();
+        let act_dim = cfg.env.act_dim();
+        let shared = Shared::new(Mode::Sync, 1, crate::registry::DEFAULT_LEASE);
+        let service = LearnerService::new(cfg.clone(), shared.clone(), act_dim, 0);
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let url = format!("http://{}", listener.local_addr().unwrap());
+        tokio::spawn(
+            tonic::transport::Server::builder()
+                .add_service(LearnerServer::new(service))
+                .serve_with_incoming(tonic::transport::server::TcpIncoming::from(listener)),
+        );
+        let mut client = LearnerClient::connect(url).await.unwrap();
+        let registration = client
+            .register(RegisterRequest {
+                protocol: Protocol::V1 as i32,
+                actor_id: "held".into(),
+                num_envs: 1,
+            })
+            .await
+            .unwrap()
+            .into_inner()
+            .registration_id;
+        let messages: Vec<_> = (1..=2)
+            .map(|sequence| {
+                let tag = Tag {
+                    registration,
+                    sequence,
+                };
+                encode_segment(&segment(&cfg, act_dim), "held", cfg.env, tag)
+            })
+            .collect();
+        // The stream stays open after its two segments, as an actor's does.
+        let upload = tokio::spawn(async move {
+            let stream = tokio_stream::iter(messages).chain(tokio_stream::pending());
+            client.upload_segments(stream).await
+        });
+        let c = &shared.counters;
+        until("the second segment held", || {
+            c.held.load(Ordering::Relaxed) == 1
+        })
+        .await;
+        assert_eq!(shared.queued(), 1, "the first segment is queued");
+
+        upload.abort();
+        until("the cut-off upload to let its segment go", || {
+            c.held.load(Ordering::Relaxed) == 0
+        })
+        .await;
+        assert_eq!(c.dropped_stale.load(Ordering::Relaxed), 1);
+        assert_eq!(shared.queued(), 1, "the queued segment is untouched");
+        assert_eq!(c.rejected.load(Ordering::Relaxed), 0);
     }
 }

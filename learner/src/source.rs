@@ -38,8 +38,9 @@ struct Queue {
 /// Counters the service reports. A segment that arrives ends as exactly one of accepted
 /// (taken into an iteration's batch), rejected (malformed, unregistered or a replay: the
 /// replays are also counted apart) or dropped as stale (too old when its turn came, still
-/// queued when the run ended, or offered after it ended); `lost` counts segments that a gap
-/// in a registration's sequence numbers shows never arrived.
+/// queued when the run ended, offered after it ended, or held for a full queue when its
+/// upload was cut off); `lost` counts segments that a gap in a registration's sequence
+/// numbers shows never arrived.
 #[derive(Default)]
 pub struct Counters {
     pub accepted: AtomicU64,
@@ -47,6 +48,8 @@ pub struct Counters {
     pub replayed: AtomicU64,
     pub dropped_stale: AtomicU64,
     pub lost: AtomicU64,
+    /// gRPC uploads waiting for room in the full queue now.
+    pub held: AtomicU64,
     /// Steps per second of the last iteration, as f64 bits.
     sps_bits: AtomicU64,
 }
