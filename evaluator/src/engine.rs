@@ -77,6 +77,15 @@ pub struct SharedAgent(pub Agent);
 // only because it may be mutated in place, which no path through SharedAgent does.
 unsafe impl Sync for SharedAgent {}
 
+/// How [`Engine::install_next`] took weights of the followed run.
+#[derive(Debug, PartialEq)]
+pub enum Installed {
+    /// The first weights, or a version at least as new as those in use.
+    Next,
+    /// A version older than the one it `replaced`.
+    Earlier { replaced: u64 },
+}
+
 pub struct Engine {
     agent: RwLock<Option<Arc<SharedAgent>>>,
     pub limits: Limits,
@@ -156,8 +165,10 @@ impl Engine {
     /// Installs `agent` as the next weights of the run being followed, unless they are of
     /// another task or algorithm than the weights in use: callers sized for one task's
     /// observations would get another's actions (Hopper-v4 and InvertedDoublePendulum-v4
-    /// are both 11 wide) without a word. A new run needs a new evaluator.
-    pub fn install_next(&self, agent: Agent) -> Result<(), String> {
+    /// are both 11 wide) without a word. A new run needs a new evaluator. Weights of an
+    /// earlier version are installed with a warning, since the served policy just got worse.
+    pub fn install_next(&self, agent: Agent) -> Result<Installed, String> {
+        let mut installed = Installed::Next;
         if let Ok(current) = self.current() {
             let (now, next) = (&current.0.cfg, &agent.cfg);
             if (now.env, now.algo) != (next.env, next.algo) {
@@ -167,9 +178,22 @@ impl Engine {
                     next.env, next.algo, agent.version, now.env, now.algo
                 ));
             }
+            if agent.version < current.0.version {
+                tracing::warn!(
+                    "the followed weights went back from version {} to {}: the learner resumed \
+                     an earlier checkpoint, or a new run of {} {} took its place; serving them",
+                    current.0.version,
+                    agent.version,
+                    next.env,
+                    next.algo
+                );
+                installed = Installed::Earlier {
+                    replaced: current.0.version,
+                };
+            }
         }
         self.install(agent);
-        Ok(())
+        Ok(installed)
     }
 
     pub fn current(&self) -> Result<Arc<SharedAgent>, EngineError> {
@@ -430,7 +454,7 @@ pub async fn follow_learner(
                 })
                 .await?;
                 match loaded.map(|agent| engine.install_next(agent)) {
-                    Ok(Ok(())) => {
+                    Ok(Ok(_)) => {
                         // Following again: the next failure is news.
                         reported = None;
                     }
@@ -510,7 +534,7 @@ mod tests {
     }
 
     #[test]
-    fn a_followed_run_cannot_turn_into_another_task_or_algorithm() {
+    fn a_followed_run_cannot_turn_into_another_task_or_algorithm_and_going_back_is_told() {
         let engine = Engine::new(Limits::default());
         engine
             .install_next(zoo("Hopper-v4-ptn-s0.safetensors"))
@@ -533,10 +557,18 @@ mod tests {
             (kept.0.cfg.env, kept.0.cfg.algo),
             (TaskId::Hopper, Algo::Ptn)
         );
-        // Later weights of the same kind go in.
-        engine
-            .install_next(zoo("Hopper-v4-ptn-s1.safetensors"))
-            .unwrap();
+        // Later weights of the same kind go in, and earlier ones too, said to be earlier.
+        let newest = kept.0.version;
+        let mut earlier = zoo("Hopper-v4-ptn-s1.safetensors");
+        earlier.version = newest - 1;
+        assert_eq!(
+            engine.install_next(earlier),
+            Ok(Installed::Earlier { replaced: newest })
+        );
+        assert_eq!(
+            engine.install_next(zoo("Hopper-v4-ptn-s1.safetensors")),
+            Ok(Installed::Next)
+        );
         assert!(
             engine
                 .current()
