@@ -661,14 +661,22 @@ async fn killed_learner_resumes_and_actors_reconnect() {
     learner_proc.0.wait().unwrap();
 
     // The same address again, resuming from the last checkpoint; the actor reconnects.
+    finish_resumed(&port, &run, &[]);
+}
+
+/// Resumes the run at `run` on the killed learner's port and waits for it to finish all 60
+/// iterations with the actors that reconnect, each logged once.
+fn finish_resumed(port: &str, run: &Path, args: &[&str]) {
     let mut resumed = ptn();
-    resumed.args([
-        "train",
-        "--listen",
-        &format!("127.0.0.1:{port}"),
-        "--resume",
-        run.to_str().unwrap(),
-    ]);
+    resumed
+        .args([
+            "train",
+            "--listen",
+            &format!("127.0.0.1:{port}"),
+            "--resume",
+            run.to_str().unwrap(),
+        ])
+        .args(args);
     let mut resumed = Proc(
         resumed
             .stdout(Stdio::null())
@@ -678,14 +686,81 @@ async fn killed_learner_resumes_and_actors_reconnect() {
     );
     assert!(
         wait_exit(&mut resumed, 120).success(),
-        "the resumed learner finishes the run with the reconnected actor"
+        "the resumed learner finishes the run with the reconnected actors"
     );
-    let iterations = iterations(&run);
+    let iterations = iterations(run);
     assert_eq!(
         iterations,
         (1..=60).collect::<Vec<_>>(),
         "one row per iteration, none repeated"
     );
+}
+
+/// A learner stopped (SIGSTOP) until its shared-memory actors' queues are full, then killed:
+/// each actor is in a send that no subscriber will take, since the dead learner's subscriber
+/// still counts as connected (until a new iceoryx2 node on the host cleans it up). The actors
+/// give that send up once their heartbeats go unanswered and try to reconnect while no
+/// learner is there; then they register with the resumed learner, and it finishes the run.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shm_actors_blocked_by_a_killed_learners_full_queue_reconnect() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let sync_wait = ["--sync-wait-ms", "100"];
+    let args = [
+        "--algo",
+        "ptn",
+        "--steps",
+        "30720",
+        "--set",
+        "steps_per_iteration=512",
+        "--set",
+        "checkpoint_every=1",
+        "--set",
+        "eval_every=0",
+    ];
+    let (mut learner_proc, url) = learner(
+        &[&args[..], &sync_wait, &["--run-dir", run.to_str().unwrap()]].concat(),
+        &[],
+    );
+    let port = url.rsplit(':').next().unwrap().to_owned();
+    let logs = [1, 2].map(|i| dir.path().join(format!("actor-{i}.log")));
+    let _actors = logs
+        .clone()
+        .map(|log| actor_logging(&url, 1, &[], "shm", std::fs::File::create(log).unwrap()));
+    let mut c = client(&url).await;
+    wait_for(&mut c, 60, "a few versions", |s| s.weights_version >= 4).await;
+
+    // Stopped, the learner takes nothing: an actor sends one segment of the old version
+    // every 100 ms, so its 8-segment queue is full well within the 3 s.
+    let pid = learner_proc.0.id().to_string();
+    assert!(
+        Command::new("kill")
+            .args(["-STOP", &pid])
+            .status()
+            .unwrap()
+            .success()
+    );
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    learner_proc.0.kill().unwrap();
+    learner_proc.0.wait().unwrap();
+    // Three missed heartbeats (1 s apart) end the session; the next connection fails.
+    let deadline = Instant::now() + Duration::from_secs(30);
+    for log in &logs {
+        while !std::fs::read_to_string(log)
+            .unwrap()
+            .contains("retrying in")
+        {
+            assert!(
+                Instant::now() < deadline,
+                "{} never tried to reconnect; its log:\n{}",
+                log.display(),
+                std::fs::read_to_string(log).unwrap()
+            );
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    }
+
+    finish_resumed(&port, &run, &sync_wait);
 }
 
 /// A well-formed one-step segment of one InvertedPendulum environment.
@@ -1227,7 +1302,7 @@ async fn shared_memory_segments_after_the_run_are_taken_until_the_learner_exits(
     let key = reply.shm_key.clone();
     let (sent, sends) = std::sync::mpsc::channel();
     std::thread::spawn(move || {
-        let ports = ptn_transport::shm::ActorPorts::open(&key).unwrap();
+        let ports = ptn_transport::shm::ActorPorts::open(&key, Default::default()).unwrap();
         for sequence in 1..=16 {
             let tag = ptn_transport::Tag {
                 registration: id,

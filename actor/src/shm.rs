@@ -1,7 +1,7 @@
 //! The shared-memory plane: the loop writes each segment straight into a loaned iceoryx2 sample
 //! and polls for weights with short sleeps (never a bare spin), while the runtime asks the
 //! learner's `Status` whether it is still there: shared memory alone cannot tell a live learner
-//! from a dead one.
+//! from a dead one. A send waiting on a full queue is given up when the heartbeat ends.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -55,7 +55,7 @@ struct Shm {
 
 impl Shm {
     fn open(key: &str, task: TaskId, stop: Arc<AtomicBool>) -> Result<Shm> {
-        let ports = ActorPorts::open(key).map_err(|e| anyhow!(e))?;
+        let ports = ActorPorts::open(key, stop.clone()).map_err(|e| anyhow!(e))?;
         Ok(Shm { ports, task, stop })
     }
 
@@ -86,10 +86,12 @@ impl Transport for Shm {
     }
 
     fn send(&mut self, segment: Segment, tag: Tag) -> Result<bool> {
-        self.ports
-            .send_segment(&segment, self.task, tag)
-            .map_err(|e| anyhow!(e))?;
-        Ok(!self.stopped())
+        match self.ports.send_segment(&segment, self.task, tag) {
+            Ok(()) => Ok(!self.stopped()),
+            // Given up on a full queue once the learner stopped answering.
+            Err(_) if self.stopped() => Ok(false),
+            Err(e) => Err(anyhow!(e)),
+        }
     }
 }
 

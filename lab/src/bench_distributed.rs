@@ -232,7 +232,8 @@ fn shm_round(
         let key = key.clone();
         let segment = segment.clone();
         move || -> Result<()> {
-            let ports = ptn_transport::shm::ActorPorts::open(&key).map_err(anyhow::Error::msg)?;
+            let ports = ptn_transport::shm::ActorPorts::open(&key, Default::default())
+                .map_err(anyhow::Error::msg)?;
             for _ in 0..WARM + count {
                 ports
                     .send_segment(&segment, task, Tag::default())

@@ -533,7 +533,7 @@ impl Stream {
     /// Latencies (s) of the sends started in the window, each written straight into shared
     /// memory and delivered to the learner's receive queue (a full queue holds the send).
     fn shm(self, key: &str, segments: &[Segment]) -> Result<Vec<f64>> {
-        let ports = ActorPorts::open(key).map_err(anyhow::Error::msg)?;
+        let ports = ActorPorts::open(key, Default::default()).map_err(anyhow::Error::msg)?;
         let mut latencies = Vec::new();
         let mut sequence = 0u64;
         while Instant::now() < self.until {

@@ -9,10 +9,12 @@
 //! when the next node is created.
 
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 
@@ -270,13 +272,23 @@ pub struct ActorPorts {
 }
 
 impl ActorPorts {
-    pub fn open(key: &str) -> Result<ActorPorts, String> {
+    /// Opens the plane of the learner at `key`. A send waits while the learner's queue is
+    /// full, until `abandon` is set: a learner killed with its queue full leaves a subscriber
+    /// that counts as connected until another node starts on the host, and only the actor's
+    /// heartbeat can tell that it is gone.
+    pub fn open(key: &str, abandon: Arc<AtomicBool>) -> Result<ActorPorts, String> {
         let node = node()?;
         let segments = segments_service(&node, key)?
             .publisher_builder()
             .initial_max_slice_len(1 << 18)
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .set_backpressure_handler(move |_: &BackpressureInfo| {
+                if abandon.load(Ordering::Relaxed) {
+                    BackpressureAction::DiscardDataAndFail
+                } else {
+                    BackpressureAction::Retry
+                }
+            })
             .create()
             .map_err(|e| format!("iceoryx2 publisher: {e:?}"))?;
         let weights = weights_service(&node, key)?
@@ -293,7 +305,8 @@ impl ActorPorts {
     /// Publishes a segment written straight into shared memory in the fixed layout, sent
     /// again until the learner's subscriber takes it: a publisher the learner has not yet
     /// connected to (just opened, among many joining at once) reaches no one, and its
-    /// segment would be lost. Fails when no learner takes it within `DELIVERY_WAIT`.
+    /// segment would be lost. Fails when no learner takes it within `DELIVERY_WAIT`, or when
+    /// the send is abandoned while it waits on a full queue.
     pub fn send_segment(&self, segment: &Segment, task: TaskId, tag: Tag) -> Result<(), String> {
         let until = std::time::Instant::now() + DELIVERY_WAIT;
         loop {
@@ -392,7 +405,7 @@ mod tests {
     fn held_segments_read_shared_memory_until_the_limit_then_are_copied() {
         let key = format!("test-held-{}", std::process::id());
         let learner = LearnerPorts::create(&key).unwrap();
-        let actor = ActorPorts::open(&key).unwrap();
+        let actor = ActorPorts::open(&key, Arc::default()).unwrap();
         let held: Vec<_> = (0..HELD_SEGMENTS + 4)
             .map(|i| pass(&actor, &learner, i as f32))
             .collect();
@@ -421,7 +434,7 @@ mod tests {
     fn a_released_sample_is_reused_only_after_the_cooling_ones() {
         let key = format!("test-cooling-{}", std::process::id());
         let learner = LearnerPorts::create(&key).unwrap();
-        let actor = ActorPorts::open(&key).unwrap();
+        let actor = ActorPorts::open(&key, Arc::default()).unwrap();
         let mut last_seen = std::collections::HashMap::new();
         for i in 0..5 * HELD_SEGMENTS {
             let s = pass(&actor, &learner, i as f32);
@@ -446,19 +459,52 @@ mod tests {
         let key = format!("test-many-{}", std::process::id());
         let learner = LearnerPorts::create(&key).unwrap();
         let actors: Vec<_> = (0..MAX_ACTORS)
-            .map(|i| ActorPorts::open(&key).unwrap_or_else(|e| panic!("actor {i}: {e}")))
+            .map(|i| {
+                ActorPorts::open(&key, Arc::default()).unwrap_or_else(|e| panic!("actor {i}: {e}"))
+            })
             .collect();
         for (i, actor) in actors.iter().enumerate() {
             pass(actor, &learner, i as f32);
         }
-        let refused = ActorPorts::open(&key).err().expect("one actor too many");
+        let refused = ActorPorts::open(&key, Arc::default())
+            .err()
+            .expect("one actor too many");
         assert!(refused.contains("iceoryx2"), "{refused}");
+    }
+
+    #[test]
+    fn a_send_waiting_on_a_full_queue_ends_once_abandoned() {
+        let key = format!("test-abandon-{}", std::process::id());
+        let learner = LearnerPorts::create(&key).unwrap();
+        let abandon = Arc::new(AtomicBool::new(false));
+        let actor = ActorPorts::open(&key, abandon.clone()).unwrap();
+        // A learner that has received counts as connected, as a killed one still does.
+        pass(&actor, &learner, 0.0);
+        for i in 0..QUEUED_SEGMENTS {
+            actor
+                .send_segment(&segment(i as f32), TaskId::Hopper, Tag::default())
+                .unwrap_or_else(|e| panic!("segment {i} fits the queue: {e}"));
+        }
+        let started = std::time::Instant::now();
+        let setter = std::thread::spawn(move || {
+            std::thread::sleep(std::time::Duration::from_millis(300));
+            abandon.store(true, Ordering::Relaxed);
+        });
+        let err = actor
+            .send_segment(&segment(-1.0), TaskId::Hopper, Tag::default())
+            .unwrap_err();
+        setter.join().unwrap();
+        assert!(
+            started.elapsed() >= std::time::Duration::from_millis(300),
+            "the send waited on the full queue until abandoned"
+        );
+        assert!(err.contains("UnableToDeliver"), "{err}");
     }
 
     #[test]
     fn a_segment_no_learner_takes_is_an_error_not_a_silent_loss() {
         let key = format!("test-nobody-{}", std::process::id());
-        let actor = ActorPorts::open(&key).unwrap();
+        let actor = ActorPorts::open(&key, Arc::default()).unwrap();
         let err = actor
             .send_segment(&segment(1.0), TaskId::Hopper, Tag::default())
             .unwrap_err();
