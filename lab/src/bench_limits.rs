@@ -82,9 +82,11 @@ fn rate(m: usize, k: usize, n: usize, mut f: impl FnMut()) -> f64 {
     flops * reps as f64 / started.elapsed().as_secs_f64() / 1e9
 }
 
-/// The best rates of two ways to compute one `m × k × n` product over nine rounds, taking
-/// turns: these machines' speed drifts within seconds, and a drift then slows both alike
-/// instead of deciding their ratio.
+/// Rounds of which a GEMM rate is the best: these machines' speed drifts within seconds.
+const GEMM_ROUNDS: usize = 9;
+
+/// The best rates of two ways to compute one `m × k × n` product over [`GEMM_ROUNDS`]
+/// rounds, taking turns: a drift then slows both alike instead of deciding their ratio.
 fn best_rates_taking_turns(
     m: usize,
     k: usize,
@@ -92,7 +94,7 @@ fn best_rates_taking_turns(
     mut first: impl FnMut(),
     mut second: impl FnMut(),
 ) -> (f64, f64) {
-    (0..9).fold((0f64, 0f64), |(a, b), _| {
+    (0..GEMM_ROUNDS).fold((0f64, 0f64), |(a, b), _| {
         (
             a.max(rate(m, k, n, &mut first)),
             b.max(rate(m, k, n, &mut second)),
@@ -187,7 +189,7 @@ pub fn run(args: Args) -> Result<()> {
     let (hidden, latent) = (agent.cfg.hidden_dim, agent.cfg.latent_dim);
 
     out!(
-        "GEMM c += a·b at the layer shapes, one thread, GFLOP/s (the best of nine rounds, taking turns)"
+        "GEMM c += a·b at the layer shapes, one thread, GFLOP/s (the best of {GEMM_ROUNDS} rounds, taking turns)"
     )?;
     out!(
         "{:<20} {:>12} {:>12} {:>10}",
@@ -241,8 +243,7 @@ pub fn run(args: Args) -> Result<()> {
         Tensor::ones([big, big], (Kind::Float, Device::Cpu)),
     );
     let mut tc = Tensor::zeros([big, big], (Kind::Float, Device::Cpu));
-    // The best of nine rounds too, as the layer shapes' rates are.
-    let square = (0..9).fold(0f64, |best, _| {
+    let square = (0..GEMM_ROUNDS).fold(0f64, |best, _| {
         best.max(rate(big as usize, big as usize, big as usize, || {
             let _ = tc.addmm_(&ta, &tb);
         }))

@@ -426,7 +426,6 @@ pub struct Dense {
     /// `[inputs][outputs]`.
     weight: Panels,
     bias: Vec<f32>,
-    inputs: usize,
 }
 
 impl Dense {
@@ -449,12 +448,11 @@ impl Dense {
         Ok(Dense {
             weight: Panels::pack(&input_major, inputs, outputs),
             bias: Vec::try_from(bias.detach().contiguous().view([-1]))?,
-            inputs,
         })
     }
 
     pub fn inputs(&self) -> usize {
-        self.inputs
+        self.weight.k
     }
 
     pub fn outputs(&self) -> usize {
@@ -464,7 +462,7 @@ impl Dense {
     /// `y = x·Wᵀ + b` for `rows` rows of `x`; `y` is resized to `rows × outputs`.
     pub fn forward(&self, x: &[f32], rows: usize, y: &mut Vec<f32>) {
         self.bias_rows(rows, y);
-        self.accumulate(x, 0..self.inputs, y);
+        self.accumulate(x, 0..self.inputs(), y);
     }
 
     /// Sets `y` to `rows` copies of the bias.
@@ -478,7 +476,7 @@ impl Dense {
     /// `y += x·W[:, inputs]ᵀ`: `x` holds `inputs.len()` values a row, `y` as many rows of
     /// `outputs`.
     pub fn accumulate(&self, x: &[f32], inputs: Range<usize>, y: &mut [f32]) {
-        assert!(inputs.end <= self.inputs, "inputs out of the layer");
+        assert!(inputs.end <= self.inputs(), "inputs out of the layer");
         gemm_accumulate(x, self.weight.rows(inputs), y);
     }
 }
