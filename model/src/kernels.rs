@@ -74,9 +74,18 @@ pub fn tanh_in_place(xs: &mut [f32]) {
 }
 
 /// Scales a row to unit length, the norm clamped at 1e-6 (the abstract state's projection);
-/// returns the norm.
+/// returns the norm. The squares are summed in eight running sums, which the compiler keeps
+/// in one vector register: a single running sum makes every addition wait for the one before.
 pub fn unit_row(row: &mut [f32]) -> f32 {
-    let norm = row.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-6);
+    let mut sums = [0f32; 8];
+    let mut chunks = row.chunks_exact(8);
+    for chunk in &mut chunks {
+        for (sum, v) in sums.iter_mut().zip(chunk) {
+            *sum += v * v;
+        }
+    }
+    let tail: f32 = chunks.remainder().iter().map(|v| v * v).sum();
+    let norm = (sums.iter().sum::<f32>() + tail).sqrt().max(1e-6);
     row.iter_mut().for_each(|v| *v /= norm);
     norm
 }
@@ -484,6 +493,30 @@ impl Dense {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn unit_row_scales_every_length_to_unit_norm_and_clamps_zero() {
+        for len in (0..=20).chain([96, 127, 128]) {
+            let row: Vec<f32> = (0..len).map(|i| (i as f32 * 0.37).sin() * 3.0).collect();
+            let want = row.iter().map(|&v| v as f64 * v as f64).sum::<f64>().sqrt();
+            let mut scaled = row.clone();
+            let norm = unit_row(&mut scaled);
+            if want < 1e-6 {
+                assert_eq!(norm, 1e-6, "length {len}: the clamp");
+                continue;
+            }
+            assert!(
+                (norm as f64 - want).abs() <= 1e-6 * want,
+                "length {len}: norm {norm} vs {want}"
+            );
+            for (s, v) in scaled.iter().zip(&row) {
+                assert_eq!(*s, v / norm, "length {len}: each value divided by the norm");
+            }
+        }
+        let mut zeros = [0f32; 96];
+        assert_eq!(unit_row(&mut zeros), 1e-6);
+        assert!(zeros.iter().all(|&v| v == 0.0));
+    }
 
     #[test]
     fn tanh_is_within_4e7_of_the_exact_one() {
