@@ -61,7 +61,7 @@ pub async fn run(args: Args) -> Result<()> {
     let actor_id = args.actor_id.clone().unwrap_or_else(default_actor_id);
     // The learner refuses such an id at every registration; no retry would get past that.
     ptn_transport::check_actor_id(&actor_id).map_err(|e| anyhow!("--actor-id: {e}"))?;
-    let mut backoff = Duration::from_millis(200);
+    let mut backoff = Backoff::default();
     loop {
         let started = Instant::now();
         match session::session(&args, &actor_id, auth.clone()).await {
@@ -69,23 +69,48 @@ pub async fn run(args: Args) -> Result<()> {
                 tracing::info!(%actor_id, "the learner's run is finished; stopping");
                 return Ok(());
             }
-            // A session that worked a while starts the back-off afresh; one lost at once (a
-            // full shared-memory plane, uploads refused) keeps it growing, so that an actor
-            // stuck so does not register five times a second, each registration live for a
-            // whole lease.
-            Ok(Ended::Lost) if started.elapsed() >= HEALTHY_SESSION => {
-                backoff = Duration::from_millis(200)
-            }
-            Ok(Ended::Lost) => {}
+            Ok(Ended::Lost) => backoff.lost(started.elapsed()),
             Err(err) => {
                 if let Some(reason) = session::beyond_retry(&err) {
                     return Err(anyhow!(reason));
                 }
-                tracing::warn!(%actor_id, "learner connection lost ({err:#}); retrying in {backoff:?}");
+                tracing::warn!(%actor_id, "learner connection lost ({err:#}); retrying in {:?}", backoff.wait);
             }
         }
-        tokio::time::sleep(backoff).await;
-        backoff = (backoff * 2).min(Duration::from_secs(5));
+        tokio::time::sleep(backoff.wait).await;
+        backoff.grow();
+    }
+}
+
+/// The wait before the next connection: doubling from 200 ms up to 5 s while connecting
+/// fails. A session that worked a while starts it afresh; one lost at once (a full
+/// shared-memory plane, uploads refused) keeps it growing, so that an actor stuck so does not
+/// register five times a second, each registration live for a whole lease.
+#[derive(Debug)]
+struct Backoff {
+    wait: Duration,
+}
+
+impl Default for Backoff {
+    fn default() -> Backoff {
+        Backoff { wait: Self::FIRST }
+    }
+}
+
+impl Backoff {
+    const FIRST: Duration = Duration::from_millis(200);
+    const MOST: Duration = Duration::from_secs(5);
+
+    /// A session that lasted `lasted` was lost.
+    fn lost(&mut self, lasted: Duration) {
+        if lasted >= HEALTHY_SESSION {
+            self.wait = Self::FIRST;
+        }
+    }
+
+    /// After each wait.
+    fn grow(&mut self) {
+        self.wait = (self.wait * 2).min(Self::MOST);
     }
 }
 
@@ -103,4 +128,48 @@ fn default_actor_id() -> String {
         host
     };
     format!("{host}-{}", std::process::id())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The waits of a run of `events`: `Some(lasted)` a lost session, `None` a failed
+    /// connection; each is followed by a wait.
+    fn waits(events: &[Option<u64>]) -> Vec<u64> {
+        let mut backoff = Backoff::default();
+        events
+            .iter()
+            .map(|event| {
+                if let Some(lasted) = event {
+                    backoff.lost(Duration::from_secs(*lasted));
+                }
+                let wait = backoff.wait.as_millis() as u64;
+                backoff.grow();
+                wait
+            })
+            .collect()
+    }
+
+    #[test]
+    fn failed_connections_double_the_wait_up_to_5_s() {
+        assert_eq!(
+            waits(&[None; 8]),
+            [200, 400, 800, 1600, 3200, 5000, 5000, 5000]
+        );
+    }
+
+    #[test]
+    fn only_a_session_that_lasted_10_s_starts_the_wait_afresh() {
+        // Lost within a second, three times: the actor backs off as if it had not connected.
+        assert_eq!(
+            waits(&[None, None, Some(1), Some(1), Some(9)]),
+            [200, 400, 800, 1600, 3200]
+        );
+        // An outage after 10 s of work: the first retry comes soon.
+        assert_eq!(
+            waits(&[None, None, None, Some(10), None]),
+            [200, 400, 800, 200, 400]
+        );
+    }
 }
