@@ -107,14 +107,16 @@ impl<'a> Held<'a> {
 
 impl Drop for Held<'_> {
     fn drop(&mut self) {
-        if self.waiting {
-            self.shared.counters.held.fetch_sub(1, Ordering::Relaxed);
-        }
+        // Counted as dropped before it stops counting as held, so that no reading of the
+        // two finds it in neither.
         if self.segment.is_some() {
             self.shared
                 .counters
                 .dropped_stale
-                .fetch_add(1, Ordering::Relaxed);
+                .fetch_add(1, Ordering::SeqCst);
+        }
+        if self.waiting {
+            self.shared.counters.held.fetch_sub(1, Ordering::SeqCst);
         }
     }
 }
@@ -505,11 +507,11 @@ mod tests {
         assert_eq!(shared.queued(), 1, "the first segment is queued");
 
         upload.abort();
-        until("the cut-off upload to let its segment go", || {
-            c.held.load(Ordering::Relaxed) == 0
+        until("the cut-off upload's segment counted as dropped", || {
+            c.dropped_stale.load(Ordering::SeqCst) == 1
         })
         .await;
-        assert_eq!(c.dropped_stale.load(Ordering::Relaxed), 1);
+        assert_eq!(c.held.load(Ordering::SeqCst), 0, "no upload is held now");
         assert_eq!(shared.queued(), 1, "the queued segment is untouched");
         assert_eq!(c.rejected.load(Ordering::Relaxed), 0);
     }
