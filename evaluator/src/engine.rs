@@ -536,9 +536,9 @@ mod tests {
     #[test]
     fn a_followed_run_cannot_turn_into_another_task_or_algorithm_and_going_back_is_told() {
         let engine = Engine::new(Limits::default());
-        engine
-            .install_next(zoo("Hopper-v4-ptn-s0.safetensors"))
-            .unwrap();
+        let mut first = zoo("Hopper-v4-ptn-s0.safetensors");
+        first.version = 10;
+        assert_eq!(engine.install_next(first), Ok(Installed::Next));
         // The same observation width, another task's actions.
         let err = engine
             .install_next(zoo("InvertedDoublePendulum-v4-ptn-s0.safetensors"))
@@ -558,12 +558,20 @@ mod tests {
             (TaskId::Hopper, Algo::Ptn)
         );
         // Later weights of the same kind go in, and earlier ones too, said to be earlier.
-        let newest = kept.0.version;
-        let mut earlier = zoo("Hopper-v4-ptn-s1.safetensors");
-        earlier.version = newest - 1;
+        let at = |version| {
+            let mut agent = zoo("Hopper-v4-ptn-s1.safetensors");
+            agent.version = version;
+            agent
+        };
+        assert_eq!(engine.install_next(at(20)), Ok(Installed::Next));
         assert_eq!(
-            engine.install_next(earlier),
-            Ok(Installed::Earlier { replaced: newest })
+            engine.install_next(at(19)),
+            Ok(Installed::Earlier { replaced: 20 })
+        );
+        assert_eq!(
+            engine.install_next(at(19)),
+            Ok(Installed::Next),
+            "the same version"
         );
         assert_eq!(
             engine.install_next(zoo("Hopper-v4-ptn-s1.safetensors")),
