@@ -74,8 +74,9 @@ pub fn tanh_in_place(xs: &mut [f32]) {
 }
 
 /// Scales a row to unit length, the norm clamped at 1e-6 (the abstract state's projection);
-/// returns the norm. The squares are summed in eight running sums, which the compiler keeps
-/// in one vector register: a single running sum makes every addition wait for the one before.
+/// returns the norm. The squares are summed in eight running sums, which the compiler adds
+/// side by side in vector registers: a single running sum makes every addition wait for the
+/// one before.
 pub fn unit_row(row: &mut [f32]) -> f32 {
     let mut sums = [0f32; 8];
     let mut chunks = row.chunks_exact(8);
