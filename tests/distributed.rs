@@ -637,6 +637,20 @@ fn child_pids(pid: u32) -> Vec<u32> {
 async fn killed_learner_resumes_and_actors_reconnect() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
+    let (mut learner_proc, url, port) = resumable_learner(&run, &[]);
+    let _actor = actor(&url, 1, &[]);
+    let mut c = client(&url).await;
+    wait_for(&mut c, 60, "a few versions", |s| s.weights_version >= 4).await;
+    learner_proc.0.kill().unwrap();
+    learner_proc.0.wait().unwrap();
+
+    // The same address again, resuming from the last checkpoint; the actor reconnects.
+    finish_resumed(&port, &run, &[]);
+}
+
+/// A learner of 60 iterations of 512 steps, checkpointing each, into `run`, for the tests
+/// that kill it; returns it, its URL and its port.
+fn resumable_learner(run: &Path, extra: &[&str]) -> (Proc, String, String) {
     let args = [
         "--algo",
         "ptn",
@@ -648,20 +662,12 @@ async fn killed_learner_resumes_and_actors_reconnect() {
         "checkpoint_every=1",
         "--set",
         "eval_every=0",
+        "--run-dir",
+        run.to_str().unwrap(),
     ];
-    let (mut learner_proc, url) = learner(
-        &[&args[..], &["--run-dir", run.to_str().unwrap()]].concat(),
-        &[],
-    );
+    let (learner, url) = learner(&[&args[..], extra].concat(), &[]);
     let port = url.rsplit(':').next().unwrap().to_owned();
-    let _actor = actor(&url, 1, &[]);
-    let mut c = client(&url).await;
-    wait_for(&mut c, 60, "a few versions", |s| s.weights_version >= 4).await;
-    learner_proc.0.kill().unwrap();
-    learner_proc.0.wait().unwrap();
-
-    // The same address again, resuming from the last checkpoint; the actor reconnects.
-    finish_resumed(&port, &run, &[]);
+    (learner, url, port)
 }
 
 /// Resumes the run at `run` on the killed learner's port and waits for it to finish all 60
@@ -705,24 +711,10 @@ fn finish_resumed(port: &str, run: &Path, args: &[&str]) {
 async fn shm_actors_blocked_by_a_killed_learners_full_queue_reconnect() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let sync_wait = ["--sync-wait-ms", "100"];
-    let args = [
-        "--algo",
-        "ptn",
-        "--steps",
-        "30720",
-        "--set",
-        "steps_per_iteration=512",
-        "--set",
-        "checkpoint_every=1",
-        "--set",
-        "eval_every=0",
-    ];
-    let (mut learner_proc, url) = learner(
-        &[&args[..], &sync_wait, &["--run-dir", run.to_str().unwrap()]].concat(),
-        &[],
-    );
-    let port = url.rsplit(':').next().unwrap().to_owned();
+    // Segments of 64 steps (an iteration's 512 over its 8 environments), so that an actor
+    // makes many in the stopped learner's 3 s.
+    let quick = ["--sync-wait-ms", "50", "--set", "num_envs=8"];
+    let (mut learner_proc, url, port) = resumable_learner(&run, &quick);
     let logs = [1, 2].map(|i| dir.path().join(format!("actor-{i}.log")));
     let _actors = logs
         .clone()
@@ -730,8 +722,8 @@ async fn shm_actors_blocked_by_a_killed_learners_full_queue_reconnect() {
     let mut c = client(&url).await;
     wait_for(&mut c, 60, "a few versions", |s| s.weights_version >= 4).await;
 
-    // Stopped, the learner takes nothing: an actor sends one segment of the old version
-    // every 100 ms, so its 8-segment queue is full well within the 3 s.
+    // Stopped, the learner takes nothing: an actor sends a segment of the old version every
+    // 50 ms and the time to collect it, so its 8-segment queue is full well within the 3 s.
     let pid = learner_proc.0.id().to_string();
     assert!(
         Command::new("kill")
@@ -744,12 +736,12 @@ async fn shm_actors_blocked_by_a_killed_learners_full_queue_reconnect() {
     learner_proc.0.kill().unwrap();
     learner_proc.0.wait().unwrap();
     // Three missed heartbeats (1 s apart) end the session; the next connection fails.
+    let before_kill = logs
+        .clone()
+        .map(|log| std::fs::read_to_string(log).unwrap().len());
     let deadline = Instant::now() + Duration::from_secs(30);
-    for log in &logs {
-        while !std::fs::read_to_string(log)
-            .unwrap()
-            .contains("retrying in")
-        {
+    for (log, from) in logs.iter().zip(before_kill) {
+        while !std::fs::read_to_string(log).unwrap()[from..].contains("retrying in") {
             assert!(
                 Instant::now() < deadline,
                 "{} never tried to reconnect; its log:\n{}",
@@ -760,7 +752,7 @@ async fn shm_actors_blocked_by_a_killed_learners_full_queue_reconnect() {
         }
     }
 
-    finish_resumed(&port, &run, &sync_wait);
+    finish_resumed(&port, &run, &quick[..2]);
 }
 
 /// A well-formed one-step segment of one InvertedPendulum environment.

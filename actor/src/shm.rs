@@ -89,7 +89,10 @@ impl Transport for Shm {
         match self.ports.send_segment(&segment, self.task, tag) {
             Ok(()) => Ok(!self.stopped()),
             // Given up on a full queue once the learner stopped answering.
-            Err(_) if self.stopped() => Ok(false),
+            Err(e) if self.stopped() => {
+                tracing::debug!("segment given up as the session ends: {e}");
+                Ok(false)
+            }
             Err(e) => Err(anyhow!(e)),
         }
     }
