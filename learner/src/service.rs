@@ -421,33 +421,10 @@ mod tests {
     use ptn_proto::Protocol;
     use ptn_proto::learner_client::LearnerClient;
     use ptn_proto::learner_server::LearnerServer;
-    use ptn_segment::normalize::RunningMeanStd;
     use ptn_transport::{Tag, encode_segment};
 
     use super::*;
-
-    /// A segment of the run's task, `steps` long, from one environment.
-    fn segment(cfg: &Config, act_dim: usize) -> ptn_segment::Segment {
-        let (steps, obs_dim) = (cfg.horizon(), cfg.env.obs_dim());
-        ptn_segment::Segment {
-            weights_version: 0,
-            num_envs: 1,
-            steps,
-            obs_dim,
-            act_dim,
-            obs: vec![0.0; steps * obs_dim].into(),
-            actions: vec![0.0; steps * act_dim].into(),
-            log_probs: vec![0.0; steps].into(),
-            rewards: vec![0.0; steps].into(),
-            terminated: vec![false; steps],
-            truncated: vec![false; steps],
-            truncated_obs: vec![],
-            last_obs: vec![0.0; obs_dim].into(),
-            obs_stats: RunningMeanStd::new(obs_dim),
-            return_stats: RunningMeanStd::new(1),
-            episodes: vec![],
-        }
-    }
+    use crate::source::tests::zeros;
 
     /// Polls `done` until it holds, failing after 10 s with `what`.
     async fn until(what: &str, done: impl Fn() -> bool) {
@@ -491,7 +468,8 @@ mod tests {
                     registration,
                     sequence,
                 };
-                encode_segment(&segment(&cfg, act_dim), "held", cfg.env, tag)
+                let segment = zeros(0, cfg.horizon(), cfg.env.obs_dim(), act_dim);
+                encode_segment(&segment, "held", cfg.env, tag)
             })
             .collect();
         // The stream stays open after its two segments, as an actor's does.

@@ -333,31 +333,35 @@ impl SegmentSource for RemoteSource {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use ptn_segment::normalize::RunningMeanStd;
 
     use super::*;
 
-    fn segment(version: u64) -> Segment {
-        let n = 4;
+    /// A segment of zeros from one environment, `steps` long, of weights `version`.
+    pub(crate) fn zeros(version: u64, steps: usize, obs_dim: usize, act_dim: usize) -> Segment {
         Segment {
             weights_version: version,
             num_envs: 1,
-            steps: n,
-            obs_dim: 1,
-            act_dim: 1,
-            obs: vec![0.0; n].into(),
-            actions: vec![0.0; n].into(),
-            log_probs: vec![0.0; n].into(),
-            rewards: vec![0.0; n].into(),
-            terminated: vec![false; n],
-            truncated: vec![false; n],
+            steps,
+            obs_dim,
+            act_dim,
+            obs: vec![0.0; steps * obs_dim].into(),
+            actions: vec![0.0; steps * act_dim].into(),
+            log_probs: vec![0.0; steps].into(),
+            rewards: vec![0.0; steps].into(),
+            terminated: vec![false; steps],
+            truncated: vec![false; steps],
             truncated_obs: vec![],
-            last_obs: vec![0.0].into(),
-            obs_stats: RunningMeanStd::new(1),
+            last_obs: vec![0.0; obs_dim].into(),
+            obs_stats: RunningMeanStd::new(obs_dim),
             return_stats: RunningMeanStd::new(1),
             episodes: vec![],
         }
+    }
+
+    fn segment(version: u64) -> Segment {
+        zeros(version, 4, 1, 1)
     }
 
     #[test]
