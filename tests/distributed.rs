@@ -755,6 +755,78 @@ async fn shm_actors_blocked_by_a_killed_learners_full_queue_reconnect() {
     finish_resumed(&port, &run, &quick[..2]);
 }
 
+/// An actor beyond the shared-memory plane's 64 (taken here by ports this test holds on the
+/// learner's key) is told the plane is full and what to do instead, keeps trying, and joins
+/// once there is room: the run then finishes with it alone.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_actor_beyond_a_full_shared_memory_plane_says_so_and_joins_once_there_is_room() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let (mut learner_proc, url) = learner(
+        &[
+            "--algo",
+            "ppo",
+            "--steps",
+            "1024",
+            "--set",
+            "steps_per_iteration=512",
+            "--set",
+            "eval_every=0",
+            // The registration made here by hand lapses soon after the run ends.
+            "--lease-seconds",
+            "3",
+            "--run-dir",
+            run.to_str().unwrap(),
+        ],
+        &[],
+    );
+    let mut c = client(&url).await;
+    let key = c
+        .register(RegisterRequest {
+            protocol: V1,
+            actor_id: "by-hand".into(),
+            num_envs: 1,
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .shm_key;
+    let taken: Vec<_> = (0..ptn_transport::shm::MAX_ACTORS)
+        .map(|i| {
+            ptn_transport::shm::ActorPorts::open(&key, Default::default())
+                .unwrap_or_else(|e| panic!("port {i} of {key}: {e}"))
+        })
+        .collect();
+    let log = dir.path().join("actor.log");
+    let _actor = actor_logging(&url, 1, &[], "shm", std::fs::File::create(&log).unwrap());
+    let full = "the shared-memory plane is full";
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while std::fs::read_to_string(&log).unwrap().matches(full).count() < 2 {
+        assert!(
+            Instant::now() < deadline,
+            "the actor never said twice that the plane is full; its log:\n{}",
+            std::fs::read_to_string(&log).unwrap()
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let said = std::fs::read_to_string(&log).unwrap();
+    assert!(said.contains("--transport grpc"), "{said}");
+    let before = status(&mut c).await;
+    assert_eq!(
+        (before.global_step, before.segments_accepted),
+        (0, 0),
+        "nothing arrived through the full plane"
+    );
+
+    drop(taken);
+    assert!(
+        wait_exit(&mut learner_proc, 120).success(),
+        "the learner finishes the run with the actor that joined; its log:\n{}",
+        std::fs::read_to_string(&log).unwrap()
+    );
+    assert_eq!(iterations(&run), [1, 2]);
+}
+
 /// A well-formed one-step segment of one InvertedPendulum environment.
 fn segment(version: u64) -> Segment {
     let stats = |dim: usize| {

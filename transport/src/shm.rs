@@ -11,12 +11,15 @@
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::publisher::{Publisher, PublisherCreateError};
+use iceoryx2::port::subscriber::{Subscriber, SubscriberCreateError};
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
+use iceoryx2::service::builder::publish_subscribe::{
+    PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError,
+};
 
 use ptn_segment::{Backing, Segment};
 use ptn_tasks::TaskId;
@@ -48,6 +51,15 @@ fn service_name(name: &str) -> Result<ServiceName, String> {
 
 /// Segment and weights services are created with these bounds by whichever side comes first.
 pub const MAX_ACTORS: usize = 64;
+
+/// Why an actor beyond [`MAX_ACTORS`] cannot join: iceoryx2's own error names a bound, not
+/// what to do about it.
+fn plane_full() -> String {
+    format!(
+        "the shared-memory plane is full: a learner takes at most {MAX_ACTORS} shared-memory \
+         actors on its host (more can join it with --transport grpc)"
+    )
+}
 
 /// How long a segment is sent again while no learner's subscriber is connected to take it.
 const DELIVERY_WAIT: std::time::Duration = std::time::Duration::from_secs(2);
@@ -91,7 +103,16 @@ fn segments_service(node: &Node<Svc>, key: &str) -> Result<Factory, String> {
         .payload_alignment(Alignment::new(8).expect("a power of two"))
         .enable_safe_overflow(false)
         .open_or_create()
-        .map_err(|e| format!("iceoryx2 service {name}: {e:?}"))
+        .map_err(|e| service_error(&name, e))
+}
+
+fn service_error(name: &str, e: PublishSubscribeOpenOrCreateError) -> String {
+    match e {
+        PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
+            PublishSubscribeOpenError::ExceedsMaxNumberOfNodes,
+        ) => plane_full(),
+        e => format!("iceoryx2 service {name}: {e:?}"),
+    }
 }
 
 /// Learner → actors: only the newest version matters, and it is kept for late joiners.
@@ -106,7 +127,7 @@ fn weights_service(node: &Node<Svc>, key: &str) -> Result<Factory, String> {
         .subscriber_max_buffer_size(2)
         .enable_safe_overflow(true)
         .open_or_create()
-        .map_err(|e| format!("iceoryx2 service {name}: {e:?}"))
+        .map_err(|e| service_error(&name, e))
 }
 
 /// The learner's end: receives segments, publishes weights.
@@ -290,11 +311,17 @@ impl ActorPorts {
                 }
             })
             .create()
-            .map_err(|e| format!("iceoryx2 publisher: {e:?}"))?;
+            .map_err(|e| match e {
+                PublisherCreateError::ExceedsMaxSupportedPublishers => plane_full(),
+                e => format!("iceoryx2 publisher: {e:?}"),
+            })?;
         let weights = weights_service(&node, key)?
             .subscriber_builder()
             .create()
-            .map_err(|e| format!("iceoryx2 subscriber: {e:?}"))?;
+            .map_err(|e| match e {
+                SubscriberCreateError::ExceedsMaxSupportedSubscribers => plane_full(),
+                e => format!("iceoryx2 subscriber: {e:?}"),
+            })?;
         Ok(ActorPorts {
             _node: node,
             segments,
@@ -469,7 +496,11 @@ mod tests {
         let refused = ActorPorts::open(&key, Arc::default())
             .err()
             .expect("one actor too many");
-        assert!(refused.contains("iceoryx2"), "{refused}");
+        assert!(
+            refused.contains("the shared-memory plane is full")
+                && refused.contains("--transport grpc"),
+            "{refused}"
+        );
     }
 
     #[test]
