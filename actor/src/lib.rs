@@ -74,7 +74,7 @@ pub async fn run(args: Args) -> Result<()> {
                 if let Some(reason) = session::beyond_retry(&err) {
                     return Err(anyhow!(reason));
                 }
-                tracing::warn!(%actor_id, "learner connection lost ({err:#}); retrying in {:?}", backoff.wait);
+                tracing::warn!(%actor_id, "no session with the learner ({err:#}); retrying in {:?}", backoff.wait);
             }
         }
         tokio::time::sleep(backoff.wait).await;

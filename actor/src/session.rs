@@ -101,7 +101,7 @@ pub(crate) async fn session(args: &Args, actor_id: &str, auth: BearerToken) -> R
         if beyond_retry(&err).is_some() {
             return Err(err);
         }
-        tracing::warn!(%actor_id, "learner connection lost ({err:#}); reconnecting");
+        tracing::warn!(%actor_id, "the session with the learner ended ({err:#}); reconnecting");
         Ok(Ended::Lost)
     })
 }
