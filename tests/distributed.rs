@@ -72,6 +72,13 @@ fn learner(args: &[&str], env: &[(&str, &str)]) -> (Proc, String) {
     }
 }
 
+/// A learner of `steps` steps (more flags in `extra`) whose run folder is `dir`/run.
+fn learner_in(dir: &Path, steps: &str, extra: &[&str], env: &[(&str, &str)]) -> (Proc, String) {
+    let run = dir.join("run");
+    let args = ["--steps", steps, "--run-dir", run.to_str().unwrap()];
+    learner(&[&args[..], extra].concat(), env)
+}
+
 fn actor(url: &str, envs: u32, env: &[(&str, &str)]) -> Proc {
     actor_on(url, envs, env, "grpc")
 }
@@ -761,36 +768,20 @@ async fn shm_actors_blocked_by_a_killed_learners_full_queue_reconnect() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_actor_beyond_a_full_shared_memory_plane_says_so_and_joins_once_there_is_room() {
     let dir = tempfile::tempdir().unwrap();
-    let run = dir.path().join("run");
-    let (mut learner_proc, url) = learner(
-        &[
-            "--algo",
-            "ppo",
-            "--steps",
-            "1024",
-            "--set",
-            "steps_per_iteration=512",
-            "--set",
-            "eval_every=0",
-            // The registration made here by hand lapses soon after the run ends.
-            "--lease-seconds",
-            "3",
-            "--run-dir",
-            run.to_str().unwrap(),
-        ],
-        &[],
-    );
+    let extra = [
+        "--algo",
+        "ppo",
+        "--set",
+        "steps_per_iteration=512",
+        "--set",
+        "eval_every=0",
+        // The registration made here by hand lapses soon after the run ends.
+        "--lease-seconds",
+        "3",
+    ];
+    let (mut learner_proc, url) = learner_in(dir.path(), "1024", &extra, &[]);
     let mut c = client(&url).await;
-    let key = c
-        .register(RegisterRequest {
-            protocol: V1,
-            actor_id: "by-hand".into(),
-            num_envs: 1,
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .shm_key;
+    let key = registered(&mut c, 1).await.shm_key;
     let taken: Vec<_> = (0..ptn_transport::shm::MAX_ACTORS)
         .map(|i| {
             ptn_transport::shm::ActorPorts::open(&key, Default::default())
@@ -824,7 +815,7 @@ async fn an_actor_beyond_a_full_shared_memory_plane_says_so_and_joins_once_there
         "the learner finishes the run with the actor that joined; its log:\n{}",
         std::fs::read_to_string(&log).unwrap()
     );
-    assert_eq!(iterations(&run), [1, 2]);
+    assert_eq!(iterations(&dir.path().join("run")), [1, 2]);
 }
 
 /// A well-formed one-step segment of one InvertedPendulum environment.
@@ -863,15 +854,7 @@ fn segment(version: u64) -> Segment {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_segments_are_refused_counted_and_change_nothing() {
     let dir = tempfile::tempdir().unwrap();
-    let (_learner, url) = learner(
-        &[
-            "--steps",
-            "20480",
-            "--run-dir",
-            dir.path().join("run").to_str().unwrap(),
-        ],
-        &[],
-    );
+    let (_learner, url) = learner_in(dir.path(), "20480", &[], &[]);
     let mut c = client(&url).await;
     let mut cases: Vec<(Segment, &str)> = Vec::new();
     let mut s = segment(0);
@@ -968,8 +951,8 @@ async fn bad_segments_are_refused_counted_and_change_nothing() {
     .await;
 }
 
-/// Registers an actor of `num_envs` environments by hand; returns its registration id.
-async fn register(c: &mut LearnerClient<Channel>, num_envs: u32) -> u64 {
+/// Registers an actor of `num_envs` environments by hand; returns the learner's answer.
+async fn registered(c: &mut LearnerClient<Channel>, num_envs: u32) -> RegisterResponse {
     c.register(RegisterRequest {
         protocol: V1,
         actor_id: "by-hand".into(),
@@ -978,7 +961,11 @@ async fn register(c: &mut LearnerClient<Channel>, num_envs: u32) -> u64 {
     .await
     .unwrap()
     .into_inner()
-    .registration_id
+}
+
+/// Registers an actor of `num_envs` environments by hand; returns its registration id.
+async fn register(c: &mut LearnerClient<Channel>, num_envs: u32) -> u64 {
+    registered(c, num_envs).await.registration_id
 }
 
 /// One heartbeat of registration `id`, answered.
@@ -1011,15 +998,7 @@ async fn upload(c: &mut LearnerClient<Channel>, s: Segment) -> Result<u64, tonic
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn replays_strangers_and_lies_about_the_registration_are_refused_and_counted() {
     let dir = tempfile::tempdir().unwrap();
-    let (_learner, url) = learner(
-        &[
-            "--steps",
-            "204800",
-            "--run-dir",
-            dir.path().join("run").to_str().unwrap(),
-        ],
-        &[],
-    );
+    let (_learner, url) = learner_in(dir.path(), "204800", &[], &[]);
     let mut c = client(&url).await;
     // An actor id names its actor in the learner's logs: it may neither flood nor forge them.
     for (actor_id, needle) in [
@@ -1289,31 +1268,13 @@ fn actors_exit_0_when_the_run_is_finished_and_accepted_segments_are_the_steps_le
 /// A learner of one 2048-step iteration, run in `dir`, finished by one segment uploaded by
 /// hand under the registration it returns, which has not yet heard that the run is finished.
 async fn a_finished_run(dir: &Path) -> (Proc, LearnerClient<Channel>, RegisterResponse) {
-    let (learner, url) = learner(
-        &[
-            "--steps",
-            "2048",
-            "--set",
-            "eval_every=0",
-            "--run-dir",
-            dir.join("run").to_str().unwrap(),
-        ],
-        &[],
-    );
+    let (learner, url) = learner_in(dir, "2048", &["--set", "eval_every=0"], &[]);
     let mut c = client(&url).await;
-    let registered = c
-        .register(RegisterRequest {
-            protocol: V1,
-            actor_id: "by-hand".into(),
-            num_envs: 1,
-        })
-        .await
-        .unwrap()
-        .into_inner();
-    let id = registered.registration_id;
+    let answer = registered(&mut c, 1).await;
+    let id = answer.registration_id;
     assert_eq!(upload(&mut c, tagged(segment(0), id, 0)).await.unwrap(), 1);
     wait_for(&mut c, 60, "the run's one iteration", |s| s.run_finished).await;
-    (learner, c, registered)
+    (learner, c, answer)
 }
 
 /// A segment arriving after the last iteration ends its upload as a success that says the
@@ -1430,15 +1391,7 @@ fn learner_with_log(
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_shared_token_is_required_on_every_call() {
     let dir = tempfile::tempdir().unwrap();
-    let (_learner, url) = learner(
-        &[
-            "--steps",
-            "20480",
-            "--run-dir",
-            dir.path().join("run").to_str().unwrap(),
-        ],
-        &[("PTN_TOKEN", "s3cret")],
-    );
+    let (_learner, url) = learner_in(dir.path(), "20480", &[], &[("PTN_TOKEN", "s3cret")]);
     let mut c = client(&url).await;
     let status = c
         .status(LearnerStatusRequest { protocol: V1 })
@@ -1542,17 +1495,10 @@ async fn the_evaluator_follows_the_learners_published_weights() {
     let dir = tempfile::tempdir().unwrap();
     // A run far longer than the test, which ends it: the learner must still be there when
     // the evaluator starts following it, however fast the machine trains.
-    let (_learner, url) = learner(
-        &[
-            "--algo",
-            "ptn",
-            "--steps",
-            "10240000",
-            "--set",
-            "steps_per_iteration=512",
-            "--run-dir",
-            dir.path().join("run").to_str().unwrap(),
-        ],
+    let (_learner, url) = learner_in(
+        dir.path(),
+        "10240000",
+        &["--algo", "ptn", "--set", "steps_per_iteration=512"],
         &[("PTN_TOKEN", "t0k")],
     );
     let _actor = actor(&url, 1, &[("PTN_TOKEN", "t0k")]);
@@ -1676,12 +1622,10 @@ fn a_learner_with_a_client_ca_answers_only_clients_with_a_certificate() {
             .args(["--out", certs.to_str().unwrap()]),
     );
     let file = |name: &str| certs.join(name).to_str().unwrap().to_owned();
-    let (_learner, url) = learner(
+    let (_learner, url) = learner_in(
+        dir.path(),
+        "204800",
         &[
-            "--steps",
-            "204800",
-            "--run-dir",
-            dir.path().join("run").to_str().unwrap(),
             "--tls-cert",
             &file("server.pem"),
             "--tls-key",
