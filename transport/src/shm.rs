@@ -106,6 +106,7 @@ fn segments_service(node: &Node<Svc>, key: &str) -> Result<Factory, String> {
         .map_err(|e| service_error(&name, e))
 }
 
+/// A service that would not open: the node bound is the one a 65th actor meets first.
 fn service_error(name: &str, e: PublishSubscribeOpenOrCreateError) -> String {
     match e {
         PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
