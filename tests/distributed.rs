@@ -562,6 +562,24 @@ fn an_actor_and_a_learner_refuse_addresses_and_sizes_that_cannot_work() {
         !output.status.success() && stderr.contains("it takes at most 64 actors on one host"),
         "{stderr}"
     );
+    // A token no client could send stops the learner and the evaluator before they serve
+    // (its own local actors would be refused at every try, for ever).
+    for args in [
+        &["train", "--actors", "1"][..],
+        &["evaluator", "--weights", "never-read.safetensors"],
+    ] {
+        let output = ptn()
+            .args(args)
+            .env("PTN_TOKEN", "abc\ndef")
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(
+            !output.status.success()
+                && stderr.contains("PTN_TOKEN: the token's character 4 is '\\n'"),
+            "{args:?}: {stderr}"
+        );
+    }
 }
 
 /// `train --actors 2` starts its actors again: one killed with SIGKILL is reported and

@@ -486,20 +486,40 @@ pub fn parse_url(text: &str) -> Result<String, String> {
     }
 }
 
-/// Reads the shared secret from a file (trailing white space trimmed) or `PTN_TOKEN`.
+/// Reads the shared secret from a file or `PTN_TOKEN` (white space around it trimmed; an
+/// empty `PTN_TOKEN` is none). The token travels in an HTTP header: one a server took with a
+/// control character or non-ASCII letter in it, no client could send, and a server that came
+/// up so would refuse every call (its own local actors' too) instead of failing at start.
 pub fn load_token(file: Option<&std::path::Path>) -> Result<Option<String>, String> {
-    match file {
-        Some(path) => {
-            let text = std::fs::read_to_string(path)
-                .map_err(|e| format!("token file {}: {e}", path.display()))?;
-            let token = text.trim().to_owned();
-            if token.is_empty() {
-                return Err(format!("token file {} is empty", path.display()));
+    let (text, source) = match file {
+        Some(path) => (
+            std::fs::read_to_string(path)
+                .map_err(|e| format!("token file {}: {e}", path.display()))?,
+            format!("token file {}", path.display()),
+        ),
+        None => match std::env::var("PTN_TOKEN") {
+            Ok(text) if !text.is_empty() => (text, "PTN_TOKEN".to_owned()),
+            Ok(_) | Err(std::env::VarError::NotPresent) => return Ok(None),
+            Err(std::env::VarError::NotUnicode(_)) => {
+                return Err("PTN_TOKEN is not valid UTF-8".to_owned());
             }
-            Ok(Some(token))
-        }
-        None => Ok(std::env::var("PTN_TOKEN").ok().filter(|t| !t.is_empty())),
+        },
+    };
+    let token = text.trim();
+    if token.is_empty() {
+        return Err(format!("{source} holds no token, only white space"));
     }
+    if let Some((at, c)) = token
+        .chars()
+        .enumerate()
+        .find(|(_, c)| !(' '..='~').contains(c))
+    {
+        return Err(format!(
+            "{source}: the token's character {} is {c:?}; a token is printable ASCII",
+            at + 1
+        ));
+    }
+    Ok(Some(token.to_owned()))
 }
 
 #[cfg(test)]
@@ -586,6 +606,31 @@ mod tests {
             err.contains("truncated_samples[1] = 3 does not follow 3"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn a_token_no_client_could_send_is_refused_where_it_is_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("token");
+        let read = |text: &str| {
+            std::fs::write(&file, text).unwrap();
+            load_token(Some(&file))
+        };
+        assert_eq!(read("  s3cret\n").unwrap().as_deref(), Some("s3cret"));
+        assert_eq!(read("two words").unwrap().as_deref(), Some("two words"));
+        for (text, needle) in [
+            ("abc\ndef\n", "character 4 is '\\n'"),
+            ("tab\there", "character 4 is '\\t'"),
+            ("clé", "character 3 is 'é'"),
+            (" \n\t", "holds no token, only white space"),
+            ("", "holds no token"),
+        ] {
+            let err = read(text).unwrap_err();
+            assert!(
+                err.contains(needle) && err.contains("token file"),
+                "{text:?}: {err}"
+            );
+        }
     }
 
     #[test]
