@@ -5,9 +5,11 @@
 
 mod common;
 
+use common::Proc;
+
 use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use ptn_proto::learner_client::LearnerClient;
@@ -22,16 +24,6 @@ const V1: i32 = Protocol::V1 as i32;
 
 fn ptn() -> Command {
     Command::new(env!("CARGO_BIN_EXE_ptn"))
-}
-
-/// A child process killed on drop.
-struct Proc(Child);
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
 }
 
 /// Starts a learner on a free loopback port; returns it and its URL.

@@ -9,8 +9,10 @@
 
 mod common;
 
+use common::Proc;
+
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output};
+use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
 fn ptn() -> PathBuf {
@@ -168,15 +170,6 @@ impl Drop for Hosts {
                 });
             let _ = sh("ip", &["netns", "del", name]);
         }
-    }
-}
-
-struct Proc(Child);
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
     }
 }
 
