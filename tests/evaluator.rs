@@ -504,6 +504,32 @@ async fn an_evaluation_stops_mid_episode_when_its_client_leaves() {
     .await;
 }
 
+/// An actor given the evaluator's address for its learner's stops at once and says so: no
+/// retry would find a learner at an address that serves another service.
+#[test]
+fn an_actor_pointed_at_the_evaluator_stops_and_says_it_is_no_learner() {
+    let weights =
+        common::repo_root().join("results/reproduce/zoo/InvertedPendulum-v4-ptn-s0.safetensors");
+    let server = Server::start(&["--weights", weights.to_str().unwrap()]);
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("actor.log");
+    let mut actor = common::Proc(
+        ptn()
+            .args(["actor", "--learner", &server.addr])
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(&log).unwrap())
+            .spawn()
+            .unwrap(),
+    );
+    let said = || std::fs::read_to_string(&log).unwrap();
+    let status = common::exit_within(&mut actor.0, 30, said);
+    let stderr = said();
+    assert!(
+        !status.success() && stderr.contains("the address does not serve a PTN learner"),
+        "{status}: {stderr}"
+    );
+}
+
 /// A client that stays connected but stops reading an `Evaluate` stream (its HTTP/2 window
 /// full) is taken to be gone once it has read nothing for `--reader-patience-s`: its job slot
 /// is freed for others after that one wait, and what it reads later is a stream cut short,

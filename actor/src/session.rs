@@ -118,6 +118,11 @@ pub(crate) fn beyond_retry(err: &anyhow::Error) -> Option<String> {
             "the learner refused this actor: {}",
             status.message()
         )),
+        // Another service at the address (an evaluator, say): no retry finds a learner there.
+        tonic::Code::Unimplemented => Some(format!(
+            "the address does not serve a PTN learner (check --learner): {}",
+            status.message()
+        )),
         // tonic's answer to a message past this end's limit: the next one will be as large.
         tonic::Code::OutOfRange => Some(format!(
             "a message from the learner is larger than this actor takes (raise \

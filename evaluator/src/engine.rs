@@ -473,11 +473,11 @@ pub async fn follow_learner(
             Err(err) => {
                 let text = format!("{err:#}");
                 if reported.as_ref() != Some(&text) {
-                    let refused = err
-                        .downcast_ref::<tonic::Status>()
-                        .is_some_and(|s| s.code() == tonic::Code::Unauthenticated);
-                    if refused {
+                    let code = err.downcast_ref::<tonic::Status>().map(|s| s.code());
+                    if code == Some(tonic::Code::Unauthenticated) {
                         tracing::error!(%url, "the learner refused the weights stream: {text}; check --token-file or PTN_TOKEN");
+                    } else if code == Some(tonic::Code::Unimplemented) {
+                        tracing::error!(%url, "the address does not serve a PTN learner ({text}); check --learner");
                     } else {
                         tracing::warn!(%url, "cannot follow the learner's weights ({text}); retrying");
                     }
