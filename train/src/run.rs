@@ -107,12 +107,41 @@ impl RunDir {
                 path.display()
             );
         }
-        fs::create_dir_all(path.join("checkpoints"))
-            .with_context(|| format!("creating {}", path.display()))?;
-        Ok(RunDir {
+        let run = RunDir {
             path: path.to_owned(),
             held: None,
-        })
+        };
+        if let Some(file) = run.files_of_a_run()?.first() {
+            bail!(
+                "{} already holds {}, which a new run would overwrite; give --run-dir an empty \
+                 or new folder",
+                path.display(),
+                file.display()
+            );
+        }
+        fs::create_dir_all(path.join("checkpoints"))
+            .with_context(|| format!("creating {}", path.display()))?;
+        Ok(run)
+    }
+
+    /// The files of this folder that a run writes (the checkpoints folder counts only when
+    /// it holds something).
+    fn files_of_a_run(&self) -> Result<Vec<PathBuf>> {
+        let mut found: Vec<PathBuf> = [
+            self.progress_path(),
+            self.episodes_path(),
+            self.evaluations_path(),
+            self.curve_path(),
+        ]
+        .into_iter()
+        .filter(|file| file.exists())
+        .collect();
+        let checkpoints = self.path.join("checkpoints");
+        if fs::read_dir(&checkpoints).is_ok_and(|mut entries| entries.next().is_some()) {
+            found.push(checkpoints);
+        }
+        found.extend(tensorboard::files(&self.path)?);
+        Ok(found)
     }
 
     /// This folder, locked for one trainer: a second process that would write the same run
@@ -140,13 +169,17 @@ impl RunDir {
             path: path.to_owned(),
             held: Some(hold(path)?),
         };
+        let events = tensorboard::files(path)?;
         for file in [
             run.config_path(),
             run.progress_path(),
             run.episodes_path(),
             run.evaluations_path(),
             run.curve_path(),
-        ] {
+        ]
+        .into_iter()
+        .chain(events)
+        {
             match fs::remove_file(&file) {
                 Err(err) if err.kind() != std::io::ErrorKind::NotFound => {
                     return Err(err).with_context(|| format!("removing {}", file.display()));
@@ -507,6 +540,32 @@ mod tests {
         assert!(RunDir::create(dir.path()).unwrap().held().is_err());
         drop(clone);
         RunDir::create(dir.path()).unwrap().held().unwrap();
+    }
+
+    #[test]
+    fn a_new_run_refuses_a_folder_holding_files_it_would_overwrite() {
+        let dir = tempfile::tempdir().unwrap();
+        fs::write(dir.path().join("notes.txt"), "mine").unwrap();
+        RunDir::create(dir.path()).expect("files no run writes are left alone");
+        for file in [
+            "progress.csv",
+            "episodes.csv",
+            "curve.png",
+            "events.out.tfevents.1.ptn",
+            "checkpoints/checkpoint-000001.safetensors",
+        ] {
+            let dir = tempfile::tempdir().unwrap();
+            let path = dir.path().join(file);
+            fs::create_dir_all(path.parent().unwrap()).unwrap();
+            fs::write(&path, "mine").unwrap();
+            let err = RunDir::create(dir.path()).unwrap_err().to_string();
+            let named = file.split('/').next().unwrap();
+            assert!(
+                err.contains(named) && err.contains("would overwrite"),
+                "{file}: {err}"
+            );
+            assert_eq!(fs::read_to_string(&path).unwrap(), "mine", "{file}");
+        }
     }
 
     #[test]

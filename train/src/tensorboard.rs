@@ -104,10 +104,15 @@ fn now() -> f64 {
         .unwrap_or(0.0)
 }
 
-/// The events file of the run folder `dir` (the newest by name where there are several).
-fn find(dir: &Path) -> Result<Option<PathBuf>> {
-    let mut files: Vec<PathBuf> = fs::read_dir(dir)
-        .with_context(|| format!("listing {}", dir.display()))?
+/// The events files of the run folder `dir`, sorted by name (none where `dir` does not
+/// exist yet).
+pub fn files(dir: &Path) -> Result<Vec<PathBuf>> {
+    let entries = match fs::read_dir(dir) {
+        Ok(entries) => entries,
+        Err(err) if err.kind() == std::io::ErrorKind::NotFound => return Ok(vec![]),
+        Err(err) => return Err(err).with_context(|| format!("listing {}", dir.display())),
+    };
+    let mut files: Vec<PathBuf> = entries
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| {
             p.file_name()
@@ -116,7 +121,12 @@ fn find(dir: &Path) -> Result<Option<PathBuf>> {
         })
         .collect();
     files.sort();
-    Ok(files.pop())
+    Ok(files)
+}
+
+/// The events file of the run folder `dir` (the newest by name where there are several).
+fn find(dir: &Path) -> Result<Option<PathBuf>> {
+    Ok(files(dir)?.pop())
 }
 
 /// Starts a new events file in `dir` with its file-version record.
