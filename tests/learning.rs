@@ -525,6 +525,7 @@ fn finished_run_extends_with_more_steps() {
         ("depth", "3"),
         ("weight_init", "kaiming-relu"),
         ("steps_per_iteration", "4096"),
+        ("seed", "5"),
     ] {
         let output = ptn()
             .args(["train", "--resume"])
@@ -539,6 +540,29 @@ fn finished_run_extends_with_more_steps() {
             "{stderr}"
         );
     }
+    // Nor may the run end before where it is: it has trained 4096 steps.
+    let before = std::fs::read(dir.path().join("config.toml")).unwrap();
+    let output = ptn()
+        .args(["train", "--resume"])
+        .arg(dir.path())
+        .args(["--set", "total_steps=2048"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        !output.status.success()
+            && stderr.contains("total_steps = 2048 is below the 4096 steps this run has trained"),
+        "{stderr}"
+    );
+    assert_eq!(
+        std::fs::read(dir.path().join("config.toml")).unwrap(),
+        before
+    );
+    assert_eq!(
+        progress(dir.path()),
+        expected,
+        "nothing trained or rewritten"
+    );
 }
 
 #[test]

@@ -159,6 +159,8 @@ impl Trainer {
             ("latent_dim", cfg.latent_dim == saved.latent_dim),
             // The weights come from the checkpoint: a new init would only mislabel the run.
             ("weight_init", cfg.weight_init == saved.weight_init),
+            // The random state comes from the checkpoint: another seed would only mislabel it.
+            ("seed", cfg.seed == saved.seed),
             // The checkpoint counts iterations: another length would move the step count,
             // the run's end and the learning-rate schedule.
             (
@@ -172,6 +174,13 @@ impl Trainer {
         let contents = checkpoint::read(&path)?;
         let state: TrainState = serde_json::from_str(contents.meta("train_state")?)
             .with_context(|| format!("{}: unreadable training state", path.display()))?;
+        anyhow::ensure!(
+            cfg.total_steps >= state.global_step,
+            "total_steps = {} is below the {} steps this run has trained already; give at \
+             least that many",
+            cfg.total_steps,
+            state.global_step
+        );
 
         let source = source(&cfg, state.iteration)?;
         let mut trainer = Trainer::assemble(cfg, run, source)?;
