@@ -707,6 +707,30 @@ fn weights_that_do_not_load_end_the_evaluator_before_it_says_it_listens() {
     assert!(!stdout.contains("listening"), "{stdout}");
 }
 
+/// A limit of 0 would refuse every call (and a poll of 0 ms spin): each is refused at start.
+#[test]
+fn limits_no_call_could_pass_are_refused_before_the_evaluator_starts() {
+    for flag in [
+        "--max-rows",
+        "--max-leaves",
+        "--max-episodes",
+        "--max-jobs",
+        "--max-leaves-in-flight",
+        "--poll-ms",
+    ] {
+        let out = ptn()
+            .args(["evaluator", "--listen", "127.0.0.1:0", flag, "0"])
+            .args(["--weights", "never-read.safetensors"])
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && stderr.contains(flag) && stderr.contains("0 is not in 1.."),
+            "{flag}: {stderr}"
+        );
+    }
+}
+
 /// Every folder named `zoo` under `results/` (the grid's, its ablations', Table 3's), each
 /// holding a `manifest.json`.
 fn zoo_folders(dir: &std::path::Path, found: &mut Vec<std::path::PathBuf>) {

@@ -34,24 +34,29 @@ pub struct Args {
     #[arg(long)]
     pub follow: bool,
     /// How often to look for new weights when following, in milliseconds.
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..))]
     pub poll_ms: u64,
     /// Most observations in one Act.
-    #[arg(long, default_value_t = Limits::default().max_rows)]
+    #[arg(long, default_value_t = Limits::default().max_rows,
+          value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     pub max_rows: usize,
     /// Most leaves (branches^depth) in one observation's tree.
-    #[arg(long, default_value_t = Limits::default().max_leaves as u64)]
+    #[arg(long, default_value_t = Limits::default().max_leaves as u64,
+          value_parser = clap::value_parser!(u64).range(1..))]
     pub max_leaves: u64,
     /// Most episodes in one Evaluate.
-    #[arg(long, default_value_t = Limits::default().max_episodes)]
+    #[arg(long, default_value_t = Limits::default().max_episodes,
+          value_parser = clap::value_parser!(u32).range(1..))]
     pub max_episodes: u32,
     /// Evaluations running at once.
-    #[arg(long, default_value_t = Limits::default().max_jobs)]
+    #[arg(long, default_value_t = Limits::default().max_jobs,
+          value_parser = clap::value_parser!(u32).range(1..))]
     pub max_jobs: u32,
     /// Tree leaves (rows × branches^depth; rows for the model-free policies) being planned
     /// across all Act calls at once; a call that would go past it is refused with
     /// RESOURCE_EXHAUSTED.
-    #[arg(long, default_value_t = Limits::default().max_leaves_in_flight as u64)]
+    #[arg(long, default_value_t = Limits::default().max_leaves_in_flight as u64,
+          value_parser = clap::value_parser!(u64).range(1..))]
     pub max_leaves_in_flight: u64,
     /// Seconds an Evaluate stream waits for its client to read the next message; a client
     /// that reads nothing for longer is taken to be gone and its evaluation is stopped.
