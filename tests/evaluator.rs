@@ -923,12 +923,16 @@ fn table1_reports_four_readings_of_the_correlation() {
         let mean: f64 = row[7].parse().unwrap();
         assert!((-1.0..=1.0).contains(&mean), "{csv}");
     }
-    // One action per state has nothing to correlate over, and no state gives no table:
-    // both are refused at once (one action used to loop for ever), and nothing is written.
+    // One action per state has nothing to correlate over, no state gives no table, and
+    // sizes past memory would abort: each is refused at once (one action used to loop for
+    // ever), and nothing is written.
     let refused = dir.path().join("refused");
     for (steps, actions, needle) in [
         ("40", "1", "at least 2 actions per state"),
         ("0", "8", "at least one state"),
+        ("1000000000", "8", "at most 1000000 states"),
+        ("18446744073709551615", "8", "at most 1000000 states"),
+        ("40", "100000", "at most 10000 actions per state"),
     ] {
         let mut command = ptn();
         command

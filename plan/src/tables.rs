@@ -93,13 +93,27 @@ fn reading(correlations: &[f64]) -> Reading {
     }
 }
 
+/// Bounds of Table 1's sizes, a hundred times the paper's each: beyond them the states'
+/// readings and one state's batch of actions outgrow memory (a `--steps` of 10⁹ asked for
+/// 40 GB at once).
+const MOST_STATES: usize = 1_000_000;
+const MOST_ACTIONS: usize = 10_000;
+
 /// Collects `steps` states with the model-free policy (sampling, as during training) and, at
 /// each, correlates π(a|s) with Q⁰(s, a) over `actions` actions drawn uniformly from the box.
 pub fn correlation(agent: &Agent, steps: usize, actions: usize, seed: u64) -> Result<Correlation> {
     ensure!(steps >= 1, "Table 1 needs at least one state, got {steps}");
     ensure!(
+        steps <= MOST_STATES,
+        "Table 1 takes at most {MOST_STATES} states (the paper's is 10 000), got {steps}"
+    );
+    ensure!(
         actions >= 2,
         "Table 1 needs at least 2 actions per state to correlate over, got {actions}"
+    );
+    ensure!(
+        actions <= MOST_ACTIONS,
+        "Table 1 takes at most {MOST_ACTIONS} actions per state (the paper's is 100), got {actions}"
     );
     let net = agent
         .tree_net()
