@@ -48,6 +48,10 @@ pub fn stats(contents: &Contents, prefix: &str, dim: usize) -> Result<RunningMea
     })
 }
 
+/// The largest |log σ| a loaded policy may have: e^20 ≈ 5·10⁸ is no spread a task's
+/// actions have, and far enough from f32's e^±88 that σ, 1/σ and z² stay finite.
+const MOST_LOG_STD: f64 = 20.0;
+
 /// Copies saved weights into `vs` and `obs_norm`, checking every name and shape first.
 pub fn import(vs: &nn::VarStore, obs_norm: &mut ObsNormalizer, contents: &Contents) -> Result<()> {
     let mut pairs = Vec::new();
@@ -63,6 +67,14 @@ pub fn import(vs: &nn::VarStore, obs_norm: &mut ObsNormalizer, contents: &Conten
             bool::try_from(tensor.isfinite().all()).unwrap_or(false),
             "weights array model.{name} holds NaN or infinite values"
         );
+        if name == "log_std" {
+            let spread = f64::try_from(tensor.abs().max()).unwrap_or(f64::INFINITY);
+            ensure!(
+                spread <= MOST_LOG_STD,
+                "weights array model.log_std holds {spread:.3e}; a policy's log σ lies within \
+                 ±{MOST_LOG_STD} (beyond, σ and the actions sampled from it overflow)"
+            );
+        }
         pairs.push((var, tensor));
     }
     let obs_stats = stats(contents, "obs_norm", obs_norm.stats.dim())?;
@@ -73,4 +85,41 @@ pub fn import(vs: &nn::VarStore, obs_norm: &mut ObsNormalizer, contents: &Conten
     });
     obs_norm.stats = obs_stats;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::networks::PpoNet;
+    use tch::Device;
+
+    #[test]
+    fn a_log_std_whose_sigma_overflows_is_refused_and_nothing_is_copied() {
+        let saved = nn::VarStore::new(Device::Cpu);
+        let _ = PpoNet::new(&saved.root(), 11, 3, 64);
+        let stats = RunningMeanStd::new(11);
+        let mut contents = Contents {
+            arrays: export(&saved, &stats, &RunningMeanStd::new(1)),
+            ..Contents::default()
+        };
+        let log_std = contents
+            .arrays
+            .iter_mut()
+            .find(|(n, _)| n == "model.log_std")
+            .expect("the policy's log σ");
+        log_std.1 = Array::from_tensor(&tch::Tensor::from_slice(&[0.0f32, 1e30, -0.5]));
+        let target = nn::VarStore::new(Device::Cpu);
+        let _ = PpoNet::new(&target.root(), 11, 3, 64);
+        let before = target.variables()["log_std"].copy();
+        let mut obs_norm = ObsNormalizer::new(11, 10.0, true);
+        let err = import(&target, &mut obs_norm, &contents).unwrap_err();
+        assert!(
+            err.to_string().contains("model.log_std holds 1.000e30"),
+            "{err:#}"
+        );
+        assert!(
+            before.equal(&target.variables()["log_std"]),
+            "nothing copied"
+        );
+    }
 }
