@@ -551,7 +551,10 @@ fn finished_run_extends_with_more_steps() {
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(
         !output.status.success()
-            && stderr.contains("total_steps = 2048 is below the 4096 steps this run has trained"),
+            && stderr.contains(
+                "total_steps = 2048 ends the run at iteration 4, before the 8 it has trained \
+                 already; give at least 4096"
+            ),
         "{stderr}"
     );
     assert_eq!(

@@ -174,12 +174,16 @@ impl Trainer {
         let contents = checkpoint::read(&path)?;
         let state: TrainState = serde_json::from_str(contents.meta("train_state")?)
             .with_context(|| format!("{}: unreadable training state", path.display()))?;
+        // The run ends on an iteration count (an iteration of remote actors' segments may hold
+        // more than steps_per_iteration samples, so the step count says less).
         anyhow::ensure!(
-            cfg.total_steps >= state.global_step,
-            "total_steps = {} is below the {} steps this run has trained already; give at \
-             least that many",
+            cfg.iterations() >= state.iteration,
+            "total_steps = {} ends the run at iteration {}, before the {} it has trained \
+             already; give at least {}",
             cfg.total_steps,
-            state.global_step
+            cfg.iterations(),
+            state.iteration,
+            state.iteration * cfg.steps_per_iteration as u64
         );
 
         let source = source(&cfg, state.iteration)?;
