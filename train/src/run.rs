@@ -169,6 +169,23 @@ impl RunDir {
             path: path.to_owned(),
             held: Some(hold(path)?),
         };
+        // A run killed while writing its first checkpoint leaves the file without `latest`
+        // (kept: it is training to resume by hand) or a temporary file (removed).
+        let checkpoints = path.join("checkpoints");
+        let mut temporary = Vec::new();
+        for entry in fs::read_dir(&checkpoints).into_iter().flatten() {
+            let entry = entry?;
+            let name = entry.file_name().to_string_lossy().into_owned();
+            if name.starts_with('.') && name.contains(".tmp-") {
+                temporary.push(entry.path());
+            } else {
+                bail!(
+                    "{} holds {name} but no checkpoints/latest: write that file's name into \
+                     checkpoints/latest to resume it, or delete the folder to start over",
+                    checkpoints.display()
+                );
+            }
+        }
         let events = tensorboard::files(path)?;
         for file in [
             run.config_path(),
@@ -179,6 +196,7 @@ impl RunDir {
         ]
         .into_iter()
         .chain(events)
+        .chain(temporary)
         {
             match fs::remove_file(&file) {
                 Err(err) if err.kind() != std::io::ErrorKind::NotFound => {
@@ -566,6 +584,33 @@ mod tests {
             );
             assert_eq!(fs::read_to_string(&path).unwrap(), "mine", "{file}");
         }
+    }
+
+    #[test]
+    fn a_run_killed_in_its_first_checkpoint_is_started_over_or_kept_for_its_checkpoint() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = RunDir::create(dir.path()).unwrap();
+        run.start(&Config::default()).unwrap();
+        let checkpoints = dir.path().join("checkpoints");
+        // Killed while writing: only the temporary file is there.
+        fs::write(
+            checkpoints.join(".checkpoint-000001.safetensors.tmp-42"),
+            "torn",
+        )
+        .unwrap();
+        drop(run);
+        RunDir::clear_unstarted(dir.path()).unwrap();
+        let run = RunDir::create(dir.path()).expect("started over");
+        run.start(&Config::default()).unwrap();
+        // Killed between the checkpoint and `latest`: the checkpoint is kept, and said.
+        fs::write(checkpoints.join("checkpoint-000001.safetensors"), "weights").unwrap();
+        drop(run);
+        let err = RunDir::clear_unstarted(dir.path()).unwrap_err().to_string();
+        assert!(
+            err.contains("checkpoint-000001.safetensors but no checkpoints/latest"),
+            "{err}"
+        );
+        assert!(dir.path().join("config.toml").is_file(), "nothing removed");
     }
 
     #[test]
