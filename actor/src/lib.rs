@@ -62,6 +62,7 @@ pub async fn run(args: Args) -> Result<()> {
     // The learner refuses such an id at every registration; no retry would get past that.
     ptn_transport::check_actor_id(&actor_id).map_err(|e| anyhow!("--actor-id: {e}"))?;
     let mut backoff = Backoff::default();
+    let mut had_a_session = false;
     loop {
         let started = Instant::now();
         match session::session(&args, &actor_id, auth.clone()).await {
@@ -69,9 +70,15 @@ pub async fn run(args: Args) -> Result<()> {
                 tracing::info!(%actor_id, "the learner's run is finished; stopping");
                 return Ok(());
             }
-            Ok(Ended::Lost) => backoff.lost(started.elapsed()),
+            Ok(Ended::Lost) => {
+                had_a_session = true;
+                backoff.lost(started.elapsed());
+            }
             Err(err) => {
-                if let Some(reason) = session::beyond_retry(&err) {
+                let no_learner = (!had_a_session)
+                    .then(|| session::no_learner_there(&err))
+                    .flatten();
+                if let Some(reason) = session::beyond_retry(&err).or(no_learner) {
                     return Err(anyhow!(reason));
                 }
                 tracing::warn!(%actor_id, "no session with the learner ({err:#}); retrying in {:?}", backoff.wait);

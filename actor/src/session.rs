@@ -106,6 +106,19 @@ pub(crate) async fn session(args: &Args, actor_id: &str, auth: BearerToken) -> R
     })
 }
 
+/// Why an actor that has never had a session must stop: the address serves another service
+/// (an evaluator, say). Once a learner answered there, the same answer may come from a proxy
+/// in front of a restarting learner, and is retried.
+pub(crate) fn no_learner_there(err: &anyhow::Error) -> Option<String> {
+    let status = err.downcast_ref::<tonic::Status>()?;
+    (status.code() == tonic::Code::Unimplemented).then(|| {
+        format!(
+            "the address does not serve a PTN learner (check --learner): {}",
+            status.message()
+        )
+    })
+}
+
 /// Why the actor must stop, for an error that no reconnection can change (a refused
 /// registration, a refused token); `None` for a lost learner, which reconnecting may bring back.
 pub(crate) fn beyond_retry(err: &anyhow::Error) -> Option<String> {
@@ -116,11 +129,6 @@ pub(crate) fn beyond_retry(err: &anyhow::Error) -> Option<String> {
     match status.code() {
         tonic::Code::Unauthenticated => Some(format!(
             "the learner refused this actor: {}",
-            status.message()
-        )),
-        // Another service at the address (an evaluator, say): no retry finds a learner there.
-        tonic::Code::Unimplemented => Some(format!(
-            "the address does not serve a PTN learner (check --learner): {}",
             status.message()
         )),
         // tonic's answer to a message past this end's limit: the next one will be as large.
