@@ -72,7 +72,7 @@ pub fn import(vs: &nn::VarStore, obs_norm: &mut ObsNormalizer, contents: &Conten
             ensure!(
                 spread <= MOST_LOG_STD,
                 "weights array model.log_std holds {spread:.3e}; a policy's log σ lies within \
-                 ±{MOST_LOG_STD} (beyond, σ and the actions sampled from it overflow)"
+                 ±{MOST_LOG_STD} (σ between 2e-9 and 5e8 of the action's units)"
             );
         }
         pairs.push((var, tensor));

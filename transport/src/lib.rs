@@ -487,9 +487,9 @@ pub fn parse_url(text: &str) -> Result<String, String> {
 }
 
 /// Reads the shared secret from a file or `PTN_TOKEN` (white space around it trimmed; an
-/// empty `PTN_TOKEN` is none). The token travels in an HTTP header: one a server took with a
-/// control character or non-ASCII letter in it, no client could send, and a server that came
-/// up so would refuse every call (its own local actors' too) instead of failing at start.
+/// empty `PTN_TOKEN` is none). A token is printable ASCII: one with a newline or a letter
+/// beyond ASCII cannot travel in the HTTP header, and a server that came up with it would
+/// refuse every call (its own local actors' too) instead of failing at start.
 pub fn load_token(file: Option<&std::path::Path>) -> Result<Option<String>, String> {
     let (text, source) = match file {
         Some(path) => (
@@ -507,7 +507,7 @@ pub fn load_token(file: Option<&std::path::Path>) -> Result<Option<String>, Stri
     };
     let token = text.trim();
     if token.is_empty() {
-        return Err(format!("{source} holds no token, only white space"));
+        return Err(format!("{source} holds no token (nothing but white space)"));
     }
     if let Some((at, c)) = token
         .chars()
@@ -622,7 +622,7 @@ mod tests {
             ("abc\ndef\n", "character 4 is '\\n'"),
             ("tab\there", "character 4 is '\\t'"),
             ("clé", "character 3 is 'é'"),
-            (" \n\t", "holds no token, only white space"),
+            (" \n\t", "holds no token (nothing but white space)"),
             ("", "holds no token"),
         ] {
             let err = read(text).unwrap_err();
