@@ -475,6 +475,33 @@ fn a_second_sigterm_ends_training_at_once_with_status_143() {
     assert_eq!(status.code(), Some(143), "{status:?}");
 }
 
+/// `ptn train … 2>&1 | head -1`: the reader goes away after the first line, and training
+/// still runs to its end and its last checkpoint instead of dying on the closed pipe.
+#[test]
+fn training_outlives_a_reader_that_stops_reading() {
+    use std::io::BufRead as _;
+    let dir = tempfile::tempdir().unwrap();
+    let mut child = ptn()
+        .args(["train", "--run-dir"])
+        .arg(dir.path())
+        .args(&SMALL[..])
+        .args(["--steps", "2048"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut first = String::new();
+    std::io::BufReader::new(child.stderr.take().unwrap())
+        .read_line(&mut first)
+        .unwrap();
+    assert!(first.starts_with("training PTN"), "{first}");
+    // The reader is dropped here: every later line meets a closed pipe.
+    let status = common::exit_within(&mut child, 300, || "ptn train".into());
+    assert!(status.success(), "{status:?}");
+    assert_eq!(progress(dir.path()).len(), 4, "every iteration logged");
+    assert!(dir.path().join("checkpoints/latest").is_file());
+}
+
 /// Waits until a running `ptn train` has logged `rows` iterations (and is still running).
 fn wait_for_rows(dir: &Path, child: &mut std::process::Child, rows: usize) {
     let deadline = Instant::now() + Duration::from_secs(120);

@@ -85,7 +85,8 @@ pub async fn serve(
         .await
         .with_context(|| format!("binding {}", args.listen))?;
     serve_on(listener, args, shutdown, |addr| {
-        println!("evaluator listening on {addr}")
+        // A closed stdout must not stop the server.
+        let _ = ptn_process::out!("evaluator listening on {addr}");
     })
     .await
 }

@@ -166,7 +166,7 @@ pub fn run(args: Args) -> Result<()> {
         let mut last_print = Instant::now();
         trainer.train(|r| {
             if last_print.elapsed().as_secs() >= 30 {
-                eprintln!(
+                ptn_process::note!(
                     "  step {}/{} ({:.0} s)",
                     r.global_step,
                     r.total_steps,

@@ -107,10 +107,10 @@ pub fn run(args: Args) -> Result<()> {
     let mut runs: Vec<[Run; 3]> = Vec::new();
     let mut versions = String::new();
     for &seed in &args.seeds {
-        eprintln!("seed {seed}: Stable-Baselines3 PPO, {steps} steps ...");
+        ptn_process::note!("seed {seed}: Stable-Baselines3 PPO, {steps} steps ...");
         let (sb3, about) = stable_baselines3(&python, steps, seed, scratch.path())?;
         versions = about;
-        eprintln!("seed {seed}: ours, PPO then PTN d = 2, {steps} steps each ...");
+        ptn_process::note!("seed {seed}: ours, PPO then PTN d = 2, {steps} steps each ...");
         let ppo = ours("ppo", steps, seed, scratch.path())?;
         let ptn = ours("ptn", steps, seed, scratch.path())?;
         let seed_runs = [sb3, ppo, ptn];
@@ -201,7 +201,7 @@ fn draw_returns(out: &Path, seeds: usize, steps: u64, runs: &[[Run; 3]]) -> Resu
         "episode return",
         &bands,
     )?;
-    eprintln!("episodes and {} in {}", figure.display(), out.display());
+    ptn_process::note!("episodes and {} in {}", figure.display(), out.display());
     Ok(())
 }
 
@@ -347,7 +347,7 @@ fn peer_venv(python: &str, venv: &Path) -> Result<PathBuf> {
     if marker.is_file() && interpreter.is_file() {
         return Ok(interpreter);
     }
-    eprintln!(
+    ptn_process::note!(
         "making {} with Stable-Baselines3 from PyPI (once; torch brings its CUDA libraries, several GB) ...",
         venv.display()
     );

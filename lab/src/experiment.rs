@@ -2,6 +2,7 @@
 //! next to the paper's own numbers.
 
 use std::fs;
+use std::io::Write as _;
 use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
@@ -66,9 +67,10 @@ pub fn run(args: Args) -> Result<()> {
             out,
         } => {
             let agent = Agent::load(&weights)?;
-            eprintln!(
+            ptn_process::note!(
                 "Table 1 on {} (version {}): {steps} states × {actions} uniform actions",
-                agent.cfg.env, agent.version
+                agent.cfg.env,
+                agent.version
             );
             let c = tables::correlation(&agent, steps, actions, seed)?;
             let (paper_mean, paper_var) = paper::correlation(agent.cfg.env);
@@ -145,7 +147,7 @@ pub fn run(args: Args) -> Result<()> {
             // Per model, per cell (backup × b): the episodes' returns.
             let mut cells: Vec<Vec<BranchingResult>> = Vec::new();
             for (w, agent) in weights.iter().zip(&agents) {
-                eprintln!(
+                ptn_process::note!(
                     "Table 2 on {task}, {} (version {}): {episodes} episodes per cell",
                     w.display(),
                     agent.version
@@ -159,7 +161,7 @@ pub fn run(args: Args) -> Result<()> {
                     seed,
                     |r: &BranchingResult| {
                         let (m, s) = mean_std(&r.returns);
-                        eprintln!("  {:?} b={}: {m:.1} ± {s:.1}", r.backup, r.branches);
+                        ptn_process::note!("  {:?} b={}: {m:.1} ± {s:.1}", r.backup, r.branches);
                     },
                 )?);
             }
@@ -229,7 +231,7 @@ fn write_outputs(out: &std::path::Path, name: &str, md: &str, csv: &str) -> Resu
     fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     fs::write(out.join(format!("{name}.md")), md)?;
     fs::write(out.join(format!("{name}.csv")), csv)?;
-    print!("{md}");
-    eprintln!("wrote {0}/{name}.md and {0}/{name}.csv", out.display());
+    write!(std::io::stdout(), "{md}")?;
+    ptn_process::note!("wrote {0}/{name}.md and {0}/{name}.csv", out.display());
     Ok(())
 }

@@ -155,11 +155,11 @@ pub fn run(args: Args) -> Result<()> {
                     done.steps,
                     args.steps
                 ),
-                Some(_) => eprintln!("{}: finished earlier, kept", spec.name()),
+                Some(_) => ptn_process::note!("{}: finished earlier, kept", spec.name()),
                 None => pending.push_back(spec.clone()),
             }
         }
-        eprintln!(
+        ptn_process::note!(
             "reproduce: {} runs, {} to train, {} at a time → {}",
             specs.len(),
             pending.len(),
@@ -182,9 +182,9 @@ pub fn run(args: Args) -> Result<()> {
                             *n += 1;
                             *n
                         };
-                        eprintln!("[{k}/{total}] {}: training", spec.name());
+                        ptn_process::note!("[{k}/{total}] {}: training", spec.name());
                         match train_and_evaluate(&args, &spec, &runs, &logs) {
-                            Ok(o) => eprintln!(
+                            Ok(o) => ptn_process::note!(
                                 "[{k}/{total}] {}: done in {:.0} s; training return {:.1}, \
                                  model-free {:.1}{}",
                                 spec.name(),
@@ -195,7 +195,10 @@ pub fn run(args: Args) -> Result<()> {
                                     .map_or(String::new(), |t| format!(", π-Q d2 b5 {t:.1}"))
                             ),
                             Err(err) => {
-                                eprintln!("[{k}/{total}] {}: FAILED: {err:#}", spec.name());
+                                ptn_process::note!(
+                                    "[{k}/{total}] {}: FAILED: {err:#}",
+                                    spec.name()
+                                );
                                 failed.lock().expect("failures").push(spec.name());
                             }
                         }
@@ -226,7 +229,7 @@ pub fn run(args: Args) -> Result<()> {
         o.train_seconds = RunDir::open(&dir)?.training_seconds()?;
         let entry = zoo.join(spec.zoo_file());
         if export_policy(&dir, &entry)? {
-            eprintln!("{}: final policy → {}", spec.name(), entry.display());
+            ptn_process::note!("{}: final policy → {}", spec.name(), entry.display());
         }
     }
     let baseline = match &args.baseline {
@@ -248,7 +251,7 @@ pub fn run(args: Args) -> Result<()> {
         write_results(&args.out, &args.tables, &outcomes, baseline.as_ref())?;
     }
     let others = outcomes.len() - of_this_call;
-    eprintln!(
+    ptn_process::note!(
         "reproduce: {of_this_call} of {} runs finished{}; report {}",
         specs.len(),
         if others > 0 {
@@ -348,7 +351,7 @@ fn finished_elsewhere(
             seed: outcome.seed,
         };
         if spec.name() != name {
-            eprintln!(
+            ptn_process::note!(
                 "{name}: its final.json is the outcome of {}; left out of this report",
                 spec.name()
             );
@@ -365,7 +368,7 @@ fn finished_elsewhere(
 /// not set runs of different budgets side by side.
 fn of_budget(name: &str, outcome: &Outcome, steps: u64) -> bool {
     if outcome.steps != steps {
-        eprintln!(
+        ptn_process::note!(
             "{name}: trained for {} steps, not {steps}; left out of this report",
             outcome.steps
         );

@@ -12,6 +12,17 @@ macro_rules! out {
     }};
 }
 
+/// `eprintln!` for progress and notices that never ends the process: a closed stderr
+/// (`2>&1 | head`) loses the line, while the training or the grid behind it goes on to its
+/// checkpoint.
+#[macro_export]
+macro_rules! note {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stderr(), $($arg)*);
+    }};
+}
+
 /// Logs to stderr through `tracing`: readable lines by default (`RUST_LOG` filters),
 /// one JSON object per line with `PTN_LOG_FORMAT=json`.
 pub fn init_logging() {
@@ -20,7 +31,9 @@ pub fn init_logging() {
         tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
     let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_writer(std::io::stderr);
+        .with_writer(std::io::stderr)
+        // Its default reports a failed write with `eprintln!`, which panics on a closed pipe.
+        .log_internal_errors(false);
     if std::env::var("PTN_LOG_FORMAT").is_ok_and(|f| f == "json") {
         builder.json().init();
     } else {

@@ -147,7 +147,7 @@ fn exit_code(result: anyhow::Result<()>) -> i32 {
             0
         }
         Err(err) => {
-            eprintln!("ptn: error: {err:#}");
+            ptn_process::note!("ptn: error: {err:#}");
             1
         }
     }

@@ -138,7 +138,7 @@ impl Args {
             return RunDir::create_under(&self.runs, cfg);
         };
         if self.resume_if_exists && dir.join("config.toml").is_file() {
-            eprintln!(
+            ptn_process::note!(
                 "{} holds a run that stopped before its first checkpoint; starting it over",
                 dir.display()
             );
@@ -298,7 +298,7 @@ fn run_distributed(args: Args) -> Result<()> {
             Ok(trainer)
         },
         |addr| {
-            eprintln!("learner listening on {addr}");
+            ptn_process::note!("learner listening on {addr}");
             if let Some(envs_each) = num_envs.checked_div(args.actors) {
                 let launch = ActorLaunch {
                     learner: format!("http://{addr}"),
@@ -314,9 +314,13 @@ fn run_distributed(args: Args) -> Result<()> {
             warn_of_skipped_steps(r);
             if r.iteration % 10 == 0 || r.iteration == r.iterations {
                 let recent = r.recent_return.map_or("-".into(), |x| format!("{x:.1}"));
-                eprintln!(
+                ptn_process::note!(
                     "iter {}/{} | {:.0} SPS | recent return {recent} | step {}/{}",
-                    r.iteration, r.iterations, r.sps, r.global_step, r.total_steps
+                    r.iteration,
+                    r.iterations,
+                    r.sps,
+                    r.global_step,
+                    r.total_steps
                 );
             }
         },
@@ -470,7 +474,7 @@ fn end_actors(slots: &mut [ActorSlot]) {
 }
 
 fn announce_resume(dir: &std::path::Path, trainer: &Trainer) {
-    eprintln!(
+    ptn_process::note!(
         "resuming {} at iteration {}, step {}",
         dir.display(),
         trainer.iteration(),
@@ -486,7 +490,7 @@ fn announce(trainer: &Trainer) {
     } else {
         format!("depth {}, ", cfg.depth)
     };
-    eprintln!(
+    ptn_process::note!(
         "training {} on {} ({depth}seed {}) for {} steps → {}",
         cfg.algo.to_string().to_uppercase(),
         cfg.env,
@@ -496,7 +500,7 @@ fn announce(trainer: &Trainer) {
     );
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     if let Some(warning) = cfg.thread_warning(cores) {
-        eprintln!("warning: {warning}");
+        ptn_process::note!("warning: {warning}");
     }
 }
 
@@ -531,7 +535,7 @@ fn with_progress(
         bar.set_message(line(r));
         // Without a terminal, a line every 10 iterations (and the last) shows progress in logs.
         if !interactive && (r.iteration % 10 == 0 || r.iteration == r.iterations) {
-            eprintln!(
+            ptn_process::note!(
                 "{} | step {}/{} | {:.0} s",
                 line(r),
                 r.global_step,
