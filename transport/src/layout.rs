@@ -367,7 +367,12 @@ fn read(
     let terminated = flags(r.take(n), "terminated", n)?;
     let truncated = flags(r.take(n), "truncated", n)?;
     let truncated_obs = read_truncations(truncated_samples, &truncated, &truncated_rows, obs_dim)?;
-    let episodes = read_episodes(r.take(EPISODE * sizes.episodes), steps, envs)?;
+    let episodes = read_episodes(
+        r.take(EPISODE * sizes.episodes),
+        (steps, envs),
+        &terminated,
+        &truncated,
+    )?;
     debug_assert_eq!(r.at, bytes.len());
     let segment = Segment {
         weights_version: version,
@@ -465,8 +470,9 @@ fn read_truncations(
 /// The episode records: fixed-size, so one bounds check for the part and none per field.
 fn read_episodes(
     records: &[u8],
-    steps: usize,
-    envs: usize,
+    shape: (usize, usize),
+    terminated: &[bool],
+    truncated: &[bool],
 ) -> Result<Vec<(usize, Episode)>, String> {
     let mut episodes = Vec::with_capacity(records.len() / EPISODE);
     for (i, e) in records.chunks_exact(EPISODE).enumerate() {
@@ -482,17 +488,14 @@ fn read_episodes(
                 "episodes[{i}]: the truncated flag is 0 or 1, then 3 zero bytes"
             ));
         }
-        let total_reward = f64::from_le_bytes(e[16..].try_into().expect("8 bytes"));
-        let episode = check_episode(i, step, env, total_reward, steps, envs)?;
-        episodes.push((
-            episode,
-            Episode {
-                env: env as usize,
-                total_reward,
-                length: length as usize,
-                truncated: tail[0] == 1,
-            },
-        ));
+        let episode = Episode {
+            env: env as usize,
+            total_reward: f64::from_le_bytes(e[16..].try_into().expect("8 bytes")),
+            length: length as usize,
+            truncated: tail[0] == 1,
+        };
+        let step = check_episode(i, step, &episode, shape, terminated, truncated)?;
+        episodes.push((step, episode));
     }
     Ok(episodes)
 }
@@ -517,7 +520,7 @@ mod tests {
             actions: ramp(n * act_dim, -0.25).into(),
             log_probs: ramp(n, -1.0).into(),
             rewards: ramp(n, 2.0).into(),
-            terminated: vec![false, true, false, false, false, false],
+            terminated: vec![false, false, false, true, false, false],
             truncated,
             truncated_obs: vec![(4, ramp(obs_dim, 3.0))],
             last_obs: ramp(envs * obs_dim, 0.1).into(),
@@ -699,6 +702,35 @@ mod tests {
                     b[at] = 3; // the episode's step
                 }),
                 "episodes[0]",
+            ),
+            (
+                Box::new(|b| {
+                    let at = b.len() - 24 + 8;
+                    b[at..at + 4].copy_from_slice(&u32::MAX.to_le_bytes()); // its length
+                }),
+                "episodes[0].length is 4294967295; an episode lasts 1..=1000 steps",
+            ),
+            (
+                Box::new(|b| {
+                    let at = b.len() - 24 + 8;
+                    b[at..at + 4].copy_from_slice(&0u32.to_le_bytes());
+                }),
+                "episodes[0].length is 0",
+            ),
+            (
+                Box::new(|b| {
+                    let at = b.len() - 24;
+                    b[at] = 0; // step 0 of environment 1 goes on
+                }),
+                "episodes[0] ends at step 0 of environment 1, where the segment's flags end no \
+                 episode",
+            ),
+            (
+                Box::new(|b| {
+                    let at = b.len() - 24 + 12;
+                    b[at] = 1; // truncated, where the flags say terminated
+                }),
+                "episodes[0].truncated is true, but the segment's flags say the episode terminated",
             ),
             (
                 Box::new(|b| {

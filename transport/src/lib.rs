@@ -5,7 +5,7 @@
 use ptn_proto as pb;
 use ptn_segment::Segment;
 use ptn_segment::normalize::RunningMeanStd;
-use ptn_tasks::{Episode, TaskId};
+use ptn_tasks::{Episode, MAX_EPISODE_STEPS, TaskId};
 use subtle::ConstantTimeEq;
 
 pub mod layout;
@@ -216,6 +216,9 @@ pub const MAX_ACTOR_ID_BYTES: usize = 128;
 /// Refuses an actor id that would flood or forge the learner's logs: longer than
 /// [`MAX_ACTOR_ID_BYTES`], or holding a control character (a newline starts a fake log line).
 pub fn check_actor_id(id: &str) -> Result<(), String> {
+    if id.is_empty() {
+        return Err("actor_id is empty; an actor names itself".to_owned());
+    }
     if id.len() > MAX_ACTOR_ID_BYTES {
         return Err(format!(
             "actor_id is {} bytes; at most {MAX_ACTOR_ID_BYTES}",
@@ -284,21 +287,48 @@ fn check_truncated_sample(
     }
 }
 
-/// A finished episode must end inside the segment with a finite return; gives its step.
-fn check_episode(
+/// A finished episode must end inside the segment with a finite return, where the segment's
+/// flags end one, and last as long as an episode can; gives its step. The learner logs and
+/// averages these records, so a lying actor must not bend the training curve with them.
+pub(crate) fn check_episode(
     i: usize,
     step: u32,
-    env: u32,
-    total_reward: f64,
-    steps: usize,
-    envs: usize,
+    episode: &Episode,
+    (steps, envs): (usize, usize),
+    terminated: &[bool],
+    truncated: &[bool],
 ) -> Result<usize, String> {
-    if step as usize >= steps || env as usize >= envs || !total_reward.is_finite() {
+    let (step, env) = (step as usize, episode.env);
+    if step >= steps || env >= envs || !episode.total_reward.is_finite() {
         return Err(format!(
             "episodes[{i}] names a step, environment or return outside the segment"
         ));
     }
-    Ok(step as usize)
+    if !(1..=MAX_EPISODE_STEPS).contains(&episode.length) {
+        return Err(format!(
+            "episodes[{i}].length is {}; an episode lasts 1..={MAX_EPISODE_STEPS} steps",
+            episode.length
+        ));
+    }
+    let k = step * envs + env;
+    if !(terminated[k] || truncated[k]) {
+        return Err(format!(
+            "episodes[{i}] ends at step {step} of environment {env}, where the segment's flags \
+             end no episode"
+        ));
+    }
+    if episode.truncated == terminated[k] {
+        return Err(format!(
+            "episodes[{i}].truncated is {}, but the segment's flags say the episode {}",
+            episode.truncated,
+            if terminated[k] {
+                "terminated"
+            } else {
+                "was truncated"
+            }
+        ));
+    }
+    Ok(step)
 }
 
 /// Checks an arriving segment against `expect` and converts it, or says what is wrong.
@@ -341,15 +371,14 @@ pub fn decode_segment(m: &pb::Segment, expect: &Expect) -> Result<Segment, Strin
         .iter()
         .enumerate()
         .map(|(i, e)| {
-            Ok((
-                check_episode(i, e.step, e.env, e.total_reward, steps, envs)?,
-                Episode {
-                    env: e.env as usize,
-                    total_reward: e.total_reward,
-                    length: e.length as usize,
-                    truncated: e.truncated,
-                },
-            ))
+            let episode = Episode {
+                env: e.env as usize,
+                total_reward: e.total_reward,
+                length: e.length as usize,
+                truncated: e.truncated,
+            };
+            let step = check_episode(i, e.step, &episode, (steps, envs), &terminated, &truncated)?;
+            Ok((step, episode))
         })
         .collect::<Result<_, String>>()?;
     Ok(Segment {
@@ -606,6 +635,40 @@ mod tests {
             err.contains("truncated_samples[1] = 3 does not follow 3"),
             "{err}"
         );
+
+        // An episode record that lies about its length or its end is refused.
+        let lying = |edit: fn(&mut pb::Episode)| {
+            let mut message =
+                encode_segment(&segment, "a", TaskId::InvertedPendulum, Tag::default());
+            edit(&mut message.episodes[0]);
+            decode_segment(&message, &expect).unwrap_err()
+        };
+        let err = lying(|e| e.length = 1001);
+        assert!(err.contains("episodes[0].length is 1001"), "{err}");
+        let err = lying(|e| e.env = 0);
+        assert!(
+            err.contains("where the segment's flags end no episode"),
+            "{err}"
+        );
+        let err = lying(|e| e.truncated = true);
+        assert!(err.contains("episodes[0].truncated is true"), "{err}");
+    }
+
+    #[test]
+    fn actor_ids_that_hide_or_forge_log_lines_are_refused() {
+        assert!(check_actor_id("host-1/actor-0").is_ok());
+        assert!(
+            check_actor_id("")
+                .unwrap_err()
+                .contains("actor_id is empty")
+        );
+        assert!(
+            check_actor_id("a\nINFO forged")
+                .unwrap_err()
+                .contains("control character")
+        );
+        let long = "a".repeat(MAX_ACTOR_ID_BYTES + 1);
+        assert!(check_actor_id(&long).unwrap_err().contains("at most 128"));
     }
 
     #[test]
