@@ -637,7 +637,7 @@ mod tests {
         );
 
         // An episode record that lies about its length or its end is refused.
-        let lying = |edit: fn(&mut pb::Episode)| {
+        let lying = |edit: fn(&mut pb::FinishedEpisode)| {
             let mut message =
                 encode_segment(&segment, "a", TaskId::InvertedPendulum, Tag::default());
             edit(&mut message.episodes[0]);
