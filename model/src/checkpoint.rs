@@ -134,10 +134,20 @@ impl Contents {
     }
 
     /// The training iteration the weights come from, where the file says (a checkpoint's or
-    /// a zoo entry's `train_state`).
-    pub fn iteration(&self) -> Option<u64> {
-        let state = self.metadata.get("train_state")?;
-        serde_json::from_str::<serde_json::Value>(state).ok()?["iteration"].as_u64()
+    /// a zoo entry's `train_state`); a `train_state` without a whole-number iteration is an
+    /// error, not version 0, so a damaged file never serves weights under a wrong version.
+    pub fn iteration(&self) -> Result<Option<u64>> {
+        let Some(state) = self.metadata.get("train_state") else {
+            return Ok(None);
+        };
+        let iteration = serde_json::from_str::<serde_json::Value>(state)
+            .ok()
+            .and_then(|v| v.get("iteration")?.as_u64());
+        iteration.map(Some).with_context(|| {
+            format!(
+                "checkpoint metadata 'train_state' holds no whole-number iteration: {state:.80}"
+            )
+        })
     }
 
     /// The policy alone, to act with or to share: the network, the normalisers and the
@@ -152,7 +162,7 @@ impl Contents {
             .cloned()
             .collect();
         let mut metadata = HashMap::from([("config".to_owned(), self.meta("config")?.to_owned())]);
-        if let Some(iteration) = self.iteration() {
+        if let Some(iteration) = self.iteration()? {
             metadata.insert(
                 "train_state".into(),
                 format!("{{\"iteration\":{iteration}}}"),
@@ -334,6 +344,12 @@ mod tests {
             metadata: HashMap::new(),
         };
         assert!(no_config.policy_only().is_err());
+        for damaged in [r#"{"iteration":-1}"#, r#"{"adam_steps":70}"#, "not json"] {
+            let mut bad = contents.clone();
+            bad.metadata.insert("train_state".into(), damaged.into());
+            let err = format!("{:#}", bad.policy_only().unwrap_err());
+            assert!(err.contains("no whole-number iteration"), "{err}");
+        }
     }
 
     #[test]

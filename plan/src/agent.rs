@@ -111,7 +111,10 @@ impl Agent {
         let contents = checkpoint::read(&file)?;
         let cfg = Config::from_saved(contents.meta("config")?)
             .with_context(|| format!("{}: configuration", file.display()))?;
-        let version = contents.iteration().unwrap_or(0);
+        let version = contents
+            .iteration()
+            .with_context(|| file.display().to_string())?
+            .unwrap_or(0);
         Agent::from_contents(cfg, version, file, &contents)
     }
 
