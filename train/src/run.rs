@@ -127,15 +127,11 @@ impl RunDir {
     /// The files of this folder that a run writes (the checkpoints folder counts only when
     /// it holds something).
     fn files_of_a_run(&self) -> Result<Vec<PathBuf>> {
-        let mut found: Vec<PathBuf> = [
-            self.progress_path(),
-            self.episodes_path(),
-            self.evaluations_path(),
-            self.curve_path(),
-        ]
-        .into_iter()
-        .filter(|file| file.exists())
-        .collect();
+        let mut found: Vec<PathBuf> = self
+            .logs()
+            .into_iter()
+            .filter(|file| file.exists())
+            .collect();
         let checkpoints = self.path.join("checkpoints");
         if fs::read_dir(&checkpoints).is_ok_and(|mut entries| entries.next().is_some()) {
             found.push(checkpoints);
@@ -187,16 +183,12 @@ impl RunDir {
             }
         }
         let events = tensorboard::files(path)?;
-        for file in [
-            run.config_path(),
-            run.progress_path(),
-            run.episodes_path(),
-            run.evaluations_path(),
-            run.curve_path(),
-        ]
-        .into_iter()
-        .chain(events)
-        .chain(temporary)
+        for file in run
+            .logs()
+            .into_iter()
+            .chain([run.config_path(), tensorboard::purge_file(path)])
+            .chain(events)
+            .chain(temporary)
         {
             match fs::remove_file(&file) {
                 Err(err) if err.kind() != std::io::ErrorKind::NotFound => {
@@ -221,6 +213,16 @@ impl RunDir {
 
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// The logs a run writes as it trains (its events files aside).
+    fn logs(&self) -> [PathBuf; 4] {
+        [
+            self.progress_path(),
+            self.episodes_path(),
+            self.evaluations_path(),
+            self.curve_path(),
+        ]
     }
 
     pub fn config_path(&self) -> PathBuf {
@@ -598,8 +600,11 @@ mod tests {
             "torn",
         )
         .unwrap();
+        // And a resume's purge of the events file left its copy.
+        fs::write(tensorboard::purge_file(dir.path()), "half").unwrap();
         drop(run);
         RunDir::clear_unstarted(dir.path()).unwrap();
+        assert!(!tensorboard::purge_file(dir.path()).exists());
         let run = RunDir::create(dir.path()).expect("started over");
         run.start(&Config::default()).unwrap();
         // Killed between the checkpoint and `latest`: the checkpoint is kept, and said.

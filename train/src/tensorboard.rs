@@ -141,6 +141,13 @@ pub fn create(dir: &Path) -> Result<PathBuf> {
     Ok(path)
 }
 
+/// Where a purge writes the kept records before they replace the events file: named so that
+/// neither [`files`] nor TensorBoard, which read every name holding "tfevents", take a copy
+/// left by a crash for the run's events.
+pub fn purge_file(dir: &Path) -> PathBuf {
+    dir.join(".events-purge.tmp")
+}
+
 /// Drops every record past `step` from the run's events file (a resumed run continues from a
 /// checkpoint at `step`; the curves would otherwise show the lost iterations twice), and a
 /// torn last record; makes the file where a run from before event files has none.
@@ -156,7 +163,7 @@ pub fn purge_after(dir: &Path, step: u64) -> Result<()> {
         .filter(|e| e.step <= step as i64)
         .flat_map(frame)
         .collect();
-    let tmp = path.with_extension("tmp");
+    let tmp = purge_file(dir);
     fs::write(&tmp, kept).with_context(|| format!("writing {}", tmp.display()))?;
     fs::rename(&tmp, &path)?;
     Ok(())
@@ -277,7 +284,20 @@ mod tests {
         let mut bytes = fs::read(&path).unwrap();
         bytes.extend_from_slice(&[1, 2, 3]);
         fs::write(&path, bytes).unwrap();
+        // A purge that crashed before its rename left its copy: it is neither listed as the
+        // run's events nor in the way.
+        fs::write(purge_file(dir.path()), b"half a copy").unwrap();
+        assert_eq!(files(dir.path()).unwrap(), [path.clone()]);
         purge_after(dir.path(), 20).unwrap();
+        let left: Vec<_> = fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
+        assert_eq!(
+            left,
+            [path.clone()],
+            "the purge's copy became the events file"
+        );
         append_scalars(dir.path(), 30, &[("loss/loss".into(), -1.0)]).unwrap();
         let bytes = fs::read(&path).unwrap();
         let (events, len) = read_records(&bytes);
