@@ -188,6 +188,24 @@ fn a_tiny_grid_trains_reports_and_resumes() {
         before,
         fs::read(out.join("runs/InvertedPendulum-v4-ptn-s3/final.json")).unwrap()
     );
+    // A call with other settings may not keep them as its own: its report would credit them
+    // with returns they were not trained for. (That call's one core a run, not the first's
+    // share of two, changes no result, and was let through above.)
+    let refused = reproduce(&out, &["--set", "learning_rate=1e-3"]);
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        !refused.status.success()
+            && err.contains(
+                "InvertedPendulum-v4-ppo-s3 was started with learning_rate = 0.0003, where this \
+                 call gives learning_rate = 0.001"
+            )
+            && err.contains("--set learning_rate=0.0003"),
+        "{err}"
+    );
+    assert_eq!(
+        before,
+        fs::read(out.join("runs/InvertedPendulum-v4-ptn-s3/final.json")).unwrap()
+    );
 
     // A zoo entry that is not its run's final policy (the run was trained again) is
     // replaced from the run's checkpoint, so it agrees with the manifest again.
@@ -486,6 +504,20 @@ fn unknown_tasks_and_algorithms_are_refused_before_anything_runs() {
         ),
         ("--algos", "ptn", "--algos names ptn twice"),
         ("--seeds", "3", "--seeds names 3 twice"),
+        // What the grid's flags give, or a setting no run could start with.
+        (
+            "--set",
+            "env=Hopper-v4",
+            "--set env=Hopper-v4: the grid gives every run its env; use --tasks",
+        ),
+        ("--set", "total_steps=5", "use --steps"),
+        ("--set", "depht=5", "unknown field `depht`"),
+        ("--set", "minibatch_size=0", "minibatch_size"),
+        (
+            "--tables",
+            "no-such-tables",
+            "--tables no-such-tables: no such folder",
+        ),
     ] {
         let output = reproduce(&out, &[flag, value]);
         assert!(!output.status.success());

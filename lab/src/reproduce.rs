@@ -15,7 +15,7 @@ use std::sync::atomic::AtomicBool;
 
 use anyhow::{Context, Result, bail, ensure};
 use clap::Parser;
-use ptn_model::Algo;
+use ptn_model::{Algo, Config};
 use ptn_plan::agent::{Agent, TestPolicy, mean_std};
 use ptn_plan::planner::TreeParams;
 use ptn_tasks::TaskId;
@@ -64,9 +64,10 @@ pub struct Args {
     #[arg(long)]
     report_only: bool,
     /// The folder holding `ptn experiment`'s `table1/<task>/` and `table2/<task>/`, whose
-    /// numbers the report's verdicts on the paper's claims read.
-    #[arg(long, default_value = "results")]
-    tables: PathBuf,
+    /// numbers the report's verdicts on the paper's claims read [default: results, where
+    /// a claim without its table is "not measured"].
+    #[arg(long)]
+    tables: Option<PathBuf>,
     /// Another results folder of `ptn reproduce` (the same step budget, another setting): the
     /// report adds each cell both hold, this folder's returns beside the baseline's with the
     /// difference and its verdict, and both folders' training curves per task.
@@ -122,6 +123,20 @@ struct Outcome {
 
 pub fn run(args: Args) -> Result<()> {
     let specs = grid(&args)?;
+    let tables = match &args.tables {
+        Some(dir) => {
+            ensure!(
+                dir.is_dir(),
+                "--tables {}: no such folder (it holds `ptn experiment`'s table1/ and table2/)",
+                dir.display()
+            );
+            dir.clone()
+        }
+        None => PathBuf::from("results"),
+    };
+    if !args.report_only {
+        check_settings(&args, &specs)?;
+    }
     if let Some(base) = &args.baseline {
         ensure!(
             base.join("runs").is_dir(),
@@ -155,8 +170,14 @@ pub fn run(args: Args) -> Result<()> {
                     done.steps,
                     args.steps
                 ),
-                Some(_) => ptn_process::note!("{}: finished earlier, kept", spec.name()),
-                None => pending.push_back(spec.clone()),
+                Some(_) => {
+                    same_settings(&args, spec, &runs.join(spec.name()))?;
+                    ptn_process::note!("{}: finished earlier, kept", spec.name())
+                }
+                None => {
+                    same_settings(&args, spec, &runs.join(spec.name()))?;
+                    pending.push_back(spec.clone())
+                }
             }
         }
         ptn_process::note!(
@@ -248,7 +269,7 @@ pub fn run(args: Args) -> Result<()> {
             args.out.display()
         );
     } else {
-        write_results(&args.out, &args.tables, &outcomes, baseline.as_ref())?;
+        write_results(&args.out, &tables, &outcomes, baseline.as_ref())?;
     }
     let others = outcomes.len() - of_this_call;
     ptn_process::note!(
@@ -402,6 +423,90 @@ fn holds_checkpoints(run: &Path) -> bool {
     })
 }
 
+/// The settings the grid's flags give each run, with the flag that gives each.
+const GRID_SETTINGS: [(&str, &str); 4] = [
+    ("env", "--tasks"),
+    ("algo", "--algos"),
+    ("seed", "--seeds"),
+    ("total_steps", "--steps"),
+];
+
+/// Settings that change how fast a run trains or how often it reports, not what it learns:
+/// a run is kept or resumed whatever this call gives them (`--jobs` sets `update_threads`).
+const HOW_IT_RUNS: [&str; 5] = [
+    "update_threads",
+    "torch_threads",
+    "checkpoint_every",
+    "eval_every",
+    "eval_episodes",
+];
+
+/// One run's settings as `ptn train --set` items: its cell of the grid, the protocol, then
+/// the user's `--set`s.
+fn run_settings(args: &Args, spec: &RunSpec) -> Vec<String> {
+    // Runs side by side share the cores: each run's update gets its share (at most the 2
+    // threads `update_threads` picks by itself), unless the user's `--set`, later, says.
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let threads = (cores / args.jobs.max(1)).clamp(1, 2);
+    let mut settings = vec![
+        format!("env=\"{}\"", spec.task),
+        format!("algo=\"{}\"", spec.algo),
+        format!("seed={}", spec.seed),
+        format!("total_steps={}", args.steps),
+        // Training is timed and compared on the behaviour policy; the final evaluation
+        // measures the test policies.
+        "eval_every=0".to_owned(),
+        format!("update_threads={threads}"),
+    ];
+    settings.extend(args.overrides.iter().cloned());
+    settings
+}
+
+/// Refuses, before any run folder is touched, `--set`s this call cannot honour: one that sets
+/// what a grid flag gives, or settings that do not make a valid run.
+fn check_settings(args: &Args, specs: &[RunSpec]) -> Result<()> {
+    for item in &args.overrides {
+        let key = item
+            .split_once('=')
+            .map_or(item.as_str(), |(k, _)| k)
+            .trim();
+        if let Some((_, flag)) = GRID_SETTINGS.iter().find(|(k, _)| *k == key) {
+            bail!("--set {item}: the grid gives every run its {key}; use {flag}");
+        }
+    }
+    for spec in specs {
+        Config::load(None, &run_settings(args, spec))
+            .with_context(|| format!("the settings of {}", spec.name()))?;
+    }
+    Ok(())
+}
+
+/// Refuses to keep or resume the run in `dir` if it was started with other settings than this
+/// call gives it: its numbers would stand in the report for settings they were not trained
+/// with. A folder without a checkpoint or an outcome is trained afresh, so anything goes.
+fn same_settings(args: &Args, spec: &RunSpec, dir: &Path) -> Result<()> {
+    let saved = dir.join("config.toml");
+    if !saved.is_file() || !(dir.join("final.json").is_file() || holds_checkpoints(dir)) {
+        return Ok(());
+    }
+    let started = Config::load_saved(&saved, &[])?;
+    let asked = Config::load(None, &run_settings(args, spec))?;
+    let differs = started
+        .differences(&asked)
+        .into_iter()
+        .filter(|(key, ..)| !HOW_IT_RUNS.contains(&key.as_str()))
+        // PPO has no training depth.
+        .find(|(key, ..)| !(key == "depth" && spec.algo == Algo::Ppo));
+    if let Some((key, theirs, ours)) = differs {
+        bail!(
+            "{} was started with {key} = {theirs}, where this call gives {key} = {ours}; use \
+             another --out, or the run's own setting (--set {key}={theirs})",
+            spec.name()
+        );
+    }
+    Ok(())
+}
+
 /// Trains one run to its end (resuming it if an earlier attempt left a checkpoint), then
 /// evaluates it and writes `final.json`.
 fn train_and_evaluate(args: &Args, spec: &RunSpec, runs: &Path, logs: &Path) -> Result<Outcome> {
@@ -426,27 +531,9 @@ fn train_and_evaluate(args: &Args, spec: &RunSpec, runs: &Path, logs: &Path) -> 
     if resumable {
         command.arg("--resume").arg(&dir);
     } else {
-        command.arg("--run-dir").arg(&dir).args([
-            "--env",
-            &spec.task.to_string(),
-            "--algo",
-            &spec.algo.to_string(),
-            "--seed",
-            &spec.seed.to_string(),
-            "--steps",
-            &args.steps.to_string(),
-        ]);
-        // Training is timed and compared on the behaviour policy; the final evaluation
-        // below measures the test policies.
-        command.args(["--set", "eval_every=0"]);
-        // Runs side by side share the cores: each run's update gets its share (at most the 2
-        // threads `update_threads` picks by itself). A later `--set` wins, so the user's own
-        // `update_threads`, passed after it, decides.
-        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-        let threads = (cores / args.jobs).clamp(1, 2);
-        command.args(["--set", &format!("update_threads={threads}")]);
-        for o in &args.overrides {
-            command.args(["--set", o]);
+        command.arg("--run-dir").arg(&dir);
+        for setting in run_settings(args, spec) {
+            command.args(["--set", &setting]);
         }
     }
     record_commit(&dir)?;

@@ -404,6 +404,19 @@ impl Config {
     pub fn to_toml(&self) -> String {
         toml::to_string(self).expect("config serialises")
     }
+
+    /// The settings in which `other` differs from this configuration, as (key, this value,
+    /// other's value) in TOML syntax.
+    pub fn differences(&self, other: &Config) -> Vec<(String, String, String)> {
+        let table = |c: &Config| toml::Table::try_from(c).expect("config serialises");
+        let (mine, theirs) = (table(self), table(other));
+        mine.into_iter()
+            .filter_map(|(key, value)| {
+                let other = theirs.get(&key)?;
+                (*other != value).then(|| (key, value.to_string(), other.to_string()))
+            })
+            .collect()
+    }
 }
 
 mod task_name {
