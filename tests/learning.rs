@@ -386,6 +386,27 @@ fn a_setting_given_twice_is_refused() {
         !output.status.success() && stderr.contains("--steps and --set total_steps"),
         "{stderr}"
     );
+    // Nor is a flag that the run would silently ignore or could not save.
+    for (args, says) in [
+        (
+            &["--algo", "ppo", "--depth", "5"][..],
+            "--depth is PPN's and PTN's training depth; PPO has none",
+        ),
+        (&["--steps", "9223372036854775808"][..], "--steps"),
+        (&["--seed", "18446744073709551615"][..], "--seed"),
+    ] {
+        let output = ptn()
+            .arg("train")
+            .args(args)
+            .arg("--print-config")
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(
+            !output.status.success() && stderr.contains(says),
+            "{args:?}: {stderr}"
+        );
+    }
 }
 
 /// A run that stopped before its first checkpoint (here: its checkpoints removed, as if it

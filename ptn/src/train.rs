@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use clap::Parser;
 use indicatif::{ProgressBar, ProgressStyle};
-use ptn_model::Config;
+use ptn_model::{Algo, Config};
 use ptn_train::{IterationReport, RunDir, Trainer};
 
 #[derive(Parser)]
@@ -23,10 +23,11 @@ pub struct Args {
     /// Training depth d (ppn, ptn).
     #[arg(long)]
     depth: Option<usize>,
-    #[arg(long)]
+    // Bounded as TOML's integers are, so the run's saved configuration can hold them.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(..=i64::MAX as u64))]
     seed: Option<u64>,
     /// Environment steps of the run (total_steps).
-    #[arg(long)]
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=i64::MAX as u64))]
     steps: Option<u64>,
     /// TOML file of settings (see `ptn train --print-config` for every key and its default).
     #[arg(long, value_parser = crate::existing_file)]
@@ -179,6 +180,9 @@ pub fn run(mut args: Args) -> Result<()> {
         && RunDir::has_checkpoint(dir)
     {
         args.resume = args.run_dir.take();
+    }
+    if args.depth.is_some() && args.config()?.algo == Algo::Ppo {
+        anyhow::bail!("--depth is PPN's and PTN's training depth; PPO has none");
     }
     if args.print_config {
         // The configuration this command would run with, resumed or new, with or without actors.
