@@ -102,6 +102,35 @@ fn a_trained_walker_renders_as_a_gif_of_moving_frames() {
     assert!(changed > 1000, "the walker moved: {changed} bytes changed");
 }
 
+/// A frame rate a GIF cannot play (its frames last at least 2 cs) draws fewer frames, each
+/// shown as long as it stands for, and says the rate the video plays at.
+#[test]
+fn a_gif_faster_than_gif_allows_says_what_it_plays_at() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("fast.gif");
+    let output = render(
+        &zoo("Hopper-v4-ppo-s0"),
+        &out,
+        &["--policy", "mean", "--fps", "125", "--max-steps", "12"],
+    );
+    succeeded(&output);
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("--fps 125: the video plays at 50.0 fps, as a GIF frame lasts at least"),
+        "{stderr}"
+    );
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(stdout.contains("at 50.0 fps"), "{stdout}");
+    // Every 3rd of Hopper's 0.008 s steps (0.024 s apart), not every step at 2.5× slowed.
+    assert_eq!(frames_reported(&output)[0].2, 5, "steps 0, 3, 6, 9, 12");
+    let mut decoder = gif::DecodeOptions::new()
+        .read_info(File::open(&out).unwrap())
+        .unwrap();
+    while let Some(frame) = decoder.read_next_frame().unwrap() {
+        assert_eq!(frame.delay, 2);
+    }
+}
+
 /// PNG frames into a folder and an MP4 through ffmpeg, from PPO's and PPN's zoo policies with
 /// the mean and sample policies; two episodes give two sets of frames.
 #[test]

@@ -77,8 +77,15 @@ pub fn run(args: Args) -> Result<()> {
         fps: args.fps,
         max_steps: args.max_steps as usize,
     };
-    let episodes = ptn_render::render(&agent, &policy, &label, &options, &args.out)?;
-    for (i, e) in episodes.iter().enumerate() {
+    let rendered = ptn_render::render(&agent, &policy, &label, &options, &args.out)?;
+    if let Some(limit) = &rendered.limit {
+        ptn_process::note!(
+            "note: --fps {}: the video plays at {:.1} fps, as {limit}",
+            args.fps,
+            rendered.fps
+        );
+    }
+    for (i, e) in rendered.episodes.iter().enumerate() {
         out!(
             "episode {}: return {:.1} in {} steps, {} frames",
             i + 1,
@@ -87,6 +94,6 @@ pub fn run(args: Args) -> Result<()> {
             e.frames
         )?;
     }
-    out!("wrote {}", args.out.display())?;
+    out!("wrote {} at {:.1} fps", args.out.display(), rendered.fps)?;
     Ok(())
 }

@@ -47,6 +47,17 @@ impl Default for Options {
     }
 }
 
+/// What a render wrote.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Rendered {
+    pub episodes: Vec<Episode>,
+    /// The frame rate the video plays at: near the asked one where the task's step and the
+    /// format allow it, else the fastest they do.
+    pub fps: f64,
+    /// Why `fps` is below the asked rate, where it is for more than rounding.
+    pub limit: Option<String>,
+}
+
 /// One rendered episode.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Episode {
@@ -132,9 +143,23 @@ fn caption(rgb: &mut [u8], width: u32, height: u32, text: &str) -> Result<()> {
     Ok(())
 }
 
-/// Environment steps between frames: the count closest to 1 / (fps × dt), at least 1.
-fn steps_per_frame(dt: f64, fps: f64) -> usize {
-    ((1.0 / (fps * dt)).round() as usize).max(1)
+/// Environment steps between frames: the count closest to 1 / (fps × dt), but at least 1
+/// and at least the spacing of `out`'s format's shortest frame (which would otherwise play
+/// slowed); with what held the frame rate below `fps`, where something did.
+fn steps_per_frame(dt: f64, fps: f64, out: &Path) -> (usize, Option<String>) {
+    let asked = (1.0 / (fps * dt)).round() as usize;
+    let shortest = (output::shortest_frame(out) / dt - 1e-9).ceil() as usize;
+    if shortest > asked.max(1) {
+        let limit = format!(
+            "a GIF frame lasts at least {} s",
+            output::shortest_frame(out)
+        );
+        (shortest, Some(limit))
+    } else if asked == 0 {
+        (1, Some(format!("a frame comes at most every step, {dt} s")))
+    } else {
+        (asked, None)
+    }
 }
 
 /// Runs `opts.episodes` fresh episodes of the agent's task with `policy` (actions clipped to
@@ -147,7 +172,7 @@ pub fn render(
     label: &str,
     opts: &Options,
     out: &Path,
-) -> Result<Vec<Episode>> {
+) -> Result<Rendered> {
     ensure!(
         opts.fps > 0.0 && opts.fps.is_finite(),
         "--fps must be positive, got {}",
@@ -158,8 +183,9 @@ pub fn render(
     let mut env = Env::open(task, &assets, opts.seed)?;
     let camera = default_camera(task, &env);
     let mut renderer = open_renderer(&env, camera, opts)?;
-    let every = steps_per_frame(env.dt(), opts.fps);
-    let mut sink = open_sink(out, opts.width, opts.height, every as f64 * env.dt())?;
+    let (every, limit) = steps_per_frame(env.dt(), opts.fps, out);
+    let seconds = every as f64 * env.dt();
+    let mut sink = open_sink(out, opts.width, opts.height, seconds)?;
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed ^ 0x5e4d);
     let (low, high) = (env.action_low().to_vec(), env.action_high().to_vec());
     let mut obs = vec![0.0; env.obs_dim()];
@@ -215,7 +241,11 @@ pub fn render(
         episodes.push(episode);
     }
     sink.finish()?;
-    Ok(episodes)
+    Ok(Rendered {
+        episodes,
+        fps: 1.0 / output::shown_seconds(out, seconds),
+        limit,
+    })
 }
 
 #[cfg(test)]
@@ -226,8 +256,21 @@ mod tests {
     fn frames_are_spaced_to_the_frame_rate() {
         // Hopper's step is 0.008 s: 30 fps draws every 4th step; a step longer than a
         // frame draws every step.
-        assert_eq!(steps_per_frame(0.008, 30.0), 4);
-        assert_eq!(steps_per_frame(0.05, 30.0), 1);
-        assert_eq!(steps_per_frame(0.01, 25.0), 4);
+        let (gif, mp4) = (Path::new("a.gif"), Path::new("a.mp4"));
+        assert_eq!(steps_per_frame(0.008, 30.0, gif), (4, None));
+        assert_eq!(steps_per_frame(0.01, 25.0, mp4), (4, None));
+        let every = |dt, fps, out| steps_per_frame(dt, fps, out).0;
+        assert_eq!(every(0.05, 30.0, gif), 1);
+        // A GIF frame lasts at least 2 cs: 125 fps of Hopper's steps would play at 50 fps,
+        // 2.5× slowed, so it draws every 3rd step (a 2.4 cs spacing shown as 2 cs).
+        let (k, limit) = steps_per_frame(0.008, 125.0, gif);
+        assert_eq!(k, 3);
+        assert!(limit.unwrap().contains("GIF frame lasts at least 0.02 s"));
+        assert_eq!(output::shown_seconds(gif, 0.024), 0.02);
+        // An MP4 can: every step, and no faster.
+        assert_eq!(steps_per_frame(0.008, 125.0, mp4), (1, None));
+        let (k, limit) = steps_per_frame(0.008, 500.0, mp4);
+        assert_eq!(k, 1);
+        assert!(limit.unwrap().contains("at most every step, 0.008 s"));
     }
 }

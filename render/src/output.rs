@@ -95,6 +95,29 @@ impl FrameSink for Renamed {
     }
 }
 
+/// GIF's delay for frames `seconds` apart: whole centiseconds, and at least 2, as players
+/// slow shorter frames down to 10 cs.
+fn gif_delay(seconds: f64) -> u16 {
+    (seconds * 100.0).round().clamp(2.0, f64::from(u16::MAX)) as u16
+}
+
+/// The shortest time a frame of `path`'s format can last, in seconds.
+pub fn shortest_frame(path: &Path) -> f64 {
+    match path.extension().and_then(|e| e.to_str()) {
+        Some("gif") => 0.02,
+        _ => 0.0,
+    }
+}
+
+/// The seconds each frame of `path`'s video lasts when frames are `seconds` apart: a GIF
+/// rounds to its delays, the other outputs keep the spacing.
+pub fn shown_seconds(path: &Path, seconds: f64) -> f64 {
+    match path.extension().and_then(|e| e.to_str()) {
+        Some("gif") => f64::from(gif_delay(seconds)) / 100.0,
+        _ => seconds,
+    }
+}
+
 struct Gif {
     encoder: gif::Encoder<BufWriter<File>>,
     width: u16,
@@ -113,7 +136,7 @@ impl Gif {
             encoder,
             width: w,
             height: h,
-            delay: (seconds * 100.0).round().max(2.0) as u16,
+            delay: gif_delay(seconds),
         })
     }
 }
