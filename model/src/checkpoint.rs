@@ -5,7 +5,7 @@
 
 use std::collections::HashMap;
 use std::fs;
-use std::io::Write;
+use std::io::{Read as _, Write};
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail, ensure};
@@ -41,14 +41,24 @@ pub fn latest_in(run: &Path) -> Result<PathBuf> {
         bail!("{} is not a run folder (no config.toml)", run.display());
     }
     let pointer = run.join(LATEST);
-    let name = fs::read_to_string(&pointer).with_context(|| {
-        format!(
+    if !pointer.exists() {
+        bail!(
             "{} has no checkpoint yet ({} missing)",
             run.display(),
             pointer.display()
-        )
-    })?;
-    let path = run.join("checkpoints").join(name.trim());
+        );
+    }
+    let name = read_small_file(&pointer, 4096)?;
+    let name = name.trim();
+    // A file of the checkpoints folder, by name: a path would lead the reader elsewhere.
+    if name.is_empty() || Path::new(name).file_name() != Some(std::ffi::OsStr::new(name)) {
+        bail!(
+            "{} must hold the name of a file in {}/checkpoints, not {name:?}",
+            pointer.display(),
+            run.display()
+        );
+    }
+    let path = run.join("checkpoints").join(name);
     if !path.is_file() {
         bail!(
             "{} names {}, which is missing",
@@ -278,8 +288,32 @@ pub fn write_bytes_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 
 /// Reads a file written by [`write_atomic`], checking its format marker.
 pub fn read(path: &Path) -> Result<Contents> {
+    regular_file(path)?;
     let buffer = fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     from_bytes(&buffer, &path.display().to_string())
+}
+
+/// Refuses what is not a regular file before it is opened: reading a FIFO or a device would
+/// wait, or read, forever.
+fn regular_file(path: &Path) -> Result<()> {
+    let meta = fs::metadata(path).with_context(|| format!("reading {}", path.display()))?;
+    if !meta.is_file() {
+        bail!("{} is not a regular file", path.display());
+    }
+    Ok(())
+}
+
+/// A regular file of at most `limit` bytes, as text.
+fn read_small_file(path: &Path, limit: u64) -> Result<String> {
+    regular_file(path)?;
+    let mut text = String::new();
+    fs::File::open(path)
+        .and_then(|f| f.take(limit + 1).read_to_string(&mut text))
+        .with_context(|| format!("reading {}", path.display()))?;
+    if text.len() as u64 > limit {
+        bail!("{} is longer than {limit} bytes", path.display());
+    }
+    Ok(text)
 }
 
 #[cfg(test)]
@@ -368,5 +402,54 @@ mod tests {
         )
         .unwrap();
         assert!(format!("{:#}", read(&foreign).unwrap_err()).contains("not a PTN checkpoint"));
+
+        // A FIFO would block the reader for good: it is refused unopened.
+        let fifo = dir.path().join("fifo.safetensors");
+        let made = std::process::Command::new("mkfifo")
+            .arg(&fifo)
+            .status()
+            .unwrap();
+        assert!(made.success());
+        assert!(format!("{:#}", read(&fifo).unwrap_err()).contains("is not a regular file"));
+    }
+
+    #[test]
+    fn the_latest_pointer_names_a_file_of_the_checkpoints_folder() {
+        let run = tempfile::tempdir().unwrap();
+        let outside = tempfile::tempdir().unwrap();
+        fs::create_dir(run.path().join("checkpoints")).unwrap();
+        fs::write(run.path().join("config.toml"), "").unwrap();
+        fs::write(outside.path().join("secret.safetensors"), "x").unwrap();
+        fs::write(
+            run.path().join("checkpoints/checkpoint-000001.safetensors"),
+            "x",
+        )
+        .unwrap();
+        let pointer = run.path().join(LATEST);
+        fs::write(&pointer, "checkpoint-000001.safetensors\n").unwrap();
+        assert_eq!(
+            latest_in(run.path()).unwrap(),
+            run.path().join("checkpoints/checkpoint-000001.safetensors")
+        );
+        let escape = outside.path().join("secret.safetensors");
+        for name in [escape.to_str().unwrap(), "../../x.safetensors", "..", ""] {
+            fs::write(&pointer, name).unwrap();
+            let err = format!("{:#}", latest_in(run.path()).unwrap_err());
+            assert!(
+                err.contains("must hold the name of a file in"),
+                "{name}: {err}"
+            );
+        }
+        fs::write(&pointer, "a".repeat(5000)).unwrap();
+        let err = format!("{:#}", latest_in(run.path()).unwrap_err());
+        assert!(err.contains("longer than 4096 bytes"), "{err}");
+        fs::remove_file(&pointer).unwrap();
+        let made = std::process::Command::new("mkfifo")
+            .arg(&pointer)
+            .status()
+            .unwrap();
+        assert!(made.success());
+        let err = format!("{:#}", latest_in(run.path()).unwrap_err());
+        assert!(err.contains("is not a regular file"), "{err}");
     }
 }
