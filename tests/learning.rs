@@ -614,6 +614,25 @@ fn finished_run_extends_with_more_steps() {
         expected,
         "nothing trained or rewritten"
     );
+
+    // Nor may a config.toml edited by hand give the checkpoint's weights another task.
+    let edited = String::from_utf8(before.clone())
+        .unwrap()
+        .replace("env = \"Hopper-v4\"", "env = \"Walker2d-v4\"");
+    std::fs::write(dir.path().join("config.toml"), &edited).unwrap();
+    let output = ptn()
+        .args(["train", "--resume"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        !output.status.success()
+            && stderr.contains("config.toml says env = \"Walker2d-v4\", but")
+            && stderr.contains("was trained with env = \"Hopper-v4\"; put the run's setting back"),
+        "{stderr}"
+    );
+    assert_eq!(progress(dir.path()), expected, "nothing trained");
 }
 
 #[test]

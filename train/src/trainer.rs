@@ -10,7 +10,7 @@ use std::collections::VecDeque;
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use ptn_tasks::Episode;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -20,6 +20,28 @@ use crate::run::RunDir;
 use crate::update::Updater;
 use ptn_model::checkpoint::{self, Contents};
 use ptn_model::config::Config;
+
+/// Settings a resumed run keeps, as (key, the run's value, the other), the first that
+/// `other` changes. The network's shape and its task come from the checkpoint; so do the
+/// random state (a new seed or init would only mislabel the run) and the iteration count
+/// (another iteration length would move the step count, the run's end and the learning-rate
+/// schedule).
+fn fixed_on_resume(run: &Config, other: &Config) -> Option<(String, String, String)> {
+    const FIXED: [&str; 9] = [
+        "env",
+        "algo",
+        "depth",
+        "num_envs",
+        "hidden_dim",
+        "latent_dim",
+        "weight_init",
+        "seed",
+        "steps_per_iteration",
+    ];
+    run.differences(other)
+        .into_iter()
+        .find(|(key, ..)| FIXED.contains(&key.as_str()))
+}
 use ptn_plan::agent::{Agent, TestPolicy, mean_std};
 use ptn_plan::planner::TreeParams;
 use ptn_sample::Collector;
@@ -150,28 +172,22 @@ impl Trainer {
         let run = run.held()?;
         let cfg = Config::load_saved(&run.config_path(), overrides)?;
         let saved = Config::load_saved(&run.config_path(), &[])?;
-        for (field, same) in [
-            ("env", cfg.env == saved.env),
-            ("algo", cfg.algo == saved.algo),
-            ("depth", cfg.depth == saved.depth),
-            ("num_envs", cfg.num_envs == saved.num_envs),
-            ("hidden_dim", cfg.hidden_dim == saved.hidden_dim),
-            ("latent_dim", cfg.latent_dim == saved.latent_dim),
-            // The weights come from the checkpoint: a new init would only mislabel the run.
-            ("weight_init", cfg.weight_init == saved.weight_init),
-            // The random state comes from the checkpoint: another seed would only mislabel it.
-            ("seed", cfg.seed == saved.seed),
-            // The checkpoint counts iterations: another length would move the step count,
-            // the run's end and the learning-rate schedule.
-            (
-                "steps_per_iteration",
-                cfg.steps_per_iteration == saved.steps_per_iteration,
-            ),
-        ] {
-            anyhow::ensure!(same, "{field} cannot change when resuming a run");
+        if let Some((field, ..)) = fixed_on_resume(&saved, &cfg) {
+            bail!("{field} cannot change when resuming a run");
         }
         let path = run.latest_checkpoint()?;
         let contents = checkpoint::read(&path)?;
+        // A config.toml edited by hand would meet weights of another shape, or mislabel them.
+        let trained = Config::from_saved(contents.meta("config")?)
+            .with_context(|| format!("{}: configuration", path.display()))?;
+        if let Some((field, trained_with, says)) = fixed_on_resume(&trained, &saved) {
+            bail!(
+                "{} says {field} = {says}, but {} was trained with {field} = {trained_with}; \
+                 put the run's setting back",
+                run.config_path().display(),
+                path.display(),
+            );
+        }
         let state: TrainState = serde_json::from_str(contents.meta("train_state")?)
             .with_context(|| format!("{}: unreadable training state", path.display()))?;
         // The run ends on an iteration count (an iteration of remote actors' segments may hold
