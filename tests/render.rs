@@ -311,3 +311,55 @@ fn a_failed_render_leaves_an_earlier_output_as_it_was() {
         b"earlier"
     );
 }
+
+/// SIGTERM mid-render (a GIF, and an MP4 with its ffmpeg) stops at the next step and removes
+/// the unfinished file: nothing is left in the folder, and the command says it was stopped.
+#[test]
+fn a_render_stopped_by_sigterm_leaves_no_partial_file() {
+    for name in ["stopped.gif", "stopped.mp4"] {
+        let dir = tempfile::tempdir().unwrap();
+        let mut child = ptn()
+            .args([
+                "render",
+                "--weights",
+                &zoo("Hopper-v4-ppo-s0"),
+                "--policy",
+                "mean",
+            ])
+            .args(["--episodes", "20", "--out"])
+            .arg(dir.path().join(name))
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+        while std::fs::read_dir(dir.path()).unwrap().next().is_none() {
+            assert!(
+                std::time::Instant::now() < deadline,
+                "{name}: no partial file"
+            );
+            if let Some(status) = child.try_wait().unwrap() {
+                let mut stderr = String::new();
+                std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut stderr)
+                    .unwrap();
+                panic!("{name}: ended before its first frame ({status}): {stderr}");
+            }
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+        let killed = Command::new("kill")
+            .args(["-TERM", &child.id().to_string()])
+            .status()
+            .unwrap();
+        assert!(killed.success());
+        let status = common::exit_within(&mut child, 60, || format!("render {name}"));
+        let mut stderr = String::new();
+        std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut stderr).unwrap();
+        assert!(!status.success(), "{name}: {stderr}");
+        assert!(stderr.contains("stopped on request"), "{name}: {stderr}");
+        let left: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert!(left.is_empty(), "{name}: left {left:?}");
+    }
+}

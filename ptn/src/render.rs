@@ -40,6 +40,7 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> Result<()> {
+    crate::stop_on_signals();
     let agent = ptn_plan::agent::Agent::load(&args.weights)?;
     let policy = args.policy.to_local(agent.cfg.gamma)?;
     if let ptn_plan::agent::TestPolicy::Tree(params) = &policy {

@@ -201,6 +201,10 @@ pub fn render(
         };
         let mut done = false;
         loop {
+            // SIGTERM or Ctrl-C: the error drops the sink, which removes the unfinished file.
+            if ptn_model::stop::requested() {
+                return Err(ptn_model::stop::Stopped.into());
+            }
             let last = done || episode.length >= opts.max_steps;
             if last || episode.length.is_multiple_of(every) {
                 renderer.sync_data(env.data_mut())?;

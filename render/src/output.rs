@@ -158,8 +158,19 @@ impl FrameSink for Gif {
 
 /// Raw RGB frames piped into `ffmpeg`, encoded as H.264 in yuv420p (what players take).
 struct Mp4 {
-    child: Child,
+    /// `None` once finished; an unfinished encoder is killed on drop, so that it writes no
+    /// file after the render gave up on it.
+    child: Option<Child>,
     path: PathBuf,
+}
+
+impl Drop for Mp4 {
+    fn drop(&mut self) {
+        if let Some(mut child) = self.child.take() {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
 }
 
 impl Mp4 {
@@ -192,7 +203,7 @@ impl Mp4 {
                 )
             })?;
         Ok(Mp4 {
-            child,
+            child: Some(child),
             path: path.to_owned(),
         })
     }
@@ -202,15 +213,16 @@ impl FrameSink for Mp4 {
     fn frame(&mut self, rgb: &[u8]) -> Result<()> {
         let stdin = self
             .child
-            .stdin
             .as_mut()
+            .and_then(|c| c.stdin.as_mut())
             .context("ffmpeg's input is closed")?;
         stdin.write_all(rgb).context("ffmpeg stopped taking frames")
     }
 
     fn finish(mut self: Box<Self>) -> Result<()> {
-        drop(self.child.stdin.take());
-        let output = self.child.wait_with_output()?;
+        let mut child = self.child.take().context("ffmpeg was finished already")?;
+        drop(child.stdin.take());
+        let output = child.wait_with_output()?;
         if !output.status.success() {
             bail!(
                 "ffmpeg could not write {} ({}): {}",
