@@ -138,6 +138,21 @@ fn trace_rejects_bad_input_naming_the_problem() {
             ],
             "huge.json: expected",
         ),
+        (
+            vec![
+                "--env".into(),
+                "InvertedPendulum-v4".into(),
+                "--actions".into(),
+                good_actions.clone(),
+                "--init".into(),
+                write(
+                    dir.path(),
+                    "large.json",
+                    r#"{"qpos": [0.0, 0.0], "qvel": [0.0, -1e300]}"#,
+                ),
+            ],
+            "qvel[1] is -1e300, outside ±1e10, where MuJoCo would silently reset the simulation",
+        ),
     ];
     // The trace may not overwrite its own input.
     cases.push((

@@ -45,14 +45,21 @@ pub enum TaskError {
         expected: usize,
         got: usize,
     },
-    #[error("{task}: {field}[{index}] is {value}, not a finite number")]
-    NonFiniteState {
+    #[error(
+        "{task}: {field}[{index}] is {value:e}, outside ±{MAX_STATE:e}, where MuJoCo would \
+         silently reset the simulation"
+    )]
+    StateOutOfRange {
         task: TaskId,
         field: &'static str,
         index: usize,
         value: f64,
     },
 }
+
+/// MuJoCo's `mjMAXVAL`: a step whose position or velocity leaves ±this resets the simulation
+/// with a warning, so a state given from outside must lie within it.
+const MAX_STATE: f64 = 1e10;
 
 /// The folder holding Gymnasium's model files.
 #[derive(Clone, Debug)]
@@ -425,8 +432,9 @@ impl Env {
                 got: values.len(),
             });
         }
-        match values.iter().position(|v| !v.is_finite()) {
-            Some(index) => Err(TaskError::NonFiniteState {
+        // Written so that NaN fails too.
+        match values.iter().position(|v| !(v.abs() <= MAX_STATE)) {
+            Some(index) => Err(TaskError::StateOutOfRange {
                 task: self.task,
                 field,
                 index,
