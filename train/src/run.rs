@@ -519,10 +519,16 @@ fn append(path: &Path, text: &str) -> Result<()> {
     Ok(())
 }
 
-/// Keeps the header and the rows whose first field satisfies `keep`.
+/// Keeps the header and the rows whose first field satisfies `keep`. A last row without its
+/// newline is an append that a crash cut short, and goes too: its first field may be whole
+/// while the rest is lost.
 fn keep_rows(path: &Path, keep: impl Fn(&str) -> bool) -> Result<()> {
     let text = fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let mut lines = text.lines();
+    let whole = match text.rfind('\n') {
+        Some(end) => &text[..=end],
+        None => text.as_str(),
+    };
+    let mut lines = whole.lines();
     let mut out = String::new();
     if let Some(header) = lines.next() {
         out.push_str(header);
@@ -616,6 +622,30 @@ mod tests {
             "{err}"
         );
         assert!(dir.path().join("config.toml").is_file(), "nothing removed");
+    }
+
+    #[test]
+    fn a_resume_drops_the_rows_after_its_checkpoint_and_a_torn_last_row() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("progress.csv");
+        let keep = |text: &str| {
+            fs::write(&path, text).unwrap();
+            keep_rows(&path, |first| first.parse::<u64>().is_ok_and(|i| i <= 10)).unwrap();
+            fs::read_to_string(&path).unwrap()
+        };
+        let header = "iteration,global_step,loss\n";
+        let rows = "1,512,0.5\n10,5120,0.25\n11,5632,0.125\n";
+        assert_eq!(
+            keep(&format!("{header}{rows}")),
+            format!("{header}1,512,0.5\n10,5120,0.25\n")
+        );
+        // Killed while appending iteration 10's row, after its checkpoint: the row is gone,
+        // not kept as "10,51".
+        assert_eq!(
+            keep(&format!("{header}1,512,0.5\n10,51")),
+            format!("{header}1,512,0.5\n")
+        );
+        assert_eq!(keep("iteration,global_step"), "iteration,global_step\n");
     }
 
     #[test]
