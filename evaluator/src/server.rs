@@ -111,6 +111,11 @@ pub async fn serve_on(
     };
     let token =
         ptn_transport::load_token(args.token_file.as_deref()).map_err(anyhow::Error::msg)?;
+    if let Some(warning) =
+        ptn_transport::unguarded("evaluator", listener.local_addr()?, token.as_deref())
+    {
+        tracing::warn!("{warning}");
+    }
     let builder = args.tls.server().map_err(anyhow::Error::msg)?;
     let engine = Arc::new(Engine::new(limits));
     let (health, health_service) = tonic_health::server::health_reporter();

@@ -181,6 +181,9 @@ impl Bound {
             shm_key,
         } = self;
         let local = listener.local_addr()?;
+        if let Some(warning) = ptn_transport::unguarded("learner", local, opts.token.as_deref()) {
+            tracing::warn!("{warning}");
+        }
         // Back-pressure: uploads wait while two iterations' worth of samples are queued, so
         // actors never run far ahead of the learner (their data would only go stale).
         shared.set_max_pending(2 * cfg.steps_per_iteration);

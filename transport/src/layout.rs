@@ -26,7 +26,9 @@ use ptn_segment::normalize::RunningMeanStd;
 use ptn_segment::{Backing, Floats, Segment};
 use ptn_tasks::{Episode, TaskId};
 
-use crate::{Expect, Tag, check_episode, check_header, check_truncated_sample, flags};
+use crate::{
+    Expect, Tag, check_episode, check_episode_order, check_header, check_truncated_sample, flags,
+};
 
 const MAGIC: &[u8; 8] = b"PTNSEG02";
 const HEADER: usize = 80;
@@ -497,6 +499,7 @@ fn read_episodes(
         let step = check_episode(i, step, &episode, shape, terminated, truncated)?;
         episodes.push((step, episode));
     }
+    check_episode_order(&episodes, shape.1)?;
     Ok(episodes)
 }
 

@@ -289,7 +289,8 @@ fn check_truncated_sample(
 
 /// A finished episode must end inside the segment with a finite return, where the segment's
 /// flags end one, and last as long as an episode can; gives its step. The learner logs and
-/// averages these records, so a lying actor must not bend the training curve with them.
+/// averages these records: these checks hold an actor to records an honest one could send
+/// (the returns themselves it cannot check).
 pub(crate) fn check_episode(
     i: usize,
     step: u32,
@@ -329,6 +330,23 @@ pub(crate) fn check_episode(
         ));
     }
     Ok(step)
+}
+
+/// The records come in the order their episodes ended, one for each ended sample: a second
+/// record of the same sample would count one episode twice in the training curve.
+fn check_episode_order(episodes: &[(usize, Episode)], envs: usize) -> Result<(), String> {
+    let sample = |(step, e): &(usize, Episode)| step * envs + e.env;
+    match episodes
+        .windows(2)
+        .position(|w| sample(&w[1]) <= sample(&w[0]))
+    {
+        Some(i) => Err(format!(
+            "episodes[{}] does not come after episodes[{i}]: one record for each ended sample, \
+             in sample order",
+            i + 1
+        )),
+        None => Ok(()),
+    }
 }
 
 /// Checks an arriving segment against `expect` and converts it, or says what is wrong.
@@ -380,7 +398,8 @@ pub fn decode_segment(m: &pb::Segment, expect: &Expect) -> Result<Segment, Strin
             let step = check_episode(i, e.step, &episode, (steps, envs), &terminated, &truncated)?;
             Ok((step, episode))
         })
-        .collect::<Result<_, String>>()?;
+        .collect::<Result<Vec<_>, String>>()?;
+    check_episode_order(&episodes, envs)?;
     Ok(Segment {
         weights_version: m.weights_version,
         num_envs: envs,
@@ -513,6 +532,17 @@ pub fn parse_url(text: &str) -> Result<String, String> {
         Some(other) => Err(format!("'{text}': scheme '{other}' is not http or https")),
         None => Err(format!("'{text}' has no scheme; write http://{text}")),
     }
+}
+
+/// The warning a server owes its operator when it listens where other hosts reach it with no
+/// token: anyone who can connect may then call it (upload segments, query the policy).
+pub fn unguarded(service: &str, addr: std::net::SocketAddr, token: Option<&str>) -> Option<String> {
+    (token.is_none() && !addr.ip().is_loopback()).then(|| {
+        format!(
+            "the {service} listens on {addr} without a token: any host that reaches it may call \
+             it; set --token-file or PTN_TOKEN"
+        )
+    })
 }
 
 /// Reads the shared secret from a file or `PTN_TOKEN` (white space around it trimmed; an
@@ -652,6 +682,22 @@ mod tests {
         );
         let err = lying(|e| e.truncated = true);
         assert!(err.contains("episodes[0].truncated is true"), "{err}");
+        let mut twice = encode_segment(&segment, "a", TaskId::InvertedPendulum, Tag::default());
+        twice.episodes.push(twice.episodes[0].clone());
+        let err = decode_segment(&twice, &expect).unwrap_err();
+        assert!(
+            err.contains("episodes[1] does not come after episodes[0]"),
+            "{err}"
+        );
+        // An episode that terminates on its last allowed step carries both flags, and its
+        // record says it terminated: an honest actor's segment, accepted.
+        let mut both = segment.clone();
+        both.truncated[1] = true;
+        let message = encode_segment(&both, "a", TaskId::InvertedPendulum, Tag::default());
+        assert_eq!(
+            decode_segment(&message, &expect).unwrap().episodes,
+            both.episodes
+        );
     }
 
     #[test]
@@ -693,6 +739,17 @@ mod tests {
                 err.contains(needle) && err.contains("token file"),
                 "{text:?}: {err}"
             );
+        }
+    }
+
+    #[test]
+    fn a_server_open_to_other_hosts_without_a_token_is_warned_of() {
+        let open = "0.0.0.0:50051".parse().unwrap();
+        let warning = unguarded("learner", open, None).unwrap();
+        assert!(warning.contains("learner listens on 0.0.0.0:50051 without a token"));
+        assert_eq!(unguarded("learner", open, Some("k")), None);
+        for local in ["127.0.0.1:50051", "[::1]:50051"] {
+            assert_eq!(unguarded("learner", local.parse().unwrap(), None), None);
         }
     }
 
