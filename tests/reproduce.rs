@@ -245,6 +245,23 @@ fn a_tiny_grid_trains_reports_and_resumes() {
             .is_file()
     );
 
+    // A half-trained run asked for another budget is refused too, pointing at the flag that
+    // would let it go on.
+    let outcome_path = out.join("runs/InvertedPendulum-v4-ppo-s3/final.json");
+    let outcome = fs::read(&outcome_path).unwrap();
+    fs::remove_file(&outcome_path).unwrap();
+    let refused = reproduce_for(&out, "8192", &[]);
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        !refused.status.success()
+            && err.contains(
+                "was started with total_steps = 4096, where this call gives total_steps = 8192; \
+                 use another --out, or the run's own setting (--steps 4096)"
+            ),
+        "{err}"
+    );
+    fs::write(&outcome_path, outcome).unwrap();
+
     // A run whose checkpoint pointer is lost is refused, not cleared: its checkpoints stay.
     let run = out.join("runs/InvertedPendulum-v4-ppo-s3");
     let (outcome, latest) = (

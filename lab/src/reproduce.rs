@@ -489,7 +489,8 @@ fn same_settings(args: &Args, spec: &RunSpec, dir: &Path) -> Result<()> {
     if !saved.is_file() || !(dir.join("final.json").is_file() || holds_checkpoints(dir)) {
         return Ok(());
     }
-    let started = Config::load_saved(&saved, &[])?;
+    let started =
+        Config::load_saved(&saved, &[]).with_context(|| format!("the run {}", spec.name()))?;
     let asked = Config::load(None, &run_settings(args, spec))?;
     let differs = started
         .differences(&asked)
@@ -498,9 +499,13 @@ fn same_settings(args: &Args, spec: &RunSpec, dir: &Path) -> Result<()> {
         // PPO has no training depth.
         .find(|(key, ..)| !(key == "depth" && spec.algo == Algo::Ppo));
     if let Some((key, theirs, ours)) = differs {
+        let own = match GRID_SETTINGS.iter().find(|(k, _)| *k == key) {
+            Some((_, flag)) => format!("{flag} {}", theirs.trim_matches('"')),
+            None => format!("--set {key}={theirs}"),
+        };
         bail!(
             "{} was started with {key} = {theirs}, where this call gives {key} = {ours}; use \
-             another --out, or the run's own setting (--set {key}={theirs})",
+             another --out, or the run's own setting ({own})",
             spec.name()
         );
     }
