@@ -147,15 +147,15 @@ fn caption(rgb: &mut [u8], width: u32, height: u32, text: &str) -> Result<()> {
 /// and at least the spacing of `out`'s format's shortest frame (which would otherwise play
 /// slowed); with what held the frame rate below `fps`, where something did.
 fn steps_per_frame(dt: f64, fps: f64, out: &Path) -> (usize, Option<String>) {
-    let asked = (1.0 / (fps * dt)).round() as usize;
+    let asked = ((1.0 / (fps * dt)).round() as usize).max(1);
     let shortest = (output::shortest_frame(out) / dt - 1e-9).ceil() as usize;
-    if shortest > asked.max(1) {
+    if shortest > asked {
         let limit = format!(
             "a GIF frame lasts at least {} s",
             output::shortest_frame(out)
         );
         (shortest, Some(limit))
-    } else if asked == 0 {
+    } else if asked == 1 && 1.0 / dt < 0.95 * fps {
         (1, Some(format!("a frame comes at most every step, {dt} s")))
     } else {
         (asked, None)
@@ -227,7 +227,12 @@ pub fn render(
                     episode.length, episode.total_reward
                 );
                 caption(&mut rgb, opts.width, opts.height, &text)?;
-                sink.frame(&rgb)?;
+                // Ctrl-C reaches ffmpeg too, which may then refuse the frame first.
+                sink.frame(&rgb)
+                    .map_err(|err| match ptn_model::stop::requested() {
+                        true => ptn_model::stop::Stopped.into(),
+                        false => err,
+                    })?;
                 episode.frames += 1;
             }
             if last {
@@ -273,8 +278,12 @@ mod tests {
         assert_eq!(output::shown_seconds(gif, 0.024), 0.02);
         // An MP4 can: every step, and no faster.
         assert_eq!(steps_per_frame(0.008, 125.0, mp4), (1, None));
-        let (k, limit) = steps_per_frame(0.008, 500.0, mp4);
-        assert_eq!(k, 1);
-        assert!(limit.unwrap().contains("at most every step, 0.008 s"));
+        for fps in [200.0, 500.0] {
+            let (k, limit) = steps_per_frame(0.008, fps, mp4);
+            assert_eq!(k, 1);
+            assert!(limit.unwrap().contains("at most every step, 0.008 s"));
+        }
+        // Rounding to whole steps is no limit: 45 fps draws every 3rd step, 41.7 fps.
+        assert_eq!(steps_per_frame(0.008, 45.0, mp4), (3, None));
     }
 }
