@@ -254,7 +254,8 @@ impl Env {
     }
 
     /// Puts the simulation in the given joint state (Gymnasium's `set_state`), keeping the
-    /// episode's step count. Rejects vectors of the wrong width or with NaN/Inf.
+    /// episode's step count. Rejects vectors of the wrong width, or with a value that is NaN
+    /// or beyond MuJoCo's ±1e10 (a state inside that range may still step out of it, as any).
     pub fn set_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<(), TaskError> {
         self.check_state("qpos", qpos, self.init_qpos.len())?;
         self.check_state("qvel", qvel, self.init_qvel.len())?;

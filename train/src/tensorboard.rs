@@ -117,7 +117,8 @@ pub fn files(dir: &Path) -> Result<Vec<PathBuf>> {
         .filter(|p| {
             p.file_name()
                 .and_then(|n| n.to_str())
-                .is_some_and(|n| n.starts_with(PREFIX))
+                // A purge's copy left by an older build's crash is named so too.
+                .is_some_and(|n| n.starts_with(PREFIX) && !n.ends_with(".tmp"))
         })
         .collect();
     files.sort();
@@ -287,15 +288,18 @@ mod tests {
         // A purge that crashed before its rename left its copy: it is neither listed as the
         // run's events nor in the way.
         fs::write(purge_file(dir.path()), b"half a copy").unwrap();
+        let older = path.with_extension("tmp");
+        fs::write(&older, b"an older build's half copy").unwrap();
         assert_eq!(files(dir.path()).unwrap(), [path.clone()]);
         purge_after(dir.path(), 20).unwrap();
-        let left: Vec<_> = fs::read_dir(dir.path())
+        let mut left: Vec<_> = fs::read_dir(dir.path())
             .unwrap()
             .map(|e| e.unwrap().path())
             .collect();
+        left.sort();
         assert_eq!(
             left,
-            [path.clone()],
+            [path.clone(), older],
             "the purge's copy became the events file"
         );
         append_scalars(dir.path(), 30, &[("loss/loss".into(), -1.0)]).unwrap();

@@ -21,6 +21,11 @@ use crate::update::Updater;
 use ptn_model::checkpoint::{self, Contents};
 use ptn_model::config::Config;
 
+use ptn_plan::agent::{Agent, TestPolicy, mean_std};
+use ptn_plan::planner::TreeParams;
+use ptn_sample::Collector;
+use ptn_segment::Segment;
+
 /// Settings a resumed run keeps, as (key, the run's value, the other), the first that
 /// `other` changes. The network's shape and its task come from the checkpoint; so do the
 /// random state (a new seed or init would only mislabel the run) and the iteration count
@@ -42,10 +47,6 @@ fn fixed_on_resume(run: &Config, other: &Config) -> Option<(String, String, Stri
         .into_iter()
         .find(|(key, ..)| FIXED.contains(&key.as_str()))
 }
-use ptn_plan::agent::{Agent, TestPolicy, mean_std};
-use ptn_plan::planner::TreeParams;
-use ptn_sample::Collector;
-use ptn_segment::Segment;
 
 /// Where an iteration's data comes from, and where new weights go.
 pub trait SegmentSource: Send {
