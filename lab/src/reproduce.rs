@@ -134,9 +134,11 @@ pub fn run(args: Args) -> Result<()> {
         }
         None => PathBuf::from("results"),
     };
-    if !args.report_only {
-        check_settings(&args, &specs)?;
-    }
+    // Each run's configuration, checked before any folder is touched.
+    let asked = match args.report_only {
+        true => Vec::new(),
+        false => check_settings(&args, &specs)?,
+    };
     if let Some(base) = &args.baseline {
         ensure!(
             base.join("runs").is_dir(),
@@ -162,22 +164,22 @@ pub fn run(args: Args) -> Result<()> {
     let mut failures = Vec::new();
     if !args.report_only {
         let mut pending = VecDeque::new();
-        for spec in &specs {
-            match read_outcome(&runs.join(spec.name()))? {
-                Some(done) if done.steps != args.steps => bail!(
+        for (spec, asked) in specs.iter().zip(&asked) {
+            let dir = runs.join(spec.name());
+            let done = read_outcome(&dir)?;
+            if let Some(done) = &done {
+                ensure!(
+                    done.steps == args.steps,
                     "{} was trained for {} steps, not {}; use another --out",
                     spec.name(),
                     done.steps,
                     args.steps
-                ),
-                Some(_) => {
-                    same_settings(&args, spec, &runs.join(spec.name()))?;
-                    ptn_process::note!("{}: finished earlier, kept", spec.name())
-                }
-                None => {
-                    same_settings(&args, spec, &runs.join(spec.name()))?;
-                    pending.push_back(spec.clone())
-                }
+                );
+            }
+            same_settings(spec, asked, &dir)?;
+            match done {
+                Some(_) => ptn_process::note!("{}: finished earlier, kept", spec.name()),
+                None => pending.push_back(spec.clone()),
             }
         }
         ptn_process::note!(
@@ -462,9 +464,9 @@ fn run_settings(args: &Args, spec: &RunSpec) -> Vec<String> {
     settings
 }
 
-/// Refuses, before any run folder is touched, `--set`s this call cannot honour: one that sets
-/// what a grid flag gives, or settings that do not make a valid run.
-fn check_settings(args: &Args, specs: &[RunSpec]) -> Result<()> {
+/// Each run's configuration, refusing `--set`s this call cannot honour: one that sets what a
+/// grid flag gives, or settings that do not make a valid run.
+fn check_settings(args: &Args, specs: &[RunSpec]) -> Result<Vec<Config>> {
     for item in &args.overrides {
         let key = item
             .split_once('=')
@@ -474,26 +476,28 @@ fn check_settings(args: &Args, specs: &[RunSpec]) -> Result<()> {
             bail!("--set {item}: the grid gives every run its {key}; use {flag}");
         }
     }
-    for spec in specs {
-        Config::load(None, &run_settings(args, spec))
-            .with_context(|| format!("the settings of {}", spec.name()))?;
-    }
-    Ok(())
+    specs
+        .iter()
+        .map(|spec| {
+            Config::load(None, &run_settings(args, spec))
+                .with_context(|| format!("the settings of {}", spec.name()))
+        })
+        .collect()
 }
 
-/// Refuses to keep or resume the run in `dir` if it was started with other settings than this
-/// call gives it: its numbers would stand in the report for settings they were not trained
-/// with. A folder without a checkpoint or an outcome is trained afresh, so anything goes.
-fn same_settings(args: &Args, spec: &RunSpec, dir: &Path) -> Result<()> {
+/// Refuses to keep or resume the run in `dir` if it was started with other settings than
+/// `asked`, this call's: its numbers would stand in the report for settings they were not
+/// trained with. A folder without a checkpoint or an outcome is trained afresh, so anything
+/// goes.
+fn same_settings(spec: &RunSpec, asked: &Config, dir: &Path) -> Result<()> {
     let saved = dir.join("config.toml");
     if !saved.is_file() || !(dir.join("final.json").is_file() || holds_checkpoints(dir)) {
         return Ok(());
     }
     let started =
         Config::load_saved(&saved, &[]).with_context(|| format!("the run {}", spec.name()))?;
-    let asked = Config::load(None, &run_settings(args, spec))?;
     let differs = started
-        .differences(&asked)
+        .differences(asked)
         .into_iter()
         .filter(|(key, ..)| !HOW_IT_RUNS.contains(&key.as_str()))
         // PPO has no training depth.

@@ -148,12 +148,10 @@ fn caption(rgb: &mut [u8], width: u32, height: u32, text: &str) -> Result<()> {
 /// slowed); with what held the frame rate below `fps`, where something did.
 fn steps_per_frame(dt: f64, fps: f64, out: &Path) -> (usize, Option<String>) {
     let asked = ((1.0 / (fps * dt)).round() as usize).max(1);
-    let shortest = (output::shortest_frame(out) / dt - 1e-9).ceil() as usize;
+    let shortest_frame = output::shown_seconds(out, 0.0);
+    let shortest = (shortest_frame / dt - 1e-9).ceil() as usize;
     if shortest > asked {
-        let limit = format!(
-            "a GIF frame lasts at least {} s",
-            output::shortest_frame(out)
-        );
+        let limit = format!("a GIF frame lasts at least {shortest_frame} s");
         (shortest, Some(limit))
     } else if asked == 1 && 1.0 / dt < 0.95 * fps {
         (1, Some(format!("a frame comes at most every step, {dt} s")))

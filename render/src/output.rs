@@ -101,16 +101,9 @@ fn gif_delay(seconds: f64) -> u16 {
     (seconds * 100.0).round().clamp(2.0, f64::from(u16::MAX)) as u16
 }
 
-/// The shortest time a frame of `path`'s format can last, in seconds.
-pub fn shortest_frame(path: &Path) -> f64 {
-    match path.extension().and_then(|e| e.to_str()) {
-        Some("gif") => 0.02,
-        _ => 0.0,
-    }
-}
-
 /// The seconds each frame of `path`'s video lasts when frames are `seconds` apart: a GIF
-/// rounds to its delays, the other outputs keep the spacing.
+/// rounds to its delays, the other outputs keep the spacing (so frames 0 s apart last the
+/// format's shortest frame).
 pub fn shown_seconds(path: &Path, seconds: f64) -> f64 {
     match path.extension().and_then(|e| e.to_str()) {
         Some("gif") => f64::from(gif_delay(seconds)) / 100.0,
