@@ -423,37 +423,47 @@ async fn one_connection_opens_at_most_256_streams() {
         &[],
     );
     let c = client(&url).await;
-    let answered = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    // The indices of the calls the learner answered, in the order it answered them: the calls
+    // still queued are not the first ones spawned but whichever lost the race.
+    let answered = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let count = |answered: &std::sync::Mutex<Vec<usize>>| answered.lock().unwrap().len();
     let mut streams = Vec::new();
-    for _ in 0..300 {
+    for i in 0..300 {
         let (mut c, answered) = (c.clone(), answered.clone());
         streams.push(tokio::spawn(async move {
             let stream = c
                 .watch_weights(ptn_proto::WatchWeightsRequest { protocol: V1 })
                 .await
                 .unwrap();
-            answered.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            answered.lock().unwrap().push(i);
             // Held open, never read.
             tokio::time::sleep(Duration::from_secs(3600)).await;
             drop(stream);
         }));
     }
     let deadline = Instant::now() + Duration::from_secs(20);
-    while answered.load(std::sync::atomic::Ordering::Relaxed) < 256 {
+    while count(&answered) < 256 {
         assert!(Instant::now() < deadline, "fewer than 256 streams opened");
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     tokio::time::sleep(Duration::from_secs(2)).await;
-    assert_eq!(answered.load(std::sync::atomic::Ordering::Relaxed), 256);
-    // Closing some lets as many queued calls through.
-    for stream in streams.drain(..10) {
-        stream.abort();
+    assert_eq!(count(&answered), 256);
+    // Closing ten open streams lets as many queued calls through.
+    let open: Vec<usize> = answered.lock().unwrap()[..10].to_vec();
+    for i in open {
+        streams[i].abort();
     }
     let deadline = Instant::now() + Duration::from_secs(20);
-    while answered.load(std::sync::atomic::Ordering::Relaxed) < 266 {
+    while count(&answered) < 266 {
         assert!(Instant::now() < deadline, "closed streams freed no room");
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    assert_eq!(
+        count(&answered),
+        266,
+        "more calls went through than streams closed"
+    );
     for stream in streams {
         stream.abort();
     }
