@@ -163,6 +163,18 @@ fn killed_run_resumes_from_its_checkpoint_with_a_continuing_curve() {
         "checkpoint {checkpoint_iteration}, logged {logged}"
     );
 
+    // And a flipped byte in the events file's second record: a reader stops there, so the
+    // resume must rebuild the curves from the logs rather than keep what it can still read.
+    let events = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.to_string_lossy().contains("tfevents"))
+        .expect("an events file");
+    let mut bytes = std::fs::read(&events).unwrap();
+    let first_len = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    bytes[16 + first_len + 20] ^= 0x40;
+    std::fs::write(&events, bytes).unwrap();
+
     let output = ptn()
         .args(["train", "--resume"])
         .arg(dir.path())

@@ -186,7 +186,7 @@ impl RunDir {
         for file in run
             .logs()
             .into_iter()
-            .chain([run.config_path(), tensorboard::purge_file(path)])
+            .chain([run.config_path(), tensorboard::rewrite_file(path)])
             .chain(events)
             .chain(temporary)
         {
@@ -301,11 +301,11 @@ impl RunDir {
             .collect();
         append(&self.evaluations_path(), &rows)?;
         for e in evaluations {
-            let scalars = [
-                (format!("eval/{}/mean_return", e.policy), e.mean),
-                (format!("eval/{}/std_return", e.policy), e.std),
-            ];
-            tensorboard::append_scalars(&self.path, e.global_step, &scalars)?;
+            tensorboard::append_scalars(
+                &self.path,
+                e.global_step,
+                &evaluation_scalars(&e.policy, e.mean, e.std),
+            )?;
         }
         Ok(())
     }
@@ -366,19 +366,9 @@ impl RunDir {
             .map(|x| x.to_string()),
         );
         append(&self.progress_path(), &(row.join(",") + "\n"))?;
-        // TensorBoard's scalars carry the CSV's own column names, so the two cannot drift.
         let mut header = String::new();
         BufReader::new(fs::File::open(self.progress_path())?).read_line(&mut header)?;
-        let scalars: Vec<(String, f64)> = header
-            .trim_end()
-            .split(',')
-            .zip(&row)
-            .filter(|(name, _)| !matches!(*name, "iteration" | "global_step"))
-            .filter_map(|(name, value)| {
-                Some((tensorboard::progress_tag(name), value.parse().ok()?))
-            })
-            .collect();
-        tensorboard::append_scalars(&self.path, r.global_step, &scalars)?;
+        tensorboard::append_scalars(&self.path, r.global_step, &progress_scalars(&header, &row))?;
         let episodes: String = r
             .episodes
             .iter()
@@ -406,7 +396,32 @@ impl RunDir {
         keep_rows(&self.episodes_path(), |first| {
             first.parse::<u64>().is_ok_and(|s| s <= global_step)
         })?;
-        tensorboard::purge_after(&self.path, global_step)
+        self.rewrite_events()
+    }
+
+    /// Rebuilds the events file from the kept rows of `progress.csv` and `evaluations.csv`,
+    /// so TensorBoard shows what the logs hold, whatever state a crash left the file in.
+    fn rewrite_events(&self) -> Result<()> {
+        let progress = fs::read_to_string(self.progress_path())?;
+        let mut lines = progress.lines();
+        let header = lines.next().unwrap_or_default();
+        let mut records: Vec<(u64, Vec<(String, f64)>)> = lines
+            .filter_map(|line| {
+                let row: Vec<&str> = line.split(',').collect();
+                let step = row.get(1)?.parse().ok()?;
+                Some((step, progress_scalars(header, &row)))
+            })
+            .collect();
+        let evaluations = fs::read_to_string(self.evaluations_path())?;
+        records.extend(evaluations.lines().skip(1).filter_map(|line| {
+            let f: Vec<&str> = line.split(',').collect();
+            let (step, policy) = (f.get(1)?.parse().ok()?, f.get(2)?);
+            let (mean, std) = (f.get(4)?.parse().ok()?, f.get(5)?.parse().ok()?);
+            Some((step, evaluation_scalars(policy, mean, std)))
+        }));
+        // Stable: at one step, the iteration's row comes before its evaluations.
+        records.sort_by_key(|(step, _)| *step);
+        tensorboard::rewrite(&self.path, &records)
     }
 
     /// Writes `checkpoints/checkpoint-NNNNNN.safetensors`, then points `checkpoints/latest`
@@ -522,6 +537,31 @@ fn append(path: &Path, text: &str) -> Result<()> {
 /// Keeps the header and the rows whose first field satisfies `keep`. A last row without its
 /// newline is an append that a crash cut short, and goes too: its first field may be whole
 /// while the rest is lost.
+/// TensorBoard's scalars of one `progress.csv` row: the CSV's own column names, so the two
+/// cannot drift (the counters aside, and empty cells left out).
+fn progress_scalars(header: &str, row: &[impl AsRef<str>]) -> Vec<(String, f64)> {
+    header
+        .trim_end()
+        .split(',')
+        .zip(row)
+        .filter(|(name, _)| !matches!(*name, "iteration" | "global_step"))
+        .filter_map(|(name, value)| {
+            Some((
+                tensorboard::progress_tag(name),
+                value.as_ref().parse().ok()?,
+            ))
+        })
+        .collect()
+}
+
+/// TensorBoard's scalars of one test policy's evaluation.
+fn evaluation_scalars(policy: &str, mean: f64, std: f64) -> Vec<(String, f64)> {
+    vec![
+        (format!("eval/{policy}/mean_return"), mean),
+        (format!("eval/{policy}/std_return"), std),
+    ]
+}
+
 fn keep_rows(path: &Path, keep: impl Fn(&str) -> bool) -> Result<()> {
     let text = fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let whole = match text.rfind('\n') {
@@ -607,10 +647,10 @@ mod tests {
         )
         .unwrap();
         // And a resume's purge of the events file left its copy.
-        fs::write(tensorboard::purge_file(dir.path()), "half").unwrap();
+        fs::write(tensorboard::rewrite_file(dir.path()), "half").unwrap();
         drop(run);
         RunDir::clear_unstarted(dir.path()).unwrap();
-        assert!(!tensorboard::purge_file(dir.path()).exists());
+        assert!(!tensorboard::rewrite_file(dir.path()).exists());
         let run = RunDir::create(dir.path()).expect("started over");
         run.start(&Config::default()).unwrap();
         // Killed between the checkpoint and `latest`: the checkpoint is kept, and said.

@@ -117,7 +117,7 @@ pub fn files(dir: &Path) -> Result<Vec<PathBuf>> {
         .filter(|p| {
             p.file_name()
                 .and_then(|n| n.to_str())
-                // A purge's copy left by an older build's crash is named so too.
+                // A rewrite's copy left by an older build's crash is named so too.
                 .is_some_and(|n| n.starts_with(PREFIX) && !n.ends_with(".tmp"))
         })
         .collect();
@@ -142,42 +142,51 @@ pub fn create(dir: &Path) -> Result<PathBuf> {
     Ok(path)
 }
 
-/// Where a purge writes the kept records before they replace the events file: named so that
+/// Where a rewrite writes the records before they replace the events file: named so that
 /// neither [`files`] nor TensorBoard, which read every name holding "tfevents", take a copy
 /// left by a crash for the run's events.
-pub fn purge_file(dir: &Path) -> PathBuf {
-    dir.join(".events-purge.tmp")
+pub fn rewrite_file(dir: &Path) -> PathBuf {
+    dir.join(".events-rewrite.tmp")
 }
 
-/// Drops every record past `step` from the run's events file (a resumed run continues from a
-/// checkpoint at `step`; the curves would otherwise show the lost iterations twice), and a
-/// torn last record; makes the file where a run from before event files has none.
-pub fn purge_after(dir: &Path, step: u64) -> Result<()> {
-    let Some(path) = find(dir)? else {
-        create(dir)?;
-        return Ok(());
-    };
-    let bytes = fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
-    let (events, _) = read_records(&bytes);
-    let kept: Vec<u8> = events
-        .iter()
-        .filter(|e| e.step <= step as i64)
-        .flat_map(frame)
-        .collect();
-    let tmp = purge_file(dir);
-    fs::write(&tmp, kept).with_context(|| format!("writing {}", tmp.display()))?;
-    fs::rename(&tmp, &path)?;
-    Ok(())
-}
-
-/// Appends one record of scalars at `step` to the run's events file.
-pub fn append_scalars(dir: &Path, step: u64, scalars: &[(String, f64)]) -> Result<()> {
+/// Writes the run's events file anew, holding `records` (step, scalars) in order: a resumed
+/// run rebuilds it from its kept log rows, so the curves show neither the iterations lost to
+/// the crash twice nor a gap where the old file was torn or damaged. Wall times are kept for
+/// the steps whose old records are still readable.
+pub fn rewrite(dir: &Path, records: &[(u64, Vec<(String, f64)>)]) -> Result<()> {
     let path = match find(dir)? {
         Some(path) => path,
         None => create(dir)?,
     };
-    let event = Event {
-        wall_time: now(),
+    let bytes = fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+    let (old, _) = read_records(&bytes);
+    let wall_time = |step: i64, summary: bool| {
+        old.iter()
+            .find(|e| e.step == step && matches!(e.what, Some(What::Summary(_))) == summary)
+            .map_or_else(now, |e| e.wall_time)
+    };
+    let first = Event {
+        wall_time: wall_time(0, false),
+        step: 0,
+        what: Some(What::FileVersion("brain.Event:2".into())),
+    };
+    let mut out = frame(&first);
+    for (step, scalars) in records {
+        out.extend(frame(&summary(
+            *step,
+            wall_time(*step as i64, true),
+            scalars,
+        )));
+    }
+    let tmp = rewrite_file(dir);
+    fs::write(&tmp, out).with_context(|| format!("writing {}", tmp.display()))?;
+    fs::rename(&tmp, &path)?;
+    Ok(())
+}
+
+fn summary(step: u64, wall_time: f64, scalars: &[(String, f64)]) -> Event {
+    Event {
+        wall_time,
         step: step as i64,
         what: Some(What::Summary(Summary {
             value: scalars
@@ -188,7 +197,16 @@ pub fn append_scalars(dir: &Path, step: u64, scalars: &[(String, f64)]) -> Resul
                 })
                 .collect(),
         })),
+    }
+}
+
+/// Appends one record of scalars at `step` to the run's events file.
+pub fn append_scalars(dir: &Path, step: u64, scalars: &[(String, f64)]) -> Result<()> {
+    let path = match find(dir)? {
+        Some(path) => path,
+        None => create(dir)?,
     };
+    let event = summary(step, now(), scalars);
     let mut file = OpenOptions::new()
         .append(true)
         .open(&path)
@@ -275,23 +293,28 @@ mod tests {
     }
 
     #[test]
-    fn purging_keeps_the_records_up_to_the_step_and_drops_a_torn_tail() {
+    fn a_rewrite_holds_the_given_records_and_keeps_readable_wall_times() {
         let dir = tempfile::tempdir().unwrap();
         create(dir.path()).unwrap();
         for step in [10, 20, 30] {
             append_scalars(dir.path(), step, &[("loss/loss".into(), step as f64)]).unwrap();
         }
         let path = find(dir.path()).unwrap().unwrap();
+        let (before, _) = read_records(&fs::read(&path).unwrap());
+        // Step 20's record damaged, and a torn tail.
         let mut bytes = fs::read(&path).unwrap();
+        let second_end: usize = before[..3].iter().map(|e| 16 + e.encoded_len()).sum();
+        bytes[second_end - 6] ^= 1;
         bytes.extend_from_slice(&[1, 2, 3]);
         fs::write(&path, bytes).unwrap();
-        // A purge that crashed before its rename left its copy: it is neither listed as the
+        // A rewrite that crashed before its rename left its copy: it is neither listed as the
         // run's events nor in the way.
-        fs::write(purge_file(dir.path()), b"half a copy").unwrap();
+        fs::write(rewrite_file(dir.path()), b"half a copy").unwrap();
         let older = path.with_extension("tmp");
         fs::write(&older, b"an older build's half copy").unwrap();
         assert_eq!(files(dir.path()).unwrap(), [path.clone()]);
-        purge_after(dir.path(), 20).unwrap();
+        let records = [10, 20].map(|step| (step, vec![("loss/loss".into(), step as f64)]));
+        rewrite(dir.path(), &records).unwrap();
         let mut left: Vec<_> = fs::read_dir(dir.path())
             .unwrap()
             .map(|e| e.unwrap().path())
@@ -300,7 +323,7 @@ mod tests {
         assert_eq!(
             left,
             [path.clone(), older],
-            "the purge's copy became the events file"
+            "the rewrite's copy became the events file"
         );
         append_scalars(dir.path(), 30, &[("loss/loss".into(), -1.0)]).unwrap();
         let bytes = fs::read(&path).unwrap();
@@ -313,6 +336,11 @@ mod tests {
                 (20, "loss/loss".into(), 20.0),
                 (30, "loss/loss".into(), -1.0)
             ]
+        );
+        assert_eq!(events[0], before[0], "the file's version record kept");
+        assert_eq!(
+            events[1].wall_time, before[1].wall_time,
+            "step 10's time kept"
         );
     }
 
