@@ -718,16 +718,13 @@ fn limits_no_call_could_pass_are_refused_before_the_evaluator_starts() {
         "--max-leaves-in-flight",
         "--poll-ms",
     ] {
-        let out = ptn()
-            .args(["evaluator", "--listen", "127.0.0.1:0", flag, "0"])
-            .args(["--weights", "never-read.safetensors"])
-            .output()
-            .unwrap();
-        let stderr = String::from_utf8_lossy(&out.stderr);
-        assert!(
-            !out.status.success() && stderr.contains(flag) && stderr.contains("0 is not in 1.."),
-            "{flag}: {stderr}"
+        let stderr = common::fail_saying(
+            ptn()
+                .args(["evaluator", "--listen", "127.0.0.1:0", flag, "0"])
+                .args(["--weights", "never-read.safetensors"]),
+            flag,
         );
+        assert!(stderr.contains("0 is not in 1.."), "{flag}: {stderr}");
     }
 }
 
@@ -940,12 +937,7 @@ fn table1_reports_four_readings_of_the_correlation() {
             .arg(&run)
             .args(["--steps", steps, "--actions", actions, "--out"])
             .arg(&refused);
-        let output = command.output().unwrap();
-        let stderr = String::from_utf8_lossy(&output.stderr);
-        assert!(
-            !output.status.success() && stderr.contains(needle),
-            "{stderr}"
-        );
+        common::fail_saying(&mut command, needle);
     }
     assert!(!refused.exists());
     let md = std::fs::read_to_string(out.join("table1.md")).unwrap();
@@ -1007,19 +999,15 @@ fn table2_averages_several_models_of_one_task() {
     // Refused, by name, before anything is written.
     let refused = |second: &Path, needle: &str| {
         let untouched = dir.path().join("untouched");
-        let output = ptn()
-            .args(["experiment", "branching", "--episodes", "1", "--weights"])
-            .arg(&first)
-            .arg("--weights")
-            .arg(second)
-            .arg("--out")
-            .arg(&untouched)
-            .output()
-            .unwrap();
-        let stderr = String::from_utf8_lossy(&output.stderr);
-        assert!(
-            !output.status.success() && stderr.contains(needle),
-            "{stderr}"
+        common::fail_saying(
+            ptn()
+                .args(["experiment", "branching", "--episodes", "1", "--weights"])
+                .arg(&first)
+                .arg("--weights")
+                .arg(second)
+                .arg("--out")
+                .arg(&untouched),
+            needle,
         );
         assert!(!untouched.exists());
     };

@@ -312,18 +312,13 @@ fn learner_only_flags_are_refused_without_actors() {
         ("--transport", "grpc"),
         ("--metrics-listen", "127.0.0.1:0"),
     ] {
-        let output = ptn()
-            .args(["train", "--env", "InvertedPendulum-v4", "--steps", "4096"])
-            .arg("--runs")
-            .arg(dir.path())
-            .args([flag, value])
-            .output()
-            .unwrap();
-        let stderr = String::from_utf8_lossy(&output.stderr);
-        assert!(
-            !output.status.success()
-                && stderr.contains(&format!("{flag} applies to a learner serving actors")),
-            "{flag}: {stderr}"
+        common::fail_saying(
+            ptn()
+                .args(["train", "--env", "InvertedPendulum-v4", "--steps", "4096"])
+                .arg("--runs")
+                .arg(dir.path())
+                .args([flag, value]),
+            &format!("{flag} applies to a learner serving actors"),
         );
     }
     assert_eq!(
@@ -382,21 +377,16 @@ fn the_other_modes_flags_are_refused_or_warned_about() {
 /// silently winning.
 #[test]
 fn a_setting_given_twice_is_refused() {
-    let output = ptn()
-        .args([
+    common::fail_saying(
+        ptn().args([
             "train",
             "--steps",
             "100",
             "--set",
             "total_steps=200",
             "--print-config",
-        ])
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(
-        !output.status.success() && stderr.contains("--steps and --set total_steps"),
-        "{stderr}"
+        ]),
+        "--steps and --set total_steps",
     );
     // Nor is a flag that the run would silently ignore or could not save.
     for (args, says) in [
@@ -407,17 +397,7 @@ fn a_setting_given_twice_is_refused() {
         (&["--steps", "9223372036854775808"][..], "--steps"),
         (&["--seed", "18446744073709551615"][..], "--seed"),
     ] {
-        let output = ptn()
-            .arg("train")
-            .args(args)
-            .arg("--print-config")
-            .output()
-            .unwrap();
-        let stderr = String::from_utf8_lossy(&output.stderr);
-        assert!(
-            !output.status.success() && stderr.contains(says),
-            "{args:?}: {stderr}"
-        );
+        common::fail_saying(ptn().arg("train").args(args).arg("--print-config"), says);
     }
 }
 
@@ -632,16 +612,12 @@ fn finished_run_extends_with_more_steps() {
         .unwrap()
         .replace("env = \"Hopper-v4\"", "env = \"Walker2d-v4\"");
     std::fs::write(dir.path().join("config.toml"), &edited).unwrap();
-    let output = ptn()
-        .args(["train", "--resume"])
-        .arg(dir.path())
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&output.stderr);
+    let stderr = common::fail_saying(
+        ptn().args(["train", "--resume"]).arg(dir.path()),
+        "config.toml says env = \"Walker2d-v4\", but",
+    );
     assert!(
-        !output.status.success()
-            && stderr.contains("config.toml says env = \"Walker2d-v4\", but")
-            && stderr.contains("was trained with env = \"Hopper-v4\"; put the run's setting back"),
+        stderr.contains("was trained with env = \"Hopper-v4\"; put the run's setting back"),
         "{stderr}"
     );
     assert_eq!(progress(dir.path()), expected, "nothing trained");

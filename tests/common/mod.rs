@@ -108,3 +108,18 @@ pub fn closing_count(log: &str, name: &str) -> u64 {
         .parse()
         .unwrap_or_else(|_| panic!("{name} is no count in: {line}"))
 }
+
+/// Runs `command` to its end and returns its stderr; fails the test, with the command and its
+/// stderr, unless it failed saying `needle`.
+pub fn fail_saying(command: &mut Command, needle: &str) -> String {
+    let output = command
+        .output()
+        .unwrap_or_else(|err| panic!("could not run {command:?}: {err}"));
+    let stderr = String::from_utf8_lossy(&output.stderr).into_owned();
+    assert!(
+        !output.status.success() && stderr.contains(needle),
+        "{command:?} should have failed saying {needle:?}; it exited {}:\n{stderr}",
+        output.status
+    );
+    stderr
+}
