@@ -537,49 +537,36 @@ fn an_actor_and_a_learner_refuse_addresses_and_sizes_that_cannot_work() {
             "--actor-id: actor_id is 200 bytes",
         ),
     ] {
-        let output = ptn().arg("actor").args(args).output().unwrap();
-        let stderr = String::from_utf8_lossy(&output.stderr);
-        assert!(
-            !output.status.success() && stderr.contains(needle),
-            "{args:?}: {stderr}"
-        );
+        common::fail_saying(ptn().arg("actor").args(args), needle);
     }
-    let output = ptn()
-        .args(["actor", "--learner", "http://10.255.0.1:50051"])
-        .env("PTN_TOKEN", "secret")
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(
-        !output.status.success() && stderr.contains("refusing to send the token in clear text"),
-        "{stderr}"
+    common::fail_saying(
+        ptn()
+            .args(["actor", "--learner", "http://10.255.0.1:50051"])
+            .env("PTN_TOKEN", "secret"),
+        "refusing to send the token in clear text",
     );
     // A learner refuses more local actors than shared memory takes, before it starts any.
-    let output = ptn()
-        .args(["train", "--actors", "65", "--set", "num_envs=65"])
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(
-        !output.status.success() && stderr.contains("it takes at most 64 actors on one host"),
-        "{stderr}"
+    common::fail_saying(
+        ptn().args(["train", "--actors", "65", "--set", "num_envs=65"]),
+        "it takes at most 64 actors on one host",
     );
     // A token no client could send stops the learner and the evaluator before they serve
     // (its own local actors would be refused at every try, for ever).
+    let long = "k".repeat(5000);
     for args in [
         &["train", "--actors", "1"][..],
         &["evaluator", "--weights", "never-read.safetensors"],
     ] {
-        let output = ptn()
-            .args(args)
-            .env("PTN_TOKEN", "abc\ndef")
-            .output()
-            .unwrap();
-        let stderr = String::from_utf8_lossy(&output.stderr);
-        assert!(
-            !output.status.success()
-                && stderr.contains("PTN_TOKEN: the token's character 4 is '\\n'"),
-            "{args:?}: {stderr}"
+        for (token, says) in [
+            ("abc\ndef", "PTN_TOKEN: the token's character 4 is '\\n'"),
+            (&long, "PTN_TOKEN: the token is 5000 bytes, more than 4096"),
+        ] {
+            common::fail_saying(ptn().args(args).env("PTN_TOKEN", token), says);
+        }
+        // Nor does a token file that is not a file hang it or fill its memory.
+        common::fail_saying(
+            ptn().args(args).args(["--token-file", "/dev/zero"]),
+            "token file: /dev/zero is not a regular file",
         );
     }
 }

@@ -84,6 +84,15 @@ fn trace_rejects_bad_input_naming_the_problem() {
                 "--env".into(),
                 "InvertedPendulum-v4".into(),
                 "--actions".into(),
+                "/dev/null".into(),
+            ],
+            "/dev/null is not a regular file",
+        ),
+        (
+            vec![
+                "--env".into(),
+                "InvertedPendulum-v4".into(),
+                "--actions".into(),
                 write(dir.path(), "wide.csv", "0.1,0.2\n"),
             ],
             "wide.csv:1: 2 values, the task's actions have 1",

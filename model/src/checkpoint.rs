@@ -5,7 +5,7 @@
 
 use std::collections::HashMap;
 use std::fs;
-use std::io::{Read as _, Write};
+use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail, ensure};
@@ -48,7 +48,7 @@ pub fn latest_in(run: &Path) -> Result<PathBuf> {
             pointer.display()
         );
     }
-    let name = read_small_file(&pointer, 4096)?;
+    let name = ptn_process::read_small_file(&pointer, 4096).map_err(anyhow::Error::msg)?;
     let name = name.trim();
     // A file of the checkpoints folder, by name: a path would lead the reader elsewhere.
     if name.is_empty() || Path::new(name).file_name() != Some(std::ffi::OsStr::new(name)) {
@@ -288,32 +288,9 @@ pub fn write_bytes_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 
 /// Reads a file written by [`write_atomic`], checking its format marker.
 pub fn read(path: &Path) -> Result<Contents> {
-    regular_file(path)?;
+    ptn_process::regular_file(path).map_err(anyhow::Error::msg)?;
     let buffer = fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     from_bytes(&buffer, &path.display().to_string())
-}
-
-/// Refuses what is not a regular file before it is opened: reading a FIFO or a device would
-/// wait, or read, forever.
-fn regular_file(path: &Path) -> Result<()> {
-    let meta = fs::metadata(path).with_context(|| format!("reading {}", path.display()))?;
-    if !meta.is_file() {
-        bail!("{} is not a regular file", path.display());
-    }
-    Ok(())
-}
-
-/// A regular file of at most `limit` bytes, as text.
-fn read_small_file(path: &Path, limit: u64) -> Result<String> {
-    regular_file(path)?;
-    let mut text = String::new();
-    fs::File::open(path)
-        .and_then(|f| f.take(limit + 1).read_to_string(&mut text))
-        .with_context(|| format!("reading {}", path.display()))?;
-    if text.len() as u64 > limit {
-        bail!("{} is longer than {limit} bytes", path.display());
-    }
-    Ok(text)
 }
 
 #[cfg(test)]

@@ -65,3 +65,62 @@ pub fn die_with_parent(command: &mut std::process::Command) {
         });
     }
 }
+
+/// Refuses a path that is not a regular file, before anything opens it: a FIFO would block
+/// the reader for ever, a device (`/dev/zero`) would never end.
+pub fn regular_file(path: &std::path::Path) -> Result<(), String> {
+    let meta = std::fs::metadata(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    if meta.is_file() {
+        Ok(())
+    } else if meta.is_dir() {
+        Err(format!("{} is a folder, not a file", path.display()))
+    } else {
+        Err(format!("{} is not a regular file", path.display()))
+    }
+}
+
+/// A small input read whole (a token, a pointer to a checkpoint): a regular file of at most
+/// `limit` bytes, as text, so a wrong path gets an error naming it instead of a hang or a
+/// process that fills memory.
+pub fn read_small_file(path: &std::path::Path, limit: u64) -> Result<String, String> {
+    use std::io::Read as _;
+    regular_file(path)?;
+    let mut text = String::new();
+    std::fs::File::open(path)
+        .and_then(|f| f.take(limit + 1).read_to_string(&mut text))
+        .map_err(|e| format!("reading {}: {e}", path.display()))?;
+    if text.len() as u64 > limit {
+        return Err(format!("{} is longer than {limit} bytes", path.display()));
+    }
+    Ok(text)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn small_inputs_are_regular_files_within_their_limit() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("token");
+        std::fs::write(&file, "s3cret\n").unwrap();
+        assert_eq!(read_small_file(&file, 7).unwrap(), "s3cret\n");
+        let err = read_small_file(&file, 6).unwrap_err();
+        assert!(err.ends_with("token is longer than 6 bytes"), "{err}");
+        let err = read_small_file(dir.path(), 100).unwrap_err();
+        assert!(err.ends_with("is a folder, not a file"), "{err}");
+        let err = read_small_file(std::path::Path::new("/dev/zero"), 100).unwrap_err();
+        assert_eq!(err, "/dev/zero is not a regular file");
+        let fifo = dir.path().join("fifo");
+        let c = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
+        // SAFETY: a valid, NUL-terminated path.
+        assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+        let err = read_small_file(&fifo, 100).unwrap_err();
+        assert!(err.ends_with("fifo is not a regular file"), "{err}");
+        let err = read_small_file(&dir.path().join("missing"), 100).unwrap_err();
+        assert!(err.contains("missing: No such file"), "{err}");
+        std::fs::write(&file, [0xff, 0xfe]).unwrap();
+        let err = read_small_file(&file, 100).unwrap_err();
+        assert!(err.contains("reading") && err.contains("UTF-8"), "{err}");
+    }
+}

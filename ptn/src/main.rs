@@ -106,16 +106,15 @@ pub(crate) fn stop_on_signals() {
     }
 }
 
-/// A path argument that must name an existing file.
+/// A path argument that must name an existing regular file (a FIFO or a device would hang
+/// or never end the reading).
 pub(crate) fn existing_file(path: &str) -> Result<PathBuf, String> {
     let path = PathBuf::from(path);
-    if path.is_file() {
-        Ok(path)
-    } else if path.is_dir() {
-        Err(format!("{} is a folder, not a file", path.display()))
-    } else {
-        Err(format!("no such file: {}", path.display()))
+    if !path.exists() {
+        return Err(format!("no such file: {}", path.display()));
     }
+    ptn_process::regular_file(&path)?;
+    Ok(path)
 }
 
 fn main() -> ExitCode {

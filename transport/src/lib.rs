@@ -545,6 +545,10 @@ pub fn unguarded(service: &str, addr: std::net::SocketAddr, token: Option<&str>)
     })
 }
 
+/// A token's most bytes, and its file's: a secret is a line (a larger file is the wrong file),
+/// and HTTP/2 servers refuse headers much longer than that.
+const MAX_TOKEN_BYTES: u64 = 4096;
+
 /// Reads the shared secret from a file or `PTN_TOKEN` (white space around it trimmed; an
 /// empty `PTN_TOKEN` is none). A token is printable ASCII: one with a newline or a letter
 /// beyond ASCII cannot travel in the HTTP header, and a server that came up with it would
@@ -552,8 +556,8 @@ pub fn unguarded(service: &str, addr: std::net::SocketAddr, token: Option<&str>)
 pub fn load_token(file: Option<&std::path::Path>) -> Result<Option<String>, String> {
     let (text, source) = match file {
         Some(path) => (
-            std::fs::read_to_string(path)
-                .map_err(|e| format!("token file {}: {e}", path.display()))?,
+            ptn_process::read_small_file(path, MAX_TOKEN_BYTES)
+                .map_err(|e| format!("token file: {e}"))?,
             format!("token file {}", path.display()),
         ),
         None => match std::env::var("PTN_TOKEN") {
@@ -567,6 +571,12 @@ pub fn load_token(file: Option<&std::path::Path>) -> Result<Option<String>, Stri
     let token = text.trim();
     if token.is_empty() {
         return Err(format!("{source} holds no token (nothing but white space)"));
+    }
+    if token.len() as u64 > MAX_TOKEN_BYTES {
+        return Err(format!(
+            "{source}: the token is {} bytes, more than {MAX_TOKEN_BYTES}",
+            token.len()
+        ));
     }
     if let Some((at, c)) = token
         .chars()
@@ -733,6 +743,7 @@ mod tests {
             ("clé", "character 3 is 'é'"),
             (" \n\t", "holds no token (nothing but white space)"),
             ("", "holds no token"),
+            (&"k".repeat(5000), "is longer than 4096 bytes"),
         ] {
             let err = read(text).unwrap_err();
             assert!(
@@ -740,6 +751,15 @@ mod tests {
                 "{text:?}: {err}"
             );
         }
+    }
+
+    #[test]
+    fn a_token_file_that_is_no_regular_file_is_refused_before_it_is_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let err = load_token(Some(std::path::Path::new("/dev/zero"))).unwrap_err();
+        assert_eq!(err, "token file: /dev/zero is not a regular file");
+        let err = load_token(Some(dir.path())).unwrap_err();
+        assert!(err.ends_with("is a folder, not a file"), "{err}");
     }
 
     #[test]
