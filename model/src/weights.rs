@@ -28,14 +28,16 @@ pub fn export(
 
 /// Statistics saved under `prefix` (`obs_norm` or `return_norm`), checked for width `dim`.
 pub fn stats(contents: &Contents, prefix: &str, dim: usize) -> Result<RunningMeanStd> {
-    let mean = contents.get(&format!("{prefix}.mean"))?.as_f64();
-    let var = contents.get(&format!("{prefix}.var"))?.as_f64();
-    let count = contents.get(&format!("{prefix}.count"))?.as_f64();
-    ensure!(
-        mean.len() == dim && var.len() == dim && count.len() == 1,
-        "weights' {prefix} has {} entries, expected {dim}",
-        mean.len()
-    );
+    let read = |field: &str, len: usize| -> Result<Vec<f64>> {
+        let values = contents.get(&format!("{prefix}.{field}"))?.as_f64();
+        ensure!(
+            values.len() == len,
+            "weights' {prefix}.{field} has {} entries, expected {len}",
+            values.len()
+        );
+        Ok(values)
+    };
+    let (mean, var, count) = (read("mean", dim)?, read("var", dim)?, read("count", 1)?);
     ensure!(
         mean.iter().chain(&var).chain(&count).all(|x| x.is_finite())
             && var.iter().chain(&count).all(|v| *v >= 0.0),
@@ -121,5 +123,37 @@ mod tests {
             before.equal(&target.variables()["log_std"]),
             "nothing copied"
         );
+    }
+
+    #[test]
+    fn a_normaliser_of_the_wrong_width_is_refused_by_the_array_at_fault() {
+        let saved = nn::VarStore::new(Device::Cpu);
+        let _ = PpoNet::new(&saved.root(), 4, 1, 8);
+        for (field, replacement, says) in [
+            (
+                "var",
+                vec![1.0; 3],
+                "obs_norm.var has 3 entries, expected 4",
+            ),
+            ("count", vec![], "obs_norm.count has 0 entries, expected 1"),
+            (
+                "mean",
+                vec![0.0; 5],
+                "obs_norm.mean has 5 entries, expected 4",
+            ),
+        ] {
+            let mut contents = Contents {
+                arrays: export(&saved, &RunningMeanStd::new(4), &RunningMeanStd::new(1)),
+                ..Contents::default()
+            };
+            let array = contents
+                .arrays
+                .iter_mut()
+                .find(|(n, _)| *n == format!("obs_norm.{field}"))
+                .unwrap();
+            array.1 = Array::vector(&replacement);
+            let err = stats(&contents, "obs_norm", 4).unwrap_err().to_string();
+            assert!(err.contains(says), "{field}: {err}");
+        }
     }
 }
