@@ -627,24 +627,29 @@ fn finished_run_extends_with_more_steps() {
 fn train_rejects_bad_settings_before_starting() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let output = ptn()
-        .args([
-            "train",
-            "--env",
-            "InvertedPendulum-v4",
-            "--set",
-            "learning_rate=-1",
-            "--run-dir",
-        ])
-        .arg(&run)
-        .output()
-        .unwrap();
-    assert!(!output.status.success());
-    assert!(
-        String::from_utf8_lossy(&output.stderr).contains("learning_rate must be a positive number")
-    );
-    assert!(
-        !run.exists(),
-        "nothing is written for a run that cannot start"
-    );
+    for (settings, says) in [
+        (
+            &["learning_rate=-1"][..],
+            "learning_rate must be a positive number",
+        ),
+        // More environments than one process steps: gigabytes before the first step.
+        (
+            &["num_envs=8192", "steps_per_iteration=8192"],
+            "num_envs (8192) is more than one process steps (at most 4096); spread them over \
+             actors with --actors",
+        ),
+    ] {
+        let mut command = ptn();
+        command
+            .args(["train", "--env", "InvertedPendulum-v4", "--run-dir"])
+            .arg(&run);
+        for setting in settings {
+            command.args(["--set", setting]);
+        }
+        common::fail_saying(&mut command, says);
+        assert!(
+            !run.exists(),
+            "nothing is written for a run that cannot start"
+        );
+    }
 }

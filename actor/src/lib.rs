@@ -28,7 +28,7 @@ pub struct Args {
     #[arg(long, default_value = "http://127.0.0.1:50051", value_parser = ptn_transport::parse_url)]
     pub learner: String,
     /// Environments this actor steps together.
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=ptn_transport::MAX_ACTOR_ENVS as i64))]
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=ptn_segment::MAX_COLLECTOR_ENVS as i64))]
     pub num_envs: u32,
     /// A name for the logs (default: host name and process id).
     #[arg(long)]

@@ -35,7 +35,7 @@ impl LearnerService {
     pub fn new(cfg: Config, shared: Arc<Shared>, act_dim: usize, sync_wait_ms: u32) -> Self {
         LearnerService {
             shm_key: String::new(),
-            max_envs: ptn_transport::MAX_ACTOR_ENVS,
+            max_envs: ptn_segment::MAX_COLLECTOR_ENVS,
             cfg,
             shared,
             act_dim,

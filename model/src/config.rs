@@ -201,6 +201,9 @@ impl Default for Config {
 /// The widest hidden or latent layer a configuration may ask for (the paper's is 128).
 const MAX_WIDTH: usize = 8192;
 
+/// The most steps of one iteration (2²⁰): Humanoid's observations alone then fill 1.6 GB.
+const MAX_ITERATION_STEPS: usize = 1 << 20;
+
 /// A configuration file's settings.
 fn read_table(path: &Path) -> Result<toml::Table> {
     let text = std::fs::read_to_string(path)
@@ -328,6 +331,21 @@ impl Config {
         ] {
             if width > MAX_WIDTH {
                 bail!("{name} must be at most {MAX_WIDTH}, got {width}");
+            }
+        }
+        // Sizes a typo would turn into gigabytes of buffers, or a pool of threads no machine
+        // has, before the first step.
+        for (name, value, most) in [
+            (
+                "steps_per_iteration",
+                self.steps_per_iteration,
+                MAX_ITERATION_STEPS,
+            ),
+            ("torch_threads", self.torch_threads, 1024),
+            ("eval_episodes", self.eval_episodes, 1000),
+        ] {
+            if value > most {
+                bail!("{name} must be at most {most}, got {value}");
             }
         }
         if self.algo != Algo::Ppo && !(1..=16).contains(&self.depth) {
@@ -595,6 +613,18 @@ mod tests {
                 "latent_dim must be at most 8192, got 9000",
             ),
             ("num_envs=3", "must be a multiple of num_envs (3)"),
+            (
+                "steps_per_iteration=2000000",
+                "steps_per_iteration must be at most 1048576, got 2000000",
+            ),
+            (
+                "torch_threads=100000",
+                "torch_threads must be at most 1024, got 100000",
+            ),
+            (
+                "eval_episodes=4000000000",
+                "eval_episodes must be at most 1000, got 4000000000",
+            ),
             (
                 "minibatch_size=4096",
                 "minibatch_size (4096) must not exceed",

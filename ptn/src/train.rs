@@ -204,6 +204,8 @@ pub fn run(mut args: Args) -> Result<()> {
         }
         None => {
             let cfg = args.config()?;
+            // Before the run folder is made.
+            ptn_sample::check_envs(cfg.num_envs)?;
             let run = args.new_run_dir(&cfg)?;
             Trainer::new(cfg, run)?
         }
@@ -278,11 +280,11 @@ fn run_distributed(args: Args) -> Result<()> {
             args.actors
         );
     }
-    if args.actors > 0 && num_envs / args.actors > ptn_transport::MAX_ACTOR_ENVS {
+    if args.actors > 0 && num_envs / args.actors > ptn_segment::MAX_COLLECTOR_ENVS {
         anyhow::bail!(
             "num_envs ({num_envs}) over --actors ({}) gives each actor more than {} environments; use more actors",
             args.actors,
-            ptn_transport::MAX_ACTOR_ENVS
+            ptn_segment::MAX_COLLECTOR_ENVS
         );
     }
     let mut actors = None;

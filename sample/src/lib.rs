@@ -48,10 +48,22 @@ pub fn action_noise_seed(seed: u64) -> u64 {
     seed ^ 0xac70_0000
 }
 
+/// Refuses more environments than one collector steps, naming the way to spread them.
+pub fn check_envs(num_envs: usize) -> Result<()> {
+    anyhow::ensure!(
+        num_envs <= ptn_segment::MAX_COLLECTOR_ENVS,
+        "num_envs ({num_envs}) is more than one process steps (at most {}); spread them over \
+         actors with --actors",
+        ptn_segment::MAX_COLLECTOR_ENVS
+    );
+    Ok(())
+}
+
 impl Collector {
     /// `cfg.num_envs` environments seeded from `env_seed`; action noise from `rng_seed`.
     /// Call [`Collector::set_weights`] before collecting.
     pub fn new(cfg: &Config, env_seed: u64, rng_seed: u64) -> Result<Collector> {
+        check_envs(cfg.num_envs)?;
         // The same intra-op threads as the learner: matrix products then round alike, so an
         // actor process acts exactly as the single-process trainer's collector would.
         tch::set_num_threads(cfg.torch_threads as i32);

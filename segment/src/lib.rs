@@ -11,6 +11,11 @@ pub mod normalize;
 
 use crate::normalize::RunningMeanStd;
 
+/// The most environments one collector steps (an actor, or the single-process trainer's):
+/// the learner refuses actors registering more, and a run asking one process for more is
+/// told to spread them over actors.
+pub const MAX_COLLECTOR_ENVS: usize = 4096;
+
 /// Bytes kept somewhere else that a segment may read in place: a shared-memory sample the
 /// learner received and checked, held (and so not reused by its sender) while any view of it
 /// lives.

@@ -502,9 +502,6 @@ impl tonic::service::Interceptor for BearerToken {
     }
 }
 
-/// Environments one actor may step: the learner refuses registrations beyond this.
-pub const MAX_ACTOR_ENVS: usize = 4096;
-
 /// A `--max-message-mib` value: at least 1 (0 refuses every message), at most 4096 (gRPC
 /// frames messages of under 4 GiB).
 pub fn parse_message_mib(text: &str) -> Result<usize, String> {
