@@ -621,6 +621,34 @@ fn finished_run_extends_with_more_steps() {
         "{stderr}"
     );
     assert_eq!(progress(dir.path()), expected, "nothing trained");
+
+    // A config.toml that lost lines continues with the checkpoint's settings, not today's
+    // defaults (2048 steps an iteration, a checkpoint every 10), and says so.
+    let cut: String = String::from_utf8(before.clone())
+        .unwrap()
+        .lines()
+        .filter(|l| !l.starts_with("steps_per_iteration") && !l.starts_with("checkpoint_every"))
+        .map(|l| format!("{l}\n"))
+        .collect();
+    std::fs::write(dir.path().join("config.toml"), &cut).unwrap();
+    let output = common::succeed(
+        ptn()
+            .args(["train", "--resume"])
+            .arg(dir.path())
+            .args(["--set", "total_steps=5120"]),
+    );
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("config.toml lacks checkpoint_every, steps_per_iteration; the run continues with the checkpoint's"),
+        "{stderr}"
+    );
+    let expected: Vec<(u64, u64)> = (1..=10).map(|i| (i, i * 512)).collect();
+    assert_eq!(progress(dir.path()), expected);
+    let config = std::fs::read_to_string(dir.path().join("config.toml")).unwrap();
+    assert!(
+        config.contains("steps_per_iteration = 512\n") && config.contains("checkpoint_every = 2\n"),
+        "{config}"
+    );
 }
 
 #[test]

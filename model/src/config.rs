@@ -228,6 +228,25 @@ impl Config {
         Config::from_table(table, overrides)
     }
 
+    /// A run's saved `config.toml` for resuming its checkpoint, with `overrides`: a setting
+    /// the file lacks (cut short or edited by hand) is the one the checkpoint was `trained`
+    /// with, not today's default. Returns the settings so taken.
+    pub fn load_for_resume(
+        path: &Path,
+        trained: &Config,
+        overrides: &[String],
+    ) -> Result<(Config, Vec<String>)> {
+        let mut table = read_table(path)?;
+        let mut taken = Vec::new();
+        for (key, value) in trained.to_table() {
+            if !table.contains_key(&key) {
+                taken.push(key.clone());
+                table.insert(key, value);
+            }
+        }
+        Ok((Config::from_table(table, overrides)?, taken))
+    }
+
     /// A configuration saved with a run or a checkpoint, read as the run was: a saved
     /// configuration holds every setting, so one without `weight_init` was written before
     /// that setting existed, when every run started from [`WeightInit::KaimingRelu`] (today's
@@ -423,11 +442,14 @@ impl Config {
         toml::to_string(self).expect("config serialises")
     }
 
+    fn to_table(&self) -> toml::Table {
+        toml::Table::try_from(self).expect("config serialises")
+    }
+
     /// The settings in which `other` differs from this configuration, as (key, this value,
     /// other's value) in TOML syntax.
     pub fn differences(&self, other: &Config) -> Vec<(String, String, String)> {
-        let table = |c: &Config| toml::Table::try_from(c).expect("config serialises");
-        let (mine, theirs) = (table(self), table(other));
+        let (mine, theirs) = (self.to_table(), other.to_table());
         mine.into_iter()
             .filter_map(|(key, value)| {
                 let other = theirs.get(&key)?;

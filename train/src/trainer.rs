@@ -171,16 +171,23 @@ impl Trainer {
         source: impl FnOnce(&Config, u64) -> Result<Box<dyn SegmentSource>>,
     ) -> Result<Trainer> {
         let run = run.held()?;
-        let cfg = Config::load_saved(&run.config_path(), overrides)?;
-        let saved = Config::load_saved(&run.config_path(), &[])?;
+        let path = run.latest_checkpoint()?;
+        let contents = checkpoint::read(&path)?;
+        let trained = Config::from_saved(contents.meta("config")?)
+            .with_context(|| format!("{}: configuration", path.display()))?;
+        let (cfg, _) = Config::load_for_resume(&run.config_path(), &trained, overrides)?;
+        let (saved, taken) = Config::load_for_resume(&run.config_path(), &trained, &[])?;
         if let Some((field, ..)) = fixed_on_resume(&saved, &cfg) {
             bail!("{field} cannot change when resuming a run");
         }
-        let path = run.latest_checkpoint()?;
-        let contents = checkpoint::read(&path)?;
+        if !taken.is_empty() {
+            ptn_process::note!(
+                "{} lacks {}; the run continues with the checkpoint's",
+                run.config_path().display(),
+                taken.join(", ")
+            );
+        }
         // A config.toml edited by hand would meet weights of another shape, or mislabel them.
-        let trained = Config::from_saved(contents.meta("config")?)
-            .with_context(|| format!("{}: configuration", path.display()))?;
         if let Some((field, trained_with, says)) = fixed_on_resume(&trained, &saved) {
             bail!(
                 "{} says {field} = {says}, but {} was trained with {field} = {trained_with}; \
