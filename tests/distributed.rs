@@ -368,8 +368,11 @@ fn async_learner(algo: &str, num_envs: usize, run: &Path) -> (Proc, String) {
 /// queue on the way with segments that are too old by the time they are taken. With every
 /// segment counted once (accepted = learned from), pacing leaves about one stale segment per
 /// learned one here (31 per 34 on an idle 2-core machine, 89 per 34 under the full suite's
-/// load); without pacing the actors outrun the learner without bound. One actor on each
-/// transport.
+/// load, 187 per 34 beside two more trainings: a starved learner's versions come late, and
+/// late versions are what the actors read as a dead peer). The bound allows for that. Without
+/// pacing the actors outrun the learner without bound: each collects a 1 024-step segment in
+/// tens of milliseconds, hundreds in the time the learner takes for sixteen versions. One
+/// actor on each transport.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn async_actors_collect_about_what_the_learner_learns_from() {
     let dir = tempfile::tempdir().unwrap();
@@ -382,7 +385,7 @@ async fn async_actors_collect_about_what_the_learner_learns_from() {
     })
     .await;
     assert!(
-        s.segments_dropped_stale <= 3 * s.segments_accepted,
+        s.segments_dropped_stale <= 6 * s.segments_accepted,
         "{} segments dropped as stale beside {} accepted: {s:?}",
         s.segments_dropped_stale,
         s.segments_accepted
