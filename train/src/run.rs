@@ -314,17 +314,11 @@ impl RunDir {
     pub fn evaluation_curves(&self) -> Result<Vec<Curve>> {
         let text = fs::read_to_string(self.evaluations_path()).unwrap_or_default();
         let mut curves: Vec<Curve> = Vec::new();
-        for line in text.lines().skip(1) {
-            let f: Vec<&str> = line.split(',').collect();
-            let (Some(step), Some(policy), Some(mean)) = (f.get(1), f.get(2), f.get(4)) else {
-                continue;
-            };
-            let (Ok(step), Ok(mean)) = (step.parse::<f64>(), mean.parse::<f64>()) else {
-                continue;
-            };
+        for (step, policy, mean, _) in evaluation_rows(&text) {
+            let point = (step as f64, mean);
             match curves.iter_mut().find(|(p, _)| p == policy) {
-                Some((_, points)) => points.push((step, mean)),
-                None => curves.push((policy.to_string(), vec![(step, mean)])),
+                Some((_, points)) => points.push(point),
+                None => curves.push((policy.to_string(), vec![point])),
             }
         }
         Ok(curves)
@@ -413,12 +407,10 @@ impl RunDir {
             })
             .collect();
         let evaluations = fs::read_to_string(self.evaluations_path())?;
-        records.extend(evaluations.lines().skip(1).filter_map(|line| {
-            let f: Vec<&str> = line.split(',').collect();
-            let (step, policy) = (f.get(1)?.parse().ok()?, f.get(2)?);
-            let (mean, std) = (f.get(4)?.parse().ok()?, f.get(5)?.parse().ok()?);
-            Some((step, evaluation_scalars(policy, mean, std)))
-        }));
+        records.extend(
+            evaluation_rows(&evaluations)
+                .map(|(step, policy, mean, std)| (step, evaluation_scalars(policy, mean, std))),
+        );
         // Stable: at one step, the iteration's row comes before its evaluations.
         records.sort_by_key(|(step, _)| *step);
         tensorboard::rewrite(&self.path, &records)
@@ -534,9 +526,6 @@ fn append(path: &Path, text: &str) -> Result<()> {
     Ok(())
 }
 
-/// Keeps the header and the rows whose first field satisfies `keep`. A last row without its
-/// newline is an append that a crash cut short, and goes too: its first field may be whole
-/// while the rest is lost.
 /// TensorBoard's scalars of one `progress.csv` row: the CSV's own column names, so the two
 /// cannot drift (the counters aside, and empty cells left out).
 fn progress_scalars(header: &str, row: &[impl AsRef<str>]) -> Vec<(String, f64)> {
@@ -554,6 +543,20 @@ fn progress_scalars(header: &str, row: &[impl AsRef<str>]) -> Vec<(String, f64)>
         .collect()
 }
 
+/// The readable rows of `evaluations.csv`'s `text`, as (global step, policy, mean, std).
+fn evaluation_rows(text: &str) -> impl Iterator<Item = (u64, &str, f64, f64)> {
+    text.lines().skip(1).filter_map(|line| {
+        let f: Vec<&str> = line.split(',').collect();
+        let (step, policy) = (f.get(1)?.parse().ok()?, *f.get(2)?);
+        Some((
+            step,
+            policy,
+            f.get(4)?.parse().ok()?,
+            f.get(5)?.parse().ok()?,
+        ))
+    })
+}
+
 /// TensorBoard's scalars of one test policy's evaluation.
 fn evaluation_scalars(policy: &str, mean: f64, std: f64) -> Vec<(String, f64)> {
     vec![
@@ -562,6 +565,9 @@ fn evaluation_scalars(policy: &str, mean: f64, std: f64) -> Vec<(String, f64)> {
     ]
 }
 
+/// Keeps the header and the rows whose first field satisfies `keep`. A last row without its
+/// newline is an append that a crash cut short, and goes too: its first field may be whole
+/// while the rest is lost.
 fn keep_rows(path: &Path, keep: impl Fn(&str) -> bool) -> Result<()> {
     let text = fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let whole = match text.rfind('\n') {

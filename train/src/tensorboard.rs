@@ -6,6 +6,7 @@
 //! `Event`, the data's masked CRC-32C. The messages are the few fields of TensorFlow's
 //! `event.proto` and `summary.proto` that scalars need, with their field numbers.
 
+use std::collections::HashMap;
 use std::fs::{self, OpenOptions};
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -160,23 +161,26 @@ pub fn rewrite(dir: &Path, records: &[(u64, Vec<(String, f64)>)]) -> Result<()> 
     };
     let bytes = fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
     let (old, _) = read_records(&bytes);
-    let wall_time = |step: i64, summary: bool| {
-        old.iter()
-            .find(|e| e.step == step && matches!(e.what, Some(What::Summary(_))) == summary)
-            .map_or_else(now, |e| e.wall_time)
-    };
-    let first = Event {
-        wall_time: wall_time(0, false),
+    let mut first = Event {
+        wall_time: now(),
         step: 0,
         what: Some(What::FileVersion("brain.Event:2".into())),
     };
+    // Each step's first readable summary gives its wall time.
+    let mut wall_times = HashMap::new();
+    for e in &old {
+        match e.what {
+            Some(What::Summary(_)) => {
+                wall_times.entry(e.step).or_insert(e.wall_time);
+            }
+            Some(What::FileVersion(_)) => first.wall_time = e.wall_time,
+            None => {}
+        }
+    }
     let mut out = frame(&first);
     for (step, scalars) in records {
-        out.extend(frame(&summary(
-            *step,
-            wall_time(*step as i64, true),
-            scalars,
-        )));
+        let wall_time = wall_times.get(&(*step as i64)).copied().unwrap_or_else(now);
+        out.extend(frame(&summary(*step, wall_time, scalars)));
     }
     let tmp = rewrite_file(dir);
     fs::write(&tmp, out).with_context(|| format!("writing {}", tmp.display()))?;
