@@ -631,6 +631,18 @@ fn finished_run_extends_with_more_steps() {
         .map(|l| format!("{l}\n"))
         .collect();
     std::fs::write(dir.path().join("config.toml"), &cut).unwrap();
+    // What --print-config shows for the resume is what the resume runs with.
+    let printed = common::succeed(
+        ptn()
+            .args(["train", "--print-config", "--resume"])
+            .arg(dir.path()),
+    );
+    let printed = String::from_utf8_lossy(&printed.stdout);
+    assert!(
+        printed.contains("steps_per_iteration = 512\n")
+            && printed.contains("checkpoint_every = 2\n"),
+        "{printed}"
+    );
     let output = common::succeed(
         ptn()
             .args(["train", "--resume"])

@@ -494,8 +494,9 @@ fn same_settings(spec: &RunSpec, asked: &Config, dir: &Path) -> Result<()> {
     if !saved.is_file() || !(dir.join("final.json").is_file() || holds_checkpoints(dir)) {
         return Ok(());
     }
-    let started =
-        Config::load_saved(&saved, &[]).with_context(|| format!("the run {}", spec.name()))?;
+    let started = RunDir::open(dir)
+        .and_then(|run| run.resumed_config(&[]))
+        .with_context(|| format!("the run {}", spec.name()))?;
     let differs = started
         .differences(asked)
         .into_iter()

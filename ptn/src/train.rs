@@ -152,7 +152,7 @@ impl Args {
     /// `--config`, each with the overrides.
     fn config(&self) -> Result<Config> {
         match &self.resume {
-            Some(dir) => Config::load_saved(&RunDir::open(dir)?.config_path(), &self.overrides()),
+            Some(dir) => RunDir::open(dir)?.resumed_config(&self.overrides()),
             None => Config::load(self.config.as_deref(), &self.overrides()),
         }
     }

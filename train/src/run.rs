@@ -229,6 +229,18 @@ impl RunDir {
         self.path.join("config.toml")
     }
 
+    /// The settings a resume of this run trains with, `overrides` over them: `config.toml`,
+    /// where a setting the file lacks is the latest checkpoint's (see
+    /// [`Config::load_for_resume`]). A run without a checkpoint reads as saved.
+    pub fn resumed_config(&self, overrides: &[String]) -> Result<Config> {
+        if !RunDir::has_checkpoint(&self.path) {
+            return Config::load_saved(&self.config_path(), overrides);
+        }
+        let path = self.latest_checkpoint()?;
+        let trained = trained_config(&path, &checkpoint::read(&path)?)?;
+        Ok(Config::load_for_resume(&self.config_path(), &trained, overrides)?.0)
+    }
+
     fn progress_path(&self) -> PathBuf {
         self.path.join("progress.csv")
     }
@@ -588,6 +600,12 @@ fn keep_rows(path: &Path, keep: impl Fn(&str) -> bool) -> Result<()> {
     fs::write(&tmp, out)?;
     fs::rename(&tmp, path)?;
     Ok(())
+}
+
+/// The configuration the checkpoint at `path` (read into `contents`) was trained with.
+pub fn trained_config(path: &Path, contents: &Contents) -> Result<Config> {
+    Config::from_saved(contents.meta("config")?)
+        .with_context(|| format!("{}: configuration", path.display()))
 }
 
 #[cfg(test)]

@@ -173,8 +173,7 @@ impl Trainer {
         let run = run.held()?;
         let path = run.latest_checkpoint()?;
         let contents = checkpoint::read(&path)?;
-        let trained = Config::from_saved(contents.meta("config")?)
-            .with_context(|| format!("{}: configuration", path.display()))?;
+        let trained = crate::run::trained_config(&path, &contents)?;
         let (cfg, _) = Config::load_for_resume(&run.config_path(), &trained, overrides)?;
         let (saved, taken) = Config::load_for_resume(&run.config_path(), &trained, &[])?;
         if let Some((field, ..)) = fixed_on_resume(&saved, &cfg) {
