@@ -194,7 +194,7 @@ fn frames_and_mp4_are_written() {
 #[test]
 fn bad_requests_are_refused_with_the_reason() {
     let dir = tempfile::tempdir().unwrap();
-    let cases: [(&str, &str, Vec<&str>, &str); 7] = [
+    let cases: [(&str, &str, Vec<&str>, &str); 8] = [
         (
             "InvertedPendulum-v4-ppo-s0",
             "a.avi",
@@ -235,7 +235,13 @@ fn bad_requests_are_refused_with_the_reason() {
             "Walker2d-v4-ppn-s0",
             "h.gif",
             vec!["--lambda", "2"],
-            "lambda must lie in [0, 1]",
+            "--lambda must lie in [0, 1], got 2",
+        ),
+        (
+            "Walker2d-v4-ppn-s0",
+            "i.gif",
+            vec!["--fps", "0"],
+            "--fps must be positive",
         ),
     ];
     for (entry, name, extra, needle) in cases {
@@ -245,6 +251,12 @@ fn bad_requests_are_refused_with_the_reason() {
         assert!(!output.status.success(), "{name}: accepted");
         assert!(stderr.contains(needle), "{name}: {stderr}");
         assert!(!out.exists(), "{name}: left {}", out.display());
+        // Nor does it announce a render it then refuses.
+        assert!(
+            output.stdout.is_empty(),
+            "{name}: {}",
+            String::from_utf8_lossy(&output.stdout)
+        );
     }
     let output = render("/nonexistent/run", &dir.path().join("f.gif"), &[]);
     assert!(!output.status.success());

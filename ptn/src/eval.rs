@@ -69,10 +69,13 @@ pub struct PolicyArgs {
 
 impl PolicyArgs {
     /// The policy for planning in this process (`ptn render`), checked as the evaluator
-    /// checks it, with the weights' γ.
+    /// checks it (its messages naming this command's flags, not the wire's fields), with the
+    /// weights' γ.
     pub(crate) fn to_local(&self, gamma: f64) -> Result<ptn_plan::agent::TestPolicy> {
-        let mut policy = ptn_evaluator::service::parse_policy(Some(&self.to_wire()?))
-            .map_err(|status| anyhow::anyhow!("{}", status.message()))?;
+        let mut policy =
+            ptn_evaluator::service::parse_policy(Some(&self.to_wire()?)).map_err(|status| {
+                anyhow::anyhow!("{}", status.message().replace("policy.tree.", "--"))
+            })?;
         if let ptn_plan::agent::TestPolicy::Tree(params) = &mut policy {
             params.gamma = gamma;
         }

@@ -65,11 +65,6 @@ pub fn run(args: Args) -> Result<()> {
         agent.cfg.algo,
         args.policy.label()
     );
-    out!(
-        "rendering {} episode(s) of {label} into {}",
-        args.episodes,
-        args.out.display()
-    )?;
     let options = ptn_render::Options {
         episodes: args.episodes as usize,
         seed: args.seed,
@@ -78,7 +73,14 @@ pub fn run(args: Args) -> Result<()> {
         fps: args.fps,
         max_steps: args.max_steps as usize,
     };
-    let rendered = ptn_render::render(&agent, &policy, &label, &options, &args.out)?;
+    let rendered = ptn_render::render(&agent, &policy, &label, &options, &args.out, || {
+        out!(
+            "rendering {} episode(s) of {label} into {}",
+            args.episodes,
+            args.out.display()
+        )?;
+        Ok(())
+    })?;
     if let Some(limit) = &rendered.limit {
         ptn_process::note!(
             "note: --fps {}: the video plays at {:.1} fps, as {limit}",

@@ -163,13 +163,15 @@ fn steps_per_frame(dt: f64, fps: f64, out: &Path) -> (usize, Option<String>) {
 /// Runs `opts.episodes` fresh episodes of the agent's task with `policy` (actions clipped to
 /// the box, as in evaluation) and writes every k-th step's frame, and each episode's last,
 /// captioned with `label` (e.g. "Walker2d-v4 ptn π-Q d2 b5"), the step and the return so far, to `out` (`.gif`, `.mp4`, or a
-/// folder of PNG frames).
+/// folder of PNG frames). `started` is called once every option has been checked and the
+/// renderer and the output are open, before the first episode.
 pub fn render(
     agent: &Agent,
     policy: &TestPolicy,
     label: &str,
     opts: &Options,
     out: &Path,
+    started: impl FnOnce() -> Result<()>,
 ) -> Result<Rendered> {
     ensure!(
         opts.fps > 0.0 && opts.fps.is_finite(),
@@ -184,6 +186,7 @@ pub fn render(
     let (every, limit) = steps_per_frame(env.dt(), opts.fps, out);
     let seconds = every as f64 * env.dt();
     let mut sink = open_sink(out, opts.width, opts.height, seconds)?;
+    started()?;
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed ^ 0x5e4d);
     let (low, high) = (env.action_low().to_vec(), env.action_high().to_vec());
     let mut obs = vec![0.0; env.obs_dim()];
