@@ -231,12 +231,12 @@ impl RunDir {
 
     /// The settings a resume of this run trains with, `overrides` over them: `config.toml`,
     /// where a setting the file lacks is the latest checkpoint's (see
-    /// [`Config::load_for_resume`]). A run without a checkpoint reads as saved.
+    /// [`Config::load_for_resume`]). A run without a checkpoint to resume from (none yet, or
+    /// a `checkpoints/latest` that lost it, which the resume itself reports) reads as saved.
     pub fn resumed_config(&self, overrides: &[String]) -> Result<Config> {
-        if !RunDir::has_checkpoint(&self.path) {
+        let Ok(path) = self.latest_checkpoint() else {
             return Config::load_saved(&self.config_path(), overrides);
-        }
-        let path = self.latest_checkpoint()?;
+        };
         let trained = trained_config(&path, &checkpoint::read(&path)?)?;
         Ok(Config::load_for_resume(&self.config_path(), &trained, overrides)?.0)
     }
