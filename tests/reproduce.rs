@@ -38,6 +38,29 @@ fn ok(output: Output) -> String {
     stderr
 }
 
+/// The commit `ptn --version` says the binary is built from, checked against git's HEAD.
+fn built_commit() -> String {
+    let version = Command::new(env!("CARGO_BIN_EXE_ptn"))
+        .arg("--version")
+        .output()
+        .unwrap();
+    let version = String::from_utf8(version.stdout).unwrap();
+    let head = Command::new("git")
+        .args(["rev-parse", "--short=12", "HEAD"])
+        .output()
+        .unwrap();
+    let head = String::from_utf8(head.stdout).unwrap();
+    assert_eq!(
+        version,
+        format!(
+            "ptn {} (commit {})\n",
+            env!("CARGO_PKG_VERSION"),
+            head.trim()
+        )
+    );
+    head.trim().to_owned()
+}
+
 #[test]
 fn a_tiny_grid_trains_reports_and_resumes() {
     let dir = tempfile::tempdir().unwrap();
@@ -115,12 +138,10 @@ fn a_tiny_grid_trains_reports_and_resumes() {
             (reported - wall).abs() < 0.051,
             "{reported} vs {wall}: {csv}"
         );
+        // The commit that trained it: the one `ptn --version` names, the checkout's HEAD.
         assert_eq!(
-            fs::read_to_string(run.join("commits"))
-                .unwrap()
-                .lines()
-                .count(),
-            1,
+            fs::read_to_string(run.join("commits")).unwrap(),
+            format!("{}\n", built_commit()),
             "the commit that trained {name}"
         );
     }

@@ -1,4 +1,5 @@
-//! Build-script helper shared by every crate that links libmujoco or libtorch.
+//! Build-script helpers: native library rpaths for every crate that links libmujoco or
+//! libtorch, and the commit a binary is built from.
 //!
 //! `.cargo/config.toml` points `MUJOCO_DYNAMIC_LINK_DIR` and `LIBTORCH` at the tree that
 //! `deploy/setup.sh` lays out. Linking finds the libraries there, but the loader would not at
@@ -7,6 +8,7 @@
 
 use std::env;
 use std::path::Path;
+use std::process::Command;
 
 /// Emits an rpath link argument for each native library directory that is configured.
 /// Call from `build.rs` of a crate whose binaries, tests or examples load those libraries.
@@ -26,4 +28,28 @@ pub fn link_native_rpaths() {
     }
     println!("cargo::rerun-if-env-changed=MUJOCO_DYNAMIC_LINK_DIR");
     println!("cargo::rerun-if-env-changed=LIBTORCH");
+}
+
+/// Sets `PTN_COMMIT` for the crate to the short commit its source is built from ("unknown"
+/// outside a git checkout), rebuilding it on every commit or checkout.
+pub fn embed_commit() {
+    let git = |args: &[&str]| {
+        Command::new("git")
+            .args(args)
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_owned())
+    };
+    let commit = git(&["rev-parse", "--short=12", "HEAD"]).unwrap_or_else(|| "unknown".into());
+    println!("cargo::rustc-env=PTN_COMMIT={commit}");
+    // Every commit and checkout appends to HEAD's log.
+    if let Some(log) = git(&[
+        "rev-parse",
+        "--path-format=absolute",
+        "--git-path",
+        "logs/HEAD",
+    ]) {
+        println!("cargo::rerun-if-changed={log}");
+    }
 }

@@ -22,7 +22,11 @@ use clap::{Parser, Subcommand};
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 #[derive(Parser)]
-#[command(name = "ptn", version, about = "Policy Tree Network on MuJoCo tasks")]
+#[command(
+    name = "ptn",
+    version = concat!(env!("CARGO_PKG_VERSION"), " (commit ", env!("PTN_COMMIT"), ")"),
+    about = "Policy Tree Network on MuJoCo tasks"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
