@@ -54,12 +54,17 @@ pub struct ClientTls {
 }
 
 fn read(path: &Path, what: &str) -> Result<Vec<u8>, String> {
-    let bytes = std::fs::read(path).map_err(|e| format!("{what} {}: {e}", path.display()))?;
-    if !String::from_utf8_lossy(&bytes).contains("-----BEGIN ") {
+    let text =
+        ptn_process::read_small_file(path, MAX_PEM_BYTES).map_err(|e| format!("{what} {e}"))?;
+    if !text.contains("-----BEGIN ") {
         return Err(format!("{what} {} is not a PEM file", path.display()));
     }
-    Ok(bytes)
+    Ok(text.into_bytes())
 }
+
+/// The largest certificate, key or CA bundle read (a system's whole CA bundle is a few
+/// hundred kB): a device or a wrong file gets an error, not all of memory.
+const MAX_PEM_BYTES: u64 = 1 << 20;
 
 impl ServerTls {
     /// The server's TLS configuration, or `None` to serve plain HTTP/2.
@@ -196,6 +201,38 @@ mod tests {
         let err = client.endpoint("https://h:1", false).unwrap_err();
         assert!(
             err.contains("--tls-ca") && err.contains("missing.pem"),
+            "{err}"
+        );
+        // Neither a device that never ends nor a FIFO that never opens is read.
+        let fifo = dir.join("fifo.pem");
+        assert!(
+            std::process::Command::new("mkfifo")
+                .arg(&fifo)
+                .status()
+                .unwrap()
+                .success()
+        );
+        for (path, says) in [
+            ("/dev/zero", "/dev/zero is not a regular file"),
+            (fifo.to_str().unwrap(), "fifo.pem is not a regular file"),
+        ] {
+            let client = ClientTls {
+                tls_ca: Some(path.into()),
+                ..ClientTls::default()
+            };
+            let err = client.endpoint("https://h:1", false).unwrap_err();
+            assert!(err.contains("--tls-ca") && err.contains(says), "{err}");
+        }
+        let huge = dir.join("huge.pem");
+        std::fs::write(&huge, vec![b'-'; (MAX_PEM_BYTES + 1) as usize]).unwrap();
+        let server = ServerTls {
+            tls_cert: Some(huge),
+            tls_key: Some(junk.clone()),
+            tls_client_ca: None,
+        };
+        let err = server.config().unwrap_err();
+        assert!(
+            err.contains("--tls-cert") && err.contains("is longer than 1048576 bytes"),
             "{err}"
         );
         std::fs::remove_dir_all(dir).unwrap();
