@@ -175,6 +175,35 @@ fn trace_rejects_bad_input_naming_the_problem() {
         ],
         "is the --actions file: the trace would overwrite its own input",
     ));
+    let init = write(
+        dir.path(),
+        "init.json",
+        r#"{"qpos": [0.0, 0.0], "qvel": [0.0, 0.0]}"#,
+    );
+    cases.push((
+        vec![
+            "--env".into(),
+            "InvertedPendulum-v4".into(),
+            "--actions".into(),
+            good_actions.clone(),
+            "--init".into(),
+            init.clone(),
+            "--out".into(),
+            init.clone(),
+        ],
+        "is the --init file: the trace would overwrite its own input",
+    ));
+    cases.push((
+        vec![
+            "--env".into(),
+            "InvertedPendulum-v4".into(),
+            "--actions".into(),
+            good_actions.clone(),
+            "--out".into(),
+            dir.path().to_string_lossy().into_owned(),
+        ],
+        "is a folder; give the trace file's name",
+    ));
     for (args, expected) in cases {
         let mut full = vec!["trace".to_owned()];
         full.extend(args);
@@ -189,6 +218,78 @@ fn trace_rejects_bad_input_naming_the_problem() {
         assert!(!message.contains("panicked"), "{refs:?}: {message}");
     }
     assert_eq!(std::fs::read_to_string(&good_actions).unwrap(), "0.1\n");
+    assert!(std::fs::read_to_string(&init).unwrap().contains("qvel"));
+}
+
+/// `--out` is written whole or not at all: a trace stopped midway leaves neither a cut file
+/// nor its temporary one, and an input hard-linked to the output keeps its contents.
+#[test]
+fn trace_writes_its_file_whole_or_not_at_all() {
+    let dir = tempfile::tempdir().unwrap();
+    let actions = write(dir.path(), "a.csv", &"0.1\n".repeat(2_000_000));
+    let linked = dir.path().join("linked.csv");
+    std::fs::hard_link(&actions, &linked).unwrap();
+    let output = ptn(&[
+        "trace",
+        "--env",
+        "InvertedPendulum-v4",
+        "--actions",
+        &write(dir.path(), "short.csv", "0.1\n0.2\n"),
+        "--out",
+        linked.to_str().unwrap(),
+    ]);
+    assert!(output.status.success(), "{}", stderr(&output));
+    assert_eq!(std::fs::read_to_string(&linked).unwrap().lines().count(), 4);
+    assert_eq!(
+        std::fs::read_to_string(&actions).unwrap().len(),
+        4 * 2_000_000,
+        "the hard-linked input is unchanged"
+    );
+
+    let out = dir.path().join("trace.csv");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_ptn"))
+        .args([
+            "trace",
+            "--env",
+            "InvertedPendulum-v4",
+            "--actions",
+            &actions,
+            "--out",
+        ])
+        .arg(&out)
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Once the trace is being written, stop it.
+    let partial = || {
+        std::fs::read_dir(dir.path())
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .any(|e| {
+                e.file_name()
+                    .to_string_lossy()
+                    .starts_with(".trace.partial-")
+            })
+    };
+    let started = std::time::Instant::now();
+    while !partial() {
+        assert!(started.elapsed().as_secs() < 60, "no trace being written");
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the trace ended before its stop"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let output = child.wait_with_output().unwrap();
+    assert!(!output.status.success());
+    assert!(
+        stderr(&output).contains("stopped on request"),
+        "{}",
+        stderr(&output)
+    );
+    assert!(!out.exists(), "a stopped trace left {}", out.display());
+    assert!(!partial(), "a stopped trace left its temporary file");
 }
 
 #[test]

@@ -60,18 +60,37 @@ pub fn run(args: Args) -> Result<()> {
         env.observe(&mut obs);
     }
 
+    for (input, flag) in [
+        (Some(&args.actions), "--actions"),
+        (args.init.as_ref(), "--init"),
+    ] {
+        if let (Some(out), Some(input)) = (&args.out, input)
+            && fs::canonicalize(out).ok() == fs::canonicalize(input).ok()
+        {
+            bail!(
+                "--out {} is the {flag} file: the trace would overwrite its own input",
+                out.display()
+            );
+        }
+    }
     if let Some(out) = &args.out
-        && fs::canonicalize(out).ok() == fs::canonicalize(&args.actions).ok()
+        && out.is_dir()
     {
         bail!(
-            "--out {} is the --actions file: the trace would overwrite its own input",
+            "--out {} is a folder; give the trace file's name",
             out.display()
         );
     }
-    let sink: Box<dyn Write> = match &args.out {
-        Some(path) => Box::new(
-            fs::File::create(path).with_context(|| format!("creating {}", path.display()))?,
-        ),
+    // A trace file is written under a temporary name beside it and renamed when complete: a
+    // trace stopped or failed midway leaves no partial file, and an input hard-linked to
+    // --out keeps its contents.
+    crate::stop_on_signals();
+    let partial = match &args.out {
+        Some(path) => Some(partial_beside(path)?),
+        None => None,
+    };
+    let sink: Box<dyn Write> = match &partial {
+        Some(file) => Box::new(file.as_file()),
         None => Box::new(io::stdout().lock()),
     };
     let mut out = BufWriter::new(sink);
@@ -82,6 +101,9 @@ pub fn run(args: Args) -> Result<()> {
     writeln!(out)?;
     write_row(&mut out, 0, 0.0, false, false, &obs)?;
     for (index, action) in actions.iter().enumerate() {
+        if ptn_model::stop::requested() {
+            return Err(ptn_model::stop::Stopped.into());
+        }
         let step = env.step(action, &mut obs)?;
         write_row(
             &mut out,
@@ -93,7 +115,29 @@ pub fn run(args: Args) -> Result<()> {
         )?;
     }
     out.flush()?;
+    drop(out);
+    if let (Some(file), Some(path)) = (partial, &args.out) {
+        file.persist(path)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
     Ok(())
+}
+
+/// An empty file in `target`'s folder, removed when dropped unless persisted, readable as an
+/// ordinary output file is.
+fn partial_beside(target: &Path) -> Result<tempfile::NamedTempFile> {
+    use std::os::unix::fs::PermissionsExt as _;
+    let folder = match target.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    let file = tempfile::Builder::new()
+        .prefix(".trace.partial-")
+        .tempfile_in(folder)
+        .with_context(|| format!("creating {}", target.display()))?;
+    fs::set_permissions(file.path(), fs::Permissions::from_mode(0o644))
+        .with_context(|| format!("creating {}", target.display()))?;
+    Ok(file)
 }
 
 fn write_row(
