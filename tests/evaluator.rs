@@ -1016,7 +1016,19 @@ fn table2_averages_several_models_of_one_task() {
     // A model from another init is another experiment: its cell would average two.
     let other_init = dir.path().join("ptn-kaiming");
     train_with(&other_init, "ptn", &["weight_init=kaiming-relu"]);
-    refused(&other_init, "ptn d=2 from kaiming-relu model");
+    refused(&other_init, "ptn d=2 from kaiming-relu, ");
+    // An --out that cannot take the table is refused before the work, not after it.
+    let file = dir.path().join("a-file");
+    std::fs::write(&file, "kept").unwrap();
+    common::fail_saying(
+        ptn()
+            .args(["experiment", "branching", "--episodes", "1", "--weights"])
+            .arg(&first)
+            .arg("--out")
+            .arg(&file),
+        "is not a folder",
+    );
+    assert_eq!(std::fs::read_to_string(&file).unwrap(), "kept");
 }
 
 /// The counter `name` of a Prometheus text page served at `addr`.

@@ -3,7 +3,7 @@
 
 use std::fs;
 use std::io::Write as _;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
@@ -67,6 +67,7 @@ pub fn run(args: Args) -> Result<()> {
             out,
         } => {
             let agent = Agent::load(&weights)?;
+            let files = output_files(&out, "table1")?;
             ptn_process::note!(
                 "Table 1 on {} (version {}): {steps} states × {actions} uniform actions",
                 agent.cfg.env,
@@ -108,7 +109,7 @@ pub fn run(args: Args) -> Result<()> {
                     r.mean, r.variance, agent.cfg.weight_init
                 );
             }
-            write_outputs(&out, "table1", &md, &csv)
+            write_outputs(&files, &md, &csv)
         }
         Table::Branching {
             weights,
@@ -132,7 +133,7 @@ pub fn run(args: Args) -> Result<()> {
                 .find(|(_, a)| kind(&a.cfg) != kind(first))
             {
                 bail!(
-                    "{} is a {} model, {} a {} one: Table 2 averages models of one task, algorithm, depth and weight init",
+                    "{} is a model of {}, {} one of {}: Table 2 averages models of one task, algorithm, depth and weight init",
                     w.display(),
                     kind(&other.cfg),
                     weights[0].display(),
@@ -144,6 +145,7 @@ pub fn run(args: Args) -> Result<()> {
                     bail!("{} is given twice: each model counts once", w.display());
                 }
             }
+            let files = output_files(&out, "table2")?;
             // Per model, per cell (backup × b): the episodes' returns.
             let mut cells: Vec<Vec<BranchingResult>> = Vec::new();
             for (w, agent) in weights.iter().zip(&agents) {
@@ -222,16 +224,45 @@ pub fn run(args: Args) -> Result<()> {
                 "{task}: tree d = 2, λ = 0.95, {episodes} episodes per cell and model, seed {seed}; models: {}\n\n",
                 models.join(", ")
             );
-            write_outputs(&out, "table2", &(header + &md), &csv)
+            write_outputs(&files, &(header + &md), &csv)
         }
     }
 }
 
-fn write_outputs(out: &std::path::Path, name: &str, md: &str, csv: &str) -> Result<()> {
-    fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    fs::write(out.join(format!("{name}.md")), md)?;
-    fs::write(out.join(format!("{name}.csv")), csv)?;
+/// The files `--out` gets for table `name`, checked before any work (a table can take hours
+/// to compute): `--out` and the nearest of its folders that exists must be folders. Nothing
+/// is created until the table is written.
+fn output_files(out: &Path, name: &str) -> Result<[PathBuf; 2]> {
+    let existing = out
+        .ancestors()
+        .find(|p| p.exists())
+        .unwrap_or(Path::new("."));
+    if !existing.is_dir() {
+        bail!(
+            "--out {}: {} is not a folder",
+            out.display(),
+            existing.display()
+        );
+    }
+    let files = ["md", "csv"].map(|ext| out.join(format!("{name}.{ext}")));
+    for file in &files {
+        if file.is_dir() {
+            bail!("{} is a folder; it cannot hold the table", file.display());
+        }
+    }
+    Ok(files)
+}
+
+/// Writes the table's files whole (each replaces an earlier one at once) and prints it.
+fn write_outputs(files: &[PathBuf; 2], md: &str, csv: &str) -> Result<()> {
+    if let Some(out) = files[0].parent() {
+        fs::create_dir_all(out).with_context(|| format!("creating --out {}", out.display()))?;
+    }
+    for (file, text) in files.iter().zip([md, csv]) {
+        ptn_model::checkpoint::write_bytes_atomic(file, text.as_bytes())
+            .with_context(|| format!("writing {}", file.display()))?;
+    }
     write!(std::io::stdout(), "{md}")?;
-    ptn_process::note!("wrote {0}/{name}.md and {0}/{name}.csv", out.display());
+    ptn_process::note!("wrote {} and {}", files[0].display(), files[1].display());
     Ok(())
 }
