@@ -197,6 +197,43 @@ async fn every_rpc_answers_and_every_bad_request_is_refused() {
     let stderr = String::from_utf8_lossy(&cut_off.stderr);
     assert!(cut_off.status.success() && stderr.is_empty(), "{stderr}");
 
+    // `ptn eval act` as typed: negative numbers are values, not flags.
+    let acted = common::succeed(ptn().args([
+        "eval",
+        "--addr",
+        &server.addr,
+        "act",
+        "--obs",
+        "-0.1,0,-0.2,0",
+        "--policy",
+        "mean",
+    ]));
+    assert!(!acted.stdout.is_empty());
+    common::fail_saying(
+        ptn().args([
+            "eval",
+            "--addr",
+            &server.addr,
+            "act",
+            "--obs",
+            "0,0,0,0",
+            "--lambda",
+            "-0.5",
+        ]),
+        "lambda must lie in [0, 1], got -0.5",
+    );
+    // 100 kB of bad number (about what one argument may hold) is quoted in a line.
+    let long = format!("0,0,0,{}", "9".repeat(100_000) + "x");
+    let stderr = common::fail_saying(
+        ptn().args(["eval", "--addr", &server.addr, "act", "--obs", &long]),
+        "--obs #1: '9999",
+    );
+    assert!(
+        stderr.len() < 1000 && stderr.contains("(100001 bytes) is not a number"),
+        "{}",
+        stderr.len()
+    );
+
     // Status.
     let status = client
         .status(StatusRequest { protocol: V1 })

@@ -95,6 +95,16 @@ pub fn read_small_file(path: &std::path::Path, limit: u64) -> Result<String, Str
     Ok(text)
 }
 
+/// A value as an error message quotes it: whole when short, else its start and its length,
+/// so that a megabyte of bad input gives a line, not a megabyte, of message.
+pub fn quoted(value: &str) -> String {
+    const SHOWN: usize = 40;
+    match value.char_indices().nth(SHOWN) {
+        None => format!("'{value}'"),
+        Some((cut, _)) => format!("'{}…' ({} bytes)", &value[..cut], value.len()),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -122,5 +132,15 @@ mod tests {
         std::fs::write(&file, [0xff, 0xfe]).unwrap();
         let err = read_small_file(&file, 100).unwrap_err();
         assert!(err.contains("reading") && err.contains("UTF-8"), "{err}");
+    }
+
+    #[test]
+    fn long_values_are_quoted_cut_short() {
+        assert_eq!(quoted("1.5x"), "'1.5x'");
+        let long = "9".repeat(1_000_000);
+        let shown = quoted(&long);
+        assert_eq!(shown, format!("'{}…' (1000000 bytes)", "9".repeat(40)));
+        // Cut at a character boundary.
+        assert!(quoted(&"é".repeat(50)).starts_with(&format!("'{}…'", "é".repeat(40))));
     }
 }

@@ -29,7 +29,7 @@ enum Query {
     /// Actions for observations given on the command line.
     Act {
         /// One observation: comma-separated numbers (repeat for a batch).
-        #[arg(long = "obs", required = true)]
+        #[arg(long = "obs", required = true, allow_hyphen_values = true)]
         observations: Vec<String>,
         #[command(flatten)]
         policy: PolicyArgs,
@@ -60,7 +60,7 @@ pub struct PolicyArgs {
     /// Branches b per node.
     #[arg(long, default_value_t = 5)]
     branches: u32,
-    #[arg(long, default_value_t = 0.95)]
+    #[arg(long, default_value_t = 0.95, allow_negative_numbers = true)]
     lambda: f64,
     /// pi-q or q.
     #[arg(long, default_value = "pi-q")]
@@ -254,7 +254,11 @@ fn parse_observations(observations: &[String]) -> Result<Vec<Vec<f64>>> {
             text.split(',')
                 .map(|v| {
                     v.trim().parse::<f64>().with_context(|| {
-                        format!("--obs #{}: '{}' is not a number", i + 1, v.trim())
+                        format!(
+                            "--obs #{}: {} is not a number",
+                            i + 1,
+                            ptn_process::quoted(v.trim())
+                        )
                     })
                 })
                 .collect()

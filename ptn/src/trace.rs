@@ -172,14 +172,16 @@ fn read_actions(path: &Path, width: usize) -> Result<Vec<Vec<f64>>> {
                 match field.parse::<f64>() {
                     Ok(value) if value.is_finite() => Ok(value),
                     Ok(_) => bail!(
-                        "{}:{number}: column {}: '{field}' is not a finite number",
+                        "{}:{number}: column {}: {} is not a finite number",
                         path.display(),
-                        column + 1
+                        column + 1,
+                        ptn_process::quoted(field)
                     ),
                     Err(_) => bail!(
-                        "{}:{number}: column {}: '{field}' is not a number",
+                        "{}:{number}: column {}: {} is not a number",
                         path.display(),
-                        column + 1
+                        column + 1,
+                        ptn_process::quoted(field)
                     ),
                 }
             })
