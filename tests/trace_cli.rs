@@ -221,6 +221,42 @@ fn trace_rejects_bad_input_naming_the_problem() {
     assert!(std::fs::read_to_string(&init).unwrap().contains("qvel"));
 }
 
+/// A start state MuJoCo cannot integrate is reset by MuJoCo, as in Gymnasium; the trace
+/// says at which step, and nothing writes MuJoCo's log file into the working folder.
+#[test]
+fn trace_says_where_mujoco_reset_an_unstable_simulation() {
+    let dir = tempfile::tempdir().unwrap();
+    let actions = write(dir.path(), "a.csv", "0.1\n0.1\n");
+    let init = write(
+        dir.path(),
+        "i.json",
+        r#"{"qpos": [0.0, 0.0], "qvel": [1e9, 1e9]}"#,
+    );
+    let output = Command::new(env!("CARGO_BIN_EXE_ptn"))
+        .args([
+            "trace",
+            "--env",
+            "InvertedPendulum-v4",
+            "--actions",
+            &actions,
+            "--init",
+            &init,
+        ])
+        .current_dir(dir.path())
+        .output()
+        .unwrap();
+    assert!(output.status.success(), "{}", stderr(&output));
+    let message = stderr(&output);
+    assert!(
+        message.contains("MuJoCo warning: Nan, Inf or huge value in QACC")
+            && message.contains("step 1: MuJoCo found the simulation unstable and reset it"),
+        "{message}"
+    );
+    assert!(!message.contains("step 2:"), "{message}");
+    assert_eq!(String::from_utf8(output.stdout).unwrap().lines().count(), 4);
+    assert!(!dir.path().join("MUJOCO_LOG.TXT").exists());
+}
+
 /// `--out` is written whole or not at all: a trace stopped midway leaves neither a cut file
 /// nor its temporary one, and an input hard-linked to the output keeps its contents.
 #[test]

@@ -104,7 +104,15 @@ pub fn run(args: Args) -> Result<()> {
         if ptn_model::stop::requested() {
             return Err(ptn_model::stop::Stopped.into());
         }
+        let resets = ptn_tasks::unstable_resets();
         let step = env.step(action, &mut obs)?;
+        if ptn_tasks::unstable_resets() > resets {
+            ptn_process::note!(
+                "step {}: MuJoCo found the simulation unstable and reset it; this row and later \
+                 ones start from the model's reset state",
+                index + 1
+            );
+        }
         write_row(
             &mut out,
             index + 1,

@@ -97,6 +97,35 @@ impl Assets {
     }
 }
 
+/// Simulations of this process that MuJoCo found unstable (NaN, Inf or huge values) and
+/// reset, as its warnings said.
+static UNSTABLE_RESETS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// How many simulations of this process MuJoCo has found unstable and reset so far (it does
+/// so inside a step, without an error: Gymnasium's tasks carry on from the reset state).
+pub fn unstable_resets() -> u64 {
+    UNSTABLE_RESETS.load(std::sync::atomic::Ordering::Relaxed)
+}
+
+/// Sends MuJoCo's warnings (a simulation it found unstable and reset, a full contact
+/// buffer) to stderr only, counting the resets: its default handler also appends them to
+/// `MUJOCO_LOG.TXT` in whatever folder the process runs in.
+fn route_warnings() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    unsafe extern "C" fn warn(message: *const std::ffi::c_char) {
+        use std::io::Write as _;
+        // SAFETY: MuJoCo passes a NUL-terminated message.
+        let text = unsafe { std::ffi::CStr::from_ptr(message) }.to_string_lossy();
+        if text.contains("simulation is unstable") {
+            UNSTABLE_RESETS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        }
+        // Never a panic across the C boundary: a closed stderr loses the line.
+        let _ = writeln!(std::io::stderr(), "MuJoCo warning: {text}");
+    }
+    // SAFETY: set once, before this process steps any simulation through this crate.
+    ONCE.call_once(|| unsafe { mujoco_rs::mujoco_c::mju_user_warning = Some(warn) });
+}
+
 /// The outcome of one environment step.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Step {
@@ -155,6 +184,7 @@ impl Env {
 
     /// An environment over an already loaded model (see [`Assets::load`]).
     pub fn new(task: TaskId, model: Arc<MjModel>, seed: u64) -> Env {
+        route_warnings();
         let data = MjData::new(model.clone());
         let init_qpos = data.qpos().to_vec();
         let init_qvel = data.qvel().to_vec();

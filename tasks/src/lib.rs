@@ -6,6 +6,6 @@ mod env;
 mod task;
 mod vec_env;
 
-pub use env::{Assets, Env, Step, TaskError};
+pub use env::{Assets, Env, Step, TaskError, unstable_resets};
 pub use task::{MAX_EPISODE_STEPS, TaskId, UnknownTask};
 pub use vec_env::{Episode, VecEnv};
