@@ -1688,6 +1688,22 @@ fn a_learner_with_a_client_ca_answers_only_clients_with_a_certificate() {
         !server_as_client.status.success(),
         "a server certificate passed as a client's"
     );
+    // A key of another certificate is named as such when the server starts.
+    common::fail_saying(
+        ptn()
+            .args(["evaluator", "--listen", "127.0.0.1:0", "--weights"])
+            .arg(
+                common::repo_root()
+                    .join("results/reproduce/zoo/InvertedPendulum-v4-ppo-s0.safetensors"),
+            )
+            .args([
+                "--tls-cert",
+                &file("server.pem"),
+                "--tls-key",
+                &file("client.key"),
+            ]),
+        "--tls-key is not the private key of --tls-cert's certificate",
+    );
 }
 
 /// `ptn bench ingest`, short: every stream count gets a gRPC row and a shared-memory row (or

@@ -62,6 +62,21 @@ fn read(path: &Path, what: &str) -> Result<Vec<u8>, String> {
     Ok(text.into_bytes())
 }
 
+/// A TLS configuration that tonic refused, with the causes behind its "transport error"
+/// (rustls's reason), naming the flags where the reason is a key of another certificate.
+fn tls_error(error: &dyn std::error::Error, cert_flag: &str, key_flag: &str) -> String {
+    let mut text = error.to_string();
+    let mut cause = error.source();
+    while let Some(inner) = cause {
+        text += &format!(": {inner}");
+        cause = inner.source();
+    }
+    if text.contains("KeyMismatch") {
+        return format!("{key_flag} is not the private key of {cert_flag}'s certificate ({text})");
+    }
+    format!("TLS configuration: {text}")
+}
+
 /// The largest certificate, key or CA bundle read (a system's whole CA bundle is a few
 /// hundred kB): a device or a wrong file gets an error, not all of memory.
 const MAX_PEM_BYTES: u64 = 1 << 20;
@@ -89,7 +104,7 @@ impl ServerTls {
         match self.config()? {
             Some(config) => builder
                 .tls_config(config)
-                .map_err(|e| format!("TLS configuration: {e}")),
+                .map_err(|e| tls_error(&e, "--tls-cert", "--tls-key")),
             None => Ok(builder),
         }
     }
@@ -146,7 +161,7 @@ impl ClientTls {
         }
         endpoint
             .tls_config(config)
-            .map_err(|e| format!("TLS configuration: {e}"))
+            .map_err(|e| tls_error(&e, "--tls-client-cert", "--tls-client-key"))
     }
 }
 
