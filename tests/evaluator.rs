@@ -763,6 +763,13 @@ fn limits_no_call_could_pass_are_refused_before_the_evaluator_starts() {
         );
         assert!(stderr.contains("0 is not in 1.."), "{flag}: {stderr}");
     }
+    // Flags of the link to a learner do nothing without one: refused, not ignored.
+    common::fail_saying(
+        ptn()
+            .args(["evaluator", "--listen", "127.0.0.1:0", "--tls-ca", "ca.pem"])
+            .args(["--weights", "never-read.safetensors"]),
+        "--tls-ca applies to the link to a learner (--learner); an evaluator of --weights has none",
+    );
 }
 
 /// Every folder named `zoo` under `results/` (the grid's, its ablations', Table 3's), each

@@ -109,6 +109,13 @@ pub async fn serve_on(
         reader_patience: Duration::from_secs(args.reader_patience_s),
         ..Limits::default()
     };
+    if args.learner.is_none()
+        && let Some(flag) = args.learner_tls.first_given()
+    {
+        anyhow::bail!(
+            "{flag} applies to the link to a learner (--learner); an evaluator of --weights has none"
+        );
+    }
     let token =
         ptn_transport::load_token(args.token_file.as_deref()).map_err(anyhow::Error::msg)?;
     if let Some(warning) =

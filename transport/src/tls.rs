@@ -53,6 +53,21 @@ pub struct ClientTls {
     pub insecure: bool,
 }
 
+impl ClientTls {
+    /// The first of these flags given, for a command that has no client link to use them on.
+    pub fn first_given(&self) -> Option<&'static str> {
+        [
+            ("--tls-ca", self.tls_ca.is_some()),
+            ("--tls-client-cert", self.tls_client_cert.is_some()),
+            ("--tls-client-key", self.tls_client_key.is_some()),
+            ("--tls-domain", self.tls_domain.is_some()),
+            ("--insecure", self.insecure),
+        ]
+        .into_iter()
+        .find_map(|(flag, given)| given.then_some(flag))
+    }
+}
+
 fn read(path: &Path, what: &str) -> Result<Vec<u8>, String> {
     let text =
         ptn_process::read_small_file(path, MAX_PEM_BYTES).map_err(|e| format!("{what} {e}"))?;
