@@ -1293,6 +1293,14 @@ async fn a_python_grpc_client_finds_and_calls_the_evaluator_over_tls_with_the_to
             .is_err(),
     };
     assert!(refused, "a plain-text client got through to the TLS port");
+    // `ptn eval` given the http:// address says what to write instead.
+    common::fail_saying(
+        ptn()
+            .args(["eval", "--addr", &server.addr, "--token-file"])
+            .arg(&token)
+            .arg("status"),
+        "if it serves TLS, reach it at https:// with --tls-ca",
+    );
 
     let output = common::succeed(
         common::python_script("tests/python/evaluator_client.py")

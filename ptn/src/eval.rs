@@ -131,6 +131,14 @@ fn status_error(status: tonic::Status) -> anyhow::Error {
             "the server serves no evaluator (it answered Unimplemented); is --addr a learner's?"
         );
     }
+    // What a TLS server (or no gRPC server at all) answers a plain-text HTTP/2 client.
+    if status.code() == tonic::Code::Internal && status.message().contains("h2 protocol error") {
+        return anyhow::anyhow!(
+            "the server does not speak plain-text gRPC ({}): if it serves TLS, reach it at \
+             https:// with --tls-ca",
+            status.message()
+        );
+    }
     anyhow::anyhow!(
         "evaluator answered {:?}: {}",
         status.code(),
