@@ -17,7 +17,7 @@ use crate::service::EvaluatorService;
 #[derive(Parser, Clone, Debug)]
 pub struct Args {
     /// Address to serve gRPC on (port 0 picks a free one; the chosen address is printed).
-    #[arg(long, default_value = "127.0.0.1:50052")]
+    #[arg(long, default_value = "127.0.0.1:50052", value_parser = ptn_transport::parse_listen)]
     pub listen: SocketAddr,
     /// A checkpoint file, or a run folder whose latest checkpoint is used.
     #[arg(long, required_unless_present = "learner", conflicts_with = "learner")]
@@ -67,7 +67,7 @@ pub struct Args {
     #[arg(long, default_value_t = 64, value_parser = ptn_transport::parse_message_mib)]
     pub max_message_mib: usize,
     /// Serve the counters in the Prometheus text format on this address (`GET /metrics`).
-    #[arg(long)]
+    #[arg(long, value_parser = ptn_transport::parse_listen)]
     pub metrics_listen: Option<SocketAddr>,
     #[command(flatten)]
     pub tls: ptn_transport::tls::ServerTls,

@@ -57,7 +57,7 @@ pub struct Args {
     actors: usize,
     /// Serve actors on this address (actors elsewhere join with `ptn actor --learner`);
     /// implied as 127.0.0.1 with a free port when --actors is given.
-    #[arg(long)]
+    #[arg(long, value_parser = ptn_transport::parse_listen)]
     listen: Option<std::net::SocketAddr>,
     /// sync (the paper's algorithm: iteration v learns only from weights v; the default) or
     /// async.
@@ -80,7 +80,7 @@ pub struct Args {
     transport: Option<String>,
     /// Serve the learner's counters in the Prometheus text format on this address
     /// (`GET /metrics`; with --actors or --listen).
-    #[arg(long)]
+    #[arg(long, value_parser = ptn_transport::parse_listen)]
     metrics_listen: Option<std::net::SocketAddr>,
     /// Seconds an actor's registration lasts without a segment or heartbeat (default 10):
     /// an actor silent that long is dropped and must register again.

@@ -531,6 +531,35 @@ pub fn parse_url(text: &str) -> Result<String, String> {
     }
 }
 
+/// An address to listen on (`--listen`, `--metrics-listen`): `IP:PORT`, or `HOST:PORT` with
+/// a name this machine resolves (`localhost:0`), taking its first address.
+pub fn parse_listen(text: &str) -> Result<std::net::SocketAddr, String> {
+    use std::net::ToSocketAddrs as _;
+    if let Ok(addr) = text.parse() {
+        return Ok(addr);
+    }
+    let Some((host, port)) = text.rsplit_once(':') else {
+        return Err(format!(
+            "'{text}' has no port: write HOST:PORT, e.g. 127.0.0.1:50051"
+        ));
+    };
+    if host.contains(':') {
+        return Err(format!(
+            "'{text}': write an IPv6 address in brackets, [ADDRESS]:PORT"
+        ));
+    }
+    let port: u16 = port
+        .parse()
+        .map_err(|_| format!("'{text}': port '{port}' is not a number from 0 to 65535"))?;
+    (host, port)
+        .to_socket_addrs()
+        .ok()
+        .and_then(|mut found| found.next())
+        .ok_or_else(|| {
+            format!("'{text}': '{host}' is no address of this machine and no name it resolves")
+        })
+}
+
 /// The warning a server owes its operator when it listens where other hosts reach it with no
 /// token: anyone who can connect may then call it (upload segments, query the policy).
 pub fn unguarded(service: &str, addr: std::net::SocketAddr, token: Option<&str>) -> Option<String> {
@@ -591,6 +620,24 @@ pub fn load_token(file: Option<&std::path::Path>) -> Result<Option<String>, Stri
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn listen_addresses_take_names_and_say_what_is_wrong() {
+        assert_eq!(parse_listen("0.0.0.0:50051").unwrap().port(), 50051);
+        assert_eq!(parse_listen("[::1]:7").unwrap().to_string(), "[::1]:7");
+        assert!(parse_listen("localhost:0").unwrap().ip().is_loopback());
+        for (text, says) in [
+            ("50051", "has no port: write HOST:PORT"),
+            (
+                "127.0.0.1:99999",
+                "port '99999' is not a number from 0 to 65535",
+            ),
+            ("::1:50051", "in brackets"),
+        ] {
+            let err = parse_listen(text).unwrap_err();
+            assert!(err.contains(says), "{text}: {err}");
+        }
+    }
 
     #[test]
     fn a_segment_survives_the_wire_unchanged() {
