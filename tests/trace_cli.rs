@@ -60,150 +60,76 @@ fn trace_writes_one_row_per_step_plus_the_start() {
 fn trace_rejects_bad_input_naming_the_problem() {
     let dir = tempfile::tempdir().unwrap();
     let good_actions = write(dir.path(), "good.csv", "0.1\n");
-    let mut cases: Vec<(Vec<String>, &str)> = vec![
-        (
-            vec![
-                "--env".into(),
-                "Pendulum-v1".into(),
-                "--actions".into(),
-                good_actions.clone(),
-            ],
-            "unknown task 'Pendulum-v1'; known tasks: Hopper-v4",
-        ),
-        (
-            vec![
-                "--env".into(),
-                "InvertedPendulum-v4".into(),
-                "--actions".into(),
-                "/no/such.csv".into(),
-            ],
-            "no such file: /no/such.csv",
-        ),
-        (
-            vec![
-                "--env".into(),
-                "InvertedPendulum-v4".into(),
-                "--actions".into(),
-                "/dev/null".into(),
-            ],
-            "/dev/null is not a regular file",
-        ),
-        (
-            vec![
-                "--env".into(),
-                "InvertedPendulum-v4".into(),
-                "--actions".into(),
-                write(dir.path(), "wide.csv", "0.1,0.2\n"),
-            ],
-            "wide.csv:1: 2 values, the task's actions have 1",
-        ),
-        (
-            vec![
-                "--env".into(),
-                "InvertedPendulum-v4".into(),
-                "--actions".into(),
-                write(dir.path(), "nan.csv", "0.1\nnan\n"),
-            ],
-            "nan.csv:2: column 1: 'nan' is not a finite number",
-        ),
-        (
-            vec![
-                "--env".into(),
-                "InvertedPendulum-v4".into(),
-                "--actions".into(),
-                good_actions.clone(),
-                "--init".into(),
-                write(
-                    dir.path(),
-                    "short.json",
-                    r#"{"qpos": [0.0], "qvel": [0.0, 0.0]}"#,
-                ),
-            ],
-            "qpos has 1 values, the model has 2",
-        ),
-        (
-            vec![
-                "--env".into(),
-                "InvertedPendulum-v4".into(),
-                "--actions".into(),
-                good_actions.clone(),
-                "--init".into(),
-                write(dir.path(), "broken.json", r#"{"qpos": [0.0, 0.0]"#),
-            ],
-            "expected {\"qpos\": [...], \"qvel\": [...]}",
-        ),
-        (
-            vec![
-                "--env".into(),
-                "InvertedPendulum-v4".into(),
-                "--actions".into(),
-                good_actions.clone(),
-                "--init".into(),
-                write(
-                    dir.path(),
-                    "huge.json",
-                    r#"{"qpos": [1e999, 0.0], "qvel": [0.0, 0.0]}"#,
-                ),
-            ],
-            "huge.json: expected",
-        ),
-        (
-            vec![
-                "--env".into(),
-                "InvertedPendulum-v4".into(),
-                "--actions".into(),
-                good_actions.clone(),
-                "--init".into(),
-                write(
-                    dir.path(),
-                    "large.json",
-                    r#"{"qpos": [0.0, 0.0], "qvel": [0.0, -1e300]}"#,
-                ),
-            ],
-            "qvel[1] is -1e300, outside ±1e10, where MuJoCo would silently reset the simulation",
-        ),
-    ];
-    // The trace may not overwrite its own input.
-    cases.push((
-        vec![
-            "--env".into(),
-            "InvertedPendulum-v4".into(),
-            "--actions".into(),
-            good_actions.clone(),
-            "--out".into(),
-            good_actions.clone(),
-        ],
-        "is the --actions file: the trace would overwrite its own input",
-    ));
     let init = write(
         dir.path(),
         "init.json",
         r#"{"qpos": [0.0, 0.0], "qvel": [0.0, 0.0]}"#,
     );
-    cases.push((
-        vec![
-            "--env".into(),
-            "InvertedPendulum-v4".into(),
-            "--actions".into(),
-            good_actions.clone(),
-            "--init".into(),
-            init.clone(),
-            "--out".into(),
-            init.clone(),
-        ],
-        "is the --init file: the trace would overwrite its own input",
-    ));
-    cases.push((
-        vec![
-            "--env".into(),
-            "InvertedPendulum-v4".into(),
-            "--actions".into(),
-            good_actions.clone(),
-            "--out".into(),
-            dir.path().to_string_lossy().into_owned(),
-        ],
-        "is a folder; give the trace file's name",
-    ));
+    let folder = dir.path().to_string_lossy().into_owned();
+    // InvertedPendulum-v4 with `actions`, then `extra`.
+    let pendulum = |actions: &str, extra: &[&str]| -> Vec<String> {
+        ["--env", "InvertedPendulum-v4", "--actions", actions]
+            .iter()
+            .chain(extra)
+            .map(|s| s.to_string())
+            .collect()
+    };
+    let with_init = |name: &str, json: &str| {
+        pendulum(&good_actions, &["--init", &write(dir.path(), name, json)])
+    };
+    let cases: Vec<(Vec<String>, &str)> = vec![
+        (
+            ["--env", "Pendulum-v1", "--actions", &good_actions]
+                .map(String::from)
+                .to_vec(),
+            "unknown task 'Pendulum-v1'; known tasks: Hopper-v4",
+        ),
+        (pendulum("/no/such.csv", &[]), "no such file: /no/such.csv"),
+        (
+            pendulum("/dev/null", &[]),
+            "/dev/null is not a regular file",
+        ),
+        (
+            pendulum(&write(dir.path(), "wide.csv", "0.1,0.2\n"), &[]),
+            "wide.csv:1: 2 values, the task's actions have 1",
+        ),
+        (
+            pendulum(&write(dir.path(), "nan.csv", "0.1\nnan\n"), &[]),
+            "nan.csv:2: column 1: 'nan' is not a finite number",
+        ),
+        (
+            with_init("short.json", r#"{"qpos": [0.0], "qvel": [0.0, 0.0]}"#),
+            "qpos has 1 values, the model has 2",
+        ),
+        (
+            with_init("broken.json", r#"{"qpos": [0.0, 0.0]"#),
+            "expected {\"qpos\": [...], \"qvel\": [...]}",
+        ),
+        (
+            with_init("huge.json", r#"{"qpos": [1e999, 0.0], "qvel": [0.0, 0.0]}"#),
+            "huge.json: expected",
+        ),
+        (
+            with_init(
+                "large.json",
+                r#"{"qpos": [0.0, 0.0], "qvel": [0.0, -1e300]}"#,
+            ),
+            "qvel[1] is -1e300, outside ±1e10, where MuJoCo would silently reset the simulation",
+        ),
+        // The trace may not overwrite its own input, nor take a folder for its file.
+        (
+            pendulum(&good_actions, &["--out", &good_actions]),
+            "is the --actions file: the trace would overwrite its own input",
+        ),
+        (
+            pendulum(&good_actions, &["--init", &init, "--out", &init]),
+            "is the --init file: the trace would overwrite its own input",
+        ),
+        (
+            pendulum(&good_actions, &["--out", &folder]),
+            "is a folder; give the trace file's name",
+        ),
+    ];
     for (args, expected) in cases {
         let mut full = vec!["trace".to_owned()];
         full.extend(args);
