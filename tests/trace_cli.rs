@@ -252,6 +252,26 @@ fn trace_writes_its_file_whole_or_not_at_all() {
     );
     assert!(!out.exists(), "a stopped trace left {}", out.display());
     assert!(!partial(), "a stopped trace left its temporary file");
+
+    // What is no file is written to as it is, not renamed over: a device stays a device.
+    use std::os::unix::fs::FileTypeExt as _;
+    let output = ptn(&[
+        "trace",
+        "--env",
+        "InvertedPendulum-v4",
+        "--actions",
+        &actions,
+        "--out",
+        "/dev/full",
+    ]);
+    assert!(!output.status.success());
+    assert!(
+        stderr(&output).contains("writing /dev/full: No space left on device"),
+        "{}",
+        stderr(&output)
+    );
+    let kind = std::fs::metadata("/dev/full").unwrap().file_type();
+    assert!(kind.is_char_device(), "/dev/full was replaced");
 }
 
 #[test]

@@ -83,23 +83,38 @@ pub fn run(args: Args) -> Result<()> {
     }
     // A trace file is written under a temporary name beside it and renamed when complete: a
     // trace stopped or failed midway leaves no partial file, and an input hard-linked to
-    // --out keeps its contents.
+    // --out keeps its contents. What is no file (/dev/stdout, a FIFO) is written to as it is:
+    // renaming over it would replace the device.
     crate::stop_on_signals();
-    let partial = match &args.out {
-        Some(path) => Some(partial_beside(path)?),
-        None => None,
-    };
-    let sink: Box<dyn Write> = match &partial {
-        Some(file) => Box::new(file.as_file()),
-        None => Box::new(io::stdout().lock()),
+    let into_file = args
+        .out
+        .as_ref()
+        .filter(|p| fs::metadata(p).map_or(true, |m| m.is_file()));
+    let partial = into_file.map(|path| partial_beside(path)).transpose()?;
+    let sink: Box<dyn Write> = match (&partial, &args.out) {
+        (Some(file), _) => Box::new(file.as_file()),
+        (None, Some(path)) => Box::new(
+            fs::OpenOptions::new()
+                .write(true)
+                .open(path)
+                .with_context(|| format!("opening {}", path.display()))?,
+        ),
+        (None, None) => Box::new(io::stdout().lock()),
     };
     let mut out = BufWriter::new(sink);
-    write!(out, "step,reward,terminated,truncated")?;
+    let target = args
+        .out
+        .as_deref()
+        .unwrap_or(Path::new("standard output"))
+        .display()
+        .to_string();
+    let written = |e: io::Error| anyhow::Error::new(e).context(format!("writing {target}"));
+    write!(out, "step,reward,terminated,truncated").map_err(written)?;
     for i in 0..env.obs_dim() {
-        write!(out, ",obs_{i}")?;
+        write!(out, ",obs_{i}").map_err(written)?;
     }
-    writeln!(out)?;
-    write_row(&mut out, 0, 0.0, false, false, &obs)?;
+    writeln!(out).map_err(written)?;
+    write_row(&mut out, 0, 0.0, false, false, &obs).map_err(written)?;
     for (index, action) in actions.iter().enumerate() {
         if ptn_model::stop::requested() {
             return Err(ptn_model::stop::Stopped.into());
@@ -120,9 +135,10 @@ pub fn run(args: Args) -> Result<()> {
             step.terminated,
             step.truncated,
             &obs,
-        )?;
+        )
+        .map_err(written)?;
     }
-    out.flush()?;
+    out.flush().map_err(written)?;
     drop(out);
     if let (Some(file), Some(path)) = (partial, &args.out) {
         file.persist(path)
