@@ -81,26 +81,8 @@ pub fn run(args: Args) -> Result<()> {
             out.display()
         );
     }
-    // A trace file is written under a temporary name beside it and renamed when complete: a
-    // trace stopped or failed midway leaves no partial file, and an input hard-linked to
-    // --out keeps its contents. What is no file (/dev/stdout, a FIFO) is written to as it is:
-    // renaming over it would replace the device.
     crate::stop_on_signals();
-    let into_file = args
-        .out
-        .as_ref()
-        .filter(|p| fs::metadata(p).map_or(true, |m| m.is_file()));
-    let partial = into_file.map(|path| partial_beside(path)).transpose()?;
-    let sink: Box<dyn Write> = match (&partial, &args.out) {
-        (Some(file), _) => Box::new(file.as_file()),
-        (None, Some(path)) => Box::new(
-            fs::OpenOptions::new()
-                .write(true)
-                .open(path)
-                .with_context(|| format!("opening {}", path.display()))?,
-        ),
-        (None, None) => Box::new(io::stdout().lock()),
-    };
+    let (sink, partial) = open_sink(args.out.as_deref())?;
     let mut out = BufWriter::new(sink);
     let target = args
         .out
@@ -147,21 +129,36 @@ pub fn run(args: Args) -> Result<()> {
     Ok(())
 }
 
-/// An empty file in `target`'s folder, removed when dropped unless persisted, readable as an
-/// ordinary output file is.
-fn partial_beside(target: &Path) -> Result<tempfile::NamedTempFile> {
+/// Where the trace goes: standard output; `out` itself where it is no regular file
+/// (/dev/stdout, a FIFO: renaming over it would replace it); else a temporary file beside
+/// `out` (returned too), which the caller renames to `out` once the trace is complete, so
+/// that a trace stopped or failed midway leaves no partial file and an input hard-linked to
+/// `out` keeps its contents.
+fn open_sink(out: Option<&Path>) -> Result<(Box<dyn Write>, Option<tempfile::NamedTempFile>)> {
     use std::os::unix::fs::PermissionsExt as _;
-    let folder = match target.parent() {
+    let Some(out) = out else {
+        return Ok((Box::new(io::stdout().lock()), None));
+    };
+    let opening = || format!("opening {}", out.display());
+    if fs::metadata(out).is_ok_and(|m| !m.is_file()) {
+        let file = fs::OpenOptions::new()
+            .write(true)
+            .open(out)
+            .with_context(opening)?;
+        return Ok((Box::new(file), None));
+    }
+    let folder = match out.parent() {
         Some(p) if !p.as_os_str().is_empty() => p,
         _ => Path::new("."),
     };
-    let file = tempfile::Builder::new()
+    let partial = tempfile::Builder::new()
         .prefix(".trace.partial-")
         .tempfile_in(folder)
-        .with_context(|| format!("creating {}", target.display()))?;
-    fs::set_permissions(file.path(), fs::Permissions::from_mode(0o644))
-        .with_context(|| format!("creating {}", target.display()))?;
-    Ok(file)
+        .with_context(opening)?;
+    // Readable as an output file is, not only by its owner.
+    fs::set_permissions(partial.path(), fs::Permissions::from_mode(0o644)).with_context(opening)?;
+    let file = partial.as_file().try_clone().with_context(opening)?;
+    Ok((Box::new(file), Some(partial)))
 }
 
 fn write_row(
