@@ -204,10 +204,18 @@ const MAX_WIDTH: usize = 8192;
 /// The most steps of one iteration (2²⁰): Humanoid's observations alone then fill 1.6 GB.
 const MAX_ITERATION_STEPS: usize = 1 << 20;
 
+/// The largest configuration file read (every setting takes a few kB): a wrong file gets an
+/// error, not minutes of parsing and an error as long as the file.
+const MAX_CONFIG_BYTES: u64 = 1 << 20;
+
+/// The largest learning rate accepted: Adam's steps are about this long, and past 1 they
+/// throw the weights out of any range a policy works in.
+const MAX_LEARNING_RATE: f64 = 1.0;
+
 /// A configuration file's settings.
 fn read_table(path: &Path) -> Result<toml::Table> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("reading config {}", path.display()))?;
+    let text = ptn_process::read_small_file(path, MAX_CONFIG_BYTES)
+        .map_err(|e| anyhow::anyhow!("reading config: {e}"))?;
     text.parse::<toml::Table>()
         .with_context(|| format!("config {} is not valid TOML", path.display()))
 }
@@ -327,6 +335,12 @@ impl Config {
             if value.is_nan() || value <= 0.0 || value.is_infinite() {
                 bail!("{name} must be a positive number, got {value}");
             }
+        }
+        if self.learning_rate > MAX_LEARNING_RATE {
+            bail!(
+                "learning_rate must be at most {MAX_LEARNING_RATE}, got {}",
+                self.learning_rate
+            );
         }
         for (name, value) in [("gamma", self.gamma), ("gae_lambda", self.gae_lambda)] {
             if !(0.0..=1.0).contains(&value) {
@@ -478,6 +492,14 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_config_file_past_a_megabyte_is_refused_unread() {
+        let file = tempfile::NamedTempFile::new().unwrap();
+        std::fs::write(file.path(), vec![b'#'; (MAX_CONFIG_BYTES + 1) as usize]).unwrap();
+        let err = format!("{:#}", Config::load(Some(file.path()), &[]).unwrap_err());
+        assert!(err.contains("is longer than 1048576 bytes"), "{err}");
+    }
+
+    #[test]
     fn a_saved_config_without_weight_init_started_from_kaiming_relu() {
         let dir = tempfile::tempdir().unwrap();
         let saved = dir.path().join("config.toml");
@@ -625,6 +647,10 @@ mod tests {
             ),
             ("gamma=1.5", "gamma must lie in [0, 1]"),
             ("learning_rate=0", "learning_rate must be a positive number"),
+            (
+                "learning_rate=16",
+                "learning_rate must be at most 1, got 16",
+            ),
             ("depth=0", "depth must lie in 1..=16"),
             (
                 "hidden_dim=131072",
