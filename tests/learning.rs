@@ -643,22 +643,30 @@ fn finished_run_extends_with_more_steps() {
             && printed.contains("checkpoint_every = 2\n"),
         "{printed}"
     );
+    // A --config beside --resume (a service's first command line) is not read, and said so.
+    let other = dir.path().with_extension("other.toml");
+    std::fs::write(&other, "gamma = 0.5\n").unwrap();
     let output = common::succeed(
         ptn()
             .args(["train", "--resume"])
             .arg(dir.path())
-            .args(["--set", "total_steps=5120"]),
+            .args(["--set", "total_steps=5120", "--config"])
+            .arg(&other),
     );
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(
-        stderr.contains("config.toml lacks checkpoint_every, steps_per_iteration; the run continues with the checkpoint's"),
+        stderr.contains("config.toml lacks checkpoint_every, steps_per_iteration; the run continues with the checkpoint's")
+            && stderr.contains("is not read (give a change with --set)"),
         "{stderr}"
     );
+    std::fs::remove_file(&other).unwrap();
     let expected: Vec<(u64, u64)> = (1..=10).map(|i| (i, i * 512)).collect();
     assert_eq!(progress(dir.path()), expected);
     let config = std::fs::read_to_string(dir.path().join("config.toml")).unwrap();
     assert!(
-        config.contains("steps_per_iteration = 512\n") && config.contains("checkpoint_every = 2\n"),
+        config.contains("steps_per_iteration = 512\n")
+            && config.contains("checkpoint_every = 2\n")
+            && !config.contains("gamma = 0.5"),
         "{config}"
     );
 }

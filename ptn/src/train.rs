@@ -181,6 +181,15 @@ pub fn run(mut args: Args) -> Result<()> {
     {
         args.resume = args.run_dir.take();
     }
+    if let (Some(dir), Some(config)) = (&args.resume, &args.config) {
+        // A service restarted with its first command line resumes with the run's settings.
+        ptn_process::note!(
+            "note: resuming {}: its config.toml holds the run's settings; --config {} is not \
+             read (give a change with --set)",
+            dir.display(),
+            config.display()
+        );
+    }
     if args.depth.is_some() && args.config()?.algo == Algo::Ppo {
         anyhow::bail!("--depth is PPN's and PTN's training depth; PPO has none");
     }
