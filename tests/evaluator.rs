@@ -1299,7 +1299,7 @@ async fn a_python_grpc_client_finds_and_calls_the_evaluator_over_tls_with_the_to
             .args(["eval", "--addr", &server.addr, "--token-file"])
             .arg(&token)
             .arg("status"),
-        "if it serves TLS, reach it at https:// with --tls-ca",
+        "if the server serves TLS, reach it at https:// with --tls-ca",
     );
 
     let output = common::succeed(

@@ -131,11 +131,15 @@ fn status_error(status: tonic::Status) -> anyhow::Error {
             "the server serves no evaluator (it answered Unimplemented); is --addr a learner's?"
         );
     }
-    // What a TLS server (or no gRPC server at all) answers a plain-text HTTP/2 client.
-    if status.code() == tonic::Code::Internal && status.message().contains("h2 protocol error") {
+    // What a plain-text HTTP/2 client hears from a TLS server (or from no gRPC server at
+    // all): an h2 protocol error, or a bare transport error when the server hangs up first.
+    let garbled = (status.code() == tonic::Code::Internal
+        && status.message().contains("h2 protocol error"))
+        || (status.code() == tonic::Code::Unknown && status.message() == "transport error");
+    if garbled {
         return anyhow::anyhow!(
-            "the server does not speak plain-text gRPC ({}): if it serves TLS, reach it at \
-             https:// with --tls-ca",
+            "no plain-text gRPC answer ({}): if the server serves TLS, reach it at https:// \
+             with --tls-ca",
             status.message()
         );
     }
