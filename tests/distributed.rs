@@ -1275,6 +1275,45 @@ fn actors_exit_0_when_the_run_is_finished_and_accepted_segments_are_the_steps_le
     );
 }
 
+/// An actor wider than the run (3 environments for num_envs = 1) is warned about, and every
+/// synchronous iteration still learns from exactly n steps: one environment of its segment.
+#[test]
+fn an_actor_wider_than_the_run_is_warned_about_and_iterations_stay_n_steps() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let (mut learner, url, log) = learner_with_log(&[
+        "--algo",
+        "ppo",
+        "--steps",
+        "2048",
+        "--set",
+        "num_envs=1",
+        "--set",
+        "steps_per_iteration=512",
+        "--set",
+        "eval_every=0",
+        "--run-dir",
+        run.to_str().unwrap(),
+    ]);
+    let mut actor = actor(&url, 3, &[]);
+    assert!(
+        wait_exit(&mut learner, 120).success(),
+        "the learner finishes"
+    );
+    assert!(wait_exit(&mut actor, 15).success());
+    let steps: Vec<String> = rows(&run, "progress.csv")
+        .iter()
+        .map(|r| r.split(',').nth(1).unwrap().to_owned())
+        .collect();
+    assert_eq!(steps, ["512", "1024", "1536", "2048"]);
+    let log = log.lock().unwrap().join("\n");
+    assert!(
+        log.contains("the actor steps 3 environments, more than the run's num_envs = 1"),
+        "{log}"
+    );
+    assert_eq!(common::closing_count(&log, "accepted"), 4, "{log}");
+}
+
 /// A learner of one 2048-step iteration, run in `dir`, finished by one segment uploaded by
 /// hand under the registration it returns, which has not yet heard that the run is finished.
 async fn a_finished_run(dir: &Path) -> (Proc, LearnerClient<Channel>, RegisterResponse) {

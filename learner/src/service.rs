@@ -170,6 +170,21 @@ impl Learner for LearnerService {
         cfg.num_envs = req.num_envs as usize;
         cfg.seed = cfg.seed.wrapping_add(index.wrapping_mul(10_007));
         tracing::info!(actor = %req.actor_id, index, envs = req.num_envs, registration = registration_id, "actor registered");
+        if self.shared.mode == Mode::Sync && req.num_envs as usize > self.cfg.num_envs {
+            tracing::warn!(
+                actor = %req.actor_id,
+                "the actor steps {} environments, more than the run's num_envs = {}: an \
+                 iteration learns from {} steps, {} from each of {} environments, and drops \
+                 the rest of the actor's segment as stale; an actor of --num-envs {} or \
+                 fewer wastes none",
+                req.num_envs,
+                self.cfg.num_envs,
+                self.cfg.steps_per_iteration,
+                self.cfg.horizon(),
+                self.cfg.num_envs,
+                self.cfg.num_envs
+            );
+        }
         let lease = registry.lease();
         Ok(Response::new(RegisterResponse {
             config_toml: cfg.to_toml(),

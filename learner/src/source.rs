@@ -278,8 +278,25 @@ impl SegmentSource for RemoteSource {
             if q.samples >= samples {
                 let mut batch = Vec::new();
                 let mut taken = 0;
+                let mut accepted = 0;
                 while taken < samples {
-                    let s = q.segments.pop_front().expect("enough samples queued");
+                    let mut s = q.segments.pop_front().expect("enough samples queued");
+                    let envs = (samples - taken).div_ceil(s.steps);
+                    if envs < s.num_envs {
+                        // Exactly n steps: the environments that fill the batch. The rest
+                        // is surplus of this version in synchronous mode; asynchronously it
+                        // waits for the next iteration (the segment counts once, when its
+                        // last part is taken or dropped).
+                        let (head, rest) = s.split_envs(envs);
+                        s = head;
+                        if shared.mode == Mode::Sync {
+                            accepted += 1;
+                        } else {
+                            q.segments.push_front(rest);
+                        }
+                    } else {
+                        accepted += 1;
+                    }
                     taken += s.samples();
                     batch.push(s);
                 }
@@ -288,7 +305,7 @@ impl SegmentSource for RemoteSource {
                 shared
                     .counters
                     .accepted
-                    .fetch_add(batch.len() as u64, Ordering::Relaxed);
+                    .fetch_add(accepted, Ordering::Relaxed);
                 if shared.mode == Mode::Sync {
                     // Exactly n steps of weights v: the surplus of this version is stale now.
                     let surplus = q.segments.len() as u64;
@@ -362,6 +379,65 @@ pub(crate) mod tests {
 
     fn segment(version: u64) -> Segment {
         zeros(version, 4, 1, 1)
+    }
+
+    /// Four steps of `envs` environments.
+    fn wide(version: u64, envs: usize) -> Segment {
+        Segment {
+            num_envs: envs,
+            steps: 4,
+            last_obs: vec![0.0; envs].into(),
+            ..zeros(version, 4 * envs, 1, 1)
+        }
+    }
+
+    fn samples(batch: &[Segment]) -> usize {
+        batch.iter().map(Segment::samples).sum()
+    }
+
+    #[test]
+    fn a_synchronous_iteration_takes_exactly_its_steps_from_a_wider_segment() {
+        let shared = Shared::new(Mode::Sync, usize::MAX, crate::registry::DEFAULT_LEASE);
+        let mut source = RemoteSource {
+            shared: shared.clone(),
+            shm: None,
+        };
+        assert!(matches!(shared.offer(segment(0)), Offer::Queued));
+        assert!(matches!(shared.offer(wide(0, 3)), Offer::Queued));
+        let batch = source.next_batch(0, 8).unwrap();
+        assert_eq!(samples(&batch), 8, "n steps, not 4 + 12");
+        assert_eq!(batch[1].num_envs, 1);
+        let c = &shared.counters;
+        assert_eq!(
+            (
+                c.accepted.load(Ordering::Relaxed),
+                c.dropped_stale.load(Ordering::Relaxed),
+                shared.queued()
+            ),
+            (2, 0, 0),
+            "the cut segment counts as accepted; its other environments are not kept"
+        );
+    }
+
+    #[test]
+    fn an_asynchronous_iteration_leaves_a_wider_segments_rest_for_the_next() {
+        let shared = Shared::new(
+            Mode::Async { max_staleness: 1 },
+            usize::MAX,
+            crate::registry::DEFAULT_LEASE,
+        );
+        let mut source = RemoteSource {
+            shared: shared.clone(),
+            shm: None,
+        };
+        assert!(matches!(shared.offer(wide(0, 3)), Offer::Queued));
+        assert_eq!(samples(&source.next_batch(0, 8).unwrap()), 8);
+        let accepted = || shared.counters.accepted.load(Ordering::Relaxed);
+        assert_eq!((accepted(), shared.queued()), (0, 1), "its last part waits");
+        assert!(matches!(shared.offer(segment(0)), Offer::Queued));
+        let batch = source.next_batch(1, 8).unwrap();
+        assert_eq!(batch.iter().map(|s| s.num_envs).collect::<Vec<_>>(), [1, 1]);
+        assert_eq!(accepted(), 2, "each segment once");
     }
 
     #[test]

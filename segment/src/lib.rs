@@ -138,6 +138,86 @@ impl Segment {
     pub fn samples(&self) -> usize {
         self.steps * self.num_envs
     }
+
+    /// The first `envs` environments' columns, and the rest's (`0 < envs < num_envs`), so
+    /// an iteration can take exactly the steps it learns from. The statistics stay with the
+    /// first part (the rest's count is 0), so they are folded in once wherever both go.
+    pub fn split_envs(self, envs: usize) -> (Segment, Segment) {
+        assert!(0 < envs && envs < self.num_envs, "split inside the segment");
+        let (obs_dim, act_dim) = (self.obs_dim, self.act_dim);
+        let columns = |values: &[f32], width: usize, from: usize, to: usize| -> Floats {
+            (0..self.steps)
+                .flat_map(|t| {
+                    let row = t * self.num_envs;
+                    values[(row + from) * width..(row + to) * width]
+                        .iter()
+                        .copied()
+                })
+                .collect::<Vec<_>>()
+                .into()
+        };
+        let flags = |values: &[bool], from: usize, to: usize| -> Vec<bool> {
+            (0..self.steps)
+                .flat_map(|t| values[t * self.num_envs + from..t * self.num_envs + to].to_vec())
+                .collect()
+        };
+        let part = |from: usize, to: usize, stats: bool| {
+            let width = to - from;
+            let unseen = |s: &RunningMeanStd| RunningMeanStd {
+                count: 0.0,
+                ..RunningMeanStd::new(s.dim())
+            };
+            Segment {
+                weights_version: self.weights_version,
+                num_envs: width,
+                steps: self.steps,
+                obs_dim,
+                act_dim,
+                obs: columns(&self.obs, obs_dim, from, to),
+                actions: columns(&self.actions, act_dim, from, to),
+                log_probs: columns(&self.log_probs, 1, from, to),
+                rewards: columns(&self.rewards, 1, from, to),
+                terminated: flags(&self.terminated, from, to),
+                truncated: flags(&self.truncated, from, to),
+                truncated_obs: self
+                    .truncated_obs
+                    .iter()
+                    .filter_map(|(k, o)| {
+                        let (t, e) = (k / self.num_envs, k % self.num_envs);
+                        (from..to)
+                            .contains(&e)
+                            .then(|| (t * width + e - from, o.clone()))
+                    })
+                    .collect(),
+                last_obs: self.last_obs[from * obs_dim..to * obs_dim].to_vec().into(),
+                obs_stats: if stats {
+                    self.obs_stats.clone()
+                } else {
+                    unseen(&self.obs_stats)
+                },
+                return_stats: if stats {
+                    self.return_stats.clone()
+                } else {
+                    unseen(&self.return_stats)
+                },
+                episodes: self
+                    .episodes
+                    .iter()
+                    .filter(|(_, e)| (from..to).contains(&e.env))
+                    .map(|&(t, e)| {
+                        (
+                            t,
+                            Episode {
+                                env: e.env - from,
+                                ..e
+                            },
+                        )
+                    })
+                    .collect(),
+            }
+        };
+        (part(0, envs, true), part(envs, self.num_envs, false))
+    }
 }
 
 /// Segments of equal length side by side: the environments of every segment become columns
@@ -238,5 +318,43 @@ mod tests {
         assert_eq!(j.truncated_obs, vec![(3, vec![100.0]), (5, vec![110.0])]);
         assert_eq!(j.truncated, vec![false, false, false, true, false, true]);
         assert_eq!(j.last_obs, vec![50.0, 60.0, 61.0]);
+    }
+
+    #[test]
+    fn a_split_keeps_each_environment_whole_on_its_side() {
+        // 3 envs, steps 2: samples k = t·3 + e hold k; env 2 is truncated at t = 1.
+        let mut s = segment(3, 0.0);
+        s.obs_stats.count = 6.0;
+        let episode = |env| Episode {
+            env,
+            total_reward: env as f64,
+            length: 2,
+            truncated: env == 2,
+        };
+        s.episodes = vec![(1, episode(0)), (1, episode(2))];
+        let (head, rest) = s.split_envs(1);
+        assert_eq!((head.num_envs, rest.num_envs), (1, 2));
+        assert_eq!(*head.rewards, [0.0, 3.0]);
+        assert_eq!(*rest.rewards, [1.0, 2.0, 4.0, 5.0]);
+        assert_eq!(*rest.obs, [1.0, 2.0, 4.0, 5.0]);
+        assert_eq!(rest.truncated, vec![false, false, false, true]);
+        assert_eq!(head.truncated_obs, vec![]);
+        assert_eq!(rest.truncated_obs, vec![(3, vec![100.0])]);
+        assert_eq!(*head.last_obs, [50.0]);
+        assert_eq!(*rest.last_obs, [51.0, 52.0]);
+        assert_eq!(head.episodes, vec![(1, episode(0))]);
+        assert_eq!(
+            rest.episodes,
+            vec![(
+                1,
+                Episode {
+                    env: 1,
+                    ..episode(2)
+                }
+            )]
+        );
+        // The statistics are folded in once: with the first part.
+        assert_eq!((head.obs_stats.count, rest.obs_stats.count), (6.0, 0.0));
+        assert_eq!(rest.return_stats.count, 0.0);
     }
 }
