@@ -394,6 +394,10 @@ fn a_setting_given_twice_is_refused() {
             &["--algo", "ppo", "--depth", "5"][..],
             "--depth is PPN's and PTN's training depth; PPO has none",
         ),
+        (
+            &["--algo", "ppo", "--set", "depth=3"][..],
+            "--set depth is PPN's and PTN's training depth; PPO has none",
+        ),
         (&["--steps", "9223372036854775808"][..], "--steps"),
         (&["--seed", "18446744073709551615"][..], "--seed"),
     ] {

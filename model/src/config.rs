@@ -233,7 +233,7 @@ impl Config {
     pub fn load_saved(path: &Path, overrides: &[String]) -> Result<Config> {
         let mut table = read_table(path)?;
         as_saved(&mut table);
-        Config::from_table(table, overrides)
+        Config::from_table(table, overrides, Some(path))
     }
 
     /// A run's saved `config.toml` for resuming its checkpoint, with `overrides`: a setting
@@ -252,7 +252,7 @@ impl Config {
                 table.insert(key, value);
             }
         }
-        Ok((Config::from_table(table, overrides)?, taken))
+        Ok((Config::from_table(table, overrides, Some(path))?, taken))
     }
 
     /// A configuration saved with a run or a checkpoint, read as the run was: a saved
@@ -264,7 +264,7 @@ impl Config {
             .parse::<toml::Table>()
             .context("a saved configuration is not valid TOML")?;
         as_saved(&mut table);
-        Config::from_table(table, &[])
+        Config::from_table(table, &[], None)
     }
 
     /// Builds a config from an optional TOML file and `key=value` overrides (values in TOML
@@ -274,36 +274,63 @@ impl Config {
             Some(path) => read_table(path)?,
             None => toml::Table::new(),
         };
-        Config::from_table(table, overrides)
+        Config::from_table(table, overrides, file)
     }
 
-    /// The settings of `table` with `overrides` over them, validated.
-    fn from_table(mut table: toml::Table, overrides: &[String]) -> Result<Config> {
+    /// The settings of `table` (read from `file`, where there is one) with `overrides` over
+    /// them, validated. A setting of the wrong type or name is said to come from the file or
+    /// from the command line.
+    fn from_table(
+        mut table: toml::Table,
+        overrides: &[String],
+        file: Option<&Path>,
+    ) -> Result<Config> {
+        let mut overridden = std::collections::HashSet::new();
         for item in overrides {
             let (key, value) = item
                 .split_once('=')
                 .with_context(|| format!("override '{item}' is not key=value"))?;
             let key = key.trim();
             let value = value.trim();
+            // One TOML value, or else a bare word: never the first of several lines.
             let parsed = format!("v = {value}")
                 .parse::<toml::Table>()
                 .ok()
-                .and_then(|mut t| t.remove("v"))
-                .unwrap_or_else(|| toml::Value::String(value.to_owned()));
+                .filter(|t| t.len() == 1)
+                .and_then(|mut t| t.remove("v"));
+            let parsed = match parsed {
+                Some(parsed) => parsed,
+                None if value.parse::<f64>().is_ok_and(f64::is_infinite) => anyhow::bail!(
+                    "override '{item}': {value} is beyond the range of a 64-bit float"
+                ),
+                None => toml::Value::String(value.to_owned()),
+            };
             table.insert(key.to_owned(), parsed);
+            overridden.insert(key.to_owned());
         }
         // Through a document, so that a wrong value's position names its key.
         let text = toml::to_string(&table).context("writing the settings as TOML")?;
         let config: Config = toml::from_str(&text).map_err(|err| {
-            let key = err.span().and_then(|span| {
+            // The key of the line the error is on, and whether it is the value that is wrong
+            // (an unknown key's message names the key itself).
+            let line = err.span().and_then(|span| {
                 let line_start = text[..span.start].rfind('\n').map_or(0, |i| i + 1);
                 let line = text[line_start..].lines().next()?;
                 let (key, _) = line.split_once('=')?;
-                (span.start > line_start + key.len()).then(|| key.trim().to_owned())
+                Some((key.trim().to_owned(), span.start > line_start + key.len()))
             });
-            match key {
-                Some(key) => anyhow::anyhow!("invalid config: {key}: {}", err.message()),
-                None => anyhow::anyhow!("invalid config: {}", err.message()),
+            let origin = match (&line, file) {
+                (Some((key, _)), _) if overridden.contains(key) => {
+                    " (from the command line)".into()
+                }
+                (_, Some(path)) => format!(" (in {})", path.display()),
+                _ => String::new(),
+            };
+            match line {
+                Some((key, true)) => {
+                    anyhow::anyhow!("invalid config: {key}: {}{origin}", err.message())
+                }
+                _ => anyhow::anyhow!("invalid config: {}{origin}", err.message()),
             }
         })?;
         config.validate()?;
@@ -561,6 +588,27 @@ mod tests {
     }
 
     #[test]
+    fn a_wrong_setting_is_said_to_come_from_the_file_or_the_command_line() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.toml");
+        std::fs::write(&path, "bogus = 1\nepochs = 4\n").unwrap();
+        let err = Config::load(Some(&path), &[]).unwrap_err().to_string();
+        assert!(err.contains("unknown field `bogus`"), "{err}");
+        assert!(err.ends_with(&format!("(in {})", path.display())), "{err}");
+        std::fs::write(&path, "epochs = \"four\"\n").unwrap();
+        let err = Config::load(Some(&path), &[]).unwrap_err().to_string();
+        assert!(err.starts_with("invalid config: epochs: "), "{err}");
+        assert!(err.ends_with(&format!("(in {})", path.display())), "{err}");
+        std::fs::write(&path, "epochs = 4\n").unwrap();
+        for item in ["bogus2=1", "epochs=four"] {
+            let err = Config::load(Some(&path), &[item.into()])
+                .unwrap_err()
+                .to_string();
+            assert!(err.ends_with("(from the command line)"), "{item}: {err}");
+        }
+    }
+
+    #[test]
     fn file_and_overrides_combine_and_round_trip() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("c.toml");
@@ -687,6 +735,14 @@ mod tests {
                 "invalid config: epochs: invalid type: string \"abc\"",
             ),
             ("no_equals_sign", "is not key=value"),
+            (
+                "learning_rate=1e400",
+                "override 'learning_rate=1e400': 1e400 is beyond the range of a 64-bit float",
+            ),
+            (
+                "gamma=0.9\nepochs=3",
+                "invalid config: gamma: invalid type: string \"0.9\\nepochs=3\"",
+            ),
             (
                 "update_threads=65",
                 "update_threads (65) must not exceed minibatch_size (64)",

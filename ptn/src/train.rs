@@ -121,14 +121,18 @@ impl Args {
         .collect()
     }
 
+    /// Whether a `--set` item gives `key`.
+    fn sets(&self, key: &str) -> bool {
+        self.overrides
+            .iter()
+            .any(|item| item.split_once('=').is_some_and(|(k, _)| k.trim() == key))
+    }
+
     /// A setting given both by its flag and by `--set`, which would leave one silently unused.
     fn conflicting_setting(&self) -> Option<&'static str> {
-        self.flag_settings().into_iter().find_map(|(key, _)| {
-            self.overrides
-                .iter()
-                .any(|item| item.split_once('=').is_some_and(|(k, _)| k.trim() == key))
-                .then_some(key)
-        })
+        self.flag_settings()
+            .into_iter()
+            .find_map(|(key, _)| self.sets(key).then_some(key))
     }
 
     /// The folder of a new run: `--run-dir`, or a new one under `--runs`. With
@@ -190,8 +194,13 @@ pub fn run(mut args: Args) -> Result<()> {
             config.display()
         );
     }
-    if args.depth.is_some() && args.config()?.algo == Algo::Ppo {
-        anyhow::bail!("--depth is PPN's and PTN's training depth; PPO has none");
+    if (args.depth.is_some() || args.sets("depth")) && args.config()?.algo == Algo::Ppo {
+        let flag = if args.depth.is_some() {
+            "--depth"
+        } else {
+            "--set depth"
+        };
+        anyhow::bail!("{flag} is PPN's and PTN's training depth; PPO has none");
     }
     if args.print_config {
         // The configuration this command would run with, resumed or new, with or without actors.
