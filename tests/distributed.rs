@@ -574,6 +574,35 @@ fn an_actor_and_a_learner_refuse_addresses_and_sizes_that_cannot_work() {
     }
 }
 
+/// A learner that cannot serve (a TLS file missing, its metrics address taken) says so before
+/// it makes its run folder, so the same command works once the cause is fixed.
+#[test]
+fn a_learner_that_cannot_serve_leaves_no_run_folder() {
+    let dir = tempfile::tempdir().unwrap();
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let taken = taken.local_addr().unwrap().to_string();
+    for (i, (args, says)) in [
+        (
+            &["--tls-cert", "missing.pem", "--tls-key", "missing.key"][..],
+            "--tls-cert missing.pem: No such file",
+        ),
+        (&["--metrics-listen", &taken], "binding the metrics address"),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let run = dir.path().join(format!("run{i}"));
+        common::fail_saying(
+            ptn()
+                .args(["train", "--listen", "127.0.0.1:0", "--run-dir"])
+                .arg(&run)
+                .args(args),
+            says,
+        );
+        assert!(!run.exists(), "{args:?} left {}", run.display());
+    }
+}
+
 /// `train --actors 2` starts its actors again: one killed with SIGKILL is reported and
 /// replaced, and the run ends at full speed (were it not, every remaining synchronous
 /// iteration would wait out the 30 s grace for the dead actor's share).

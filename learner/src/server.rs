@@ -114,9 +114,13 @@ fn tell_actors_the_run_is_finished(shared: &Shared) {
 
 /// A learner bound to its addresses, with the queue its trainer will drain, before it serves:
 /// the trainer is built around [`Bound::source`] first, and its settings say what to accept.
+/// What can fail at start (a taken address, an unreadable TLS file) fails here, before the
+/// trainer makes a run folder.
 pub struct Bound {
     runtime: tokio::runtime::Runtime,
     listener: tokio::net::TcpListener,
+    metrics: Option<tokio::net::TcpListener>,
+    builder: tonic::transport::Server,
     shared: Arc<Shared>,
     shm: Option<Arc<ptn_transport::shm::LearnerPorts>>,
     shm_key: String,
@@ -145,6 +149,15 @@ impl Bound {
         let listener = runtime
             .block_on(tokio::net::TcpListener::bind(opts.listen))
             .with_context(|| format!("binding {}", opts.listen))?;
+        let metrics = match opts.metrics_listen {
+            Some(addr) => Some(
+                runtime
+                    .block_on(tokio::net::TcpListener::bind(addr))
+                    .with_context(|| format!("binding the metrics address {addr}"))?,
+            ),
+            None => None,
+        };
+        let builder = opts.tls.server().map_err(anyhow::Error::msg)?;
         let shared = Shared::new(opts.mode, usize::MAX, opts.lease);
         let shm_key = format!("{}-{}", std::process::id(), listener.local_addr()?.port());
         let shm = if opts.shm {
@@ -157,6 +170,8 @@ impl Bound {
         Ok(Bound {
             runtime,
             listener,
+            metrics,
+            builder,
             shared,
             shm,
             shm_key,
@@ -176,6 +191,8 @@ impl Bound {
         let Bound {
             runtime,
             listener,
+            metrics,
+            mut builder,
             shared,
             shm,
             shm_key,
@@ -198,10 +215,7 @@ impl Bound {
             }
             None => String::new(),
         };
-        if let Some(addr) = opts.metrics_listen {
-            let metrics = runtime
-                .block_on(tokio::net::TcpListener::bind(addr))
-                .with_context(|| format!("binding the metrics address {addr}"))?;
+        if let Some(metrics) = metrics {
             tracing::info!(addr = %metrics.local_addr()?, "metrics on /metrics");
             let board = service.board();
             runtime.spawn(ptn_metrics::serve(
@@ -218,7 +232,6 @@ impl Bound {
             tonic::service::interceptor::InterceptedService::new(learner, move |r| check.check(r));
         let (health, health_service) = tonic_health::server::health_reporter();
         let reflection = ptn_proto::reflection("ptn.v1.Learner")?;
-        let mut builder = opts.tls.server().map_err(anyhow::Error::msg)?;
         let server = runtime.spawn(async move {
             health.set_serving::<LearnerServer<LearnerService>>().await;
             builder
