@@ -111,11 +111,9 @@ pub(crate) async fn session(args: &Args, actor_id: &str, auth: BearerToken) -> R
 /// in front of a restarting learner, and is retried.
 pub(crate) fn no_learner_there(err: &anyhow::Error) -> Option<String> {
     let status = err.downcast_ref::<tonic::Status>()?;
-    (status.code() == tonic::Code::Unimplemented).then(|| {
-        format!(
-            "the address does not serve a PTN learner (check --learner): {}",
-            status.message()
-        )
+    (status.code() == tonic::Code::Unimplemented).then(|| match status.message() {
+        "" => "the address does not serve a PTN learner (check --learner)".to_owned(),
+        said => format!("the address does not serve a PTN learner (check --learner): {said}"),
     })
 }
 
