@@ -383,6 +383,19 @@ fn a_tiny_grid_trains_reports_and_resumes() {
     assert_eq!(fs::read(out.join("report.md")).unwrap(), report);
     assert_eq!(fs::read_to_string(out.join("results.csv")).unwrap(), csv);
     assert!(csv.contains("InvertedPendulum-v4,ptn,3,"), "{csv}");
+    // Nor does a setting that only training could use change it in silence.
+    let refused = Command::new(env!("CARGO_BIN_EXE_ptn"))
+        .args(["reproduce", "--report-only", "--set", "epochs=3", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        !refused.status.success()
+            && err.contains("--set shapes the runs it trains, and --report-only trains none"),
+        "{err}"
+    );
+    assert_eq!(fs::read(out.join("report.md")).unwrap(), report);
     let manifest: Vec<serde_json::Value> =
         serde_json::from_str(&fs::read_to_string(out.join("zoo/manifest.json")).unwrap()).unwrap();
     assert_eq!(manifest.len(), 2, "{manifest:?}");

@@ -134,6 +134,11 @@ pub fn run(args: Args) -> Result<()> {
         }
         None => PathBuf::from("results"),
     };
+    ensure!(
+        !(args.report_only && !args.overrides.is_empty()),
+        "--set shapes the runs it trains, and --report-only trains none: the report reads each \
+         finished run's own config.toml"
+    );
     // Each run's configuration, checked before any folder is touched.
     let asked = match args.report_only {
         true => Vec::new(),
