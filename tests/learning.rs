@@ -564,17 +564,20 @@ fn finished_run_extends_with_more_steps() {
 
     // Settings that would change the network cannot change on resume, nor the init it started
     // from, which the weights on disk already decided, nor the iteration's length, which the
-    // checkpoint's iteration count is in.
-    for (key, value) in [
-        ("depth", "3"),
-        ("weight_init", "kaiming-relu"),
-        ("steps_per_iteration", "4096"),
-        ("seed", "5"),
+    // checkpoint's iteration count is in; `--print-config` refuses them as the resume does.
+    for (key, value, print) in [
+        ("depth", "3", false),
+        ("weight_init", "kaiming-relu", false),
+        ("steps_per_iteration", "4096", false),
+        ("seed", "5", false),
+        ("depth", "3", true),
+        ("seed", "5", true),
     ] {
         let output = ptn()
             .args(["train", "--resume"])
             .arg(dir.path())
             .args(["--set", &format!("{key}={value}")])
+            .args(print.then_some("--print-config"))
             .output()
             .unwrap();
         let stderr = String::from_utf8_lossy(&output.stderr);

@@ -231,14 +231,14 @@ impl RunDir {
 
     /// The settings a resume of this run trains with, `overrides` over them: `config.toml`,
     /// where a setting the file lacks is the latest checkpoint's (see
-    /// [`Config::load_for_resume`]). A run without a checkpoint to resume from (none yet, or
-    /// a `checkpoints/latest` that lost it, which the resume itself reports) reads as saved.
+    /// [`Config::load_for_resume`]), refused as the resume would refuse them. A run without a
+    /// checkpoint to resume from (none yet, or a `checkpoints/latest` that lost it, which the
+    /// resume itself reports) reads as saved.
     pub fn resumed_config(&self, overrides: &[String]) -> Result<Config> {
-        let Ok(path) = self.latest_checkpoint() else {
+        if self.latest_checkpoint().is_err() {
             return Config::load_saved(&self.config_path(), overrides);
-        };
-        let trained = trained_config(&path, &checkpoint::read(&path)?)?;
-        Ok(Config::load_for_resume(&self.config_path(), &trained, overrides)?.0)
+        }
+        Ok(crate::trainer::resumption(self, overrides)?.cfg)
     }
 
     fn progress_path(&self) -> PathBuf {

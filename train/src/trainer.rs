@@ -48,9 +48,59 @@ fn fixed_on_resume(run: &Config, other: &Config) -> Option<(String, String, Stri
         .find(|(key, ..)| FIXED.contains(&key.as_str()))
 }
 
+/// What resuming a run starts from: its settings under the overrides, the settings its
+/// config.toml lacked (taken from the checkpoint), and the latest checkpoint itself.
+pub(crate) struct Resumption {
+    pub cfg: Config,
+    pub taken: Vec<String>,
+    contents: Contents,
+    state: TrainState,
+}
+
+/// The settings `run` resumes with under `overrides`, checked as a resume checks them: the
+/// settings a resumed run keeps, a config.toml edited against its checkpoint, and a
+/// `total_steps` that would end before the iterations already trained.
+pub(crate) fn resumption(run: &RunDir, overrides: &[String]) -> Result<Resumption> {
+    let path = run.latest_checkpoint()?;
+    let contents = checkpoint::read(&path)?;
+    let trained = crate::run::trained_config(&path, &contents)?;
+    let (cfg, _) = Config::load_for_resume(&run.config_path(), &trained, overrides)?;
+    let (saved, taken) = Config::load_for_resume(&run.config_path(), &trained, &[])?;
+    if let Some((field, ..)) = fixed_on_resume(&saved, &cfg) {
+        bail!("{field} cannot change when resuming a run");
+    }
+    // A config.toml edited by hand would meet weights of another shape, or mislabel them.
+    if let Some((field, trained_with, says)) = fixed_on_resume(&trained, &saved) {
+        bail!(
+            "{} says {field} = {says}, but {} was trained with {field} = {trained_with}; \
+             put the run's setting back",
+            run.config_path().display(),
+            path.display(),
+        );
+    }
+    let state: TrainState = serde_json::from_str(contents.meta("train_state")?)
+        .with_context(|| format!("{}: unreadable training state", path.display()))?;
+    // The run ends on an iteration count, which the checkpoint keeps.
+    anyhow::ensure!(
+        cfg.iterations() >= state.iteration,
+        "total_steps = {} ends the run at iteration {}, before the {} it has trained \
+         already; give at least {}",
+        cfg.total_steps,
+        cfg.iterations(),
+        state.iteration,
+        state.iteration * cfg.steps_per_iteration as u64
+    );
+    Ok(Resumption {
+        cfg,
+        taken,
+        contents,
+        state,
+    })
+}
+
 /// Where an iteration's data comes from, and where new weights go.
 pub trait SegmentSource: Send {
-    /// Segments of equal length holding at least `samples` samples that the trainer may learn
+    /// Segments of equal length holding `samples` samples that the trainer may learn
     /// from at weights `version` (the source decides which versions it accepts); blocks until
     /// there are enough.
     fn next_batch(&mut self, version: u64, samples: usize) -> Result<Vec<Segment>>;
@@ -171,14 +221,12 @@ impl Trainer {
         source: impl FnOnce(&Config, u64) -> Result<Box<dyn SegmentSource>>,
     ) -> Result<Trainer> {
         let run = run.held()?;
-        let path = run.latest_checkpoint()?;
-        let contents = checkpoint::read(&path)?;
-        let trained = crate::run::trained_config(&path, &contents)?;
-        let (cfg, _) = Config::load_for_resume(&run.config_path(), &trained, overrides)?;
-        let (saved, taken) = Config::load_for_resume(&run.config_path(), &trained, &[])?;
-        if let Some((field, ..)) = fixed_on_resume(&saved, &cfg) {
-            bail!("{field} cannot change when resuming a run");
-        }
+        let Resumption {
+            cfg,
+            taken,
+            contents,
+            state,
+        } = resumption(&run, overrides)?;
         if !taken.is_empty() {
             ptn_process::note!(
                 "{} lacks {}; the run continues with the checkpoint's",
@@ -186,28 +234,6 @@ impl Trainer {
                 taken.join(", ")
             );
         }
-        // A config.toml edited by hand would meet weights of another shape, or mislabel them.
-        if let Some((field, trained_with, says)) = fixed_on_resume(&trained, &saved) {
-            bail!(
-                "{} says {field} = {says}, but {} was trained with {field} = {trained_with}; \
-                 put the run's setting back",
-                run.config_path().display(),
-                path.display(),
-            );
-        }
-        let state: TrainState = serde_json::from_str(contents.meta("train_state")?)
-            .with_context(|| format!("{}: unreadable training state", path.display()))?;
-        // The run ends on an iteration count (an iteration of remote actors' segments may hold
-        // more than steps_per_iteration samples, so the step count says less).
-        anyhow::ensure!(
-            cfg.iterations() >= state.iteration,
-            "total_steps = {} ends the run at iteration {}, before the {} it has trained \
-             already; give at least {}",
-            cfg.total_steps,
-            cfg.iterations(),
-            state.iteration,
-            state.iteration * cfg.steps_per_iteration as u64
-        );
 
         let source = source(&cfg, state.iteration)?;
         let mut trainer = Trainer::assemble(cfg, run, source)?;
