@@ -54,17 +54,18 @@ pub struct PolicyArgs {
     /// mean, sample or tree.
     #[arg(long, default_value = "tree")]
     policy: String,
-    /// Tree depth d.
-    #[arg(long, default_value_t = 2)]
-    depth: u32,
-    /// Branches b per node.
-    #[arg(long, default_value_t = 5)]
-    branches: u32,
-    #[arg(long, default_value_t = 0.95, allow_negative_numbers = true)]
-    lambda: f64,
-    /// pi-q or q.
-    #[arg(long, default_value = "pi-q")]
-    backup: String,
+    /// Tree depth d [default: 2].
+    #[arg(long)]
+    depth: Option<u32>,
+    /// Branches b per node [default: 5].
+    #[arg(long)]
+    branches: Option<u32>,
+    /// The λ of the backup's mix of depths [default: 0.95].
+    #[arg(long, allow_negative_numbers = true)]
+    lambda: Option<f64>,
+    /// pi-q or q [default: pi-q].
+    #[arg(long)]
+    backup: Option<String>,
 }
 
 impl PolicyArgs {
@@ -87,28 +88,53 @@ impl PolicyArgs {
         match self.policy.as_str() {
             "tree" => format!(
                 "{} d{} b{}",
-                if self.backup == "q" { "Q" } else { "π-Q" },
-                self.depth,
-                self.branches
+                if self.backup() == "q" { "Q" } else { "π-Q" },
+                self.depth.unwrap_or(2),
+                self.branches.unwrap_or(5)
             ),
             other => other.to_owned(),
         }
     }
 
+    fn backup(&self) -> &str {
+        self.backup.as_deref().unwrap_or("pi-q")
+    }
+
     fn to_wire(&self) -> Result<ptn_proto::Policy> {
         let kind = match self.policy.as_str() {
-            "mean" => policy::Kind::Mean(Default::default()),
-            "sample" => policy::Kind::Sample(Default::default()),
+            "mean" | "sample" => {
+                let tree_flags: Vec<&str> = [
+                    ("--depth", self.depth.is_some()),
+                    ("--branches", self.branches.is_some()),
+                    ("--lambda", self.lambda.is_some()),
+                    ("--backup", self.backup.is_some()),
+                ]
+                .into_iter()
+                .filter_map(|(flag, given)| given.then_some(flag))
+                .collect();
+                if !tree_flags.is_empty() {
+                    bail!(
+                        "{}: flags of the tree policy, but --policy {} plans no tree",
+                        tree_flags.join(", "),
+                        self.policy
+                    );
+                }
+                if self.policy == "mean" {
+                    policy::Kind::Mean(Default::default())
+                } else {
+                    policy::Kind::Sample(Default::default())
+                }
+            }
             "tree" => {
-                let backup = match self.backup.as_str() {
+                let backup = match self.backup() {
                     "pi-q" => ptn_proto::Backup::PiQ,
                     "q" => ptn_proto::Backup::Q,
                     other => bail!("unknown backup '{other}'; use pi-q or q"),
                 };
                 policy::Kind::Tree(TreeParams {
-                    depth: self.depth,
-                    branches: self.branches,
-                    lambda: self.lambda,
+                    depth: self.depth.unwrap_or(2),
+                    branches: self.branches.unwrap_or(5),
+                    lambda: self.lambda.unwrap_or(0.95),
                     delta: 0.0,
                     backup: backup as i32,
                 })
@@ -154,6 +180,21 @@ pub fn run(args: Args) -> Result<()> {
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
+    // The query's own mistakes are told before anything is dialled.
+    match &args.query {
+        Query::Status => {}
+        Query::Act {
+            observations,
+            policy,
+            ..
+        } => {
+            parse_observations(observations)?;
+            policy.to_wire()?;
+        }
+        Query::Evaluate { policy, .. } => {
+            policy.to_wire()?;
+        }
+    }
     runtime.block_on(async move {
         let token =
             ptn_transport::load_token(args.token_file.as_deref()).map_err(anyhow::Error::msg)?;
