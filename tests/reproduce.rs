@@ -426,9 +426,10 @@ fn a_grid_at_another_depth_leaves_the_verdicts_to_the_d2_grid() {
             "--tasks",
             "InvertedPendulum-v4",
             "--algos",
-            "ptn",
+            "ppo,ptn",
         ])
         .args(["--seeds", "3", "--steps", "4096", "--eval-episodes", "2"])
+        // The grid's depth is its PTN runs'; its PPO run, which has none, trains all the same.
         .args(["--set", "depth=3", "--out"])
         .arg(&out)
         .output()
@@ -564,6 +565,13 @@ fn unknown_tasks_and_algorithms_are_refused_before_anything_runs() {
         ("--set", "total_steps=5", "use --steps"),
         ("--set", "depht=5", "unknown field `depht`"),
         ("--set", "minibatch_size=0", "minibatch_size"),
+        // Actors that no run's learner could take.
+        (
+            "--actors",
+            "3",
+            "num_envs (1) must be a multiple of --actors (3)",
+        ),
+        ("--actors", "100000", "100000 is not in 1..=64"),
         (
             "--tables",
             "no-such-tables",

@@ -51,8 +51,10 @@ pub struct Args {
     /// or 2) unless `--set update_threads=N` says otherwise.
     #[arg(long, default_value_t = 1)]
     jobs: usize,
-    /// Local actor processes of each run's learner.
-    #[arg(long, default_value_t = 1)]
+    /// Local actor processes of each run's learner (they meet it in shared memory, which
+    /// takes 64 at most).
+    #[arg(long, default_value_t = 1,
+          value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=ptn_transport::shm::MAX_ACTORS as u64))]
     actors: usize,
     /// Episodes of each final evaluation (model-free mean action; π-Q tree for PTN).
     #[arg(long, default_value_t = 10)]
@@ -465,7 +467,19 @@ fn run_settings(args: &Args, spec: &RunSpec) -> Vec<String> {
         "eval_every=0".to_owned(),
         format!("update_threads={threads}"),
     ];
-    settings.extend(args.overrides.iter().cloned());
+    // PPO has no training depth: a grid's depth is its PPN and PTN runs'.
+    let ppo_depth = |item: &String| {
+        spec.algo == Algo::Ppo
+            && item
+                .split_once('=')
+                .is_some_and(|(k, _)| k.trim() == "depth")
+    };
+    settings.extend(
+        args.overrides
+            .iter()
+            .filter(|item| !ppo_depth(item))
+            .cloned(),
+    );
     settings
 }
 
@@ -484,8 +498,16 @@ fn check_settings(args: &Args, specs: &[RunSpec]) -> Result<Vec<Config>> {
     specs
         .iter()
         .map(|spec| {
-            Config::load(None, &run_settings(args, spec))
-                .with_context(|| format!("the settings of {}", spec.name()))
+            let cfg = Config::load(None, &run_settings(args, spec))
+                .with_context(|| format!("the settings of {}", spec.name()))?;
+            ensure!(
+                cfg.num_envs % args.actors == 0,
+                "num_envs ({}) must be a multiple of --actors ({}): each actor steps as many \
+                 environments",
+                cfg.num_envs,
+                args.actors
+            );
+            Ok(cfg)
         })
         .collect()
 }
