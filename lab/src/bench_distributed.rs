@@ -36,8 +36,8 @@ pub struct Args {
     /// Rounds of the transfer measurement over each transport.
     #[arg(long, default_value_t = 9, value_parser = clap::value_parser!(u64).range(1..=100).map(|v| v as usize))]
     rounds: usize,
-    /// Environment steps of each end-to-end run.
-    #[arg(long, default_value_t = 61_440)]
+    /// Environment steps of each end-to-end run (one 2 048-step iteration at least).
+    #[arg(long, default_value_t = 61_440, value_parser = clap::value_parser!(u64).range(2048..))]
     steps: u64,
     /// Only the segment transfer measurement.
     #[arg(long)]

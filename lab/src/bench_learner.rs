@@ -25,9 +25,9 @@ pub struct Args {
     /// Iterations measured per algorithm (after one warm-up iteration).
     #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u64).range(1..=1000))]
     iterations: u64,
-    /// Also train PTN (d = 2) for this many steps with the default settings and time it; the
-    /// run folder is kept under --runs.
-    #[arg(long)]
+    /// Also train PTN (d = 2) for this many steps (one 2 048-step iteration at least) with
+    /// the default settings and time it; the run folder is kept under --runs.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(2048..))]
     full_run: Option<u64>,
     /// Where the full run's folder goes.
     #[arg(long, default_value = "runs")]
