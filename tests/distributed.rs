@@ -1337,7 +1337,7 @@ fn an_actor_wider_than_the_run_is_warned_about_and_iterations_stay_n_steps() {
     assert_eq!(steps, ["512", "1024", "1536", "2048"]);
     let log = log.lock().unwrap().join("\n");
     assert!(
-        log.contains("the actor steps 3 environments, more than the run's num_envs = 1"),
+        log.contains("the actor steps 3 environments, more than the run takes"),
         "{log}"
     );
     assert_eq!(common::closing_count(&log, "accepted"), 4, "{log}");

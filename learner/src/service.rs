@@ -122,6 +122,36 @@ impl Drop for Held<'_> {
 }
 
 /// How a registry refusal reaches the actor.
+/// What is lost to an actor of `envs` environments when the run's iterations cannot take all
+/// of its segments: an iteration learns from `num_envs` environments' worth of segments, so
+/// the rest of a wider one is dropped at once (synchronous mode) or once it outlives
+/// `--max-staleness`.
+fn wider_than_the_run(cfg: &Config, mode: Mode, envs: usize) -> Option<String> {
+    let (run, n, each) = (cfg.num_envs, cfg.steps_per_iteration, cfg.horizon());
+    let (usable, lost) = match mode {
+        Mode::Sync => (
+            run,
+            "drops the rest of each of its segments as stale".to_owned(),
+        ),
+        Mode::Async { max_staleness } => {
+            let iterations = (max_staleness as usize).saturating_add(1);
+            let lost = format!(
+                "drops what is left of one of its segments after {iterations} iterations \
+                 (--max-staleness {max_staleness})"
+            );
+            (run.saturating_mul(iterations), lost)
+        }
+    };
+    (envs > usable).then(|| {
+        format!(
+            "the actor steps {envs} environments, more than the run takes: an iteration learns \
+             from {n} steps, {each} from each of num_envs = {run} environments, and {lost}; an \
+             actor of --num-envs {usable} or fewer wastes none, and so does a run whose \
+             num_envs counts all its actors' environments"
+        )
+    })
+}
+
 fn refusal_status(refusal: Refusal) -> Status {
     match refusal {
         Refusal::Unregistered(m) => Status::failed_precondition(m),
@@ -170,20 +200,9 @@ impl Learner for LearnerService {
         cfg.num_envs = req.num_envs as usize;
         cfg.seed = cfg.seed.wrapping_add(index.wrapping_mul(10_007));
         tracing::info!(actor = %req.actor_id, index, envs = req.num_envs, registration = registration_id, "actor registered");
-        if self.shared.mode == Mode::Sync && req.num_envs as usize > self.cfg.num_envs {
-            tracing::warn!(
-                actor = %req.actor_id,
-                "the actor steps {} environments, more than the run's num_envs = {}: an \
-                 iteration learns from {} steps, {} from each of {} environments, and drops \
-                 the rest of the actor's segment as stale; an actor of --num-envs {} or \
-                 fewer wastes none",
-                req.num_envs,
-                self.cfg.num_envs,
-                self.cfg.steps_per_iteration,
-                self.cfg.horizon(),
-                self.cfg.num_envs,
-                self.cfg.num_envs
-            );
+        if let Some(waste) = wider_than_the_run(&self.cfg, self.shared.mode, req.num_envs as usize)
+        {
+            tracing::warn!(actor = %req.actor_id, "{waste}");
         }
         let lease = registry.lease();
         Ok(Response::new(RegisterResponse {
@@ -448,6 +467,22 @@ mod tests {
             assert!(Instant::now() < deadline, "timed out waiting for {what}");
             tokio::time::sleep(Duration::from_millis(10)).await;
         }
+    }
+
+    #[test]
+    fn an_actor_is_warned_about_only_when_the_run_cannot_take_its_segments() {
+        let cfg = Config::load(None, &["num_envs=2".into()]).unwrap();
+        let warned = |mode, envs| wider_than_the_run(&cfg, mode, envs).is_some();
+        assert!(!warned(Mode::Sync, 2) && warned(Mode::Sync, 3));
+        let async_1 = Mode::Async { max_staleness: 1 };
+        assert!(!warned(async_1, 4) && warned(async_1, 5));
+        let said = wider_than_the_run(&cfg, async_1, 5).unwrap();
+        assert!(
+            said.contains("1024 from each of num_envs = 2 environments")
+                && said.contains("after 2 iterations (--max-staleness 1)")
+                && said.contains("--num-envs 4 or fewer"),
+            "{said}"
+        );
     }
 
     /// With room for one segment and no trainer taking it, the second segment of an upload
