@@ -480,14 +480,15 @@ fn the_stack_runs_on_a_single_node_swarm() {
                 && replicas("evaluator") == "1/1"
         },
     );
+    // Training may advance on the first actor's segments before the second has registered
+    // (a replica counts as running before it has reached the learner): both must join.
     wait_for(
-        "training advancing on the swarm (2 versions)",
+        "training advancing on the swarm (2 versions) with both actors connected",
         Duration::from_secs(300),
-        || version(learner_metrics) >= 2.0,
-    );
-    assert_eq!(
-        metric(learner_metrics, "ptn_learner_actors_connected"),
-        Some(2.0)
+        || {
+            version(learner_metrics) >= 2.0
+                && metric(learner_metrics, "ptn_learner_actors_connected") == Some(2.0)
+        },
     );
     drop(swarm);
     let label = format!("label=com.docker.stack.namespace={stack}");
