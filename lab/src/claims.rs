@@ -942,8 +942,7 @@ mod tests {
             // Table 3's section comes last.
             let line = md
                 .lines()
-                .filter(|l| l.starts_with("| Ant-v4 |"))
-                .last()
+                .rfind(|l| l.starts_with("| Ant-v4 |"))
                 .map(str::to_owned);
             (md, line)
         };

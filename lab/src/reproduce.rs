@@ -137,7 +137,7 @@ pub fn run(args: Args) -> Result<()> {
         None => PathBuf::from("results"),
     };
     ensure!(
-        !(args.report_only && !args.overrides.is_empty()),
+        !args.report_only || args.overrides.is_empty(),
         "--set shapes the runs it trains, and --report-only trains none: the report reads each \
          finished run's own config.toml"
     );

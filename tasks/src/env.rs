@@ -464,7 +464,10 @@ impl Env {
             });
         }
         // Written so that NaN fails too.
-        match values.iter().position(|v| !(v.abs() <= MAX_STATE)) {
+        match values
+            .iter()
+            .position(|v| v.is_nan() || v.abs() > MAX_STATE)
+        {
             Some(index) => Err(TaskError::StateOutOfRange {
                 task: self.task,
                 field,

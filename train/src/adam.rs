@@ -347,8 +347,7 @@ mod tests {
         let vs = nn::VarStore::new(Device::Cpu);
         let x = vs.root().zeros("x", &[2]);
         let mut adam = Adam::new(&vs, 1e-8);
-        let _ = adam
-            .gradient("x")
+        adam.gradient("x")
             .unwrap()
             .copy_(&Tensor::from_slice(&[1.0f32, f32::NAN]));
         assert!(adam.step(0.1, 0.5).is_nan());

@@ -316,7 +316,7 @@ impl RunDir {
             tensorboard::append_scalars(
                 &self.path,
                 e.global_step,
-                &evaluation_scalars(&e.policy, e.mean, e.std),
+                &evaluation_scalars(e.policy, e.mean, e.std),
             )?;
         }
         Ok(())

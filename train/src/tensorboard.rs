@@ -316,7 +316,7 @@ mod tests {
         fs::write(rewrite_file(dir.path()), b"half a copy").unwrap();
         let older = path.with_extension("tmp");
         fs::write(&older, b"an older build's half copy").unwrap();
-        assert_eq!(files(dir.path()).unwrap(), [path.clone()]);
+        assert_eq!(files(dir.path()).unwrap(), std::slice::from_ref(&path));
         let records = [10, 20].map(|step| (step, vec![("loss/loss".into(), step as f64)]));
         rewrite(dir.path(), &records).unwrap();
         let mut left: Vec<_> = fs::read_dir(dir.path())

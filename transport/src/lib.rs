@@ -191,7 +191,10 @@ pub(crate) fn checked_stats(
             "{field}.count must lie in 0..={samples} (the segment's samples), got {count}"
         ));
     }
-    if let Some(i) = mean.iter().position(|m| !(m.abs() <= STATS_LIMIT)) {
+    if let Some(i) = mean
+        .iter()
+        .position(|m| m.is_nan() || m.abs() > STATS_LIMIT)
+    {
         return Err(format!(
             "{field}.mean[{i}] is {:e}; means must lie within ±{STATS_LIMIT:e}",
             mean[i]
@@ -737,7 +740,7 @@ mod tests {
         let err = lying(|e| e.truncated = true);
         assert!(err.contains("episodes[0].truncated is true"), "{err}");
         let mut twice = encode_segment(&segment, "a", TaskId::InvertedPendulum, Tag::default());
-        twice.episodes.push(twice.episodes[0].clone());
+        twice.episodes.push(twice.episodes[0]);
         let err = decode_segment(&twice, &expect).unwrap_err();
         assert!(
             err.contains("episodes[1] does not come after episodes[0]"),
