@@ -549,6 +549,38 @@ fn finished_run_extends_with_more_steps() {
     let config = std::fs::read_to_string(dir.path().join("config.toml")).unwrap();
     assert!(config.contains("total_steps = 4096"), "{config}");
 
+    // Resuming the finished run with a new setting trains nothing, and so saves nothing: the
+    // setting would otherwise reach the next resume that trains, unannounced.
+    let checkpoints = || {
+        let mut files: Vec<_> = std::fs::read_dir(dir.path().join("checkpoints"))
+            .unwrap()
+            .map(|e| {
+                let path = e.unwrap().path();
+                (path.clone(), std::fs::read(path).unwrap())
+            })
+            .collect();
+        files.sort();
+        files
+    };
+    let before = checkpoints();
+    let output = common::succeed(
+        ptn()
+            .args(["train", "--resume"])
+            .arg(dir.path())
+            .args(["--set", "learning_rate=0.1"]),
+    );
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("has trained all its 4096 steps: nothing trains, and learning_rate = 0.1 (was 0.0003) is not saved"),
+        "{stderr}"
+    );
+    assert_eq!(
+        std::fs::read_to_string(dir.path().join("config.toml")).unwrap(),
+        config
+    );
+    assert!(checkpoints() == before, "the checkpoints are as they were");
+    assert_eq!(progress(dir.path()), expected);
+
     // The checkpoint's weights load in Python with the safetensors package.
     let latest = std::fs::read_to_string(dir.path().join("checkpoints/latest")).unwrap();
     let checkpoint = dir.path().join("checkpoints").join(latest.trim());

@@ -48,10 +48,12 @@ fn fixed_on_resume(run: &Config, other: &Config) -> Option<(String, String, Stri
         .find(|(key, ..)| FIXED.contains(&key.as_str()))
 }
 
-/// What resuming a run starts from: its settings under the overrides, the settings its
-/// config.toml lacked (taken from the checkpoint), and the latest checkpoint itself.
+/// What resuming a run starts from: its settings under the overrides, those the overrides
+/// change (key, saved, new), the settings its config.toml lacked (taken from the
+/// checkpoint), and the latest checkpoint itself.
 pub(crate) struct Resumption {
     pub cfg: Config,
+    changed: Vec<(String, String, String)>,
     pub taken: Vec<String>,
     contents: Contents,
     state: TrainState,
@@ -91,6 +93,7 @@ pub(crate) fn resumption(run: &RunDir, overrides: &[String]) -> Result<Resumptio
         state.iteration * cfg.steps_per_iteration as u64
     );
     Ok(Resumption {
+        changed: saved.differences(&cfg),
         cfg,
         taken,
         contents,
@@ -223,10 +226,31 @@ impl Trainer {
         let run = run.held()?;
         let Resumption {
             cfg,
+            changed,
             taken,
             contents,
             state,
         } = resumption(&run, overrides)?;
+        // A run with nothing left to train keeps its settings: saved, a change would only
+        // show up, unannounced, in the next resume that trains.
+        let finished = state.iteration == cfg.iterations();
+        if !changed.is_empty() {
+            let changes: Vec<String> = changed
+                .iter()
+                .map(|(key, was, now)| format!("{key} = {now} (was {was})"))
+                .collect();
+            if finished {
+                ptn_process::note!(
+                    "{} has trained all its {} steps: nothing trains, and {} is not saved; \
+                     give a larger total_steps (--steps) to train on with it",
+                    run.path().display(),
+                    cfg.total_steps,
+                    changes.join(", ")
+                );
+            } else {
+                ptn_process::note!("resuming with {}", changes.join(", "));
+            }
+        }
         if !taken.is_empty() {
             ptn_process::note!(
                 "{} lacks {}; the run continues with the checkpoint's",
@@ -252,7 +276,9 @@ impl Trainer {
         trainer
             .run
             .truncate_logs(state.iteration, state.global_step)?;
-        trainer.run.save_config(&trainer.cfg)?;
+        if !finished {
+            trainer.run.save_config(&trainer.cfg)?;
+        }
         Ok(trainer)
     }
 
@@ -294,6 +320,7 @@ impl Trainer {
     /// A stop request ([`ptn_model::stop`]) ends training at the next iteration boundary with a
     /// checkpoint of the last finished iteration.
     pub fn train(&mut self, mut report: impl FnMut(&IterationReport)) -> Result<()> {
+        let start = self.iteration;
         while self.iteration < self.cfg.iterations() {
             if ptn_model::stop::requested() {
                 break;
@@ -318,7 +345,11 @@ impl Trainer {
                 self.save_checkpoint()?;
             }
         }
-        self.save_checkpoint()?;
+        // A resumed run that trained nothing (finished already, or stopped at once) has its
+        // latest checkpoint as it is.
+        if self.iteration > start || !RunDir::has_checkpoint(self.run.path()) {
+            self.save_checkpoint()?;
+        }
         Ok(())
     }
 
