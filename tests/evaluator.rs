@@ -64,6 +64,11 @@ impl Server {
 
     /// Runs `ptn evaluator --listen 127.0.0.1:0` with what `command` adds (after `ptn`).
     fn run(command: &mut Command) -> Server {
+        Server::run_logging(command, Stdio::null())
+    }
+
+    /// As [`Server::run`], its log (stderr) going to `log`.
+    fn run_logging(command: &mut Command, log: impl Into<Stdio>) -> Server {
         let mut evaluator = ptn();
         evaluator.args(["evaluator", "--listen", "127.0.0.1:0"]);
         evaluator.args(command.get_args());
@@ -75,7 +80,7 @@ impl Server {
         }
         let mut child = evaluator
             .stdout(Stdio::piped())
-            .stderr(Stdio::null())
+            .stderr(log)
             .spawn()
             .unwrap();
         let mut line = String::new();
@@ -692,6 +697,17 @@ async fn follows_the_weights_a_run_publishes() {
     );
 
     train(&run, "ptn");
+    serves_version(&mut client, 4).await;
+    let reply = client
+        .act(act(2, 4, tree(2, 2, 0.95)))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(reply.weights_version, 4);
+}
+
+/// Waits (20 s at most) until the evaluator serves weights `version`.
+async fn serves_version(client: &mut EvaluatorClient<Channel>, version: u64) {
     let deadline = Instant::now() + Duration::from_secs(20);
     loop {
         let s = client
@@ -699,22 +715,70 @@ async fn follows_the_weights_a_run_publishes() {
             .await
             .unwrap()
             .into_inner();
-        if s.weights_version == 4 {
-            break;
+        if s.weights_version == version {
+            return;
         }
         assert!(
             Instant::now() < deadline,
-            "the evaluator never picked up the final weights (at {})",
+            "the evaluator never picked up weights {version} (at {})",
             s.weights_version
         );
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
-    let reply = client
-        .act(act(2, 4, tree(2, 2, 0.95)))
-        .await
-        .unwrap()
-        .into_inner();
-    assert_eq!(reply.weights_version, 4);
+}
+
+/// A followed run whose checkpoints stop being readable is warned about, once, and the last
+/// weights loaded stay served.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_followed_run_that_breaks_is_warned_about_and_its_last_weights_stay() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    train(&run, "ptn");
+    let log = dir.path().join("evaluator.log");
+    let server = Server::run_logging(
+        Command::new("ptn").args([
+            "--weights",
+            run.to_str().unwrap(),
+            "--follow",
+            "--poll-ms",
+            "50",
+        ]),
+        std::fs::File::create(&log).unwrap(),
+    );
+    let mut client = server.client().await;
+    serves_version(&mut client, 4).await;
+    assert_eq!(
+        client
+            .act(act(1, 4, mean()))
+            .await
+            .unwrap()
+            .into_inner()
+            .weights_version,
+        4
+    );
+    std::fs::write(
+        run.join("checkpoints/latest"),
+        "checkpoint-999999.safetensors\n",
+    )
+    .unwrap();
+    tokio::time::sleep(Duration::from_millis(1000)).await;
+    let said = std::fs::read_to_string(&log).unwrap();
+    assert_eq!(
+        said.matches("the followed weights cannot be read, the last loaded stay served")
+            .count(),
+        1,
+        "{said}"
+    );
+    assert!(said.contains("checkpoint-999999.safetensors"), "{said}");
+    assert_eq!(
+        client
+            .act(act(1, 4, mean()))
+            .await
+            .unwrap()
+            .into_inner()
+            .weights_version,
+        4
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -137,9 +137,16 @@ impl Engine {
         }
     }
 
-    /// Takes `leaves` of the bound on leaves in flight, or refuses the call.
+    /// Takes `leaves` of the bound on leaves in flight, or refuses the call: for now when
+    /// other calls hold the rest, for good when the call alone is past the bound.
     fn reserve(&self, leaves: u64) -> Result<Reserved<'_>, EngineError> {
         let bound = self.limits.max_leaves_in_flight.min(u64::MAX as u128) as u64;
+        if leaves > bound {
+            return Err(EngineError::Invalid(format!(
+                "this call's {leaves} tree leaves are more than the {bound} this evaluator \
+                 plans at once (--max-leaves-in-flight): send fewer rows or a smaller tree"
+            )));
+        }
         self.leaves_in_flight
             .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |now| {
                 now.checked_add(leaves).filter(|total| *total <= bound)
@@ -498,6 +505,9 @@ fn toml_config(contents: &checkpoint::Contents) -> anyhow::Result<ptn_model::Con
 /// Unreadable checkpoints are reported and skipped; the previous weights stay in use.
 pub async fn follow(engine: Arc<Engine>, source: PathBuf, every: Duration) {
     let mut seen: Option<(PathBuf, Option<SystemTime>)> = None;
+    // Said once each time it changes: a run not started yet waits quietly, a source that
+    // breaks after serving is warned about (the last weights loaded stay served).
+    let mut unreadable: Option<String> = None;
     loop {
         match resolve_source(&source) {
             Ok(current) if seen.as_ref() != Some(&current) => {
@@ -516,8 +526,18 @@ pub async fn follow(engine: Arc<Engine>, source: PathBuf, every: Duration) {
                 }
                 seen = Some(current);
             }
-            Ok(_) => {}
-            Err(err) => tracing::debug!(source = %source.display(), "no weights yet: {err:#}"),
+            Ok(_) => unreadable = None,
+            Err(err) => {
+                let said = format!("{err:#}");
+                if unreadable.as_ref() != Some(&said) {
+                    if seen.is_some() {
+                        tracing::warn!(source = %source.display(), "the followed weights cannot be read, the last loaded stay served: {said}");
+                    } else {
+                        tracing::info!(source = %source.display(), "no weights to serve yet: {said}");
+                    }
+                    unreadable = Some(said);
+                }
+            }
         }
         tokio::time::sleep(every).await;
     }
@@ -531,6 +551,24 @@ mod tests {
     fn zoo(file: &str) -> Agent {
         let grid = Path::new(env!("CARGO_MANIFEST_DIR")).join("../results/reproduce/zoo");
         Agent::load(&grid.join(file)).unwrap()
+    }
+
+    #[test]
+    fn a_call_past_the_bound_on_leaves_in_flight_is_invalid_not_told_to_wait() {
+        let engine = Engine::new(Limits {
+            max_leaves_in_flight: 10,
+            ..Limits::default()
+        });
+        let held = engine.reserve(6).unwrap();
+        assert!(matches!(engine.reserve(5), Err(EngineError::Exhausted(_))));
+        match engine.reserve(11) {
+            Err(EngineError::Invalid(said)) => {
+                assert!(said.contains("--max-leaves-in-flight"), "{said}")
+            }
+            _ => panic!("a call no wait could let through"),
+        }
+        drop(held);
+        assert!(engine.reserve(10).is_ok());
     }
 
     #[test]
