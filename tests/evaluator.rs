@@ -852,6 +852,24 @@ fn limits_no_call_could_pass_are_refused_before_the_evaluator_starts() {
             .args(["--weights", "never-read.safetensors"]),
         "--tls-ca applies to the link to a learner (--learner); an evaluator of --weights has none",
     );
+    // Nor are the flags of following a run folder taken without one.
+    for (args, says) in [
+        (
+            &["--weights", "never-read.safetensors", "--poll-ms", "5"][..],
+            "--poll-ms is how often --follow looks for new weights; give --follow too",
+        ),
+        (
+            &["--learner", "http://127.0.0.1:9", "--follow"],
+            "--follow watches a --weights run folder",
+        ),
+    ] {
+        common::fail_saying(
+            ptn()
+                .args(["evaluator", "--listen", "127.0.0.1:0"])
+                .args(args),
+            says,
+        );
+    }
 }
 
 /// Every folder named `zoo` under `results/` (the grid's, its ablations', Table 3's), each

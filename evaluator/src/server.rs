@@ -33,9 +33,9 @@ pub struct Args {
     /// Keep following the run folder (or file) and load each new checkpoint it publishes.
     #[arg(long)]
     pub follow: bool,
-    /// How often to look for new weights when following, in milliseconds.
-    #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..))]
-    pub poll_ms: u64,
+    /// How often to look for new weights when following, in milliseconds [default: 1000].
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    pub poll_ms: Option<u64>,
     /// Most observations in one Act.
     #[arg(long, default_value_t = Limits::default().max_rows,
           value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
@@ -116,6 +116,16 @@ pub async fn serve_on(
             "{flag} applies to the link to a learner (--learner); an evaluator of --weights has none"
         );
     }
+    // Flags of one weights source given with another would be ignored in silence.
+    if args.learner.is_some() && args.follow {
+        anyhow::bail!(
+            "--follow watches a --weights run folder; --learner streams every version the \
+             learner publishes already"
+        );
+    }
+    if !args.follow && args.poll_ms.is_some() {
+        anyhow::bail!("--poll-ms is how often --follow looks for new weights; give --follow too");
+    }
     let token =
         ptn_transport::load_token(args.token_file.as_deref()).map_err(anyhow::Error::msg)?;
     if let Some(warning) =
@@ -145,7 +155,7 @@ pub async fn serve_on(
             tokio::spawn(engine::follow(
                 engine.clone(),
                 path.clone(),
-                Duration::from_millis(args.poll_ms),
+                Duration::from_millis(args.poll_ms.unwrap_or(1000)),
             ));
             path.display().to_string()
         }
