@@ -399,6 +399,18 @@ fn a_setting_given_twice_is_refused() {
             "--set depth is PPN's and PTN's training depth; PPO has none",
         ),
         (&["--steps", "9223372036854775808"][..], "--steps"),
+        (
+            &["--set", "epochs=3", "--set", "epochs=4"][..],
+            "--set epochs is given twice; give it once",
+        ),
+        (
+            &["--resume", "a-run", "--runs", "elsewhere"][..],
+            "cannot be used with",
+        ),
+        (
+            &["--listen", "127.0.0.1:0", "--transport", "grpc"][..],
+            "--transport is the data plane of the local actors",
+        ),
         (&["--seed", "18446744073709551615"][..], "--seed"),
     ] {
         common::fail_saying(ptn().arg("train").args(args).arg("--print-config"), says);

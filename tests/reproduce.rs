@@ -430,10 +430,20 @@ fn a_grid_at_another_depth_leaves_the_verdicts_to_the_d2_grid() {
         ])
         .args(["--seeds", "3", "--steps", "4096", "--eval-episodes", "2"])
         // The grid's depth is its PTN runs'; its PPO run, which has none, trains all the same.
-        .args(["--set", "depth=3", "--out"])
+        // A --set of what the grid gives by default (update_threads) replaces it.
+        .args(["--set", "depth=3", "--set", "update_threads=1", "--out"])
         .arg(&out)
         .output()
         .unwrap());
+    for (run, depth) in [("ppo", 2), ("ptn", 3)] {
+        let config = out.join(format!("runs/InvertedPendulum-v4-{run}-s3/config.toml"));
+        let config = fs::read_to_string(config).unwrap();
+        assert!(
+            config.contains(&format!("depth = {depth}\n"))
+                && config.contains("update_threads = 1\n"),
+            "{config}"
+        );
+    }
     let report = fs::read_to_string(out.join("report.md")).unwrap();
     assert!(
         report.contains("These PTN and PPN runs train at depth 3, not the grid's d = 2"),
@@ -576,6 +586,11 @@ fn unknown_tasks_and_algorithms_are_refused_before_anything_runs() {
             "--tables",
             "no-such-tables",
             "--tables no-such-tables: no such folder",
+        ),
+        (
+            "--tables",
+            concat!(env!("CARGO_MANIFEST_DIR"), "/Cargo.toml"),
+            "Cargo.toml: not a folder",
         ),
     ] {
         let output = reproduce(&out, &[flag, value]);

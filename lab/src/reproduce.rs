@@ -129,8 +129,13 @@ pub fn run(args: Args) -> Result<()> {
         Some(dir) => {
             ensure!(
                 dir.is_dir(),
-                "--tables {}: no such folder (it holds `ptn experiment`'s table1/ and table2/)",
-                dir.display()
+                "--tables {}: {} (it holds `ptn experiment`'s table1/ and table2/)",
+                dir.display(),
+                if dir.exists() {
+                    "not a folder"
+                } else {
+                    "no such folder"
+                }
             );
             dir.clone()
         }
@@ -467,13 +472,13 @@ fn run_settings(args: &Args, spec: &RunSpec) -> Vec<String> {
         "eval_every=0".to_owned(),
         format!("update_threads={threads}"),
     ];
+    let key = |item: &String| item.split_once('=').map(|(k, _)| k.trim().to_owned());
+    // The user's --set replaces a default of the grid's (train takes each key once).
+    let given: Vec<Option<String>> = args.overrides.iter().map(key).collect();
+    settings.retain(|item| !given.contains(&key(item)));
     // PPO has no training depth: a grid's depth is its PPN and PTN runs'.
-    let ppo_depth = |item: &String| {
-        spec.algo == Algo::Ppo
-            && item
-                .split_once('=')
-                .is_some_and(|(k, _)| k.trim() == "depth")
-    };
+    let ppo_depth =
+        |item: &&String| spec.algo == Algo::Ppo && key(item).as_deref() == Some("depth");
     settings.extend(
         args.overrides
             .iter()

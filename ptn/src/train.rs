@@ -39,7 +39,7 @@ pub struct Args {
     #[arg(long, conflicts_with = "resume")]
     run_dir: Option<PathBuf>,
     /// Where new run folders go.
-    #[arg(long, default_value = "runs")]
+    #[arg(long, default_value = "runs", conflicts_with_all = ["resume", "run_dir"])]
     runs: PathBuf,
     /// Continue the run in this folder from its latest checkpoint (--set may extend total_steps).
     #[arg(long)]
@@ -128,6 +128,19 @@ impl Args {
             .any(|item| item.split_once('=').is_some_and(|(k, _)| k.trim() == key))
     }
 
+    /// A key that two `--set` items give, of which only the last would count.
+    fn setting_given_twice(&self) -> Option<&str> {
+        let keys: Vec<&str> = self
+            .overrides
+            .iter()
+            .filter_map(|item| item.split_once('=').map(|(k, _)| k.trim()))
+            .collect();
+        keys.iter()
+            .enumerate()
+            .find(|(i, key)| keys[..*i].contains(key))
+            .map(|(_, key)| *key)
+    }
+
     /// A setting given both by its flag and by `--set`, which would leave one silently unused.
     fn conflicting_setting(&self) -> Option<&'static str> {
         self.flag_settings()
@@ -175,6 +188,9 @@ impl Args {
 
 pub fn run(mut args: Args) -> Result<()> {
     crate::stop_on_signals();
+    if let Some(key) = args.setting_given_twice() {
+        anyhow::bail!("--set {key} is given twice; give it once");
+    }
     if let Some(key) = args.conflicting_setting() {
         let flag = if key == "total_steps" { "steps" } else { key };
         anyhow::bail!("--{flag} and --set {key}=… both set {key}; give one");
@@ -201,6 +217,12 @@ pub fn run(mut args: Args) -> Result<()> {
             "--set depth"
         };
         anyhow::bail!("{flag} is PPN's and PTN's training depth; PPO has none");
+    }
+    if args.actors == 0 && args.listen.is_some() && args.transport.is_some() {
+        anyhow::bail!(
+            "--transport is the data plane of the local actors (--actors N); actors that join \
+             choose theirs (`ptn actor --transport`)"
+        );
     }
     if args.print_config {
         // The configuration this command would run with, resumed or new, with or without actors.
