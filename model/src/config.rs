@@ -292,6 +292,10 @@ impl Config {
                 .with_context(|| format!("override '{item}' is not key=value"))?;
             let key = key.trim();
             let value = value.trim();
+            anyhow::ensure!(
+                !key.is_empty(),
+                "override '{item}' names no setting before its '='"
+            );
             // One TOML value, or else a bare word: never the first of several lines.
             let parsed = format!("v = {value}")
                 .parse::<toml::Table>()
@@ -302,6 +306,9 @@ impl Config {
                 Some(parsed) => parsed,
                 None if value.parse::<f64>().is_ok_and(f64::is_infinite) => anyhow::bail!(
                     "override '{item}': {value} is beyond the range of a 64-bit float"
+                ),
+                None if value.parse::<i128>().is_ok() => anyhow::bail!(
+                    "override '{item}': {value} is beyond the range of a 64-bit integer"
                 ),
                 None => toml::Value::String(value.to_owned()),
             };
@@ -735,6 +742,11 @@ mod tests {
                 "invalid config: epochs: invalid type: string \"abc\"",
             ),
             ("no_equals_sign", "is not key=value"),
+            ("=1", "override '=1' names no setting before its '='"),
+            (
+                "epochs=99999999999999999999",
+                "99999999999999999999 is beyond the range of a 64-bit integer",
+            ),
             (
                 "learning_rate=1e400",
                 "override 'learning_rate=1e400': 1e400 is beyond the range of a 64-bit float",

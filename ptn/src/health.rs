@@ -19,7 +19,7 @@ pub struct Args {
     #[arg(long, default_value = "")]
     service: String,
     /// Give up after this many milliseconds.
-    #[arg(long, default_value_t = 3000)]
+    #[arg(long, default_value_t = 3000, value_parser = clap::value_parser!(u64).range(1..))]
     timeout_ms: u64,
     #[command(flatten)]
     tls: ptn_transport::tls::ClientTls,

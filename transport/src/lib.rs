@@ -442,13 +442,17 @@ impl TokenCheck {
         let Some(expected) = &self.token else {
             return Ok(request);
         };
-        let given = request
-            .metadata()
-            .get("authorization")
-            .and_then(|v| v.to_str().ok())
+        let header = request.metadata().get("authorization").ok_or_else(|| {
+            tonic::Status::unauthenticated("missing authorization: Bearer <token>")
+        })?;
+        let given = header
+            .to_str()
+            .ok()
             .and_then(bearer_credentials)
             .ok_or_else(|| {
-                tonic::Status::unauthenticated("missing authorization: Bearer <token>")
+                tonic::Status::unauthenticated(
+                    "the authorization header is not of the form Bearer <token>",
+                )
             })?;
         if given.as_bytes().ct_eq(expected).into() {
             Ok(request)
@@ -850,5 +854,13 @@ mod tests {
                 "{refused}"
             );
         }
+        // What is wrong is said: no header, another scheme, another token.
+        let said = |request| check.check(request).unwrap_err().message().to_owned();
+        assert!(said(tonic::Request::new(())).starts_with("missing authorization"));
+        let mut basic = tonic::Request::new(());
+        basic
+            .metadata_mut()
+            .insert("authorization", "Basic k".parse().unwrap());
+        assert!(said(basic).contains("not of the form Bearer <token>"));
     }
 }
