@@ -25,6 +25,41 @@ use ptn_model::config::{Algo, Config};
 pub type Curve = (String, Vec<(f64, f64)>);
 
 const EVALUATIONS_HEADER: &str = "iteration,global_step,policy,episodes,mean_return,std_return\n";
+const EPISODES_HEADER: &str = "global_step,env,return,length,truncated\n";
+
+/// `progress.csv`'s header: a column for every loss term of `cfg`'s algorithm and depth.
+fn progress_header(cfg: &Config) -> String {
+    let (p, v, r) = loss_columns(cfg);
+    let mut header: Vec<String> = [
+        "iteration",
+        "global_step",
+        "wall_seconds",
+        "sps",
+        "episodes",
+        "recent_return",
+        "learning_rate",
+        "loss",
+    ]
+    .map(String::from)
+    .to_vec();
+    header.extend((0..p).map(|i| format!("policy_loss_{i}")));
+    header.extend((0..v).map(|i| format!("value_loss_{i}")));
+    header.extend((0..r).map(|i| format!("reward_loss_{i}")));
+    header.extend(
+        [
+            "entropy",
+            "approx_kl",
+            "clip_fraction",
+            "explained_variance",
+            "grad_norm",
+            "reward_scale",
+            "collect_seconds",
+            "update_seconds",
+        ]
+        .map(String::from),
+    );
+    header.join(",") + "\n"
+}
 
 /// Checkpoints kept besides the newest.
 const KEEP_CHECKPOINTS: usize = 3;
@@ -260,41 +295,8 @@ impl RunDir {
     /// Writes the config and the logs' headers.
     pub(crate) fn start(&self, cfg: &Config) -> Result<()> {
         self.save_config(cfg)?;
-        let (p, v, r) = loss_columns(cfg);
-        let mut header = vec![
-            "iteration",
-            "global_step",
-            "wall_seconds",
-            "sps",
-            "episodes",
-            "recent_return",
-            "learning_rate",
-            "loss",
-        ]
-        .into_iter()
-        .map(String::from)
-        .collect::<Vec<_>>();
-        header.extend((0..p).map(|i| format!("policy_loss_{i}")));
-        header.extend((0..v).map(|i| format!("value_loss_{i}")));
-        header.extend((0..r).map(|i| format!("reward_loss_{i}")));
-        header.extend(
-            [
-                "entropy",
-                "approx_kl",
-                "clip_fraction",
-                "explained_variance",
-                "grad_norm",
-                "reward_scale",
-                "collect_seconds",
-                "update_seconds",
-            ]
-            .map(String::from),
-        );
-        fs::write(self.progress_path(), header.join(",") + "\n")?;
-        fs::write(
-            self.episodes_path(),
-            "global_step,env,return,length,truncated\n",
-        )?;
+        fs::write(self.progress_path(), progress_header(cfg))?;
+        fs::write(self.episodes_path(), EPISODES_HEADER)?;
         fs::write(self.evaluations_path(), EVALUATIONS_HEADER)?;
         tensorboard::create(&self.path)?;
         Ok(())
@@ -389,17 +391,22 @@ impl RunDir {
     }
 
     /// Drops log rows written after the checkpoint a resumed run continues from.
-    pub(crate) fn truncate_logs(&self, iteration: u64, global_step: u64) -> Result<()> {
-        keep_rows(&self.progress_path(), |first| {
+    pub(crate) fn truncate_logs(
+        &self,
+        cfg: &Config,
+        iteration: u64,
+        global_step: u64,
+    ) -> Result<()> {
+        keep_rows(&self.progress_path(), &progress_header(cfg), |first| {
             first.parse::<u64>().is_ok_and(|i| i <= iteration)
         })?;
         if !self.evaluations_path().exists() {
             fs::write(self.evaluations_path(), EVALUATIONS_HEADER)?;
         }
-        keep_rows(&self.evaluations_path(), |first| {
+        keep_rows(&self.evaluations_path(), EVALUATIONS_HEADER, |first| {
             first.parse::<u64>().is_ok_and(|i| i <= iteration)
         })?;
-        keep_rows(&self.episodes_path(), |first| {
+        keep_rows(&self.episodes_path(), EPISODES_HEADER, |first| {
             first.parse::<u64>().is_ok_and(|s| s <= global_step)
         })?;
         self.rewrite_events()
@@ -580,18 +587,19 @@ fn evaluation_scalars(policy: &str, mean: f64, std: f64) -> Vec<(String, f64)> {
 /// Keeps the header and the rows whose first field satisfies `keep`. A last row without its
 /// newline is an append that a crash cut short, and goes too: its first field may be whole
 /// while the rest is lost.
-fn keep_rows(path: &Path, keep: impl Fn(&str) -> bool) -> Result<()> {
+fn keep_rows(path: &Path, header: &str, keep: impl Fn(&str) -> bool) -> Result<()> {
     let text = fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let whole = match text.rfind('\n') {
-        Some(end) => &text[..=end],
-        None => text.as_str(),
+    // Complete lines only: a row (or header) torn by a kill mid-write is dropped.
+    let whole = text.rfind('\n').map_or("", |end| &text[..=end]);
+    // A header lost (the file emptied, or torn) is written back:
+    // else the first kept row would be read as the header. A file's own header (its first
+    // field no number) stays, as the run's earlier rows were written under it.
+    let mut lines = whole.lines().peekable();
+    let mut out = match lines.next_if(|l| l.split(',').next().unwrap_or("").parse::<f64>().is_err())
+    {
+        Some(own) => format!("{own}\n"),
+        None => header.to_owned(),
     };
-    let mut lines = whole.lines();
-    let mut out = String::new();
-    if let Some(header) = lines.next() {
-        out.push_str(header);
-        out.push('\n');
-    }
     for line in lines.filter(|l| keep(l.split(',').next().unwrap_or(""))) {
         out.push_str(line);
         out.push('\n');
@@ -692,12 +700,15 @@ mod tests {
     fn a_resume_drops_the_rows_after_its_checkpoint_and_a_torn_last_row() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("progress.csv");
+        let header = "iteration,global_step,loss\n";
         let keep = |text: &str| {
             fs::write(&path, text).unwrap();
-            keep_rows(&path, |first| first.parse::<u64>().is_ok_and(|i| i <= 10)).unwrap();
+            keep_rows(&path, header, |first| {
+                first.parse::<u64>().is_ok_and(|i| i <= 10)
+            })
+            .unwrap();
             fs::read_to_string(&path).unwrap()
         };
-        let header = "iteration,global_step,loss\n";
         let rows = "1,512,0.5\n10,5120,0.25\n11,5632,0.125\n";
         assert_eq!(
             keep(&format!("{header}{rows}")),
@@ -709,7 +720,11 @@ mod tests {
             keep(&format!("{header}1,512,0.5\n10,51")),
             format!("{header}1,512,0.5\n")
         );
-        assert_eq!(keep("iteration,global_step"), "iteration,global_step\n");
+        // A header torn, emptied or lost is written back; a file's own header stays.
+        assert_eq!(keep("iteration,glo"), header);
+        assert_eq!(keep(""), header);
+        assert_eq!(keep("1,512,0.5\n"), format!("{header}1,512,0.5\n"));
+        assert_eq!(keep("iteration,step\n1,512\n"), "iteration,step\n1,512\n");
     }
 
     #[test]

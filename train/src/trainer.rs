@@ -275,7 +275,7 @@ impl Trainer {
         trainer.wall_seconds = state.wall_seconds;
         trainer
             .run
-            .truncate_logs(state.iteration, state.global_step)?;
+            .truncate_logs(&trainer.cfg, state.iteration, state.global_step)?;
         if !finished {
             trainer.run.save_config(&trainer.cfg)?;
         }
