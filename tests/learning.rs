@@ -134,6 +134,19 @@ const SMALL: [&str; 10] = [
     "torch_threads=1",
 ];
 
+/// [`SMALL`] with `item` (`key=value`) in place of its own setting of that key (train takes
+/// each key once).
+fn small_but(item: &'static str) -> Vec<&'static str> {
+    let key = item.split_once('=').unwrap().0;
+    SMALL
+        .iter()
+        .map(|arg| match arg.split_once('=') {
+            Some((k, _)) if k == key => item,
+            _ => arg,
+        })
+        .collect()
+}
+
 #[test]
 fn killed_run_resumes_from_its_checkpoint_with_a_continuing_curve() {
     let dir = tempfile::tempdir().unwrap();
@@ -255,8 +268,8 @@ fn sigterm_writes_a_final_checkpoint_and_the_run_resumes() {
     let mut child = ptn()
         .args(["train", "--actors", "1", "--run-dir"])
         .arg(dir.path())
-        .args(SMALL)
-        .args(["--set", "checkpoint_every=1000", "--steps", "16384"])
+        .args(small_but("checkpoint_every=1000"))
+        .args(["--steps", "16384"])
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
         .spawn()
