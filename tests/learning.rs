@@ -517,6 +517,56 @@ fn a_second_sigterm_ends_training_at_once_with_status_143() {
     assert_eq!(status.code(), Some(143), "{status:?}");
 }
 
+/// SIGTERM before the first iteration has ended leaves no checkpoint (nothing was trained,
+/// and weights version 0 reads as none to an evaluator) and says how to start again.
+#[test]
+fn sigterm_before_the_first_iteration_keeps_nothing_and_says_how_to_start_again() {
+    use std::io::BufRead as _;
+    let dir = tempfile::tempdir().unwrap();
+    // A learner with one local actor: its first iteration waits for the actor to start.
+    let mut child = ptn()
+        .args(["train", "--actors", "1", "--run-dir"])
+        .arg(dir.path())
+        .args(SMALL)
+        .args(["--steps", "1024"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stderr = std::io::BufReader::new(child.stderr.take().unwrap());
+    let mut line = String::new();
+    while !line.starts_with("training PTN") {
+        line.clear();
+        assert!(stderr.read_line(&mut line).unwrap() > 0, "ended early");
+    }
+    let pid = child.id().to_string();
+    assert!(
+        Command::new("kill")
+            .args(["-TERM", &pid])
+            .status()
+            .unwrap()
+            .success()
+    );
+    std::thread::spawn(move || for _ in stderr.lines() {});
+    let output = child.wait_with_output().unwrap();
+    assert!(output.status.success(), "{:?}", output.status);
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(
+        stdout.contains("stopped before the first iteration ended: nothing to keep"),
+        "{stdout}"
+    );
+    assert!(!dir.path().join("checkpoints/latest").exists());
+    assert!(progress(dir.path()).is_empty());
+    common::succeed(
+        ptn()
+            .args(["train", "--resume-if-exists", "--run-dir"])
+            .arg(dir.path())
+            .args(SMALL)
+            .args(["--steps", "1024"]),
+    );
+    assert_eq!(progress(dir.path()), [(1, 512), (2, 1024)]);
+}
+
 /// `ptn train … 2>&1 | head -1`: the reader goes away after the first line, and training
 /// still runs to its end and its last checkpoint instead of dying on the closed pipe.
 #[test]

@@ -597,6 +597,15 @@ fn with_progress(
 fn finish(trainer: &Trainer) -> Result<()> {
     // Whole iterations only: the step the run ends at, as the progress line counts it.
     let planned = trainer.cfg.iterations() * trainer.cfg.steps_per_iteration as u64;
+    let dir = trainer.run_dir().path();
+    if ptn_model::stop::requested() && !RunDir::has_checkpoint(dir) {
+        out!(
+            "stopped before the first iteration ended: nothing to keep; start the run again \
+             with --resume-if-exists --run-dir {}",
+            dir.display()
+        )?;
+        return Ok(());
+    }
     if ptn_model::stop::requested() && trainer.global_step() < planned {
         out!(
             "stopped at step {} of {planned}; checkpoint written; continue with --resume {}",

@@ -346,8 +346,10 @@ impl Trainer {
             }
         }
         // A resumed run that trained nothing (finished already, or stopped at once) has its
-        // latest checkpoint as it is.
-        if self.iteration > start || !RunDir::has_checkpoint(self.run.path()) {
+        // latest checkpoint as it is; a new one stopped before its first iteration has
+        // nothing to keep (its initial weights come from its seed), and weights version 0
+        // is what the evaluators read as none.
+        if self.iteration > start {
             self.save_checkpoint()?;
         }
         Ok(())
