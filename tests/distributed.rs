@@ -349,8 +349,10 @@ fn async_learner(algo: &str, num_envs: usize, run: &Path) -> (Proc, String) {
         &[
             "--algo",
             algo,
+            // Far more than a test trains: a quick host finishes 204 800 PPO steps inside
+            // the minute a lease test takes, and the learner then exits under it.
             "--steps",
-            "204800",
+            "20480000",
             "--set",
             &num_envs,
             "--set",
