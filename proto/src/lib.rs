@@ -90,6 +90,13 @@ pub enum MatrixError {
         col: usize,
         value: f64,
     },
+    #[error("{field}: value at row {row}, column {col} is {value:e}, beyond the range of f32")]
+    BeyondF32 {
+        field: &'static str,
+        row: usize,
+        col: usize,
+        value: f64,
+    },
     #[error("{field} is missing")]
     Missing { field: &'static str },
 }
@@ -226,11 +233,17 @@ impl Matrix {
     ) -> Result<Vec<f32>, MatrixError> {
         let (_, width) = self.check_shape(field, cols, max_rows)?;
         if width != 4 {
-            return Ok(self
-                .to_f64_checked(field, cols, max_rows)?
-                .into_iter()
-                .map(|v| v as f32)
-                .collect());
+            let values = self.to_f64_checked(field, cols, max_rows)?;
+            // Narrowed, a finite f64 past f32's range would be infinite.
+            if let Some(i) = values.iter().position(|v| (*v as f32).is_infinite()) {
+                return Err(MatrixError::BeyondF32 {
+                    field,
+                    row: i / cols,
+                    col: i % cols,
+                    value: values[i],
+                });
+            }
+            return Ok(values.into_iter().map(|v| v as f32).collect());
         }
         let values: Vec<f32> = self
             .data
@@ -382,6 +395,12 @@ mod tests {
             inf.to_f32_checked("obs", 1, 2),
             Err(MatrixError::NonFinite { row: 1, col: 0, .. })
         ));
+        let huge = Matrix::from_f64(1, 2, &[0.0, 1e300]);
+        assert_eq!(
+            huge.to_f32_checked("obs", 2, 1).unwrap_err().to_string(),
+            "obs: value at row 0, column 1 is 1e300, beyond the range of f32"
+        );
+        assert!(huge.into_plain().to_f32_checked("obs", 2, 1).is_err());
         let nan = Matrix::from_f64(1, 2, &[0.0, f64::NAN]);
         let err = nan.to_f64_checked("obs", 2, 10).unwrap_err().to_string();
         assert_eq!(
