@@ -223,6 +223,36 @@ fn a_tiny_grid_trains_reports_and_resumes() {
             && err.contains("--set learning_rate=0.0003"),
         "{err}"
     );
+    // Nor one evaluating on another number of episodes.
+    let refused = Command::new(env!("CARGO_BIN_EXE_ptn"))
+        .args([
+            "reproduce",
+            "--tasks",
+            "InvertedPendulum-v4",
+            "--algos",
+            "ppo,ptn",
+        ])
+        .args([
+            "--seeds",
+            "3",
+            "--steps",
+            "4096",
+            "--eval-episodes",
+            "3",
+            "--out",
+        ])
+        .arg(&out)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        !refused.status.success()
+            && err.contains(
+                "InvertedPendulum-v4-ppo-s3 was evaluated on 2 episodes, not 3; give \
+                 --eval-episodes 2"
+            ),
+        "{err}"
+    );
     assert_eq!(
         before,
         fs::read(out.join("runs/InvertedPendulum-v4-ptn-s3/final.json")).unwrap()

@@ -187,6 +187,16 @@ pub fn run(args: Args) -> Result<()> {
                     done.steps,
                     args.steps
                 );
+                // Kept, its final returns would stand beside others of another sample size.
+                ensure!(
+                    done.eval_episodes == args.eval_episodes,
+                    "{} was evaluated on {} episodes, not {}; give --eval-episodes {} or use \
+                     another --out",
+                    spec.name(),
+                    done.eval_episodes,
+                    args.eval_episodes,
+                    done.eval_episodes
+                );
             }
             same_settings(spec, asked, &dir)?;
             match done {
