@@ -421,6 +421,10 @@ fn a_setting_given_twice_is_refused() {
             "cannot be used with",
         ),
         (
+            &["--resume", "a-run", "--resume-if-exists"][..],
+            "cannot be used with",
+        ),
+        (
             &["--listen", "127.0.0.1:0", "--transport", "grpc"][..],
             "--transport is the data plane of the local actors",
         ),

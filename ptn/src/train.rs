@@ -46,7 +46,7 @@ pub struct Args {
     resume: Option<PathBuf>,
     /// With --run-dir: resume the run there if it has a checkpoint, else start it (for a
     /// service that is restarted).
-    #[arg(long, requires = "run_dir")]
+    #[arg(long, requires = "run_dir", conflicts_with = "resume")]
     resume_if_exists: bool,
     /// Print the resolved configuration as TOML and exit.
     #[arg(long)]
