@@ -11,6 +11,11 @@ fn reproduce(out: &Path, extra: &[&str]) -> Output {
 }
 
 fn reproduce_for(out: &Path, steps: &str, extra: &[&str]) -> Output {
+    reproduce_evaluating(out, steps, "2", extra)
+}
+
+/// The tiny grid of `steps` steps a run, each evaluated on `episodes` episodes.
+fn reproduce_evaluating(out: &Path, steps: &str, episodes: &str, extra: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_ptn"))
         .args([
             "reproduce",
@@ -23,7 +28,7 @@ fn reproduce_for(out: &Path, steps: &str, extra: &[&str]) -> Output {
             "--steps",
             steps,
             "--eval-episodes",
-            "2",
+            episodes,
             "--out",
         ])
         .arg(out)
@@ -224,26 +229,7 @@ fn a_tiny_grid_trains_reports_and_resumes() {
         "{err}"
     );
     // Nor one evaluating on another number of episodes.
-    let refused = Command::new(env!("CARGO_BIN_EXE_ptn"))
-        .args([
-            "reproduce",
-            "--tasks",
-            "InvertedPendulum-v4",
-            "--algos",
-            "ppo,ptn",
-        ])
-        .args([
-            "--seeds",
-            "3",
-            "--steps",
-            "4096",
-            "--eval-episodes",
-            "3",
-            "--out",
-        ])
-        .arg(&out)
-        .output()
-        .unwrap();
+    let refused = reproduce_evaluating(&out, "4096", "3", &[]);
     let err = String::from_utf8_lossy(&refused.stderr);
     assert!(
         !refused.status.success()

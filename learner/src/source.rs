@@ -381,6 +381,16 @@ pub(crate) mod tests {
         zeros(version, 4, 1, 1)
     }
 
+    /// A queue in `mode` holding at most `max_pending` samples, and the trainer's view of it.
+    fn queue(mode: Mode, max_pending: usize) -> (Arc<Shared>, RemoteSource) {
+        let shared = Shared::new(mode, max_pending, crate::registry::DEFAULT_LEASE);
+        let source = RemoteSource {
+            shared: shared.clone(),
+            shm: None,
+        };
+        (shared, source)
+    }
+
     /// Four steps of `envs` environments.
     fn wide(version: u64, envs: usize) -> Segment {
         Segment {
@@ -397,11 +407,7 @@ pub(crate) mod tests {
 
     #[test]
     fn a_synchronous_iteration_takes_exactly_its_steps_from_a_wider_segment() {
-        let shared = Shared::new(Mode::Sync, usize::MAX, crate::registry::DEFAULT_LEASE);
-        let mut source = RemoteSource {
-            shared: shared.clone(),
-            shm: None,
-        };
+        let (shared, mut source) = queue(Mode::Sync, usize::MAX);
         assert!(matches!(shared.offer(segment(0)), Offer::Queued));
         assert!(matches!(shared.offer(wide(0, 3)), Offer::Queued));
         let batch = source.next_batch(0, 8).unwrap();
@@ -421,15 +427,7 @@ pub(crate) mod tests {
 
     #[test]
     fn an_asynchronous_iteration_leaves_a_wider_segments_rest_for_the_next() {
-        let shared = Shared::new(
-            Mode::Async { max_staleness: 1 },
-            usize::MAX,
-            crate::registry::DEFAULT_LEASE,
-        );
-        let mut source = RemoteSource {
-            shared: shared.clone(),
-            shm: None,
-        };
+        let (shared, mut source) = queue(Mode::Async { max_staleness: 1 }, usize::MAX);
         assert!(matches!(shared.offer(wide(0, 3)), Offer::Queued));
         assert_eq!(samples(&source.next_batch(0, 8).unwrap()), 8);
         let accepted = || shared.counters.accepted.load(Ordering::Relaxed);
@@ -442,11 +440,7 @@ pub(crate) mod tests {
 
     #[test]
     fn closing_drops_the_queue_refuses_offers_and_ends_waits() {
-        let shared = Shared::new(Mode::Sync, usize::MAX, crate::registry::DEFAULT_LEASE);
-        let mut source = RemoteSource {
-            shared: shared.clone(),
-            shm: None,
-        };
+        let (shared, mut source) = queue(Mode::Sync, usize::MAX);
         assert!(matches!(shared.offer(segment(0)), Offer::Queued));
         assert_eq!(
             shared.counters.accepted.load(Ordering::Relaxed),
@@ -486,15 +480,7 @@ pub(crate) mod tests {
 
     #[test]
     fn a_queued_segment_that_goes_stale_is_counted_once_and_never_as_accepted() {
-        let shared = Shared::new(
-            Mode::Async { max_staleness: 1 },
-            usize::MAX,
-            crate::registry::DEFAULT_LEASE,
-        );
-        let mut source = RemoteSource {
-            shared: shared.clone(),
-            shm: None,
-        };
+        let (shared, mut source) = queue(Mode::Async { max_staleness: 1 }, usize::MAX);
         shared.queue.lock().unwrap().version = 3;
         assert!(matches!(shared.offer(segment(2)), Offer::Queued));
         assert!(matches!(shared.offer(segment(3)), Offer::Queued));
@@ -513,11 +499,7 @@ pub(crate) mod tests {
 
     #[test]
     fn a_held_offer_waits_for_room_and_is_queued_once_a_batch_is_taken() {
-        let shared = Shared::new(Mode::Sync, 4, crate::registry::DEFAULT_LEASE);
-        let mut source = RemoteSource {
-            shared: shared.clone(),
-            shm: None,
-        };
+        let (shared, mut source) = queue(Mode::Sync, 4);
         assert!(matches!(shared.offer(segment(0)), Offer::Queued));
         assert!(matches!(shared.offer(segment(0)), Offer::Full(_)));
         let held = std::thread::spawn({
