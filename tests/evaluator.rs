@@ -214,37 +214,24 @@ async fn every_rpc_answers_and_every_bad_request_is_refused() {
         "mean",
     ]));
     assert!(!acted.stdout.is_empty());
-    common::fail_saying(
-        ptn().args([
-            "eval",
-            "--addr",
-            &server.addr,
-            "act",
-            "--obs",
-            "0,0,0,0",
-            "--lambda",
-            "-0.5",
-        ]),
-        "lambda must lie in [0, 1], got -0.5",
-    );
-    // Tree flags with a policy that plans no tree are refused, not ignored.
-    common::fail_saying(
-        ptn().args([
-            "eval",
-            "--addr",
-            &server.addr,
-            "act",
-            "--obs",
-            "0,0,0,0",
-            "--policy",
-            "mean",
-            "--depth",
-            "3",
-            "--backup",
-            "q",
-        ]),
-        "--depth, --backup: flags of the tree policy, but --policy mean plans no tree",
-    );
+    // A bad tree, and tree flags with a policy that plans no tree (refused, not ignored).
+    for (flags, says) in [
+        (
+            &["--lambda", "-0.5"][..],
+            "lambda must lie in [0, 1], got -0.5",
+        ),
+        (
+            &["--policy", "mean", "--depth", "3", "--backup", "q"],
+            "--depth, --backup: flags of the tree policy, but --policy mean plans no tree",
+        ),
+    ] {
+        common::fail_saying(
+            ptn()
+                .args(["eval", "--addr", &server.addr, "act", "--obs", "0,0,0,0"])
+                .args(flags),
+            says,
+        );
+    }
     // 100 kB of bad number (about what one argument may hold) is quoted in a line.
     let long = format!("0,0,0,{}", "9".repeat(100_000) + "x");
     let stderr = common::fail_saying(
