@@ -121,7 +121,6 @@ impl Drop for Held<'_> {
     }
 }
 
-/// How a registry refusal reaches the actor.
 /// What is lost to an actor of `envs` environments when the run's iterations cannot take all
 /// of its segments: an iteration learns from `num_envs` environments' worth of segments, so
 /// the rest of a wider one is dropped at once (synchronous mode) or once it outlives
@@ -136,7 +135,7 @@ fn wider_than_the_run(cfg: &Config, mode: Mode, envs: usize) -> Option<String> {
         Mode::Async { max_staleness } => {
             let iterations = (max_staleness as usize).saturating_add(1);
             let lost = format!(
-                "drops what is left of one of its segments after {iterations} iterations \
+                "drops what is left of each of its segments after {iterations} iterations \
                  (--max-staleness {max_staleness})"
             );
             (run.saturating_mul(iterations), lost)
@@ -152,6 +151,7 @@ fn wider_than_the_run(cfg: &Config, mode: Mode, envs: usize) -> Option<String> {
     })
 }
 
+/// How a registry refusal reaches the actor.
 fn refusal_status(refusal: Refusal) -> Status {
     match refusal {
         Refusal::Unregistered(m) => Status::failed_precondition(m),

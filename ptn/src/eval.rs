@@ -89,11 +89,20 @@ impl PolicyArgs {
             "tree" => format!(
                 "{} d{} b{}",
                 if self.backup() == "q" { "Q" } else { "π-Q" },
-                self.depth.unwrap_or(2),
-                self.branches.unwrap_or(5)
+                self.depth(),
+                self.branches()
             ),
             other => other.to_owned(),
         }
+    }
+
+    // The paper's tree: d = 2, b = 5, λ = 0.95, π-Q backup.
+    fn depth(&self) -> u32 {
+        self.depth.unwrap_or(2)
+    }
+
+    fn branches(&self) -> u32 {
+        self.branches.unwrap_or(5)
     }
 
     fn backup(&self) -> &str {
@@ -132,8 +141,8 @@ impl PolicyArgs {
                     other => bail!("unknown backup '{other}'; use pi-q or q"),
                 };
                 policy::Kind::Tree(TreeParams {
-                    depth: self.depth.unwrap_or(2),
-                    branches: self.branches.unwrap_or(5),
+                    depth: self.depth(),
+                    branches: self.branches(),
                     lambda: self.lambda.unwrap_or(0.95),
                     delta: 0.0,
                     backup: backup as i32,

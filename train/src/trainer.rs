@@ -318,7 +318,7 @@ impl Trainer {
     /// Trains to `total_steps`, calling `report` after every iteration; writes checkpoints,
     /// evaluations and the learning curve along the way and at the end.
     /// A stop request ([`ptn_model::stop`]) ends training at the next iteration boundary with a
-    /// checkpoint of the last finished iteration.
+    /// checkpoint of the last finished iteration (none where none finished since the start).
     pub fn train(&mut self, mut report: impl FnMut(&IterationReport)) -> Result<()> {
         let start = self.iteration;
         while self.iteration < self.cfg.iterations() {
