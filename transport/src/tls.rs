@@ -153,9 +153,17 @@ impl ClientTls {
                      --tls-ca, or say --insecure on a network you trust"
                 ));
             }
-            if self.tls_ca.is_some() || self.tls_client_cert.is_some() {
+            // Every TLS flag but --insecure (which only allows clear text).
+            let tls_flag = [
+                ("--tls-ca", self.tls_ca.is_some()),
+                ("--tls-client-cert", self.tls_client_cert.is_some()),
+                ("--tls-domain", self.tls_domain.is_some()),
+            ]
+            .into_iter()
+            .find_map(|(flag, given)| given.then_some(flag));
+            if let Some(flag) = tls_flag {
                 return Err(format!(
-                    "'{url}' is plain http:// but TLS flags were given; write https://"
+                    "'{url}' is plain http:// but TLS flags were given ({flag}); write https://"
                 ));
             }
             return Ok(endpoint);
@@ -206,6 +214,16 @@ mod tests {
         assert!(insecure.endpoint("http://10.1.2.3:50051", true).is_ok());
         let err = plain.endpoint("https://10.1.2.3:50051", true).unwrap_err();
         assert!(err.contains("--tls-ca"), "{err}");
+        // A TLS flag on a plain link would do nothing: refused, naming the flag.
+        let domain = ClientTls {
+            tls_domain: Some("learner".into()),
+            ..ClientTls::default()
+        };
+        let err = domain.endpoint("http://127.0.0.1:1", false).unwrap_err();
+        assert!(
+            err.contains("is plain http:// but TLS flags were given (--tls-domain)"),
+            "{err}"
+        );
     }
 
     #[test]
