@@ -1844,4 +1844,16 @@ fn the_ingest_benchmark_measures_every_stream_count() {
         let error = String::from_utf8_lossy(&refused.stderr);
         assert!(error.contains(complaint), "{flag} {value}: {error}");
     }
+    // The other benchmarks refuse, before measuring, what they could not run or would ignore.
+    for (args, says) in [
+        (&["learner", "--full-run", "0"][..], "0 is not in 2048.."),
+        (&["learner", "--runs", "elsewhere"], "--full-run <FULL_RUN>"),
+        (&["distributed", "--steps", "0"], "0 is not in 2048.."),
+        (
+            &["distributed", "--transfer-only", "--steps", "4096"],
+            "cannot be used with",
+        ),
+    ] {
+        common::fail_saying(ptn().arg("bench").args(args), says);
+    }
 }

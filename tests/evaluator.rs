@@ -224,6 +224,10 @@ async fn every_rpc_answers_and_every_bad_request_is_refused() {
             &["--policy", "mean", "--depth", "3", "--backup", "q"],
             "--depth, --backup: flags of the tree policy, but --policy mean plans no tree",
         ),
+        (
+            &["--policy", "mean", "--seed", "3"],
+            "--seed draws the sample and tree policies' actions; --policy mean draws none",
+        ),
     ] {
         common::fail_saying(
             ptn()

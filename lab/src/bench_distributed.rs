@@ -37,7 +37,8 @@ pub struct Args {
     #[arg(long, default_value_t = 9, value_parser = clap::value_parser!(u64).range(1..=100).map(|v| v as usize))]
     rounds: usize,
     /// Environment steps of each end-to-end run (one 2 048-step iteration at least).
-    #[arg(long, default_value_t = 61_440, value_parser = clap::value_parser!(u64).range(2048..))]
+    #[arg(long, default_value_t = 61_440, value_parser = clap::value_parser!(u64).range(2048..),
+          conflicts_with = "transfer_only")]
     steps: u64,
     /// Only the segment transfer measurement.
     #[arg(long)]

@@ -30,7 +30,7 @@ pub struct Args {
     #[arg(long, value_parser = clap::value_parser!(u64).range(2048..))]
     full_run: Option<u64>,
     /// Where the full run's folder goes.
-    #[arg(long, default_value = "runs")]
+    #[arg(long, default_value = "runs", requires = "full_run")]
     runs: std::path::PathBuf,
 }
 

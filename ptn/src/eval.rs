@@ -33,8 +33,9 @@ enum Query {
         observations: Vec<String>,
         #[command(flatten)]
         policy: PolicyArgs,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
+        /// The random draws of the sample and tree policies [default: 0].
+        #[arg(long)]
+        seed: Option<u64>,
     },
     /// Episodes of the task with a test policy; prints each episode and the summary.
     Evaluate {
@@ -195,10 +196,15 @@ pub fn run(args: Args) -> Result<()> {
         Query::Act {
             observations,
             policy,
-            ..
+            seed,
         } => {
             parse_observations(observations)?;
             policy.to_wire()?;
+            if seed.is_some() && policy.policy == "mean" {
+                bail!(
+                    "--seed draws the sample and tree policies' actions; --policy mean draws none"
+                );
+            }
         }
         Query::Evaluate { policy, .. } => {
             policy.to_wire()?;
@@ -224,7 +230,16 @@ pub fn run(args: Args) -> Result<()> {
                 observations,
                 policy,
                 seed,
-            } => act(&mut client, &mut out, &observations, &policy, seed).await,
+            } => {
+                act(
+                    &mut client,
+                    &mut out,
+                    &observations,
+                    &policy,
+                    seed.unwrap_or(0),
+                )
+                .await
+            }
             Query::Evaluate {
                 task,
                 episodes,
