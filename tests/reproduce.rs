@@ -411,6 +411,18 @@ fn a_tiny_grid_trains_reports_and_resumes() {
             && err.contains("--set shapes the runs it trains, and --report-only trains none"),
         "{err}"
     );
+    for flag in ["--jobs", "--actors", "--eval-episodes"] {
+        let refused = Command::new(env!("CARGO_BIN_EXE_ptn"))
+            .args(["reproduce", "--report-only", flag, "2", "--out"])
+            .arg(&out)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&refused.stderr);
+        assert!(
+            !refused.status.success() && err.contains("cannot be used with") && err.contains(flag),
+            "{flag}: {err}"
+        );
+    }
     assert_eq!(fs::read(out.join("report.md")).unwrap(), report);
     let manifest: Vec<serde_json::Value> =
         serde_json::from_str(&fs::read_to_string(out.join("zoo/manifest.json")).unwrap()).unwrap();

@@ -49,15 +49,15 @@ pub struct Args {
     out: PathBuf,
     /// Runs trained at the same time; each run's update then takes cores / jobs threads (1
     /// or 2) unless `--set update_threads=N` says otherwise.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, conflicts_with = "report_only")]
     jobs: usize,
     /// Local actor processes of each run's learner (they meet it in shared memory, which
     /// takes 64 at most).
-    #[arg(long, default_value_t = 1,
+    #[arg(long, default_value_t = 1, conflicts_with = "report_only",
           value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=ptn_transport::shm::MAX_ACTORS as u64))]
     actors: usize,
     /// Episodes of each final evaluation (model-free mean action; π-Q tree for PTN).
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 10, conflicts_with = "report_only")]
     eval_episodes: usize,
     /// A setting for every run, `key=value` (repeatable), as for `ptn train --set`.
     #[arg(long = "set", value_name = "KEY=VALUE")]
