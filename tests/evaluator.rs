@@ -738,15 +738,6 @@ async fn a_followed_run_that_breaks_is_warned_about_and_its_last_weights_stay() 
     );
     let mut client = server.client().await;
     serves_version(&mut client, 4).await;
-    assert_eq!(
-        client
-            .act(act(1, 4, mean()))
-            .await
-            .unwrap()
-            .into_inner()
-            .weights_version,
-        4
-    );
     std::fs::write(
         run.join("checkpoints/latest"),
         "checkpoint-999999.safetensors\n",
