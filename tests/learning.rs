@@ -414,7 +414,7 @@ fn a_setting_given_twice_is_refused() {
         (&["--steps", "9223372036854775808"][..], "--steps"),
         (
             &["--set", "epochs=3", "--set", "epochs=4"][..],
-            "--set epochs is given twice; give it once",
+            "override 'epochs=4': epochs is given twice; give it once",
         ),
         (
             &["--resume", "a-run", "--runs", "elsewhere"][..],

@@ -15,6 +15,7 @@ use std::sync::atomic::AtomicBool;
 
 use anyhow::{Context, Result, bail, ensure};
 use clap::Parser;
+use ptn_model::config::override_key;
 use ptn_model::{Algo, Config};
 use ptn_plan::agent::{Agent, TestPolicy, mean_std};
 use ptn_plan::planner::TreeParams;
@@ -482,13 +483,15 @@ fn run_settings(args: &Args, spec: &RunSpec) -> Vec<String> {
         "eval_every=0".to_owned(),
         format!("update_threads={threads}"),
     ];
-    let key = |item: &String| item.split_once('=').map(|(k, _)| k.trim().to_owned());
-    // The user's --set replaces a default of the grid's (train takes each key once).
-    let given: Vec<Option<String>> = args.overrides.iter().map(key).collect();
-    settings.retain(|item| !given.contains(&key(item)));
+    // The user's --set replaces a default of the grid's (a setting is taken once).
+    let given: Vec<&str> = args
+        .overrides
+        .iter()
+        .map(|item| override_key(item))
+        .collect();
+    settings.retain(|item| !given.contains(&override_key(item)));
     // PPO has no training depth: a grid's depth is its PPN and PTN runs'.
-    let ppo_depth =
-        |item: &&String| spec.algo == Algo::Ppo && key(item).as_deref() == Some("depth");
+    let ppo_depth = |item: &&String| spec.algo == Algo::Ppo && override_key(item) == "depth";
     settings.extend(
         args.overrides
             .iter()
@@ -502,10 +505,7 @@ fn run_settings(args: &Args, spec: &RunSpec) -> Vec<String> {
 /// grid flag gives, or settings that do not make a valid run.
 fn check_settings(args: &Args, specs: &[RunSpec]) -> Result<Vec<Config>> {
     for item in &args.overrides {
-        let key = item
-            .split_once('=')
-            .map_or(item.as_str(), |(k, _)| k)
-            .trim();
+        let key = override_key(item);
         if let Some((_, flag)) = GRID_SETTINGS.iter().find(|(k, _)| *k == key) {
             bail!("--set {item}: the grid gives every run its {key}; use {flag}");
         }

@@ -227,6 +227,11 @@ fn as_saved(table: &mut toml::Table) {
         .or_insert_with(|| WeightInit::KaimingRelu.to_string().into());
 }
 
+/// The setting a `key=value` override names (the whole item where it has no `=`).
+pub fn override_key(item: &str) -> &str {
+    item.split_once('=').map_or(item, |(key, _)| key).trim()
+}
+
 impl Config {
     /// A run's saved `config.toml` with `overrides`, read as the run was (see
     /// [`Config::from_saved`]).
@@ -295,6 +300,11 @@ impl Config {
             anyhow::ensure!(
                 !key.is_empty(),
                 "override '{item}' names no setting before its '='"
+            );
+            // Only the last would count.
+            anyhow::ensure!(
+                !overridden.contains(key),
+                "override '{item}': {key} is given twice; give it once"
             );
             // One TOML value, or else a bare word: never the first of several lines.
             let parsed = format!("v = {value}")
@@ -677,9 +687,10 @@ mod tests {
         assert!((1..=2).contains(&auto.minibatch_threads()));
         let three = Config::load(None, &["update_threads=3".to_owned()]).unwrap();
         assert_eq!(three.minibatch_threads(), 3);
-        // A later override wins: `reproduce` puts its share of the cores before the user's.
-        let later = ["update_threads=2", "update_threads=1"].map(str::to_owned);
-        assert_eq!(Config::load(None, &later).unwrap().update_threads, 1);
+        // A key given twice is refused: only the last would count.
+        let twice = ["update_threads=2", "update_threads = 1"].map(str::to_owned);
+        let err = Config::load(None, &twice).unwrap_err().to_string();
+        assert!(err.contains("update_threads is given twice"), "{err}");
     }
 
     #[test]

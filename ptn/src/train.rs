@@ -125,20 +125,7 @@ impl Args {
     fn sets(&self, key: &str) -> bool {
         self.overrides
             .iter()
-            .any(|item| item.split_once('=').is_some_and(|(k, _)| k.trim() == key))
-    }
-
-    /// A key that two `--set` items give, of which only the last would count.
-    fn setting_given_twice(&self) -> Option<&str> {
-        let keys: Vec<&str> = self
-            .overrides
-            .iter()
-            .filter_map(|item| item.split_once('=').map(|(k, _)| k.trim()))
-            .collect();
-        keys.iter()
-            .enumerate()
-            .find(|(i, key)| keys[..*i].contains(key))
-            .map(|(_, key)| *key)
+            .any(|item| ptn_model::config::override_key(item) == key)
     }
 
     /// A setting given both by its flag and by `--set`, which would leave one silently unused.
@@ -188,9 +175,6 @@ impl Args {
 
 pub fn run(mut args: Args) -> Result<()> {
     crate::stop_on_signals();
-    if let Some(key) = args.setting_given_twice() {
-        anyhow::bail!("--set {key} is given twice; give it once");
-    }
     if let Some(key) = args.conflicting_setting() {
         let flag = if key == "total_steps" { "steps" } else { key };
         anyhow::bail!("--{flag} and --set {key}=… both set {key}; give one");
