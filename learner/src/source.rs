@@ -287,13 +287,12 @@ impl SegmentSource for RemoteSource {
                         // is surplus of this version in synchronous mode; asynchronously it
                         // waits for the next iteration (the segment counts once, when its
                         // last part is taken or dropped).
-                        let (head, rest) = s.split_envs(envs);
-                        s = head;
                         if shared.mode == Mode::Sync {
                             accepted += 1;
                         } else {
-                            q.segments.push_front(rest);
+                            q.segments.push_front(s.envs(envs..s.num_envs));
                         }
+                        s = s.envs(0..envs);
                     } else {
                         accepted += 1;
                     }

@@ -2,7 +2,7 @@
 //! weights version, step-major (`k = t·num_envs + e`), and the statistics the learner folds
 //! into the normalisers it publishes with the next weights.
 
-use std::ops::Deref;
+use std::ops::{Deref, Range};
 use std::sync::Arc;
 
 use ptn_tasks::Episode;
@@ -139,84 +139,70 @@ impl Segment {
         self.steps * self.num_envs
     }
 
-    /// The first `envs` environments' columns, and the rest's (`0 < envs < num_envs`), so
-    /// an iteration can take exactly the steps it learns from. The statistics stay with the
-    /// first part (the rest's count is 0), so they are folded in once wherever both go.
-    pub fn split_envs(self, envs: usize) -> (Segment, Segment) {
-        assert!(0 < envs && envs < self.num_envs, "split inside the segment");
-        let (obs_dim, act_dim) = (self.obs_dim, self.act_dim);
-        let columns = |values: &[f32], width: usize, from: usize, to: usize| -> Floats {
-            (0..self.steps)
-                .flat_map(|t| {
-                    let row = t * self.num_envs;
-                    values[(row + from) * width..(row + to) * width]
-                        .iter()
-                        .copied()
-                })
-                .collect::<Vec<_>>()
-                .into()
-        };
-        let flags = |values: &[bool], from: usize, to: usize| -> Vec<bool> {
-            (0..self.steps)
-                .flat_map(|t| values[t * self.num_envs + from..t * self.num_envs + to].to_vec())
-                .collect()
-        };
-        let part = |from: usize, to: usize, stats: bool| {
-            let width = to - from;
-            let unseen = |s: &RunningMeanStd| RunningMeanStd {
+    /// The columns of environments `envs` alone, so that an iteration can take exactly the
+    /// steps it learns from. The statistics go with the part that starts at environment 0
+    /// (the others' count is 0), so that parts of one segment fold them in once.
+    pub fn envs(&self, envs: Range<usize>) -> Segment {
+        assert!(
+            envs.start < envs.end && envs.end <= self.num_envs,
+            "environments inside the segment"
+        );
+        let width = envs.len();
+        let stats = |s: &RunningMeanStd| match envs.start {
+            0 => s.clone(),
+            _ => RunningMeanStd {
                 count: 0.0,
                 ..RunningMeanStd::new(s.dim())
-            };
-            Segment {
-                weights_version: self.weights_version,
-                num_envs: width,
-                steps: self.steps,
-                obs_dim,
-                act_dim,
-                obs: columns(&self.obs, obs_dim, from, to),
-                actions: columns(&self.actions, act_dim, from, to),
-                log_probs: columns(&self.log_probs, 1, from, to),
-                rewards: columns(&self.rewards, 1, from, to),
-                terminated: flags(&self.terminated, from, to),
-                truncated: flags(&self.truncated, from, to),
-                truncated_obs: self
-                    .truncated_obs
-                    .iter()
-                    .filter_map(|(k, o)| {
-                        let (t, e) = (k / self.num_envs, k % self.num_envs);
-                        (from..to)
-                            .contains(&e)
-                            .then(|| (t * width + e - from, o.clone()))
-                    })
-                    .collect(),
-                last_obs: self.last_obs[from * obs_dim..to * obs_dim].to_vec().into(),
-                obs_stats: if stats {
-                    self.obs_stats.clone()
-                } else {
-                    unseen(&self.obs_stats)
-                },
-                return_stats: if stats {
-                    self.return_stats.clone()
-                } else {
-                    unseen(&self.return_stats)
-                },
-                episodes: self
-                    .episodes
-                    .iter()
-                    .filter(|(_, e)| (from..to).contains(&e.env))
-                    .map(|&(t, e)| {
-                        (
-                            t,
-                            Episode {
-                                env: e.env - from,
-                                ..e
-                            },
-                        )
-                    })
-                    .collect(),
-            }
+            },
         };
-        (part(0, envs, true), part(envs, self.num_envs, false))
+        Segment {
+            weights_version: self.weights_version,
+            num_envs: width,
+            steps: self.steps,
+            obs_dim: self.obs_dim,
+            act_dim: self.act_dim,
+            obs: self.columns(&self.obs, self.obs_dim, &envs).into(),
+            actions: self.columns(&self.actions, self.act_dim, &envs).into(),
+            log_probs: self.columns(&self.log_probs, 1, &envs).into(),
+            rewards: self.columns(&self.rewards, 1, &envs).into(),
+            terminated: self.columns(&self.terminated, 1, &envs),
+            truncated: self.columns(&self.truncated, 1, &envs),
+            truncated_obs: self
+                .truncated_obs
+                .iter()
+                .filter_map(|(k, o)| {
+                    let (t, e) = (k / self.num_envs, k % self.num_envs);
+                    envs.contains(&e)
+                        .then(|| (t * width + e - envs.start, o.clone()))
+                })
+                .collect(),
+            last_obs: self.last_obs[envs.start * self.obs_dim..envs.end * self.obs_dim]
+                .to_vec()
+                .into(),
+            obs_stats: stats(&self.obs_stats),
+            return_stats: stats(&self.return_stats),
+            episodes: self
+                .episodes
+                .iter()
+                .filter(|(_, e)| envs.contains(&e.env))
+                .map(|&(t, e)| {
+                    let env = e.env - envs.start;
+                    (t, Episode { env, ..e })
+                })
+                .collect(),
+        }
+    }
+
+    /// Of a step-major array of `width` values a sample, the samples of environments `envs`.
+    fn columns<T: Copy>(&self, values: &[T], width: usize, envs: &Range<usize>) -> Vec<T> {
+        (0..self.steps)
+            .flat_map(|t| {
+                let row = t * self.num_envs;
+                values[(row + envs.start) * width..(row + envs.end) * width]
+                    .iter()
+                    .copied()
+            })
+            .collect()
     }
 }
 
@@ -332,7 +318,7 @@ mod tests {
             truncated: env == 2,
         };
         s.episodes = vec![(1, episode(0)), (1, episode(2))];
-        let (head, rest) = s.split_envs(1);
+        let (head, rest) = (s.envs(0..1), s.envs(1..3));
         assert_eq!((head.num_envs, rest.num_envs), (1, 2));
         assert_eq!(*head.rewards, [0.0, 3.0]);
         assert_eq!(*rest.rewards, [1.0, 2.0, 4.0, 5.0]);
