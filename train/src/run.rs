@@ -400,9 +400,6 @@ impl RunDir {
         keep_rows(&self.progress_path(), &progress_header(cfg), |first| {
             first.parse::<u64>().is_ok_and(|i| i <= iteration)
         })?;
-        if !self.evaluations_path().exists() {
-            fs::write(self.evaluations_path(), EVALUATIONS_HEADER)?;
-        }
         keep_rows(&self.evaluations_path(), EVALUATIONS_HEADER, |first| {
             first.parse::<u64>().is_ok_and(|i| i <= iteration)
         })?;
@@ -588,7 +585,11 @@ fn evaluation_scalars(policy: &str, mean: f64, std: f64) -> Vec<(String, f64)> {
 /// newline is an append that a crash cut short, and goes too: its first field may be whole
 /// while the rest is lost.
 fn keep_rows(path: &Path, header: &str, keep: impl Fn(&str) -> bool) -> Result<()> {
-    let text = fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    // A log missing (a run older than the file, or one deleted) starts again from its header.
+    let text = match fs::read_to_string(path) {
+        Err(err) if err.kind() == std::io::ErrorKind::NotFound => String::new(),
+        read => read.with_context(|| format!("reading {}", path.display()))?,
+    };
     // Complete lines only: a row (or header) torn by a kill mid-write is dropped.
     let whole = text.rfind('\n').map_or("", |end| &text[..=end]);
     // A header lost (the file emptied, or torn) is written back:
@@ -725,6 +726,9 @@ mod tests {
         assert_eq!(keep(""), header);
         assert_eq!(keep("1,512,0.5\n"), format!("{header}1,512,0.5\n"));
         assert_eq!(keep("iteration,step\n1,512\n"), "iteration,step\n1,512\n");
+        fs::remove_file(&path).unwrap();
+        keep_rows(&path, header, |_| true).unwrap();
+        assert_eq!(fs::read_to_string(&path).unwrap(), header);
     }
 
     #[test]

@@ -54,7 +54,7 @@ fn fixed_on_resume(run: &Config, other: &Config) -> Option<(String, String, Stri
 pub(crate) struct Resumption {
     pub cfg: Config,
     changed: Vec<(String, String, String)>,
-    pub taken: Vec<String>,
+    taken: Vec<String>,
     contents: Contents,
     state: TrainState,
 }
