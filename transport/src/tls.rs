@@ -56,6 +56,11 @@ pub struct ClientTls {
 impl ClientTls {
     /// The first of these flags given, for a command that has no client link to use them on.
     pub fn first_given(&self) -> Option<&'static str> {
+        self.given().next()
+    }
+
+    /// These flags that were given, in order.
+    fn given(&self) -> impl Iterator<Item = &'static str> {
         [
             ("--tls-ca", self.tls_ca.is_some()),
             ("--tls-client-cert", self.tls_client_cert.is_some()),
@@ -64,7 +69,7 @@ impl ClientTls {
             ("--insecure", self.insecure),
         ]
         .into_iter()
-        .find_map(|(flag, given)| given.then_some(flag))
+        .filter_map(|(flag, given)| given.then_some(flag))
     }
 }
 
@@ -154,14 +159,7 @@ impl ClientTls {
                 ));
             }
             // Every TLS flag but --insecure (which only allows clear text).
-            let tls_flag = [
-                ("--tls-ca", self.tls_ca.is_some()),
-                ("--tls-client-cert", self.tls_client_cert.is_some()),
-                ("--tls-domain", self.tls_domain.is_some()),
-            ]
-            .into_iter()
-            .find_map(|(flag, given)| given.then_some(flag));
-            if let Some(flag) = tls_flag {
+            if let Some(flag) = self.given().find(|flag| *flag != "--insecure") {
                 return Err(format!(
                     "'{url}' is plain http:// but TLS flags were given ({flag}); write https://"
                 ));
