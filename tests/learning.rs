@@ -819,3 +819,24 @@ fn train_rejects_bad_settings_before_starting() {
         );
     }
 }
+
+/// `ptn bench peer` trains our PPO and PTN with `ptn train`; a refused command there (once,
+/// `--depth` given to PPO) only showed after Stable-Baselines3's run of minutes.
+#[test]
+fn the_peer_benchmarks_own_runs_train_and_report_their_steps() {
+    let scratch = tempfile::tempdir().unwrap();
+    let program = Path::new(env!("CARGO_BIN_EXE_ptn"));
+    for algo in [ptn_model::Algo::Ppo, ptn_model::Algo::Ptn] {
+        let run = ptn_lab::bench_peer::ours(program, algo, 2048, 3, scratch.path())
+            .unwrap_or_else(|e| panic!("{algo}: {e:#}"));
+        assert_eq!(run.steps, 2048, "{algo}");
+        assert!(
+            run.train_seconds > 0.0 && run.train_seconds <= run.wall_seconds,
+            "{algo}"
+        );
+        assert!(
+            !run.episodes.is_empty(),
+            "{algo}: no training episodes read"
+        );
+    }
+}

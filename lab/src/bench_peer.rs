@@ -15,6 +15,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail, ensure};
 use clap::Parser;
+use ptn_model::Algo;
 use ptn_plan::agent::mean_std;
 use ptn_train::RunDir;
 use ptn_train::plot::{self, Band};
@@ -52,11 +53,11 @@ const RUNS: [&str; 3] = ["Stable-Baselines3 PPO", "ptn PPO", "ptn PTN d = 2"];
 
 /// One run: steps done, seconds of the training loop and of the whole process, and its
 /// training episodes as (step, return).
-struct Run {
-    steps: u64,
-    train_seconds: f64,
-    wall_seconds: f64,
-    episodes: Vec<(f64, f64)>,
+pub struct Run {
+    pub steps: u64,
+    pub train_seconds: f64,
+    pub wall_seconds: f64,
+    pub episodes: Vec<(f64, f64)>,
 }
 
 impl Run {
@@ -102,17 +103,19 @@ pub fn run(args: Args) -> Result<()> {
     };
     let python = peer_venv(&args.python, &venv)?;
     let scratch = tempfile::tempdir()?;
+    let ptn_command = std::env::current_exe()?;
 
     // runs[seed][contender]
     let mut runs: Vec<[Run; 3]> = Vec::new();
     let mut versions = String::new();
     for &seed in &args.seeds {
+        // Ours first: seconds each, so a failure there shows before the peer's minutes.
+        ptn_process::note!("seed {seed}: ours, PPO then PTN d = 2, {steps} steps each ...");
+        let ppo = ours(&ptn_command, Algo::Ppo, steps, seed, scratch.path())?;
+        let ptn = ours(&ptn_command, Algo::Ptn, steps, seed, scratch.path())?;
         ptn_process::note!("seed {seed}: Stable-Baselines3 PPO, {steps} steps ...");
         let (sb3, about) = stable_baselines3(&python, steps, seed, scratch.path())?;
         versions = about;
-        ptn_process::note!("seed {seed}: ours, PPO then PTN d = 2, {steps} steps each ...");
-        let ppo = ours("ppo", steps, seed, scratch.path())?;
-        let ptn = ours("ptn", steps, seed, scratch.path())?;
         let seed_runs = [sb3, ppo, ptn];
         // Written as each seed ends, so a later seed's failure loses none of them.
         if let Some(out) = &args.out {
@@ -288,21 +291,18 @@ fn parse_episodes(text: &str) -> Result<Vec<(f64, f64)>> {
         .collect()
 }
 
-/// `ptn train` of this binary, single process, periodic evaluation off; the training loop's
-/// seconds from the last row of progress.csv, the episodes from episodes.csv.
-fn ours(algo: &str, steps: u64, seed: u64, scratch: &Path) -> Result<Run> {
+/// `ptn train` of `program` (the `ptn` command), single process, periodic evaluation off,
+/// PTN at d = 2; the training loop's seconds from the last row of progress.csv, the episodes
+/// from episodes.csv.
+pub fn ours(program: &Path, algo: Algo, steps: u64, seed: u64, scratch: &Path) -> Result<Run> {
     let dir = scratch.join(format!("{algo}-s{seed}"));
     let start = Instant::now();
-    let out = Command::new(std::env::current_exe()?)
-        .args([
-            "train",
-            "--env",
-            "Hopper-v4",
-            "--algo",
-            algo,
-            "--depth",
-            "2",
-        ])
+    let mut command = Command::new(program);
+    command.args(["train", "--env", "Hopper-v4", "--algo", &algo.to_string()]);
+    if algo != Algo::Ppo {
+        command.args(["--depth", "2"]);
+    }
+    let out = command
         .args(["--steps", &steps.to_string(), "--seed", &seed.to_string()])
         .args(["--set", "eval_every=0", "--run-dir"])
         .arg(&dir)

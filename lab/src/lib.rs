@@ -8,7 +8,7 @@ mod bench_evaluator;
 mod bench_ingest;
 mod bench_learner;
 mod bench_limits;
-mod bench_peer;
+pub mod bench_peer;
 mod bench_tasks;
 mod claims;
 mod experiment;
