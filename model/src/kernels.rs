@@ -125,6 +125,28 @@ impl Panels {
         Panels { data, k, n }
     }
 
+    /// Packs the transpose of the row-major `n × k` matrix `t` (a layer's `[outputs][inputs]`
+    /// weight, as libtorch keeps it): `t`'s rows become the columns. Each row of `t` is read
+    /// once, in order, and written down its column of one panel, a block that stays in L1.
+    pub fn pack_transposed(t: &[f32], n: usize, k: usize) -> Panels {
+        assert_eq!(
+            t.len(),
+            k * n,
+            "panels: {} values do not make {n} × {k}",
+            t.len()
+        );
+        let mut data = vec![0f32; k * n];
+        for (col, row) in t.chunks_exact(k.max(1)).enumerate() {
+            let panel = col / PANEL;
+            let width = PANEL.min(n - panel * PANEL);
+            let start = panel * PANEL * k + col % PANEL;
+            for (kk, &v) in row.iter().enumerate() {
+                data[start + kk * width] = v;
+            }
+        }
+        Panels { data, k, n }
+    }
+
     /// Every row.
     pub fn all(&self) -> PanelRows<'_> {
         self.rows(0..self.k)
@@ -453,10 +475,9 @@ impl Dense {
             bias.size()
         );
         let (outputs, inputs) = (size[0] as usize, size[1] as usize);
-        let input_major: Vec<f32> =
-            Vec::try_from(weight.detach().transpose(0, 1).contiguous().view([-1]))?;
+        let output_major: Vec<f32> = Vec::try_from(weight.detach().contiguous().view([-1]))?;
         Ok(Dense {
-            weight: Panels::pack(&input_major, inputs, outputs),
+            weight: Panels::pack_transposed(&output_major, outputs, inputs),
             bias: Vec::try_from(bias.detach().contiguous().view([-1]))?,
         })
     }
@@ -644,6 +665,29 @@ mod tests {
                     "{m}×{k}·{k}×{n} of rows {range:?}: {got} vs {want}"
                 );
             }
+        }
+    }
+
+    /// A layer's `[outputs][inputs]` weight packs as its transpose would, every panel width.
+    #[test]
+    fn packing_a_transpose_is_packing_the_transposed_matrix() {
+        for (n, k) in [
+            (128, 128),
+            (70, 131),
+            (3, 128),
+            (1, 11),
+            (33, 5),
+            (0, 4),
+            (4, 0),
+        ] {
+            let t: Vec<f32> = (0..n * k).map(|i| i as f32).collect();
+            let transposed: Vec<f32> = (0..k * n).map(|i| t[(i % n) * k + i / n]).collect();
+            let (got, want) = (
+                Panels::pack_transposed(&t, n, k),
+                Panels::pack(&transposed, k, n),
+            );
+            assert_eq!((got.k, got.n), (want.k, want.n), "{n} × {k}");
+            assert_eq!(got.data, want.data, "{n} × {k}");
         }
     }
 

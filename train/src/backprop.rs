@@ -2,8 +2,10 @@
 //! [`crate::loss`] (which states them with libtorch's autograd and stays the reference the
 //! tests hold this module to), their gradients accumulated straight into the optimiser's flat
 //! gradient buffer. At these sizes (M = 64 rows, 128 units) autograd spends most of a step on
-//! bookkeeping: here the matrix products still go through libtorch's GEMM, one call each,
-//! and everything elementwise runs in plain Rust over whole activations.
+//! bookkeeping, and libtorch's GEMM its own set-up per call: here the matrix products go
+//! through the register-tiled kernel the planner uses ([`ptn_model::kernels`]), each layer's
+//! weight packed once a step for its two products, and everything elementwise runs in plain
+//! Rust over whole activations.
 
 use std::collections::HashMap;
 use std::sync::mpsc;
@@ -11,13 +13,15 @@ use std::sync::mpsc;
 use anyhow::{Context, Result, ensure};
 use tch::{Kind, Tensor, nn};
 
-use ptn_model::kernels::{tanh_in_place, unit_row};
+use ptn_model::kernels::{Panels, gemm_accumulate, tanh_in_place, unit_row};
 
 use crate::adam::Adam;
 use crate::handoff::receive;
 use crate::loss::{Batch, LossConfig, columns};
 use crate::report::LossStats;
 use ptn_model::config::Algo;
+
+const FLOAT: (Kind, tch::Device) = (Kind::Float, tch::Device::Cpu);
 
 /// The contiguous `f32` data of a tensor.
 fn values(t: &Tensor) -> &[f32] {
@@ -72,6 +76,28 @@ fn through_unit_rows(ds: &Tensor, s: &Tensor, norms: &[f32]) -> Tensor {
     du
 }
 
+/// The transpose of the row-major `rows × cols` matrix `x`, in blocks of 16 × 16 so that
+/// both its reads and its writes stay within a few cache lines (element by element, every
+/// write of a 64-row matrix's transpose landed on a line of its own: most of a layer's
+/// gradient time).
+fn transposed(x: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    const BLOCK: usize = 16;
+    assert_eq!(x.len(), rows * cols, "transpose: not {rows} × {cols}");
+    let mut t = vec![0f32; x.len()];
+    for r0 in (0..rows).step_by(BLOCK) {
+        let r1 = rows.min(r0 + BLOCK);
+        for c0 in (0..cols).step_by(BLOCK) {
+            for c in c0..cols.min(c0 + BLOCK) {
+                let column = &mut t[c * rows + r0..c * rows + r1];
+                for (r, v) in column.iter_mut().enumerate() {
+                    *v = x[(r0 + r) * cols + c];
+                }
+            }
+        }
+    }
+    t
+}
+
 /// Rows of `[left | right]`.
 fn side_by_side(left: &[f32], left_cols: usize, right: &[f32], right_cols: usize) -> Tensor {
     let mut out = Vec::with_capacity(left.len() + right.len());
@@ -91,12 +117,17 @@ fn left_columns(x: &Tensor, cols: usize) -> Tensor {
 }
 
 /// A linear layer's weight `[out, in]` and bias (the network's variables) with their slots
-/// in the optimiser's flat gradient buffer.
+/// in the optimiser's flat gradient buffer, and the weight packed for the two products it
+/// takes part in (packed again at every step: Adam changes the weight between steps).
 struct Dense {
     weight: Tensor,
     bias: Tensor,
     weight_grad: Tensor,
     bias_grad: Tensor,
+    /// `Wᵀ`, `[in][out]`: the forward pass's `x·Wᵀ`.
+    input_major: Panels,
+    /// `W`, `[out][in]`: the input gradient's `dy·W`.
+    output_major: Panels,
 }
 
 /// Where a replica's layers come from: the network's variables, with their gradient slots in
@@ -126,24 +157,57 @@ impl Dense {
         let var = |part: &str| slots.get(&format!("{name}.{part}"));
         let (weight, weight_grad) = var("weight")?;
         let (bias, bias_grad) = var("bias")?;
+        // Packed at the start of every step.
         Ok(Dense {
             weight,
             bias,
             weight_grad,
             bias_grad,
+            input_major: Panels::pack(&[], 0, 0),
+            output_major: Panels::pack(&[], 0, 0),
         })
     }
 
+    fn outputs(&self) -> usize {
+        self.weight.size()[0] as usize
+    }
+
+    fn inputs(&self) -> usize {
+        self.weight.size()[1] as usize
+    }
+
+    /// Packs the weight as it is now.
+    fn pack(&mut self) {
+        let (outputs, inputs) = (self.outputs(), self.inputs());
+        let weight = values(&self.weight);
+        self.input_major = Panels::pack_transposed(weight, outputs, inputs);
+        self.output_major = Panels::pack(weight, outputs, inputs);
+    }
+
+    /// `y = x·Wᵀ + b`.
     fn forward(&self, x: &Tensor) -> Tensor {
-        x.linear(&self.weight, Some(&self.bias))
+        let rows = x.size()[0];
+        let mut y = Tensor::empty([rows, self.outputs() as i64], FLOAT);
+        let out = values_mut(&mut y);
+        for row in out.chunks_exact_mut(self.outputs()) {
+            row.copy_from_slice(values(&self.bias));
+        }
+        gemm_accumulate(values(x), self.input_major.all(), out);
+        y
     }
 
     /// Adds this layer's share of the gradient, `dW = dyᵀ·x` and `db = Σ_rows dy`.
     fn accumulate(&mut self, x: &Tensor, dy: &Tensor) {
-        let _ = self.weight_grad.addmm_(&dy.tr(), x);
-        let width = dy.size()[1] as usize;
+        let (outputs, inputs) = (self.outputs(), self.inputs());
+        let (x, dy) = (values(x), values(dy));
+        let rows = dy.len() / outputs;
+        gemm_accumulate(
+            &transposed(dy, rows, outputs),
+            Panels::pack(x, rows, inputs).all(),
+            values_mut(&mut self.weight_grad),
+        );
         let bias_grad = values_mut(&mut self.bias_grad);
-        for row in values(dy).chunks_exact(width) {
+        for row in dy.chunks_exact(outputs) {
             for (b, g) in bias_grad.iter_mut().zip(row) {
                 *b += g;
             }
@@ -152,7 +216,10 @@ impl Dense {
 
     /// `dx = dy·W`.
     fn input_grad(&self, dy: &Tensor) -> Tensor {
-        dy.mm(&self.weight)
+        let rows = dy.size()[0];
+        let mut dx = Tensor::zeros([rows, self.inputs() as i64], FLOAT);
+        gemm_accumulate(values(dy), self.output_major.all(), values_mut(&mut dx));
+        dx
     }
 }
 
@@ -160,6 +227,12 @@ impl Dense {
 struct Mlp {
     layers: Vec<Dense>,
     tanh_out: bool,
+}
+
+impl Mlp {
+    fn pack(&mut self) {
+        self.layers.iter_mut().for_each(Dense::pack);
+    }
 }
 
 /// What an [`Mlp`]'s forward pass keeps for its backward pass.
@@ -417,9 +490,33 @@ struct PpoLayers {
     critic: Mlp,
 }
 
+#[allow(clippy::large_enum_variant)] // one per thread, made once
 enum Layers {
     Tree(TreeLayers),
     Ppo(PpoLayers),
+}
+
+impl Layers {
+    /// Packs every layer's weight as the optimiser left it.
+    fn pack(&mut self) {
+        match self {
+            Layers::Tree(net) => {
+                for mlp in [
+                    &mut net.encoder,
+                    &mut net.policy,
+                    &mut net.value,
+                    &mut net.reward,
+                ] {
+                    mlp.pack();
+                }
+                net.transition.iter_mut().for_each(Dense::pack);
+            }
+            Layers::Ppo(net) => {
+                net.actor.pack();
+                net.critic.pack();
+            }
+        }
+    }
 }
 
 /// The network's layers as one thread of a minibatch step sees them: the same weights as
@@ -539,6 +636,7 @@ impl Replica {
     /// of the loss and its statistics. The `first` share carries the once-per-minibatch
     /// terms: PPO's entropy bonus and the logged entropy.
     fn step(&mut self, cfg: &LossConfig, part: &Rows, whole: &Whole, first: bool) -> LossStats {
+        self.layers.pack();
         let (log_std, log_std_grad) = (&self.log_std, &mut self.log_std_grad);
         tch::no_grad(|| match &mut self.layers {
             Layers::Tree(net) => tree_step(net, log_std, log_std_grad, cfg, part, whole, first),
@@ -1157,6 +1255,23 @@ mod tests {
     /// On one, two and three threads (the last with unequal shares of the 40 rows), and on
     /// the second minibatch too (the helpers' buffers start it at zero again).
     #[test]
+    fn a_transpose_moves_every_value_across_blocks_and_edges() {
+        for (rows, cols) in [(64, 128), (17, 3), (1, 40), (33, 16), (0, 5)] {
+            let x: Vec<f32> = (0..rows * cols).map(|i| i as f32).collect();
+            let t = transposed(&x, rows, cols);
+            for r in 0..rows {
+                for c in 0..cols {
+                    assert_eq!(
+                        t[c * rows + r],
+                        x[r * cols + c],
+                        "{rows} × {cols} at {r}, {c}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
     fn gradients_match_libtorch_autograd() {
         for (algo, depth, entropy_coef) in [
             (Algo::Ptn, 1, 0.0),
@@ -1338,8 +1453,9 @@ mod tests {
         fn new(algo: Algo, depth: usize, entropy_coef: f64) -> TreeCase {
             let (vs, model, batch, cfg) = fixture(algo, depth, entropy_coef);
             let adam = Adam::new(&vs, 1e-5);
-            let Layers::Tree(layers) = Objective::new(&vs, &adam, cfg, 1).unwrap().main.layers
-            else {
+            let mut layers = Objective::new(&vs, &adam, cfg, 1).unwrap().main.layers;
+            layers.pack();
+            let Layers::Tree(layers) = layers else {
                 unreachable!("a tree algorithm")
             };
             let input = Rows::gather(&batch, &minibatch_rows(), depth + 1);
