@@ -1252,8 +1252,6 @@ mod tests {
         (vs, model, batch, cfg)
     }
 
-    /// On one, two and three threads (the last with unequal shares of the 40 rows), and on
-    /// the second minibatch too (the helpers' buffers start it at zero again).
     #[test]
     fn a_transpose_moves_every_value_across_blocks_and_edges() {
         for (rows, cols) in [(64, 128), (17, 3), (1, 40), (33, 16), (0, 5)] {
@@ -1271,6 +1269,8 @@ mod tests {
         }
     }
 
+    /// On one, two and three threads (the last with unequal shares of the 40 rows), and on
+    /// the second minibatch too (the helpers' buffers start it at zero again).
     #[test]
     fn gradients_match_libtorch_autograd() {
         for (algo, depth, entropy_coef) in [
