@@ -429,6 +429,32 @@ fn a_setting_given_twice_is_refused() {
             "--transport is the data plane of the local actors",
         ),
         (&["--seed", "18446744073709551615"][..], "--seed"),
+        // What only the run itself checked: a learner's flags, and the environments.
+        (
+            &["--actors", "1", "--token-file", "/nonexistent/token"][..],
+            "/nonexistent/token",
+        ),
+        (
+            &["--tls-cert", "cert.pem", "--tls-key", "key.pem"][..],
+            "applies to a learner serving actors",
+        ),
+        (
+            &["--actors", "3", "--set", "num_envs=4"][..],
+            "num_envs (4) must be a multiple of --actors (3)",
+        ),
+        (
+            &["--actors", "1", "--mode", "async", "--sync-wait-ms", "10"][..],
+            "--sync-wait-ms applies to --mode sync",
+        ),
+        (
+            &[
+                "--set",
+                "num_envs=8192",
+                "--set",
+                "steps_per_iteration=8192",
+            ][..],
+            "num_envs (8192) is more than one process steps",
+        ),
     ] {
         common::fail_saying(ptn().arg("train").args(args).arg("--print-config"), says);
     }

@@ -208,17 +208,26 @@ pub fn run(mut args: Args) -> Result<()> {
              choose theirs (`ptn actor --transport`)"
         );
     }
-    if args.print_config {
-        // The configuration this command would run with, resumed or new, with or without actors.
+    // The configuration this command would run with, resumed or new, with or without actors,
+    // once the command line is checked as the run checks it.
+    let print_config = |args: &Args| -> Result<()> {
         std::io::stdout().write_all(args.config()?.to_toml().as_bytes())?;
-        return Ok(());
-    }
+        Ok(())
+    };
     if args.actors > 0 || args.listen.is_some() {
+        let learner = LearnerPlan::of(&args)?;
+        if args.print_config {
+            return print_config(&args);
+        }
         ptn_process::init_logging();
-        return run_distributed(args);
+        return run_distributed(args, learner);
     }
     if let Some(flag) = args.learner_only_flag() {
         anyhow::bail!("{flag} applies to a learner serving actors (--actors N or --listen ADDR)");
+    }
+    if args.print_config {
+        ptn_sample::check_envs(args.config()?.num_envs)?;
+        return print_config(&args);
     }
     let trainer = match &args.resume {
         Some(dir) => {
@@ -240,77 +249,101 @@ pub fn run(mut args: Args) -> Result<()> {
     finish(&trainer)
 }
 
-/// A learner serving gRPC actors: local ones it starts itself, and any that join.
-fn run_distributed(args: Args) -> Result<()> {
-    let asynchronous = args.mode.as_deref() == Some("async");
-    if asynchronous && args.sync_wait_ms.is_some() {
-        anyhow::bail!(
-            "--sync-wait-ms applies to --mode sync; asynchronous actors pace themselves by the weights versions"
-        );
+/// A learner's options and its run's settings, from a command line checked as the run
+/// checks it (so that `--print-config` refuses what the run would).
+struct LearnerPlan {
+    opts: ptn_learner::Options,
+    /// The local actors' data plane.
+    transport: String,
+    cfg: Config,
+}
+
+impl LearnerPlan {
+    fn of(args: &Args) -> Result<LearnerPlan> {
+        let asynchronous = args.mode.as_deref() == Some("async");
+        if asynchronous && args.sync_wait_ms.is_some() {
+            anyhow::bail!(
+                "--sync-wait-ms applies to --mode sync; asynchronous actors pace themselves by the weights versions"
+            );
+        }
+        let mode = if asynchronous {
+            ptn_learner::Mode::Async {
+                max_staleness: args.max_staleness.unwrap_or(1),
+            }
+        } else {
+            ptn_learner::Mode::Sync
+        };
+        let transport = args.transport.clone().unwrap_or_else(|| "shm".into());
+        if transport == "shm" && args.actors > ptn_transport::shm::MAX_ACTORS {
+            anyhow::bail!(
+                "--actors {} over shared memory: it takes at most {} actors on one host; use --transport grpc",
+                args.actors,
+                ptn_transport::shm::MAX_ACTORS
+            );
+        }
+        if args.actors > 0 && args.tls.tls_cert.is_some() {
+            anyhow::bail!(
+                "--actors starts local actors on loopback, which TLS does not protect; serve TLS \
+                 (--tls-cert) to actors on other hosts, started there with `ptn actor`"
+            );
+        }
+        let lease = match args.lease_seconds {
+            None => ptn_learner::registry::DEFAULT_LEASE,
+            Some(s) if s.is_finite() && (0.5..=3600.0).contains(&s) => Duration::from_secs_f64(s),
+            Some(s) => anyhow::bail!("--lease-seconds must lie in 0.5..=3600, got {s}"),
+        };
+        let token =
+            ptn_transport::load_token(args.token_file.as_deref()).map_err(anyhow::Error::msg)?;
+        let opts = ptn_learner::Options {
+            listen: args
+                .listen
+                .unwrap_or_else(|| "127.0.0.1:0".parse().expect("address")),
+            mode,
+            sync_wait_ms: args.sync_wait_ms.unwrap_or(30_000),
+            token,
+            max_message_mib: 64,
+            shm: transport == "shm",
+            metrics_listen: args.metrics_listen,
+            lease,
+            tls: args.tls.clone(),
+        };
+        let cfg = args.config()?;
+        let num_envs = cfg.num_envs;
+        if args.actors > 0 && num_envs % args.actors != 0 {
+            anyhow::bail!(
+                "num_envs ({num_envs}) must be a multiple of --actors ({})",
+                args.actors
+            );
+        }
+        if args.actors > 0 && num_envs / args.actors > ptn_segment::MAX_COLLECTOR_ENVS {
+            anyhow::bail!(
+                "num_envs ({num_envs}) over --actors ({}) gives each actor more than {} environments; use more actors",
+                args.actors,
+                ptn_segment::MAX_COLLECTOR_ENVS
+            );
+        }
+        Ok(LearnerPlan {
+            opts,
+            transport,
+            cfg,
+        })
     }
-    if !asynchronous && args.max_staleness.is_some() {
+}
+
+/// A learner serving gRPC actors: local ones it starts itself, and any that join.
+fn run_distributed(args: Args, plan: LearnerPlan) -> Result<()> {
+    if !matches!(plan.opts.mode, ptn_learner::Mode::Async { .. }) && args.max_staleness.is_some() {
         // A warning, not a refusal: the deploy files pass it in either mode.
         tracing::warn!(
             "--max-staleness applies to --mode async; a synchronous iteration learns only from its own version"
         );
     }
-    let mode = if asynchronous {
-        ptn_learner::Mode::Async {
-            max_staleness: args.max_staleness.unwrap_or(1),
-        }
-    } else {
-        ptn_learner::Mode::Sync
-    };
-    let transport = args.transport.clone().unwrap_or_else(|| "shm".into());
-    if transport == "shm" && args.actors > ptn_transport::shm::MAX_ACTORS {
-        anyhow::bail!(
-            "--actors {} over shared memory: it takes at most {} actors on one host; use --transport grpc",
-            args.actors,
-            ptn_transport::shm::MAX_ACTORS
-        );
-    }
-    if args.actors > 0 && args.tls.tls_cert.is_some() {
-        anyhow::bail!(
-            "--actors starts local actors on loopback, which TLS does not protect; serve TLS \
-             (--tls-cert) to actors on other hosts, started there with `ptn actor`"
-        );
-    }
-    let lease = match args.lease_seconds {
-        None => ptn_learner::registry::DEFAULT_LEASE,
-        Some(s) if s.is_finite() && (0.5..=3600.0).contains(&s) => Duration::from_secs_f64(s),
-        Some(s) => anyhow::bail!("--lease-seconds must lie in 0.5..=3600, got {s}"),
-    };
-    let token =
-        ptn_transport::load_token(args.token_file.as_deref()).map_err(anyhow::Error::msg)?;
-    let opts = ptn_learner::Options {
-        listen: args
-            .listen
-            .unwrap_or_else(|| "127.0.0.1:0".parse().expect("address")),
-        mode,
-        sync_wait_ms: args.sync_wait_ms.unwrap_or(30_000),
-        token: token.clone(),
-        max_message_mib: 64,
-        shm: transport == "shm",
-        metrics_listen: args.metrics_listen,
-        lease,
-        tls: args.tls.clone(),
-    };
-    let overrides = args.overrides();
-    let cfg = args.config()?;
-    let num_envs = cfg.num_envs;
-    if args.actors > 0 && num_envs % args.actors != 0 {
-        anyhow::bail!(
-            "num_envs ({num_envs}) must be a multiple of --actors ({})",
-            args.actors
-        );
-    }
-    if args.actors > 0 && num_envs / args.actors > ptn_segment::MAX_COLLECTOR_ENVS {
-        anyhow::bail!(
-            "num_envs ({num_envs}) over --actors ({}) gives each actor more than {} environments; use more actors",
-            args.actors,
-            ptn_segment::MAX_COLLECTOR_ENVS
-        );
-    }
+    let LearnerPlan {
+        opts,
+        transport,
+        cfg,
+    } = plan;
+    let (overrides, num_envs, token) = (args.overrides(), cfg.num_envs, opts.token.clone());
     let mut actors = None;
     let result = ptn_learner::train_distributed(
         &opts,
