@@ -291,7 +291,7 @@ fn sigterm_writes_a_final_checkpoint_and_the_run_resumes() {
     );
     let stdout = String::from_utf8_lossy(&output.stdout);
     assert!(
-        stdout.contains("checkpoint written; continue with --resume"),
+        stdout.contains("its checkpoint kept; continue with --resume"),
         "{stdout}"
     );
     // No periodic checkpoint was due (every 1000 iterations): this one is the final one.

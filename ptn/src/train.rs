@@ -623,9 +623,11 @@ fn finish(trainer: &Trainer) -> Result<()> {
         )?;
         return Ok(());
     }
+    // The checkpoint of the step it stopped at: written now, or, for a resume stopped before
+    // its next iteration ended, the one it resumed from.
     if ptn_model::stop::requested() && trainer.global_step() < planned {
         out!(
-            "stopped at step {} of {planned}; checkpoint written; continue with --resume {}",
+            "stopped at step {} of {planned}, its checkpoint kept; continue with --resume {}",
             trainer.global_step(),
             trainer.run_dir().path().display()
         )?;
