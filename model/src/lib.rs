@@ -1,6 +1,7 @@
 //! What a trained policy is: every hyper-parameter of a run ([`Config`]), the networks of
 //! §4.1, their checkpoints and exported weights, and the plain-Rust kernels that run the
-//! policy's mean and the implicit model without libtorch's per-call overhead.
+//! policy's mean, the implicit model and the learner's matrix products without libtorch's
+//! per-call overhead.
 
 pub mod checkpoint;
 pub mod config;
