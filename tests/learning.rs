@@ -460,6 +460,27 @@ fn a_setting_given_twice_is_refused() {
     }
 }
 
+/// A config file's depth on PPO is refused as the flags' are; the default depth (which every
+/// saved PPO configuration carries) is not.
+#[test]
+fn a_config_files_depth_on_ppo_is_refused() {
+    let scratch = tempfile::tempdir().unwrap();
+    let file = scratch.path().join("ppo.toml");
+    std::fs::write(&file, "algo = \"ppo\"\ndepth = 3\n").unwrap();
+    common::fail_saying(
+        ptn()
+            .args(["train", "--print-config", "--config"])
+            .arg(&file),
+        "depth = 3 in",
+    );
+    std::fs::write(&file, "algo = \"ppo\"\ndepth = 2\n").unwrap();
+    common::succeed(
+        ptn()
+            .args(["train", "--print-config", "--config"])
+            .arg(&file),
+    );
+}
+
 /// A run that stopped before its first checkpoint (here: its checkpoints removed, as if it
 /// was killed before the first was due) cannot be resumed: `--run-dir` says so and names the
 /// way out, and `--resume-if-exists` (a restarted service) starts it over, ending with one log

@@ -194,13 +194,23 @@ pub fn run(mut args: Args) -> Result<()> {
             config.display()
         );
     }
-    if (args.depth.is_some() || args.sets("depth")) && args.config()?.algo == Algo::Ppo {
+    let cfg = args.config()?;
+    if cfg.algo == Algo::Ppo {
+        // A new PPO run's depth other than the default came from the user: a flag, or the
+        // --config file (a resumed run's saved depth is its own, from before this check).
         let flag = if args.depth.is_some() {
-            "--depth"
+            Some("--depth".to_owned())
+        } else if args.sets("depth") {
+            Some("--set depth".to_owned())
+        } else if let Some(file) = args.config.as_ref().filter(|_| args.resume.is_none()) {
+            (cfg.depth != Config::default().depth)
+                .then(|| format!("depth = {} in {}", cfg.depth, file.display()))
         } else {
-            "--set depth"
+            None
         };
-        anyhow::bail!("{flag} is PPN's and PTN's training depth; PPO has none");
+        if let Some(flag) = flag {
+            anyhow::bail!("{flag} is PPN's and PTN's training depth; PPO has none");
+        }
     }
     if args.actors == 0 && args.listen.is_some() && args.transport.is_some() {
         anyhow::bail!(
