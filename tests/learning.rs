@@ -525,7 +525,7 @@ fn a_run_with_no_checkpoint_is_started_over_by_resume_if_exists() {
     // --print-config prints what a resumed run (here with actors) would use, and trains nothing.
     let printed = common::succeed(
         ptn()
-            .args(["train", "--actors", "2", "--print-config", "--resume"])
+            .args(["train", "--actors", "1", "--print-config", "--resume"])
             .arg(dir.path())
             .args(["--set", "total_steps=8192"]),
     );

@@ -220,14 +220,14 @@ pub fn run(mut args: Args) -> Result<()> {
     }
     // The configuration this command would run with, resumed or new, with or without actors,
     // once the command line is checked as the run checks it.
-    let print_config = |args: &Args| -> Result<()> {
-        std::io::stdout().write_all(args.config()?.to_toml().as_bytes())?;
+    let print_config = |cfg: &Config| -> Result<()> {
+        std::io::stdout().write_all(cfg.to_toml().as_bytes())?;
         Ok(())
     };
     if args.actors > 0 || args.listen.is_some() {
-        let learner = LearnerPlan::of(&args)?;
+        let learner = LearnerPlan::of(&args, cfg)?;
         if args.print_config {
-            return print_config(&args);
+            return print_config(&learner.cfg);
         }
         ptn_process::init_logging();
         return run_distributed(args, learner);
@@ -235,9 +235,10 @@ pub fn run(mut args: Args) -> Result<()> {
     if let Some(flag) = args.learner_only_flag() {
         anyhow::bail!("{flag} applies to a learner serving actors (--actors N or --listen ADDR)");
     }
+    // Before the run folder is made.
+    ptn_sample::check_envs(cfg.num_envs)?;
     if args.print_config {
-        ptn_sample::check_envs(args.config()?.num_envs)?;
-        return print_config(&args);
+        return print_config(&cfg);
     }
     let trainer = match &args.resume {
         Some(dir) => {
@@ -246,9 +247,6 @@ pub fn run(mut args: Args) -> Result<()> {
             trainer
         }
         None => {
-            let cfg = args.config()?;
-            // Before the run folder is made.
-            ptn_sample::check_envs(cfg.num_envs)?;
             let run = args.new_run_dir(&cfg)?;
             Trainer::new(cfg, run)?
         }
@@ -269,7 +267,7 @@ struct LearnerPlan {
 }
 
 impl LearnerPlan {
-    fn of(args: &Args) -> Result<LearnerPlan> {
+    fn of(args: &Args, cfg: Config) -> Result<LearnerPlan> {
         let asynchronous = args.mode.as_deref() == Some("async");
         if asynchronous && args.sync_wait_ms.is_some() {
             anyhow::bail!(
@@ -317,7 +315,6 @@ impl LearnerPlan {
             lease,
             tls: args.tls.clone(),
         };
-        let cfg = args.config()?;
         let num_envs = cfg.num_envs;
         if args.actors > 0 && num_envs % args.actors != 0 {
             anyhow::bail!(
