@@ -316,7 +316,7 @@ impl LearnerPlan {
             tls: args.tls.clone(),
         };
         let num_envs = cfg.num_envs;
-        if args.actors > 0 && num_envs % args.actors != 0 {
+        if args.actors > 0 && !num_envs.is_multiple_of(args.actors) {
             anyhow::bail!(
                 "num_envs ({num_envs}) must be a multiple of --actors ({})",
                 args.actors
