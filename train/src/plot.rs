@@ -78,8 +78,12 @@ fn steps_chart(
         y_min = y_min.min(low);
         y_max = y_max.max(high);
     }
-    if !y_min.is_finite() {
+    if y_min == f64::INFINITY {
         return Err(format!("no data to plot for {title}").into());
+    }
+    // An infinite axis would never finish placing its ticks.
+    if ![x_max, y_min, y_max].iter().all(|v| v.is_finite()) {
+        return Err(format!("{title}: a value to plot is not finite").into());
     }
     let pad = ((y_max - y_min) * 0.05).max(1e-3);
     let label = text * 16 / 26;
@@ -258,6 +262,20 @@ pub fn bar_panels(path: &Path, title: &str, groups: &[(String, Vec<Bar>)]) -> Re
     if groups.is_empty() {
         bail!("no data to plot for {}", path.display());
     }
+    // An infinite axis would never finish placing its ticks. Checked before the file is made.
+    for (name, bars) in groups {
+        let finite =
+            |b: &&Bar| (b.mean - b.std).is_finite() && ((b.mean + b.std) * 1.45).is_finite();
+        if let Some(bar) = bars.iter().find(|b| !finite(b)) {
+            bail!(
+                "drawing {}: {name}, {}: {:e} ± {:e} is not a finite bar",
+                path.display(),
+                bar.label,
+                bar.mean,
+                bar.std
+            );
+        }
+    }
     let width = (440 * groups.len() as u32).max(720);
     let root = BitMapBackend::new(path, (width, 560)).into_drawing_area();
     let draw = || -> Result<(), Box<dyn std::error::Error>> {
@@ -267,6 +285,7 @@ pub fn bar_panels(path: &Path, title: &str, groups: &[(String, Vec<Bar>)]) -> Re
         for (panel, (name, bars)) in panels.iter().zip(groups) {
             let top = bars.iter().map(|b| b.mean + b.std).fold(1.0f64, f64::max);
             let bottom = bars.iter().map(|b| b.mean - b.std).fold(0.0f64, f64::min);
+
             let mut chart = ChartBuilder::on(panel)
                 .caption(name, ("sans-serif", 20))
                 .margin(12)
@@ -359,6 +378,36 @@ mod tests {
             "a drawn figure, not an empty canvas: {} bytes",
             bytes.len()
         );
+    }
+
+    /// An infinite value (a spread that overflowed) is refused by name: plotted, its axis
+    /// never finished placing ticks.
+    #[test]
+    fn a_value_that_is_not_finite_is_refused_not_drawn() {
+        let dir = tempfile::tempdir().unwrap();
+        let bars = vec![Bar {
+            label: "ppo".into(),
+            mean: 5e199,
+            std: f64::INFINITY,
+            reference: false,
+        }];
+        let err = bar_panels(
+            &dir.path().join("b.png"),
+            "bars",
+            &[("Hopper-v4".into(), bars)],
+        )
+        .unwrap_err();
+        assert!(
+            format!("{err:#}").contains("Hopper-v4, ppo: 5e199 ± inf is not a finite bar"),
+            "{err:#}"
+        );
+        assert!(!dir.path().join("b.png").exists(), "no figure begun");
+        let bands = [Band {
+            label: "ptn".into(),
+            points: vec![(0.0, 1.0, 0.5), (1e4, 2.0, f64::INFINITY)],
+        }];
+        let err = band_figure(&dir.path().join("c.png"), "bands", "return", &bands).unwrap_err();
+        assert!(format!("{err:#}").contains("not finite"), "{err:#}");
     }
 
     #[test]
