@@ -460,6 +460,26 @@ fn a_setting_given_twice_is_refused() {
     }
 }
 
+/// A total that is not whole iterations trains the whole iterations in it, and says so where
+/// it says how many steps it trains.
+#[test]
+fn steps_short_of_a_whole_iteration_are_announced_as_dropped() {
+    let dir = tempfile::tempdir().unwrap();
+    let output = common::succeed(
+        ptn()
+            .args(["train", "--run-dir"])
+            .arg(dir.path())
+            .args(SMALL)
+            .args(["--steps", "1100", "--set", "eval_every=0"]),
+    );
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("for 1024 steps (total_steps 1100 in whole iterations of 512)"),
+        "{stderr}"
+    );
+    assert_eq!(progress(dir.path()).last(), Some(&(2, 1024)));
+}
+
 /// A config file's depth on PPO is refused as the flags' are; the default depth (which every
 /// saved PPO configuration carries) is not.
 #[test]

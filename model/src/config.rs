@@ -496,6 +496,11 @@ impl Config {
         self.total_steps / self.steps_per_iteration as u64
     }
 
+    /// The steps a run trains: `total_steps` in whole iterations.
+    pub fn planned_steps(&self) -> u64 {
+        self.iterations() * self.steps_per_iteration as u64
+    }
+
     pub fn to_toml(&self) -> String {
         toml::to_string(self).expect("config serialises")
     }

@@ -560,12 +560,20 @@ fn announce(trainer: &Trainer) {
     } else {
         format!("depth {}, ", cfg.depth)
     };
+    let rounded = if cfg.planned_steps() == cfg.total_steps {
+        String::new()
+    } else {
+        format!(
+            " (total_steps {} in whole iterations of {})",
+            cfg.total_steps, cfg.steps_per_iteration
+        )
+    };
     ptn_process::note!(
-        "training {} on {} ({depth}seed {}) for {} steps → {}",
+        "training {} on {} ({depth}seed {}) for {} steps{rounded} → {}",
         cfg.algo.to_string().to_uppercase(),
         cfg.env,
         cfg.seed,
-        cfg.total_steps,
+        cfg.planned_steps(),
         trainer.run_dir().path().display()
     );
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
@@ -583,7 +591,7 @@ fn with_progress(
     announce(&trainer);
 
     let interactive = std::io::stderr().is_terminal();
-    let bar = ProgressBar::new(cfg.iterations() * cfg.steps_per_iteration as u64);
+    let bar = ProgressBar::new(cfg.planned_steps());
     bar.set_style(
         ProgressStyle::with_template("{bar:30} {pos}/{len} steps | {msg} | ETA {eta}")
             .expect("valid template"),
@@ -620,7 +628,7 @@ fn with_progress(
 
 fn finish(trainer: &Trainer) -> Result<()> {
     // Whole iterations only: the step the run ends at, as the progress line counts it.
-    let planned = trainer.cfg.iterations() * trainer.cfg.steps_per_iteration as u64;
+    let planned = trainer.cfg.planned_steps();
     let dir = trainer.run_dir().path();
     if ptn_model::stop::requested() && !RunDir::has_checkpoint(dir) {
         out!(

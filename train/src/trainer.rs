@@ -244,7 +244,7 @@ impl Trainer {
                     "{} has trained all its {} steps: nothing trains, and {} is not saved; \
                      give a larger total_steps (--steps) to train on with it",
                     run.path().display(),
-                    cfg.total_steps,
+                    cfg.planned_steps(),
                     changes.join(", ")
                 );
             } else {
@@ -418,7 +418,7 @@ impl Trainer {
             iteration: self.iteration,
             iterations: self.cfg.iterations(),
             global_step: self.global_step,
-            total_steps: self.cfg.iterations() * self.cfg.steps_per_iteration as u64,
+            total_steps: self.cfg.planned_steps(),
             wall_seconds: self.wall_seconds,
             sps: (self.global_step - start_step) as f64 / seconds,
             recent_return: (!self.recent_returns.is_empty()).then(|| {
