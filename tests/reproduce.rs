@@ -558,9 +558,13 @@ fn a_baseline_folder_is_compared_cell_by_cell() {
     assert_eq!(&figure[1..4], b"PNG");
     assert!(report.contains("![against the baseline](against-baseline-InvertedPendulum-v4.png)"));
 
-    // A folder that is not a results folder, or the --out folder itself, is refused, naming it.
+    // A folder that is not a results folder, one with no finished run, or the --out folder
+    // itself, is refused, naming it.
+    let empty = dir.path().join("empty");
+    fs::create_dir_all(empty.join("runs")).unwrap();
     for (baseline, says) in [
         (dir.path().join("nowhere"), "no runs/ folder there"),
+        (empty, "has finished there"),
         (out.clone(), "is the --out folder itself"),
     ] {
         let before = fs::read_to_string(out.join("report.md")).unwrap();
@@ -630,4 +634,22 @@ fn unknown_tasks_and_algorithms_are_refused_before_anything_runs() {
             "nothing was created for {flag} {value}"
         );
     }
+}
+
+/// `--report-only` on a folder with no runs says so and makes no folders there.
+#[test]
+fn a_report_of_nothing_makes_no_folders() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("results");
+    let refused = Command::new(env!("CARGO_BIN_EXE_ptn"))
+        .args(["reproduce", "--report-only", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        !refused.status.success() && err.contains("it has no runs folder"),
+        "{err}"
+    );
+    assert!(!out.exists(), "{} made", out.display());
 }

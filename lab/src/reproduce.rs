@@ -171,8 +171,18 @@ pub fn run(args: Args) -> Result<()> {
     );
     let runs = args.out.join("runs");
     let logs = args.out.join("logs");
-    for dir in [&runs, &logs] {
-        fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    if args.report_only {
+        // A report of nothing makes no folders.
+        ensure!(
+            runs.is_dir(),
+            "no run of {} steps has finished in {}: it has no runs folder",
+            args.steps,
+            args.out.display()
+        );
+    } else {
+        for dir in [&runs, &logs] {
+            fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        }
     }
     let mut failures = Vec::new();
     if !args.report_only {
@@ -255,7 +265,6 @@ pub fn run(args: Args) -> Result<()> {
         failures = failed.into_inner().expect("failures");
     }
     let zoo = args.out.join(ZOO);
-    fs::create_dir_all(&zoo).with_context(|| format!("creating {}", zoo.display()))?;
     let mut outcomes = Vec::new();
     for spec in &specs {
         // A run resumed with its own budget, or any run under --report-only, may be of
@@ -270,6 +279,9 @@ pub fn run(args: Args) -> Result<()> {
     // The folder's other finished runs stay in its report and zoo manifest: a call for one
     // task or algorithm must not drop the rest of the grid's rows.
     outcomes.extend(finished_elsewhere(&runs, &specs, args.steps)?);
+    if !outcomes.is_empty() {
+        fs::create_dir_all(&zoo).with_context(|| format!("creating {}", zoo.display()))?;
+    }
     for (spec, o) in &mut outcomes {
         let dir = runs.join(spec.name());
         o.train_seconds = RunDir::open(&dir)?.training_seconds()?;
@@ -279,10 +291,19 @@ pub fn run(args: Args) -> Result<()> {
         }
     }
     let baseline = match &args.baseline {
-        Some(dir) => Some(Baseline {
-            dir: dir.clone(),
-            outcomes: finished_elsewhere(&dir.join("runs"), &[], args.steps)?,
-        }),
+        Some(dir) => {
+            let outcomes = finished_elsewhere(&dir.join("runs"), &[], args.steps)?;
+            ensure!(
+                !outcomes.is_empty(),
+                "--baseline {}: no run of {} steps has finished there",
+                dir.display(),
+                args.steps
+            );
+            Some(Baseline {
+                dir: dir.clone(),
+                outcomes,
+            })
+        }
         None => None,
     };
     if outcomes.is_empty() {
