@@ -2,6 +2,8 @@
 //! the distributed trainer, the results folder holds every output, finished runs are kept on
 //! a second call, an interrupted grid resumes, and bad names are refused.
 
+mod common;
+
 use std::fs;
 use std::path::Path;
 use std::process::{Command, Output};
@@ -652,4 +654,58 @@ fn a_report_of_nothing_makes_no_folders() {
         "{err}"
     );
     assert!(!out.exists(), "{} made", out.display());
+}
+
+/// `--report-only` reads final.json files as claims to check: one that names another run
+/// than its folder's is left out with a note, one with no evaluation episodes is refused.
+#[test]
+fn a_final_json_that_lies_about_its_run_is_left_out_or_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("results");
+    for seed in [0, 1] {
+        let name = format!("Hopper-v4-ppo-s{seed}");
+        let from = common::repo_root()
+            .join("results/reproduce/runs")
+            .join(&name);
+        let to = out.join("runs").join(&name);
+        fs::create_dir_all(&to).unwrap();
+        for file in ["config.toml", "episodes.csv", "progress.csv", "final.json"] {
+            fs::copy(from.join(file), to.join(file)).unwrap();
+        }
+    }
+    let final_json = out.join("runs/Hopper-v4-ppo-s0/final.json");
+    let truth = fs::read_to_string(&final_json).unwrap();
+    let report = |edited: String| {
+        fs::write(&final_json, edited).unwrap();
+        Command::new(env!("CARGO_BIN_EXE_ptn"))
+            .args(["reproduce", "--report-only", "--out"])
+            .arg(&out)
+            .output()
+            .unwrap()
+    };
+    let claimed = truth.replacen("\"seed\": 0", "\"seed\": 1", 1);
+    assert_ne!(claimed, truth, "the fixture's final.json names its seed");
+    let output = report(claimed);
+    let err = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "{err}");
+    assert!(
+        err.contains("Hopper-v4-ppo-s0: its final.json is the outcome of Hopper-v4-ppo-s1"),
+        "{err}"
+    );
+    let csv = fs::read_to_string(out.join("results.csv")).unwrap();
+    assert_eq!(csv.matches("Hopper-v4,ppo,").count(), 1, "{csv}");
+    let episodes = truth
+        .lines()
+        .find(|l| l.contains("\"eval_episodes\""))
+        .expect("the fixture names its episodes")
+        .to_owned();
+    let comma = if episodes.ends_with(',') { "," } else { "" };
+    let output = report(truth.replace(&episodes, &format!("  \"eval_episodes\": 0{comma}")));
+    let err = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        !output.status.success()
+            && err.contains("is not a run outcome")
+            && err.contains("eval_episodes 0"),
+        "{err}"
+    );
 }

@@ -269,7 +269,9 @@ pub fn run(args: Args) -> Result<()> {
     for spec in &specs {
         // A run resumed with its own budget, or any run under --report-only, may be of
         // another budget than this call's.
-        if let Some(o) = read_outcome(&runs.join(spec.name()))?
+        let dir = runs.join(spec.name());
+        if let Some(o) = read_outcome(&dir)?
+            && is_the_folders(&spec.name(), &o.spec(&dir)?)
             && of_budget(&spec.name(), &o, args.steps)
         {
             outcomes.push((spec.clone(), o));
@@ -408,27 +410,24 @@ fn finished_elsewhere(
         let Some(outcome) = read_outcome(&dir)? else {
             continue;
         };
-        let spec = RunSpec {
-            task: TaskId::parse(&outcome.task)
-                .with_context(|| format!("{}/final.json", dir.display()))?,
-            algo: outcome
-                .algo
-                .parse()
-                .map_err(|e| anyhow::anyhow!("{}/final.json: {e}", dir.display()))?,
-            seed: outcome.seed,
-        };
-        if spec.name() != name {
-            ptn_process::note!(
-                "{name}: its final.json is the outcome of {}; left out of this report",
-                spec.name()
-            );
-            continue;
-        }
-        if of_budget(&name, &outcome, steps) {
+        let spec = outcome.spec(&dir)?;
+        if is_the_folders(&name, &spec) && of_budget(&name, &outcome, steps) {
             found.push((spec, outcome));
         }
     }
     Ok(found)
+}
+
+/// Whether the outcome of `spec` lies in the folder named for it; says so when not (a
+/// final.json copied or edited into another run's folder).
+fn is_the_folders(name: &str, spec: &RunSpec) -> bool {
+    if spec.name() != name {
+        ptn_process::note!(
+            "{name}: its final.json is the outcome of {}; left out of this report",
+            spec.name()
+        );
+    }
+    spec.name() == name
 }
 
 /// Whether the run `name` was trained for `steps`; says so when not, as one report must
@@ -449,13 +448,38 @@ fn read_outcome(run: &Path) -> Result<Option<Outcome>> {
         return Ok(None);
     }
     let text = fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    let outcome = serde_json::from_str(&text).with_context(|| {
+    let not_an_outcome = || {
         format!(
             "{} is not a run outcome; delete it to redo the run",
             path.display()
         )
-    })?;
+    };
+    let outcome: Outcome = serde_json::from_str(&text).with_context(not_an_outcome)?;
+    let spreads = [Some(outcome.model_free_std), outcome.tree_std];
+    if outcome.eval_episodes == 0 || spreads.into_iter().flatten().any(|s| s < 0.0) {
+        bail!(
+            "{}: eval_episodes {} and standard deviations {spreads:?} (at least one episode; \
+             no spread below 0)",
+            not_an_outcome(),
+            outcome.eval_episodes
+        );
+    }
     Ok(Some(outcome))
+}
+
+impl Outcome {
+    /// The run this outcome says it is of.
+    fn spec(&self, dir: &Path) -> Result<RunSpec> {
+        Ok(RunSpec {
+            task: TaskId::parse(&self.task)
+                .with_context(|| format!("{}/final.json", dir.display()))?,
+            algo: self
+                .algo
+                .parse()
+                .map_err(|e| anyhow::anyhow!("{}/final.json: {e}", dir.display()))?,
+            seed: self.seed,
+        })
+    }
 }
 
 /// Whether `run`'s `checkpoints/` holds a checkpoint file.
