@@ -1581,3 +1581,32 @@ fn the_limits_benchmark_sets_every_figure_beside_its_limit() {
     let error = String::from_utf8_lossy(&refused.stderr);
     assert!(error.contains("no tree policy to measure"), "{error}");
 }
+
+/// A peer that accepts the connection and never answers ends `ptn eval` at its limit with a
+/// message that says so, instead of holding it forever; evaluate (no limit of its own) is
+/// let go once reaching the peer has taken its ten seconds.
+#[test]
+fn eval_gives_up_on_a_peer_that_never_answers() {
+    let silent = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = format!("http://{}", silent.local_addr().unwrap());
+    let output = ptn()
+        .args(["eval", "--addr", &addr, "--timeout-ms", "300", "status"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success(), "{err}");
+    assert!(
+        err.contains("did not answer in 300 ms (--timeout-ms)"),
+        "{err}"
+    );
+    let output = ptn()
+        .args(["eval", "--addr", &addr, "evaluate", "--task", "Hopper-v4"])
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    common::fail_saying(
+        ptn().args(["eval", "--addr", &addr, "--timeout-ms", "0", "status"]),
+        "--timeout-ms",
+    );
+    drop(silent);
+}

@@ -18,9 +18,18 @@ pub struct Args {
     token_file: Option<std::path::PathBuf>,
     #[command(flatten)]
     tls: ptn_transport::tls::ClientTls,
+    /// Give up on an answer after this long, milliseconds [default: 30 000 for status and
+    /// act; none for evaluate, whose episodes take as long as they take]. Reaching the
+    /// evaluator is given at most 10 s either way.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    timeout_ms: Option<u64>,
     #[command(subcommand)]
     query: Query,
 }
+
+/// How long `ptn eval` waits to reach the evaluator: a peer that accepts the connection but
+/// never answers would otherwise hold it forever.
+const CONNECT_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(10);
 
 #[derive(Subcommand)]
 enum Query {
@@ -210,16 +219,24 @@ pub fn run(args: Args) -> Result<()> {
             policy.to_wire()?;
         }
     }
-    runtime.block_on(async move {
+    let limit = match args.query {
+        Query::Evaluate { .. } => args.timeout_ms,
+        _ => Some(args.timeout_ms.unwrap_or(30_000)),
+    };
+    let addr = args.addr.clone();
+    let query = async move {
         let token =
             ptn_transport::load_token(args.token_file.as_deref()).map_err(anyhow::Error::msg)?;
         let auth = ptn_transport::BearerToken::new(token).map_err(anyhow::Error::msg)?;
-        let channel = args
+        let endpoint = args
             .tls
             .endpoint(&args.addr, auth.is_set())
             .map_err(anyhow::Error::msg)?
-            .connect()
+            .connect_timeout(CONNECT_TIMEOUT);
+        let channel = tokio::time::timeout(CONNECT_TIMEOUT, endpoint.connect())
             .await
+            .map_err(|_| anyhow::anyhow!("no answer in {} s", CONNECT_TIMEOUT.as_secs()))
+            .and_then(|connected| connected.map_err(anyhow::Error::from))
             .with_context(|| format!("cannot reach the evaluator at {}", args.addr))?;
         let mut client =
             EvaluatorClient::with_interceptor(channel, auth).max_decoding_message_size(64 << 20);
@@ -255,6 +272,18 @@ pub fn run(args: Args) -> Result<()> {
                 };
                 evaluate(&mut client, &mut out, request).await
             }
+        }
+    };
+    runtime.block_on(async move {
+        match limit {
+            None => query.await,
+            Some(ms) => tokio::time::timeout(std::time::Duration::from_millis(ms), query)
+                .await
+                .map_err(|_| {
+                    anyhow::anyhow!(
+                        "the evaluator at {addr} did not answer in {ms} ms (--timeout-ms)"
+                    )
+                })?,
         }
     })
 }
