@@ -524,12 +524,29 @@ pub fn parse_url(text: &str) -> Result<String, String> {
     let uri: tonic::transport::Uri = text
         .parse()
         .map_err(|e| format!("'{text}' is not a URL ({e}); write http://host:port"))?;
+    // The authority's text after its last ':' (none for a bracketed IPv6 address alone).
+    let port_text = uri
+        .authority()
+        .and_then(|a| a.as_str().rsplit_once(':'))
+        .map(|(_, port)| port)
+        .filter(|port| !port.contains(']'));
     match uri.scheme_str() {
+        Some("http" | "https") if !matches!(uri.path(), "" | "/") || uri.query().is_some() => {
+            Err(format!(
+                "'{text}': a server address has no path or query; write {}://host:port",
+                uri.scheme_str().unwrap_or("http")
+            ))
+        }
         Some("http" | "https")
-            if uri.host().is_some_and(|h| !h.is_empty()) && uri.port().is_some() =>
+            if uri.host().is_some_and(|h| !h.is_empty())
+                && uri.port_u16().is_some_and(|p| p > 0) =>
         {
             Ok(text.to_owned())
         }
+        Some("http" | "https") if port_text.is_some_and(|p| !p.is_empty()) => Err(format!(
+            "'{text}': port '{}' is not a number from 1 to 65535",
+            port_text.unwrap_or_default()
+        )),
         Some(scheme @ ("http" | "https")) => Err(format!(
             "'{text}' needs a host and a port: {scheme}://host:port"
         )),
@@ -642,6 +659,35 @@ mod tests {
             ("::1:50051", "in brackets"),
         ] {
             let err = parse_listen(text).unwrap_err();
+            assert!(err.contains(says), "{text}: {err}");
+        }
+    }
+
+    #[test]
+    fn server_urls_say_what_is_wrong() {
+        for ok in [
+            "http://127.0.0.1:50052",
+            "http://learner:50051/",
+            "https://[::1]:7",
+        ] {
+            assert_eq!(parse_url(ok).as_deref(), Ok(ok));
+        }
+        for (text, says) in [
+            (
+                "http://127.0.0.1:99999",
+                "port '99999' is not a number from 1 to 65535",
+            ),
+            (
+                "http://127.0.0.1:0",
+                "port '0' is not a number from 1 to 65535",
+            ),
+            ("http://127.0.0.1", "needs a host and a port"),
+            ("http://[::1]", "needs a host and a port"),
+            ("http://127.0.0.1:5/some/path", "has no path or query"),
+            ("http://127.0.0.1:5?a=1", "has no path or query"),
+            ("grpc://127.0.0.1:5", "scheme 'grpc' is not http or https"),
+        ] {
+            let err = parse_url(text).unwrap_err();
             assert!(err.contains(says), "{text}: {err}");
         }
     }
