@@ -552,7 +552,15 @@ fn an_actor_and_a_learner_refuse_addresses_and_sizes_that_cannot_work() {
     );
     // A learner refuses more local actors than shared memory takes, before it starts any.
     common::fail_saying(
-        ptn().args(["train", "--actors", "65", "--set", "num_envs=65"]),
+        ptn().args([
+            "train",
+            "--actors",
+            "65",
+            "--set",
+            "num_envs=65",
+            "--set",
+            "steps_per_iteration=2080",
+        ]),
         "it takes at most 64 actors on one host",
     );
     // A token no client could send stops the learner and the evaluator before they serve
