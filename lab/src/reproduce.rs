@@ -271,7 +271,7 @@ pub fn run(args: Args) -> Result<()> {
         // another budget than this call's.
         let dir = runs.join(spec.name());
         if let Some(o) = read_outcome(&dir)?
-            && is_the_folders(&spec.name(), &o.spec(&dir)?)
+            && in_its_own_folder(&spec.name(), &o.spec(&dir)?)
             && of_budget(&spec.name(), &o, args.steps)
         {
             outcomes.push((spec.clone(), o));
@@ -411,7 +411,7 @@ fn finished_elsewhere(
             continue;
         };
         let spec = outcome.spec(&dir)?;
-        if is_the_folders(&name, &spec) && of_budget(&name, &outcome, steps) {
+        if in_its_own_folder(&name, &spec) && of_budget(&name, &outcome, steps) {
             found.push((spec, outcome));
         }
     }
@@ -420,7 +420,7 @@ fn finished_elsewhere(
 
 /// Whether the outcome of `spec` lies in the folder named for it; says so when not (a
 /// final.json copied or edited into another run's folder).
-fn is_the_folders(name: &str, spec: &RunSpec) -> bool {
+fn in_its_own_folder(name: &str, spec: &RunSpec) -> bool {
     if spec.name() != name {
         ptn_process::note!(
             "{name}: its final.json is the outcome of {}; left out of this report",

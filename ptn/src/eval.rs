@@ -233,6 +233,8 @@ pub fn run(args: Args) -> Result<()> {
             .endpoint(&args.addr, auth.is_set())
             .map_err(anyhow::Error::msg)?
             .connect_timeout(CONNECT_TIMEOUT);
+        // The endpoint's limit holds for a reconnection during the query; this one for the
+        // first connection, TLS handshake and all.
         let channel = tokio::time::timeout(CONNECT_TIMEOUT, endpoint.connect())
             .await
             .map_err(|_| anyhow::anyhow!("no answer in {} s", CONNECT_TIMEOUT.as_secs()))
