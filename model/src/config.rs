@@ -232,6 +232,16 @@ pub fn override_key(item: &str) -> &str {
     item.split_once('=').map_or(item, |(key, _)| key).trim()
 }
 
+/// A float as an error message gives it: in exponent form where the plain one would run to
+/// hundreds of digits (1e308) or hide the value in zeros.
+fn shown(value: f64) -> String {
+    if value != 0.0 && value.is_finite() && !(1e-6..1e9).contains(&value.abs()) {
+        format!("{value:e}")
+    } else {
+        value.to_string()
+    }
+}
+
 impl Config {
     /// A run's saved `config.toml` with `overrides`, read as the run was (see
     /// [`Config::from_saved`]).
@@ -318,7 +328,8 @@ impl Config {
                     "override '{item}': {value} is beyond the range of a 64-bit float"
                 ),
                 None if value.parse::<i128>().is_ok() => anyhow::bail!(
-                    "override '{item}': {value} is beyond the range of a 64-bit integer"
+                    "override '{item}': {value} is beyond TOML's integers (at most {})",
+                    i64::MAX
                 ),
                 None => toml::Value::String(value.to_owned()),
             };
@@ -377,18 +388,18 @@ impl Config {
         ];
         for (name, value) in positive {
             if value.is_nan() || value <= 0.0 || value.is_infinite() {
-                bail!("{name} must be a positive number, got {value}");
+                bail!("{name} must be a positive number, got {}", shown(value));
             }
         }
         if self.learning_rate > MAX_LEARNING_RATE {
             bail!(
                 "learning_rate must be at most {MAX_LEARNING_RATE}, got {}",
-                self.learning_rate
+                shown(self.learning_rate)
             );
         }
         for (name, value) in [("gamma", self.gamma), ("gae_lambda", self.gae_lambda)] {
             if !(0.0..=1.0).contains(&value) {
-                bail!("{name} must lie in [0, 1], got {value}");
+                bail!("{name} must lie in [0, 1], got {}", shown(value));
             }
         }
         for (name, value) in [
@@ -397,7 +408,7 @@ impl Config {
             ("entropy_coef", self.entropy_coef),
         ] {
             if value.is_nan() || value < 0.0 || value.is_infinite() {
-                bail!("{name} must be a non-negative number, got {value}");
+                bail!("{name} must be a non-negative number, got {}", shown(value));
             }
         }
         // A configuration also arrives with published weights and is sized from before any
@@ -722,6 +733,15 @@ mod tests {
                 "learning_rate=16",
                 "learning_rate must be at most 1, got 16",
             ),
+            // Not all 309 digits.
+            (
+                "learning_rate=1e308",
+                "learning_rate must be at most 1, got 1e308",
+            ),
+            (
+                "value_coef=-1e-30",
+                "value_coef must be a non-negative number, got -1e-30",
+            ),
             ("depth=0", "depth must lie in 1..=16"),
             (
                 "hidden_dim=131072",
@@ -761,7 +781,7 @@ mod tests {
             ("=1", "override '=1' names no setting before its '='"),
             (
                 "epochs=99999999999999999999",
-                "99999999999999999999 is beyond the range of a 64-bit integer",
+                "99999999999999999999 is beyond TOML's integers (at most 9223372036854775807)",
             ),
             (
                 "learning_rate=1e400",
