@@ -73,11 +73,32 @@ impl ClientTls {
     }
 }
 
-fn read(path: &Path, what: &str) -> Result<Vec<u8>, String> {
+/// What a PEM file given to a TLS flag must hold.
+#[derive(Clone, Copy)]
+enum Pem {
+    Certificate,
+    PrivateKey,
+}
+
+/// The PEM file `path` of the flag `what`, checked to hold `holds`: a key given for a
+/// certificate would otherwise surface as rustls's "peer sent no certificates", at the
+/// server's start, with no peer involved.
+fn read(path: &Path, what: &str, holds: Pem) -> Result<Vec<u8>, String> {
     let text =
         ptn_process::read_small_file(path, MAX_PEM_BYTES).map_err(|e| format!("{what} {e}"))?;
     if !text.contains("-----BEGIN ") {
         return Err(format!("{what} {} is not a PEM file", path.display()));
+    }
+    let (found, wanted) = match holds {
+        // "PRIVATE KEY", "RSA PRIVATE KEY", "EC PRIVATE KEY".
+        Pem::PrivateKey => (text.contains(" PRIVATE KEY-----"), "private key"),
+        Pem::Certificate => (text.contains("-----BEGIN CERTIFICATE-----"), "certificate"),
+    };
+    if !found {
+        return Err(format!(
+            "{what} {} holds no {wanted} (a PEM file of another kind)",
+            path.display()
+        ));
     }
     Ok(text.into_bytes())
 }
@@ -107,10 +128,17 @@ impl ServerTls {
         let (Some(cert), Some(key)) = (&self.tls_cert, &self.tls_key) else {
             return Ok(None);
         };
-        let identity = Identity::from_pem(read(cert, "--tls-cert")?, read(key, "--tls-key")?);
+        let identity = Identity::from_pem(
+            read(cert, "--tls-cert", Pem::Certificate)?,
+            read(key, "--tls-key", Pem::PrivateKey)?,
+        );
         let mut config = ServerTlsConfig::new().identity(identity);
         if let Some(ca) = &self.tls_client_ca {
-            config = config.client_ca_root(Certificate::from_pem(read(ca, "--tls-client-ca")?));
+            config = config.client_ca_root(Certificate::from_pem(read(
+                ca,
+                "--tls-client-ca",
+                Pem::Certificate,
+            )?));
         }
         Ok(Some(config))
     }
@@ -172,12 +200,16 @@ impl ClientTls {
             )
         })?;
         let mut config = ClientTlsConfig::new()
-            .ca_certificate(Certificate::from_pem(read(ca, "--tls-ca")?))
+            .ca_certificate(Certificate::from_pem(read(
+                ca,
+                "--tls-ca",
+                Pem::Certificate,
+            )?))
             .domain_name(self.tls_domain.clone().unwrap_or(host));
         if let (Some(cert), Some(key)) = (&self.tls_client_cert, &self.tls_client_key) {
             config = config.identity(Identity::from_pem(
-                read(cert, "--tls-client-cert")?,
-                read(key, "--tls-client-key")?,
+                read(cert, "--tls-client-cert", Pem::Certificate)?,
+                read(key, "--tls-client-key", Pem::PrivateKey)?,
             ));
         }
         endpoint
@@ -240,6 +272,30 @@ mod tests {
             err.contains("--tls-cert") && err.contains("not a PEM file"),
             "{err}"
         );
+        // A PEM file of the other kind: a key for the certificate, a certificate for the key.
+        let (key, cert) = (dir.join("key.pem"), dir.join("cert.pem"));
+        std::fs::write(
+            &key,
+            "-----BEGIN PRIVATE KEY-----\nAA==\n-----END PRIVATE KEY-----\n",
+        )
+        .unwrap();
+        std::fs::write(
+            &cert,
+            "-----BEGIN CERTIFICATE-----\nAA==\n-----END CERTIFICATE-----\n",
+        )
+        .unwrap();
+        for (tls_cert, tls_key, says) in [(&key, &key, "--tls-cert"), (&cert, &cert, "--tls-key")] {
+            let server = ServerTls {
+                tls_cert: Some(tls_cert.clone()),
+                tls_key: Some(tls_key.clone()),
+                tls_client_ca: None,
+            };
+            let err = server.config().unwrap_err();
+            assert!(
+                err.contains(says) && err.contains("holds no"),
+                "{says}: {err}"
+            );
+        }
         let client = ClientTls {
             tls_ca: Some(dir.join("missing.pem")),
             ..ClientTls::default()
