@@ -285,7 +285,6 @@ pub fn bar_panels(path: &Path, title: &str, groups: &[(String, Vec<Bar>)]) -> Re
         for (panel, (name, bars)) in panels.iter().zip(groups) {
             let top = bars.iter().map(|b| b.mean + b.std).fold(1.0f64, f64::max);
             let bottom = bars.iter().map(|b| b.mean - b.std).fold(0.0f64, f64::min);
-
             let mut chart = ChartBuilder::on(panel)
                 .caption(name, ("sans-serif", 20))
                 .margin(12)

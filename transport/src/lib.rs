@@ -531,10 +531,11 @@ pub fn parse_url(text: &str) -> Result<String, String> {
         .map(|(_, port)| port)
         .filter(|port| !port.contains(']'));
     match uri.scheme_str() {
-        Some("http" | "https") if !matches!(uri.path(), "" | "/") || uri.query().is_some() => {
+        Some(scheme @ ("http" | "https"))
+            if !matches!(uri.path(), "" | "/") || uri.query().is_some() =>
+        {
             Err(format!(
-                "'{text}': a server address has no path or query; write {}://host:port",
-                uri.scheme_str().unwrap_or("http")
+                "'{text}': a server address has no path or query; write {scheme}://host:port"
             ))
         }
         Some("http" | "https")
