@@ -253,10 +253,10 @@ fn training_across_hosts_survives_a_lossy_link_and_a_cut_one_over_tls() {
                 "InvertedPendulum-v4",
                 "--algo",
                 "ppo",
-                // 160 iterations: long enough that the run outlasts the cut and the rejoin
-                // (about 25 s) by as much again on a fast machine.
+                // 640 iterations: long enough that the run outlasts the cut and the rejoin
+                // (about 25 s) on a fast machine (160 did not, once the update got faster).
                 "--steps",
-                "327680",
+                "1310720",
                 "--set",
                 "num_envs=2",
                 "--set",
@@ -407,12 +407,12 @@ fn training_across_hosts_survives_a_lossy_link_and_a_cut_one_over_tls() {
         learner > 0.0 && version_of(&eval_status()) >= learner - 2.0
     });
 
-    let status = common::exit_within(&mut learner.0, 300, || "the learner's run".into());
+    let status = common::exit_within(&mut learner.0, 600, || "the learner's run".into());
     let log = std::fs::read_to_string(dir.path().join("learner.log")).unwrap();
     assert!(status.success(), "the learner failed:\n{log}");
     let field = |name| common::closing_count(&log, name);
-    // 160 iterations of two 1024-step segments: each learned from once.
-    assert_eq!(field("accepted"), 320);
+    // 640 iterations of two 1024-step segments: each learned from once.
+    assert_eq!(field("accepted"), 1280);
     assert_eq!((field("rejected"), field("replayed")), (0, 0));
     println!(
         "accepted {}, dropped as stale {}, lost {}",
