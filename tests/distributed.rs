@@ -319,13 +319,7 @@ async fn survive_a_kill_and_rejoin(transport: &str, mode: &[&str]) {
     .await
     .weights_version;
 
-    assert!(
-        Command::new("kill")
-            .args(["-TERM", &learner.0.id().to_string()])
-            .status()
-            .unwrap()
-            .success()
-    );
+    common::send_signal(learner.0.id(), "TERM");
     assert!(
         wait_exit(&mut learner, 60).success(),
         "SIGTERM is a clean stop"
@@ -653,13 +647,7 @@ fn train_restarts_a_killed_local_actor() {
         );
         std::thread::sleep(Duration::from_millis(50));
     };
-    assert!(
-        Command::new("kill")
-            .args(["-KILL", &actors[0].to_string()])
-            .status()
-            .unwrap()
-            .success()
-    );
+    common::send_signal(actors[0], "KILL");
     // 40 iterations: with one actor's share missing, each would wait out 30 s.
     assert!(wait_exit(&mut learner, 300).success(), "the run finishes");
     assert_eq!(

@@ -275,14 +275,7 @@ fn sigterm_writes_a_final_checkpoint_and_the_run_resumes() {
         .spawn()
         .unwrap();
     wait_for_rows(dir.path(), &mut child, 3);
-    let pid = child.id().to_string();
-    assert!(
-        Command::new("kill")
-            .args(["-TERM", &pid])
-            .status()
-            .unwrap()
-            .success()
-    );
+    common::send_signal(child.id(), "TERM");
     let output = child.wait_with_output().unwrap();
     assert!(
         output.status.success(),
@@ -578,10 +571,8 @@ fn a_second_sigterm_ends_training_at_once_with_status_143() {
         .spawn()
         .unwrap();
     wait_for_rows(dir.path(), &mut child, 1);
-    let pid = child.id().to_string();
     for _ in 0..2 {
-        let kill = Command::new("kill").args(["-TERM", &pid]).status().unwrap();
-        assert!(kill.success());
+        common::send_signal(child.id(), "TERM");
         std::thread::sleep(Duration::from_millis(200));
     }
     let status = child.wait().unwrap();
@@ -594,12 +585,14 @@ fn a_second_sigterm_ends_training_at_once_with_status_143() {
 fn sigterm_before_the_first_iteration_keeps_nothing_and_says_how_to_start_again() {
     use std::io::BufRead as _;
     let dir = tempfile::tempdir().unwrap();
-    // A learner with one local actor: its first iteration waits for the actor to start.
+    // A learner with one local actor: its first iteration waits for the actor to start and
+    // then for 65 536 steps of it, seconds in which the stop lands (512 steps and a quick
+    // update could end the iteration first).
     let mut child = ptn()
         .args(["train", "--actors", "1", "--run-dir"])
         .arg(dir.path())
-        .args(SMALL)
-        .args(["--steps", "1024"])
+        .args(small_but("steps_per_iteration=65536"))
+        .args(["--steps", "65536"])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -610,14 +603,7 @@ fn sigterm_before_the_first_iteration_keeps_nothing_and_says_how_to_start_again(
         line.clear();
         assert!(stderr.read_line(&mut line).unwrap() > 0, "ended early");
     }
-    let pid = child.id().to_string();
-    assert!(
-        Command::new("kill")
-            .args(["-TERM", &pid])
-            .status()
-            .unwrap()
-            .success()
-    );
+    common::send_signal(child.id(), "TERM");
     std::thread::spawn(move || for _ in stderr.lines() {});
     let output = child.wait_with_output().unwrap();
     assert!(output.status.success(), "{:?}", output.status);

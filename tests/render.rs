@@ -358,11 +358,7 @@ fn a_render_stopped_by_sigterm_leaves_no_partial_file() {
             }
             std::thread::sleep(std::time::Duration::from_millis(20));
         }
-        let killed = Command::new("kill")
-            .args(["-TERM", &child.id().to_string()])
-            .status()
-            .unwrap();
-        assert!(killed.success());
+        common::send_signal(child.id(), "TERM");
         let status = common::exit_within(&mut child, 60, || format!("render {name}"));
         let mut stderr = String::new();
         std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut stderr).unwrap();
