@@ -156,6 +156,19 @@ fn frames_and_mp4_are_written() {
     let reader = decoder.read_info().unwrap();
     assert_eq!((reader.info().width, reader.info().height), (320, 240));
 
+    // An extension's case does not matter.
+    let upper = dir.path().join("PENDULUM.GIF");
+    let output = render(
+        &zoo("InvertedPendulum-v4-ppo-s0"),
+        &upper,
+        &["--policy", "mean", "--max-steps", "5"],
+    );
+    succeeded(&output);
+    let gif = gif::DecodeOptions::new()
+        .read_info(File::open(&upper).unwrap())
+        .unwrap();
+    assert_eq!((gif.width(), gif.height()), (320, 240));
+
     let mp4 = dir.path().join("swimmer.mp4");
     let output = render(
         &zoo("Swimmer-v4-ppn-s0"),
@@ -261,6 +274,35 @@ fn bad_requests_are_refused_with_the_reason() {
     let output = render("/nonexistent/run", &dir.path().join("f.gif"), &[]);
     assert!(!output.status.success());
     assert!(String::from_utf8_lossy(&output.stderr).contains("/nonexistent/run"));
+}
+
+/// An output path that another kind of thing holds (a folder named like a video, a file where
+/// frames would go) is refused before any episode, and left as it was.
+#[test]
+fn an_output_path_taken_by_the_other_kind_is_refused_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let folder = dir.path().join("taken.gif");
+    std::fs::create_dir(&folder).unwrap();
+    let file = dir.path().join("frames");
+    std::fs::write(&file, "kept").unwrap();
+    for (out, needle) in [(&folder, "is a folder"), (&file, "is a file")] {
+        let output = render(
+            &zoo("InvertedPendulum-v4-ppo-s0"),
+            out,
+            &["--policy", "mean"],
+        );
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(!output.status.success(), "{}: accepted", out.display());
+        assert!(stderr.contains(needle), "{}: {stderr}", out.display());
+        assert!(
+            output.stdout.is_empty(),
+            "{}: rendered first: {}",
+            out.display(),
+            String::from_utf8_lossy(&output.stdout)
+        );
+    }
+    assert_eq!(std::fs::read_dir(&folder).unwrap().count(), 0);
+    assert_eq!(std::fs::read_to_string(&file).unwrap(), "kept");
 }
 
 /// Without a usable EGL (here: glvnd given no vendor library), the command says what rendering

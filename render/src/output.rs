@@ -19,8 +19,15 @@ pub trait FrameSink {
 /// takes its name only once complete, so a render that fails leaves an earlier file there as
 /// it was.
 pub fn open_sink(path: &Path, width: u32, height: u32, seconds: f64) -> Result<Box<dyn FrameSink>> {
-    match path.extension().and_then(|e| e.to_str()) {
+    match extension(path).as_deref() {
         Some(ext @ ("gif" | "mp4")) => {
+            // Found now, not by the rename after the last episode.
+            if path.is_dir() {
+                bail!(
+                    "--out {} is a folder; give a new file name for the .{ext}",
+                    path.display()
+                );
+            }
             let partial = Partial::beside(path, ext);
             let inner: Box<dyn FrameSink> = if ext == "gif" {
                 Box::new(Gif::create(&partial.path, width, height, seconds)?)
@@ -39,6 +46,12 @@ pub fn open_sink(path: &Path, width: u32, height: u32, seconds: f64) -> Result<B
         ),
         None => Ok(Box::new(Frames::create(path, width, height)?)),
     }
+}
+
+/// `path`'s extension in lower case (`X.GIF` is a GIF).
+fn extension(path: &Path) -> Option<String> {
+    path.extension()
+        .map(|e| e.to_string_lossy().to_ascii_lowercase())
 }
 
 /// A file being written under a temporary name, removed unless it was completed.
@@ -105,7 +118,7 @@ fn gif_delay(seconds: f64) -> u16 {
 /// rounds to its delays, the other outputs keep the spacing (so frames 0 s apart last the
 /// format's shortest frame).
 pub fn shown_seconds(path: &Path, seconds: f64) -> f64 {
-    match path.extension().and_then(|e| e.to_str()) {
+    match extension(path).as_deref() {
         Some("gif") => f64::from(gif_delay(seconds)) / 100.0,
         _ => seconds,
     }
@@ -237,6 +250,12 @@ struct Frames {
 
 impl Frames {
     fn create(dir: &Path, width: u32, height: u32) -> Result<Frames> {
+        if dir.exists() && !dir.is_dir() {
+            bail!(
+                "--out {} is a file; give a folder for PNG frames, or a name ending .gif or .mp4",
+                dir.display()
+            );
+        }
         // Frames written over an earlier render's would leave its later ones behind, mixed in.
         let held = fs::read_dir(dir).into_iter().flatten().flatten().any(|e| {
             e.file_name()
