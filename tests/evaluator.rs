@@ -1603,7 +1603,10 @@ fn eval_gives_up_on_a_peer_that_never_answers() {
         .args(["eval", "--addr", &addr, "evaluate", "--task", "Hopper-v4"])
         .output()
         .unwrap();
-    assert!(!output.status.success());
+    let err = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success(), "{err}");
+    assert!(err.contains("got no answer"), "{err}");
+    assert!(!err.contains("evaluator answered"), "{err}");
     common::fail_saying(
         ptn().args(["eval", "--addr", &addr, "--timeout-ms", "0", "status"]),
         "--timeout-ms",

@@ -188,6 +188,15 @@ fn status_error(status: tonic::Status) -> anyhow::Error {
             status.message()
         );
     }
+    // Unavailable is the client's own word for a connection that failed or broke off: no
+    // answer came.
+    if status.code() == tonic::Code::Unavailable {
+        return anyhow::anyhow!(
+            "the call got no answer: the connection to the evaluator failed or broke off \
+             (Unavailable: {})",
+            status.message()
+        );
+    }
     anyhow::anyhow!(
         "evaluator answered {:?}: {}",
         status.code(),
