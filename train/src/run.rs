@@ -71,6 +71,15 @@ pub struct RunDir {
     held: Option<Arc<fs::File>>,
 }
 
+/// Refuses a `path` that is a file where a folder `purpose` is wanted, before the OS's
+/// "File exists" or "Not a directory" would say it less plainly.
+fn refuse_a_file(path: &Path, purpose: &str) -> Result<()> {
+    if path.exists() && !path.is_dir() {
+        bail!("{} is a file; give a folder {purpose}", path.display());
+    }
+    Ok(())
+}
+
 /// Takes the advisory lock on the run folder at `path`, or says that another process holds
 /// it. The system drops the lock with its process, so a crashed run never stays locked.
 fn hold(path: &Path) -> Result<Arc<fs::File>> {
@@ -108,6 +117,7 @@ impl RunDir {
             format!("-d{}", cfg.depth)
         };
         let name = format!("{}-{}{depth}-s{}-{stamp}", cfg.env, cfg.algo, cfg.seed);
+        refuse_a_file(root, "to hold new runs (--runs)")?;
         fs::create_dir_all(root).with_context(|| format!("creating {}", root.display()))?;
         // Runs started in the same second (a sweep launched in a loop) each get a folder of
         // their own: creating one is atomic, and a taken name gets a suffix.
@@ -129,6 +139,7 @@ impl RunDir {
 
     /// A new run folder at `path`; refuses one that already holds a run.
     pub fn create(path: &Path) -> Result<RunDir> {
+        refuse_a_file(path, "for the run (--run-dir)")?;
         if path.join("config.toml").exists() {
             if !RunDir::has_checkpoint(path) {
                 bail!(
@@ -747,5 +758,25 @@ mod tests {
         distinct.dedup();
         assert_eq!(distinct.len(), 3, "{paths:?}");
         assert!(paths.iter().all(|p| p.join("checkpoints").is_dir()));
+    }
+
+    #[test]
+    fn a_file_given_for_a_run_folder_is_refused_by_name_and_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("notes");
+        fs::write(&file, "mine").unwrap();
+        let err = RunDir::create(&file).unwrap_err().to_string();
+        assert!(
+            err.contains("notes is a file") && err.contains("--run-dir"),
+            "{err}"
+        );
+        let err = RunDir::create_under(&file, &Config::default())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("notes is a file") && err.contains("--runs"),
+            "{err}"
+        );
+        assert_eq!(fs::read_to_string(&file).unwrap(), "mine");
     }
 }
