@@ -183,6 +183,31 @@ fn trace_says_where_mujoco_reset_an_unstable_simulation() {
     assert!(!dir.path().join("MUJOCO_LOG.TXT").exists());
 }
 
+/// An action whose control cost overflows gives the reward Gymnasium gives (−inf), and the
+/// trace says so once, at the first such step.
+#[test]
+fn trace_says_when_an_action_overflows_the_reward() {
+    let dir = tempfile::tempdir().unwrap();
+    let actions = write(dir.path(), "a.csv", "0.1,0,0\n1e200,0,0\n1e200,0,0\n");
+    let output = ptn(&["trace", "--env", "Hopper-v4", "--actions", &actions]);
+    assert!(output.status.success(), "{}", stderr(&output));
+    let message = stderr(&output);
+    assert!(
+        message.contains("step 2: the reward is -inf")
+            && message.matches("the reward is").count() == 1,
+        "{message}"
+    );
+    let text = String::from_utf8(output.stdout).unwrap();
+    let rewards: Vec<&str> = text
+        .lines()
+        .skip(2)
+        .map(|l| l.split(',').nth(1).unwrap())
+        .collect();
+    assert_eq!(rewards.len(), 3);
+    assert!(rewards[0].parse::<f64>().unwrap().is_finite(), "{text}");
+    assert_eq!(&rewards[1..], ["-inf", "-inf"], "{text}");
+}
+
 /// `--out` is written whole or not at all: a trace stopped midway leaves neither a cut file
 /// nor its temporary one, and an input hard-linked to the output keeps its contents.
 #[test]

@@ -97,6 +97,7 @@ pub fn run(args: Args) -> Result<()> {
     }
     writeln!(out).map_err(written)?;
     write_row(&mut out, 0, 0.0, false, false, &obs).map_err(written)?;
+    let mut told_infinite = false;
     for (index, action) in actions.iter().enumerate() {
         if ptn_model::stop::requested() {
             return Err(ptn_model::stop::Stopped.into());
@@ -108,6 +109,17 @@ pub fn run(args: Args) -> Result<()> {
                 "step {}: MuJoCo found the simulation unstable and reset it; this row and later \
                  ones start from the model's reset state",
                 index + 1
+            );
+        }
+        // Gymnasium's reward overflows alike (its control cost squares the action as given,
+        // while MuJoCo clamps what it simulates): the row keeps it, and the user is told.
+        if !step.reward.is_finite() && !told_infinite {
+            told_infinite = true;
+            ptn_process::note!(
+                "step {}: the reward is {} (the control cost of an action this large \
+                 overflows, as in Gymnasium); the simulation itself clamps the action",
+                index + 1,
+                step.reward
             );
         }
         write_row(
