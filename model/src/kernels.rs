@@ -91,6 +91,105 @@ pub fn unit_row(row: &mut [f32]) -> f32 {
     norm
 }
 
+/// Writes the transpose of the `rows × cols` matrix in `src` (rows `src_stride` apart) to
+/// `dst` (rows `dst_stride` apart): `dst[c·dst_stride + r] = src[r·src_stride + c]`. Whole
+/// 8 × 8 blocks go through eight vector registers where the CPU has AVX2 (eight loads and
+/// eight stores of a row each, where element by element every store landed on a cache line
+/// of its own: the learner's packing of its weights, every step); the edges element by element.
+pub fn transpose(
+    src: &[f32],
+    (rows, cols, src_stride): (usize, usize, usize),
+    dst: &mut [f32],
+    dst_stride: usize,
+) {
+    if rows == 0 || cols == 0 {
+        return;
+    }
+    assert!(
+        cols <= src_stride
+            && rows <= dst_stride
+            && src.len() >= (rows - 1) * src_stride + cols
+            && dst.len() >= (cols - 1) * dst_stride + rows,
+        "transpose: {rows} × {cols} does not fit the buffers"
+    );
+    let mut whole = (0, 0);
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        whole = (rows / 8 * 8, cols / 8 * 8);
+        for r in (0..whole.0).step_by(8) {
+            for c in (0..whole.1).step_by(8) {
+                // SAFETY: the CPU has AVX2, and the block's rows and columns lie within the
+                // sizes checked above.
+                unsafe {
+                    transpose_8x8_avx2(
+                        src.as_ptr().add(r * src_stride + c),
+                        src_stride,
+                        dst.as_mut_ptr().add(c * dst_stride + r),
+                        dst_stride,
+                    )
+                }
+            }
+        }
+    }
+    let mut one = |r: usize, c: usize| dst[c * dst_stride + r] = src[r * src_stride + c];
+    // The right edge beside the whole blocks, then every row below them.
+    for r in 0..whole.0 {
+        for c in whole.1..cols {
+            one(r, c);
+        }
+    }
+    for r in whole.0..rows {
+        for c in 0..cols {
+            one(r, c);
+        }
+    }
+}
+
+/// One 8 × 8 block of [`transpose`]: pairs of rows interleaved, then pairs of pairs, then
+/// the 128-bit halves exchanged.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn transpose_8x8_avx2(src: *const f32, src_stride: usize, dst: *mut f32, dst_stride: usize) {
+    use std::arch::x86_64::*;
+    // SAFETY (all the loads and stores): the caller gives 8 rows of 8 values on each side.
+    let row = |i: usize| unsafe { _mm256_loadu_ps(src.add(i * src_stride)) };
+    let (r0, r1, r2, r3) = (row(0), row(1), row(2), row(3));
+    let (r4, r5, r6, r7) = (row(4), row(5), row(6), row(7));
+    let (t0, t1) = (_mm256_unpacklo_ps(r0, r1), _mm256_unpackhi_ps(r0, r1));
+    let (t2, t3) = (_mm256_unpacklo_ps(r2, r3), _mm256_unpackhi_ps(r2, r3));
+    let (t4, t5) = (_mm256_unpacklo_ps(r4, r5), _mm256_unpackhi_ps(r4, r5));
+    let (t6, t7) = (_mm256_unpacklo_ps(r6, r7), _mm256_unpackhi_ps(r6, r7));
+    let (u0, u1) = (
+        _mm256_shuffle_ps::<0x44>(t0, t2),
+        _mm256_shuffle_ps::<0xEE>(t0, t2),
+    );
+    let (u2, u3) = (
+        _mm256_shuffle_ps::<0x44>(t1, t3),
+        _mm256_shuffle_ps::<0xEE>(t1, t3),
+    );
+    let (u4, u5) = (
+        _mm256_shuffle_ps::<0x44>(t4, t6),
+        _mm256_shuffle_ps::<0xEE>(t4, t6),
+    );
+    let (u6, u7) = (
+        _mm256_shuffle_ps::<0x44>(t5, t7),
+        _mm256_shuffle_ps::<0xEE>(t5, t7),
+    );
+    let columns = [
+        _mm256_permute2f128_ps::<0x20>(u0, u4),
+        _mm256_permute2f128_ps::<0x20>(u1, u5),
+        _mm256_permute2f128_ps::<0x20>(u2, u6),
+        _mm256_permute2f128_ps::<0x20>(u3, u7),
+        _mm256_permute2f128_ps::<0x31>(u0, u4),
+        _mm256_permute2f128_ps::<0x31>(u1, u5),
+        _mm256_permute2f128_ps::<0x31>(u2, u6),
+        _mm256_permute2f128_ps::<0x31>(u3, u7),
+    ];
+    for (i, column) in columns.into_iter().enumerate() {
+        unsafe { _mm256_storeu_ps(dst.add(i * dst_stride), column) };
+    }
+}
+
 /// Columns in one panel of a packed matrix ([`Panels`]).
 pub const PANEL: usize = 32;
 
@@ -107,44 +206,69 @@ pub struct Panels {
 }
 
 impl Panels {
+    /// A matrix of no rows and no columns, to be packed into later (a buffer kept across
+    /// the learner's steps: [`Panels::repack`], [`Panels::repack_transposed`]).
+    pub fn empty() -> Panels {
+        Panels {
+            data: Vec::new(),
+            k: 0,
+            n: 0,
+        }
+    }
+
     /// Packs the row-major `k × n` matrix `b`.
     pub fn pack(b: &[f32], k: usize, n: usize) -> Panels {
+        let mut panels = Panels::empty();
+        panels.repack(b, k, n);
+        panels
+    }
+
+    /// Packs the row-major `k × n` matrix `b` in place of what this held, in its buffer.
+    pub fn repack(&mut self, b: &[f32], k: usize, n: usize) {
         assert_eq!(
             b.len(),
             k * n,
             "panels: {} values do not make {k} × {n}",
             b.len()
         );
-        let mut data = Vec::with_capacity(k * n);
+        self.data.clear();
         for first in (0..n).step_by(PANEL) {
             let columns = first..n.min(first + PANEL);
             for row in b.chunks_exact(n.max(1)) {
-                data.extend_from_slice(&row[columns.clone()]);
+                self.data.extend_from_slice(&row[columns.clone()]);
             }
         }
-        Panels { data, k, n }
+        (self.k, self.n) = (k, n);
     }
 
     /// Packs the transpose of the row-major `n × k` matrix `t` (a layer's `[outputs][inputs]`
-    /// weight, as libtorch keeps it): `t`'s rows become the columns. Each row of `t` is read
-    /// once, in order, and written down its column of one panel, a block that stays in L1.
+    /// weight, as libtorch keeps it): `t`'s rows become the columns.
     pub fn pack_transposed(t: &[f32], n: usize, k: usize) -> Panels {
+        let mut panels = Panels::empty();
+        panels.repack_transposed(t, n, k);
+        panels
+    }
+
+    /// [`Panels::pack_transposed`] in place of what this held, in its buffer (every value
+    /// is written, so it is not cleared first).
+    pub fn repack_transposed(&mut self, t: &[f32], n: usize, k: usize) {
         assert_eq!(
             t.len(),
             k * n,
             "panels: {} values do not make {n} × {k}",
             t.len()
         );
-        let mut data = vec![0f32; k * n];
-        for (col, row) in t.chunks_exact(k.max(1)).enumerate() {
-            let panel = col / PANEL;
-            let width = PANEL.min(n - panel * PANEL);
-            let start = panel * PANEL * k + col % PANEL;
-            for (kk, &v) in row.iter().enumerate() {
-                data[start + kk * width] = v;
-            }
+        self.data.resize(k * n, 0.0);
+        (self.k, self.n) = (k, n);
+        if k == 0 {
+            return;
         }
-        Panels { data, k, n }
+        // Each panel is the transpose of `width` rows of `t`.
+        let panels = self.data.chunks_mut(PANEL * k).zip(t.chunks(PANEL * k));
+        for (panel, columns) in panels {
+            let width = columns.len() / k;
+            transpose(columns, (width, k, k), panel, width);
+        }
     }
 
     /// Every row.
@@ -668,6 +792,34 @@ mod tests {
         }
     }
 
+    /// Every value lands where a transpose puts it, in whole blocks and at the edges, with
+    /// strides wider than the rows; what lies between the rows is left alone.
+    #[test]
+    fn a_transpose_moves_every_value_and_nothing_else() {
+        for (rows, cols) in [(8, 8), (16, 24), (17, 9), (3, 30), (31, 1), (1, 1), (0, 3)] {
+            let (src_stride, dst_stride) = (cols + 5, rows + 3);
+            let src: Vec<f32> = (0..rows * src_stride).map(|i| i as f32).collect();
+            let mut dst = vec![-1.0; cols * dst_stride];
+            transpose(&src, (rows, cols, src_stride), &mut dst, dst_stride);
+            for c in 0..cols {
+                for r in 0..dst_stride {
+                    let want = if r < rows {
+                        src[r * src_stride + c]
+                    } else {
+                        -1.0
+                    };
+                    assert_eq!(dst[c * dst_stride + r], want, "{rows} × {cols} at {r}, {c}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    #[should_panic(expected = "does not fit")]
+    fn a_transpose_refuses_buffers_too_small() {
+        transpose(&[0.0; 15], (4, 4, 4), &mut [0.0; 16], 4);
+    }
+
     /// A layer's `[outputs][inputs]` weight packs as its transpose would, every panel width.
     #[test]
     fn packing_a_transpose_is_packing_the_transposed_matrix() {
@@ -688,6 +840,21 @@ mod tests {
             );
             assert_eq!((got.k, got.n), (want.k, want.n), "{n} × {k}");
             assert_eq!(got.data, want.data, "{n} × {k}");
+            // Packed again into buffers that held another matrix, of another size.
+            let (mut again, mut plain) = (Panels::pack(&[7.0; 35], 5, 7), Panels::empty());
+            again.repack_transposed(&t, n, k);
+            plain.repack(&transposed, k, n);
+            plain.repack(&transposed, k, n);
+            assert_eq!(
+                (again.k, again.n, &again.data),
+                (k, n, &want.data),
+                "{n} × {k}"
+            );
+            assert_eq!(
+                (plain.k, plain.n, &plain.data),
+                (k, n, &want.data),
+                "{n} × {k}"
+            );
         }
     }
 

@@ -13,7 +13,7 @@ use std::sync::mpsc;
 use anyhow::{Context, Result, ensure};
 use tch::{Kind, Tensor, nn};
 
-use ptn_model::kernels::{Panels, gemm_accumulate, tanh_in_place, unit_row};
+use ptn_model::kernels::{Panels, gemm_accumulate, tanh_in_place, transpose, unit_row};
 
 use crate::adam::Adam;
 use crate::handoff::receive;
@@ -76,26 +76,12 @@ fn through_unit_rows(ds: &Tensor, s: &Tensor, norms: &[f32]) -> Tensor {
     du
 }
 
-/// The transpose of the row-major `rows × cols` matrix `x`, in blocks of 16 × 16 so that
-/// both its reads and its writes stay within a few cache lines (element by element, every
-/// write of a 64-row matrix's transpose landed on a line of its own: most of a layer's
-/// gradient time).
-fn transposed(x: &[f32], rows: usize, cols: usize) -> Vec<f32> {
-    const BLOCK: usize = 16;
+/// Sets `t` to the transpose of the row-major `rows × cols` matrix `x`.
+fn transpose_into(x: &[f32], rows: usize, cols: usize, t: &mut Vec<f32>) {
     assert_eq!(x.len(), rows * cols, "transpose: not {rows} × {cols}");
-    let mut t = vec![0f32; x.len()];
-    for r0 in (0..rows).step_by(BLOCK) {
-        let r1 = rows.min(r0 + BLOCK);
-        for c0 in (0..cols).step_by(BLOCK) {
-            for c in c0..cols.min(c0 + BLOCK) {
-                let column = &mut t[c * rows + r0..c * rows + r1];
-                for (r, v) in column.iter_mut().enumerate() {
-                    *v = x[(r0 + r) * cols + c];
-                }
-            }
-        }
-    }
-    t
+    // Every value is written.
+    t.resize(x.len(), 0.0);
+    transpose(x, (rows, cols, cols), t, rows);
 }
 
 /// Rows of `[left | right]`.
@@ -128,6 +114,9 @@ struct Dense {
     input_major: Panels,
     /// `W`, `[out][in]`: the input gradient's `dy·W`.
     output_major: Panels,
+    /// `dyᵀ` and `x` of the weight gradient's product, in buffers kept from step to step.
+    dy_transposed: Vec<f32>,
+    x_packed: Panels,
 }
 
 /// Where a replica's layers come from: the network's variables, with their gradient slots in
@@ -163,8 +152,10 @@ impl Dense {
             bias,
             weight_grad,
             bias_grad,
-            input_major: Panels::pack(&[], 0, 0),
-            output_major: Panels::pack(&[], 0, 0),
+            input_major: Panels::empty(),
+            output_major: Panels::empty(),
+            dy_transposed: Vec::new(),
+            x_packed: Panels::empty(),
         })
     }
 
@@ -180,8 +171,8 @@ impl Dense {
     fn pack(&mut self) {
         let (outputs, inputs) = (self.outputs(), self.inputs());
         let weight = values(&self.weight);
-        self.input_major = Panels::pack_transposed(weight, outputs, inputs);
-        self.output_major = Panels::pack(weight, outputs, inputs);
+        self.input_major.repack_transposed(weight, outputs, inputs);
+        self.output_major.repack(weight, outputs, inputs);
     }
 
     /// `y = x·Wᵀ + b`.
@@ -201,9 +192,11 @@ impl Dense {
         let (outputs, inputs) = (self.outputs(), self.inputs());
         let (x, dy) = (values(x), values(dy));
         let rows = dy.len() / outputs;
+        transpose_into(dy, rows, outputs, &mut self.dy_transposed);
+        self.x_packed.repack(x, rows, inputs);
         gemm_accumulate(
-            &transposed(dy, rows, outputs),
-            Panels::pack(x, rows, inputs).all(),
+            &self.dy_transposed,
+            self.x_packed.all(),
             values_mut(&mut self.weight_grad),
         );
         let bias_grad = values_mut(&mut self.bias_grad);
@@ -1254,9 +1247,12 @@ mod tests {
 
     #[test]
     fn a_transpose_moves_every_value_across_blocks_and_edges() {
+        // One buffer throughout, as a layer keeps it: each size after another's.
+        let mut t = vec![-1.0; 7];
         for (rows, cols) in [(64, 128), (17, 3), (1, 40), (33, 16), (0, 5)] {
             let x: Vec<f32> = (0..rows * cols).map(|i| i as f32).collect();
-            let t = transposed(&x, rows, cols);
+            transpose_into(&x, rows, cols, &mut t);
+            assert_eq!(t.len(), x.len());
             for r in 0..rows {
                 for c in 0..cols {
                     assert_eq!(
