@@ -565,6 +565,11 @@ fn an_actor_and_a_learner_refuse_addresses_and_sizes_that_cannot_work() {
         &["evaluator", "--weights", "never-read.safetensors"],
     ] {
         for (token, says) in [
+            (
+                "",
+                "PTN_TOKEN is set but empty; unset it to run without a token",
+            ),
+            (" \t", "PTN_TOKEN holds no token (nothing but white space)"),
             ("abc\ndef", "PTN_TOKEN: the token's character 4 is '\\n'"),
             (&long, "PTN_TOKEN: the token is 5000 bytes, more than 4096"),
         ] {

@@ -612,8 +612,15 @@ pub fn load_token(file: Option<&std::path::Path>) -> Result<Option<String>, Stri
             format!("token file {}", path.display()),
         ),
         None => match std::env::var("PTN_TOKEN") {
-            Ok(text) if !text.is_empty() => (text, "PTN_TOKEN".to_owned()),
-            Ok(_) | Err(std::env::VarError::NotPresent) => return Ok(None),
+            // Most often a secret that did not arrive (`PTN_TOKEN=$(cat missing)`): serving
+            // without a token then would be the quiet way to fail.
+            Ok(text) if text.is_empty() => {
+                return Err(
+                    "PTN_TOKEN is set but empty; unset it to run without a token".to_owned(),
+                );
+            }
+            Ok(text) => (text, "PTN_TOKEN".to_owned()),
+            Err(std::env::VarError::NotPresent) => return Ok(None),
             Err(std::env::VarError::NotUnicode(_)) => {
                 return Err("PTN_TOKEN is not valid UTF-8".to_owned());
             }
