@@ -155,26 +155,21 @@ unsafe fn transpose_8x8_avx2(src: *const f32, src_stride: usize, dst: *mut f32, 
     let row = |i: usize| unsafe { _mm256_loadu_ps(src.add(i * src_stride)) };
     let (r0, r1, r2, r3) = (row(0), row(1), row(2), row(3));
     let (r4, r5, r6, r7) = (row(4), row(5), row(6), row(7));
-    let (t0, t1) = (_mm256_unpacklo_ps(r0, r1), _mm256_unpackhi_ps(r0, r1));
-    let (t2, t3) = (_mm256_unpacklo_ps(r2, r3), _mm256_unpackhi_ps(r2, r3));
-    let (t4, t5) = (_mm256_unpacklo_ps(r4, r5), _mm256_unpackhi_ps(r4, r5));
-    let (t6, t7) = (_mm256_unpacklo_ps(r6, r7), _mm256_unpackhi_ps(r6, r7));
-    let (u0, u1) = (
-        _mm256_shuffle_ps::<0x44>(t0, t2),
-        _mm256_shuffle_ps::<0xEE>(t0, t2),
-    );
-    let (u2, u3) = (
-        _mm256_shuffle_ps::<0x44>(t1, t3),
-        _mm256_shuffle_ps::<0xEE>(t1, t3),
-    );
-    let (u4, u5) = (
-        _mm256_shuffle_ps::<0x44>(t4, t6),
-        _mm256_shuffle_ps::<0xEE>(t4, t6),
-    );
-    let (u6, u7) = (
-        _mm256_shuffle_ps::<0x44>(t5, t7),
-        _mm256_shuffle_ps::<0xEE>(t5, t7),
-    );
+    let unpack = |a, b| (_mm256_unpacklo_ps(a, b), _mm256_unpackhi_ps(a, b));
+    let (t0, t1) = unpack(r0, r1);
+    let (t2, t3) = unpack(r2, r3);
+    let (t4, t5) = unpack(r4, r5);
+    let (t6, t7) = unpack(r6, r7);
+    let shuffle = |a, b| {
+        (
+            _mm256_shuffle_ps::<0x44>(a, b),
+            _mm256_shuffle_ps::<0xEE>(a, b),
+        )
+    };
+    let (u0, u1) = shuffle(t0, t2);
+    let (u2, u3) = shuffle(t1, t3);
+    let (u4, u5) = shuffle(t4, t6);
+    let (u6, u7) = shuffle(t5, t7);
     let columns = [
         _mm256_permute2f128_ps::<0x20>(u0, u4),
         _mm256_permute2f128_ps::<0x20>(u1, u5),
