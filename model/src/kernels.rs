@@ -92,10 +92,10 @@ pub fn unit_row(row: &mut [f32]) -> f32 {
 }
 
 /// Writes the transpose of the `rows × cols` matrix in `src` (rows `src_stride` apart) to
-/// `dst` (rows `dst_stride` apart): `dst[c·dst_stride + r] = src[r·src_stride + c]`. Whole
-/// 8 × 8 blocks go through eight vector registers where the CPU has AVX2 (eight loads and
-/// eight stores of a row each, where element by element every store landed on a cache line
-/// of its own: the learner's packing of its weights, every step); the edges element by element.
+/// `dst` (rows `dst_stride` apart): `dst[c·dst_stride + r] = src[r·src_stride + c]`. Where
+/// the CPU has AVX2, whole 8 × 8 blocks go through registers, eight loads and eight stores
+/// of a row each (element by element, every store of the learner's per-step weight packing
+/// landed on a cache line of its own); the edges go element by element.
 pub fn transpose(
     src: &[f32],
     (rows, cols, src_stride): (usize, usize, usize),
@@ -112,10 +112,10 @@ pub fn transpose(
             && dst.len() >= (cols - 1) * dst_stride + rows,
         "transpose: {rows} × {cols} does not fit the buffers"
     );
-    let mut whole = (0, 0);
+    // The rows and columns the blocks covered.
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") {
-        whole = (rows / 8 * 8, cols / 8 * 8);
+    let whole = if std::is_x86_feature_detected!("avx2") {
+        let whole = (rows / 8 * 8, cols / 8 * 8);
         for r in (0..whole.0).step_by(8) {
             for c in (0..whole.1).step_by(8) {
                 // SAFETY: the CPU has AVX2, and the block's rows and columns lie within the
@@ -130,9 +130,14 @@ pub fn transpose(
                 }
             }
         }
-    }
+        whole
+    } else {
+        (0, 0)
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let whole = (0, 0);
     let mut one = |r: usize, c: usize| dst[c * dst_stride + r] = src[r * src_stride + c];
-    // The right edge beside the whole blocks, then every row below them.
+    // The right edge beside the blocks, then every row below them.
     for r in 0..whole.0 {
         for c in whole.1..cols {
             one(r, c);

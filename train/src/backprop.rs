@@ -1246,7 +1246,7 @@ mod tests {
     }
 
     #[test]
-    fn a_transpose_moves_every_value_across_blocks_and_edges() {
+    fn a_transpose_into_a_kept_buffer_fits_it_to_each_size() {
         // One buffer throughout, as a layer keeps it: each size after another's.
         let mut t = vec![-1.0; 7];
         for (rows, cols) in [(64, 128), (17, 3), (1, 40), (33, 16), (0, 5)] {
