@@ -1589,23 +1589,14 @@ fn the_limits_benchmark_sets_every_figure_beside_its_limit() {
 fn eval_gives_up_on_a_peer_that_never_answers() {
     let silent = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
     let addr = format!("http://{}", silent.local_addr().unwrap());
-    let output = ptn()
-        .args(["eval", "--addr", &addr, "--timeout-ms", "300", "status"])
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&output.stderr);
-    assert!(!output.status.success(), "{err}");
-    assert!(
-        err.contains("did not answer in 300 ms (--timeout-ms)"),
-        "{err}"
+    common::fail_saying(
+        ptn().args(["eval", "--addr", &addr, "--timeout-ms", "300", "status"]),
+        "did not answer in 300 ms (--timeout-ms)",
     );
-    let output = ptn()
-        .args(["eval", "--addr", &addr, "evaluate", "--task", "Hopper-v4"])
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&output.stderr);
-    assert!(!output.status.success(), "{err}");
-    assert!(err.contains("got no answer"), "{err}");
+    let err = common::fail_saying(
+        ptn().args(["eval", "--addr", &addr, "evaluate", "--task", "Hopper-v4"]),
+        "got no answer",
+    );
     assert!(!err.contains("evaluator answered"), "{err}");
     common::fail_saying(
         ptn().args(["eval", "--addr", &addr, "--timeout-ms", "0", "status"]),

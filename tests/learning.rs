@@ -340,16 +340,12 @@ fn learner_only_flags_are_refused_without_actors() {
 #[test]
 fn the_other_modes_flags_are_refused_or_warned_about() {
     let dir = tempfile::tempdir().unwrap();
-    let refused = ptn()
-        .args(["train", "--env", "InvertedPendulum-v4", "--actors", "1"])
-        .args(["--mode", "async", "--sync-wait-ms", "100", "--runs"])
-        .arg(dir.path())
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&refused.stderr);
-    assert!(
-        !refused.status.success() && stderr.contains("--sync-wait-ms applies to --mode sync"),
-        "{stderr}"
+    common::fail_saying(
+        ptn()
+            .args(["train", "--env", "InvertedPendulum-v4", "--actors", "1"])
+            .args(["--mode", "async", "--sync-wait-ms", "100", "--runs"])
+            .arg(dir.path()),
+        "--sync-wait-ms applies to --mode sync",
     );
     assert_eq!(
         std::fs::read_dir(dir.path()).unwrap().count(),

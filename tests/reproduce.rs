@@ -643,15 +643,11 @@ fn unknown_tasks_and_algorithms_are_refused_before_anything_runs() {
 fn a_report_of_nothing_makes_no_folders() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("results");
-    let refused = Command::new(env!("CARGO_BIN_EXE_ptn"))
-        .args(["reproduce", "--report-only", "--out"])
-        .arg(&out)
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&refused.stderr);
-    assert!(
-        !refused.status.success() && err.contains("it has no runs folder"),
-        "{err}"
+    common::fail_saying(
+        Command::new(env!("CARGO_BIN_EXE_ptn"))
+            .args(["reproduce", "--report-only", "--out"])
+            .arg(&out),
+        "it has no runs folder",
     );
     assert!(!out.exists(), "{} made", out.display());
 }
