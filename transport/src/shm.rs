@@ -90,14 +90,16 @@ pub const SEGMENTS_IN_ROTATION: usize = QUEUED_SEGMENTS + COOLING_SEGMENTS;
 
 type Factory = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], ()>;
 
-/// Actors → learner: back-pressure instead of overwriting unread segments.
+/// Actors → learner: back-pressure instead of overwriting unread segments. The learner is
+/// the one reader: a second subscriber is refused, so no other process on the host can
+/// subscribe, never read, and so hold every actor's sends back.
 fn segments_service(node: &Node<Svc>, key: &str) -> Result<Factory, String> {
     let name = names(key).0;
     node.service_builder(&service_name(&name)?)
         .publish_subscribe::<[u8]>()
         .max_nodes(MAX_NODES)
         .max_publishers(MAX_ACTORS)
-        .max_subscribers(4)
+        .max_subscribers(1)
         .subscriber_max_buffer_size(QUEUED_SEGMENTS)
         .subscriber_max_borrowed_samples(HELD_SEGMENTS)
         .payload_alignment(Alignment::new(8).expect("a power of two"))
@@ -224,7 +226,12 @@ impl LearnerPorts {
         let segments = segments_service(&node, key)?
             .subscriber_builder()
             .create()
-            .map_err(|e| format!("iceoryx2 subscriber: {e:?}"))?;
+            .map_err(|e| match e {
+                SubscriberCreateError::ExceedsMaxSupportedSubscribers => format!(
+                    "another process already reads the shared-memory segments of learner {key}"
+                ),
+                e => format!("iceoryx2 subscriber: {e:?}"),
+            })?;
         let weights = weights_service(&node, key)?
             .publisher_builder()
             .initial_max_slice_len(1 << 20)
@@ -531,6 +538,25 @@ mod tests {
             "the send waited on the full queue until abandoned"
         );
         assert!(err.contains("UnableToDeliver"), "{err}");
+    }
+
+    #[test]
+    fn a_second_reader_of_the_segments_is_refused_and_the_actors_send_on() {
+        let key = format!("test-reader-{}", std::process::id());
+        let learner = LearnerPorts::create(&key).unwrap();
+        let actor = ActorPorts::open(&key, Arc::default()).unwrap();
+        let err = LearnerPorts::create(&key)
+            .err()
+            .expect("one reader of the segments");
+        assert!(
+            err.contains("already reads the shared-memory segments"),
+            "{err}"
+        );
+        // More segments than the queue holds: a second reader that never read would have
+        // held these sends back.
+        for i in 0..2 * QUEUED_SEGMENTS {
+            pass(&actor, &learner, i as f32);
+        }
     }
 
     #[test]
