@@ -388,6 +388,15 @@ async fn every_rpc_answers_and_every_bad_request_is_refused() {
         Code::InvalidArgument,
         "observations: InvertedPendulum-v4 has 4-wide",
     );
+    // The width is checked before the matrix is read: a wrong width is refused as such even
+    // when its data would not convert.
+    let mut wide_and_short = act(2, 5, mean());
+    wide_and_short.observations.as_mut().unwrap().data = vec![0u8; 12].into();
+    assert_refused(
+        client.act(wide_and_short).await,
+        Code::InvalidArgument,
+        "observations: InvertedPendulum-v4 has 4-wide",
+    );
     let mut nan = act(2, 4, mean());
     nan.observations = Some(Matrix::from_f64(
         2,

@@ -203,6 +203,12 @@ impl Engine {
         Ok(installed)
     }
 
+    /// Whether `cols`-wide observations fit the loaded weights: checked before a request's
+    /// matrix is converted, so a wrong width costs no conversion of it.
+    pub fn check_width(&self, cols: usize) -> Result<(), EngineError> {
+        check_width(&self.current()?.0, cols)
+    }
+
     pub fn current(&self) -> Result<Arc<SharedAgent>, EngineError> {
         self.agent
             .read()
@@ -272,13 +278,7 @@ impl Engine {
     ) -> Result<(Acted, u64), EngineError> {
         let agent = self.current()?;
         let agent = &agent.0;
-        if cols != agent.obs_dim() {
-            return Err(EngineError::Invalid(format!(
-                "observations: {} has {}-wide observations, got {cols} columns",
-                agent.cfg.env,
-                agent.obs_dim()
-            )));
-        }
+        check_width(agent, cols)?;
         let rows = obs.len() / cols;
         if rows == 0 || rows > self.limits.max_rows {
             return Err(EngineError::Invalid(format!(
@@ -541,6 +541,17 @@ pub async fn follow(engine: Arc<Engine>, source: PathBuf, every: Duration) {
         }
         tokio::time::sleep(every).await;
     }
+}
+
+fn check_width(agent: &Agent, cols: usize) -> Result<(), EngineError> {
+    if cols == agent.obs_dim() {
+        return Ok(());
+    }
+    Err(EngineError::Invalid(format!(
+        "observations: {} has {}-wide observations, got {cols} columns",
+        agent.cfg.env,
+        agent.obs_dim()
+    )))
 }
 
 #[cfg(test)]

@@ -134,6 +134,7 @@ impl Evaluator for EvaluatorService {
             .observations
             .ok_or_else(|| Status::invalid_argument("observations is missing"))?;
         let cols = matrix.cols as usize;
+        self.engine.check_width(cols).map_err(to_status)?;
         let obs = matrix
             .to_f64_checked("observations", cols, self.engine.limits.max_rows)
             .map_err(|e| Status::invalid_argument(e.to_string()))?;
