@@ -989,7 +989,26 @@ async fn bad_segments_are_refused_counted_and_change_nothing() {
     let not_segments = [vec![0x0a, 0xff], vec![0x0f, 0x00]];
     // And one past the learner's 64 MiB message limit, refused from its length alone.
     let oversized = vec![0u8; (64 << 20) + 1];
-    let expected_rejections = (cases.len() + not_segments.len() + 1) as u64;
+    // And frames whose compression flag this server does not take: 2 is no flag at all, 1
+    // claims a compression the call never named. gRPC has these refused as INTERNAL.
+    let bad_flags = [
+        (vec![2, 0, 0, 0, 0], "invalid compression flag: 2"),
+        (vec![1, 0, 0, 0, 0], "compressed-flag but no grpc-encoding"),
+    ];
+    let expected_rejections = (cases.len() + not_segments.len() + bad_flags.len() + 1) as u64;
+    let addr = url
+        .trim_start_matches("http://")
+        .parse()
+        .expect("a loopback address");
+    for (frame, needle) in bad_flags {
+        let status = common::post_raw_body(addr, "/ptn.v1.Learner/UploadSegments", frame).await;
+        assert_eq!(status.code(), Code::Internal, "{}", status.message());
+        assert!(
+            status.message().contains(needle),
+            "expected '{needle}' in: {}",
+            status.message()
+        );
+    }
     let channel = Channel::from_shared(url.clone()).unwrap();
     let sent = common::send_raw_frames(
         channel.connect().await.unwrap(),

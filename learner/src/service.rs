@@ -251,12 +251,7 @@ impl Learner for LearnerService {
         let (mut queued, mut stale) = (0u64, 0u64);
         while let Some(message) = stream.next().await {
             let message = message.inspect_err(|status| {
-                // Only a segment's bytes that do not decode (ptn_proto::codec) or exceed the
-                // message limit carry these codes, never a transport's failure.
-                if matches!(
-                    status.code(),
-                    tonic::Code::InvalidArgument | tonic::Code::OutOfRange
-                ) {
+                if ptn_proto::codec::is_the_senders_fault(status) {
                     self.shared.reject();
                     tracing::warn!("segment rejected: {}", status.message());
                 }

@@ -65,3 +65,42 @@ impl<U: Message + Default> Decoder for CheckedDecoder<U> {
         self.0.buffer_settings()
     }
 }
+
+/// Whether an error a request stream yields was caused by the sender's bytes (a message that
+/// does not decode, one over the size limit, or a frame whose compression flag is not one
+/// this server accepts) rather than by its transport (a reset, a dropped connection). gRPC
+/// has tonic answer a bad compression flag with `INTERNAL`, a code transport failures also
+/// carry, so that case is told apart by tonic's own wording of it.
+pub fn is_the_senders_fault(status: &Status) -> bool {
+    match status.code() {
+        tonic::Code::InvalidArgument | tonic::Code::OutOfRange => true,
+        tonic::Code::Internal => status
+            .message()
+            .starts_with("protocol error: received message with"),
+        _ => false,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_errors_of_the_senders_bytes_are_the_senders_fault() {
+        let theirs = [
+            Status::invalid_argument("the message does not decode as a ptn.v1.Segment"),
+            Status::out_of_range("Error, decoded message length too large"),
+            Status::internal(
+                "protocol error: received message with invalid compression flag: 2 (valid \
+                 flags are 0 and 1), while sending request",
+            ),
+        ];
+        let transport = [
+            Status::internal("h2 protocol error: stream reset"),
+            Status::cancelled("the client went away"),
+            Status::unknown("error reading a body from connection"),
+        ];
+        assert!(theirs.iter().all(is_the_senders_fault));
+        assert!(!transport.iter().any(is_the_senders_fault));
+    }
+}

@@ -198,3 +198,41 @@ impl tonic::codec::Decoder for RawCodec {
         Ok(Some(buf.copy_to_bytes(buf.remaining()).to_vec()))
     }
 }
+
+/// Posts `body` as it is, gRPC's 5-byte message prefixes included, as the request of
+/// `method` on the plain-text server at `addr`; returns the call's status. For framing
+/// tonic's client never sends, such as a bad compression flag.
+pub async fn post_raw_body(
+    addr: std::net::SocketAddr,
+    method: &str,
+    body: Vec<u8>,
+) -> tonic::Status {
+    let tcp = tokio::net::TcpStream::connect(addr).await.expect("connect");
+    let (client, connection) = h2::client::handshake(tcp).await.expect("HTTP/2 handshake");
+    tokio::spawn(connection);
+    let mut client = client.ready().await.expect("HTTP/2 ready");
+    let request = http::Request::post(format!("http://{addr}{method}"))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .body(())
+        .expect("a request");
+    let (response, mut sending) = client.send_request(request, false).expect("send");
+    sending
+        .send_data(bytes::Bytes::from(body), true)
+        .expect("send the body");
+    let (head, mut answer) = response.await.expect("a response").into_parts();
+    // A refusal before any reply comes as headers only; otherwise in the trailers.
+    if let Some(status) = tonic::Status::from_header_map(&head.headers) {
+        return status;
+    }
+    while let Some(data) = answer.data().await {
+        let data = data.expect("the reply's data");
+        let _ = answer.flow_control().release_capacity(data.len());
+    }
+    let trailers = answer
+        .trailers()
+        .await
+        .expect("trailers")
+        .expect("the reply ends with trailers");
+    tonic::Status::from_header_map(&trailers).expect("a grpc-status in the trailers")
+}
