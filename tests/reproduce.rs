@@ -705,3 +705,101 @@ fn a_final_json_that_lies_about_its_run_is_left_out_or_refused() {
         "{err}"
     );
 }
+
+/// The mean return of a run's last 100 training episodes, read from its `episodes.csv`.
+fn last_100_mean(run: &Path) -> f64 {
+    let text = fs::read_to_string(run.join("episodes.csv")).unwrap();
+    let returns: Vec<f64> = text
+        .lines()
+        .skip(1)
+        .map(|line| line.split(',').nth(2).unwrap().parse().unwrap())
+        .collect();
+    let tail = &returns[returns.len() - 100..];
+    tail.iter().sum::<f64>() / 100.0
+}
+
+#[test]
+fn compare_groups_seeds_draws_them_and_names_what_it_cannot_read() {
+    let runs = common::repo_root().join("results/reproduce/runs");
+    let dir = tempfile::tempdir().unwrap();
+    // A run that has not finished an episode: its logs hold their headers only.
+    let unstarted = dir.path().join("runs/Hopper-v4-ppo-s9");
+    fs::create_dir_all(&unstarted).unwrap();
+    let ppo_s0 = runs.join("Hopper-v4-ppo-s0");
+    fs::copy(ppo_s0.join("config.toml"), unstarted.join("config.toml")).unwrap();
+    for log in ["progress.csv", "episodes.csv"] {
+        let text = fs::read_to_string(ppo_s0.join(log)).unwrap();
+        fs::write(unstarted.join(log), text.lines().next().unwrap()).unwrap();
+    }
+    let figure = dir.path().join("hopper.png");
+    let mut command = Command::new(env!("CARGO_BIN_EXE_ptn"));
+    command.arg("compare");
+    for algo in ["ppo", "ptn"] {
+        for seed in 0..3 {
+            command.arg(runs.join(format!("Hopper-v4-{algo}-s{seed}")));
+        }
+    }
+    let output = command
+        .arg(dir.path().join("runs"))
+        .arg("--out")
+        .arg(&figure)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(
+        output.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    for (algo, label, runs_in_group) in [("ppo", "PPO ", 4), ("ptn", "PTN d=2 ", 3)] {
+        let finals: Vec<f64> = (0..3)
+            .map(|seed| last_100_mean(&runs.join(format!("Hopper-v4-{algo}-s{seed}"))))
+            .collect();
+        let mean = finals.iter().sum::<f64>() / 3.0;
+        let std = (finals.iter().map(|f| (f - mean).powi(2)).sum::<f64>() / 3.0).sqrt();
+        let row = stdout
+            .lines()
+            .find(|l| l.starts_with("Hopper-v4") && l.contains(label))
+            .unwrap_or_else(|| panic!("no {label} row in:\n{stdout}"));
+        // The unstarted PPO run is a fourth seed of its group, with no steps and no return.
+        let steps = if algo == "ppo" { " 0 " } else { " 999424 " };
+        assert!(
+            row.contains(&format!(" {runs_in_group} "))
+                && row.contains(steps)
+                && row.ends_with(&format!("{mean:.1} ± {std:.1}")),
+            "{algo}: {row}"
+        );
+    }
+    assert!(
+        stdout.contains("Hopper-v4-ppo-s9: no finished episode yet"),
+        "{stdout}"
+    );
+    let png = fs::read(&figure).unwrap();
+    assert!(png.starts_with(b"\x89PNG"), "a PNG figure");
+
+    // What is no run is named, and nothing is drawn.
+    let empty = dir.path().join("empty");
+    fs::create_dir(&empty).unwrap();
+    let broken = dir.path().join("broken");
+    fs::create_dir(&broken).unwrap();
+    fs::write(broken.join("config.toml"), "algo = 'sarsa'").unwrap();
+    for (path, needle) in [
+        (dir.path().join("missing"), "missing: no such folder"),
+        (
+            empty.clone(),
+            "empty is no run folder (no config.toml) and holds none",
+        ),
+        (broken.clone(), "broken/config.toml"),
+    ] {
+        let out = dir.path().join("never.png");
+        common::fail_saying(
+            Command::new(env!("CARGO_BIN_EXE_ptn"))
+                .arg("compare")
+                .arg(&path)
+                .arg("--out")
+                .arg(&out),
+            needle,
+        );
+        assert!(!out.exists(), "{}: no figure", path.display());
+    }
+}

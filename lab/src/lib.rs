@@ -11,6 +11,7 @@ mod bench_limits;
 pub mod bench_peer;
 mod bench_tasks;
 mod claims;
+mod compare;
 mod experiment;
 mod paper;
 mod reproduce;
@@ -23,6 +24,9 @@ use clap::Subcommand;
 pub enum Command {
     /// The paper's planning tables (1: π–Q correlation, 2: branching and backup) for a model.
     Experiment(experiment::Args),
+    /// Learning curves of several runs on one figure (seeds of one setting as mean ± std,
+    /// one panel a task) and their final returns.
+    Compare(compare::Args),
     /// The paper's comparison grid (algorithms × tasks × seeds), resumable, with a report and
     /// figures beside the paper's numbers.
     Reproduce(reproduce::Args),
@@ -68,6 +72,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
     match command {
         Command::Experiment(args) => experiment::run(args),
         Command::Reproduce(args) => reproduce::run(args),
+        Command::Compare(args) => compare::run(args),
         Command::Bench(BenchCommand::Tasks(args)) => bench_tasks::run(args),
         Command::Bench(BenchCommand::Learner(args)) => bench_learner::run(args),
         Command::Bench(BenchCommand::Evaluator(args)) => bench_evaluator::run(args),

@@ -787,7 +787,7 @@ fn pm((mean, std): (f64, f64)) -> String {
 }
 
 /// Mean ± std over seeds; one seed's value alone, as it has no spread to show; "–" for none.
-fn over_seeds(xs: &[f64]) -> String {
+pub(crate) fn over_seeds(xs: &[f64]) -> String {
     match xs {
         [] => "–".into(),
         [one] => format!("{one:.1} (one seed)"),

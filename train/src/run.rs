@@ -529,18 +529,28 @@ impl RunDir {
     /// The training loop's wall time over every session of the run, as its last logged
     /// iteration says (`progress.csv`'s `wall_seconds`, which a resumed run carries on).
     pub fn training_seconds(&self) -> Result<f64> {
+        self.last_logged("wall_seconds")?
+            .with_context(|| format!("{} logs no iteration", self.progress_path().display()))
+    }
+
+    /// Environment steps trained, as the last logged iteration says; 0 before the first.
+    pub fn trained_steps(&self) -> Result<u64> {
+        Ok(self.last_logged("global_step")?.unwrap_or(0.0) as u64)
+    }
+
+    /// `column` of `progress.csv`'s last readable row; `None` before the first iteration.
+    fn last_logged(&self, column: &str) -> Result<Option<f64>> {
         let path = self.progress_path();
         let text =
             fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
         let mut lines = text.lines();
-        let column = lines
+        let at = lines
             .next()
-            .and_then(|header| header.split(',').position(|c| c == "wall_seconds"))
-            .with_context(|| format!("{} has no wall_seconds column", path.display()))?;
-        lines
-            .filter_map(|line| line.split(',').nth(column)?.parse::<f64>().ok())
-            .next_back()
-            .with_context(|| format!("{} logs no iteration", path.display()))
+            .and_then(|header| header.split(',').position(|c| c == column))
+            .with_context(|| format!("{} has no {column} column", path.display()))?;
+        Ok(lines
+            .filter_map(|line| line.split(',').nth(at)?.parse::<f64>().ok())
+            .next_back())
     }
 
     /// Episode returns as (global step, return) from `episodes.csv`.
