@@ -1075,8 +1075,10 @@ async fn bad_segments_are_refused_counted_and_change_nothing() {
 async fn registered(c: &mut LearnerClient<Channel>, num_envs: u32) -> RegisterResponse {
     c.register(RegisterRequest {
         protocol: V1,
-        actor_id: "by-hand".into(),
+        // The id `segment` gives its segments.
+        actor_id: "test".into(),
         num_envs,
+        ..Default::default()
     })
     .await
     .unwrap()
@@ -1113,8 +1115,8 @@ async fn upload(c: &mut LearnerClient<Channel>, s: Segment) -> Result<u64, tonic
 }
 
 /// Segments are learned from once: one without a registration, of a registration the learner
-/// never gave, with more environments than its actor registered, or repeating a sequence
-/// number is refused and counted; a gap in the numbers is counted as lost.
+/// never gave, with more environments than its actor registered, naming another actor, or
+/// repeating a sequence number is refused and counted; a gap in the numbers is counted as lost.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn replays_strangers_and_lies_about_the_registration_are_refused_and_counted() {
     let dir = tempfile::tempdir().unwrap();
@@ -1133,12 +1135,37 @@ async fn replays_strangers_and_lies_about_the_registration_are_refused_and_count
                 protocol: V1,
                 actor_id,
                 num_envs: 1,
+                ..Default::default()
             })
             .await
             .expect_err(needle);
         assert_eq!(status.code(), Code::InvalidArgument, "{}", status.message());
         assert!(status.message().contains(needle), "{}", status.message());
     }
+    // Segments of 2000 environments × 2048 steps would be refused for their size, every
+    // one: the registration is, naming how many environments fit. Over shared memory gRPC's
+    // limit does not apply.
+    let wide = |shared_memory| RegisterRequest {
+        protocol: V1,
+        actor_id: "wide".into(),
+        num_envs: 2000,
+        shared_memory,
+    };
+    let status = c
+        .register(wide(false))
+        .await
+        .expect_err("too wide for gRPC");
+    assert_eq!(status.code(), Code::InvalidArgument, "{}", status.message());
+    assert!(
+        status
+            .message()
+            .contains("past the learner's 64 MiB message limit; an actor of this run may step at most 1091 environments"),
+        "{}",
+        status.message()
+    );
+    c.register(wide(true))
+        .await
+        .expect("shared memory takes it");
     let id = register(&mut c, 1).await;
     let refused = |result: Result<u64, tonic::Status>, code: Code, needle: &str| {
         let status = result.expect_err(needle);
@@ -1165,6 +1192,14 @@ async fn replays_strangers_and_lies_about_the_registration_are_refused_and_count
         Code::InvalidArgument,
         "registered 2 environments, the segment has 1",
     );
+    // A segment that names another actor than its registration's would be logged as theirs.
+    let mut forged = tagged(segment(0), id, 0);
+    forged.actor_id = "someone-else".into();
+    refused(
+        upload(&mut c, forged).await,
+        Code::InvalidArgument,
+        "is actor test's, the segment says someone-else",
+    );
     assert_eq!(upload(&mut c, tagged(segment(0), id, 0)).await.unwrap(), 1);
     refused(
         upload(&mut c, tagged(segment(0), id, 0)).await,
@@ -1188,7 +1223,7 @@ async fn replays_strangers_and_lies_about_the_registration_are_refused_and_count
             s.segments_replayed,
             s.segments_lost
         ),
-        (2, 4, 1, 2),
+        (2, 5, 1, 2),
         "{s:?}"
     );
     assert_eq!(s.segments_dropped_stale, 0, "{s:?}");
@@ -1561,6 +1596,7 @@ async fn the_shared_token_is_required_on_every_call() {
         protocol: V1,
         actor_id: "x".into(),
         num_envs: 1,
+        ..Default::default()
     });
     request
         .metadata_mut()

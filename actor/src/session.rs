@@ -189,6 +189,7 @@ async fn register(client: &mut Client, args: &Args, actor_id: &str) -> Result<Op
             protocol: PROTOCOL,
             actor_id: actor_id.to_owned(),
             num_envs: args.num_envs,
+            shared_memory: args.transport == "shm",
         })
         .await
         .map_err(|status| match status.code() {

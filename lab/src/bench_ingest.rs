@@ -450,6 +450,7 @@ async fn register(
                 protocol: Protocol::V1 as i32,
                 actor_id: format!("ingest-{i}"),
                 num_envs: 1,
+                ..Default::default()
             })
             .await?
             .into_inner();

@@ -143,12 +143,26 @@ impl Registry {
         Ok(())
     }
 
-    /// Admits segment `sequence` of registration `id` with `num_envs` environments, renewing
+    /// Admits segment `sequence` of registration `id` with `num_envs` environments, sent by
+    /// `actor_id` where the segment names one (gRPC's do, shared memory's do not), renewing
     /// the lease; returns how many segments before it never arrived.
-    pub fn admit(&self, id: u64, sequence: u64, num_envs: u32) -> Result<u64, Refusal> {
+    pub fn admit(
+        &self,
+        id: u64,
+        sequence: u64,
+        num_envs: u32,
+        actor_id: Option<&str>,
+    ) -> Result<u64, Refusal> {
         let now = Instant::now();
         let mut state = self.purged(now);
         let entry = state.live(id, self.lease)?;
+        // The logs name a segment's actor by what it says: it must be the registration's.
+        if let Some(claimed) = actor_id.filter(|claimed| *claimed != entry.actor_id) {
+            return Err(Refusal::Mismatch(format!(
+                "actor_id: registration {id} is actor {}'s, the segment says {claimed}",
+                entry.actor_id
+            )));
+        }
         if num_envs != entry.num_envs {
             return Err(Refusal::Mismatch(format!(
                 "num_envs: actor {} registered {} environments, the segment has {num_envs}",
@@ -261,36 +275,43 @@ mod tests {
         let r = Registry::new(DEFAULT_LEASE);
         let id = r.register("a", 2).unwrap();
         assert_ne!(id, 0);
-        assert_eq!(r.admit(id, 0, 2), Ok(0));
-        assert_eq!(r.admit(id, 1, 2), Ok(0));
-        assert!(matches!(r.admit(id, 1, 2), Err(Refusal::Replay(_))));
-        assert!(matches!(r.admit(id, 0, 2), Err(Refusal::Replay(_))));
-        assert_eq!(r.admit(id, 5, 2), Ok(3), "2, 3 and 4 lost");
+        assert_eq!(r.admit(id, 0, 2, None), Ok(0));
+        assert_eq!(r.admit(id, 1, 2, None), Ok(0));
+        assert!(matches!(r.admit(id, 1, 2, None), Err(Refusal::Replay(_))));
+        assert!(matches!(r.admit(id, 0, 2, None), Err(Refusal::Replay(_))));
+        assert_eq!(r.admit(id, 5, 2, None), Ok(3), "2, 3 and 4 lost");
         assert!(
-            matches!(r.admit(id, 6, 4), Err(Refusal::Mismatch(m)) if m.contains("registered 2"))
+            matches!(r.admit(id, 6, 4, None), Err(Refusal::Mismatch(m)) if m.contains("registered 2"))
         );
+        assert!(matches!(
+            r.admit(id, 6, 2, Some("b")),
+            Err(Refusal::Mismatch(m)) if m.contains("is actor a's, the segment says b")
+        ));
         assert_eq!(
-            r.admit(id, 6, 2),
+            r.admit(id, 6, 2, Some("a")),
             Ok(0),
             "a refusal does not move the sequence"
         );
         // The last sequence number would wrap the next one expected back to 0.
         assert!(
-            matches!(r.admit(id, u64::MAX, 2), Err(Refusal::Mismatch(m)) if m.contains("the last there is"))
+            matches!(r.admit(id, u64::MAX, 2, None), Err(Refusal::Mismatch(m)) if m.contains("the last there is"))
         );
-        assert!(matches!(r.admit(id, 0, 2), Err(Refusal::Replay(_))));
+        assert!(matches!(r.admit(id, 0, 2, None), Err(Refusal::Replay(_))));
         assert!(
-            matches!(r.admit(id, u64::MAX - 1, 2), Err(Refusal::Mismatch(m)) if m.contains("not a gap but a lie"))
+            matches!(r.admit(id, u64::MAX - 1, 2, None), Err(Refusal::Mismatch(m)) if m.contains("not a gap but a lie"))
         );
         assert_eq!(
-            r.admit(id, 7 + MAX_GAP, 2),
+            r.admit(id, 7 + MAX_GAP, 2, None),
             Ok(MAX_GAP),
             "the largest gap counts"
         );
-        assert!(matches!(r.admit(id, 7, 2), Err(Refusal::Replay(_))));
-        assert!(matches!(r.admit(0, 0, 2), Err(Refusal::Unregistered(_))));
+        assert!(matches!(r.admit(id, 7, 2, None), Err(Refusal::Replay(_))));
         assert!(matches!(
-            r.admit(id ^ 1, 0, 2),
+            r.admit(0, 0, 2, None),
+            Err(Refusal::Unregistered(_))
+        ));
+        assert!(matches!(
+            r.admit(id ^ 1, 0, 2, None),
             Err(Refusal::Unregistered(_))
         ));
         assert_eq!(r.live_count(), 1);

@@ -60,7 +60,7 @@ fn spawn_shm_receiver(
                 Ok(Some(decoded)) => {
                     idle = 0;
                     match decoded {
-                        Ok((tag, segment)) => match shared.admit(tag, segment.num_envs) {
+                        Ok((tag, segment)) => match shared.admit(tag, segment.num_envs, None) {
                             Ok(()) => {
                                 shared.offer_blocking(segment);
                             }
@@ -206,6 +206,7 @@ impl Bound {
         shared.set_max_pending(2 * cfg.steps_per_iteration);
         let mut service =
             LearnerService::new(cfg.clone(), shared.clone(), act_dim, opts.sync_wait_ms);
+        service.max_message_bytes = (opts.max_message_mib << 20) as u64;
         let shm_stop = Arc::new(AtomicBool::new(false));
         let shm_key = match shm {
             Some(ports) => {

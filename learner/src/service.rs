@@ -27,6 +27,8 @@ pub struct LearnerService {
     pub sync_wait_ms: u32,
     /// Key of the shared-memory data plane ("" when not served).
     pub shm_key: String,
+    /// The largest message the server decodes; unbounded until the server sets it.
+    pub max_message_bytes: u64,
     /// Actors registered so far (each gets the next index).
     registered: AtomicU64,
 }
@@ -36,6 +38,7 @@ impl LearnerService {
         LearnerService {
             shm_key: String::new(),
             max_envs: ptn_segment::MAX_COLLECTOR_ENVS,
+            max_message_bytes: u64::MAX,
             cfg,
             shared,
             act_dim,
@@ -151,6 +154,34 @@ fn wider_than_the_run(cfg: &Config, mode: Mode, envs: usize) -> Option<String> {
     })
 }
 
+/// Why an actor of `envs` environments cannot send its segments over gRPC: at least
+/// [`ptn_transport::least_segment_bytes`] each, past the learner's message limit of `limit`
+/// bytes.
+fn past_the_message_limit(cfg: &Config, envs: usize, limit: u64) -> Option<String> {
+    let least = |envs| ptn_transport::least_segment_bytes(cfg.env, cfg.horizon(), envs);
+    let bytes = least(envs);
+    (bytes > limit).then(|| {
+        let fewer_steps = "the run may take fewer steps an environment \
+                           (steps_per_iteration / num_envs)";
+        let remedy = match (1..envs).rev().find(|&e| least(e) <= limit) {
+            Some(fitting) => format!(
+                "an actor of this run may step at most {fitting} environments (more actors \
+                 with fewer each), or {fewer_steps}"
+            ),
+            None => format!("not even one environment's fit: {fewer_steps}"),
+        };
+        let mib = |b: u64| b as f64 / f64::from(1 << 20);
+        format!(
+            "num_envs: segments of {envs} environments × {} steps of {} take at least {:.1} MiB \
+             on the wire, past the learner's {:.0} MiB message limit; {remedy}",
+            cfg.horizon(),
+            cfg.env,
+            mib(bytes),
+            mib(limit)
+        )
+    })
+}
+
 /// How a registry refusal reaches the actor.
 fn refusal_status(refusal: Refusal) -> Status {
     match refusal {
@@ -176,6 +207,12 @@ impl Learner for LearnerService {
                 "num_envs must lie in 1..={}, got {}",
                 self.max_envs, req.num_envs
             )));
+        }
+        let limit = self.max_message_bytes;
+        if let Some(reason) = past_the_message_limit(&self.cfg, req.num_envs as usize, limit)
+            .filter(|_| !req.shared_memory)
+        {
+            return Err(Status::invalid_argument(reason));
         }
         if self.shared.is_finished() {
             // An actor that lost its registration near the end (a missed heartbeat) comes
@@ -272,7 +309,11 @@ impl Learner for LearnerService {
                     return Err(Status::invalid_argument(reason));
                 }
             };
-            if let Err(refusal) = self.shared.admit(segment_tag(&message), segment.num_envs) {
+            if let Err(refusal) = self.shared.admit(
+                segment_tag(&message),
+                segment.num_envs,
+                Some(&message.actor_id),
+            ) {
                 tracing::warn!(actor = %message.actor_id, "segment refused: {refusal}");
                 return Err(refusal_status(refusal));
             }
@@ -475,6 +516,24 @@ mod tests {
     }
 
     #[test]
+    fn an_actor_whose_segments_cannot_fit_a_message_is_told_how_many_environments_do() {
+        // Hopper: 66 bytes a sample at least, 2048 steps an environment, 135 212 bytes.
+        let cfg = Config::default();
+        assert_eq!(past_the_message_limit(&cfg, 7, 1 << 20), None);
+        let refusal = past_the_message_limit(&cfg, 8, 1 << 20).expect("8 do not fit 1 MiB");
+        assert!(
+            refusal.contains("take at least 1.0 MiB")
+                && refusal.contains("may step at most 7 environments"),
+            "{refusal}"
+        );
+        let refusal = past_the_message_limit(&cfg, 1, 1 << 16).expect("nothing fits 64 kB");
+        assert!(
+            refusal.contains("not even one environment's fit"),
+            "{refusal}"
+        );
+    }
+
+    #[test]
     fn an_actor_is_warned_about_only_when_the_run_cannot_take_its_segments() {
         let cfg = Config::load(None, &["num_envs=2".into()]).unwrap();
         let warned = |mode, envs| wider_than_the_run(&cfg, mode, envs).is_some();
@@ -512,6 +571,7 @@ mod tests {
                 protocol: Protocol::V1 as i32,
                 actor_id: "held".into(),
                 num_envs: 1,
+                ..Default::default()
             })
             .await
             .unwrap()

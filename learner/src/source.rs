@@ -135,13 +135,14 @@ impl Shared {
         self.finished.load(Ordering::Acquire)
     }
 
-    /// Admits a checked segment of `tag`'s registration with `num_envs` environments, or
-    /// counts and returns the refusal; gaps in the sequence are counted as lost.
-    pub fn admit(&self, tag: Tag, num_envs: usize) -> Result<(), Refusal> {
+    /// Admits a checked segment of `tag`'s registration with `num_envs` environments (and
+    /// the actor id it names, where it names one), or counts and returns the refusal; gaps in
+    /// the sequence are counted as lost.
+    pub fn admit(&self, tag: Tag, num_envs: usize, actor_id: Option<&str>) -> Result<(), Refusal> {
         let c = &self.counters;
         match self
             .registry
-            .admit(tag.registration, tag.sequence, num_envs as u32)
+            .admit(tag.registration, tag.sequence, num_envs as u32, actor_id)
         {
             Ok(lost) => {
                 c.lost.fetch_add(lost, Ordering::Relaxed);

@@ -32,6 +32,16 @@ pub struct Expect {
     pub newest_version: u64,
 }
 
+/// The fewest bytes an encoded segment of `steps` steps of `envs` environments of `task`
+/// takes on the wire: its observations, actions, log-probabilities and rewards as f32s, its
+/// two flags a sample and each environment's last observation. Its truncated observations,
+/// statistics and finished episodes come on top, a small share of a segment.
+pub fn least_segment_bytes(task: TaskId, steps: usize, envs: usize) -> u64 {
+    let samples = (steps * envs) as u64;
+    let (obs, act) = (task.obs_dim() as u64, task.act_dim() as u64);
+    samples * ((obs + act + 2) * 4 + 2) + envs as u64 * obs * 4
+}
+
 pub fn encode_segment(s: &Segment, actor_id: &str, task: TaskId, tag: Tag) -> pb::Segment {
     let n = s.samples();
     let flags = |v: &[bool]| v.iter().map(|&b| b as u8).collect::<Vec<u8>>().into();
@@ -738,6 +748,43 @@ mod tests {
             let err = parse_url(text).unwrap_err();
             assert!(err.contains(says), "{text}: {err}");
         }
+    }
+
+    #[test]
+    fn a_segment_takes_its_least_bytes_and_little_more() {
+        let (task, steps, envs) = (TaskId::Hopper, 64, 3);
+        let (obs, act, n) = (task.obs_dim(), task.act_dim(), steps * envs);
+        let stats = |dim: usize| RunningMeanStd {
+            mean: vec![0.5; dim],
+            var: vec![2.0; dim],
+            count: n as f64,
+        };
+        let segment = Segment {
+            weights_version: 1,
+            num_envs: envs,
+            steps,
+            obs_dim: obs,
+            act_dim: act,
+            obs: vec![0.5; n * obs].into(),
+            actions: vec![0.1; n * act].into(),
+            log_probs: vec![-1.0; n].into(),
+            rewards: vec![1.0; n].into(),
+            terminated: vec![false; n],
+            truncated: vec![false; n],
+            truncated_obs: vec![],
+            last_obs: vec![0.5; envs * obs].into(),
+            obs_stats: stats(obs),
+            return_stats: stats(1),
+            episodes: vec![],
+        };
+        let encoded =
+            prost::Message::encoded_len(&encode_segment(&segment, "a", task, Tag::default()))
+                as u64;
+        let least = least_segment_bytes(task, steps, envs);
+        assert!(
+            least <= encoded && encoded < least + least / 20 + 1024,
+            "{encoded} bytes encoded, {least} at least"
+        );
     }
 
     #[test]
