@@ -507,6 +507,33 @@ fn an_actor_stops_when_the_weights_exceed_its_message_limit() {
     assert_eq!(log.matches("registered").count(), 1, "{log}");
 }
 
+/// A segment past the actor's own message limit will be as large after any retry: tonic's
+/// client would reset the stream over it, which reads as a lost learner, and the actor
+/// collected and lost a segment after every registration. It stops after the first.
+#[test]
+fn an_actor_stops_when_its_segments_exceed_its_message_limit() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_learner, url) = learner_in(dir.path(), "100000", &[], &[]);
+    // 40 environments × 2048 steps of InvertedPendulum-v4: 2.4 MB a segment.
+    let mut wide = Proc(
+        ptn()
+            .args(["actor", "--learner", &url, "--num-envs", "40"])
+            .args(["--max-message-mib", "1"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    assert!(!wait_exit(&mut wide, 60).success());
+    let mut log = String::new();
+    std::io::Read::read_to_string(&mut wide.0.stderr.take().unwrap(), &mut log).unwrap();
+    assert!(
+        log.contains("past this actor's message limit of 1 MiB") && log.contains("--num-envs"),
+        "{log}"
+    );
+    assert_eq!(log.matches("registered").count(), 1, "{log}");
+}
+
 /// Addresses and sizes that no retry could fix end the actor at once with a message naming
 /// the flag, instead of a retry loop: an https:// address without the CA to check it, an actor
 /// id the learner would refuse, and a token that would cross a network in clear text. A learner asked for more local actors than

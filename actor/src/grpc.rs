@@ -21,7 +21,12 @@ use crate::session::{self, Ended, Learner, PROTOCOL, Transport, Woke};
 
 /// Runs the loop over gRPC until it fails, either stream ends or the heartbeat ends the
 /// session.
-pub(crate) async fn serve(mut client: Client, learner: &Learner, actor_id: &str) -> Result<Ended> {
+pub(crate) async fn serve(
+    mut client: Client,
+    learner: &Learner,
+    actor_id: &str,
+    max_message_bytes: usize,
+) -> Result<Ended> {
     let latest = Arc::new(Latest::default());
     let mut weights = client
         .watch_weights(WatchWeightsRequest { protocol: PROTOCOL })
@@ -57,6 +62,7 @@ pub(crate) async fn serve(mut client: Client, learner: &Learner, actor_id: &str)
         segments,
         actor_id: actor_id.to_owned(),
         task: learner.cfg.env,
+        max_message_bytes,
     };
     // The loop's end of the upload goes with it: its end closes the stream.
     let stop = grpc.latest.clone();
@@ -80,8 +86,40 @@ pub(crate) async fn serve(mut client: Client, learner: &Learner, actor_id: &str)
     match upload.await? {
         Ok(summary) if summary.get_ref().run_finished => Ok(Ended::Finished),
         Ok(_) => Ok(Ended::Lost),
-        Err(status) => Err(status.into()),
+        Err(status) => Err(upload_failure(status)),
     }
+}
+
+/// A segment of `bytes` fits this actor's message limit, or the actor stops: every later
+/// segment is as large.
+fn check_size(bytes: usize, limit: usize) -> Result<()> {
+    if bytes <= limit {
+        return Ok(());
+    }
+    let mib = |b: usize| b as f64 / f64::from(1 << 20);
+    Err(session::Unretryable(format!(
+        "a segment of {:.1} MiB is past this actor's message limit of {:.0} MiB \
+         (--max-message-mib); an actor of fewer environments (--num-envs) sends smaller ones",
+        mib(bytes),
+        mib(limit)
+    ))
+    .into())
+}
+
+/// The upload's failure. A segment past a message limit (this actor's, which refuses to send
+/// it, or the learner's) will be as large after any reconnection: the actor stops, saying
+/// what makes segments smaller, as raising this actor's limit alone would only move the
+/// refusal to the learner.
+fn upload_failure(status: tonic::Status) -> anyhow::Error {
+    if status.code() != tonic::Code::OutOfRange {
+        return status.into();
+    }
+    session::Unretryable(format!(
+        "a segment is past a gRPC message limit: {}; an actor of fewer environments \
+         (--num-envs) sends smaller ones",
+        status.message()
+    ))
+    .into()
 }
 
 /// The newest weights from the stream, for the loop's thread. The loop waits on a condition
@@ -120,6 +158,8 @@ struct Grpc {
     segments: mpsc::Sender<ptn_proto::Segment>,
     actor_id: String,
     task: TaskId,
+    /// The largest message this actor sends (`--max-message-mib`).
+    max_message_bytes: usize,
 }
 
 impl Transport for Grpc {
@@ -160,6 +200,42 @@ impl Transport for Grpc {
 
     fn send(&mut self, segment: Segment, tag: Tag) -> Result<bool> {
         let message = encode_segment(&segment, &self.actor_id, self.task, tag);
+        // tonic's client would reset the stream over it, which reads as a lost connection.
+        check_size(
+            prost::Message::encoded_len(&message),
+            self.max_message_bytes,
+        )?;
         Ok(self.segments.blocking_send(message).is_ok())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_segment_past_a_message_limit_stops_the_actor_and_other_failures_reconnect() {
+        let oversized = upload_failure(tonic::Status::out_of_range(
+            "Error, encoded message length too large: found 70000000 bytes, the limit is: \
+             67108864 bytes",
+        ));
+        let stop = session::beyond_retry(&oversized).expect("no reconnection makes it fit");
+        assert!(
+            stop.contains("found 70000000 bytes") && stop.contains("fewer environments"),
+            "{stop}"
+        );
+        let too_wide = check_size(70 << 20, 64 << 20).unwrap_err();
+        let stop = session::beyond_retry(&too_wide).expect("no reconnection makes it fit");
+        assert!(
+            stop.contains("a segment of 70.0 MiB is past this actor's message limit of 64 MiB"),
+            "{stop}"
+        );
+        assert!(check_size(64 << 20, 64 << 20).is_ok());
+        let lost = upload_failure(tonic::Status::unavailable("connection reset"));
+        assert_eq!(
+            session::beyond_retry(&lost),
+            None,
+            "a lost learner may come back"
+        );
     }
 }

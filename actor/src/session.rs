@@ -82,6 +82,18 @@ impl std::fmt::Display for Refused {
 
 impl std::error::Error for Refused {}
 
+/// Why the session ended, in words, where no reconnection can change it.
+#[derive(Debug)]
+pub(crate) struct Unretryable(pub String);
+
+impl std::fmt::Display for Unretryable {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for Unretryable {}
+
 /// One connection's worth of work.
 pub(crate) async fn session(args: &Args, actor_id: &str, auth: BearerToken) -> Result<Ended> {
     let mut client = connect(args, auth).await?;
@@ -92,7 +104,7 @@ pub(crate) async fn session(args: &Args, actor_id: &str, auth: BearerToken) -> R
     let served = if args.transport == "shm" {
         shm::serve(client, &learner).await
     } else {
-        grpc::serve(client, &learner, actor_id).await
+        grpc::serve(client, &learner, actor_id, args.max_message_mib << 20).await
     };
     // Once registered, a failure is a lost learner like any other: the back-off starts
     // afresh, so a learner that finishes just after an outage still finds the actor in time
@@ -122,6 +134,9 @@ pub(crate) fn no_learner_there(err: &anyhow::Error) -> Option<String> {
 pub(crate) fn beyond_retry(err: &anyhow::Error) -> Option<String> {
     if let Some(refused) = err.downcast_ref::<Refused>() {
         return Some(refused.to_string());
+    }
+    if let Some(unretryable) = err.downcast_ref::<Unretryable>() {
+        return Some(unretryable.to_string());
     }
     let status = err.downcast_ref::<tonic::Status>()?;
     match status.code() {
