@@ -739,8 +739,9 @@ fn compare_groups_seeds_draws_them_and_names_what_it_cannot_read() {
             command.arg(runs.join(format!("Hopper-v4-{algo}-s{seed}")));
         }
     }
+    // The unstarted run, found two levels down.
     let output = command
-        .arg(dir.path().join("runs"))
+        .arg(dir.path())
         .arg("--out")
         .arg(&figure)
         .output()
@@ -785,6 +786,7 @@ fn compare_groups_seeds_draws_them_and_names_what_it_cannot_read() {
     fs::write(broken.join("config.toml"), "algo = 'sarsa'").unwrap();
     for (path, needle) in [
         (dir.path().join("missing"), "missing: no such folder"),
+        (figure.clone(), "hopper.png is a file, not a run folder"),
         (
             empty.clone(),
             "empty is no run folder (no config.toml) and holds none",

@@ -22,7 +22,8 @@ use crate::reproduce::{over_seeds, seed_band};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// Run folders, or folders of run folders (`runs`, `results/reproduce/runs`).
+    /// Run folders, or folders holding run folders up to three levels down (`runs`,
+    /// `results/reproduce`).
     #[arg(required = true)]
     runs: Vec<PathBuf>,
     /// Where the figure goes (PNG).
@@ -114,32 +115,25 @@ pub fn run(args: Args) -> Result<()> {
     Ok(())
 }
 
-/// The run folders `paths` name: each a run folder itself, or a folder whose run folders
-/// are read (one level down); sorted, each once.
+/// How deep below a named folder run folders are looked for (`results/reproduce` holds its
+/// runs two levels down, in `runs/`).
+const SEARCH_DEPTH: usize = 3;
+
+/// The run folders `paths` name: each a run folder itself, or a folder holding run folders
+/// up to [`SEARCH_DEPTH`] levels down (none is looked for inside a run folder); sorted, each
+/// once.
 fn find_runs(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
-    let is_run = |p: &Path| p.join("config.toml").is_file();
     let mut found = BTreeSet::new();
     for path in paths {
-        if !path.is_dir() {
+        if !path.exists() {
             bail!("{}: no such folder", path.display());
         }
-        if is_run(path) {
-            found.insert(path.clone());
-            continue;
+        if !path.is_dir() {
+            bail!("{} is a file, not a run folder", path.display());
         }
-        let entries =
-            std::fs::read_dir(path).with_context(|| format!("reading {}", path.display()))?;
-        let mut inside = 0;
-        for entry in entries {
-            let child = entry
-                .with_context(|| format!("reading {}", path.display()))?
-                .path();
-            if child.is_dir() && is_run(&child) {
-                found.insert(child);
-                inside += 1;
-            }
-        }
-        if inside == 0 {
+        let before = found.len();
+        runs_below(path, SEARCH_DEPTH, &mut found)?;
+        if found.len() == before {
             bail!(
                 "{} is no run folder (no config.toml) and holds none",
                 path.display()
@@ -147,6 +141,28 @@ fn find_runs(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
         }
     }
     Ok(found.into_iter().collect())
+}
+
+/// Adds `dir`, when it is a run folder, or else the run folders below it, `depth` levels at
+/// most.
+fn runs_below(dir: &Path, depth: usize, found: &mut BTreeSet<PathBuf>) -> Result<()> {
+    if dir.join("config.toml").is_file() {
+        found.insert(dir.to_owned());
+        return Ok(());
+    }
+    if depth == 0 {
+        return Ok(());
+    }
+    let entries = std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))?;
+    for entry in entries {
+        let child = entry
+            .with_context(|| format!("reading {}", dir.display()))?
+            .path();
+        if child.is_dir() {
+            runs_below(&child, depth - 1, found)?;
+        }
+    }
+    Ok(())
 }
 
 /// The settings of `cfg` that define its group.
