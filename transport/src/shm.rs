@@ -559,6 +559,46 @@ mod tests {
         }
     }
 
+    /// The environment variable that hands [`holds_a_learner_end_until_killed`] its key.
+    const CHILD_KEY: &str = "PTN_TEST_SHM_CHILD_KEY";
+
+    /// Not a check: the learner process that
+    /// [`a_killed_learners_reader_gives_way_to_the_next_learner`] starts and kills.
+    #[test]
+    #[ignore = "the child process of a_killed_learners_reader_gives_way_to_the_next_learner"]
+    fn holds_a_learner_end_until_killed() {
+        let key = std::env::var(CHILD_KEY).expect("run only as that test's child");
+        let _learner = LearnerPorts::create(&key).unwrap();
+        println!("holding {key}");
+        std::thread::sleep(std::time::Duration::from_secs(120));
+    }
+
+    /// A learner in a container is process 1 after every restart, and so opens the plane of
+    /// the same key as the one killed before it: the dead one's reader must not count.
+    #[test]
+    fn a_killed_learners_reader_gives_way_to_the_next_learner() {
+        use std::io::BufRead;
+        let key = format!("test-killed-{}", std::process::id());
+        let mut child = std::process::Command::new(std::env::current_exe().unwrap())
+            .args(["--exact", "shm::tests::holds_a_learner_end_until_killed"])
+            .args(["--ignored", "--nocapture", "--test-threads", "1"])
+            .env(CHILD_KEY, &key)
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut lines = std::io::BufReader::new(child.stdout.take().unwrap()).lines();
+        let held = lines.find(|line| {
+            line.as_ref()
+                .is_ok_and(|l| l.contains("holding test-killed"))
+        });
+        assert!(held.is_some(), "the child learner opened the plane");
+        child.kill().unwrap();
+        child.wait().unwrap();
+        let learner = LearnerPorts::create(&key).expect("the dead learner's reader gave way");
+        let actor = ActorPorts::open(&key, Arc::default()).unwrap();
+        pass(&actor, &learner, 1.0);
+    }
+
     #[test]
     fn a_segment_no_learner_takes_is_an_error_not_a_silent_loss() {
         let key = format!("test-nobody-{}", std::process::id());
