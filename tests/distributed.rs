@@ -584,6 +584,22 @@ fn an_actor_and_a_learner_refuse_addresses_and_sizes_that_cannot_work() {
         ]),
         "it takes at most 64 actors on one host",
     );
+    // Nor does it start gRPC actors whose segments could not fit a message: they would be
+    // refused at registration and restarted for ever.
+    common::fail_saying(
+        ptn().args([
+            "train",
+            "--env",
+            "Humanoid-v4",
+            "--actors",
+            "1",
+            "--transport",
+            "grpc",
+            "--set",
+            "steps_per_iteration=65536",
+        ]),
+        "--actors 1: num_envs: segments of 1 environment × 65536 steps of Humanoid-v4",
+    );
     // A token no client could send stops the learner and the evaluator before they serve
     // (its own local actors would be refused at every try, for ever).
     let long = "k".repeat(5000);
@@ -1186,7 +1202,7 @@ async fn replays_strangers_and_lies_about_the_registration_are_refused_and_count
     assert!(
         status
             .message()
-            .contains("past the learner's 64 MiB message limit; an actor of this run may step at most 1091 environments"),
+            .contains("past the learner's 64 MiB message limit; an actor of this run may step about 873 environments"),
         "{}",
         status.message()
     );

@@ -36,7 +36,7 @@ pub struct Args {
     /// File holding the shared secret (else PTN_TOKEN, else none).
     #[arg(long)]
     pub token_file: Option<PathBuf>,
-    /// Largest message accepted from the learner, in MiB.
+    /// Largest message accepted from the learner or sent to it (a segment), in MiB.
     #[arg(long, default_value_t = 64, value_parser = ptn_transport::parse_message_mib)]
     pub max_message_mib: usize,
     /// Data plane: grpc (any host) or shm (iceoryx2 shared memory, on the learner's host).

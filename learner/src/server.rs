@@ -206,7 +206,8 @@ impl Bound {
         shared.set_max_pending(2 * cfg.steps_per_iteration);
         let mut service =
             LearnerService::new(cfg.clone(), shared.clone(), act_dim, opts.sync_wait_ms);
-        service.max_message_bytes = (opts.max_message_mib << 20) as u64;
+        let limit = opts.max_message_mib << 20;
+        service.max_message_bytes = limit as u64;
         let shm_stop = Arc::new(AtomicBool::new(false));
         let shm_key = match shm {
             Some(ports) => {
@@ -225,7 +226,6 @@ impl Bound {
             ));
         }
         let check = TokenCheck::new(opts.token.clone());
-        let limit = opts.max_message_mib << 20;
         let learner = LearnerServer::new(service)
             .max_decoding_message_size(limit)
             .max_encoding_message_size(limit);

@@ -27,7 +27,8 @@ pub struct LearnerService {
     pub sync_wait_ms: u32,
     /// Key of the shared-memory data plane ("" when not served).
     pub shm_key: String,
-    /// The largest message the server decodes; unbounded until the server sets it.
+    /// The largest message the server decodes, against which registrations are checked;
+    /// `u64::MAX` (nothing checked) until the server sets it.
     pub max_message_bytes: u64,
     /// Actors registered so far (each gets the next index).
     registered: AtomicU64,
@@ -154,26 +155,36 @@ fn wider_than_the_run(cfg: &Config, mode: Mode, envs: usize) -> Option<String> {
     })
 }
 
+/// The share of the message limit an actor is advised to fill with its segments' fixed
+/// part: finished-episode records come on top, up to 8 % more on InvertedPendulum-v4 early in
+/// training.
+const ADVISED_SHARE: f64 = 0.8;
+
 /// Why an actor of `envs` environments cannot send its segments over gRPC: at least
-/// [`ptn_transport::least_segment_bytes`] each, past the learner's message limit of `limit`
-/// bytes.
-fn past_the_message_limit(cfg: &Config, envs: usize, limit: u64) -> Option<String> {
+/// [`ptn_transport::least_segment_bytes`] each, past a message limit of `limit` bytes.
+pub fn past_the_message_limit(cfg: &Config, envs: usize, limit: u64) -> Option<String> {
     let least = |envs| ptn_transport::least_segment_bytes(cfg.env, cfg.horizon(), envs);
     let bytes = least(envs);
     (bytes > limit).then(|| {
         let fewer_steps = "the run may take fewer steps an environment \
                            (steps_per_iteration / num_envs)";
-        let remedy = match (1..envs).rev().find(|&e| least(e) <= limit) {
+        let advised = (limit as f64 * ADVISED_SHARE) as u64;
+        let remedy = match (1..envs).rev().find(|&e| least(e) <= advised) {
             Some(fitting) => format!(
-                "an actor of this run may step at most {fitting} environments (more actors \
+                "an actor of this run may step about {fitting} environments (more actors \
                  with fewer each), or {fewer_steps}"
             ),
-            None => format!("not even one environment's fit: {fewer_steps}"),
+            None => format!("not even one environment fits: {fewer_steps}"),
         };
         let mib = |b: u64| b as f64 / f64::from(1 << 20);
+        let environments = if envs == 1 {
+            "environment"
+        } else {
+            "environments"
+        };
         format!(
-            "num_envs: segments of {envs} environments × {} steps of {} take at least {:.1} MiB \
-             on the wire, past the learner's {:.0} MiB message limit; {remedy}",
+            "num_envs: segments of {envs} {environments} × {} steps of {} take at least \
+             {:.2} MiB on the wire, past the learner's {:.0} MiB message limit; {remedy}",
             cfg.horizon(),
             cfg.env,
             mib(bytes),
@@ -521,14 +532,17 @@ mod tests {
         let cfg = Config::default();
         assert_eq!(past_the_message_limit(&cfg, 7, 1 << 20), None);
         let refusal = past_the_message_limit(&cfg, 8, 1 << 20).expect("8 do not fit 1 MiB");
+        // Advised with room for episode records: 6 × 135 212 bytes fill 77 % of 1 MiB.
         assert!(
-            refusal.contains("take at least 1.0 MiB")
-                && refusal.contains("may step at most 7 environments"),
+            refusal.contains(
+                "segments of 8 environments × 2048 steps of Hopper-v4 take at least 1.03 MiB"
+            ) && refusal.contains("may step about 6 environments"),
             "{refusal}"
         );
         let refusal = past_the_message_limit(&cfg, 1, 1 << 16).expect("nothing fits 64 kB");
         assert!(
-            refusal.contains("not even one environment's fit"),
+            refusal.contains("segments of 1 environment ×")
+                && refusal.contains("not even one environment fits"),
             "{refusal}"
         );
     }

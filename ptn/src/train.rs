@@ -331,6 +331,14 @@ impl LearnerPlan {
                 ptn_segment::MAX_COLLECTOR_ENVS
             );
         }
+        // Its own actors would be refused at registration and restarted without end.
+        if args.actors > 0 && transport == "grpc" {
+            let limit = (opts.max_message_mib << 20) as u64;
+            let each = num_envs / args.actors;
+            if let Some(reason) = ptn_learner::service::past_the_message_limit(&cfg, each, limit) {
+                anyhow::bail!("--actors {}: {reason}", args.actors);
+            }
+        }
         Ok(LearnerPlan {
             opts,
             transport,
