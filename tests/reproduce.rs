@@ -729,7 +729,8 @@ fn compare_groups_seeds_draws_them_and_names_what_it_cannot_read() {
     fs::copy(ppo_s0.join("config.toml"), unstarted.join("config.toml")).unwrap();
     for log in ["progress.csv", "episodes.csv"] {
         let text = fs::read_to_string(ppo_s0.join(log)).unwrap();
-        fs::write(unstarted.join(log), text.lines().next().unwrap()).unwrap();
+        let header = text.lines().next().unwrap();
+        fs::write(unstarted.join(log), format!("{header}\n")).unwrap();
     }
     let figure = dir.path().join("hopper.png");
     let mut command = Command::new(env!("CARGO_BIN_EXE_ptn"));
@@ -762,11 +763,10 @@ fn compare_groups_seeds_draws_them_and_names_what_it_cannot_read() {
             .lines()
             .find(|l| l.starts_with("Hopper-v4") && l.contains(label))
             .unwrap_or_else(|| panic!("no {label} row in:\n{stdout}"));
-        // The unstarted PPO run is a fourth seed of its group, with no steps and no return.
-        let steps = if algo == "ppo" { " 0 " } else { " 999424 " };
+        // The unstarted PPO run is a fourth run of its group, with no return.
         assert!(
             row.contains(&format!(" {runs_in_group} "))
-                && row.contains(steps)
+                && row.contains(" 999424 ")
                 && row.ends_with(&format!("{mean:.1} ± {std:.1}")),
             "{algo}: {row}"
         );

@@ -49,12 +49,14 @@ const NOT_WHAT_IS_LEARNT: [&str; 6] = [
 /// Curve points a band is drawn with.
 const BINS: usize = 50;
 
+/// (global step, return) of a run's finished training episodes.
+type Returns = Vec<(f64, f64)>;
+
 /// One run as read from its folder.
 struct Run {
     path: PathBuf,
     cfg: Config,
-    /// (global step, return) of every finished training episode.
-    returns: Vec<(f64, f64)>,
+    returns: Returns,
     /// Environment steps trained so far.
     steps: u64,
 }
@@ -131,9 +133,7 @@ fn find_runs(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
         if !path.is_dir() {
             bail!("{} is a file, not a run folder", path.display());
         }
-        let before = found.len();
-        runs_below(path, SEARCH_DEPTH, &mut found)?;
-        if found.len() == before {
+        if runs_below(path, SEARCH_DEPTH, &mut found)? == 0 {
             bail!(
                 "{} is no run folder (no config.toml) and holds none",
                 path.display()
@@ -144,25 +144,30 @@ fn find_runs(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
 }
 
 /// Adds `dir`, when it is a run folder, or else the run folders below it, `depth` levels at
-/// most.
-fn runs_below(dir: &Path, depth: usize, found: &mut BTreeSet<PathBuf>) -> Result<()> {
+/// most; returns how many it met (a run already found counts too).
+fn runs_below(dir: &Path, depth: usize, found: &mut BTreeSet<PathBuf>) -> Result<usize> {
     if dir.join("config.toml").is_file() {
-        found.insert(dir.to_owned());
-        return Ok(());
+        // One run named twice (`runs/a`, `./runs/a/`) is one run.
+        let canonical = dir
+            .canonicalize()
+            .with_context(|| format!("reading {}", dir.display()))?;
+        found.insert(canonical);
+        return Ok(1);
     }
     if depth == 0 {
-        return Ok(());
+        return Ok(0);
     }
+    let mut met = 0;
     let entries = std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))?;
     for entry in entries {
         let child = entry
             .with_context(|| format!("reading {}", dir.display()))?
             .path();
         if child.is_dir() {
-            runs_below(&child, depth - 1, found)?;
+            met += runs_below(&child, depth - 1, found)?;
         }
     }
-    Ok(())
+    Ok(met)
 }
 
 /// The settings of `cfg` that define its group.
@@ -173,10 +178,15 @@ fn group_key(cfg: &Config) -> Result<Map<String, Value>> {
     for name in NOT_WHAT_IS_LEARNT {
         settings.remove(name);
     }
+    if cfg.algo == Algo::Ppo {
+        // PPO has no training depth: the setting is there, and ignored.
+        settings.remove("depth");
+    }
     Ok(settings)
 }
 
-/// Groups `runs` (in their order) into seeds of one experiment and names each group.
+/// Groups `runs` into seeds of one experiment, names each group, and orders the groups by
+/// task and name.
 fn group(runs: Vec<Run>) -> Result<Vec<Group>> {
     let mut groups: Vec<Group> = Vec::new();
     for run in runs {
@@ -195,6 +205,7 @@ fn group(runs: Vec<Run>) -> Result<Vec<Group>> {
     for (g, label) in groups.iter_mut().zip(labels) {
         g.label = label;
     }
+    groups.sort_by(|a, b| (a.task.name(), &a.label).cmp(&(b.task.name(), &b.label)));
     Ok(groups)
 }
 
@@ -225,42 +236,44 @@ fn label(g: &Group, groups: &[Group]) -> String {
     label
 }
 
-/// The mean return of the last `last` episodes of each run that finished one.
-fn final_returns(g: &Group, last: usize) -> Vec<f64> {
-    g.runs
+/// The runs of `g` that finished an episode, each cut at the steps the least trained of them
+/// reached (so every seed counts up to the same step), with that step; `None` when none did.
+fn common_stretch(g: &Group) -> Option<(Vec<Returns>, u64)> {
+    let started: Vec<&Run> = g.runs.iter().filter(|r| !r.returns.is_empty()).collect();
+    let steps = started.iter().map(|r| r.steps).min()?;
+    let cut = started
         .iter()
-        .filter(|r| !r.returns.is_empty())
         .map(|r| {
-            let tail = &r.returns[r.returns.len().saturating_sub(last)..];
+            r.returns
+                .iter()
+                .copied()
+                .filter(|(step, _)| *step <= steps as f64)
+                .collect()
+        })
+        .collect();
+    Some((cut, steps))
+}
+
+/// The mean return of the last `last` episodes of each run that finished one, up to the
+/// group's common step.
+fn final_returns(g: &Group, last: usize) -> Vec<f64> {
+    let Some((runs, _)) = common_stretch(g) else {
+        return vec![];
+    };
+    runs.iter()
+        .filter(|returns| !returns.is_empty())
+        .map(|returns| {
+            let tail = &returns[returns.len().saturating_sub(last)..];
             mean_std(&tail.iter().map(|(_, ret)| *ret).collect::<Vec<_>>()).0
         })
         .collect()
 }
 
-/// The group's curve over its runs that finished an episode, up to the steps every one of
-/// them reached; `None` when none has.
+/// The group's curve over its runs that finished an episode, up to their common step;
+/// `None` when none has.
 fn band(g: &Group) -> Option<Band> {
-    let per_seed: Vec<&[(f64, f64)]> = g
-        .runs
-        .iter()
-        .map(|r| &r.returns[..])
-        .filter(|returns| !returns.is_empty())
-        .collect();
-    let steps = per_seed
-        .iter()
-        .filter_map(|returns| returns.last().map(|(step, _)| *step))
-        .reduce(f64::min)?;
-    let within: Vec<Vec<(f64, f64)>> = per_seed
-        .iter()
-        .map(|returns| {
-            returns
-                .iter()
-                .copied()
-                .filter(|(s, _)| *s <= steps)
-                .collect()
-        })
-        .collect();
-    let points = seed_band(&within, steps, BINS);
+    let (within, steps) = common_stretch(g)?;
+    let points = seed_band(&within, steps as f64, BINS);
     let seeds = match within.len() {
         1 => "1 seed".to_owned(),
         n => format!("{n} seeds"),
@@ -271,8 +284,20 @@ fn band(g: &Group) -> Option<Band> {
     })
 }
 
-/// One line a group: its runs, the steps the least trained of them reached, and the mean ±
-/// std over its runs of their final returns.
+/// The seeds that more than one run of `g` trained with: the same run given twice, or the
+/// same experiment in two folders.
+fn repeated_seeds(g: &Group) -> Vec<u64> {
+    let seeds: Vec<u64> = g.runs.iter().map(|r| r.cfg.seed).collect();
+    crate::distinct(
+        seeds
+            .iter()
+            .copied()
+            .filter(|s| seeds.iter().filter(|t| *t == s).count() > 1),
+    )
+}
+
+/// One line a group: its runs, the steps the least trained of its started runs reached, and
+/// the mean ± std over its runs of their final returns up to that step.
 fn print_table(out: &mut impl Write, groups: &[Group], last: usize) -> std::io::Result<()> {
     let header = format!("return (last {last} episodes)");
     let tasks = groups
@@ -293,7 +318,7 @@ fn print_table(out: &mut impl Write, groups: &[Group], last: usize) -> std::io::
     )?;
     for g in groups {
         let returns = final_returns(g, last);
-        let steps = g.runs.iter().map(|r| r.steps).min().unwrap_or(0);
+        let steps = common_stretch(g).map_or(0, |(_, steps)| steps);
         writeln!(
             out,
             "{:<tasks$} {:<width$} {:>5} {:>10}  {}",
@@ -305,6 +330,20 @@ fn print_table(out: &mut impl Write, groups: &[Group], last: usize) -> std::io::
         )?;
         for r in g.runs.iter().filter(|r| r.returns.is_empty()) {
             writeln!(out, "  {}: no finished episode yet", r.path.display())?;
+        }
+        for seed in repeated_seeds(g) {
+            let paths: Vec<String> = g
+                .runs
+                .iter()
+                .filter(|r| r.cfg.seed == seed)
+                .map(|r| r.path.display().to_string())
+                .collect();
+            writeln!(
+                out,
+                "  seed {seed} counts {} times, as {}",
+                paths.len(),
+                paths.join(" and ")
+            )?;
         }
     }
     Ok(())
@@ -343,7 +382,7 @@ mod tests {
         threads.update_threads = 2;
         let groups = group(vec![
             run(config(Algo::Ppo, 0), &[1.0, 3.0]),
-            run(threads, &[5.0]),
+            run(threads, &[5.0, 7.0]),
             run(config(Algo::Ptn, 0), &[2.0]),
             run(fast, &[4.0]),
         ])
@@ -359,8 +398,20 @@ mod tests {
         );
         assert_eq!(labels, [("PPO", 2), (&slow, 1), (&fast, 1)]);
         // The last episode of each seed, averaged over seeds.
-        assert_eq!(final_returns(&groups[0], 1), [3.0, 5.0]);
-        assert_eq!(final_returns(&groups[0], 2), [2.0, 5.0]);
+        assert_eq!(final_returns(&groups[0], 1), [3.0, 7.0]);
+        assert_eq!(final_returns(&groups[0], 2), [2.0, 6.0]);
+        assert!(repeated_seeds(&groups[0]).is_empty());
+        // PPO has no depth: runs that differ in it alone are seeds of one group.
+        let mut deeper = config(Algo::Ppo, 1);
+        deeper.depth = 5;
+        let groups = group(vec![run(config(Algo::Ppo, 0), &[1.0]), run(deeper, &[2.0])]).unwrap();
+        assert_eq!(groups.len(), 1);
+        // One experiment found twice counts its seed twice, and says so.
+        let twice = group(vec![
+            run(config(Algo::Ppo, 0), &[1.0]),
+            run(config(Algo::Ppo, 0), &[1.0]),
+        ]);
+        assert_eq!(repeated_seeds(&twice.unwrap()[0]), [0]);
     }
 
     #[test]
@@ -376,6 +427,8 @@ mod tests {
         assert_eq!(drawn.label, "PPO (2 seeds)");
         let last = drawn.points.last().unwrap();
         assert_eq!(*last, (400.0, 2.0, 1.0));
+        // The final returns stop where the curve does: seed 0's later 9s are left out.
+        assert_eq!(final_returns(&groups[0], 1), [1.0, 3.0]);
         let unstarted = group(vec![run(config(Algo::Ppo, 1), &[])]).unwrap();
         assert!(band(&unstarted[0]).is_none(), "nothing to draw");
         // A seed that has not finished an episode yet is left out of its group's curve.

@@ -543,7 +543,7 @@ impl RunDir {
         let path = self.progress_path();
         let text =
             fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-        let mut lines = text.lines();
+        let mut lines = whole_lines(&text);
         let at = lines
             .next()
             .and_then(|header| header.split(',').position(|c| c == column))
@@ -558,8 +558,7 @@ impl RunDir {
         let path = self.episodes_path();
         let text =
             fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-        Ok(text
-            .lines()
+        Ok(whole_lines(&text)
             .skip(1)
             .filter_map(|line| {
                 let mut fields = line.split(',');
@@ -638,6 +637,12 @@ fn progress_scalars(header: &str, row: &[impl AsRef<str>]) -> Vec<(String, f64)>
         .collect()
 }
 
+/// The lines of a log's `text` written whole: a last line without its newline is an append
+/// still under way (a run read while it trains) or one a crash cut short.
+fn whole_lines(text: &str) -> std::str::Lines<'_> {
+    text[..text.rfind('\n').map_or(0, |end| end + 1)].lines()
+}
+
 /// The readable rows of `evaluations.csv`'s `text`, as (global step, policy, mean, std).
 fn evaluation_rows(text: &str) -> impl Iterator<Item = (u64, &str, f64, f64)> {
     text.lines().skip(1).filter_map(|line| {
@@ -697,6 +702,22 @@ pub fn trained_config(path: &Path, contents: &Contents) -> Result<Config> {
 mod tests {
     use super::*;
     use crate::report::LossStats;
+
+    #[test]
+    fn a_log_line_still_being_written_is_not_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = RunDir::create(dir.path()).unwrap();
+        fs::write(
+            run.episodes_path(),
+            "global_step,env,return\n10,0,1.5\n20,0,2.5\n99999",
+        )
+        .unwrap();
+        assert_eq!(run.episode_returns().unwrap(), [(10.0, 1.5), (20.0, 2.5)]);
+        fs::write(run.progress_path(), "iteration,global_step\n1,2048\n2,40").unwrap();
+        assert_eq!(run.trained_steps().unwrap(), 2048);
+        fs::write(run.progress_path(), "iteration,global_step\n").unwrap();
+        assert_eq!(run.trained_steps().unwrap(), 0, "no iteration yet");
+    }
 
     #[test]
     fn a_held_run_folder_is_refused_to_a_second_trainer_until_let_go() {
