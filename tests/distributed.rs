@@ -509,7 +509,8 @@ fn an_actor_stops_when_the_weights_exceed_its_message_limit() {
 
 /// A segment past the actor's own message limit will be as large after any retry: tonic's
 /// client would reset the stream over it, which reads as a lost learner, and the actor
-/// collected and lost a segment after every registration. It stops after the first.
+/// collected and lost a segment after every registration. It stops after the first
+/// registration, before it collects.
 #[test]
 fn an_actor_stops_when_its_segments_exceed_its_message_limit() {
     let dir = tempfile::tempdir().unwrap();

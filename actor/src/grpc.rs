@@ -27,6 +27,10 @@ pub(crate) async fn serve(
     actor_id: &str,
     max_message_bytes: usize,
 ) -> Result<Ended> {
+    // Checked before the first segment is collected, from what every segment holds at least.
+    let least =
+        ptn_transport::least_segment_bytes(learner.cfg.env, learner.steps, learner.cfg.num_envs);
+    check_size(least as usize, max_message_bytes)?;
     let latest = Arc::new(Latest::default());
     let mut weights = client
         .watch_weights(WatchWeightsRequest { protocol: PROTOCOL })
@@ -98,7 +102,7 @@ fn check_size(bytes: usize, limit: usize) -> Result<()> {
     }
     let mib = |b: usize| b as f64 / f64::from(1 << 20);
     Err(session::Unretryable(format!(
-        "a segment of {:.1} MiB is past this actor's message limit of {:.0} MiB \
+        "a segment of at least {:.1} MiB is past this actor's message limit of {:.0} MiB \
          (--max-message-mib); an actor of fewer environments (--num-envs) sends smaller ones",
         mib(bytes),
         mib(limit)
@@ -227,7 +231,9 @@ mod tests {
         let too_wide = check_size(70 << 20, 64 << 20).unwrap_err();
         let stop = session::beyond_retry(&too_wide).expect("no reconnection makes it fit");
         assert!(
-            stop.contains("a segment of 70.0 MiB is past this actor's message limit of 64 MiB"),
+            stop.contains(
+                "a segment of at least 70.0 MiB is past this actor's message limit of 64 MiB"
+            ),
             "{stop}"
         );
         assert!(check_size(64 << 20, 64 << 20).is_ok());
