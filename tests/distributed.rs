@@ -468,6 +468,23 @@ async fn one_connection_opens_at_most_256_streams() {
     }
 }
 
+/// The log of an actor of `args` that must stop on its own, failing, within 60 s.
+fn log_of_a_failing_actor(args: &[&str]) -> String {
+    let mut actor = Proc(
+        ptn()
+            .arg("actor")
+            .args(args)
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    assert!(!wait_exit(&mut actor, 60).success(), "the actor failed");
+    let mut log = String::new();
+    std::io::Read::read_to_string(&mut actor.0.stderr.take().unwrap(), &mut log).unwrap();
+    log
+}
+
 /// Weights larger than the actor's `--max-message-mib` will be as large after any retry: the
 /// actor stops with an error naming the flag, after one registration, instead of registering
 /// again five times a second.
@@ -489,17 +506,7 @@ fn an_actor_stops_when_the_weights_exceed_its_message_limit() {
         ],
         &[],
     );
-    let mut small = Proc(
-        ptn()
-            .args(["actor", "--learner", &url, "--max-message-mib", "1"])
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap(),
-    );
-    assert!(!wait_exit(&mut small, 30).success());
-    let mut log = String::new();
-    std::io::Read::read_to_string(&mut small.0.stderr.take().unwrap(), &mut log).unwrap();
+    let log = log_of_a_failing_actor(&["--learner", &url, "--max-message-mib", "1"]);
     assert!(
         log.contains("raise --max-message-mib") && log.contains("the limit is: 1048576 bytes"),
         "{log}"
@@ -516,18 +523,14 @@ fn an_actor_stops_when_its_segments_exceed_its_message_limit() {
     let dir = tempfile::tempdir().unwrap();
     let (_learner, url) = learner_in(dir.path(), "100000", &[], &[]);
     // 40 environments × 2048 steps of InvertedPendulum-v4: 2.4 MB a segment.
-    let mut wide = Proc(
-        ptn()
-            .args(["actor", "--learner", &url, "--num-envs", "40"])
-            .args(["--max-message-mib", "1"])
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap(),
-    );
-    assert!(!wait_exit(&mut wide, 60).success());
-    let mut log = String::new();
-    std::io::Read::read_to_string(&mut wide.0.stderr.take().unwrap(), &mut log).unwrap();
+    let log = log_of_a_failing_actor(&[
+        "--learner",
+        &url,
+        "--num-envs",
+        "40",
+        "--max-message-mib",
+        "1",
+    ]);
     assert!(
         log.contains("past this actor's message limit of 1 MiB") && log.contains("--num-envs"),
         "{log}"
