@@ -18,7 +18,7 @@ use ptn_train::plot::{self, Band};
 use ptn_train::run::RunDir;
 use serde_json::{Map, Value};
 
-use crate::reproduce::{over_seeds, seed_band};
+use crate::reproduce::{HOW_IT_RUNS, over_seeds, seed_band};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -34,17 +34,6 @@ pub struct Args {
           value_parser = RangedU64ValueParser::<usize>::new().range(1..))]
     last: usize,
 }
-
-/// Settings that do not change what a run learns (or only the order of float additions):
-/// runs that differ only in these, and in the seed, are seeds of one group.
-const NOT_WHAT_IS_LEARNT: [&str; 6] = [
-    "seed",
-    "checkpoint_every",
-    "eval_every",
-    "eval_episodes",
-    "torch_threads",
-    "update_threads",
-];
 
 /// Curve points a band is drawn with.
 const BINS: usize = 50;
@@ -64,7 +53,7 @@ struct Run {
 /// Runs that are seeds of one experiment.
 struct Group {
     task: TaskId,
-    /// The settings that define the group (every setting but [`NOT_WHAT_IS_LEARNT`]).
+    /// The settings that define the group (every setting but the seed and [`HOW_IT_RUNS`]).
     key: Map<String, Value>,
     runs: Vec<Run>,
     label: String,
@@ -175,8 +164,9 @@ fn group_key(cfg: &Config) -> Result<Map<String, Value>> {
     let Value::Object(mut settings) = serde_json::to_value(cfg)? else {
         bail!("a configuration serialises as a table");
     };
-    for name in NOT_WHAT_IS_LEARNT {
-        settings.remove(name);
+    // Runs that differ only in these are seeds of one group.
+    for name in HOW_IT_RUNS.iter().chain(&["seed"]) {
+        settings.remove(*name);
     }
     if cfg.algo == Algo::Ppo {
         // PPO has no training depth: the setting is there, and ignored.

@@ -503,7 +503,7 @@ const GRID_SETTINGS: [(&str, &str); 4] = [
 
 /// Settings that change how fast a run trains or how often it reports, not what it learns:
 /// a run is kept or resumed whatever this call gives them (`--jobs` sets `update_threads`).
-const HOW_IT_RUNS: [&str; 5] = [
+pub(crate) const HOW_IT_RUNS: [&str; 5] = [
     "update_threads",
     "torch_threads",
     "checkpoint_every",
