@@ -645,7 +645,7 @@ fn whole_lines(text: &str) -> std::str::Lines<'_> {
 
 /// The readable rows of `evaluations.csv`'s `text`, as (global step, policy, mean, std).
 fn evaluation_rows(text: &str) -> impl Iterator<Item = (u64, &str, f64, f64)> {
-    text.lines().skip(1).filter_map(|line| {
+    whole_lines(text).skip(1).filter_map(|line| {
         let f: Vec<&str> = line.split(',').collect();
         let (step, policy) = (f.get(1)?.parse().ok()?, *f.get(2)?);
         Some((
@@ -674,12 +674,11 @@ fn keep_rows(path: &Path, header: &str, keep: impl Fn(&str) -> bool) -> Result<(
         Err(err) if err.kind() == std::io::ErrorKind::NotFound => String::new(),
         read => read.with_context(|| format!("reading {}", path.display()))?,
     };
-    // Complete lines only: a row (or header) torn by a kill mid-write is dropped.
-    let whole = text.rfind('\n').map_or("", |end| &text[..=end]);
-    // A header lost (the file emptied, or torn) is written back:
-    // else the first kept row would be read as the header. A file's own header (its first
-    // field no number) stays, as the run's earlier rows were written under it.
-    let mut lines = whole.lines().peekable();
+    // Complete lines only: a row (or header) torn by a kill mid-write is dropped. A header
+    // lost (the file emptied, or torn) is written back: else the first kept row would be
+    // read as the header. A file's own header (its first field no number) stays, as the
+    // run's earlier rows were written under it.
+    let mut lines = whole_lines(&text).peekable();
     let mut out = match lines.next_if(|l| l.split(',').next().unwrap_or("").parse::<f64>().is_err())
     {
         Some(own) => format!("{own}\n"),
