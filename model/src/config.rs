@@ -140,11 +140,12 @@ pub struct Config {
     /// libtorch intra-op threads; 1 is fastest for these small networks. Each of an update's
     /// `update_threads` runs this many: a run warns when they outnumber the cores.
     pub torch_threads: usize,
-    /// Threads of one minibatch step: each takes a share of the minibatch's rows, and
-    /// their gradients are summed into one Adam step (the same update up to float rounding).
-    /// 0 picks the machine's cores, at most 2: `ptn bench learner` measured 2 threads 1.16–1.42×
-    /// as fast as 1 on a 2-core machine, and at M = 64 more shares would be too small to pay
-    /// for their threads.
+    /// Threads of one minibatch step. PTN's and PPN's each take a share of the minibatch's
+    /// rows, and their gradients are summed into one Adam step (the same update up to float
+    /// rounding); PPO's actor and critic take one thread each (the same update exactly), so
+    /// PPO uses two at most. 0 picks the machine's cores, at most 2: `ptn bench learner`
+    /// measured 2 threads 1.16–1.42× as fast as 1 on a 2-core machine, and at M = 64 more
+    /// shares would be too small to pay for their threads.
     pub update_threads: usize,
     /// Factor on the model-free policy's output layer (weights and bias) at initialisation:
     /// 1 keeps libtorch's default init, as the paper; CleanRL's PPO starts its action means
@@ -501,11 +502,16 @@ impl Config {
         Ok(())
     }
 
-    /// The threads of a minibatch step, `update_threads` with 0 resolved on this machine.
+    /// The threads of a minibatch step, `update_threads` with 0 resolved on this machine
+    /// (PPO's step has two to give work to, its actor and its critic).
     pub fn minibatch_threads(&self) -> usize {
-        match self.update_threads {
+        let threads = match self.update_threads {
             0 => std::thread::available_parallelism().map_or(1, |n| n.get().min(2)),
             n => n,
+        };
+        match self.algo {
+            Algo::Ppo => threads.min(2),
+            _ => threads,
         }
     }
 
@@ -730,6 +736,9 @@ mod tests {
         assert!((1..=2).contains(&auto.minibatch_threads()));
         let three = Config::load(None, &["update_threads=3".to_owned()]).unwrap();
         assert_eq!(three.minibatch_threads(), 3);
+        // PPO's step splits into its actor and its critic, no further.
+        let ppo = ["algo=ppo", "update_threads=3"].map(str::to_owned);
+        assert_eq!(Config::load(None, &ppo).unwrap().minibatch_threads(), 2);
         // A key given twice is refused: only the last would count.
         let twice = ["update_threads=2", "update_threads = 1"].map(str::to_owned);
         let err = Config::load(None, &twice).unwrap_err().to_string();

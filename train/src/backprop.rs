@@ -431,6 +431,18 @@ struct Rows {
     act_dim: usize,
 }
 
+impl Clone for Rows {
+    fn clone(&self) -> Rows {
+        Rows {
+            obs: self.obs.shallow_clone(),
+            actions: self.actions.clone(),
+            targets: self.targets.clone(),
+            len: self.len,
+            act_dim: self.act_dim,
+        }
+    }
+}
+
 impl Rows {
     fn gather(batch: &Batch, rows: &[i64], depths: usize) -> Rows {
         let obs_dim = batch.obs.size()[1] as usize;
@@ -489,26 +501,18 @@ enum Layers {
     Ppo(PpoLayers),
 }
 
-impl Layers {
+impl TreeLayers {
     /// Packs every layer's weight as the optimiser left it.
     fn pack(&mut self) {
-        match self {
-            Layers::Tree(net) => {
-                for mlp in [
-                    &mut net.encoder,
-                    &mut net.policy,
-                    &mut net.value,
-                    &mut net.reward,
-                ] {
-                    mlp.pack();
-                }
-                net.transition.iter_mut().for_each(Dense::pack);
-            }
-            Layers::Ppo(net) => {
-                net.actor.pack();
-                net.critic.pack();
-            }
+        for mlp in [
+            &mut self.encoder,
+            &mut self.policy,
+            &mut self.value,
+            &mut self.reward,
+        ] {
+            mlp.pack();
         }
+        self.transition.iter_mut().for_each(Dense::pack);
     }
 }
 
@@ -520,16 +524,17 @@ struct Replica {
     log_std_grad: Tensor,
 }
 
-/// The objective of a run with its gradient, by hand, over one or more threads: each thread
-/// takes a share of a minibatch's rows (the last share the smaller), and since the loss is a
-/// sum over rows (each weighed by what the whole minibatch decides, see [`Whole`]), the
-/// shares' gradients add up to the one-thread gradient, up to the order of float additions.
+/// The objective of a run with its gradient, by hand, over one or more threads. PTN's and
+/// PPN's threads each take a share of a minibatch's rows (the last share the smaller): since
+/// the loss is a sum over rows (each weighed by what the whole minibatch decides, see
+/// [`Whole`]), the shares' gradients add up to the one-thread gradient, up to the order of
+/// float additions. PPO's two threads take its actor and its critic, which give the
+/// one-thread gradient exactly.
 pub struct Objective {
     cfg: LossConfig,
-    /// The first share's layers, writing into the optimiser's gradient buffer.
+    /// The calling thread's layers, writing into the optimiser's gradient buffer.
     main: Replica,
-    /// The other shares' threads.
-    helpers: Vec<Helper>,
+    helpers: Helpers,
     /// The optimiser's whole gradient buffer, flat.
     gradients: Tensor,
 }
@@ -625,34 +630,66 @@ impl Replica {
         })
     }
 
-    /// Adds the gradient of this share's terms to the replica's buffer; returns their part
-    /// of the loss and its statistics. The `first` share carries the once-per-minibatch
-    /// terms: PPO's entropy bonus and the logged entropy.
-    fn step(&mut self, cfg: &LossConfig, part: &Rows, whole: &Whole, first: bool) -> LossStats {
-        self.layers.pack();
+    /// Adds the gradient of this `share` of the terms of `part` to the replica's buffer;
+    /// returns their part of the loss and its statistics.
+    fn step(&mut self, cfg: &LossConfig, part: &Rows, whole: &Whole, share: Share) -> LossStats {
         let (log_std, log_std_grad) = (&self.log_std, &mut self.log_std_grad);
-        tch::no_grad(|| match &mut self.layers {
-            Layers::Tree(net) => tree_step(net, log_std, log_std_grad, cfg, part, whole, first),
-            Layers::Ppo(net) => ppo_step(net, log_std, log_std_grad, cfg, part, whole, first),
+        tch::no_grad(|| match (&mut self.layers, share) {
+            (Layers::Tree(net), Share::Rows { first }) => {
+                net.pack();
+                tree_step(net, log_std, log_std_grad, cfg, part, whole, first)
+            }
+            (Layers::Tree(_), _) => panic!("PTN's and PPN's terms are shared out by rows only"),
+            (Layers::Ppo(net), Share::Rows { first }) => {
+                let mut stats = ppo_policy_step(
+                    &mut net.actor,
+                    log_std,
+                    log_std_grad,
+                    cfg,
+                    part,
+                    whole,
+                    first,
+                );
+                stats.add(&ppo_value_step(&mut net.critic, cfg, part, whole));
+                stats
+            }
+            (Layers::Ppo(net), Share::Actor) => ppo_policy_step(
+                &mut net.actor,
+                log_std,
+                log_std_grad,
+                cfg,
+                part,
+                whole,
+                true,
+            ),
+            (Layers::Ppo(net), Share::Critic) => ppo_value_step(&mut net.critic, cfg, part, whole),
         })
     }
 }
 
-/// A thread that keeps its replica for the run, each of its layers' gradients landing in its
-/// own buffer of the optimiser's layout, added into the optimiser's after every step. It
-/// lives as long as the objective: a thread started per step would pay libtorch's and its
-/// BLAS's per-thread set-up on every minibatch.
+/// What one thread computes of a minibatch's loss and gradient.
+#[derive(Clone, Copy)]
+enum Share {
+    /// Every term of its rows. The `first` share of a minibatch also carries the terms taken
+    /// once per minibatch: PPO's entropy bonus and the logged entropy.
+    Rows { first: bool },
+    /// PPO's policy terms (the actor and log σ, with the entropy bonus) of every row.
+    Actor,
+    /// PPO's value terms (the critic) of every row.
+    Critic,
+}
+
+/// A thread that keeps its replica for the run and computes its `share` of every minibatch
+/// sent to it. It lives as long as the objective: a thread started per step would pay
+/// libtorch's and its BLAS's per-thread set-up on every minibatch.
 struct Helper {
     jobs: Option<mpsc::Sender<(Rows, Whole)>>,
     done: mpsc::Receiver<LossStats>,
-    /// The same storage as the replica's gradient slots: the main thread adds it up and zeroes
-    /// it only between a finished job and the next.
-    buffer: Tensor,
     thread: Option<std::thread::JoinHandle<()>>,
 }
 
 impl Helper {
-    fn start(replica: Replica, buffer: Tensor, cfg: LossConfig) -> Result<Helper> {
+    fn start(replica: Replica, cfg: LossConfig, share: Share) -> Result<Helper> {
         let (jobs, inbox) = mpsc::channel::<(Rows, Whole)>();
         let (outbox, done) = mpsc::channel();
         let torch_threads = tch::get_num_threads();
@@ -663,7 +700,7 @@ impl Helper {
                 // A thread's libtorch settings are its own.
                 tch::set_num_threads(torch_threads);
                 while let Ok((part, whole)) = receive(&inbox) {
-                    let stats = replica.step(&cfg, &part, &whole, false);
+                    let stats = replica.step(&cfg, &part, &whole, share);
                     if outbox.send(stats).is_err() {
                         break;
                     }
@@ -673,7 +710,6 @@ impl Helper {
         Ok(Helper {
             jobs: Some(jobs),
             done,
-            buffer,
             thread: Some(thread),
         })
     }
@@ -711,6 +747,18 @@ impl Drop for Helper {
     }
 }
 
+/// The threads of a minibatch step beside the calling one, and what they take.
+enum Helpers {
+    /// A share of the rows each (none: the calling thread takes the whole step). Each
+    /// helper's gradients land in its own buffer of the optimiser's layout, which the calling
+    /// thread adds into the optimiser's buffer and zeroes after every step.
+    Rows(Vec<(Helper, Tensor)>),
+    /// PPO's critic on every row while the calling thread takes the actor: the two networks
+    /// share no weight, so the split costs no extra arithmetic, and the critic's gradients
+    /// land straight in the optimiser's buffer, in slots the actor's never touch.
+    Critic(Helper),
+}
+
 /// What every share of a minibatch is weighed by, decided by the whole minibatch: per depth,
 /// the rows with a term there (at least 1; PPO: every row).
 #[derive(Clone)]
@@ -737,8 +785,8 @@ impl Whole {
 }
 
 impl Objective {
-    /// The objective over `threads` threads (at least 1) of `vs`'s network, its gradients
-    /// landing in `adam`'s buffer.
+    /// The objective over `threads` threads (at least 1; PPO uses two at most) of `vs`'s
+    /// network, its gradients landing in `adam`'s buffer.
     pub fn new(
         vs: &nn::VarStore,
         adam: &Adam,
@@ -748,13 +796,20 @@ impl Objective {
         ensure!(threads >= 1, "a minibatch step needs at least one thread");
         let gradients = adam.gradients();
         let main = Replica::new(vs, adam, &gradients, cfg.algo)?;
-        let helpers = (1..threads)
-            .map(|_| {
+        let helpers = if cfg.algo == Algo::Ppo && threads >= 2 {
+            let critic = Replica::new(vs, adam, &gradients, cfg.algo)?;
+            Helpers::Critic(Helper::start(critic, cfg, Share::Critic)?)
+        } else {
+            let share = (1..threads).map(|_| {
                 let buffer = adam.spare_gradients();
                 let replica = Replica::new(vs, adam, &buffer, cfg.algo)?;
-                Helper::start(replica, buffer, cfg)
-            })
-            .collect::<Result<_>>()?;
+                Ok((
+                    Helper::start(replica, cfg, Share::Rows { first: false })?,
+                    buffer,
+                ))
+            });
+            Helpers::Rows(share.collect::<Result<_>>()?)
+        };
         Ok(Objective {
             cfg,
             main,
@@ -772,7 +827,18 @@ impl Objective {
             self.cfg.depth + 1
         };
         assert!(!rows.is_empty(), "a minibatch needs rows");
-        let share = rows.len().div_ceil(self.helpers.len() + 1);
+        let helpers = match &mut self.helpers {
+            Helpers::Critic(critic) => {
+                let part = Rows::gather(batch, rows, depths);
+                let whole = Whole::of(&self.cfg, std::slice::from_ref(&part));
+                critic.send(part.clone(), whole.clone());
+                let mut stats = self.main.step(&self.cfg, &part, &whole, Share::Actor);
+                stats.add(&critic.finish());
+                return stats;
+            }
+            Helpers::Rows(helpers) => helpers,
+        };
+        let share = rows.len().div_ceil(helpers.len() + 1);
         let parts: Vec<Rows> = rows
             .chunks(share)
             .map(|r| Rows::gather(batch, r, depths))
@@ -780,18 +846,17 @@ impl Objective {
         let whole = Whole::of(&self.cfg, &parts);
         let mut parts = parts.into_iter();
         let first = parts.next().expect("one share at least");
-        if self.helpers.is_empty() {
-            return self.main.step(&self.cfg, &first, &whole, true);
-        }
         let used = parts.len();
-        for (helper, part) in self.helpers.iter_mut().zip(parts) {
+        for ((helper, _), part) in helpers.iter_mut().zip(parts) {
             helper.send(part, whole.clone());
         }
-        let mut stats = self.main.step(&self.cfg, &first, &whole, true);
+        let mut stats = self
+            .main
+            .step(&self.cfg, &first, &whole, Share::Rows { first: true });
         let total = values_mut(&mut self.gradients);
-        for helper in &mut self.helpers[..used] {
+        for (helper, buffer) in &mut helpers[..used] {
             stats.add(&helper.finish());
-            for (t, g) in total.iter_mut().zip(values_mut(&mut helper.buffer)) {
+            for (t, g) in total.iter_mut().zip(values_mut(buffer)) {
                 *t += *g;
                 *g = 0.0;
             }
@@ -1102,9 +1167,10 @@ fn tree_step(
     stats
 }
 
-/// [`crate::loss::ppo_loss`]'s terms of the rows `input` and their gradient.
-fn ppo_step(
-    net: &mut PpoLayers,
+/// [`crate::loss::ppo_loss`]'s policy terms of the rows `input` (the clipped surrogate, and
+/// with `first` the entropy bonus) and their gradient on the actor and log σ.
+fn ppo_policy_step(
+    actor: &mut Mlp,
     log_std: &Tensor,
     log_std_grad: &mut Tensor,
     cfg: &LossConfig,
@@ -1114,16 +1180,15 @@ fn ppo_step(
 ) -> LossStats {
     let (m, act_dim) = (input.len, input.act_dim);
     let eps = cfg.clip_epsilon as f32;
-    let actor = net.actor.forward(input.obs.shallow_clone());
-    let critic = net.critic.forward(input.obs.shallow_clone());
+    actor.pack();
+    let pass = actor.forward(input.obs.shallow_clone());
     let log_std_values = values(log_std).to_vec();
     let gaussian = Gaussian::new(&log_std_values);
-    let (means, value_out) = (values(&actor.out), values(&critic.out));
+    let means = values(&pass.out);
     let mut d_mean = vec![0f32; m * act_dim];
-    let mut d_value = vec![0f32; m];
     let entropy_coef = if first { cfg.entropy_coef } else { 0.0 };
     let mut d_log_std = vec![-(entropy_coef as f32); act_dim];
-    let (mut policy, mut value, mut kl, mut clipped) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+    let (mut policy, mut kl, mut clipped) = (0.0f64, 0.0f64, 0.0f64);
     let share = 1.0 / whole.present[0];
     for k in 0..m {
         let t = |c| input.target(0, k, c);
@@ -1138,28 +1203,50 @@ fn ppo_step(
             &mut d_mean[rows],
             &mut d_log_std,
         );
-        let (v_loss, dv) =
-            clipped_square(value_out[k], t(columns::OLD_VALUE), t(columns::RETURN), eps);
-        d_value[k] = share * cfg.value_coef as f32 * dv;
         policy += (share * surrogate.loss) as f64;
-        value += (share * v_loss) as f64;
         kl += (share * surrogate.approx_kl) as f64;
         clipped += (share * surrogate.clipped) as f64;
     }
     for (g, d) in values_mut(log_std_grad).iter_mut().zip(&d_log_std) {
         *g += d;
     }
-    net.actor.backward(&actor, matrix(&d_mean, act_dim), false);
-    net.critic.backward(&critic, matrix(&d_value, 1), false);
+    actor.backward(&pass, matrix(&d_mean, act_dim), false);
     let entropy = if first { gaussian.entropy as f64 } else { 0.0 };
     LossStats {
-        total: policy + cfg.value_coef * value - cfg.entropy_coef * entropy,
+        total: policy - cfg.entropy_coef * entropy,
         policy: vec![policy],
-        value: vec![value],
+        value: vec![0.0],
         reward: vec![],
         entropy,
         approx_kl: kl,
         clip_fraction: clipped,
+    }
+}
+
+/// [`crate::loss::ppo_loss`]'s value terms of the rows `input` and their gradient on the
+/// critic.
+fn ppo_value_step(critic: &mut Mlp, cfg: &LossConfig, input: &Rows, whole: &Whole) -> LossStats {
+    let eps = cfg.clip_epsilon as f32;
+    critic.pack();
+    let pass = critic.forward(input.obs.shallow_clone());
+    let value_out = values(&pass.out);
+    let share = 1.0 / whole.present[0];
+    let mut d_value = vec![0f32; input.len];
+    let mut value = 0.0f64;
+    for (k, d) in d_value.iter_mut().enumerate() {
+        let t = |c| input.target(0, k, c);
+        let (v_loss, dv) =
+            clipped_square(value_out[k], t(columns::OLD_VALUE), t(columns::RETURN), eps);
+        *d = share * cfg.value_coef as f32 * dv;
+        value += (share * v_loss) as f64;
+    }
+    critic.backward(&pass, matrix(&d_value, 1), false);
+    LossStats {
+        total: cfg.value_coef * value,
+        policy: vec![0.0],
+        value: vec![value],
+        reward: vec![],
+        ..LossStats::default()
     }
 }
 
@@ -1343,8 +1430,9 @@ mod tests {
         assert_gradients_match(&vs, &adam, case);
     }
 
-    /// The update's threads share a minibatch's rows, not its arithmetic: the summed gradient
-    /// and the loss are the one-thread ones up to the order of float additions.
+    /// PTN's and PPN's threads share a minibatch's rows, not its arithmetic: the summed
+    /// gradient and the loss are the one-thread ones up to the order of float additions.
+    /// PPO's threads take its actor and its critic, whose arithmetic is the one thread's.
     #[test]
     fn two_threads_give_the_one_thread_step() {
         for (algo, depth, entropy_coef) in TREE_CASES.into_iter().chain([(Algo::Ppo, 0, 0.01)]) {
@@ -1363,6 +1451,10 @@ mod tests {
                 let ((one, one_grads), (two, two_grads)) = (step(1, &rows), step(2, &rows));
                 let case = format!("{algo} d={depth}, {} rows", rows.len());
                 assert_close(&two_grads, &one_grads, 1e-6, &case);
+                if algo == Algo::Ppo {
+                    assert_eq!(two_grads, one_grads, "{case}: the same gradient");
+                    assert_eq!(two.total, one.total, "{case}: the same loss");
+                }
                 assert!(one_grads.iter().any(|g| *g != 0.0), "{case}: a gradient");
                 let lists =
                     |s: &LossStats| [s.policy.clone(), s.value.clone(), s.reward.clone()].concat();
@@ -1449,11 +1541,11 @@ mod tests {
         fn new(algo: Algo, depth: usize, entropy_coef: f64) -> TreeCase {
             let (vs, model, batch, cfg) = fixture(algo, depth, entropy_coef);
             let adam = Adam::new(&vs, 1e-5);
-            let mut layers = Objective::new(&vs, &adam, cfg, 1).unwrap().main.layers;
-            layers.pack();
-            let Layers::Tree(layers) = layers else {
+            let layers = Objective::new(&vs, &adam, cfg, 1).unwrap().main.layers;
+            let Layers::Tree(mut layers) = layers else {
                 unreachable!("a tree algorithm")
             };
+            layers.pack();
             let input = Rows::gather(&batch, &minibatch_rows(), depth + 1);
             TreeCase {
                 vs,
