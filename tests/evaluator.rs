@@ -1571,14 +1571,24 @@ fn the_limits_benchmark_sets_every_figure_beside_its_limit() {
     let figures =
         |start: &str| -> Vec<&str> { text.lines().filter(|l| l.starts_with(start)).collect() };
     assert_eq!(figures("Act ").len(), 5, "five Act figures in:\n{text}");
-    // The learner on one thread and, on a machine of several cores, on two.
+    // Each learner on one thread and, on a machine of several cores, on two.
     let threads = std::thread::available_parallelism().unwrap().get().min(2);
-    assert_eq!(figures("grad step PTN").len(), threads, "{text}");
-    assert_eq!(figures("training SPS PTN").len(), threads, "{text}");
+    for learner in ["PTN d=2", "PPO"] {
+        assert_eq!(
+            figures(&format!("grad step {learner},")).len(),
+            threads,
+            "{text}"
+        );
+        assert_eq!(
+            figures(&format!("training SPS {learner},")).len(),
+            threads,
+            "{text}"
+        );
+    }
     for line in [
         figures("Act "),
-        figures("grad step PTN"),
-        figures("training SPS PTN"),
+        figures("grad step "),
+        figures("training SPS "),
     ]
     .concat()
     {

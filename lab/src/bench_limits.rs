@@ -1,9 +1,10 @@
 //! Figures beside the limits this machine sets: the GEMM rate at the networks' layer shapes
 //! (our kernel and libtorch's, one thread, and how much of it several threads keep at once),
 //! raw `mj_step`/s, and the loopback gRPC round trip; from them, the fastest the evaluator's
-//! `Act` could answer, the learner's gradient step and one process's training SPS could run,
-//! each set beside what the system measures, as a ratio. (Segment transfer is set beside its
-//! limit, a plain memory hand-off of the same bytes, by `ptn bench distributed`.)
+//! `Act` could answer, the learner's gradient step and one process's training SPS could run
+//! (PTN d = 2's and PPO's), each set beside what the system measures, as a ratio. (Segment
+//! transfer is set beside its limit, a plain memory hand-off of the same bytes, by
+//! `ptn bench distributed`.)
 
 use ptn_process::out;
 use std::path::PathBuf;
@@ -68,6 +69,17 @@ fn train_flops(obs: usize, act: usize, hidden: usize, latent: usize, depth: u32)
     let reward = d * (dense(1.0, l + act, h) + dense(1.0, h, 1));
     let value = d * (dense(1.0, l, h) + dense(1.0, h, 1));
     3.0 * (encoder + transitions + policy + reward + value)
+}
+
+/// FLOPs of one minibatch row's gradient step for PPO, as `ptn_train::backprop` computes it:
+/// the actor's and the critic's forward passes (`obs → h → h → h`, then the action's mean or
+/// the value), each layer's weight gradient, and each layer's input gradient but the first's
+/// (nothing is learnt from the observation's gradient).
+fn ppo_train_flops(obs: usize, act: usize, hidden: usize) -> f64 {
+    let h = hidden;
+    let net = |out: usize| dense(1.0, obs, h) + 2.0 * dense(1.0, h, h) + dense(1.0, h, out);
+    let forward = net(act) + net(1);
+    3.0 * forward - 2.0 * dense(1.0, obs, h)
 }
 
 /// GFLOP/s of `c += a·b` at `m × k × n` by `f`, over about 0.2 s.
@@ -375,38 +387,51 @@ pub fn run(args: Args) -> Result<()> {
         )?;
     }
 
-    // The learner: PTN d = 2 in one process on one update thread and on two.
-    let measured =
-        bench_learner::measure_threads(task, Algo::Ptn, 2, &thread_counts, LEARNER_ITERATIONS)?;
-    let cfg = &measured[0].cfg;
-    let rows = cfg.minibatch_size as f64;
-    let step_flops = rows * train_flops(obs, act, hidden, latent, 2);
-    let steps_per_iteration = (cfg.epochs * cfg.steps_per_iteration / cfg.minibatch_size) as f64;
-    let samples = cfg.steps_per_iteration as f64;
-    for m in &measured {
-        let together = if m.threads == 1 { 1.0 } else { learner_scale };
-        let step_limit = ms(step_flops) / (m.threads as f64 * together);
-        let on = if m.threads == 1 {
-            "1 thread".to_owned()
-        } else {
-            format!("{} threads", m.threads)
-        };
-        line(
-            &format!("grad step PTN d=2, M = {rows}, {on}"),
-            m.step_ms(),
-            step_limit,
-            "ms",
-        )?;
-        // Collection on one core at physics' rate, then the update at the arithmetic limit.
-        let sps_limit = samples / (samples / env_limit + steps_per_iteration * step_limit / 1e3);
-        let sps = bench_learner::median(m.reports.iter().map(|r| r.sps).collect());
-        out!(
-            "{:<44} {:>9.0} /s {:>9.0} /s {:>9.2}×",
-            format!("training SPS PTN d=2, one process, {on}"),
-            sps,
-            sps_limit,
-            sps / sps_limit
-        )?;
+    // The learner: PTN d = 2 and PPO in one process, on one update thread and on two.
+    let learners = [
+        (
+            "PTN d=2",
+            Algo::Ptn,
+            2,
+            train_flops(obs, act, hidden, latent, 2),
+        ),
+        ("PPO", Algo::Ppo, 0, ppo_train_flops(obs, act, hidden)),
+    ];
+    for (name, algo, depth, row_flops) in learners {
+        let measured =
+            bench_learner::measure_threads(task, algo, depth, &thread_counts, LEARNER_ITERATIONS)?;
+        let cfg = &measured[0].cfg;
+        let rows = cfg.minibatch_size as f64;
+        let step_flops = rows * row_flops;
+        let steps_per_iteration =
+            (cfg.epochs * cfg.steps_per_iteration / cfg.minibatch_size) as f64;
+        let samples = cfg.steps_per_iteration as f64;
+        for m in &measured {
+            let together = if m.threads == 1 { 1.0 } else { learner_scale };
+            let step_limit = ms(step_flops) / (m.threads as f64 * together);
+            let on = if m.threads == 1 {
+                "1 thread".to_owned()
+            } else {
+                format!("{} threads", m.threads)
+            };
+            line(
+                &format!("grad step {name}, M = {rows}, {on}"),
+                m.step_ms(),
+                step_limit,
+                "ms",
+            )?;
+            // Collection on one core at physics' rate, then the update at the arithmetic limit.
+            let sps_limit =
+                samples / (samples / env_limit + steps_per_iteration * step_limit / 1e3);
+            let sps = bench_learner::median(m.reports.iter().map(|r| r.sps).collect());
+            out!(
+                "{:<44} {:>9.0} /s {:>9.0} /s {:>9.2}×",
+                format!("training SPS {name}, one process, {on}"),
+                sps,
+                sps_limit,
+                sps / sps_limit
+            )?;
+        }
     }
     out!(
         "samples/s of training are bounded by physics alone at {:.0} ({cores} cores); \
@@ -443,5 +468,19 @@ mod tests {
         // A level deeper adds a transition (two [ŝ | a] layers, 4 each) and the three heads.
         let deeper = train_flops(1, 1, 1, 1, 2) - train_flops(1, 1, 1, 1, 1);
         assert_eq!(deeper, 3.0 * (8.0 + 4.0 + 6.0 + 4.0));
+    }
+
+    #[test]
+    fn a_ppo_step_counts_both_networks_and_no_observation_gradient() {
+        // One unit everywhere: each network's four layers 2 FLOPs each, forward; three times
+        // that, less the two first layers' input gradients.
+        assert_eq!(ppo_train_flops(1, 1, 1), 3.0 * 16.0 - 4.0);
+        // Hopper's widths: the hidden layers dominate.
+        let hopper = ppo_train_flops(11, 3, 128);
+        let hidden_only = 3.0 * 4.0 * dense(1.0, 128, 128);
+        assert!(
+            hopper > hidden_only && hopper < 1.1 * hidden_only,
+            "{hopper}"
+        );
     }
 }
