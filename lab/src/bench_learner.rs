@@ -93,7 +93,8 @@ pub fn measure_threads(
         trainers.push((
             warm_trainer(cfg.clone(), &dir)?,
             Measured {
-                threads,
+                // What ran: PPO's step takes two threads at most.
+                threads: cfg.minibatch_threads(),
                 cfg,
                 reports: Vec::new(),
             },

@@ -60,7 +60,8 @@ fn tree_flops(obs: usize, act: usize, hidden: usize, latent: usize, depth: u32, 
 /// `ptn_train::backprop` computes it: the forward pass (the encoder; d − 1 transitions along
 /// the actions taken, two `[ŝ | a] → ŝ` layers each; the policy and reward heads on ŝ⁰ … ŝ^{d−1},
 /// the reward reading `[ŝ | a]`; the value head on the same d states) and a backward pass of
-/// twice its products (the inputs' and the weights' gradients), the usual 3× the forward.
+/// twice its products (the inputs' and the weights' gradients), the usual 3× the forward, less
+/// the observation's gradient (nothing learns from it).
 fn train_flops(obs: usize, act: usize, hidden: usize, latent: usize, depth: u32) -> f64 {
     let (h, l, d) = (hidden, latent, depth as f64);
     let encoder = dense(1.0, obs, h) + dense(1.0, h, l);
@@ -68,18 +69,17 @@ fn train_flops(obs: usize, act: usize, hidden: usize, latent: usize, depth: u32)
     let policy = d * (dense(1.0, l, h) + dense(1.0, h, act));
     let reward = d * (dense(1.0, l + act, h) + dense(1.0, h, 1));
     let value = d * (dense(1.0, l, h) + dense(1.0, h, 1));
-    3.0 * (encoder + transitions + policy + reward + value)
+    3.0 * (encoder + transitions + policy + reward + value) - dense(1.0, obs, h)
 }
 
-/// FLOPs of one minibatch row's gradient step for PPO, as `ptn_train::backprop` computes it:
-/// the actor's and the critic's forward passes (`obs → h → h → h`, then the action's mean or
-/// the value), each layer's weight gradient, and each layer's input gradient but the first's
-/// (nothing is learnt from the observation's gradient).
-fn ppo_train_flops(obs: usize, act: usize, hidden: usize) -> f64 {
+/// FLOPs of one minibatch row's gradient step through one of PPO's networks (`obs → h → h → h
+/// → out`: the actor, whose `out` is the action's mean, or the critic, whose `out` is 1), as
+/// `ptn_train::backprop` computes it: the forward pass, each layer's weight gradient, and each
+/// layer's input gradient but the observation's.
+fn ppo_net_flops(obs: usize, hidden: usize, out: usize) -> f64 {
     let h = hidden;
-    let net = |out: usize| dense(1.0, obs, h) + 2.0 * dense(1.0, h, h) + dense(1.0, h, out);
-    let forward = net(act) + net(1);
-    3.0 * forward - 2.0 * dense(1.0, obs, h)
+    let forward = dense(1.0, obs, h) + 2.0 * dense(1.0, h, h) + dense(1.0, h, out);
+    3.0 * forward - dense(1.0, obs, h)
 }
 
 /// GFLOP/s of `c += a·b` at `m × k × n` by `f`, over about 0.2 s.
@@ -388,27 +388,26 @@ pub fn run(args: Args) -> Result<()> {
     }
 
     // The learner: PTN d = 2 and PPO in one process, on one update thread and on two.
-    let learners = [
-        (
-            "PTN d=2",
-            Algo::Ptn,
-            2,
-            train_flops(obs, act, hidden, latent, 2),
-        ),
-        ("PPO", Algo::Ppo, 0, ppo_train_flops(obs, act, hidden)),
-    ];
-    for (name, algo, depth, row_flops) in learners {
+    for (name, algo, depth) in [("PTN d=2", Algo::Ptn, 2), ("PPO", Algo::Ppo, 0)] {
         let measured =
             bench_learner::measure_threads(task, algo, depth, &thread_counts, LEARNER_ITERATIONS)?;
         let cfg = &measured[0].cfg;
-        let rows = cfg.minibatch_size as f64;
-        let step_flops = rows * row_flops;
+        let rows = cfg.minibatch_size;
+        let (h, l) = (cfg.hidden_dim, cfg.latent_dim);
+        let (actor, critic) = (ppo_net_flops(obs, h, act), ppo_net_flops(obs, h, 1));
+        // A step's FLOPs on its busiest thread: PTN's threads take shares of the rows (the
+        // first share the largest), PPO's two its actor and its critic.
+        let busiest = |threads: usize| match algo {
+            Algo::Ppo if threads > 1 => rows as f64 * actor.max(critic),
+            Algo::Ppo => rows as f64 * (actor + critic),
+            _ => rows.div_ceil(threads) as f64 * train_flops(obs, act, h, l, 2),
+        };
         let steps_per_iteration =
             (cfg.epochs * cfg.steps_per_iteration / cfg.minibatch_size) as f64;
         let samples = cfg.steps_per_iteration as f64;
         for m in &measured {
             let together = if m.threads == 1 { 1.0 } else { learner_scale };
-            let step_limit = ms(step_flops) / (m.threads as f64 * together);
+            let step_limit = ms(busiest(m.threads)) / together;
             let on = if m.threads == 1 {
                 "1 thread".to_owned()
             } else {
@@ -463,24 +462,27 @@ mod tests {
     #[test]
     fn a_gradient_step_counts_the_unrolled_pass_three_times() {
         // d = 1, one unit everywhere: the encoder 2 + 2, no transition, π's mean 2 + 2, r̂ on
-        // [ŝ | a] 4 + 2, v̂ 2 + 2; three times for the backward pass.
-        assert_eq!(train_flops(1, 1, 1, 1, 1), 3.0 * 18.0);
+        // [ŝ | a] 4 + 2, v̂ 2 + 2; three times for the backward pass, less
+        // the observation's gradient.
+        assert_eq!(train_flops(1, 1, 1, 1, 1), 3.0 * 18.0 - 2.0);
         // A level deeper adds a transition (two [ŝ | a] layers, 4 each) and the three heads.
         let deeper = train_flops(1, 1, 1, 1, 2) - train_flops(1, 1, 1, 1, 1);
         assert_eq!(deeper, 3.0 * (8.0 + 4.0 + 6.0 + 4.0));
     }
 
     #[test]
-    fn a_ppo_step_counts_both_networks_and_no_observation_gradient() {
-        // One unit everywhere: each network's four layers 2 FLOPs each, forward; three times
-        // that, less the two first layers' input gradients.
-        assert_eq!(ppo_train_flops(1, 1, 1), 3.0 * 16.0 - 4.0);
-        // Hopper's widths: the hidden layers dominate.
-        let hopper = ppo_train_flops(11, 3, 128);
-        let hidden_only = 3.0 * 4.0 * dense(1.0, 128, 128);
+    fn a_ppo_network_step_counts_no_observation_gradient() {
+        // One unit everywhere: four layers of 2 FLOPs each, forward; three times that, less
+        // the first layer's input gradient.
+        assert_eq!(ppo_net_flops(1, 1, 1), 3.0 * 8.0 - 2.0);
+        // Hopper's widths: the hidden layers dominate, and the actor's three outputs cost
+        // more than the critic's one.
+        let (actor, critic) = (ppo_net_flops(11, 128, 3), ppo_net_flops(11, 128, 1));
+        let hidden_only = 3.0 * 2.0 * dense(1.0, 128, 128);
         assert!(
-            hopper > hidden_only && hopper < 1.1 * hidden_only,
-            "{hopper}"
+            critic > hidden_only && actor < 1.1 * hidden_only,
+            "{actor} {critic}"
         );
+        assert_eq!(actor - critic, 3.0 * dense(1.0, 128, 2));
     }
 }

@@ -485,11 +485,12 @@ impl Config {
                 self.steps_per_iteration
             );
         }
-        if self.update_threads > self.minibatch_size {
+        if self.algo != Algo::Ppo && self.update_threads > self.minibatch_size {
             bail!(
-                "update_threads ({}) must not exceed minibatch_size ({}): each thread takes a share of a minibatch's rows",
+                "update_threads ({}) must not exceed minibatch_size ({}): each of {}'s threads takes a share of a minibatch's rows",
                 self.update_threads,
-                self.minibatch_size
+                self.minibatch_size,
+                self.algo
             );
         }
         if self.minibatch_size > self.steps_per_iteration {
@@ -736,8 +737,9 @@ mod tests {
         assert!((1..=2).contains(&auto.minibatch_threads()));
         let three = Config::load(None, &["update_threads=3".to_owned()]).unwrap();
         assert_eq!(three.minibatch_threads(), 3);
-        // PPO's step splits into its actor and its critic, no further.
-        let ppo = ["algo=ppo", "update_threads=3"].map(str::to_owned);
+        // PPO's step splits into its actor and its critic, no further, and not by rows, so
+        // its threads need no more rows than they are., so its threads need no more rows than they are.
+        let ppo = ["algo=ppo", "update_threads=3", "minibatch_size=2"].map(str::to_owned);
         assert_eq!(Config::load(None, &ppo).unwrap().minibatch_threads(), 2);
         // A key given twice is refused: only the last would count.
         let twice = ["update_threads=2", "update_threads = 1"].map(str::to_owned);

@@ -639,30 +639,17 @@ impl Replica {
                 net.pack();
                 tree_step(net, log_std, log_std_grad, cfg, part, whole, first)
             }
-            (Layers::Tree(_), _) => panic!("PTN's and PPN's terms are shared out by rows only"),
-            (Layers::Ppo(net), Share::Rows { first }) => {
-                let mut stats = ppo_policy_step(
-                    &mut net.actor,
-                    log_std,
-                    log_std_grad,
-                    cfg,
-                    part,
-                    whole,
-                    first,
-                );
+            (Layers::Ppo(net), Share::Rows { first: true }) => {
+                let mut stats =
+                    ppo_policy_step(&mut net.actor, log_std, log_std_grad, cfg, part, whole);
                 stats.add(&ppo_value_step(&mut net.critic, cfg, part, whole));
                 stats
             }
-            (Layers::Ppo(net), Share::Actor) => ppo_policy_step(
-                &mut net.actor,
-                log_std,
-                log_std_grad,
-                cfg,
-                part,
-                whole,
-                true,
-            ),
+            (Layers::Ppo(net), Share::Actor) => {
+                ppo_policy_step(&mut net.actor, log_std, log_std_grad, cfg, part, whole)
+            }
             (Layers::Ppo(net), Share::Critic) => ppo_value_step(&mut net.critic, cfg, part, whole),
+            _ => unreachable!("PTN's and PPN's steps are shared out by rows, PPO's by network"),
         })
     }
 }
@@ -671,7 +658,8 @@ impl Replica {
 #[derive(Clone, Copy)]
 enum Share {
     /// Every term of its rows. The `first` share of a minibatch also carries the terms taken
-    /// once per minibatch: PPO's entropy bonus and the logged entropy.
+    /// once per minibatch: the entropy bonus and the logged entropy. (PPO's rows are never
+    /// shared out: on one thread it takes them all, as the first share.)
     Rows { first: bool },
     /// PPO's policy terms (the actor and log σ, with the entropy bonus) of every row.
     Actor,
@@ -1167,8 +1155,8 @@ fn tree_step(
     stats
 }
 
-/// [`crate::loss::ppo_loss`]'s policy terms of the rows `input` (the clipped surrogate, and
-/// with `first` the entropy bonus) and their gradient on the actor and log σ.
+/// [`crate::loss::ppo_loss`]'s policy terms of the rows `input` (the clipped surrogate and the
+/// entropy bonus) and their gradient on the actor and log σ.
 fn ppo_policy_step(
     actor: &mut Mlp,
     log_std: &Tensor,
@@ -1176,7 +1164,6 @@ fn ppo_policy_step(
     cfg: &LossConfig,
     input: &Rows,
     whole: &Whole,
-    first: bool,
 ) -> LossStats {
     let (m, act_dim) = (input.len, input.act_dim);
     let eps = cfg.clip_epsilon as f32;
@@ -1186,8 +1173,7 @@ fn ppo_policy_step(
     let gaussian = Gaussian::new(&log_std_values);
     let means = values(&pass.out);
     let mut d_mean = vec![0f32; m * act_dim];
-    let entropy_coef = if first { cfg.entropy_coef } else { 0.0 };
-    let mut d_log_std = vec![-(entropy_coef as f32); act_dim];
+    let mut d_log_std = vec![-(cfg.entropy_coef as f32); act_dim];
     let (mut policy, mut kl, mut clipped) = (0.0f64, 0.0f64, 0.0f64);
     let share = 1.0 / whole.present[0];
     for k in 0..m {
@@ -1211,7 +1197,7 @@ fn ppo_policy_step(
         *g += d;
     }
     actor.backward(&pass, matrix(&d_mean, act_dim), false);
-    let entropy = if first { gaussian.entropy as f64 } else { 0.0 };
+    let entropy = gaussian.entropy as f64;
     LossStats {
         total: policy - cfg.entropy_coef * entropy,
         policy: vec![policy],
@@ -1352,8 +1338,9 @@ mod tests {
         }
     }
 
-    /// On one, two and three threads (the last with unequal shares of the 40 rows), and on
-    /// the second minibatch too (the helpers' buffers start it at zero again).
+    /// On one, two and three threads (PTN's and PPN's three with unequal shares of the 40
+    /// rows; PPO's actor and critic on two of them), and on the second minibatch too (the
+    /// helpers' buffers start it at zero again).
     #[test]
     fn gradients_match_libtorch_autograd() {
         for (algo, depth, entropy_coef) in [
