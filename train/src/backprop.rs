@@ -117,6 +117,10 @@ struct Dense {
     /// `dyᵀ` and `x` of the weight gradient's product, in buffers kept from step to step.
     dy_transposed: Vec<f32>,
     x_packed: Panels,
+    /// The weight's `[out, in]`, kept: asking the tensor costs a call into libtorch and an
+    /// allocation, several times a layer and step.
+    outputs: usize,
+    inputs: usize,
 }
 
 /// Where a replica's layers come from: the network's variables, with their gradient slots in
@@ -146,8 +150,14 @@ impl Dense {
         let var = |part: &str| slots.get(&format!("{name}.{part}"));
         let (weight, weight_grad) = var("weight")?;
         let (bias, bias_grad) = var("bias")?;
+        let (outputs, inputs) = match weight.size()[..] {
+            [outputs, inputs] => (outputs as usize, inputs as usize),
+            ref shape => anyhow::bail!("{name}.weight is {shape:?}, not a matrix"),
+        };
         // Packed at the start of every step.
         Ok(Dense {
+            outputs,
+            inputs,
             weight,
             bias,
             weight_grad,
@@ -160,11 +170,11 @@ impl Dense {
     }
 
     fn outputs(&self) -> usize {
-        self.weight.size()[0] as usize
+        self.outputs
     }
 
     fn inputs(&self) -> usize {
-        self.weight.size()[1] as usize
+        self.inputs
     }
 
     /// Packs the weight as it is now.
@@ -177,13 +187,15 @@ impl Dense {
 
     /// `y = x·Wᵀ + b`.
     fn forward(&self, x: &Tensor) -> Tensor {
-        let rows = x.size()[0];
-        let mut y = Tensor::empty([rows, self.outputs() as i64], FLOAT);
+        let x = values(x);
+        let rows = (x.len() / self.inputs) as i64;
+        let mut y = Tensor::empty([rows, self.outputs as i64], FLOAT);
         let out = values_mut(&mut y);
-        for row in out.chunks_exact_mut(self.outputs()) {
-            row.copy_from_slice(values(&self.bias));
+        let bias = values(&self.bias);
+        for row in out.chunks_exact_mut(self.outputs) {
+            row.copy_from_slice(bias);
         }
-        gemm_accumulate(values(x), self.input_major.all(), out);
+        gemm_accumulate(x, self.input_major.all(), out);
         y
     }
 
@@ -209,9 +221,10 @@ impl Dense {
 
     /// `dx = dy·W`.
     fn input_grad(&self, dy: &Tensor) -> Tensor {
-        let rows = dy.size()[0];
-        let mut dx = Tensor::zeros([rows, self.inputs() as i64], FLOAT);
-        gemm_accumulate(values(dy), self.output_major.all(), values_mut(&mut dx));
+        let dy = values(dy);
+        let rows = (dy.len() / self.outputs) as i64;
+        let mut dx = Tensor::zeros([rows, self.inputs as i64], FLOAT);
+        gemm_accumulate(dy, self.output_major.all(), values_mut(&mut dx));
         dx
     }
 }
