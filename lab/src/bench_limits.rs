@@ -394,12 +394,12 @@ pub fn run(args: Args) -> Result<()> {
         let cfg = &measured[0].cfg;
         let rows = cfg.minibatch_size;
         let (h, l) = (cfg.hidden_dim, cfg.latent_dim);
-        let (actor, critic) = (ppo_net_flops(obs, h, act), ppo_net_flops(obs, h, 1));
         // A step's FLOPs on its busiest thread: PTN's threads take shares of the rows (the
         // first share the largest), PPO's two its actor and its critic.
+        let ppo = |out: usize| rows as f64 * ppo_net_flops(obs, h, out);
         let busiest = |threads: usize| match algo {
-            Algo::Ppo if threads > 1 => rows as f64 * actor.max(critic),
-            Algo::Ppo => rows as f64 * (actor + critic),
+            Algo::Ppo if threads > 1 => ppo(act).max(ppo(1)),
+            Algo::Ppo => ppo(act) + ppo(1),
             _ => rows.div_ceil(threads) as f64 * train_flops(obs, act, h, l, 2),
         };
         let steps_per_iteration =

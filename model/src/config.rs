@@ -737,8 +737,8 @@ mod tests {
         assert!((1..=2).contains(&auto.minibatch_threads()));
         let three = Config::load(None, &["update_threads=3".to_owned()]).unwrap();
         assert_eq!(three.minibatch_threads(), 3);
-        // PPO's step splits into its actor and its critic, no further, and not by rows, so
-        // its threads need no more rows than they are., so its threads need no more rows than they are.
+        // PPO's step splits into its actor and its critic, no further and not by rows, so
+        // it needs no more rows than threads.
         let ppo = ["algo=ppo", "update_threads=3", "minibatch_size=2"].map(str::to_owned);
         assert_eq!(Config::load(None, &ppo).unwrap().minibatch_threads(), 2);
         // A key given twice is refused: only the last would count.
