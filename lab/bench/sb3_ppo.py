@@ -19,6 +19,7 @@ import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import VecNormalize
 
 
@@ -61,6 +62,8 @@ def main(steps: int, seed: int, episodes_csv: str) -> None:
         seed=seed,
         verbose=0,
     )
+    # A logger with no outputs: SB3's default one makes an empty folder in /tmp every run.
+    model.set_logger(Logger(folder=None, output_formats=[]))
     episodes = Episodes()
     start = time.perf_counter()
     model.learn(total_timesteps=steps, callback=episodes)
