@@ -1,8 +1,9 @@
 //! The peer benchmark: Stable-Baselines3's PPO against our PPO and PTN (d = 2) on Hopper-v4,
 //! same hyperparameters, same number of steps, one after another on this machine, for each
-//! seed; prints the machine, SPS of each and the ratios, and how each learned: the mean return
-//! of its last 100 training episodes, and with `--out` every run's episodes and the learning
-//! curves on one figure.
+//! seed (ours trained before the peer's run and again after it, and timed by the mean: the
+//! machine's speed drifts over the peer's minutes); prints the machine, SPS of each and the
+//! ratios, and how each learned: the mean return of its last 100 training episodes, and with
+//! `--out` every run's episodes and the learning curves on one figure.
 //!
 //! Stable-Baselines3 runs in a virtual environment of its own that this command makes on
 //! first use (`~/.cache/ptn/venv-peer`, from PyPI; the pins are in `bench/peer-requirements.txt`).
@@ -53,6 +54,7 @@ const RUNS: [&str; 3] = ["Stable-Baselines3 PPO", "ptn PPO", "ptn PTN d = 2"];
 
 /// One run: steps done, seconds of the training loop and of the whole process, and its
 /// training episodes as (step, return).
+#[derive(Debug)]
 pub struct Run {
     pub steps: u64,
     pub train_seconds: f64,
@@ -105,18 +107,33 @@ pub fn run(args: Args) -> Result<()> {
     let scratch = tempfile::tempdir()?;
     let ptn_command = std::env::current_exe()?;
 
-    // runs[seed][contender]
+    // runs[seed][contender]; ours_sps[seed][ours] our runs' SPS before and after the peer's.
     let mut runs: Vec<[Run; 3]> = Vec::new();
+    let mut ours_sps: Vec<[(f64, f64); 2]> = Vec::new();
     let mut versions = String::new();
+    let (before, after) = (scratch.path().join("before"), scratch.path().join("after"));
+    for dir in [&before, &after] {
+        fs::create_dir_all(dir)?;
+    }
     for &seed in &args.seeds {
         // Ours first: seconds each, so a failure there shows before the peer's minutes.
         ptn_process::note!("seed {seed}: ours, PPO then PTN d = 2, {steps} steps each ...");
-        let ppo = ours(&ptn_command, Algo::Ppo, steps, seed, scratch.path())?;
-        let ptn = ours(&ptn_command, Algo::Ptn, steps, seed, scratch.path())?;
+        let ppo = ours(&ptn_command, Algo::Ppo, steps, seed, &before)?;
+        let ptn = ours(&ptn_command, Algo::Ptn, steps, seed, &before)?;
         ptn_process::note!("seed {seed}: Stable-Baselines3 PPO, {steps} steps ...");
         let (sb3, about) = stable_baselines3(&python, steps, seed, scratch.path())?;
         versions = about;
-        let seed_runs = [sb3, ppo, ptn];
+        // Ours again: the machine's speed drifts over the peer's minutes, and a run before
+        // them and one after see on the mean what the peer saw, as far as the drift is even.
+        ptn_process::note!("seed {seed}: ours again, after Stable-Baselines3 ...");
+        let ppo_again = ours(&ptn_command, Algo::Ppo, steps, seed, &after)?;
+        let ptn_again = ours(&ptn_command, Algo::Ptn, steps, seed, &after)?;
+        ours_sps.push([(ppo.sps(), ppo_again.sps()), (ptn.sps(), ptn_again.sps())]);
+        let seed_runs = [
+            sb3,
+            timed_twice(ppo, ppo_again)?,
+            timed_twice(ptn, ptn_again)?,
+        ];
         // Written as each seed ends, so a later seed's failure loses none of them.
         if let Some(out) = &args.out {
             write_episodes(out, seed, &seed_runs)?;
@@ -152,6 +169,12 @@ pub fn run(args: Args) -> Result<()> {
     out!(
         "training s: the training loop (SB3's model.learn, our iterations); wall s: the whole process, start-up included; final return: mean of the last {LAST_EPISODES} training episodes"
     )?;
+    out!("ours: the mean time of a run before Stable-Baselines3's and one after; their SPS:")?;
+    for (seed, pairs) in args.seeds.iter().zip(&ours_sps) {
+        for (name, (first, second)) in RUNS[1..].iter().zip(pairs) {
+            out!("{seed:<5} {name:<22} before {first:.0}, after {second:.0}")?;
+        }
+    }
     if args.seeds.len() > 1 {
         out!("over the {} seeds, mean ± std:", args.seeds.len())?;
         for (i, name) in RUNS.iter().enumerate() {
@@ -165,6 +188,23 @@ pub fn run(args: Args) -> Result<()> {
         draw_returns(out, args.seeds.len(), steps, &runs)?;
     }
     Ok(())
+}
+
+/// One of our runs trained twice, before and after the peer's: the mean of their times.
+/// One process trains a seed the same way every time, so the two must have learnt alike.
+fn timed_twice(first: Run, second: Run) -> Result<Run> {
+    ensure!(
+        first.steps == second.steps && first.episodes == second.episodes,
+        "our run trained twice on one seed learnt two ways (final returns {:.1} and {:.1}): \
+         its figures would not be one run's",
+        first.final_return(),
+        second.final_return()
+    );
+    Ok(Run {
+        train_seconds: (first.train_seconds + second.train_seconds) / 2.0,
+        wall_seconds: (first.wall_seconds + second.wall_seconds) / 2.0,
+        ..first
+    })
 }
 
 /// Each of a seed's runs' episodes as `<file name>-s<seed>.csv` in `out`.
@@ -453,6 +493,24 @@ mod tests {
             (50..150).sum::<i32>() as f64 / 100.0
         );
         assert!(run(vec![]).final_return().is_nan());
+    }
+
+    #[test]
+    fn a_run_timed_twice_takes_the_mean_time_and_must_have_learnt_alike() {
+        let run = |seconds: f64, last: f64| Run {
+            steps: 2048,
+            train_seconds: seconds,
+            wall_seconds: seconds + 1.0,
+            episodes: vec![(10.0, 1.0), (2048.0, last)],
+        };
+        let both = timed_twice(run(2.0, 5.0), run(4.0, 5.0)).unwrap();
+        assert_eq!((both.train_seconds, both.wall_seconds), (3.0, 4.0));
+        assert_eq!(both.episodes, run(0.0, 5.0).episodes);
+        let err = timed_twice(run(2.0, 5.0), run(2.0, 6.0)).unwrap_err();
+        assert!(
+            err.to_string().contains("final returns 3.0 and 3.5"),
+            "{err}"
+        );
     }
 
     #[test]
