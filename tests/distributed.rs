@@ -1169,48 +1169,36 @@ async fn replays_strangers_and_lies_about_the_registration_are_refused_and_count
     let dir = tempfile::tempdir().unwrap();
     let (_learner, url) = learner_in(dir.path(), "204800", &[], &[]);
     let mut c = client(&url).await;
-    // An actor id names its actor in the learner's logs: it may neither flood nor forge them.
-    for (actor_id, needle) in [
-        ("x".repeat(100_000), "actor_id is 100000 bytes; at most 128"),
+    let request = |actor_id: String, num_envs, shared_memory| RegisterRequest {
+        protocol: V1,
+        actor_id,
+        num_envs,
+        shared_memory,
+    };
+    for (registration, needle) in [
+        // An actor id names its actor in the learner's logs: it may neither flood nor forge
+        // them.
         (
-            "a\nFAKE LOG LINE".to_owned(),
+            request("x".repeat(100_000), 1, false),
+            "actor_id is 100000 bytes; at most 128",
+        ),
+        (
+            request("a\nFAKE LOG LINE".to_owned(), 1, false),
             "actor_id holds the control character '\\n'",
         ),
+        // Segments of 2000 environments × 2048 steps would be refused for their size, every
+        // one: the registration is, naming how many environments fit.
+        (
+            request("wide".into(), 2000, false),
+            "past the learner's 64 MiB message limit; an actor of this run may step about 873 environments",
+        ),
     ] {
-        let status = c
-            .register(RegisterRequest {
-                protocol: V1,
-                actor_id,
-                num_envs: 1,
-                ..Default::default()
-            })
-            .await
-            .expect_err(needle);
+        let status = c.register(registration).await.expect_err(needle);
         assert_eq!(status.code(), Code::InvalidArgument, "{}", status.message());
         assert!(status.message().contains(needle), "{}", status.message());
     }
-    // Segments of 2000 environments × 2048 steps would be refused for their size, every
-    // one: the registration is, naming how many environments fit. Over shared memory gRPC's
-    // limit does not apply.
-    let wide = |shared_memory| RegisterRequest {
-        protocol: V1,
-        actor_id: "wide".into(),
-        num_envs: 2000,
-        shared_memory,
-    };
-    let status = c
-        .register(wide(false))
-        .await
-        .expect_err("too wide for gRPC");
-    assert_eq!(status.code(), Code::InvalidArgument, "{}", status.message());
-    assert!(
-        status
-            .message()
-            .contains("past the learner's 64 MiB message limit; an actor of this run may step about 873 environments"),
-        "{}",
-        status.message()
-    );
-    c.register(wide(true))
+    // Over shared memory gRPC's limit does not apply.
+    c.register(request("wide".into(), 2000, true))
         .await
         .expect("shared memory takes it");
     let id = register(&mut c, 1).await;

@@ -219,11 +219,12 @@ impl Learner for LearnerService {
                 self.max_envs, req.num_envs
             )));
         }
-        let limit = self.max_message_bytes;
-        if let Some(reason) = past_the_message_limit(&self.cfg, req.num_envs as usize, limit)
-            .filter(|_| !req.shared_memory)
-        {
-            return Err(Status::invalid_argument(reason));
+        // Shared memory's segments do not travel as gRPC messages.
+        if !req.shared_memory {
+            let envs = req.num_envs as usize;
+            if let Some(reason) = past_the_message_limit(&self.cfg, envs, self.max_message_bytes) {
+                return Err(Status::invalid_argument(reason));
+            }
         }
         if self.shared.is_finished() {
             // An actor that lost its registration near the end (a missed heartbeat) comes
