@@ -18,9 +18,11 @@ pub struct Args {
     #[arg(long, default_value = "Hopper-v4", value_parser = ptn_tasks::TaskId::parse)]
     env: TaskId,
     /// Threads of the minibatch step to measure each algorithm with (`update_threads`),
-    /// comma-separated; the update's speed-up over the first is printed per algorithm.
-    #[arg(long, value_delimiter = ',', default_value = "1,2",
-          value_parser = clap::value_parser!(u64).range(1..=64))]
+    /// comma-separated; the update's speed-up over the first is printed per algorithm. 0 is
+    /// the default, which times 1 thread against 2 on the run's steps and runs on the faster
+    /// (its row shows `0→` the count it ran on at the end).
+    #[arg(long, value_delimiter = ',', default_value = "1,2,0",
+          value_parser = clap::value_parser!(u64).range(0..=64))]
     update_threads: Vec<u64>,
     /// Iterations measured per algorithm (after one warm-up iteration).
     #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u64).range(1..=1000))]
@@ -49,12 +51,27 @@ pub fn warm_trainer(cfg: Config, dir: &std::path::Path) -> Result<Trainer> {
 
 /// One algorithm's measured iterations on one update thread count.
 pub struct Measured {
+    /// The threads its steps ran on (`update_threads = 0`: the count it ran on at the end).
     pub threads: usize,
     pub cfg: Config,
     pub reports: Vec<IterationReport>,
 }
 
 impl Measured {
+    /// Whether its thread count was the default's timed choice (`update_threads = 0`).
+    pub fn chose(&self) -> bool {
+        self.cfg.update_threads == 0
+    }
+
+    /// Its thread count, as a row shows it: `0→N` for the default's choice of N.
+    pub fn label(&self) -> String {
+        if self.chose() {
+            format!("0→{}", self.threads)
+        } else {
+            self.threads.to_string()
+        }
+    }
+
     /// The median milliseconds of one gradient step.
     pub fn step_ms(&self) -> f64 {
         median(
@@ -90,11 +107,14 @@ pub fn measure_threads(
             ..Config::default()
         };
         let dir = scratch.path().join(format!("{algo}-{depth}-{i}"));
+        let trainer = warm_trainer(cfg.clone(), &dir)?;
+        // What runs after the warm-up (whose first steps `update_threads = 0` times): PPO's
+        // step runs on two threads at most.
+        let threads = trainer.update_threads();
         trainers.push((
-            warm_trainer(cfg.clone(), &dir)?,
+            trainer,
             Measured {
-                // What ran: PPO's step takes two threads at most.
-                threads: cfg.minibatch_threads(),
+                threads,
                 cfg,
                 reports: Vec::new(),
             },
@@ -103,6 +123,7 @@ pub fn measure_threads(
     for _ in 0..iterations {
         for (trainer, measured) in &mut trainers {
             measured.reports.push(trainer.iteration_step()?);
+            measured.threads = trainer.update_threads();
         }
     }
     Ok(trainers.into_iter().map(|(_, m)| m).collect())
@@ -138,15 +159,30 @@ pub fn run(args: Args) -> Result<()> {
             format!("{algo} d={depth}")
         };
         let threads: Vec<usize> = args.update_threads.iter().map(|&t| t as usize).collect();
-        let mut first_update = None;
-        for m in &measure_threads(args.env, algo, depth, &threads, args.iterations)? {
-            let (threads, update) = (m.threads, print_row(&name, m)?);
-            match first_update {
-                None => first_update = Some((threads, update)),
-                Some((first, base)) => out!(
-                    "{name}: update on {threads} threads {:.2}× as fast as on {first}",
-                    base / update
-                )?,
+        let measured = measure_threads(args.env, algo, depth, &threads, args.iterations)?;
+        let updates = measured
+            .iter()
+            .map(|m| print_row(&name, m))
+            .collect::<Result<Vec<f64>>>()?;
+        let (first, base) = (&measured[0], updates[0]);
+        let fixed = || measured.iter().zip(&updates).filter(|(m, _)| !m.chose());
+        let fastest = fixed()
+            .min_by(|a, b| a.1.total_cmp(b.1))
+            .map(|(m, _)| m.threads);
+        for (m, update) in measured.iter().zip(&updates).skip(1) {
+            let ratio = base / update;
+            let on = first.label();
+            if m.chose() {
+                let fastest = fastest.map_or("none measured".to_owned(), |t| t.to_string());
+                out!(
+                    "{name}: update_threads = 0 ran on {} thread(s), its update {ratio:.2}× as fast as on {on}; the fastest fixed count here: {fastest}",
+                    m.threads
+                )?;
+            } else {
+                out!(
+                    "{name}: update on {} threads {ratio:.2}× as fast as on {on}",
+                    m.label()
+                )?;
             }
         }
     }
@@ -196,7 +232,7 @@ pub fn run(args: Args) -> Result<()> {
 /// The medians of one algorithm's measured iterations, as one row; returns the median update
 /// seconds.
 fn print_row(name: &str, m: &Measured) -> Result<f64> {
-    let (threads, reports) = (m.threads, &m.reports);
+    let (threads, reports) = (m.label(), &m.reports);
     let collect = median(reports.iter().map(|r| r.collect_seconds).collect());
     let update = median(reports.iter().map(|r| r.update_seconds).collect());
     let step_ms = m.step_ms();

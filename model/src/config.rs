@@ -79,6 +79,25 @@ pub enum StatsUpdate {
     Step,
 }
 
+/// How many threads a minibatch step runs on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum UpdateThreads {
+    /// This many on every step.
+    Exactly(usize),
+    /// The faster of 1 and this many, timed on the run's first steps (`update_threads = 0`
+    /// on a machine of several cores).
+    FasterOf(usize),
+}
+
+impl UpdateThreads {
+    /// The most threads a step may run on.
+    pub fn most(self) -> usize {
+        match self {
+            UpdateThreads::Exactly(n) | UpdateThreads::FasterOf(n) => n,
+        }
+    }
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
@@ -143,9 +162,11 @@ pub struct Config {
     /// Threads of one minibatch step. PTN's and PPN's each take a share of the minibatch's
     /// rows, and their gradients are summed into one Adam step (the same update up to float
     /// rounding); PPO's actor and critic take one thread each (the same update exactly), so
-    /// PPO uses two at most. 0 picks the machine's cores, at most 2: `ptn bench learner`
-    /// measured 2 threads 1.16–1.42× as fast as 1 on a 2-core machine, and at M = 64 more
-    /// shares would be too small to pay for their threads.
+    /// PPO uses two at most. 0 times one thread against the machine's cores (at most 2: at
+    /// M = 64 more shares would be too small to pay for their threads) on the run's first
+    /// minibatch steps and keeps the faster, since which is faster differs from machine to
+    /// machine (`ptn bench learner` shows both); a number fixes it, for runs that repeat
+    /// float for float.
     pub update_threads: usize,
     /// Factor on the model-free policy's output layer (weights and bias) at initialisation:
     /// 1 keeps libtorch's default init, as the paper; CleanRL's PPO starts its action means
@@ -503,29 +524,32 @@ impl Config {
         Ok(())
     }
 
-    /// The threads of a minibatch step, `update_threads` with 0 resolved on this machine
-    /// (PPO's step has two to give work to, its actor and its critic).
-    pub fn minibatch_threads(&self) -> usize {
-        let threads = match self.update_threads {
-            0 => std::thread::available_parallelism().map_or(1, |n| n.get().min(2)),
-            n => n,
+    /// The threads of a minibatch step, `update_threads` resolved on this machine (PPO's
+    /// step has two to give work to, its actor and its critic).
+    pub fn minibatch_threads(&self) -> UpdateThreads {
+        let most = |n: usize| match self.algo {
+            Algo::Ppo => n.min(2),
+            _ => n,
         };
-        match self.algo {
-            Algo::Ppo => threads.min(2),
-            _ => threads,
+        match self.update_threads {
+            0 => match std::thread::available_parallelism().map_or(1, |n| n.get().min(2)) {
+                1 => UpdateThreads::Exactly(1),
+                n => UpdateThreads::FasterOf(n),
+            },
+            n => UpdateThreads::Exactly(most(n)),
         }
     }
 
-    /// Why one update would oversubscribe `cores`, if it would: `minibatch_threads()` threads,
-    /// each running libtorch's `torch_threads`, contend for the cores and run the update
-    /// slower than fewer threads would.
+    /// Why one update would oversubscribe `cores`, if it would: up to
+    /// `minibatch_threads().most()` threads, each running libtorch's `torch_threads`, contend
+    /// for the cores and run the update slower than fewer threads would.
     pub fn thread_warning(&self, cores: usize) -> Option<String> {
-        let threads = self.minibatch_threads() * self.torch_threads;
+        let most = self.minibatch_threads().most();
+        let threads = most * self.torch_threads;
         (threads > cores).then(|| {
             format!(
-                "update_threads = {} × torch_threads = {} makes {threads} threads for one update on {cores} cores; \
+                "update_threads = {most} × torch_threads = {} makes {threads} threads for one update on {cores} cores; \
                  they contend and the update runs slower (set torch_threads = 1)",
-                self.minibatch_threads(),
                 self.torch_threads
             )
         })
@@ -734,13 +758,19 @@ mod tests {
     fn update_threads_zero_picks_at_most_two() {
         let auto = Config::default();
         assert_eq!(auto.update_threads, 0);
-        assert!((1..=2).contains(&auto.minibatch_threads()));
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let expected = match cores {
+            1 => UpdateThreads::Exactly(1),
+            _ => UpdateThreads::FasterOf(2),
+        };
+        assert_eq!(auto.minibatch_threads(), expected, "on {cores} cores");
         let three = Config::load(None, &["update_threads=3".to_owned()]).unwrap();
-        assert_eq!(three.minibatch_threads(), 3);
+        assert_eq!(three.minibatch_threads(), UpdateThreads::Exactly(3));
         // PPO's step splits into its actor and its critic, no further and not by rows, so
         // it needs no more rows than threads.
         let ppo = ["algo=ppo", "update_threads=3", "minibatch_size=2"].map(str::to_owned);
-        assert_eq!(Config::load(None, &ppo).unwrap().minibatch_threads(), 2);
+        let ppo = Config::load(None, &ppo).unwrap().minibatch_threads();
+        assert_eq!(ppo, UpdateThreads::Exactly(2));
         // A key given twice is refused: only the last would count.
         let twice = ["update_threads=2", "update_threads = 1"].map(str::to_owned);
         let err = Config::load(None, &twice).unwrap_err().to_string();

@@ -12,4 +12,4 @@ pub mod policy_mean;
 pub mod stop;
 pub mod weights;
 
-pub use config::{Algo, Config};
+pub use config::{Algo, Config, UpdateThreads};

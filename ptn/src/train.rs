@@ -391,7 +391,7 @@ fn run_distributed(args: Args, plan: LearnerPlan) -> Result<()> {
             Ok(())
         },
         |r| {
-            warn_of_skipped_steps(r);
+            note_update(r);
             if r.iteration % 10 == 0 || r.iteration == r.iterations {
                 let recent = r.recent_return.map_or("-".into(), |x| format!("{x:.1}"));
                 ptn_process::note!(
@@ -411,9 +411,10 @@ fn run_distributed(args: Args, plan: LearnerPlan) -> Result<()> {
     finish(&result?)
 }
 
-/// Says when an iteration dropped minibatch steps whose gradients were not finite: a
-/// diverging loss, or segments whose values overflow it.
-fn warn_of_skipped_steps(r: &IterationReport) {
+/// What an iteration's update has to say beyond the progress line: the minibatch steps it
+/// dropped because their gradients were not finite (a diverging loss, or segments whose
+/// values overflow it), and the thread count `update_threads = 0` chose.
+fn note_update(r: &IterationReport) {
     if r.skipped_steps > 0 {
         tracing::warn!(
             iteration = r.iteration,
@@ -421,6 +422,9 @@ fn warn_of_skipped_steps(r: &IterationReport) {
             of = r.gradient_steps,
             "minibatch steps skipped: their gradients were not finite"
         );
+    }
+    if let Some(choice) = &r.thread_choice {
+        ptn_process::note!("{choice}");
     }
 }
 
@@ -618,7 +622,7 @@ fn with_progress(
         )
     };
     train(&mut trainer, &mut |r| {
-        bar.suspend(|| warn_of_skipped_steps(r));
+        bar.suspend(|| note_update(r));
         bar.set_position(r.global_step);
         bar.set_message(line(r));
         // Without a terminal, a line every 10 iterations (and the last) shows progress in logs.

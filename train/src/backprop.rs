@@ -9,6 +9,7 @@
 
 use std::collections::HashMap;
 use std::sync::mpsc;
+use std::time::Instant;
 
 use anyhow::{Context, Result, ensure};
 use tch::{Kind, Tensor, nn};
@@ -19,7 +20,8 @@ use crate::adam::Adam;
 use crate::handoff::receive;
 use crate::loss::{Batch, LossConfig, columns};
 use crate::report::LossStats;
-use ptn_model::config::Algo;
+use crate::thread_trial::{ThreadChoice, ThreadTrial};
+use ptn_model::config::{Algo, UpdateThreads};
 
 const FLOAT: (Kind, tch::Device) = (Kind::Float, tch::Device::Cpu);
 
@@ -550,6 +552,13 @@ pub struct Objective {
     helpers: Helpers,
     /// The optimiser's whole gradient buffer, flat.
     gradients: Tensor,
+    /// The threads a step runs on when it is not timed (the most there are until the first
+    /// trial has chosen).
+    threads: usize,
+    /// `UpdateThreads::FasterOf`'s timing of one thread against the most.
+    trial: Option<ThreadTrial>,
+    /// The trial's latest choice, until [`Objective::take_choice`] takes it.
+    choice: Option<ThreadChoice>,
 }
 
 /// One transition's forward pass, kept for its backward pass.
@@ -786,14 +795,15 @@ impl Whole {
 }
 
 impl Objective {
-    /// The objective over `threads` threads (at least 1; PPO uses two at most) of `vs`'s
-    /// network, its gradients landing in `adam`'s buffer.
+    /// The objective over `update_threads` threads (at least 1; PPO uses two at most) of
+    /// `vs`'s network, its gradients landing in `adam`'s buffer.
     pub fn new(
         vs: &nn::VarStore,
         adam: &Adam,
         cfg: LossConfig,
-        threads: usize,
+        update_threads: UpdateThreads,
     ) -> Result<Objective> {
+        let threads = update_threads.most();
         ensure!(threads >= 1, "a minibatch step needs at least one thread");
         let gradients = adam.gradients();
         let main = Replica::new(vs, adam, &gradients, cfg.algo)?;
@@ -811,25 +821,58 @@ impl Objective {
             });
             Helpers::Rows(share.collect::<Result<_>>()?)
         };
+        let trial = match update_threads {
+            UpdateThreads::FasterOf(most) if most >= 2 => Some(ThreadTrial::new(most)),
+            _ => None,
+        };
         Ok(Objective {
             cfg,
             main,
             helpers,
             gradients,
+            threads,
+            trial,
+            choice: None,
         })
+    }
+
+    /// The threads a step runs on when it is not timed (until the first trial has chosen,
+    /// the most it may choose).
+    pub fn threads(&self) -> usize {
+        self.threads
+    }
+
+    /// `UpdateThreads::FasterOf`'s choice, once, when its trial has made it or changed it.
+    pub fn take_choice(&mut self) -> Option<ThreadChoice> {
+        self.choice.take()
     }
 
     /// Adds the gradient of the loss on the minibatch `rows` to the optimiser's buffer;
     /// returns the loss and its statistics.
     pub fn minibatch(&mut self, batch: &Batch, rows: &[i64]) -> LossStats {
+        let Some(threads) = self.trial.as_ref().map(ThreadTrial::next_threads) else {
+            return self.step(batch, rows, self.threads);
+        };
+        let started = Instant::now();
+        let stats = self.step(batch, rows, threads);
+        let trial = self.trial.as_mut().expect("a trial under way");
+        if let Some(choice) = trial.record(started.elapsed()) {
+            self.threads = choice.threads;
+            self.choice = Some(choice);
+        }
+        stats
+    }
+
+    /// [`Objective::minibatch`] on `threads` threads (at most the objective's).
+    fn step(&mut self, batch: &Batch, rows: &[i64], threads: usize) -> LossStats {
         let depths = if self.cfg.algo == Algo::Ppo {
             1
         } else {
             self.cfg.depth + 1
         };
         assert!(!rows.is_empty(), "a minibatch needs rows");
-        let helpers = match &mut self.helpers {
-            Helpers::Critic(critic) => {
+        let helpers: &mut [(Helper, Tensor)] = match &mut self.helpers {
+            Helpers::Critic(critic) if threads >= 2 => {
                 let part = Rows::gather(batch, rows, depths);
                 let whole = Whole::of(&self.cfg, std::slice::from_ref(&part));
                 critic.send(part.clone(), whole.clone());
@@ -837,7 +880,8 @@ impl Objective {
                 stats.add(&critic.finish());
                 return stats;
             }
-            Helpers::Rows(helpers) => helpers,
+            Helpers::Critic(_) => &mut [],
+            Helpers::Rows(helpers) => &mut helpers[..threads - 1],
         };
         let share = rows.len().div_ceil(helpers.len() + 1);
         let parts: Vec<Rows> = rows
@@ -1387,6 +1431,7 @@ mod tests {
     ) {
         let (vs, model, batch, cfg) = fixture(algo, depth, entropy_coef);
         let mut adam = Adam::new(&vs, 1e-5);
+        let threads = UpdateThreads::Exactly(threads);
         let mut objective = Objective::new(&vs, &adam, cfg, threads).unwrap();
         let rows = minibatch_rows();
         let rows_t = Tensor::from_slice(&rows);
@@ -1442,6 +1487,7 @@ mod tests {
             let mut adam = Adam::new(&vs, 1e-5);
             let mut step = |threads: usize, rows: &[i64]| {
                 adam.zero_grad();
+                let threads = UpdateThreads::Exactly(threads);
                 let mut objective = Objective::new(&vs, &adam, cfg, threads).unwrap();
                 let stats = objective.minibatch(&batch, rows);
                 (stats, floats(&adam.gradients()))
@@ -1479,6 +1525,62 @@ mod tests {
                     );
                 }
             }
+        }
+    }
+
+    #[test]
+    fn a_timed_choice_of_threads_gives_the_same_steps_and_then_keeps_its_choice() {
+        use crate::thread_trial::FIRST_STEPS;
+        for (algo, depth) in [(Algo::Ptn, 2), (Algo::Ppo, 0)] {
+            let (vs, _model, batch, cfg) = fixture(algo, depth, 0.0);
+            let mut adam = Adam::new(&vs, 1e-5);
+            let rows = minibatch_rows();
+            let mut reference = Objective::new(&vs, &adam, cfg, UpdateThreads::Exactly(1)).unwrap();
+            adam.zero_grad();
+            reference.minibatch(&batch, &rows);
+            let want = floats(&adam.gradients());
+            let mut objective =
+                Objective::new(&vs, &adam, cfg, UpdateThreads::FasterOf(2)).unwrap();
+            for step in 1..=FIRST_STEPS {
+                adam.zero_grad();
+                objective.minibatch(&batch, &rows);
+                // Every step of the trial, on either count, is the one-thread step.
+                assert_close(
+                    &floats(&adam.gradients()),
+                    &want,
+                    1e-6,
+                    &format!("{algo} step {step}"),
+                );
+                let choice = objective.take_choice();
+                assert_eq!(
+                    choice.is_some(),
+                    step == FIRST_STEPS,
+                    "{algo}: decided after step {step}?"
+                );
+                if let Some(choice) = choice {
+                    assert_eq!(
+                        objective.threads(),
+                        choice.threads,
+                        "{algo}: keeps its choice"
+                    );
+                    assert!([1, 2].contains(&choice.threads), "{choice:?}");
+                    assert!(choice.medians.iter().all(|&(_, ms)| ms > 0.0), "{choice:?}");
+                }
+            }
+            adam.zero_grad();
+            objective.minibatch(&batch, &rows);
+            // The next timing's choice comes at the end of its blocks, if it changes.
+            assert_eq!(
+                objective.take_choice(),
+                None,
+                "{algo}: the choice is told once"
+            );
+            assert_close(
+                &floats(&adam.gradients()),
+                &want,
+                1e-6,
+                &format!("{algo} after the trial"),
+            );
         }
     }
 
@@ -1541,7 +1643,10 @@ mod tests {
         fn new(algo: Algo, depth: usize, entropy_coef: f64) -> TreeCase {
             let (vs, model, batch, cfg) = fixture(algo, depth, entropy_coef);
             let adam = Adam::new(&vs, 1e-5);
-            let layers = Objective::new(&vs, &adam, cfg, 1).unwrap().main.layers;
+            let layers = Objective::new(&vs, &adam, cfg, UpdateThreads::Exactly(1))
+                .unwrap()
+                .main
+                .layers;
             let Layers::Tree(mut layers) = layers else {
                 unreachable!("a tree algorithm")
             };

@@ -12,6 +12,7 @@ pub mod report;
 pub mod run;
 pub mod targets;
 pub mod tensorboard;
+pub mod thread_trial;
 pub mod trainer;
 pub mod update;
 

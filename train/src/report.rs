@@ -4,6 +4,8 @@
 
 use ptn_tasks::Episode;
 
+use crate::thread_trial::ThreadChoice;
+
 /// Scalars logged per gradient step; per-depth lists hold one entry per depth.
 #[derive(Clone, Debug, Default)]
 pub struct LossStats {
@@ -49,6 +51,8 @@ pub struct UpdateReport {
     pub update_seconds: f64,
     /// The std rewards of the next version are divided by.
     pub reward_scale: f64,
+    /// What `update_threads = 0` chose, in the update where it chose.
+    pub thread_choice: Option<ThreadChoice>,
 }
 
 /// One test policy's returns at one point of training.
@@ -87,4 +91,6 @@ pub struct IterationReport {
     pub gradient_steps: usize,
     /// Of those, the steps skipped because their gradient was not finite.
     pub skipped_steps: usize,
+    /// What `update_threads = 0` chose, in the iteration where it chose.
+    pub thread_choice: Option<ThreadChoice>,
 }

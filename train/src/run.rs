@@ -797,6 +797,7 @@ mod tests {
             update_seconds: 0.2,
             gradient_steps: 320,
             skipped_steps: 320,
+            thread_choice: None,
         };
         run.log_iteration(&report).unwrap();
         let text = fs::read_to_string(run.progress_path()).unwrap();

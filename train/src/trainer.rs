@@ -311,6 +311,11 @@ impl Trainer {
         self.updater.act_dim()
     }
 
+    /// The threads a minibatch step runs on now.
+    pub fn update_threads(&self) -> usize {
+        self.updater.update_threads()
+    }
+
     pub fn run_dir(&self) -> &RunDir {
         &self.run
     }
@@ -435,6 +440,7 @@ impl Trainer {
             update_seconds: update.update_seconds,
             gradient_steps: update.gradient_steps,
             skipped_steps: update.skipped_steps,
+            thread_choice: update.thread_choice,
         })
     }
 

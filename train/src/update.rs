@@ -79,6 +79,11 @@ impl Updater {
         self.act_dim
     }
 
+    /// The threads a minibatch step runs on now (see [`Objective::threads`]).
+    pub fn update_threads(&self) -> usize {
+        self.objective.threads()
+    }
+
     /// The current weights: network, observation statistics, return statistics.
     pub fn weights(&self) -> Contents {
         Contents {
@@ -151,6 +156,7 @@ impl Updater {
             } else {
                 1.0
             },
+            thread_choice: self.objective.take_choice(),
         })
     }
 
