@@ -118,7 +118,7 @@ fn a_tiny_grid_trains_reports_and_resumes() {
         // Two runs side by side: each update gets its share of the cores.
         let cores = std::thread::available_parallelism().unwrap().get();
         let config = fs::read_to_string(run.join("config.toml")).unwrap();
-        let threads = (cores / 2).clamp(1, 2);
+        let threads = if cores / 2 >= 2 { 0 } else { 1 };
         assert!(
             config.contains(&format!("update_threads = {threads}\n")),
             "{config}"

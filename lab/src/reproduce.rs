@@ -48,8 +48,9 @@ pub struct Args {
     /// covers every finished run of the folder at `--steps`, not only this call's grid.
     #[arg(long, default_value = "results/reproduce")]
     out: PathBuf,
-    /// Runs trained at the same time; each run's update then takes cores / jobs threads (1
-    /// or 2) unless `--set update_threads=N` says otherwise.
+    /// Runs trained at the same time; each run's update then takes one thread when there
+    /// are fewer than 2 cores a run, else the faster of 1 and 2 (`update_threads = 0`),
+    /// unless `--set update_threads=N` says otherwise.
     #[arg(long, default_value_t = 1, conflicts_with = "report_only")]
     jobs: usize,
     /// Local actor processes of each run's learner (they meet it in shared memory, which
@@ -514,10 +515,11 @@ pub(crate) const HOW_IT_RUNS: [&str; 5] = [
 /// One run's settings as `ptn train --set` items: its cell of the grid, the protocol, then
 /// the user's `--set`s.
 fn run_settings(args: &Args, spec: &RunSpec) -> Vec<String> {
-    // Runs side by side share the cores: each run's update gets its share (at most the 2
-    // threads `update_threads` picks by itself), unless the user's `--set`, later, says.
+    // Runs side by side share the cores: a run with 2 cores of its own times 1 thread
+    // against 2 as `update_threads = 0` does, one with fewer takes 1, unless the user's
+    // `--set`, later, says.
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let threads = (cores / args.jobs.max(1)).clamp(1, 2);
+    let threads = if cores / args.jobs.max(1) >= 2 { 0 } else { 1 };
     let mut settings = vec![
         format!("env=\"{}\"", spec.task),
         format!("algo=\"{}\"", spec.algo),
