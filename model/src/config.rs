@@ -163,10 +163,10 @@ pub struct Config {
     /// rows, and their gradients are summed into one Adam step (the same update up to float
     /// rounding); PPO's actor and critic take one thread each (the same update exactly), so
     /// PPO uses two at most. 0 times one thread against the machine's cores (at most 2: at
-    /// M = 64 more shares would be too small to pay for their threads) on the run's first
-    /// minibatch steps and keeps the faster, since which is faster differs from machine to
-    /// machine (`ptn bench learner` shows both); a number fixes it, for runs that repeat
-    /// float for float.
+    /// M = 64 more shares would be too small to pay for their threads) on the run's own
+    /// minibatch steps and runs on the faster, since which is faster differs from machine to
+    /// machine (`ptn bench learner` shows both). Its steps give the floats the most threads
+    /// give, whichever count takes them: one thread takes the shares in turn.
     pub update_threads: usize,
     /// Factor on the model-free policy's output layer (weights and bias) at initialisation:
     /// 1 keeps libtorch's default init, as the paper; CleanRL's PPO starts its action means

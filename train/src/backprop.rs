@@ -105,13 +105,16 @@ fn left_columns(x: &Tensor, cols: usize) -> Tensor {
 }
 
 /// A linear layer's weight `[out, in]` and bias (the network's variables) with their slots
-/// in the optimiser's flat gradient buffer, and the weight packed for the two products it
-/// takes part in (packed again at every step: Adam changes the weight between steps).
+/// in one or more flat gradient buffers of the optimiser's layout, and the weight packed for
+/// the two products it takes part in (packed again at every step: Adam changes the weight
+/// between steps).
 struct Dense {
     weight: Tensor,
     bias: Tensor,
-    weight_grad: Tensor,
-    bias_grad: Tensor,
+    /// The weight's and the bias's gradient slots, a pair per buffer; gradients land in the
+    /// pair `into` names.
+    grads: Vec<(Tensor, Tensor)>,
+    into: usize,
     /// `Wᵀ`, `[in][out]`: the forward pass's `x·Wᵀ`.
     input_major: Panels,
     /// `W`, `[out][in]`: the input gradient's `dy·W`.
@@ -126,32 +129,30 @@ struct Dense {
 }
 
 /// Where a replica's layers come from: the network's variables, with their gradient slots in
-/// `buffer`, a buffer of `adam`'s layout.
+/// `buffers`, buffers of `adam`'s layout.
 struct Slots<'a> {
     vars: HashMap<String, Tensor>,
     adam: &'a Adam,
-    buffer: &'a Tensor,
+    buffers: &'a [Tensor],
 }
 
 impl Slots<'_> {
-    /// Variable `key` and its gradient slot.
-    fn get(&self, key: &str) -> Result<(Tensor, Tensor)> {
+    /// Variable `key` and its gradient slot in each buffer.
+    fn get(&self, key: &str) -> Result<(Tensor, Vec<Tensor>)> {
         let var = self
             .vars
             .get(key)
             .with_context(|| format!("no {key} in the network"))?;
-        Ok((
-            var.shallow_clone(),
-            self.adam.gradient_in(self.buffer, key)?,
-        ))
+        let slots = self.buffers.iter().map(|b| self.adam.gradient_in(b, key));
+        Ok((var.shallow_clone(), slots.collect::<Result<_>>()?))
     }
 }
 
 impl Dense {
     fn new(slots: &Slots, name: &str) -> Result<Dense> {
         let var = |part: &str| slots.get(&format!("{name}.{part}"));
-        let (weight, weight_grad) = var("weight")?;
-        let (bias, bias_grad) = var("bias")?;
+        let (weight, weight_grads) = var("weight")?;
+        let (bias, bias_grads) = var("bias")?;
         let (outputs, inputs) = match weight.size()[..] {
             [outputs, inputs] => (outputs as usize, inputs as usize),
             ref shape => anyhow::bail!("{name}.weight is {shape:?}, not a matrix"),
@@ -162,8 +163,8 @@ impl Dense {
             inputs,
             weight,
             bias,
-            weight_grad,
-            bias_grad,
+            grads: weight_grads.into_iter().zip(bias_grads).collect(),
+            into: 0,
             input_major: Panels::empty(),
             output_major: Panels::empty(),
             dy_transposed: Vec::new(),
@@ -171,17 +172,9 @@ impl Dense {
         })
     }
 
-    fn outputs(&self) -> usize {
-        self.outputs
-    }
-
-    fn inputs(&self) -> usize {
-        self.inputs
-    }
-
     /// Packs the weight as it is now.
     fn pack(&mut self) {
-        let (outputs, inputs) = (self.outputs(), self.inputs());
+        let (outputs, inputs) = (self.outputs, self.inputs);
         let weight = values(&self.weight);
         self.input_major.repack_transposed(weight, outputs, inputs);
         self.output_major.repack(weight, outputs, inputs);
@@ -203,17 +196,18 @@ impl Dense {
 
     /// Adds this layer's share of the gradient, `dW = dyᵀ·x` and `db = Σ_rows dy`.
     fn accumulate(&mut self, x: &Tensor, dy: &Tensor) {
-        let (outputs, inputs) = (self.outputs(), self.inputs());
+        let (outputs, inputs) = (self.outputs, self.inputs);
         let (x, dy) = (values(x), values(dy));
         let rows = dy.len() / outputs;
         transpose_into(dy, rows, outputs, &mut self.dy_transposed);
         self.x_packed.repack(x, rows, inputs);
+        let (weight_grad, bias_grad) = &mut self.grads[self.into];
         gemm_accumulate(
             &self.dy_transposed,
             self.x_packed.all(),
-            values_mut(&mut self.weight_grad),
+            values_mut(weight_grad),
         );
-        let bias_grad = values_mut(&mut self.bias_grad);
+        let bias_grad = values_mut(bias_grad);
         for row in dy.chunks_exact(outputs) {
             for (b, g) in bias_grad.iter_mut().zip(row) {
                 *b += g;
@@ -516,6 +510,28 @@ enum Layers {
     Ppo(PpoLayers),
 }
 
+impl Layers {
+    /// Every linear layer.
+    fn dense_mut(&mut self) -> Vec<&mut Dense> {
+        match self {
+            Layers::Tree(TreeLayers {
+                encoder,
+                transition,
+                policy,
+                value,
+                reward,
+            }) => [encoder, policy, value, reward]
+                .into_iter()
+                .flat_map(|mlp| &mut mlp.layers)
+                .chain(transition)
+                .collect(),
+            Layers::Ppo(PpoLayers { actor, critic }) => {
+                actor.layers.iter_mut().chain(&mut critic.layers).collect()
+            }
+        }
+    }
+}
+
 impl TreeLayers {
     /// Packs every layer's weight as the optimiser left it.
     fn pack(&mut self) {
@@ -532,26 +548,34 @@ impl TreeLayers {
 }
 
 /// The network's layers as one thread of a minibatch step sees them: the same weights as
-/// every other thread's, their gradients landing in this replica's own slots.
+/// every other thread's, their gradients landing in this replica's own slots (in one of its
+/// buffers, the one [`Replica::direct`] names).
 struct Replica {
     layers: Layers,
     log_std: Tensor,
-    log_std_grad: Tensor,
+    log_std_grads: Vec<Tensor>,
+    into: usize,
 }
 
 /// The objective of a run with its gradient, by hand, over one or more threads. PTN's and
-/// PPN's threads each take a share of a minibatch's rows (the last share the smaller): since
-/// the loss is a sum over rows (each weighed by what the whole minibatch decides, see
-/// [`Whole`]), the shares' gradients add up to the one-thread gradient, up to the order of
-/// float additions. PPO's two threads take its actor and its critic, which give the
-/// one-thread gradient exactly.
+/// PPN's minibatches are cut into a share of rows per thread the objective may use (the last
+/// share the smaller): since the loss is a sum over rows (each weighed by what the whole
+/// minibatch decides, see [`Whole`]), the shares' gradients add up to the one-thread gradient,
+/// up to the order of float additions. The cut and the order of the sums are the objective's,
+/// not the step's: a step on fewer threads takes the remaining shares in turn on the calling
+/// thread, so the timed choice of `UpdateThreads::FasterOf` changes no float. PPO's two
+/// threads take its actor and its critic, which give the one-thread gradient exactly.
 pub struct Objective {
     cfg: LossConfig,
-    /// The calling thread's layers, writing into the optimiser's gradient buffer.
+    /// The calling thread's layers, with slots in the optimiser's gradient buffer and in
+    /// every spare one.
     main: Replica,
     helpers: Helpers,
     /// The optimiser's whole gradient buffer, flat.
     gradients: Tensor,
+    /// A buffer of the optimiser's layout per share after the first, added into `gradients`
+    /// in order and zeroed after every step.
+    spares: Vec<Tensor>,
     /// The threads a step runs on when it is not timed (the most there are until the first
     /// trial has chosen).
     threads: usize,
@@ -613,13 +637,13 @@ impl TreeLayers {
 }
 
 impl Replica {
-    /// The layers of `vs`'s network (as [`ptn_model::networks::Model`] names them), their
-    /// gradients landing in `buffer`.
-    fn new(vs: &nn::VarStore, adam: &Adam, buffer: &Tensor, algo: Algo) -> Result<Replica> {
+    /// The layers of `vs`'s network (as [`ptn_model::networks::Model`] names them), with
+    /// gradient slots in each of `buffers`, the first in use.
+    fn new(vs: &nn::VarStore, adam: &Adam, buffers: &[Tensor], algo: Algo) -> Result<Replica> {
         let slots = Slots {
             vars: vs.variables(),
             adam,
-            buffer,
+            buffers,
         };
         let names = |prefix: &str, parts: &[&str]| -> Vec<String> {
             parts.iter().map(|p| format!("{prefix}.{p}")).collect()
@@ -644,21 +668,44 @@ impl Replica {
                 reward: head("reward")?,
             }),
         };
-        let (log_std, log_std_grad) = slots.get("log_std")?;
+        let (log_std, log_std_grads) = slots.get("log_std")?;
         Ok(Replica {
             layers,
             log_std,
-            log_std_grad,
+            log_std_grads,
+            into: 0,
         })
     }
 
-    /// Adds the gradient of this `share` of the terms of `part` to the replica's buffer;
-    /// returns their part of the loss and its statistics.
+    /// Sends the gradients of the steps to come into buffer `into` (of those it was made with).
+    fn direct(&mut self, into: usize) {
+        assert!(into < self.log_std_grads.len(), "no gradient buffer {into}");
+        self.into = into;
+        for dense in self.layers.dense_mut() {
+            dense.into = into;
+        }
+    }
+
+    /// Packs the weights `share` reads as the optimiser left them, for the steps until its
+    /// next update.
+    fn pack(&mut self, share: Share) {
+        match (&mut self.layers, share) {
+            (Layers::Tree(net), _) => net.pack(),
+            (Layers::Ppo(net), Share::Rows { .. }) => {
+                net.actor.pack();
+                net.critic.pack();
+            }
+            (Layers::Ppo(net), Share::Actor) => net.actor.pack(),
+            (Layers::Ppo(net), Share::Critic) => net.critic.pack(),
+        }
+    }
+
+    /// Adds the gradient of this `share` of the terms of `part` to the buffer in use, from
+    /// the weights as last packed; returns their part of the loss and its statistics.
     fn step(&mut self, cfg: &LossConfig, part: &Rows, whole: &Whole, share: Share) -> LossStats {
-        let (log_std, log_std_grad) = (&self.log_std, &mut self.log_std_grad);
+        let (log_std, log_std_grad) = (&self.log_std, &mut self.log_std_grads[self.into]);
         tch::no_grad(|| match (&mut self.layers, share) {
             (Layers::Tree(net), Share::Rows { first }) => {
-                net.pack();
                 tree_step(net, log_std, log_std_grad, cfg, part, whole, first)
             }
             (Layers::Ppo(net), Share::Rows { first: true }) => {
@@ -710,6 +757,7 @@ impl Helper {
                 // A thread's libtorch settings are its own.
                 tch::set_num_threads(torch_threads);
                 while let Ok((part, whole)) = receive(&inbox) {
+                    replica.pack(share);
                     let stats = replica.step(&cfg, &part, &whole, share);
                     if outbox.send(stats).is_err() {
                         break;
@@ -759,10 +807,9 @@ impl Drop for Helper {
 
 /// The threads of a minibatch step beside the calling one, and what they take.
 enum Helpers {
-    /// A share of the rows each (none: the calling thread takes the whole step). Each
-    /// helper's gradients land in its own buffer of the optimiser's layout, which the calling
-    /// thread adds into the optimiser's buffer and zeroes after every step.
-    Rows(Vec<(Helper, Tensor)>),
+    /// A share of the rows each (none: the calling thread takes the whole step). Helper i's
+    /// gradients land in the objective's spare buffer i.
+    Rows(Vec<Helper>),
     /// PPO's critic on every row while the calling thread takes the actor: the two networks
     /// share no weight, so the split costs no extra arithmetic, and the critic's gradients
     /// land straight in the optimiser's buffer, in slots the actor's never touch.
@@ -806,18 +853,23 @@ impl Objective {
         let threads = update_threads.most();
         ensure!(threads >= 1, "a minibatch step needs at least one thread");
         let gradients = adam.gradients();
-        let main = Replica::new(vs, adam, &gradients, cfg.algo)?;
-        let helpers = if cfg.algo == Algo::Ppo && threads >= 2 {
-            let critic = Replica::new(vs, adam, &gradients, cfg.algo)?;
+        let by_network = cfg.algo == Algo::Ppo && threads >= 2;
+        let spares: Vec<Tensor> = match by_network {
+            true => Vec::new(),
+            false => (1..threads).map(|_| adam.spare_gradients()).collect(),
+        };
+        let buffers: Vec<Tensor> = std::iter::once(&gradients)
+            .chain(&spares)
+            .map(Tensor::shallow_clone)
+            .collect();
+        let main = Replica::new(vs, adam, &buffers, cfg.algo)?;
+        let helpers = if by_network {
+            let critic = Replica::new(vs, adam, &buffers, cfg.algo)?;
             Helpers::Critic(Helper::start(critic, cfg, Share::Critic)?)
         } else {
-            let share = (1..threads).map(|_| {
-                let buffer = adam.spare_gradients();
-                let replica = Replica::new(vs, adam, &buffer, cfg.algo)?;
-                Ok((
-                    Helper::start(replica, cfg, Share::Rows { first: false })?,
-                    buffer,
-                ))
+            let share = spares.iter().map(|buffer| {
+                let replica = Replica::new(vs, adam, std::slice::from_ref(buffer), cfg.algo)?;
+                Helper::start(replica, cfg, Share::Rows { first: false })
             });
             Helpers::Rows(share.collect::<Result<_>>()?)
         };
@@ -830,6 +882,7 @@ impl Objective {
             main,
             helpers,
             gradients,
+            spares,
             threads,
             trial,
             choice: None,
@@ -871,11 +924,12 @@ impl Objective {
             self.cfg.depth + 1
         };
         assert!(!rows.is_empty(), "a minibatch needs rows");
-        let helpers: &mut [(Helper, Tensor)] = match &mut self.helpers {
+        let helpers: &mut [Helper] = match &mut self.helpers {
             Helpers::Critic(critic) if threads >= 2 => {
                 let part = Rows::gather(batch, rows, depths);
                 let whole = Whole::of(&self.cfg, std::slice::from_ref(&part));
                 critic.send(part.clone(), whole.clone());
+                self.main.pack(Share::Actor);
                 let mut stats = self.main.step(&self.cfg, &part, &whole, Share::Actor);
                 stats.add(&critic.finish());
                 return stats;
@@ -883,30 +937,48 @@ impl Objective {
             Helpers::Critic(_) => &mut [],
             Helpers::Rows(helpers) => &mut helpers[..threads - 1],
         };
-        let share = rows.len().div_ceil(helpers.len() + 1);
+        let share = rows.len().div_ceil(self.spares.len() + 1);
         let parts: Vec<Rows> = rows
             .chunks(share)
             .map(|r| Rows::gather(batch, r, depths))
             .collect();
         let whole = Whole::of(&self.cfg, &parts);
-        let mut parts = parts.into_iter();
-        let first = parts.next().expect("one share at least");
-        let used = parts.len();
-        for ((helper, _), part) in helpers.iter_mut().zip(parts) {
+        // Shares 1..=helpers go to the helpers, the rest (the first at least) stay here.
+        let on_helpers = helpers.len().min(parts.len() - 1);
+        let mut parts = parts.into_iter().enumerate();
+        let mut here: Vec<(usize, Rows)> = parts.by_ref().take(1).collect();
+        for (helper, (_, part)) in helpers.iter_mut().zip(parts.by_ref().take(on_helpers)) {
             helper.send(part, whole.clone());
         }
-        let mut stats = self
-            .main
-            .step(&self.cfg, &first, &whole, Share::Rows { first: true });
+        here.extend(parts);
+        let first = Share::Rows { first: true };
+        self.main.pack(first);
+        let mut stats: Vec<(usize, LossStats)> = here
+            .iter()
+            .map(|(i, part)| {
+                self.main.direct(*i);
+                let share = Share::Rows { first: *i == 0 };
+                (*i, self.main.step(&self.cfg, part, &whole, share))
+            })
+            .collect();
+        self.main.direct(0);
+        for (i, helper) in helpers[..on_helpers].iter_mut().enumerate() {
+            stats.push((i + 1, helper.finish()));
+        }
+        // In the shares' order, whoever took them.
+        stats.sort_by_key(|(i, _)| *i);
         let total = values_mut(&mut self.gradients);
-        for (helper, buffer) in &mut helpers[..used] {
-            stats.add(&helper.finish());
-            for (t, g) in total.iter_mut().zip(values_mut(buffer)) {
+        for spare in &mut self.spares[..stats.len() - 1] {
+            for (t, g) in total.iter_mut().zip(values_mut(spare)) {
                 *t += *g;
                 *g = 0.0;
             }
         }
-        stats
+        let mut sum = LossStats::default();
+        for (_, s) in &stats {
+            sum.add(s);
+        }
+        sum
     }
 }
 
@@ -1224,7 +1296,6 @@ fn ppo_policy_step(
 ) -> LossStats {
     let (m, act_dim) = (input.len, input.act_dim);
     let eps = cfg.clip_epsilon as f32;
-    actor.pack();
     let pass = actor.forward(input.obs.shallow_clone());
     let log_std_values = values(log_std).to_vec();
     let gaussian = Gaussian::new(&log_std_values);
@@ -1270,7 +1341,6 @@ fn ppo_policy_step(
 /// critic.
 fn ppo_value_step(critic: &mut Mlp, cfg: &LossConfig, input: &Rows, whole: &Whole) -> LossStats {
     let eps = cfg.clip_epsilon as f32;
-    critic.pack();
     let pass = critic.forward(input.obs.shallow_clone());
     let value_out = values(&pass.out);
     let share = 1.0 / whole.present[0];
@@ -1529,58 +1599,49 @@ mod tests {
     }
 
     #[test]
-    fn a_timed_choice_of_threads_gives_the_same_steps_and_then_keeps_its_choice() {
+    fn a_timed_choice_of_threads_changes_no_float_and_keeps_its_choice() {
         use crate::thread_trial::FIRST_STEPS;
-        for (algo, depth) in [(Algo::Ptn, 2), (Algo::Ppo, 0)] {
-            let (vs, _model, batch, cfg) = fixture(algo, depth, 0.0);
+        for (algo, depth) in [(Algo::Ptn, 2), (Algo::Ppn, 2), (Algo::Ppo, 0)] {
+            let (vs, _model, batch, cfg) = fixture(algo, depth, 0.01);
             let mut adam = Adam::new(&vs, 1e-5);
+            let objective = |threads| Objective::new(&vs, &adam, cfg, threads).unwrap();
+            let (mut two, mut one) = (
+                objective(UpdateThreads::Exactly(2)),
+                objective(UpdateThreads::Exactly(1)),
+            );
+            let mut timed = objective(UpdateThreads::FasterOf(2));
             let rows = minibatch_rows();
-            let mut reference = Objective::new(&vs, &adam, cfg, UpdateThreads::Exactly(1)).unwrap();
-            adam.zero_grad();
-            reference.minibatch(&batch, &rows);
-            let want = floats(&adam.gradients());
-            let mut objective =
-                Objective::new(&vs, &adam, cfg, UpdateThreads::FasterOf(2)).unwrap();
-            for step in 1..=FIRST_STEPS {
+            let mut step = |objective: &mut Objective| {
                 adam.zero_grad();
-                objective.minibatch(&batch, &rows);
-                // Every step of the trial, on either count, is the one-thread step.
-                assert_close(
-                    &floats(&adam.gradients()),
-                    &want,
-                    1e-6,
-                    &format!("{algo} step {step}"),
+                let stats = objective.minibatch(&batch, &rows);
+                (floats(&adam.gradients()), stats.total, stats.entropy)
+            };
+            // Two threads take turns with one (the calling thread alone taking both shares):
+            // every step gives what two threads give, float for float.
+            let want = step(&mut two);
+            assert_close(
+                &step(&mut one).0,
+                &want.0,
+                1e-6,
+                &format!("{algo}: one share"),
+            );
+            for k in 1..=FIRST_STEPS + 1 {
+                assert!(
+                    step(&mut timed) == want,
+                    "{algo} step {k}: not two threads' floats"
                 );
-                let choice = objective.take_choice();
+                let choice = timed.take_choice();
                 assert_eq!(
                     choice.is_some(),
-                    step == FIRST_STEPS,
-                    "{algo}: decided after step {step}?"
+                    k == FIRST_STEPS,
+                    "{algo}: chose after step {k}?"
                 );
                 if let Some(choice) = choice {
-                    assert_eq!(
-                        objective.threads(),
-                        choice.threads,
-                        "{algo}: keeps its choice"
-                    );
+                    assert_eq!(timed.threads(), choice.threads, "{algo}: keeps its choice");
                     assert!([1, 2].contains(&choice.threads), "{choice:?}");
                     assert!(choice.medians.iter().all(|&(_, ms)| ms > 0.0), "{choice:?}");
                 }
             }
-            adam.zero_grad();
-            objective.minibatch(&batch, &rows);
-            // The next timing's choice comes at the end of its blocks, if it changes.
-            assert_eq!(
-                objective.take_choice(),
-                None,
-                "{algo}: the choice is told once"
-            );
-            assert_close(
-                &floats(&adam.gradients()),
-                &want,
-                1e-6,
-                &format!("{algo} after the trial"),
-            );
         }
     }
 

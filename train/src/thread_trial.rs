@@ -4,8 +4,9 @@
 //! else runs during the update (actors beside the learner), so a fixed default is wrong
 //! somewhere, and one measurement can fall in a passing phase of a shared host; so the
 //! counts are timed on the run's first steps and again every [`PERIOD`] steps for the whole
-//! run. The timed steps are not wasted: every thread count gives the same update up to float
-//! rounding.
+//! run. The timed steps are not wasted, and the choice changes no float: the objective cuts
+//! a minibatch into the same shares whichever count computes them (see
+//! [`crate::backprop::Objective`]).
 
 use std::collections::VecDeque;
 use std::fmt;
