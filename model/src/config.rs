@@ -166,7 +166,8 @@ pub struct Config {
     /// M = 64 more shares would be too small to pay for their threads) on the run's own
     /// minibatch steps and runs on the faster, since which is faster differs from machine to
     /// machine (`ptn bench learner` shows both). Its steps give the floats the most threads
-    /// give, whichever count takes them: one thread takes the shares in turn.
+    /// give, whichever count takes them: one thread takes the shares in turn, about a tenth
+    /// slower than `update_threads = 1`, which takes a minibatch whole.
     pub update_threads: usize,
     /// Factor on the model-free policy's output layer (weights and bias) at initialisation:
     /// 1 keeps libtorch's default init, as the paper; CleanRL's PPO starts its action means
