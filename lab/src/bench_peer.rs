@@ -194,12 +194,27 @@ pub fn run(args: Args) -> Result<()> {
 /// One process trains a seed the same way every time, so the two must have learnt alike.
 fn timed_twice(first: Run, second: Run) -> Result<Run> {
     ensure!(
-        first.steps == second.steps && first.episodes == second.episodes,
-        "our run trained twice on one seed learnt two ways (final returns {:.1} and {:.1}): \
-         its figures would not be one run's",
-        first.final_return(),
-        second.final_return()
+        first.steps == second.steps,
+        "our run trained twice on one seed stopped at steps {} and {}: its figures would not be one run's",
+        first.steps,
+        second.steps
     );
+    let (a, b) = (&first.episodes, &second.episodes);
+    let differs = a.iter().zip(b).position(|(x, y)| x != y);
+    if let Some(i) = differs.or((a.len() != b.len()).then(|| a.len().min(b.len()))) {
+        let episode = |e: Option<&(f64, f64)>| {
+            e.map_or("none".to_owned(), |(step, ret)| {
+                format!("step {step}, return {ret:.1}")
+            })
+        };
+        bail!(
+            "our run trained twice on one seed learnt two ways: its episode {} differs ({} \
+             against {}): its figures would not be one run's",
+            i + 1,
+            episode(a.get(i)),
+            episode(b.get(i))
+        );
+    }
     Ok(Run {
         train_seconds: (first.train_seconds + second.train_seconds) / 2.0,
         wall_seconds: (first.wall_seconds + second.wall_seconds) / 2.0,
@@ -508,9 +523,27 @@ mod tests {
         assert_eq!(both.episodes, run(0.0, 5.0).episodes);
         let err = timed_twice(run(2.0, 5.0), run(2.0, 6.0)).unwrap_err();
         assert!(
-            err.to_string().contains("final returns 3.0 and 3.5"),
+            err.to_string().contains(
+                "episode 2 differs (step 2048, return 5.0 against step 2048, return 6.0)"
+            ),
             "{err}"
         );
+        // Any episode counts, the first too.
+        let mut early = run(2.0, 5.0);
+        early.episodes[0].1 = 1.5;
+        let err = timed_twice(run(2.0, 5.0), early).unwrap_err().to_string();
+        assert!(err.contains("episode 1 differs"), "{err}");
+        let mut longer = run(2.0, 5.0);
+        longer.episodes.push((2050.0, 7.0));
+        let err = timed_twice(run(2.0, 5.0), longer).unwrap_err().to_string();
+        assert!(
+            err.contains("episode 3 differs (none against step 2050, return 7.0)"),
+            "{err}"
+        );
+        let mut short = run(2.0, 5.0);
+        short.steps = 1024;
+        let err = timed_twice(run(2.0, 5.0), short).unwrap_err().to_string();
+        assert!(err.contains("stopped at steps 2048 and 1024"), "{err}");
     }
 
     #[test]
