@@ -1565,6 +1565,7 @@ fn the_limits_benchmark_sets_every_figure_beside_its_limit() {
         "a Status round trip",
         "the limit used below",
         "threads at once",
+        "in the median of",
     ] {
         assert!(text.contains(needle), "no {needle:?} in:\n{text}");
     }

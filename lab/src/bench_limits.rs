@@ -149,18 +149,34 @@ fn tanh_cost(len: usize) -> (f64, f64) {
 /// How much of `threads` times one thread's GEMM rate our kernel keeps when `threads` threads
 /// multiply at once (at the planner's widest shape, `m × k × n`): cores of a virtual machine
 /// may share a physical core's arithmetic units, and every core shares the caches and memory,
-/// so the limit of several cores is one core's times this, not times the cores. The best of
-/// three rounds each way, taking turns (a host's speed drifts); at most 1.
-fn scaling(threads: usize, m: usize, k: usize, n: usize) -> f64 {
+/// so the limit of several cores is one core's times this, not times the cores. Over
+/// [`GEMM_ROUNDS`] rounds each way, taking turns (a host's speed drifts): the best rates'
+/// ratio, the limit, and the median of the rounds' ratios, which a host that often runs its
+/// cores on one physical core's units keeps well below the best; both at most 1.
+fn scaling(threads: usize, m: usize, k: usize, n: usize) -> Scaling {
     if threads == 1 {
-        return 1.0;
+        return Scaling {
+            best: 1.0,
+            median: 1.0,
+        };
     }
-    let (mut alone, mut together) = (0f64, 0f64);
-    for _ in 0..3 {
-        alone = alone.max(rate_each(1, m, k, n));
-        together = together.max(rate_each(threads, m, k, n));
+    let rounds: Vec<(f64, f64)> = (0..GEMM_ROUNDS)
+        .map(|_| (rate_each(1, m, k, n), rate_each(threads, m, k, n)))
+        .collect();
+    let best = |pick: fn(&(f64, f64)) -> f64| rounds.iter().map(pick).fold(0f64, f64::max);
+    let mut ratios: Vec<f64> = rounds.iter().map(|(a, t)| t / a).collect();
+    ratios.sort_by(f64::total_cmp);
+    Scaling {
+        best: (best(|r| r.1) / best(|r| r.0)).min(1.0),
+        median: ratios[ratios.len() / 2].min(1.0),
     }
-    (together / alone).min(1.0)
+}
+
+/// What several threads multiplying at once keep of one thread's rate each (see [`scaling`]).
+#[derive(Clone, Copy)]
+struct Scaling {
+    best: f64,
+    median: f64,
 }
 
 /// GFLOP/s of our kernel at `m × k × n` per thread, with `threads` threads multiplying at once.
@@ -282,11 +298,14 @@ pub fn run(args: Args) -> Result<()> {
         all_cores
     } else {
         scale(learner_threads)
-    };
+    }
+    .best;
     out!(
         "our kernel at {widest} × {latent} × {hidden} on {cores} threads at once: {:.2}× one \
-         thread's rate each (limits on several threads below count one core's times this)",
-        all_cores
+         thread's rate each at best, {:.2}× in the median of {GEMM_ROUNDS} rounds taking turns \
+         (limits on several threads below count one core's times the best)",
+        all_cores.best,
+        all_cores.median
     )?;
 
     let task = agent.cfg.env;
@@ -359,7 +378,7 @@ pub fn run(args: Args) -> Result<()> {
     }
     let row = measured.row(TREE, 64);
     let obs_per_second = row.calls_per_second * 64.0;
-    let limit = cores as f64 * all_cores * peak * 1e9 / tree;
+    let limit = cores as f64 * all_cores.best * peak * 1e9 / tree;
     out!(
         "{:<44} {:>9.0} /s {:>9.0} /s {:>9.2}×",
         format!("Act {TREE}, batch 64, obs/s ({cores} cores)"),
