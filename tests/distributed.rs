@@ -1037,17 +1037,19 @@ async fn bad_segments_are_refused_counted_and_change_nothing() {
     // And one past the learner's 64 MiB message limit, refused from its length alone.
     let oversized = vec![0u8; (64 << 20) + 1];
     // And frames whose compression flag this server does not take: 2 is no flag at all, 1
-    // claims a compression the call never named. gRPC has these refused as INTERNAL.
-    let bad_flags = [
+    // claims a compression the call never named; and a stream ended inside a frame, whose
+    // header promises 100 bytes and three follow. gRPC has these refused as INTERNAL.
+    let bad_frames = [
         (vec![2, 0, 0, 0, 0], "invalid compression flag: 2"),
         (vec![1, 0, 0, 0, 0], "compressed-flag but no grpc-encoding"),
+        (vec![0, 0, 0, 0, 100, 0x0a, 0x01, 0x41], "Unexpected EOF"),
     ];
-    let expected_rejections = (cases.len() + not_segments.len() + bad_flags.len() + 1) as u64;
+    let expected_rejections = (cases.len() + not_segments.len() + bad_frames.len() + 1) as u64;
     let addr = url
         .trim_start_matches("http://")
         .parse()
         .expect("a loopback address");
-    for (frame, needle) in bad_flags {
+    for (frame, needle) in bad_frames {
         let status = common::post_raw_body(addr, "/ptn.v1.Learner/UploadSegments", frame).await;
         assert_eq!(status.code(), Code::Internal, "{}", status.message());
         assert!(

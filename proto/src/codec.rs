@@ -67,16 +67,19 @@ impl<U: Message + Default> Decoder for CheckedDecoder<U> {
 }
 
 /// Whether an error a request stream yields was caused by the sender's bytes (a message that
-/// does not decode, one over the size limit, or a frame whose compression flag is not one
-/// this server accepts) rather than by its transport (a reset, a dropped connection). gRPC
-/// has tonic answer a bad compression flag with `INTERNAL`, a code transport failures also
-/// carry, so that case is told apart by tonic's own wording of it.
+/// does not decode, one over the size limit, a frame whose compression flag is not one this
+/// server accepts, or a stream the sender ended inside a frame) rather than by its transport
+/// (a reset, a dropped connection). gRPC has tonic answer a bad compression flag and a cut
+/// frame with `INTERNAL`, a code transport failures also carry, so those cases are told
+/// apart by tonic's own wording of them.
 pub fn is_the_senders_fault(status: &Status) -> bool {
     match status.code() {
         tonic::Code::InvalidArgument | tonic::Code::OutOfRange => true,
-        tonic::Code::Internal => status
-            .message()
-            .starts_with("protocol error: received message with"),
+        tonic::Code::Internal => {
+            let message = status.message();
+            message.starts_with("protocol error: received message with")
+                || message.starts_with("Unexpected EOF decoding stream")
+        }
         _ => false,
     }
 }
@@ -94,6 +97,7 @@ mod tests {
                 "protocol error: received message with invalid compression flag: 2 (valid \
                  flags are 0 and 1), while sending request",
             ),
+            Status::internal("Unexpected EOF decoding stream."),
         ];
         let transport = [
             Status::internal("h2 protocol error: stream reset"),
