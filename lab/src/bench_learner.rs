@@ -165,8 +165,8 @@ pub fn run(args: Args) -> Result<()> {
             .map(|m| print_row(&name, m))
             .collect::<Result<Vec<f64>>>()?;
         let (first, base) = (&measured[0], updates[0]);
-        let fixed = || measured.iter().zip(&updates).filter(|(m, _)| !m.chose());
-        let fastest = fixed()
+        let fastest = (measured.iter().zip(&updates))
+            .filter(|(m, _)| !m.chose())
             .min_by(|a, b| a.1.total_cmp(b.1))
             .map(|(m, _)| m.threads);
         for (m, update) in measured.iter().zip(&updates).skip(1) {
