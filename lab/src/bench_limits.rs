@@ -164,11 +164,10 @@ fn scaling(threads: usize, m: usize, k: usize, n: usize) -> Scaling {
         .map(|_| (rate_each(1, m, k, n), rate_each(threads, m, k, n)))
         .collect();
     let best = |pick: fn(&(f64, f64)) -> f64| rounds.iter().map(pick).fold(0f64, f64::max);
-    let mut ratios: Vec<f64> = rounds.iter().map(|(a, t)| t / a).collect();
-    ratios.sort_by(f64::total_cmp);
+    let ratios = rounds.iter().map(|(alone, together)| together / alone);
     Scaling {
         best: (best(|r| r.1) / best(|r| r.0)).min(1.0),
-        median: ratios[ratios.len() / 2].min(1.0),
+        median: bench_learner::median(ratios.collect()).min(1.0),
     }
 }
 

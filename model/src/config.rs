@@ -84,8 +84,8 @@ pub enum StatsUpdate {
 pub enum UpdateThreads {
     /// This many on every step.
     Exactly(usize),
-    /// The faster of 1 and this many, timed on the run's first steps (`update_threads = 0`
-    /// on a machine of several cores).
+    /// The faster of 1 and this many, timed on the run's own steps, first and then now and
+    /// again (`update_threads = 0` on a machine of several cores).
     FasterOf(usize),
 }
 

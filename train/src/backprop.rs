@@ -680,6 +680,9 @@ impl Replica {
     /// Sends the gradients of the steps to come into buffer `into` (of those it was made with).
     fn direct(&mut self, into: usize) {
         assert!(into < self.log_std_grads.len(), "no gradient buffer {into}");
+        if into == self.into {
+            return;
+        }
         self.into = into;
         for dense in self.layers.dense_mut() {
             dense.into = into;
