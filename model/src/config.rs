@@ -162,7 +162,8 @@ pub struct Config {
     /// Threads of one minibatch step. PTN's and PPN's each take a share of the minibatch's
     /// rows, and their gradients are summed into one Adam step (the same update up to float
     /// rounding); PPO's actor and critic take one thread each (the same update exactly), so
-    /// PPO uses two at most. 0 times one thread against the machine's cores (at most 2: at
+    /// PPO uses two at most. The sum and the Adam step are shared over the same threads, by
+    /// slices of the optimiser's buffers, which changes no float. 0 times one thread against the machine's cores (at most 2: at
     /// M = 64 more shares would be too small to pay for their threads) on the run's own
     /// minibatch steps and runs on the faster, since which is faster differs from machine to
     /// machine (`ptn bench learner` shows both). Its steps give the floats the most threads

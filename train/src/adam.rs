@@ -23,8 +23,9 @@ pub struct Adam {
 /// The data of a flat float buffer.
 fn flat(t: &mut Tensor) -> &mut [f32] {
     debug_assert!(t.is_contiguous() && t.kind() == Kind::Float && t.dim() == 1);
-    // SAFETY: the optimiser's buffers are contiguous float tensors of numel() f32s; the
-    // exclusive borrow stands for exclusive access to the data.
+    // SAFETY: the optimiser's buffers and their slices are contiguous float tensors of numel()
+    // f32s; the exclusive borrow stands for exclusive access to the data, since the slices
+    // of one buffer are disjoint and a step hands each to one thread at a time.
     unsafe { std::slice::from_raw_parts_mut(t.data_ptr() as *mut f32, t.numel()) }
 }
 
@@ -92,20 +93,46 @@ impl Adam {
         flat(&mut self.grads).fill(0.0);
     }
 
-    /// One Adam step at learning rate `lr` after scaling the gradients to a global L2 norm of
-    /// at most `max_grad_norm`; returns the norm before scaling. Leaves the gradient buffer
-    /// zeroed for the next minibatch: the update pass clears each gradient as it reads it,
-    /// which saves a pass over the buffer.
+    /// The buffers cut into `threads` runs of whole norm blocks, about equal (some empty when
+    /// there are fewer blocks than threads), for the threads of a step to take one each; each
+    /// run also holds its part of every buffer in `spares` (of [`Adam::spare_gradients`]'
+    /// layout), whose gradients it adds in.
+    pub fn slices(&self, threads: usize, spares: &[Tensor]) -> Vec<Slice> {
+        let len = self.params.numel();
+        let blocks = len.div_ceil(NORM_BLOCK);
+        let bound = |i: usize| (blocks * i / threads * NORM_BLOCK).min(len) as i64;
+        (0..threads)
+            .map(|i| {
+                let (start, end) = (bound(i), bound(i + 1));
+                let part = |t: &Tensor| t.narrow(0, start, end - start);
+                Slice {
+                    params: part(&self.params),
+                    m: part(&self.m),
+                    v: part(&self.v),
+                    grads: part(&self.grads),
+                    spares: spares.iter().map(part).collect(),
+                }
+            })
+            .collect()
+    }
+
+    /// The next step's constants at learning rate `lr`, from the squared norm of every block of
+    /// the gradient in order (the slices' [`Slice::sum`], slice after slice): the gradient is
+    /// scaled to a global L2 norm of at most `max_grad_norm`. Returns the norm before scaling.
     ///
     /// A non-finite gradient (a diverged loss, or samples that overflow the loss's f32
     /// arithmetic) would turn every weight and moment into NaN for good, and actors refuse
-    /// such weights; that step is skipped, its gradient dropped, and the non-finite norm
-    /// returned for the caller to count.
-    pub fn step(&mut self, lr: f64, max_grad_norm: f64) -> f64 {
-        let norm = squared_norm(flat(&mut self.grads)).sqrt();
+    /// such weights: then there is no rule, the step is skipped (its gradient dropped by
+    /// [`Slice::apply`]), and the non-finite norm is returned for the caller to count.
+    pub fn rule(
+        &mut self,
+        block_norms: &[f64],
+        lr: f64,
+        max_grad_norm: f64,
+    ) -> (f64, Option<Rule>) {
+        let norm = block_norms.iter().sum::<f64>().sqrt();
         if !norm.is_finite() {
-            self.zero_grad();
-            return norm;
+            return (norm, None);
         }
         self.steps += 1;
         let bias1 = 1.0 - self.beta1.powi(self.steps as i32);
@@ -123,14 +150,7 @@ impl Adam {
             root_bias2: bias2.sqrt() as f32,
             epsilon: self.epsilon as f32,
         };
-        let buffers = Buffers {
-            params: flat(&mut self.params),
-            m: flat(&mut self.m),
-            v: flat(&mut self.v),
-            grads: flat(&mut self.grads),
-        };
-        update(&rule, buffers);
-        norm
+        (norm, Some(rule))
     }
 
     /// Moments as named tensors (`m.<var>`, `v.<var>`), for checkpoints.
@@ -200,9 +220,78 @@ impl Adam {
     }
 }
 
+/// Floats of the gradient per partial sum of its squared norm. The blocks are the buffer's,
+/// whatever the slices: the norm adds their sums in order, so it is the same however many
+/// threads take a step.
+const NORM_BLOCK: usize = 2048;
+
+/// One thread's run of an optimiser step: views of the parameters, the moments, the gradient
+/// and the spare gradients over whole norm blocks. A step is [`Slice::sum`] on every slice,
+/// [`Adam::rule`] from all their block norms, then [`Slice::apply`] on every slice: the slices
+/// are disjoint and both passes elementwise, so the step is the same float for float whichever
+/// threads take which slices.
+pub struct Slice {
+    params: Tensor,
+    m: Tensor,
+    v: Tensor,
+    grads: Tensor,
+    spares: Vec<Tensor>,
+}
+
+impl Slice {
+    /// The same run, for another thread to take in its turn.
+    pub fn share(&self) -> Slice {
+        Slice {
+            params: self.params.shallow_clone(),
+            m: self.m.shallow_clone(),
+            v: self.v.shallow_clone(),
+            grads: self.grads.shallow_clone(),
+            spares: self.spares.iter().map(Tensor::shallow_clone).collect(),
+        }
+    }
+
+    /// Adds the spare gradients into the gradient in order, clearing them; returns the
+    /// squared norm of each of the run's blocks.
+    pub fn sum(&mut self) -> Vec<f64> {
+        let width = Width::widest();
+        let mut spares: Vec<&mut [f32]> = self.spares.iter_mut().map(flat).collect();
+        let grads = flat(&mut self.grads);
+        let mut norms = Vec::with_capacity(grads.len().div_ceil(NORM_BLOCK));
+        for (b, block) in grads.chunks_mut(NORM_BLOCK).enumerate() {
+            for spare in &mut spares {
+                let spare = &mut spare[b * NORM_BLOCK..][..block.len()];
+                for (g, s) in block.iter_mut().zip(spare) {
+                    *g += *s;
+                    *s = 0.0;
+                }
+            }
+            norms.push(width.squared_norm(block));
+        }
+        norms
+    }
+
+    /// Takes the step `rule` gives over the run (no rule: the step is skipped) and clears
+    /// its gradient for the next minibatch: the update pass clears each gradient as it reads
+    /// it, which saves a pass over the buffer.
+    pub fn apply(&mut self, rule: Option<&Rule>) {
+        let Some(rule) = rule else {
+            flat(&mut self.grads).fill(0.0);
+            return;
+        };
+        let buffers = Buffers {
+            params: flat(&mut self.params),
+            m: flat(&mut self.m),
+            v: flat(&mut self.v),
+            grads: flat(&mut self.grads),
+        };
+        Width::widest().update(rule, buffers);
+    }
+}
+
 /// The constants of one Adam step: `m ← β₁m + (1−β₁)g`, `v ← β₂v + (1−β₂)g²`,
 /// `θ ← θ − (lr/b₁)·m / (√v/√b₂ + ε)` with `g` the gradient times `scale`.
-struct Rule {
+#[derive(Clone, Copy, Debug)]
+pub struct Rule {
     scale: f32,
     b1: f32,
     b2: f32,
@@ -219,8 +308,8 @@ struct Buffers<'a> {
 }
 
 // Both passes are elementwise (the norm's sixteen partial sums are fixed by the code), so their
-// AVX2 builds compute the same floats as the baseline's four lanes, twice as wide: that matters
-// most for the update's square roots and divisions.
+// AVX2 and AVX-512 builds compute the same floats as the baseline's four lanes, two and four
+// times as wide: that matters most for the update's square roots and divisions.
 
 #[inline(always)]
 fn squared_norm_each(grads: &[f32]) -> f64 {
@@ -253,6 +342,64 @@ fn update_each(rule: &Rule, b: Buffers) {
     }
 }
 
+/// The vector widths the two passes are built for.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Width {
+    Baseline,
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
+}
+
+impl Width {
+    /// Every width this CPU runs, the widest last.
+    fn available() -> Vec<Width> {
+        #[allow(unused_mut)]
+        let mut widths = vec![Width::Baseline];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::is_x86_feature_detected!("avx2") {
+                widths.push(Width::Avx2);
+            }
+            if std::is_x86_feature_detected!("avx512f") {
+                widths.push(Width::Avx512);
+            }
+        }
+        widths
+    }
+
+    /// The widest this CPU runs, found once.
+    fn widest() -> Width {
+        static WIDEST: std::sync::OnceLock<Width> = std::sync::OnceLock::new();
+        *WIDEST.get_or_init(|| *Width::available().last().expect("the baseline"))
+    }
+
+    /// The gradient's squared L2 norm.
+    fn squared_norm(self, grads: &[f32]) -> f64 {
+        match self {
+            Width::Baseline => squared_norm_each(grads),
+            // SAFETY: `available` offers a width only where the CPU has its instructions.
+            #[cfg(target_arch = "x86_64")]
+            Width::Avx2 => unsafe { squared_norm_avx2(grads) },
+            #[cfg(target_arch = "x86_64")]
+            Width::Avx512 => unsafe { squared_norm_avx512(grads) },
+        }
+    }
+
+    /// The update of every variable, each gradient cleared once read.
+    fn update(self, rule: &Rule, b: Buffers) {
+        match self {
+            Width::Baseline => update_each(rule, b),
+            // SAFETY: as in `squared_norm`.
+            #[cfg(target_arch = "x86_64")]
+            Width::Avx2 => unsafe { update_avx2(rule, b) },
+            #[cfg(target_arch = "x86_64")]
+            Width::Avx512 => unsafe { update_avx512(rule, b) },
+        }
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 fn squared_norm_avx2(grads: &[f32]) -> f64 {
@@ -265,23 +412,15 @@ fn update_avx2(rule: &Rule, b: Buffers) {
     update_each(rule, b)
 }
 
-/// The gradient's squared L2 norm.
-fn squared_norm(grads: &[f32]) -> f64 {
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU has AVX2.
-        return unsafe { squared_norm_avx2(grads) };
-    }
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn squared_norm_avx512(grads: &[f32]) -> f64 {
     squared_norm_each(grads)
 }
 
-/// The update of every variable, each gradient cleared once read.
-fn update(rule: &Rule, b: Buffers) {
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU has AVX2.
-        return unsafe { update_avx2(rule, b) };
-    }
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn update_avx512(rule: &Rule, b: Buffers) {
     update_each(rule, b)
 }
 
@@ -289,6 +428,69 @@ fn update(rule: &Rule, b: Buffers) {
 mod tests {
     use super::*;
     use tch::Device;
+
+    impl Adam {
+        /// A step on one thread, with no spare gradients.
+        fn step(&mut self, lr: f64, max_grad_norm: f64) -> f64 {
+            let mut whole = self.slices(1, &[]).remove(0);
+            let norms = whole.sum();
+            let (norm, rule) = self.rule(&norms, lr, max_grad_norm);
+            whole.apply(rule.as_ref());
+            norm
+        }
+    }
+
+    #[test]
+    fn a_step_is_the_same_on_any_number_of_threads() {
+        // Variables of odd lengths over several norm blocks, a gradient and a spare.
+        let run = |threads: usize| {
+            tch::manual_seed(5);
+            let vs = nn::VarStore::new(Device::Cpu);
+            for (name, len) in [("a", 3 * NORM_BLOCK + 5), ("b", 3), ("c", NORM_BLOCK / 2)] {
+                let _ = vs.root().randn(name, &[len as i64], 0.0, 1.0);
+            }
+            let mut adam = Adam::new(&vs, 1e-8);
+            let len = adam.params.numel() as i64;
+            let spare = Tensor::randn([len], (Kind::Float, Device::Cpu));
+            adam.gradients()
+                .copy_(&Tensor::randn([len], (Kind::Float, Device::Cpu)));
+            let sum = Vec::<f32>::try_from(&adam.gradients() + &spare).unwrap();
+            let mut slices = adam.slices(threads, std::slice::from_ref(&spare));
+            assert_eq!(slices.len(), threads);
+            let norms: Vec<f64> = std::thread::scope(|scope| {
+                let sums: Vec<_> = slices.iter_mut().map(|s| scope.spawn(|| s.sum())).collect();
+                sums.into_iter().flat_map(|h| h.join().unwrap()).collect()
+            });
+            let (norm, rule) = adam.rule(&norms, 1e-3, 0.5);
+            std::thread::scope(|scope| {
+                for slice in &mut slices {
+                    scope.spawn(|| slice.apply(rule.as_ref()));
+                }
+            });
+            let exact = sum.iter().map(|g| (*g as f64).powi(2)).sum::<f64>().sqrt();
+            assert!(
+                (norm - exact).abs() < 1e-6 * exact,
+                "{norm} against {exact}"
+            );
+            for (what, buffer) in [("gradient", adam.gradients()), ("spare", spare)] {
+                let cleared = Vec::<f32>::try_from(buffer).unwrap();
+                assert!(
+                    cleared.iter().all(|g| *g == 0.0),
+                    "{threads} threads: {what} cleared"
+                );
+            }
+            let floats = |t: &Tensor| Vec::<f32>::try_from(t).unwrap();
+            (norm, floats(&adam.params), floats(&adam.m), floats(&adam.v))
+        };
+        let one = run(1);
+        // Five threads: more than the buffer's four blocks, so one slice is empty.
+        for threads in [2, 3, 5] {
+            assert!(
+                run(threads) == one,
+                "{threads} threads and one agree to the bit"
+            );
+        }
+    }
 
     #[test]
     fn matches_pytorch_adam_on_a_quadratic() {
@@ -327,39 +529,36 @@ mod tests {
             epsilon: 1e-5,
         };
         let mut runs = Vec::new();
-        for dispatched in [false, true] {
+        for width in Width::available() {
             let (mut p, mut m, mut v, mut g): (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) =
                 (params.clone(), m.clone(), v.clone(), grads.clone());
-            let norm = if dispatched {
-                squared_norm(&g)
-            } else {
-                squared_norm_each(&g)
-            };
+            let norm = width.squared_norm(&g);
             let buffers = Buffers {
                 params: &mut p,
                 m: &mut m,
                 v: &mut v,
                 grads: &mut g,
             };
-            if dispatched {
-                update(&rule, buffers)
-            } else {
-                update_each(&rule, buffers)
-            }
-            assert!(g.iter().all(|x| *x == 0.0), "the gradient is cleared");
-            runs.push((norm, p, m, v));
+            width.update(&rule, buffers);
+            assert!(
+                g.iter().all(|x| *x == 0.0),
+                "{width:?}: the gradient is cleared"
+            );
+            runs.push((width, (norm, p, m, v)));
         }
-        assert_eq!(
-            runs[0], runs[1],
-            "the baseline and the widest build agree to the bit"
-        );
+        for (width, run) in &runs[1..] {
+            assert!(
+                *run == runs[0].1,
+                "{width:?} and the baseline agree to the bit"
+            );
+        }
+        let (norm, stepped, ..) = &runs[0].1;
         let exact: f64 = grads.iter().map(|g| (*g as f64).powi(2)).sum();
         assert!(
-            (runs[0].0 - exact).abs() < 1e-4 * exact,
-            "{} against {exact}",
-            runs[0].0
+            (norm - exact).abs() < 1e-4 * exact,
+            "{norm} against {exact}"
         );
-        assert_ne!(runs[0].1, params, "the step moved the variables");
+        assert_ne!(stepped, &params, "the step moved the variables");
     }
 
     #[test]

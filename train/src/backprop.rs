@@ -16,7 +16,7 @@ use tch::{Kind, Tensor, nn};
 
 use ptn_model::kernels::{Panels, gemm_accumulate, tanh_in_place, transpose, unit_row};
 
-use crate::adam::Adam;
+use crate::adam::{Adam, Rule, Slice};
 use crate::handoff::receive;
 use crate::loss::{Batch, LossConfig, columns};
 use crate::report::LossStats;
@@ -564,18 +564,26 @@ struct Replica {
 /// up to the order of float additions. The cut and the order of the sums are the objective's,
 /// not the step's: a step on fewer threads takes the remaining shares in turn on the calling
 /// thread, so the timed choice of `UpdateThreads::FasterOf` changes no float. PPO's two
-/// threads take its actor and its critic, which give the one-thread gradient exactly.
+/// threads take its actor and its critic, which give the one-thread gradient exactly. The
+/// optimiser's step that follows is shared out too, by [`Slice`]s of its buffers, which give
+/// the one-thread step exactly.
 pub struct Objective {
     cfg: LossConfig,
     /// The calling thread's layers, with slots in the optimiser's gradient buffer and in
     /// every spare one.
     main: Replica,
     helpers: Helpers,
-    /// The optimiser's whole gradient buffer, flat.
-    gradients: Tensor,
-    /// A buffer of the optimiser's layout per share after the first, added into `gradients`
-    /// in order and zeroed after every step.
+    /// A buffer of the optimiser's layout per share after the first, added into the
+    /// optimiser's gradient in order and zeroed by every step's [`Slice::sum`].
     spares: Vec<Tensor>,
+    /// A slice of the optimiser's buffers per thread the objective may use: helper i takes
+    /// slice i + 1 in a step that uses it, the calling thread the others.
+    slices: Vec<Slice>,
+    /// The squared norm of every block of the gradient the last step summed, for
+    /// [`Objective::apply`].
+    block_norms: Vec<f64>,
+    /// The threads of the last step, which its optimiser step runs on too.
+    stepped_on: usize,
     /// The threads a step runs on when it is not timed (the most there are until the first
     /// trial has chosen).
     threads: usize,
@@ -739,18 +747,36 @@ enum Share {
     Critic,
 }
 
-/// A thread that keeps its replica for the run and computes its `share` of every minibatch
-/// sent to it. It lives as long as the objective: a thread started per step would pay
-/// libtorch's and its BLAS's per-thread set-up on every minibatch.
+/// What a helper is asked to do, in a step's order.
+enum Job {
+    /// Its share of a minibatch's gradient.
+    Share(Rows, Whole),
+    /// [`Slice::sum`] on its slice of the optimiser's buffers.
+    Sum,
+    /// [`Slice::apply`] on its slice.
+    Apply(Option<Rule>),
+}
+
+/// A helper's answer to each [`Job`].
+enum Reply {
+    Stats(LossStats),
+    Norms(Vec<f64>),
+    Applied,
+}
+
+/// A thread that keeps its replica and its slice of the optimiser's buffers for the run, and
+/// computes its `share` of every minibatch sent to it, then its part of the optimiser's step.
+/// It lives as long as the objective: a thread started per step would pay libtorch's and its
+/// BLAS's per-thread set-up on every minibatch.
 struct Helper {
-    jobs: Option<mpsc::Sender<(Rows, Whole)>>,
-    done: mpsc::Receiver<LossStats>,
+    jobs: Option<mpsc::Sender<Job>>,
+    done: mpsc::Receiver<Reply>,
     thread: Option<std::thread::JoinHandle<()>>,
 }
 
 impl Helper {
-    fn start(replica: Replica, cfg: LossConfig, share: Share) -> Result<Helper> {
-        let (jobs, inbox) = mpsc::channel::<(Rows, Whole)>();
+    fn start(replica: Replica, mut slice: Slice, cfg: LossConfig, share: Share) -> Result<Helper> {
+        let (jobs, inbox) = mpsc::channel::<Job>();
         let (outbox, done) = mpsc::channel();
         let torch_threads = tch::get_num_threads();
         let mut replica = replica;
@@ -759,10 +785,19 @@ impl Helper {
             .spawn(move || {
                 // A thread's libtorch settings are its own.
                 tch::set_num_threads(torch_threads);
-                while let Ok((part, whole)) = receive(&inbox) {
-                    replica.pack(share);
-                    let stats = replica.step(&cfg, &part, &whole, share);
-                    if outbox.send(stats).is_err() {
+                while let Ok(job) = receive(&inbox) {
+                    let reply = match job {
+                        Job::Share(part, whole) => {
+                            replica.pack(share);
+                            Reply::Stats(replica.step(&cfg, &part, &whole, share))
+                        }
+                        Job::Sum => Reply::Norms(slice.sum()),
+                        Job::Apply(rule) => {
+                            slice.apply(rule.as_ref());
+                            Reply::Applied
+                        }
+                    };
+                    if outbox.send(reply).is_err() {
                         break;
                     }
                 }
@@ -775,18 +810,26 @@ impl Helper {
         })
     }
 
-    fn send(&mut self, part: Rows, whole: Whole) {
-        let sent = self.jobs.as_ref().map(|jobs| jobs.send((part, whole)));
+    fn send(&mut self, job: Job) {
+        let sent = self.jobs.as_ref().map(|jobs| jobs.send(job));
         if !matches!(sent, Some(Ok(()))) {
             self.stopped();
         }
     }
 
-    /// Waits for the job sent last; returns its statistics.
-    fn finish(&mut self) -> LossStats {
+    /// Waits for the answer to the job sent last.
+    fn finish(&mut self) -> Reply {
         match receive(&self.done) {
-            Ok(stats) => stats,
+            Ok(reply) => reply,
             Err(_) => self.stopped(),
+        }
+    }
+
+    /// Waits for the statistics of the share sent last.
+    fn stats(&mut self) -> LossStats {
+        match self.finish() {
+            Reply::Stats(stats) => stats,
+            _ => unreachable!("a share is answered with its statistics"),
         }
     }
 
@@ -817,6 +860,17 @@ enum Helpers {
     /// share no weight, so the split costs no extra arithmetic, and the critic's gradients
     /// land straight in the optimiser's buffer, in slots the actor's never touch.
     Critic(Helper),
+}
+
+impl Helpers {
+    /// The helpers a step on `threads` threads uses.
+    fn in_use(&mut self, threads: usize) -> &mut [Helper] {
+        match self {
+            Helpers::Critic(critic) if threads >= 2 => std::slice::from_mut(critic),
+            Helpers::Critic(_) => &mut [],
+            Helpers::Rows(helpers) => &mut helpers[..threads - 1],
+        }
+    }
 }
 
 /// What every share of a minibatch is weighed by, decided by the whole minibatch: per depth,
@@ -855,24 +909,29 @@ impl Objective {
     ) -> Result<Objective> {
         let threads = update_threads.most();
         ensure!(threads >= 1, "a minibatch step needs at least one thread");
-        let gradients = adam.gradients();
         let by_network = cfg.algo == Algo::Ppo && threads >= 2;
         let spares: Vec<Tensor> = match by_network {
             true => Vec::new(),
             false => (1..threads).map(|_| adam.spare_gradients()).collect(),
         };
-        let buffers: Vec<Tensor> = std::iter::once(&gradients)
+        let buffers: Vec<Tensor> = std::iter::once(&adam.gradients())
             .chain(&spares)
             .map(Tensor::shallow_clone)
             .collect();
         let main = Replica::new(vs, adam, &buffers, cfg.algo)?;
+        let slices = adam.slices(threads, &spares);
         let helpers = if by_network {
             let critic = Replica::new(vs, adam, &buffers, cfg.algo)?;
-            Helpers::Critic(Helper::start(critic, cfg, Share::Critic)?)
+            Helpers::Critic(Helper::start(
+                critic,
+                slices[1].share(),
+                cfg,
+                Share::Critic,
+            )?)
         } else {
-            let share = spares.iter().map(|buffer| {
+            let share = spares.iter().zip(&slices[1..]).map(|(buffer, slice)| {
                 let replica = Replica::new(vs, adam, std::slice::from_ref(buffer), cfg.algo)?;
-                Helper::start(replica, cfg, Share::Rows { first: false })
+                Helper::start(replica, slice.share(), cfg, Share::Rows { first: false })
             });
             Helpers::Rows(share.collect::<Result<_>>()?)
         };
@@ -884,8 +943,10 @@ impl Objective {
             cfg,
             main,
             helpers,
-            gradients,
             spares,
+            slices,
+            block_norms: Vec::new(),
+            stepped_on: threads,
             threads,
             trial,
             choice: None,
@@ -903,8 +964,9 @@ impl Objective {
         self.choice.take()
     }
 
-    /// Adds the gradient of the loss on the minibatch `rows` to the optimiser's buffer;
-    /// returns the loss and its statistics.
+    /// Adds the gradient of the loss on the minibatch `rows` to the optimiser's buffer and
+    /// takes its norm; returns the loss and its statistics. [`Objective::apply`] takes the
+    /// optimiser's step from it.
     pub fn minibatch(&mut self, batch: &Batch, rows: &[i64]) -> LossStats {
         let Some(threads) = self.trial.as_ref().map(ThreadTrial::next_threads) else {
             return self.step(batch, rows, self.threads);
@@ -919,27 +981,86 @@ impl Objective {
         stats
     }
 
-    /// [`Objective::minibatch`] on `threads` threads (at most the objective's).
+    /// The optimiser's step from the gradient of the last [`Objective::minibatch`], on the
+    /// threads that took it: Adam at learning rate `lr`, the gradient clipped to a norm of
+    /// `max_grad_norm`. Returns the norm before clipping (not finite: the step was skipped,
+    /// see [`Adam::rule`]).
+    pub fn apply(&mut self, adam: &mut Adam, lr: f64, max_grad_norm: f64) -> f64 {
+        let block_norms = std::mem::take(&mut self.block_norms);
+        assert!(!block_norms.is_empty(), "a step follows a minibatch");
+        let (norm, rule) = adam.rule(&block_norms, lr, max_grad_norm);
+        let job = || Job::Apply(rule);
+        let apply = |slice: &mut Slice| slice.apply(rule.as_ref());
+        self.on_slices(self.stepped_on, job, apply, |reply| match reply {
+            Reply::Applied => (),
+            _ => unreachable!("a step's part is answered when taken"),
+        });
+        norm
+    }
+
+    /// [`Objective::minibatch`] on `threads` threads (at most the objective's): the gradient,
+    /// its shares summed, and the squared norm of its blocks.
     fn step(&mut self, batch: &Batch, rows: &[i64], threads: usize) -> LossStats {
+        let stats = self.gradient(batch, rows, threads);
+        let norms = self.on_slices(
+            threads,
+            || Job::Sum,
+            Slice::sum,
+            |reply| match reply {
+                Reply::Norms(norms) => norms,
+                _ => unreachable!("a sum is answered with its norms"),
+            },
+        );
+        self.block_norms = norms.concat();
+        self.stepped_on = threads;
+        stats
+    }
+
+    /// `here` on every slice of the optimiser's buffers in turn, but for those of the helpers
+    /// a step on `threads` threads uses, which take theirs (as `job`) meanwhile; their
+    /// results (read from a helper's reply by `answer`) in the slices' order.
+    fn on_slices<T>(
+        &mut self,
+        threads: usize,
+        job: impl Fn() -> Job,
+        here: impl Fn(&mut Slice) -> T,
+        answer: impl Fn(Reply) -> T,
+    ) -> Vec<T> {
+        let helpers = self.helpers.in_use(threads);
+        for helper in helpers.iter_mut() {
+            helper.send(job());
+        }
+        let first = here(&mut self.slices[0]);
+        let rest: Vec<T> = self.slices[helpers.len() + 1..]
+            .iter_mut()
+            .map(&here)
+            .collect();
+        let mut results = vec![first];
+        results.extend(helpers.iter_mut().map(|helper| answer(helper.finish())));
+        results.extend(rest);
+        results
+    }
+
+    /// The gradient of [`Objective::step`], its shares in their buffers.
+    fn gradient(&mut self, batch: &Batch, rows: &[i64], threads: usize) -> LossStats {
         let depths = if self.cfg.algo == Algo::Ppo {
             1
         } else {
             self.cfg.depth + 1
         };
         assert!(!rows.is_empty(), "a minibatch needs rows");
-        let helpers: &mut [Helper] = match &mut self.helpers {
-            Helpers::Critic(critic) if threads >= 2 => {
-                let part = Rows::gather(batch, rows, depths);
-                let whole = Whole::of(&self.cfg, std::slice::from_ref(&part));
-                critic.send(part.clone(), whole.clone());
-                self.main.pack(Share::Actor);
-                let mut stats = self.main.step(&self.cfg, &part, &whole, Share::Actor);
-                stats.add(&critic.finish());
-                return stats;
-            }
-            Helpers::Critic(_) => &mut [],
-            Helpers::Rows(helpers) => &mut helpers[..threads - 1],
-        };
+        if let Helpers::Critic(critic) = &mut self.helpers
+            && threads >= 2
+        {
+            let part = Rows::gather(batch, rows, depths);
+            let whole = Whole::of(&self.cfg, std::slice::from_ref(&part));
+            critic.send(Job::Share(part.clone(), whole.clone()));
+            self.main.pack(Share::Actor);
+            let mut stats = self.main.step(&self.cfg, &part, &whole, Share::Actor);
+            stats.add(&critic.stats());
+            return stats;
+        }
+        let helpers = self.helpers.in_use(threads);
         let share = rows.len().div_ceil(self.spares.len() + 1);
         let parts: Vec<Rows> = rows
             .chunks(share)
@@ -951,7 +1072,7 @@ impl Objective {
         let mut parts = parts.into_iter().enumerate();
         let mut here: Vec<(usize, Rows)> = parts.by_ref().take(1).collect();
         for (helper, (_, part)) in helpers.iter_mut().zip(parts.by_ref().take(on_helpers)) {
-            helper.send(part, whole.clone());
+            helper.send(Job::Share(part, whole.clone()));
         }
         here.extend(parts);
         let first = Share::Rows { first: true };
@@ -966,17 +1087,10 @@ impl Objective {
             .collect();
         self.main.direct(0);
         for (i, helper) in helpers[..on_helpers].iter_mut().enumerate() {
-            stats.push((i + 1, helper.finish()));
+            stats.push((i + 1, helper.stats()));
         }
         // In the shares' order, whoever took them.
         stats.sort_by_key(|(i, _)| *i);
-        let total = values_mut(&mut self.gradients);
-        for spare in &mut self.spares[..stats.len() - 1] {
-            for (t, g) in total.iter_mut().zip(values_mut(spare)) {
-                *t += *g;
-                *g = 0.0;
-            }
-        }
         let mut sum = LossStats::default();
         for (_, s) in &stats {
             sum.add(s);
@@ -1646,6 +1760,60 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// The optimiser's step is shared out by slices of its buffers: whether a step takes them
+    /// on one thread or two, it lands on the same weights, float for float.
+    #[test]
+    fn whole_steps_land_on_the_same_weights_on_one_thread_or_two() {
+        use crate::thread_trial::FIRST_STEPS;
+        let (two, timed, one) = (
+            UpdateThreads::Exactly(2),
+            UpdateThreads::FasterOf(2),
+            UpdateThreads::Exactly(1),
+        );
+        // The timed objective's first steps take turns on one thread and two; PPO's threads
+        // split no rows, so one thread gives its two threads' floats too.
+        let cases = [
+            (Algo::Ptn, 2, timed),
+            (Algo::Ppn, 2, timed),
+            (Algo::Ppo, 0, timed),
+            (Algo::Ppo, 0, one),
+        ];
+        for (algo, depth, other) in cases {
+            let run = |threads| {
+                let (vs, _model, batch, cfg) = fixture(algo, depth, 0.01);
+                let mut adam = Adam::new(&vs, 1e-5);
+                let mut objective = Objective::new(&vs, &adam, cfg, threads).unwrap();
+                let rows = minibatch_rows();
+                let mut weights = vec![sorted_weights(&vs)];
+                for _ in 0..FIRST_STEPS + 2 {
+                    objective.minibatch(&batch, &rows);
+                    let norm = objective.apply(&mut adam, 1e-3, 0.5);
+                    assert!(norm > 0.0, "{algo}: a gradient");
+                    weights.push(sorted_weights(&vs));
+                }
+                weights
+            };
+            let (want, got) = (run(two), run(other));
+            assert!(
+                want.windows(2).all(|w| w[0] != w[1]),
+                "{algo}: every step moves"
+            );
+            for (k, (g, w)) in got.iter().zip(&want).enumerate() {
+                assert!(
+                    g == w,
+                    "{algo} with {other:?}, step {k}: not two threads' weights"
+                );
+            }
+        }
+    }
+
+    /// Every variable's values, in the order of their names.
+    fn sorted_weights(vs: &nn::VarStore) -> Vec<f32> {
+        let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        vars.iter().flat_map(|(_, var)| floats(var)).collect()
     }
 
     /// The PTN/PPN cases every test runs: (algo, d, entropy coefficient).

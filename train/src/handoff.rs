@@ -1,8 +1,9 @@
-//! Handing a minibatch's shares between the threads of one step. Both halves of a step end
-//! close together, and between steps the main thread's Adam step and the next minibatch's
-//! gathering take tens of microseconds: a receiver that polls through such gaps skips a
-//! sleeping thread's wake-up, tens of microseconds under a hypervisor, twice a step. A longer
-//! gap, such as an iteration's collection, costs [`POLL`] of spinning before the thread sleeps.
+//! Handing a minibatch's shares between the threads of one step. Both halves of each of a
+//! step's three phases (the gradient's shares, their sum and norm, the optimiser's update) end
+//! close together, and between steps the next minibatch's gathering takes microseconds: a
+//! receiver that polls through such gaps skips a sleeping thread's wake-up, tens of
+//! microseconds under a hypervisor, three times a step. A longer gap, such as an iteration's
+//! collection, costs [`POLL`] of spinning before the thread sleeps.
 
 use std::sync::mpsc;
 use std::time::{Duration, Instant};

@@ -252,7 +252,9 @@ impl Updater {
             order.shuffle(&mut self.rng);
             for rows in order.chunks(self.cfg.minibatch_size) {
                 let stats = self.objective.minibatch(batch, rows);
-                let norm = self.adam.step(learning_rate, self.cfg.max_grad_norm);
+                let norm =
+                    self.objective
+                        .apply(&mut self.adam, learning_rate, self.cfg.max_grad_norm);
                 gradient_steps += 1;
                 if !norm.is_finite() {
                     skipped += 1;
