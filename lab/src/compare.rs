@@ -244,12 +244,9 @@ fn common_stretch(g: &Group) -> Option<(Vec<Returns>, u64)> {
     Some((cut, steps))
 }
 
-/// The mean return of the last `last` episodes of each run that finished one, up to the
-/// group's common step.
-fn final_returns(g: &Group, last: usize) -> Vec<f64> {
-    let Some((runs, _)) = common_stretch(g) else {
-        return vec![];
-    };
+/// The mean return of the last `last` episodes of each run that finished one, given the runs
+/// cut at their group's common step.
+fn final_returns(runs: &[Returns], last: usize) -> Vec<f64> {
     runs.iter()
         .filter(|returns| !returns.is_empty())
         .map(|returns| {
@@ -307,8 +304,8 @@ fn print_table(out: &mut impl Write, groups: &[Group], last: usize) -> std::io::
         "task", "group", "runs", "steps"
     )?;
     for g in groups {
-        let returns = final_returns(g, last);
-        let steps = common_stretch(g).map_or(0, |(_, steps)| steps);
+        let (runs, steps) = common_stretch(g).unwrap_or_default();
+        let returns = final_returns(&runs, last);
         writeln!(
             out,
             "{:<tasks$} {:<width$} {:>5} {:>10}  {}",
@@ -388,8 +385,9 @@ mod tests {
         );
         assert_eq!(labels, [("PPO", 2), (&slow, 1), (&fast, 1)]);
         // The last episode of each seed, averaged over seeds.
-        assert_eq!(final_returns(&groups[0], 1), [3.0, 7.0]);
-        assert_eq!(final_returns(&groups[0], 2), [2.0, 6.0]);
+        let (cut, _) = common_stretch(&groups[0]).unwrap();
+        assert_eq!(final_returns(&cut, 1), [3.0, 7.0]);
+        assert_eq!(final_returns(&cut, 2), [2.0, 6.0]);
         assert!(repeated_seeds(&groups[0]).is_empty());
         // PPO has no depth: runs that differ in it alone are seeds of one group.
         let mut deeper = config(Algo::Ppo, 1);
@@ -418,7 +416,8 @@ mod tests {
         let last = drawn.points.last().unwrap();
         assert_eq!(*last, (400.0, 2.0, 1.0));
         // The final returns stop where the curve does: seed 0's later 9s are left out.
-        assert_eq!(final_returns(&groups[0], 1), [1.0, 3.0]);
+        let (cut, _) = common_stretch(&groups[0]).unwrap();
+        assert_eq!(final_returns(&cut, 1), [1.0, 3.0]);
         let unstarted = group(vec![run(config(Algo::Ppo, 1), &[])]).unwrap();
         assert!(band(&unstarted[0]).is_none(), "nothing to draw");
         // A seed that has not finished an episode yet is left out of its group's curve.
