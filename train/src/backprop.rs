@@ -589,6 +589,10 @@ pub struct Objective {
     threads: usize,
     /// `UpdateThreads::FasterOf`'s timing of one thread against the most.
     trial: Option<ThreadTrial>,
+    /// When the step under way began, where the trial times it: a step is timed from its
+    /// [`Objective::minibatch`] to the end of its [`Objective::apply`], whose share of the
+    /// work also depends on the threads.
+    timed_since: Option<Instant>,
     /// The trial's latest choice, until [`Objective::take_choice`] takes it.
     choice: Option<ThreadChoice>,
 }
@@ -949,6 +953,7 @@ impl Objective {
             stepped_on: threads,
             threads,
             trial,
+            timed_since: None,
             choice: None,
         })
     }
@@ -968,17 +973,14 @@ impl Objective {
     /// takes its norm; returns the loss and its statistics. [`Objective::apply`] takes the
     /// optimiser's step from it.
     pub fn minibatch(&mut self, batch: &Batch, rows: &[i64]) -> LossStats {
-        let Some(threads) = self.trial.as_ref().map(ThreadTrial::next_threads) else {
-            return self.step(batch, rows, self.threads);
+        let threads = match &self.trial {
+            Some(trial) => {
+                self.timed_since = Some(Instant::now());
+                trial.next_threads()
+            }
+            None => self.threads,
         };
-        let started = Instant::now();
-        let stats = self.step(batch, rows, threads);
-        let trial = self.trial.as_mut().expect("a trial under way");
-        if let Some(choice) = trial.record(started.elapsed()) {
-            self.threads = choice.threads;
-            self.choice = Some(choice);
-        }
-        stats
+        self.step(batch, rows, threads)
     }
 
     /// The optimiser's step from the gradient of the last [`Objective::minibatch`], on the
@@ -995,6 +997,13 @@ impl Objective {
             Reply::Applied => (),
             _ => unreachable!("a step's part is answered when taken"),
         });
+        if let Some(started) = self.timed_since.take() {
+            let trial = self.trial.as_mut().expect("a trial under way");
+            if let Some(choice) = trial.record(started.elapsed()) {
+                self.threads = choice.threads;
+                self.choice = Some(choice);
+            }
+        }
         norm
     }
 
@@ -1728,10 +1737,16 @@ mod tests {
             );
             let mut timed = objective(UpdateThreads::FasterOf(2));
             let rows = minibatch_rows();
+            // Each step's optimiser step at learning rate 0 keeps the weights, so every step
+            // takes the same gradient; the trial times a step up to the end of its apply.
             let mut step = |objective: &mut Objective| {
                 adam.zero_grad();
                 let stats = objective.minibatch(&batch, &rows);
-                (floats(&adam.gradients()), stats.total, stats.entropy)
+                let got = (floats(&adam.gradients()), stats.total, stats.entropy);
+                let chosen_early = objective.take_choice();
+                objective.apply(&mut adam, 0.0, f64::INFINITY);
+                assert!(chosen_early.is_none(), "a choice before the step's apply");
+                got
             };
             // Two threads take turns with one (the calling thread alone taking both shares):
             // every step gives what two threads give, float for float.
