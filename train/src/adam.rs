@@ -427,7 +427,17 @@ fn update_avx512(rule: &Rule, b: Buffers) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
     use tch::Device;
+
+    /// `n` floats uniform within ±2, from `seed`. Not libtorch's generator: it is global, so
+    /// tests that seed it beside these would change the draws between two runs of one test
+    /// (and these would change theirs).
+    fn draw(seed: u64, n: usize) -> Vec<f32> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        (0..n).map(|_| rng.random_range(-2.0..2.0)).collect()
+    }
 
     impl Adam {
         /// A step on one thread, with no spare gradients.
@@ -444,16 +454,17 @@ mod tests {
     fn a_step_is_the_same_on_any_number_of_threads() {
         // Variables of odd lengths over several norm blocks, a gradient and a spare.
         let run = |threads: usize| {
-            tch::manual_seed(5);
             let vs = nn::VarStore::new(Device::Cpu);
-            for (name, len) in [("a", 3 * NORM_BLOCK + 5), ("b", 3), ("c", NORM_BLOCK / 2)] {
-                let _ = vs.root().randn(name, &[len as i64], 0.0, 1.0);
+            let vars = [("a", 3 * NORM_BLOCK + 5), ("b", 3), ("c", NORM_BLOCK / 2)];
+            for (seed, (name, len)) in (1..).zip(vars) {
+                let _ = vs
+                    .root()
+                    .var_copy(name, &Tensor::from_slice(&draw(seed, len)));
             }
             let mut adam = Adam::new(&vs, 1e-8);
-            let len = adam.params.numel() as i64;
-            let spare = Tensor::randn([len], (Kind::Float, Device::Cpu));
-            adam.gradients()
-                .copy_(&Tensor::randn([len], (Kind::Float, Device::Cpu)));
+            let len = adam.params.numel();
+            let spare = Tensor::from_slice(&draw(10, len));
+            adam.gradients().copy_(&Tensor::from_slice(&draw(11, len)));
             let sum = Vec::<f32>::try_from(&adam.gradients() + &spare).unwrap();
             let mut slices = adam.slices(threads, std::slice::from_ref(&spare));
             assert_eq!(slices.len(), threads);
@@ -514,11 +525,7 @@ mod tests {
     #[test]
     fn every_width_computes_the_same_step_and_clears_the_gradient() {
         let n = 1000 + 7; // whole vectors and a tail
-        let draw = |seed: i64| {
-            tch::manual_seed(seed);
-            Vec::<f32>::try_from(Tensor::randn([n as i64], (Kind::Float, Device::Cpu))).unwrap()
-        };
-        let (params, m, v, grads) = (draw(1), draw(2), draw(3), draw(4));
+        let (params, m, v, grads) = (draw(1, n), draw(2, n), draw(3, n), draw(4, n));
         let v: Vec<f32> = v.iter().map(|x| x * x).collect();
         let rule = Rule {
             scale: 0.7,

@@ -1692,7 +1692,7 @@ mod tests {
             for rows in [minibatch_rows(), vec![7]] {
                 let ((one, one_grads), (two, two_grads)) = (step(1, &rows), step(2, &rows));
                 let case = format!("{algo} d={depth}, {} rows", rows.len());
-                assert_close(&two_grads, &one_grads, 1e-6, &case);
+                assert_close(&two_grads, &one_grads, REORDERED, &case);
                 if algo == Algo::Ppo {
                     assert_eq!(two_grads, one_grads, "{case}: the same gradient");
                     assert_eq!(two.total, one.total, "{case}: the same loss");
@@ -1716,7 +1716,7 @@ mod tests {
                 assert_eq!(lists(&two).len(), lists(&one).len(), "{case}");
                 for (got, want, what) in pairs {
                     assert!(
-                        (got - want).abs() <= 1e-6 * (1.0 + want.abs()),
+                        (got - want).abs() <= f64::from(REORDERED) * (1.0 + want.abs()),
                         "{case} {what}: {got} vs {want}"
                     );
                 }
@@ -1754,7 +1754,7 @@ mod tests {
             assert_close(
                 &step(&mut one).0,
                 &want.0,
-                1e-6,
+                REORDERED,
                 &format!("{algo}: one share"),
             );
             for k in 1..=FIRST_STEPS + 1 {
@@ -1796,8 +1796,22 @@ mod tests {
             (Algo::Ppo, 0, one),
         ];
         for (algo, depth, other) in cases {
+            // One fixture for both runs, each starting from its first weights: a second
+            // fixture could draw other values, libtorch's generator being shared with tests
+            // running beside this one.
+            let (vs, _model, batch, cfg) = fixture(algo, depth, 0.01);
+            let start: Vec<(String, Tensor)> = vs
+                .variables()
+                .into_iter()
+                .map(|(name, var)| (name, var.detach().copy()))
+                .collect();
             let run = |threads| {
-                let (vs, _model, batch, cfg) = fixture(algo, depth, 0.01);
+                let vars = vs.variables();
+                tch::no_grad(|| {
+                    for (name, values) in &start {
+                        vars[name].shallow_clone().copy_(values);
+                    }
+                });
                 let mut adam = Adam::new(&vs, 1e-5);
                 let mut objective = Objective::new(&vs, &adam, cfg, threads).unwrap();
                 let rows = minibatch_rows();
@@ -1830,6 +1844,11 @@ mod tests {
         vars.sort_by(|a, b| a.0.cmp(&b.0));
         vars.iter().flat_map(|(_, var)| floats(var)).collect()
     }
+
+    /// How far shares' summed gradient (and loss) may stray from one thread's over the
+    /// minibatch whole, relative to the largest: the same f32 terms added in another order,
+    /// which moves a sum by some ulps of its largest terms (1.2e-6 seen on one fixture).
+    const REORDERED: f32 = 1e-5;
 
     /// The PTN/PPN cases every test runs: (algo, d, entropy coefficient).
     const TREE_CASES: [(Algo, usize, f64); 4] = [
