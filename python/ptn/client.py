@@ -37,14 +37,18 @@ def stubs():
         from grpc_tools import protoc
 
         proto = _proto_path()
-        out = tempfile.mkdtemp(prefix="ptn-stubs-")
-        code = protoc.main(
-            ["grpc_tools.protoc", f"-I{proto.parent}", f"--python_out={out}", f"--grpc_python_out={out}", str(proto)]
-        )
-        if code != 0:
-            raise RuntimeError(f"grpc_tools.protoc failed on {proto} (exit {code})")
-        sys.path.insert(0, out)
-        _stubs = (importlib.import_module("ptn_pb2"), importlib.import_module("ptn_pb2_grpc"))
+        # Imported modules stay loaded, so the generated files need not outlive the import.
+        with tempfile.TemporaryDirectory(prefix="ptn-stubs-") as out:
+            code = protoc.main(
+                ["grpc_tools.protoc", f"-I{proto.parent}", f"--python_out={out}", f"--grpc_python_out={out}", str(proto)]
+            )
+            if code != 0:
+                raise RuntimeError(f"grpc_tools.protoc failed on {proto} (exit {code})")
+            sys.path.insert(0, out)
+            try:
+                _stubs = (importlib.import_module("ptn_pb2"), importlib.import_module("ptn_pb2_grpc"))
+            finally:
+                sys.path.remove(out)
     return _stubs
 
 
