@@ -163,9 +163,10 @@ pub struct Config {
     /// rows, and their gradients are summed into one Adam step (the same update up to float
     /// rounding); PPO's actor and critic take one thread each (the same update exactly), so
     /// PPO uses two at most. The sum and the Adam step are shared over the same threads, by
-    /// slices of the optimiser's buffers, which changes no float. 0 times one thread against the machine's cores (at most 2: at
-    /// M = 64 more shares would be too small to pay for their threads) on the run's own
-    /// minibatch steps and runs on the faster, since which is faster differs from machine to
+    /// slices of the optimiser's buffers, which changes no float. 0 times one thread against
+    /// the machine's cores (at most 2: at M = 64 more shares would be too small to pay for
+    /// their threads) on the run's own minibatch steps, each up to the end of its Adam step,
+    /// and runs on the faster, since which is faster differs from machine to
     /// machine (`ptn bench learner` shows both). Its steps give the floats the most threads
     /// give, whichever count takes them: one thread takes the shares in turn, about a tenth
     /// slower than `update_threads = 1`, which takes a minibatch whole.
