@@ -440,15 +440,17 @@ struct Rows {
     act_dim: usize,
 }
 
-impl Clone for Rows {
-    fn clone(&self) -> Rows {
-        Rows {
-            obs: self.obs.shallow_clone(),
-            actions: self.actions.clone(),
-            targets: self.targets.clone(),
-            len: self.len,
-            act_dim: self.act_dim,
-        }
+/// Rows of the iteration's batch for a thread to gather itself: the thread that computes a
+/// share gathers it, in parallel with the others, into its own core's cache.
+struct Pick {
+    batch: Batch,
+    rows: Vec<i64>,
+    depths: usize,
+}
+
+impl Pick {
+    fn gather(&self) -> Rows {
+        Rows::gather(&self.batch, &self.rows, self.depths)
     }
 }
 
@@ -754,7 +756,7 @@ enum Share {
 /// What a helper is asked to do, in a step's order.
 enum Job {
     /// Its share of a minibatch's gradient.
-    Share(Rows, Whole),
+    Share(Pick, Whole),
     /// [`Slice::sum`] on its slice of the optimiser's buffers.
     Sum,
     /// [`Slice::apply`] on its slice.
@@ -791,7 +793,8 @@ impl Helper {
                 tch::set_num_threads(torch_threads);
                 while let Ok(job) = receive(&inbox) {
                     let reply = match job {
-                        Job::Share(part, whole) => {
+                        Job::Share(pick, whole) => {
+                            let part = pick.gather();
                             replica.pack(share);
                             Reply::Stats(replica.step(&cfg, &part, &whole, share))
                         }
@@ -885,16 +888,19 @@ struct Whole {
 }
 
 impl Whole {
-    fn of(cfg: &LossConfig, parts: &[Rows]) -> Whole {
+    /// The minibatch `rows` of `batch`, read where they lie, before any thread gathers them.
+    fn of(cfg: &LossConfig, batch: &Batch, rows: &[i64]) -> Whole {
         let present = if cfg.algo == Algo::Ppo {
-            vec![parts.iter().map(|part| part.len as f32).sum()]
+            vec![rows.len() as f32]
         } else {
-            (0..unrolled_states(cfg))
-                .map(|i| {
-                    let masks = parts.iter().flat_map(|part| {
-                        (0..part.len).map(move |j| part.target(i, j, columns::MASK))
-                    });
-                    masks.sum::<f32>().max(1.0)
+            let act_dim = batch.act_dim as usize;
+            let width = act_dim + columns::COUNT;
+            batch.lookahead[..unrolled_states(cfg)]
+                .iter()
+                .map(|table| {
+                    let table = values(table);
+                    let mask = |r: i64| table[r as usize * width + act_dim + columns::MASK];
+                    rows.iter().map(|&r| mask(r)).sum::<f32>().max(1.0)
                 })
                 .collect()
         };
@@ -1058,12 +1064,17 @@ impl Objective {
             self.cfg.depth + 1
         };
         assert!(!rows.is_empty(), "a minibatch needs rows");
+        let whole = Whole::of(&self.cfg, batch, rows);
+        let pick = |rows: &[i64]| Pick {
+            batch: batch.shallow_clone(),
+            rows: rows.to_vec(),
+            depths,
+        };
         if let Helpers::Critic(critic) = &mut self.helpers
             && threads >= 2
         {
+            critic.send(Job::Share(pick(rows), whole.clone()));
             let part = Rows::gather(batch, rows, depths);
-            let whole = Whole::of(&self.cfg, std::slice::from_ref(&part));
-            critic.send(Job::Share(part.clone(), whole.clone()));
             self.main.pack(Share::Actor);
             let mut stats = self.main.step(&self.cfg, &part, &whole, Share::Actor);
             stats.add(&critic.stats());
@@ -1071,27 +1082,20 @@ impl Objective {
         }
         let helpers = self.helpers.in_use(threads);
         let share = rows.len().div_ceil(self.spares.len() + 1);
-        let parts: Vec<Rows> = rows
-            .chunks(share)
-            .map(|r| Rows::gather(batch, r, depths))
-            .collect();
-        let whole = Whole::of(&self.cfg, &parts);
+        let shares: Vec<&[i64]> = rows.chunks(share).collect();
         // Shares 1..=helpers go to the helpers, the rest (the first at least) stay here.
-        let on_helpers = helpers.len().min(parts.len() - 1);
-        let mut parts = parts.into_iter().enumerate();
-        let mut here: Vec<(usize, Rows)> = parts.by_ref().take(1).collect();
-        for (helper, (_, part)) in helpers.iter_mut().zip(parts.by_ref().take(on_helpers)) {
-            helper.send(Job::Share(part, whole.clone()));
+        let on_helpers = helpers.len().min(shares.len() - 1);
+        for (helper, rows) in helpers.iter_mut().zip(&shares[1..=on_helpers]) {
+            helper.send(Job::Share(pick(rows), whole.clone()));
         }
-        here.extend(parts);
-        let first = Share::Rows { first: true };
-        self.main.pack(first);
+        self.main.pack(Share::Rows { first: true });
+        let here = std::iter::once(0).chain(on_helpers + 1..shares.len());
         let mut stats: Vec<(usize, LossStats)> = here
-            .iter()
-            .map(|(i, part)| {
-                self.main.direct(*i);
-                let share = Share::Rows { first: *i == 0 };
-                (*i, self.main.step(&self.cfg, part, &whole, share))
+            .map(|i| {
+                let part = Rows::gather(batch, shares[i], depths);
+                self.main.direct(i);
+                let share = Share::Rows { first: i == 0 };
+                (i, self.main.step(&self.cfg, &part, &whole, share))
             })
             .collect();
         self.main.direct(0);
@@ -1902,6 +1906,7 @@ mod tests {
         adam: Adam,
         layers: TreeLayers,
         input: Rows,
+        whole: Whole,
         cfg: LossConfig,
     }
 
@@ -1918,12 +1923,14 @@ mod tests {
             };
             layers.pack();
             let input = Rows::gather(&batch, &minibatch_rows(), depth + 1);
+            let whole = Whole::of(&cfg, &batch, &minibatch_rows());
             TreeCase {
                 vs,
                 model,
                 adam,
                 layers,
                 input,
+                whole,
                 cfg,
             }
         }
@@ -2050,13 +2057,12 @@ mod tests {
                 value: &head_values[1],
                 reward: &head_values[2],
             };
-            let whole = Whole::of(&case.cfg, std::slice::from_ref(&case.input));
             let (stats, grads) = tree_terms(
                 &case.cfg,
                 &case.input,
                 &outputs,
                 &floats(&log_std),
-                &whole,
+                &case.whole,
                 true,
             );
             let want_total = f64::try_from(want.detach()).unwrap();

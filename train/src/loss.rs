@@ -54,6 +54,15 @@ use columns::{ADVANTAGE, MASK, OLD_LOG_PROB, OLD_REWARD, OLD_VALUE, RETURN, REWA
 const TARGET_COLUMNS: i64 = columns::COUNT as i64;
 
 impl Batch {
+    /// The same tensors, for another thread of the update to read.
+    pub fn shallow_clone(&self) -> Batch {
+        Batch {
+            obs: self.obs.shallow_clone(),
+            lookahead: self.lookahead.iter().map(Tensor::shallow_clone).collect(),
+            act_dim: self.act_dim,
+        }
+    }
+
     pub fn new(s: Samples) -> Batch {
         let n = s.advantages.len();
         let act_dim = s.actions.len() / n;
