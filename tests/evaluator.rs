@@ -1585,6 +1585,15 @@ fn the_limits_benchmark_sets_every_figure_beside_its_limit() {
             threads,
             "{text}"
         );
+        // Two threads' share of one's rate, taken again beside the rows it sets limits for.
+        assert_eq!(
+            figures(&format!(
+                "our kernel on 2 threads at once beside the {learner} rows"
+            ))
+            .len(),
+            threads - 1,
+            "{text}"
+        );
     }
     for line in [
         figures("Act "),

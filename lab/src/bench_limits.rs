@@ -293,12 +293,6 @@ pub fn run(args: Args) -> Result<()> {
     let scale = |threads: usize| scaling(threads, widest, latent, hidden);
     let all_cores = scale(cores);
     let learner_threads = *thread_counts.last().unwrap();
-    let learner_scale = if learner_threads == cores {
-        all_cores
-    } else {
-        scale(learner_threads)
-    }
-    .best;
     out!(
         "our kernel at {widest} × {latent} × {hidden} on {cores} threads at once: {:.2}× one \
          thread's rate each at best, {:.2}× in the median of {GEMM_ROUNDS} rounds taking turns \
@@ -405,10 +399,23 @@ pub fn run(args: Args) -> Result<()> {
         )?;
     }
 
-    // The learner: PTN d = 2 and PPO in one process, on one update thread and on two.
+    // The learner: PTN d = 2 and PPO in one process, on one update thread and on two. What
+    // two threads keep of one's rate is taken again just before and after each algorithm's
+    // rows, the better counting: a host's phase moves within minutes, and a limit taken in
+    // another phase would misstate the rows' ratios.
     for (name, algo, depth) in [("PTN d=2", Algo::Ptn, 2), ("PPO", Algo::Ppo, 0)] {
+        let before = scale(learner_threads).best;
         let measured =
             bench_learner::measure_threads(task, algo, depth, &thread_counts, LEARNER_ITERATIONS)?;
+        let after = scale(learner_threads).best;
+        let learner_scale = before.max(after);
+        if learner_threads > 1 {
+            out!(
+                "our kernel on {learner_threads} threads at once beside the {name} rows: \
+                 {before:.2}× one thread's rate each before them, {after:.2}× after (the \
+                 limits of their {learner_threads}-thread rows count {learner_scale:.2}×)"
+            )?;
+        }
         let cfg = &measured[0].cfg;
         let rows = cfg.minibatch_size;
         let (h, l) = (cfg.hidden_dim, cfg.latent_dim);
