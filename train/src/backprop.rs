@@ -441,7 +441,8 @@ struct Rows {
 }
 
 /// Rows of the iteration's batch for a thread to gather itself: the thread that computes a
-/// share gathers it, in parallel with the others, into its own core's cache.
+/// share gathers it, in parallel with the others, into its own core's cache. The batch goes
+/// as shallow clones (a reference count each), a libtorch tensor being `Send` but not `Sync`.
 struct Pick {
     batch: Batch,
     rows: Vec<i64>,
@@ -454,6 +455,13 @@ impl Pick {
     }
 }
 
+/// Sample `r`'s row of one depth's look-ahead table (of [`Batch::lookahead`]): its action's
+/// `act_dim` values, then the target columns.
+fn lookahead_row(table: &[f32], act_dim: usize, r: i64) -> &[f32] {
+    let width = act_dim + columns::COUNT;
+    &table[r as usize * width..][..width]
+}
+
 impl Rows {
     fn gather(batch: &Batch, rows: &[i64], depths: usize) -> Rows {
         let obs_dim = batch.obs.size()[1] as usize;
@@ -464,13 +472,12 @@ impl Rows {
             let r = r as usize;
             x.extend_from_slice(&obs[r * obs_dim..(r + 1) * obs_dim]);
         }
-        let width = act_dim + columns::COUNT;
         let (mut actions, mut targets) = (Vec::new(), Vec::new());
         for table in &batch.lookahead[..depths] {
             let table = values(table);
             let (mut a, mut t) = (Vec::new(), Vec::new());
             for &r in rows {
-                let row = &table[r as usize * width..(r as usize + 1) * width];
+                let row = lookahead_row(table, act_dim, r);
                 a.extend_from_slice(&row[..act_dim]);
                 t.extend_from_slice(&row[act_dim..]);
             }
@@ -894,12 +901,11 @@ impl Whole {
             vec![rows.len() as f32]
         } else {
             let act_dim = batch.act_dim as usize;
-            let width = act_dim + columns::COUNT;
             batch.lookahead[..unrolled_states(cfg)]
                 .iter()
                 .map(|table| {
                     let table = values(table);
-                    let mask = |r: i64| table[r as usize * width + act_dim + columns::MASK];
+                    let mask = |r: i64| lookahead_row(table, act_dim, r)[act_dim + columns::MASK];
                     rows.iter().map(|&r| mask(r)).sum::<f32>().max(1.0)
                 })
                 .collect()
