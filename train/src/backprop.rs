@@ -23,8 +23,6 @@ use crate::report::LossStats;
 use crate::thread_trial::{ThreadChoice, ThreadTrial};
 use ptn_model::config::{Algo, UpdateThreads};
 
-const FLOAT: (Kind, tch::Device) = (Kind::Float, tch::Device::Cpu);
-
 /// The contiguous `f32` data of a tensor.
 fn values(t: &Tensor) -> &[f32] {
     debug_assert!(t.is_contiguous() && t.kind() == Kind::Float);
@@ -39,31 +37,91 @@ fn values_mut(t: &mut Tensor) -> &mut [f32] {
     unsafe { std::slice::from_raw_parts_mut(t.data_ptr() as *mut f32, t.numel()) }
 }
 
-/// A `[rows, cols]` tensor of `data`.
-fn matrix(data: &[f32], cols: usize) -> Tensor {
-    Tensor::from_slice(data).view([(data.len() / cols) as i64, cols as i64])
+/// A row-major matrix of activations or their gradients. The pass keeps its values out of
+/// libtorch: a tensor per layer and operation cost a dispatch and an allocation each, a sixth
+/// of a step at these sizes.
+#[derive(Clone, Debug)]
+struct Mat {
+    data: Vec<f32>,
+    cols: usize,
+}
+
+impl Mat {
+    fn new(data: Vec<f32>, cols: usize) -> Mat {
+        debug_assert!(cols > 0 && data.len().is_multiple_of(cols), "not a matrix");
+        Mat { data, cols }
+    }
+
+    fn zeros(rows: usize, cols: usize) -> Mat {
+        Mat::new(vec![0.0; rows * cols], cols)
+    }
+
+    fn rows(&self) -> usize {
+        self.data.len() / self.cols
+    }
+
+    /// The values of rows `first..first + count`.
+    fn row_block(&self, first: usize, count: usize) -> &[f32] {
+        &self.data[first * self.cols..(first + count) * self.cols]
+    }
+
+    /// Adds `other`'s values (a matrix of the same size) to this one's.
+    fn add(&mut self, other: &[f32]) {
+        assert_eq!(
+            self.data.len(),
+            other.len(),
+            "adding matrices of other sizes"
+        );
+        self.add_from_row(0, other);
+    }
+
+    /// Adds `other`'s values (whole rows, as wide as this one's) onto the rows from `first` on.
+    fn add_from_row(&mut self, first: usize, other: &[f32]) {
+        let block = &mut self.data[first * self.cols..];
+        assert!(
+            other.len() <= block.len() && other.len().is_multiple_of(self.cols),
+            "adding rows that do not fit"
+        );
+        for (x, y) in block.iter_mut().zip(other) {
+            *x += y;
+        }
+    }
+
+    /// Adds the first columns of `wider`'s rows (as many rows, at least as many columns).
+    fn add_left_columns(&mut self, wider: &Mat) {
+        assert!(
+            self.rows() == wider.rows() && self.cols <= wider.cols,
+            "adding the left columns of a matrix of other rows or fewer columns"
+        );
+        let rows = self.data.chunks_exact_mut(self.cols);
+        for (row, from) in rows.zip(wider.data.chunks_exact(wider.cols)) {
+            for (x, y) in row.iter_mut().zip(from) {
+                *x += y;
+            }
+        }
+    }
 }
 
 /// `dy ⊙ (1 − y²)`, in place in `dy`: the gradient through `y = tanh(x)`.
-fn through_tanh(dy: &mut Tensor, y: &Tensor) {
-    for (g, y) in values_mut(dy).iter_mut().zip(values(y)) {
+fn through_tanh(dy: &mut Mat, y: &Mat) {
+    for (g, y) in dy.data.iter_mut().zip(&y.data) {
         *g *= 1.0 - y * y;
     }
 }
 
 /// [`unit_row`] of every row; returns the norms.
-fn unit_rows(x: &mut Tensor, cols: usize) -> Vec<f32> {
-    values_mut(x).chunks_exact_mut(cols).map(unit_row).collect()
+fn unit_rows(x: &mut Mat) -> Vec<f32> {
+    x.data.chunks_exact_mut(x.cols).map(unit_row).collect()
 }
 
 /// The gradient through `s = u / max(‖u‖, 1e-6)` given `ds` and `s`: `(ds − s·⟨s, ds⟩)/‖u‖`,
 /// or `ds / 1e-6` where the norm was clamped.
-fn through_unit_rows(ds: &Tensor, s: &Tensor, norms: &[f32]) -> Tensor {
-    let cols = s.size()[1] as usize;
-    let mut du = ds.copy();
-    for ((g, s), &norm) in values_mut(&mut du)
-        .chunks_exact_mut(cols)
-        .zip(values(s).chunks_exact(cols))
+fn through_unit_rows(ds: &Mat, s: &Mat, norms: &[f32]) -> Mat {
+    let mut du = ds.clone();
+    for ((g, s), &norm) in du
+        .data
+        .chunks_exact_mut(s.cols)
+        .zip(s.data.chunks_exact(s.cols))
         .zip(norms)
     {
         let along = if norm > 1e-6 {
@@ -87,7 +145,7 @@ fn transpose_into(x: &[f32], rows: usize, cols: usize, t: &mut Vec<f32>) {
 }
 
 /// Rows of `[left | right]`.
-fn side_by_side(left: &[f32], left_cols: usize, right: &[f32], right_cols: usize) -> Tensor {
+fn side_by_side(left: &[f32], left_cols: usize, right: &[f32], right_cols: usize) -> Mat {
     let mut out = Vec::with_capacity(left.len() + right.len());
     for (l, r) in left
         .chunks_exact(left_cols)
@@ -96,12 +154,7 @@ fn side_by_side(left: &[f32], left_cols: usize, right: &[f32], right_cols: usize
         out.extend_from_slice(l);
         out.extend_from_slice(r);
     }
-    matrix(&out, left_cols + right_cols)
-}
-
-/// The first `cols` columns of every row.
-fn left_columns(x: &Tensor, cols: usize) -> Tensor {
-    x.narrow(1, 0, cols as i64).contiguous()
+    Mat::new(out, left_cols + right_cols)
 }
 
 /// A linear layer's weight `[out, in]` and bias (the network's variables) with their slots
@@ -181,23 +234,20 @@ impl Dense {
     }
 
     /// `y = x·Wᵀ + b`.
-    fn forward(&self, x: &Tensor) -> Tensor {
-        let x = values(x);
-        let rows = (x.len() / self.inputs) as i64;
-        let mut y = Tensor::empty([rows, self.outputs as i64], FLOAT);
-        let out = values_mut(&mut y);
+    fn forward(&self, x: &Mat) -> Mat {
         let bias = values(&self.bias);
-        for row in out.chunks_exact_mut(self.outputs) {
-            row.copy_from_slice(bias);
+        let mut y = Vec::with_capacity(x.rows() * self.outputs);
+        for _ in 0..x.rows() {
+            y.extend_from_slice(bias);
         }
-        gemm_accumulate(x, self.input_major.all(), out);
-        y
+        gemm_accumulate(&x.data, self.input_major.all(), &mut y);
+        Mat::new(y, self.outputs)
     }
 
     /// Adds this layer's share of the gradient, `dW = dyᵀ·x` and `db = Σ_rows dy`.
-    fn accumulate(&mut self, x: &Tensor, dy: &Tensor) {
+    fn accumulate(&mut self, x: &Mat, dy: &Mat) {
         let (outputs, inputs) = (self.outputs, self.inputs);
-        let (x, dy) = (values(x), values(dy));
+        let (x, dy) = (&x.data[..], &dy.data[..]);
         let rows = dy.len() / outputs;
         transpose_into(dy, rows, outputs, &mut self.dy_transposed);
         self.x_packed.repack(x, rows, inputs);
@@ -216,11 +266,9 @@ impl Dense {
     }
 
     /// `dx = dy·W`.
-    fn input_grad(&self, dy: &Tensor) -> Tensor {
-        let dy = values(dy);
-        let rows = (dy.len() / self.outputs) as i64;
-        let mut dx = Tensor::zeros([rows, self.inputs as i64], FLOAT);
-        gemm_accumulate(dy, self.output_major.all(), values_mut(&mut dx));
+    fn input_grad(&self, dy: &Mat) -> Mat {
+        let mut dx = Mat::zeros(dy.rows(), self.inputs);
+        gemm_accumulate(&dy.data, self.output_major.all(), &mut dx.data);
         dx
     }
 }
@@ -240,8 +288,8 @@ impl Mlp {
 /// What an [`Mlp`]'s forward pass keeps for its backward pass.
 struct MlpPass {
     /// The input of every layer.
-    inputs: Vec<Tensor>,
-    out: Tensor,
+    inputs: Vec<Mat>,
+    out: Mat,
 }
 
 impl Mlp {
@@ -255,13 +303,13 @@ impl Mlp {
         })
     }
 
-    fn forward(&self, x: Tensor) -> MlpPass {
+    fn forward(&self, x: Mat) -> MlpPass {
         let mut inputs = Vec::with_capacity(self.layers.len());
         let mut h = x;
         for (i, layer) in self.layers.iter().enumerate() {
             let mut next = layer.forward(&h);
             if i + 1 < self.layers.len() || self.tanh_out {
-                tanh_in_place(values_mut(&mut next));
+                tanh_in_place(&mut next.data);
             }
             inputs.push(h);
             h = next;
@@ -271,7 +319,7 @@ impl Mlp {
 
     /// Accumulates the layers' gradients from `d_out`; returns the input's gradient when
     /// asked for.
-    fn backward(&mut self, pass: &MlpPass, mut d_out: Tensor, input_grad: bool) -> Option<Tensor> {
+    fn backward(&mut self, pass: &MlpPass, mut d_out: Mat, input_grad: bool) -> Option<Mat> {
         if self.tanh_out {
             through_tanh(&mut d_out, &pass.out);
         }
@@ -430,7 +478,7 @@ struct PolicyRow {
 /// The rows of a minibatch, gathered from the iteration's batch.
 struct Rows {
     /// `[M, obs_dim]` observations.
-    obs: Tensor,
+    obs: Mat,
     /// Per depth 0..=d: `[M, act_dim]` actions and `M` rows of the target columns.
     actions: Vec<Vec<f32>>,
     targets: Vec<Vec<f32>>,
@@ -485,7 +533,7 @@ impl Rows {
             targets.push(t);
         }
         Rows {
-            obs: matrix(&x, obs_dim),
+            obs: Mat::new(x, obs_dim),
             actions,
             targets,
             len: rows.len(),
@@ -609,33 +657,27 @@ pub struct Objective {
 /// One transition's forward pass, kept for its backward pass.
 struct Transition {
     /// `[u_j, a]`, the input of layer j.
-    inputs: [Tensor; 2],
+    inputs: [Mat; 2],
     /// `tanh` outputs of the two layers.
-    outputs: [Tensor; 2],
+    outputs: [Mat; 2],
     norms: Vec<f32>,
-    next: Tensor,
+    next: Mat,
 }
 
 impl TreeLayers {
-    fn transition(
-        &self,
-        state: &Tensor,
-        action: &[f32],
-        latent: usize,
-        act_dim: usize,
-    ) -> Transition {
-        let mut u = state.shallow_clone();
+    fn transition(&self, state: &Mat, action: &[f32], act_dim: usize) -> Transition {
+        let mut u = state.clone();
         let mut inputs = Vec::with_capacity(2);
         let mut outputs = Vec::with_capacity(2);
         for layer in &self.transition {
-            let input = side_by_side(values(&u), latent, action, act_dim);
+            let input = side_by_side(&u.data, u.cols, action, act_dim);
             let mut out = layer.forward(&input);
-            tanh_in_place(values_mut(&mut out));
-            u = &u + &out;
+            tanh_in_place(&mut out.data);
+            u.add(&out.data);
             inputs.push(input);
             outputs.push(out);
         }
-        let norms = unit_rows(&mut u, latent);
+        let norms = unit_rows(&mut u);
         Transition {
             inputs: [inputs.remove(0), inputs.remove(0)],
             outputs: [outputs.remove(0), outputs.remove(0)],
@@ -645,13 +687,13 @@ impl TreeLayers {
     }
 
     /// The gradient on the transition's input state, accumulating its layers' gradients.
-    fn transition_backward(&mut self, pass: &Transition, d_next: &Tensor, latent: usize) -> Tensor {
+    fn transition_backward(&mut self, pass: &Transition, d_next: &Mat) -> Mat {
         let mut du = through_unit_rows(d_next, &pass.next, &pass.norms);
         for j in (0..2).rev() {
-            let mut dq = du.copy();
+            let mut dq = du.clone();
             through_tanh(&mut dq, &pass.outputs[j]);
             self.transition[j].accumulate(&pass.inputs[j], &dq);
-            du += left_columns(&self.transition[j].input_grad(&dq), latent);
+            du.add_left_columns(&self.transition[j].input_grad(&dq));
         }
         du
     }
@@ -1128,11 +1170,10 @@ fn unrolled_states(cfg: &LossConfig) -> usize {
     }
 }
 
-/// The sizes of one minibatch's pass: M rows, d head depths, V states.
+/// The sizes of one minibatch's pass: M rows, V states.
 #[derive(Clone, Copy)]
 struct TreeShape {
     rows: usize,
-    depth: usize,
     states: usize,
     latent: usize,
     act_dim: usize,
@@ -1144,7 +1185,7 @@ struct TreePass {
     shape: TreeShape,
     encoded: MlpPass,
     /// ŝ⁰, the encoder's output projected onto the unit sphere, and the norms it divided by.
-    s0: Tensor,
+    s0: Mat,
     encoder_norms: Vec<f32>,
     /// `ŝ^{i+1} = f_tr(ŝ^i, a_{t+i})` for i < V − 1.
     transitions: Vec<Transition>,
@@ -1159,10 +1200,10 @@ struct TreePass {
 impl TreePass {
     fn heads(&self) -> HeadOutputs<'_> {
         HeadOutputs {
-            mean: values(&self.policy.out),
+            mean: &self.policy.out.data,
             action: &self.head_actions,
-            value: values(&self.value.out),
-            reward: values(&self.reward.out),
+            value: &self.value.out.data,
+            reward: &self.reward.out.data,
         }
     }
 }
@@ -1192,34 +1233,31 @@ impl TreeLayers {
     fn forward(&self, input: &Rows, cfg: &LossConfig) -> TreePass {
         let (d, states_count) = (cfg.depth, unrolled_states(cfg));
         let (m, act_dim) = (input.len, input.act_dim);
-        let encoded = self.encoder.forward(input.obs.shallow_clone());
-        let latent = encoded.out.size()[1] as usize;
-        let mut s0 = encoded.out.copy();
-        let encoder_norms = unit_rows(&mut s0, latent);
+        let encoded = self.encoder.forward(input.obs.clone());
+        let latent = encoded.out.cols;
+        let mut s0 = encoded.out.clone();
+        let encoder_norms = unit_rows(&mut s0);
         let mut transitions: Vec<Transition> = Vec::with_capacity(states_count - 1);
         for i in 0..states_count - 1 {
             let from = transitions.last().map_or(&s0, |t| &t.next);
-            let pass = self.transition(from, &input.actions[i], latent, act_dim);
+            let pass = self.transition(from, &input.actions[i], act_dim);
             transitions.push(pass);
         }
-        let states: Vec<&Tensor> = std::iter::once(&s0)
-            .chain(transitions.iter().map(|t| &t.next))
-            .collect();
-        let all_states = Tensor::cat(&states, 0);
-        let head_states = all_states.narrow(0, 0, (d * m) as i64);
+        let mut all_states = Vec::with_capacity(states_count * m * latent);
+        for state in std::iter::once(&s0).chain(transitions.iter().map(|t| &t.next)) {
+            all_states.extend_from_slice(&state.data);
+        }
+        let all_states = Mat::new(all_states, latent);
+        let head_states = all_states.row_block(0, d * m);
         let head_actions: Vec<f32> = input.actions[..d].concat();
-        let policy = self.policy.forward(head_states.shallow_clone());
-        let value = self.value.forward(all_states.shallow_clone());
-        let reward = self.reward.forward(side_by_side(
-            values(&head_states.contiguous()),
-            latent,
-            &head_actions,
-            act_dim,
-        ));
+        let policy = self.policy.forward(Mat::new(head_states.to_vec(), latent));
+        let reward = self
+            .reward
+            .forward(side_by_side(head_states, latent, &head_actions, act_dim));
+        let value = self.value.forward(all_states);
         TreePass {
             shape: TreeShape {
                 rows: m,
-                depth: d,
                 states: states_count,
                 latent,
                 act_dim,
@@ -1239,36 +1277,35 @@ impl TreeLayers {
     /// the states of every depth, then through the transitions deepest first (ŝ^i collects
     /// its heads' gradient and ŝ^{i+1}'s through f_tr), then through the unit projection
     /// into the encoder.
-    fn backward(&mut self, pass: &TreePass, grads: &HeadGrads) {
+    fn backward(&mut self, pass: &TreePass, grads: HeadGrads) {
         let TreeShape {
             rows: m,
-            depth: d,
             states,
             latent,
             act_dim,
+            ..
         } = pass.shape;
-        let d_head_states = self
+        // ŝ⁰ … ŝ^{d−1} through the policy and the reward head (which read `[ŝ | a]`), then
+        // every state through the value head.
+        let mut d_head_states = self
             .policy
-            .backward(&pass.policy, matrix(&grads.mean, act_dim), true)
-            .expect("asked for")
-            + left_columns(
-                &self
-                    .reward
-                    .backward(&pass.reward, matrix(&grads.reward, 1), true)
-                    .expect("asked for"),
-                latent,
-            );
-        let d_states = self
-            .value
-            .backward(&pass.value, matrix(&grads.value, 1), true)
+            .backward(&pass.policy, Mat::new(grads.mean, act_dim), true)
             .expect("asked for");
-        let _ = d_states.narrow(0, 0, (d * m) as i64).g_add_(&d_head_states);
-        let mut d_state = d_states
-            .narrow(0, ((states - 1) * m) as i64, m as i64)
-            .contiguous();
+        d_head_states.add_left_columns(
+            &self
+                .reward
+                .backward(&pass.reward, Mat::new(grads.reward, 1), true)
+                .expect("asked for"),
+        );
+        let mut d_states = self
+            .value
+            .backward(&pass.value, Mat::new(grads.value, 1), true)
+            .expect("asked for");
+        d_states.add_from_row(0, &d_head_states.data);
+        let mut d_state = Mat::new(d_states.row_block((states - 1) * m, m).to_vec(), latent);
         for i in (1..states).rev() {
-            d_state = self.transition_backward(&pass.transitions[i - 1], &d_state, latent)
-                + d_states.narrow(0, ((i - 1) * m) as i64, m as i64);
+            d_state = self.transition_backward(&pass.transitions[i - 1], &d_state);
+            d_state.add(d_states.row_block((i - 1) * m, m));
         }
         let d_encoded = through_unit_rows(&d_state, &pass.s0, &pass.encoder_norms);
         self.encoder.backward(&pass.encoded, d_encoded, false);
@@ -1416,7 +1453,7 @@ fn tree_step(
     for (g, d) in values_mut(log_std_grad).iter_mut().zip(&grads.log_std) {
         *g += d;
     }
-    net.backward(&pass, &grads);
+    net.backward(&pass, grads);
     stats
 }
 
@@ -1432,10 +1469,10 @@ fn ppo_policy_step(
 ) -> LossStats {
     let (m, act_dim) = (input.len, input.act_dim);
     let eps = cfg.clip_epsilon as f32;
-    let pass = actor.forward(input.obs.shallow_clone());
+    let pass = actor.forward(input.obs.clone());
     let log_std_values = values(log_std).to_vec();
     let gaussian = Gaussian::new(&log_std_values);
-    let means = values(&pass.out);
+    let means = &pass.out.data;
     let mut d_mean = vec![0f32; m * act_dim];
     let mut d_log_std = vec![-(cfg.entropy_coef as f32); act_dim];
     let (mut policy, mut kl, mut clipped) = (0.0f64, 0.0f64, 0.0f64);
@@ -1460,7 +1497,7 @@ fn ppo_policy_step(
     for (g, d) in values_mut(log_std_grad).iter_mut().zip(&d_log_std) {
         *g += d;
     }
-    actor.backward(&pass, matrix(&d_mean, act_dim), false);
+    actor.backward(&pass, Mat::new(d_mean, act_dim), false);
     let entropy = gaussian.entropy as f64;
     LossStats {
         total: policy - cfg.entropy_coef * entropy,
@@ -1477,8 +1514,8 @@ fn ppo_policy_step(
 /// critic.
 fn ppo_value_step(critic: &mut Mlp, cfg: &LossConfig, input: &Rows, whole: &Whole) -> LossStats {
     let eps = cfg.clip_epsilon as f32;
-    let pass = critic.forward(input.obs.shallow_clone());
-    let value_out = values(&pass.out);
+    let pass = critic.forward(input.obs.clone());
+    let value_out = &pass.out.data;
     let share = 1.0 / whole.present[0];
     let mut d_value = vec![0f32; input.len];
     let mut value = 0.0f64;
@@ -1489,7 +1526,7 @@ fn ppo_value_step(critic: &mut Mlp, cfg: &LossConfig, input: &Rows, whole: &Whol
         *d = share * cfg.value_coef as f32 * dv;
         value += (share * v_loss) as f64;
     }
-    critic.backward(&pass, matrix(&d_value, 1), false);
+    critic.backward(&pass, Mat::new(d_value, 1), false);
     LossStats {
         total: cfg.value_coef * value,
         policy: vec![0.0],
@@ -1904,6 +1941,11 @@ mod tests {
         Vec::try_from(t.detach().contiguous().view([-1])).unwrap()
     }
 
+    /// A `[rows, cols]` tensor of `data`.
+    fn matrix(data: &[f32], cols: usize) -> Tensor {
+        Tensor::from_slice(data).view([(data.len() / cols) as i64, cols as i64])
+    }
+
     /// A PTN/PPN fixture seen both ways: libtorch's [`TreeNet`] and the hand-written layers
     /// over the same variables, with the minibatch's rows gathered.
     struct TreeCase {
@@ -1957,7 +1999,8 @@ mod tests {
         fn libtorch_forward(&self) -> (Vec<Tensor>, [Tensor; 3]) {
             let net = self.net();
             let d = self.cfg.depth;
-            let mut states = vec![net.encode(&self.input.obs)];
+            let obs = &self.input.obs;
+            let mut states = vec![net.encode(&matrix(&obs.data, obs.cols))];
             for i in 0..unrolled_states(&self.cfg) - 1 {
                 let next = net.transition(&states[i], &self.action(i));
                 states.push(next);
@@ -1988,14 +2031,14 @@ mod tests {
             let got_states =
                 std::iter::once(&pass.s0).chain(pass.transitions.iter().map(|t| &t.next));
             for (i, (got, want)) in got_states.zip(&states).enumerate() {
-                assert_close(&floats(got), &floats(want), 1e-5, &format!("{what} ŝ{i}"));
+                assert_close(&got.data, &floats(want), 1e-5, &format!("{what} ŝ{i}"));
             }
             for (name, got, want) in [
                 ("policy", &pass.policy.out, &heads[0]),
                 ("value", &pass.value.out, &heads[1]),
                 ("reward", &pass.reward.out, &heads[2]),
             ] {
-                assert_close(&floats(got), &floats(want), 1e-5, &format!("{what} {name}"));
+                assert_close(&got.data, &floats(want), 1e-5, &format!("{what} {name}"));
             }
         }
     }
@@ -2111,7 +2154,7 @@ mod tests {
             case.adam.zero_grad();
             tch::no_grad(|| {
                 let pass = case.layers.forward(&case.input, &case.cfg);
-                case.layers.backward(&pass, &grads);
+                case.layers.backward(&pass, grads);
             });
             assert_gradients_match(&case.vs, &case.adam, &format!("{algo} d={depth}"));
         }
