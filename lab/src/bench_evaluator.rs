@@ -234,6 +234,9 @@ pub fn measure(weights: &Path, calls: usize) -> Result<Measured> {
             rows,
         })
     })?;
+    // The client's connection lives on its runtime, which runs only inside `block_on`: dropped
+    // now, it closes the socket; left open, the server's graceful stop waits on it for seconds.
+    drop(client_runtime);
     let _ = stop.send(());
     server_runtime.block_on(server)??;
     Ok(measured)
