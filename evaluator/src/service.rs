@@ -41,10 +41,12 @@ fn to_status(err: EngineError) -> Status {
 
 /// `Act` calls of at most this many leaves (rows under the model-free policies; the paper's
 /// d = 2, b = 5 tree is 25 a row) are answered on the async worker itself: a tenth of a
-/// millisecond of arithmetic or less, cheaper than the hand-off to the blocking pool (two
-/// thread wake-ups), and within tokio's guidance of 10–100 µs between awaits. Larger calls
-/// run on the blocking pool, where they can be cancelled between pieces.
-const INLINE_LEAVES: u128 = 32;
+/// millisecond of arithmetic or less (64 rows of the mean policy took 0.03 ms in `ptn bench
+/// evaluator` on a Zen 5 host, two rows of that tree about as long), cheaper than the hand-off
+/// to the blocking pool (two thread wake-ups, which cost the same host's batch-64 mean policy
+/// a third of its gRPC round trip), and within tokio's guidance of 10–100 µs between awaits.
+/// Larger calls run on the blocking pool, where they can be cancelled between pieces.
+const INLINE_LEAVES: u128 = 64;
 
 /// The wire policy as a test policy (γ is filled in by the engine from the weights), its
 /// values checked.
