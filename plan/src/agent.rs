@@ -282,6 +282,10 @@ impl Agent {
             .map(|piece| (piece, rand::Rng::random(rng)))
             .collect();
         // Only the plain-Rust parts cross threads (the agent's libtorch network is not Sync).
+        // Every block gets a new thread and the caller sleeps until they finish: Linux places
+        // a new thread by load, so one started beside a caller still planning a block of its
+        // own queued on the caller's CPU four times in five and started a millisecond late
+        // (batch-64 trees over gRPC 0.6–0.8× as fast on a Zen 5 host; docs/benchmarks.md).
         let (pool, obs_dim) = (&self.buffers, self.obs_dim);
         let plans: Vec<Plan> = std::thread::scope(|scope| {
             let running: Vec<_> = blocks
