@@ -14,10 +14,10 @@ use std::time::{Duration, Instant};
 use anyhow::{Result, ensure};
 use clap::Parser;
 use ptn_model::Algo;
+use ptn_model::handoff;
 use ptn_model::kernels::{Panels, gemm_accumulate, tanh_in_place};
 use ptn_plan::agent::Agent;
 use ptn_tasks::{Assets, Env};
-use ptn_train::handoff;
 use tch::{Device, Kind, Tensor};
 
 use crate::bench_evaluator::{self, TREE};

@@ -14,10 +14,10 @@ use std::time::Instant;
 use anyhow::{Context, Result, ensure};
 use tch::{Kind, Tensor, nn};
 
+use ptn_model::handoff::receive;
 use ptn_model::kernels::{Panels, gemm_accumulate, tanh_in_place, transpose, unit_row};
 
 use crate::adam::{Adam, Rule, Slice};
-use crate::handoff::receive;
 use crate::loss::{Batch, LossConfig, columns};
 use crate::report::LossStats;
 use crate::thread_trial::{ThreadChoice, ThreadTrial};

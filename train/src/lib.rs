@@ -5,7 +5,6 @@
 
 pub mod adam;
 pub mod backprop;
-pub mod handoff;
 pub mod loss;
 pub mod plot;
 pub mod report;

@@ -1,9 +1,11 @@
-//! Handing a minibatch's shares between the threads of one step. Both halves of each of a
-//! step's three phases (the gradient's shares, their sum and norm, the optimiser's update) end
-//! close together, and between steps the next minibatch's gathering takes microseconds: a
-//! receiver that polls through such gaps skips a sleeping thread's wake-up, tens of
-//! microseconds under a hypervisor, three times a step. A longer gap, such as an iteration's
-//! collection, costs [`POLL`] of spinning before the thread sleeps.
+//! Handing work between the threads of one split computation: a minibatch's shares between
+//! the threads of one update step, a planning call's blocks of rows between the caller and
+//! the agent's planning helpers. Both halves of each of a step's three phases (the
+//! gradient's shares, their sum and norm, the optimiser's update) end close together, and
+//! between steps the next minibatch's gathering takes microseconds: a receiver that polls
+//! through such gaps skips a sleeping thread's wake-up, tens of microseconds under a
+//! hypervisor, three times a step. A longer gap, such as an iteration's collection, costs
+//! [`POLL`] of spinning before the thread sleeps.
 
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
