@@ -3,8 +3,8 @@
 //! and the evaluation of a test policy over episodes of its task.
 
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
 
 use anyhow::{Context, Result, bail, ensure};
 use ptn_tasks::{Assets, Episode, VecEnv};
@@ -13,6 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use tch::{Device, Tensor, nn};
 
+use crate::helpers::{Block, PlanningHelpers};
 use crate::planner::{Plan, Search, TreeParams};
 use ptn_model::checkpoint::{self, Contents};
 use ptn_model::config::Config;
@@ -80,9 +81,9 @@ pub struct Agent {
     /// The network in libtorch, for the planning tables' batched experiments.
     model: Model,
     /// What acting runs: the policy's mean and, for PTN/PPN weights, the implicit model, in
-    /// plain Rust.
+    /// plain Rust (with the threads that plan large calls beside the caller).
     policy: PolicyMean,
-    implicit: Option<ImplicitModel>,
+    planning: Option<PlanningHelpers>,
     std: Vec<f32>,
     /// Buffers of finished calls, for the next ones (each call takes one set, so calls run
     /// at once).
@@ -93,7 +94,8 @@ pub struct Agent {
 }
 
 /// Planning calls of at least this many leaves (rows × b^d) split their rows over the
-/// CPU's cores: a thread costs tens of microseconds to start, such a call milliseconds.
+/// CPU's cores: handing a block to a helper costs tens of microseconds, such a call
+/// milliseconds.
 const PARALLEL_LEAVES: u128 = 512;
 
 /// One call's working memory.
@@ -151,8 +153,10 @@ impl Agent {
         weights::import(&vs, &mut obs_norm, contents)
             .with_context(|| format!("loading {}", source.display()))?;
         let policy = PolicyMean::from_vars(&vs, cfg.algo)?;
-        let implicit = match model {
-            Model::Tree(_) => Some(ImplicitModel::from_vars(&vs)?),
+        let planning = match model {
+            Model::Tree(_) => Some(PlanningHelpers::new(Arc::new(ImplicitModel::from_vars(
+                &vs,
+            )?))),
             Model::Ppo(_) => None,
         };
         let std = Vec::<f32>::try_from(model.log_std().detach().exp())?;
@@ -163,7 +167,7 @@ impl Agent {
             _vs: vs,
             model,
             policy,
-            implicit,
+            planning,
             std,
             buffers: Mutex::new(Vec::new()),
             obs_norm,
@@ -235,7 +239,7 @@ impl Agent {
                 Acted::actions(actions)
             }
             TestPolicy::Tree(params) => {
-                let Some(model) = &self.implicit else {
+                let Some(planning) = &self.planning else {
                     bail!(
                         "a {} model has no transition model to plan with",
                         self.cfg.algo
@@ -249,14 +253,16 @@ impl Agent {
                     1
                 };
                 if threads == 1 {
-                    let plan = buffers
-                        .search
-                        .plan(model, &buffers.obs, rows, params, &mut |z| {
-                            fill_normal(rng, z)
-                        });
+                    let plan = buffers.search.plan(
+                        planning.model(),
+                        &buffers.obs,
+                        rows,
+                        params,
+                        &mut |z| fill_normal(rng, z),
+                    );
                     plan.into()
                 } else {
-                    self.plan_in_parallel(model, &buffers.obs, rows, threads, params, rng)
+                    self.plan_in_parallel(planning, &mut buffers, rows, threads, params, rng)
                 }
             }
         };
@@ -264,57 +270,40 @@ impl Agent {
         Ok(acted)
     }
 
-    /// Plans `rows` observations in `threads` blocks of rows at once, each on its own
-    /// thread with its own buffers and a noise stream seeded from `rng` in block order (so a
-    /// seed still decides every action).
+    /// Plans `rows` observations in `threads` blocks of rows at once, the first on this
+    /// thread, the others on planning helpers, each block with a noise stream seeded from
+    /// `rng` in block order (so a seed still decides every action).
     fn plan_in_parallel(
         &self,
-        model: &ImplicitModel,
-        obs: &[f32],
+        planning: &PlanningHelpers,
+        buffers: &mut Buffers,
         rows: usize,
         threads: usize,
         params: &TreeParams,
         rng: &mut ChaCha8Rng,
     ) -> Acted {
-        let block = rows.div_ceil(threads);
-        let blocks: Vec<(&[f32], u64)> = obs
-            .chunks(block * self.obs_dim)
-            .map(|piece| (piece, rand::Rng::random(rng)))
-            .collect();
-        // Only the plain-Rust parts cross threads (the agent's libtorch network is not Sync).
-        // Every block gets a new thread and the caller sleeps until they finish: Linux places
-        // a new thread by load, so one started beside a caller still planning a block of its
-        // own queued on the caller's CPU four times in five and started a millisecond late
-        // (batch-64 trees over gRPC 0.6–0.8× as fast on a Zen 5 host; docs/benchmarks.md).
-        let (pool, obs_dim) = (&self.buffers, self.obs_dim);
-        let plans: Vec<Plan> = std::thread::scope(|scope| {
-            let running: Vec<_> = blocks
-                .into_iter()
-                .map(|(piece, seed)| {
-                    scope.spawn(move || {
-                        let mut buffers = pool.lock().expect("buffers").pop().unwrap_or_default();
-                        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-                        let plan = buffers.search.plan(
-                            model,
-                            piece,
-                            piece.len() / obs_dim,
-                            params,
-                            &mut |z| fill_normal(&mut rng, z),
-                        );
-                        pool.lock().expect("buffers").push(buffers);
-                        plan
-                    })
-                })
-                .collect();
-            running
-                .into_iter()
-                .map(|thread| thread.join().expect("a planning thread panicked"))
-                .collect()
-        });
-        let mut acted = Acted::default();
-        for plan in plans {
-            acted.append(plan.into());
+        let block_rows = rows.div_ceil(threads);
+        let mut blocks = buffers
+            .obs
+            .chunks(block_rows * self.obs_dim)
+            .map(|piece| Block {
+                obs: piece.to_vec(),
+                rows: piece.len() / self.obs_dim,
+                params: *params,
+                seed: rand::Rng::random(rng),
+            })
+            .collect::<Vec<_>>()
+            .into_iter();
+        let first = blocks.next().expect("a call has rows");
+        let helpers = planning.lend(blocks.len());
+        for (helper, block) in helpers.iter().zip(blocks) {
+            helper.send(block);
         }
+        let mut acted: Acted = first.plan(planning.model(), &mut buffers.search).into();
+        for helper in &helpers {
+            acted.append(helper.finish().into());
+        }
+        planning.give_back(helpers);
         acted
     }
 
@@ -361,7 +350,7 @@ impl Agent {
     }
 }
 
-fn fill_normal(rng: &mut ChaCha8Rng, z: &mut [f32]) {
+pub(crate) fn fill_normal(rng: &mut ChaCha8Rng, z: &mut [f32]) {
     z.iter_mut().for_each(|z| *z = StandardNormal.sample(rng));
 }
 

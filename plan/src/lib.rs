@@ -4,5 +4,6 @@
 //! branching and backup).
 
 pub mod agent;
+mod helpers;
 pub mod planner;
 pub mod tables;
