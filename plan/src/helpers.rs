@@ -126,19 +126,27 @@ mod tests {
         helpers.idle.lock().unwrap().len()
     }
 
-    #[test]
-    fn helpers_plan_as_the_caller_would_and_are_kept_for_later_calls() {
+    fn model() -> Arc<ImplicitModel> {
         let vs = VarStore::new(Device::Cpu);
         let _net = TreeNet::new(&vs.root(), 11, 3, 64, 32);
-        let helpers = PlanningHelpers::new(Arc::new(ImplicitModel::from_vars(&vs).unwrap()));
-        let params = TreeParams {
+        Arc::new(ImplicitModel::from_vars(&vs).unwrap())
+    }
+
+    fn params() -> TreeParams {
+        TreeParams {
             depth: 2,
             branches: 5,
             lambda: 0.95,
             delta: 0.0,
             gamma: 0.99,
             backup: Backup::PiQ,
-        };
+        }
+    }
+
+    #[test]
+    fn helpers_plan_as_the_caller_would_and_are_kept_for_later_calls() {
+        let helpers = PlanningHelpers::new(model());
+        let params = params();
         let block = |seed| Block {
             obs: (0..4 * 11).map(|i| (i as f32 * 0.37).sin() * 2.0).collect(),
             rows: 4,
@@ -186,5 +194,33 @@ mod tests {
         }
         helpers.give_back(lent);
         assert_eq!(idle(&helpers), kept);
+    }
+
+    #[test]
+    fn helper_threads_end_with_their_agent() {
+        // Each helper thread holds the model: once every thread has ended, none does.
+        let model = model();
+        let held = Arc::downgrade(&model);
+        let helpers = PlanningHelpers::new(model);
+        let lent = helpers.lend(3);
+        for helper in &lent {
+            helper.send(Block {
+                obs: vec![0.5; 11],
+                rows: 1,
+                params: params(),
+                seed: 1,
+            });
+            assert_eq!(helper.finish().actions.len(), 3);
+        }
+        helpers.give_back(lent);
+        drop(helpers);
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+        while held.upgrade().is_some() {
+            assert!(
+                std::time::Instant::now() < deadline,
+                "planning threads outlived their agent"
+            );
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
     }
 }
