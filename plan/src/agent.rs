@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use tch::{Device, Tensor, nn};
 
-use crate::helpers::{Block, PlanningHelpers};
+use crate::helpers::{Block, PlanningHelpers, plan_block};
 use crate::planner::{Plan, Search, TreeParams};
 use ptn_model::checkpoint::{self, Contents};
 use ptn_model::config::Config;
@@ -246,9 +246,7 @@ impl Agent {
                     );
                 };
                 let threads = if rows as u128 * params.leaves() >= PARALLEL_LEAVES {
-                    std::thread::available_parallelism()
-                        .map_or(1, |n| n.get())
-                        .min(rows)
+                    planning.cores().min(rows)
                 } else {
                     1
                 };
@@ -283,23 +281,30 @@ impl Agent {
         rng: &mut ChaCha8Rng,
     ) -> Acted {
         let block_rows = rows.div_ceil(threads);
-        let mut blocks = buffers
-            .obs
-            .chunks(block_rows * self.obs_dim)
+        let mut pieces = buffers.obs.chunks(block_rows * self.obs_dim);
+        let first = pieces.next().expect("a call has rows");
+        let first_seed = rand::Rng::random(rng);
+        let blocks: Vec<Block> = pieces
             .map(|piece| Block {
                 obs: piece.to_vec(),
                 rows: piece.len() / self.obs_dim,
                 params: *params,
                 seed: rand::Rng::random(rng),
             })
-            .collect::<Vec<_>>()
-            .into_iter();
-        let first = blocks.next().expect("a call has rows");
+            .collect();
         let helpers = planning.lend(blocks.len());
         for (helper, block) in helpers.iter().zip(blocks) {
             helper.send(block);
         }
-        let mut acted: Acted = first.plan(planning.model(), &mut buffers.search).into();
+        let mut acted: Acted = plan_block(
+            planning.model(),
+            &mut buffers.search,
+            first,
+            first.len() / self.obs_dim,
+            params,
+            first_seed,
+        )
+        .into();
         for helper in &helpers {
             acted.append(helper.finish().into());
         }

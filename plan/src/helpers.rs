@@ -27,16 +27,31 @@ pub struct Block {
 impl Block {
     /// Plans the block with `search`'s buffers.
     pub fn plan(&self, model: &ImplicitModel, search: &mut Search) -> Plan {
-        let mut rng = ChaCha8Rng::seed_from_u64(self.seed);
-        search.plan(model, &self.obs, self.rows, &self.params, &mut |z| {
-            crate::agent::fill_normal(&mut rng, z)
-        })
+        plan_block(model, search, &self.obs, self.rows, &self.params, self.seed)
     }
+}
+
+/// Plans `rows` normalised observations with the noise stream of `seed`, in `search`'s
+/// buffers: what a helper does with a [`Block`], and the caller with its own rows.
+pub fn plan_block(
+    model: &ImplicitModel,
+    search: &mut Search,
+    obs: &[f32],
+    rows: usize,
+    params: &TreeParams,
+    seed: u64,
+) -> Plan {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    search.plan(model, obs, rows, params, &mut |z| {
+        crate::agent::fill_normal(&mut rng, z)
+    })
 }
 
 /// The planning threads of one agent's model; those not lent to a call wait here.
 pub struct PlanningHelpers {
     model: Arc<ImplicitModel>,
+    /// The CPU's cores, read once: the standard library reads cgroup files for it.
+    cores: usize,
     idle: Mutex<Vec<Helper>>,
 }
 
@@ -50,12 +65,18 @@ impl PlanningHelpers {
     pub fn new(model: Arc<ImplicitModel>) -> PlanningHelpers {
         PlanningHelpers {
             model,
+            cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
             idle: Mutex::new(Vec::new()),
         }
     }
 
     pub fn model(&self) -> &ImplicitModel {
         &self.model
+    }
+
+    /// How many threads a call may plan on at once.
+    pub fn cores(&self) -> usize {
+        self.cores
     }
 
     /// `count` helpers for one call: idle ones first, new ones for the rest (calls at once
@@ -75,10 +96,9 @@ impl PlanningHelpers {
     /// Takes back a call's helpers, keeping as many idle as the CPU has cores (more were
     /// started only for calls at once; theirs end when dropped).
     pub fn give_back(&self, helpers: Vec<Helper>) {
-        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         let mut idle = self.idle.lock().expect("planning helpers");
         idle.extend(helpers);
-        idle.truncate(cores);
+        idle.truncate(self.cores);
     }
 }
 
@@ -173,10 +193,13 @@ mod tests {
             assert_eq!(got.root_actions, want.root_actions);
             assert_eq!(got.root_values, want.root_values);
         }
-        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         helpers.give_back(first);
         helpers.give_back(second);
-        assert_eq!(idle(&helpers), 3.min(cores), "no more kept than cores");
+        assert_eq!(
+            idle(&helpers),
+            3.min(helpers.cores()),
+            "no more kept than cores"
+        );
 
         // A later call takes kept helpers, which still plan, the next block and the one after.
         let kept = idle(&helpers);
