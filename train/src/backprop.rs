@@ -4,11 +4,11 @@
 //! gradient buffer. At these sizes (M = 64 rows, 128 units) autograd spends most of a step on
 //! bookkeeping, and libtorch's GEMM its own set-up per call: here the matrix products go
 //! through the register-tiled kernel the planner uses ([`ptn_model::kernels`]), each layer's
-//! weight packed once a step for its two products, and everything elementwise runs in plain
-//! Rust over whole activations.
+//! weight packed once per optimiser step for its two products (by one thread, for all), and
+//! everything elementwise runs in plain Rust over whole activations.
 
 use std::collections::HashMap;
-use std::sync::mpsc;
+use std::sync::{Arc, RwLock, mpsc};
 use std::time::Instant;
 
 use anyhow::{Context, Result, ensure};
@@ -157,10 +157,35 @@ fn side_by_side(left: &[f32], left_cols: usize, right: &[f32], right_cols: usize
     Mat::new(out, left_cols + right_cols)
 }
 
+/// A layer's weight packed for the two products it takes part in, one for every thread's
+/// replica of the layer: packed again after each optimiser step that moves the weight, by
+/// the thread [`Objective`] gives the layer to, and read by all.
+struct Packed {
+    /// `Wᵀ`, `[in][out]`: the forward pass's `x·Wᵀ`.
+    input_major: Panels,
+    /// `W`, `[out][in]`: the input gradient's `dy·W`.
+    output_major: Panels,
+}
+
+/// Every layer's [`Packed`], by the layer's name.
+type PackedLayers = HashMap<String, Arc<RwLock<Packed>>>;
+
+/// An empty [`Packed`] for every linear layer of `vs`'s network (every 2-D `*.weight`).
+fn packed_layers(vs: &nn::VarStore) -> PackedLayers {
+    let empty = || Packed {
+        input_major: Panels::empty(),
+        output_major: Panels::empty(),
+    };
+    vs.variables()
+        .into_iter()
+        .filter(|(_, var)| var.dim() == 2)
+        .filter_map(|(name, _)| Some(name.strip_suffix(".weight")?.to_owned()))
+        .map(|layer| (layer, Arc::new(RwLock::new(empty()))))
+        .collect()
+}
+
 /// A linear layer's weight `[out, in]` and bias (the network's variables) with their slots
-/// in one or more flat gradient buffers of the optimiser's layout, and the weight packed for
-/// the two products it takes part in (packed again at every step: Adam changes the weight
-/// between steps).
+/// in one or more flat gradient buffers of the optimiser's layout, and the weight packed.
 struct Dense {
     weight: Tensor,
     bias: Tensor,
@@ -168,10 +193,7 @@ struct Dense {
     /// pair `into` names.
     grads: Vec<(Tensor, Tensor)>,
     into: usize,
-    /// `Wᵀ`, `[in][out]`: the forward pass's `x·Wᵀ`.
-    input_major: Panels,
-    /// `W`, `[out][in]`: the input gradient's `dy·W`.
-    output_major: Panels,
+    packed: Arc<RwLock<Packed>>,
     /// `dyᵀ` and `x` of the weight gradient's product, in buffers kept from step to step.
     dy_transposed: Vec<f32>,
     x_packed: Panels,
@@ -182,11 +204,12 @@ struct Dense {
 }
 
 /// Where a replica's layers come from: the network's variables, with their gradient slots in
-/// `buffers`, buffers of `adam`'s layout.
+/// `buffers`, buffers of `adam`'s layout, and their packed weights, shared.
 struct Slots<'a> {
     vars: HashMap<String, Tensor>,
     adam: &'a Adam,
     buffers: &'a [Tensor],
+    packed: &'a PackedLayers,
 }
 
 impl Slots<'_> {
@@ -210,7 +233,10 @@ impl Dense {
             [outputs, inputs] => (outputs as usize, inputs as usize),
             ref shape => anyhow::bail!("{name}.weight is {shape:?}, not a matrix"),
         };
-        // Packed at the start of every step.
+        let packed = slots
+            .packed
+            .get(name)
+            .with_context(|| format!("no layer {name}"))?;
         Ok(Dense {
             outputs,
             inputs,
@@ -218,19 +244,26 @@ impl Dense {
             bias,
             grads: weight_grads.into_iter().zip(bias_grads).collect(),
             into: 0,
-            input_major: Panels::empty(),
-            output_major: Panels::empty(),
+            packed: Arc::clone(packed),
             dy_transposed: Vec::new(),
             x_packed: Panels::empty(),
         })
     }
 
-    /// Packs the weight as it is now.
-    fn pack(&mut self) {
+    /// Packs the weight as it is now, for every replica of the layer.
+    fn pack(&self) {
         let (outputs, inputs) = (self.outputs, self.inputs);
         let weight = values(&self.weight);
-        self.input_major.repack_transposed(weight, outputs, inputs);
-        self.output_major.repack(weight, outputs, inputs);
+        let mut packed = self.packed.write().expect("a layer packed whole");
+        packed
+            .input_major
+            .repack_transposed(weight, outputs, inputs);
+        packed.output_major.repack(weight, outputs, inputs);
+    }
+
+    /// The weight as last packed.
+    fn packed(&self) -> std::sync::RwLockReadGuard<'_, Packed> {
+        self.packed.read().expect("a layer packed whole")
     }
 
     /// `y = x·Wᵀ + b`.
@@ -240,7 +273,7 @@ impl Dense {
         for _ in 0..x.rows() {
             y.extend_from_slice(bias);
         }
-        gemm_accumulate(&x.data, self.input_major.all(), &mut y);
+        gemm_accumulate(&x.data, self.packed().input_major.all(), &mut y);
         Mat::new(y, self.outputs)
     }
 
@@ -268,7 +301,7 @@ impl Dense {
     /// `dx = dy·W`.
     fn input_grad(&self, dy: &Mat) -> Mat {
         let mut dx = Mat::zeros(dy.rows(), self.inputs);
-        gemm_accumulate(&dy.data, self.output_major.all(), &mut dx.data);
+        gemm_accumulate(&dy.data, self.packed().output_major.all(), &mut dx.data);
         dx
     }
 }
@@ -277,12 +310,6 @@ impl Dense {
 struct Mlp {
     layers: Vec<Dense>,
     tanh_out: bool,
-}
-
-impl Mlp {
-    fn pack(&mut self) {
-        self.layers.iter_mut().for_each(Dense::pack);
-    }
 }
 
 /// What an [`Mlp`]'s forward pass keeps for its backward pass.
@@ -568,7 +595,7 @@ enum Layers {
 }
 
 impl Layers {
-    /// Every linear layer.
+    /// Every linear layer, in the order the objective's packing plan numbers them.
     fn dense_mut(&mut self) -> Vec<&mut Dense> {
         match self {
             Layers::Tree(TreeLayers {
@@ -586,21 +613,6 @@ impl Layers {
                 actor.layers.iter_mut().chain(&mut critic.layers).collect()
             }
         }
-    }
-}
-
-impl TreeLayers {
-    /// Packs every layer's weight as the optimiser left it.
-    fn pack(&mut self) {
-        for mlp in [
-            &mut self.encoder,
-            &mut self.policy,
-            &mut self.value,
-            &mut self.reward,
-        ] {
-            mlp.pack();
-        }
-        self.transition.iter_mut().for_each(Dense::pack);
     }
 }
 
@@ -652,6 +664,25 @@ pub struct Objective {
     timed_since: Option<Instant>,
     /// The trial's latest choice, until [`Objective::take_choice`] takes it.
     choice: Option<ThreadChoice>,
+    /// Whether the layers' shared [`Packed`] weights are the network's as they are now.
+    packed: bool,
+    /// The layers each thread packs, for a step on 1, 2, … threads.
+    pack_plans: Vec<Vec<Vec<usize>>>,
+}
+
+/// Layers (by the floats of their weights) dealt out to `threads` threads to pack, about
+/// equal floats each: the largest first, each to the thread with the fewest so far.
+fn deal(sizes: &[usize], threads: usize) -> Vec<Vec<usize>> {
+    let mut order: Vec<usize> = (0..sizes.len()).collect();
+    order.sort_by_key(|&layer| std::cmp::Reverse(sizes[layer]));
+    let mut shares = vec![(0, Vec::new()); threads];
+    for layer in order {
+        let fewest = shares.iter_mut().min_by_key(|(floats, _)| *floats);
+        let (floats, layers) = fewest.expect("at least one thread");
+        *floats += sizes[layer];
+        layers.push(layer);
+    }
+    shares.into_iter().map(|(_, layers)| layers).collect()
 }
 
 /// One transition's forward pass, kept for its backward pass.
@@ -701,12 +732,20 @@ impl TreeLayers {
 
 impl Replica {
     /// The layers of `vs`'s network (as [`ptn_model::networks::Model`] names them), with
-    /// gradient slots in each of `buffers`, the first in use.
-    fn new(vs: &nn::VarStore, adam: &Adam, buffers: &[Tensor], algo: Algo) -> Result<Replica> {
+    /// gradient slots in each of `buffers`, the first in use, and their weights packed in
+    /// `packed`.
+    fn new(
+        vs: &nn::VarStore,
+        adam: &Adam,
+        buffers: &[Tensor],
+        packed: &PackedLayers,
+        algo: Algo,
+    ) -> Result<Replica> {
         let slots = Slots {
             vars: vs.variables(),
             adam,
             buffers,
+            packed,
         };
         let names = |prefix: &str, parts: &[&str]| -> Vec<String> {
             parts.iter().map(|p| format!("{prefix}.{p}")).collect()
@@ -752,22 +791,24 @@ impl Replica {
         }
     }
 
-    /// Packs the weights `share` reads as the optimiser left them, for the steps until its
-    /// next update.
-    fn pack(&mut self, share: Share) {
-        match (&mut self.layers, share) {
-            (Layers::Tree(net), _) => net.pack(),
-            (Layers::Ppo(net), Share::Rows { .. }) => {
-                net.actor.pack();
-                net.critic.pack();
-            }
-            (Layers::Ppo(net), Share::Actor) => net.actor.pack(),
-            (Layers::Ppo(net), Share::Critic) => net.critic.pack(),
+    /// Packs the weights of `layers` (numbered as [`Layers::dense_mut`] lists them) as they
+    /// are now, for every replica.
+    fn pack(&mut self, layers: &[usize]) {
+        let dense = self.layers.dense_mut();
+        for &layer in layers {
+            dense[layer].pack();
         }
     }
 
+    /// The floats of each layer's weight, in [`Layers::dense_mut`]'s order.
+    fn weight_sizes(&mut self) -> Vec<usize> {
+        let dense = self.layers.dense_mut();
+        dense.iter().map(|d| d.outputs * d.inputs).collect()
+    }
+
     /// Adds the gradient of this `share` of the terms of `part` to the buffer in use, from
-    /// the weights as last packed; returns their part of the loss and its statistics.
+    /// the weights as last packed (by any replica); returns their part of the loss and its
+    /// statistics.
     fn step(&mut self, cfg: &LossConfig, part: &Rows, whole: &Whole, share: Share) -> LossStats {
         let (log_std, log_std_grad) = (&self.log_std, &mut self.log_std_grads[self.into]);
         tch::no_grad(|| match (&mut self.layers, share) {
@@ -810,13 +851,16 @@ enum Job {
     Sum,
     /// [`Slice::apply`] on its slice.
     Apply(Option<Rule>),
+    /// [`Replica::pack`] of these layers, once every slice is applied.
+    Pack(Vec<usize>),
 }
 
 /// A helper's answer to each [`Job`].
 enum Reply {
     Stats(LossStats),
     Norms(Vec<f64>),
-    Applied,
+    /// An `Apply` or a `Pack` done.
+    Done,
 }
 
 /// A thread that keeps its replica and its slice of the optimiser's buffers for the run, and
@@ -844,13 +888,16 @@ impl Helper {
                     let reply = match job {
                         Job::Share(pick, whole) => {
                             let part = pick.gather();
-                            replica.pack(share);
                             Reply::Stats(replica.step(&cfg, &part, &whole, share))
                         }
                         Job::Sum => Reply::Norms(slice.sum()),
                         Job::Apply(rule) => {
                             slice.apply(rule.as_ref());
-                            Reply::Applied
+                            Reply::Done
+                        }
+                        Job::Pack(layers) => {
+                            replica.pack(&layers);
+                            Reply::Done
                         }
                     };
                     if outbox.send(reply).is_err() {
@@ -976,10 +1023,13 @@ impl Objective {
             .chain(&spares)
             .map(Tensor::shallow_clone)
             .collect();
-        let main = Replica::new(vs, adam, &buffers, cfg.algo)?;
+        let packed = packed_layers(vs);
+        let mut main = Replica::new(vs, adam, &buffers, &packed, cfg.algo)?;
+        let sizes = main.weight_sizes();
+        let pack_plans = (1..=threads).map(|t| deal(&sizes, t)).collect();
         let slices = adam.slices(threads, &spares);
         let helpers = if by_network {
-            let critic = Replica::new(vs, adam, &buffers, cfg.algo)?;
+            let critic = Replica::new(vs, adam, &buffers, &packed, cfg.algo)?;
             Helpers::Critic(Helper::start(
                 critic,
                 slices[1].share(),
@@ -988,7 +1038,8 @@ impl Objective {
             )?)
         } else {
             let share = spares.iter().zip(&slices[1..]).map(|(buffer, slice)| {
-                let replica = Replica::new(vs, adam, std::slice::from_ref(buffer), cfg.algo)?;
+                let buffers = std::slice::from_ref(buffer);
+                let replica = Replica::new(vs, adam, buffers, &packed, cfg.algo)?;
                 Helper::start(replica, slice.share(), cfg, Share::Rows { first: false })
             });
             Helpers::Rows(share.collect::<Result<_>>()?)
@@ -1009,7 +1060,15 @@ impl Objective {
             trial,
             timed_since: None,
             choice: None,
+            packed: false,
+            pack_plans,
         })
+    }
+
+    /// The network's weights changed outside the optimiser's steps (restored from a file,
+    /// say): the next step packs them again.
+    pub fn weights_moved(&mut self) {
+        self.packed = false;
     }
 
     /// The threads a step runs on when it is not timed (until the first trial has chosen,
@@ -1048,9 +1107,13 @@ impl Objective {
         let job = || Job::Apply(rule);
         let apply = |slice: &mut Slice| slice.apply(rule.as_ref());
         self.on_slices(self.stepped_on, job, apply, |reply| match reply {
-            Reply::Applied => (),
+            Reply::Done => (),
             _ => unreachable!("a step's part is answered when taken"),
         });
+        // A skipped step leaves the weights, and their packing, as they were.
+        if rule.is_some() {
+            self.pack(self.stepped_on);
+        }
         if let Some(started) = self.timed_since.take() {
             let trial = self.trial.as_mut().expect("a trial under way");
             if let Some(choice) = trial.record(started.elapsed()) {
@@ -1077,6 +1140,24 @@ impl Objective {
         self.block_norms = norms.concat();
         self.stepped_on = threads;
         stats
+    }
+
+    /// Packs every layer's weight as it is now, the layers dealt out over the threads a step
+    /// on `threads` threads uses.
+    fn pack(&mut self, threads: usize) {
+        let helpers = self.helpers.in_use(threads);
+        let plan = &self.pack_plans[helpers.len()];
+        for (helper, layers) in helpers.iter_mut().zip(&plan[1..]) {
+            helper.send(Job::Pack(layers.clone()));
+        }
+        self.main.pack(&plan[0]);
+        for helper in helpers {
+            match helper.finish() {
+                Reply::Done => (),
+                _ => unreachable!("packing is answered when done"),
+            }
+        }
+        self.packed = true;
     }
 
     /// `here` on every slice of the optimiser's buffers in turn, but for those of the helpers
@@ -1112,6 +1193,9 @@ impl Objective {
             self.cfg.depth + 1
         };
         assert!(!rows.is_empty(), "a minibatch needs rows");
+        if !self.packed {
+            self.pack(1);
+        }
         let whole = Whole::of(&self.cfg, batch, rows);
         let pick = |rows: &[i64]| Pick {
             batch: batch.shallow_clone(),
@@ -1123,7 +1207,6 @@ impl Objective {
         {
             critic.send(Job::Share(pick(rows), whole.clone()));
             let part = Rows::gather(batch, rows, depths);
-            self.main.pack(Share::Actor);
             let mut stats = self.main.step(&self.cfg, &part, &whole, Share::Actor);
             stats.add(&critic.stats());
             return stats;
@@ -1136,7 +1219,6 @@ impl Objective {
         for (helper, rows) in helpers.iter_mut().zip(&shares[1..=on_helpers]) {
             helper.send(Job::Share(pick(rows), whole.clone()));
         }
-        self.main.pack(Share::Rows { first: true });
         let here = std::iter::once(0).chain(on_helpers + 1..shares.len());
         let mut stats: Vec<(usize, LossStats)> = here
             .map(|i| {
@@ -1639,8 +1721,9 @@ mod tests {
     }
 
     /// On one, two and three threads (PTN's and PPN's three with unequal shares of the 40
-    /// rows; PPO's actor and critic on two of them), and on the second minibatch too (the
-    /// helpers' buffers start it at zero again).
+    /// rows; PPO's actor and critic on two of them), and on the second minibatch too, after
+    /// an optimiser step (the helpers' buffers start it at zero again, and every thread reads
+    /// the weights as the step moved them).
     #[test]
     fn gradients_match_libtorch_autograd() {
         for (algo, depth, entropy_coef) in [
@@ -1677,6 +1760,16 @@ mod tests {
         let threads = UpdateThreads::Exactly(threads);
         let mut objective = Objective::new(&vs, &adam, cfg, threads).unwrap();
         let rows = minibatch_rows();
+        let before = sorted_weights(&vs);
+        for _ in 0..minibatch {
+            objective.minibatch(&batch, &rows);
+            objective.apply(&mut adam, 1e-3, 0.5);
+        }
+        assert_eq!(
+            sorted_weights(&vs) == before,
+            minibatch == 0,
+            "{case}: the weights move with each optimiser step"
+        );
         let rows_t = Tensor::from_slice(&rows);
         let reference = match &model {
             Model::Tree(net) => tree_loss(net, &batch, &rows_t, &cfg),
@@ -1684,11 +1777,6 @@ mod tests {
         };
         reference.total.backward();
         let want = reference.stats();
-        for _ in 0..minibatch {
-            adam.zero_grad();
-            objective.minibatch(&batch, &rows);
-        }
-        adam.zero_grad();
         let got = objective.minibatch(&batch, &rows);
         let close = |a: f64, b: f64, what: &str| {
             assert!(
@@ -1716,6 +1804,46 @@ mod tests {
             }
         }
         assert_gradients_match(&vs, &adam, case);
+    }
+
+    /// The layers keep their weights packed from one optimiser step to the next: a change
+    /// made outside the steps (a restore) reaches every thread's gradient once the objective
+    /// is told of it.
+    #[test]
+    fn weights_changed_outside_the_optimiser_are_read_once_told() {
+        for (algo, depth) in [(Algo::Ptn, 2), (Algo::Ppo, 0)] {
+            let case = format!("{algo} d={depth}");
+            let (vs, model, batch, cfg) = fixture(algo, depth, 0.01);
+            let mut adam = Adam::new(&vs, 1e-5);
+            let threads = UpdateThreads::Exactly(2);
+            let mut objective = Objective::new(&vs, &adam, cfg, threads).unwrap();
+            let rows = minibatch_rows();
+            let before = objective.minibatch(&batch, &rows).total;
+            adam.zero_grad();
+            tch::no_grad(|| {
+                for var in vs.variables().values() {
+                    var.shallow_clone().copy_(&(var * 0.9));
+                }
+            });
+            objective.weights_moved();
+            let got = objective.minibatch(&batch, &rows).total;
+            let rows_t = Tensor::from_slice(&rows);
+            let reference = match &model {
+                Model::Tree(net) => tree_loss(net, &batch, &rows_t, &cfg),
+                Model::Ppo(net) => ppo_loss(net, &batch, &rows_t, &cfg),
+            };
+            reference.total.backward();
+            let want = reference.stats().total;
+            assert!(
+                (got - want).abs() <= 1e-5 * (1.0 + want.abs()),
+                "{case}: {got} vs {want}"
+            );
+            assert!(
+                (before - want).abs() > 1e-3 * (1.0 + want.abs()),
+                "{case}: the change moves the loss ({before} → {want})"
+            );
+            assert_gradients_match(&vs, &adam, &case);
+        }
     }
 
     /// PTN's and PPN's threads share a minibatch's rows, not its arithmetic: the summed
@@ -1962,14 +2090,11 @@ mod tests {
         fn new(algo: Algo, depth: usize, entropy_coef: f64) -> TreeCase {
             let (vs, model, batch, cfg) = fixture(algo, depth, entropy_coef);
             let adam = Adam::new(&vs, 1e-5);
-            let layers = Objective::new(&vs, &adam, cfg, UpdateThreads::Exactly(1))
-                .unwrap()
-                .main
-                .layers;
-            let Layers::Tree(mut layers) = layers else {
+            let mut objective = Objective::new(&vs, &adam, cfg, UpdateThreads::Exactly(1)).unwrap();
+            objective.pack(1);
+            let Layers::Tree(layers) = objective.main.layers else {
                 unreachable!("a tree algorithm")
             };
-            layers.pack();
             let input = Rows::gather(&batch, &minibatch_rows(), depth + 1);
             let whole = Whole::of(&cfg, &batch, &minibatch_rows());
             TreeCase {

@@ -106,6 +106,7 @@ impl Updater {
             .map(|(n, a)| (n, a.to_tensor()))
             .collect();
         self.adam.load_state(&moments, adam_steps)?;
+        self.objective.weights_moved();
         self.version = version;
         Ok(())
     }
