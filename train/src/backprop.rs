@@ -157,9 +157,9 @@ fn side_by_side(left: &[f32], left_cols: usize, right: &[f32], right_cols: usize
     Mat::new(out, left_cols + right_cols)
 }
 
-/// A layer's weight packed for the two products it takes part in, one for every thread's
-/// replica of the layer: packed again after each optimiser step that moves the weight, by
-/// the thread [`Objective`] gives the layer to, and read by all.
+/// A layer's weight packed for the two products it takes part in, one copy that every
+/// thread's replica of the layer reads: packed again after each optimiser step that moves
+/// the weight, by the thread [`Objective`] gives the layer to.
 struct Packed {
     /// `Wᵀ`, `[in][out]`: the forward pass's `x·Wᵀ`.
     input_major: Panels,
@@ -185,7 +185,8 @@ fn packed_layers(vs: &nn::VarStore) -> PackedLayers {
 }
 
 /// A linear layer's weight `[out, in]` and bias (the network's variables) with their slots
-/// in one or more flat gradient buffers of the optimiser's layout, and the weight packed.
+/// in one or more flat gradient buffers of the optimiser's layout, and the weight packed
+/// (the copy every replica of the layer reads).
 struct Dense {
     weight: Tensor,
     bias: Tensor,
