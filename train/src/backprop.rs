@@ -667,13 +667,14 @@ pub struct Objective {
     choice: Option<ThreadChoice>,
     /// Whether the layers' shared [`Packed`] weights are the network's as they are now.
     packed: bool,
-    /// The layers each thread packs, for a step on 1, 2, … threads.
-    pack_plans: Vec<Vec<Vec<usize>>>,
+    /// The layers each thread packs, for a step on 1, 2, … threads (shared, so that sending
+    /// a helper its layers allocates nothing).
+    pack_plans: Vec<Vec<Arc<[usize]>>>,
 }
 
 /// Layers (by the floats of their weights) dealt out to `threads` threads to pack, about
 /// equal floats each: the largest first, each to the thread with the fewest so far.
-fn deal(sizes: &[usize], threads: usize) -> Vec<Vec<usize>> {
+fn deal(sizes: &[usize], threads: usize) -> Vec<Arc<[usize]>> {
     let mut order: Vec<usize> = (0..sizes.len()).collect();
     order.sort_by_key(|&layer| std::cmp::Reverse(sizes[layer]));
     let mut shares = vec![(0, Vec::new()); threads];
@@ -683,7 +684,10 @@ fn deal(sizes: &[usize], threads: usize) -> Vec<Vec<usize>> {
         *floats += sizes[layer];
         layers.push(layer);
     }
-    shares.into_iter().map(|(_, layers)| layers).collect()
+    shares
+        .into_iter()
+        .map(|(_, layers)| layers.into())
+        .collect()
 }
 
 /// One transition's forward pass, kept for its backward pass.
@@ -801,12 +805,6 @@ impl Replica {
         }
     }
 
-    /// The floats of each layer's weight, in [`Layers::dense_mut`]'s order.
-    fn weight_sizes(&mut self) -> Vec<usize> {
-        let dense = self.layers.dense_mut();
-        dense.iter().map(|d| d.outputs * d.inputs).collect()
-    }
-
     /// Adds the gradient of this `share` of the terms of `part` to the buffer in use, from
     /// the weights as last packed (by any replica); returns their part of the loss and its
     /// statistics.
@@ -853,7 +851,7 @@ enum Job {
     /// [`Slice::apply`] on its slice.
     Apply(Option<Rule>),
     /// [`Replica::pack`] of these layers, once every slice is applied.
-    Pack(Vec<usize>),
+    Pack(Arc<[usize]>),
 }
 
 /// A helper's answer to each [`Job`].
@@ -1026,7 +1024,8 @@ impl Objective {
             .collect();
         let packed = packed_layers(vs);
         let mut main = Replica::new(vs, adam, &buffers, &packed, cfg.algo)?;
-        let sizes = main.weight_sizes();
+        let dense = main.layers.dense_mut();
+        let sizes: Vec<usize> = dense.iter().map(|d| d.outputs * d.inputs).collect();
         let pack_plans = (1..=threads).map(|t| deal(&sizes, t)).collect();
         let slices = adam.slices(threads, &spares);
         let helpers = if by_network {
@@ -1149,7 +1148,7 @@ impl Objective {
         let helpers = self.helpers.in_use(threads);
         let plan = &self.pack_plans[helpers.len()];
         for (helper, layers) in helpers.iter_mut().zip(&plan[1..]) {
-            helper.send(Job::Pack(layers.clone()));
+            helper.send(Job::Pack(Arc::clone(layers)));
         }
         self.main.pack(&plan[0]);
         for helper in helpers {
